@@ -1,0 +1,3 @@
+from hitl_app.cli import main
+
+raise SystemExit(main())

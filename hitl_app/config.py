@@ -1,0 +1,325 @@
+"""Typed configuration: one pydantic tree, validated on load, dumped into every session log.
+
+Every layer above ``hitl_app.games`` reads its settings from here. Presets are TOML files in
+``hitl_app/presets/`` (data, not code paths); ``load_preset`` and ``load_config`` return a
+validated :class:`SessionConfig`, and ``apply_overrides`` applies ``KEY=VALUE`` settings such
+as ``controller.forgetting=0.99`` with the same validation.
+
+Units: seconds, metres, radians, as in the rest of the package; every field says its unit.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from hitl_app.errors import ConfigError
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+class StrictModel(BaseModel):
+    """Base of every config model: unknown keys are errors, values are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- the game
+class GameConfig(StrictModel):
+    """The linear error-frame model and the global objective (paper section 4).
+
+    ``x' = A x + B_h u_h + B_a u_a``; states ``[d_m, d_v, psi]`` (see ``hitl_app.sim.plant``).
+    """
+
+    A: list[list[float]] = Field(
+        default=[[-0.1, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0, 0.0, 0.0]],
+        description="system matrix A (n x n), 1/s",
+    )
+    B_h: list[float] = Field(default=[0.85, 0.0, 0.0], description="human input column B_h (n)")
+    B_a: list[float] = Field(
+        default=[1.95, 0.0, 1.25], description="automation input column B_a (n)"
+    )
+    Q_g: list[float] = Field(
+        default=[35.0, 1.0, 3.0], description="diagonal of the global state weight Q_g"
+    )
+    R_g: list[PositiveFloat] = Field(
+        default=[1.0, 1.0], description="global input weights (human, automation)"
+    )
+    x0: list[float] | None = Field(
+        default=[0.5, 1.0, 0.1],
+        description=(
+            "initial state whose cost the design minimises: J_g = x0' P_g x0 (X0 = x0 x0');"
+            " null for the expected cost over x0 ~ N(0, I) (X0 = I)"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _shapes(self) -> GameConfig:
+        n = len(self.A)
+        if n == 0 or any(len(row) != n for row in self.A):
+            raise ValueError(f"A must be square, got rows of lengths {[len(r) for r in self.A]}")
+        for name in ("B_h", "B_a", "Q_g"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} must have {n} entries, got {len(getattr(self, name))}")
+        if self.x0 is not None and len(self.x0) != n:
+            raise ValueError(f"x0 must have {n} entries, got {len(self.x0)}")
+        if len(self.R_g) != 2:
+            raise ValueError(f"R_g must have 2 entries (human, automation), got {len(self.R_g)}")
+        if any(q < 0 for q in self.Q_g):
+            raise ValueError("Q_g must be non-negative")
+        return self
+
+    @property
+    def n(self) -> int:
+        return len(self.A)
+
+    def matrices(self) -> dict[str, np.ndarray]:
+        """The game as arrays: A, B (list [B_h, B_a] of n x 1), Q_g, R_g (list), X0."""
+        n = self.n
+        X0 = np.eye(n) if self.x0 is None else np.outer(self.x0, self.x0)
+        return {
+            "A": np.array(self.A, dtype=float),
+            "B": [np.array(self.B_h, float).reshape(n, 1), np.array(self.B_a, float).reshape(n, 1)],
+            "Q_g": np.diag(self.Q_g),
+            "R_g": [np.array([[self.R_g[0]]]), np.array([[self.R_g[1]]])],
+            "X0": X0,
+        }
+
+
+# --------------------------------------------------------------------------- the human
+class CostChange(StrictModel):
+    """From ``t_s`` on, the simulated human's state weight is ``diag(Q_h)``."""
+
+    t_s: NonNegFloat = Field(description="time of the change, s")
+    Q_h: list[NonNegFloat] = Field(description="new diagonal of Q_h")
+
+
+class HumanConfig(StrictModel):
+    """The simulated participant: an optimal LQ player with a cost schedule and motor noise."""
+
+    Q_h: list[NonNegFloat] = Field(default=[50.0, 0.2, 0.2], description="diagonal of Q_h")
+    R_hh: PositiveFloat = Field(default=1.0, description="weight of the human's own input")
+    schedule: list[CostChange] = Field(
+        default=[CostChange(t_s=60.0, Q_h=[0.5, 0.2, 0.2])],
+        description="changes of the human's cost over the run",
+    )
+    noise_std: NonNegFloat = Field(
+        default=0.05, description="std of the motor noise added to u_h (input units)"
+    )
+    noise_corr_s: NonNegFloat = Field(
+        default=0.0,
+        description="correlation time of the motor noise (first-order), s; 0 for white noise",
+    )
+    reaction_delay_s: NonNegFloat = Field(
+        default=0.0, description="delay between the state and the human's reaction, s"
+    )
+    u_max: PositiveFloat | None = Field(
+        default=None, description="saturation of the human's input (input units); null for none"
+    )
+
+    @field_validator("schedule")
+    @classmethod
+    def _sorted(cls, v: list[CostChange]) -> list[CostChange]:
+        times = [c.t_s for c in v]
+        if times != sorted(times):
+            raise ValueError(f"schedule must be sorted by t_s, got {times}")
+        return v
+
+
+# --------------------------------------------------------------------------- the controller
+class ControllerConfig(StrictModel):
+    """The adaptive shared controller: estimate -> identify -> design -> stability guard."""
+
+    mode: Literal["adaptive", "fixed", "oracle"] = Field(
+        default="adaptive",
+        description=(
+            "adaptive: estimate and re-design online; fixed: the offline design for the"
+            " initial human (the paper's non-adaptive case); oracle: instant re-design with"
+            " the true human cost (simulation only)"
+        ),
+    )
+    forgetting: float = Field(
+        default=0.985, gt=0.5, le=1.0, description="RLS forgetting factor lambda_f"
+    )
+    adaptation_period_s: PositiveFloat = Field(
+        default=1.0, description="time between adaptations, s (one tick at the least)"
+    )
+    estimate_K_a: bool = Field(
+        default=False,
+        description=(
+            "estimate the automation's gain by RLS too (as the paper does); by default the"
+            " automation uses the gain it applies, which it knows exactly"
+        ),
+    )
+    rls_initial_covariance: PositiveFloat = Field(
+        default=100.0, description="initial RLS covariance P0 = c I"
+    )
+    rls_max_trace: PositiveFloat = Field(
+        default=1e4, description="bound on trace of the RLS covariance (anti-windup)"
+    )
+    rls_min_excitation: NonNegFloat = Field(
+        default=1e-8, description="skip RLS updates with |x|^2 below this (state units^2)"
+    )
+    stability_margin: NonNegFloat = Field(
+        default=0.05,
+        description="a new gain is applied only if max Re eig(A - B_h K_h_hat - B_a K_a) <= -margin, 1/s",
+    )
+    min_identifiability: NonNegFloat = Field(
+        default=1e-4, description="identifications with a smaller identifiability are rejected"
+    )
+    max_gain_step: PositiveFloat | None = Field(
+        default=None, description="largest change of |K_a| accepted at one adaptation; null: any"
+    )
+    u_a_max: PositiveFloat | None = Field(
+        default=None, description="saturation of the automation's input; null for none"
+    )
+
+
+# --------------------------------------------------------------------------- the scenario
+class RoadSegment(StrictModel):
+    """A piece of the road centre line: constant curvature, or a linear change (clothoid)."""
+
+    length_m: PositiveFloat = Field(description="arc length of the segment, m")
+    curvature: float = Field(default=0.0, description="curvature at the segment start, 1/m")
+    curvature_end: float | None = Field(
+        default=None, description="curvature at the segment end (clothoid), 1/m; null: constant"
+    )
+
+
+class ReferenceEvent(StrictModel):
+    """A change of the manipulator reference's lateral offset from the road centre."""
+
+    s_m: NonNegFloat = Field(description="arc length where the change starts, m")
+    offset_m: float = Field(description="the reference offset after the change, m")
+    transition_m: NonNegFloat = Field(
+        default=0.0, description="length over which it blends in (0: a sudden change), m"
+    )
+
+
+class ScenarioConfig(StrictModel):
+    """A track in world coordinates: the road (the vehicle's reference) and the manipulator
+    reference beside it (a road-side edge to follow)."""
+
+    name: str = Field(default="paper", description="scenario name")
+    duration_s: PositiveFloat = Field(default=120.0, description="length of a run, s")
+    laps: Annotated[int, Field(ge=1)] = Field(
+        default=2, description="times the track is driven within duration_s"
+    )
+    speed_mps: PositiveFloat = Field(
+        default=0.9,
+        description="vehicle speed, m/s; the model's A[1][2] (lateral rate per heading error)",
+    )
+    road: list[RoadSegment] = Field(description="segments of the road centre line")
+    reference: list[ReferenceEvent] = Field(
+        default=[], description="changes of the manipulator reference offset, by arc length"
+    )
+    initial_offset_m: float = Field(
+        default=1.5, description="manipulator reference offset at s = 0, m (left of the road)"
+    )
+    road_width_m: PositiveFloat = Field(default=3.5, description="road width, m")
+    curvature_noise: NonNegFloat = Field(
+        default=0.0, description="std of seeded random curvature added per segment, 1/m"
+    )
+    offset_noise_m: NonNegFloat = Field(
+        default=0.0, description="std of seeded random jitter of every reference offset, m"
+    )
+
+
+# --------------------------------------------------------------------------- a session
+class SessionConfig(StrictModel):
+    """Everything a session (simulated or live) needs; dumped into its log."""
+
+    rate_hz: PositiveFloat = Field(default=25.0, description="loop and discretisation rate, Hz")
+    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every random draw")
+    game: GameConfig = GameConfig()
+    human: HumanConfig = HumanConfig()
+    controller: ControllerConfig = ControllerConfig()
+    scenario: ScenarioConfig
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+# --------------------------------------------------------------------------- loading
+def _format_validation(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"{source}: {path}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def validate_config(data: dict[str, Any], *, source: str = "config") -> SessionConfig:
+    """Validate a plain dict; raise :class:`ConfigError` whose message names every bad field."""
+    try:
+        return SessionConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation(err, source)) from None
+
+
+def preset_names() -> list[str]:
+    """Names of the built-in presets (the TOML files shipped in ``hitl_app/presets``)."""
+    files = resources.files("hitl_app") / "presets"
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{source}: not valid TOML: {err}") from None
+
+
+def load_preset(name: str) -> SessionConfig:
+    """The built-in preset ``name`` (``paper``, ``smooth``, ``steps``, ``mixed``, ...)."""
+    if name not in preset_names():
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(preset_names())}")
+    text = (resources.files("hitl_app") / "presets" / f"{name}.toml").read_text()
+    return validate_config(_read_toml(text, f"preset {name}"), source=f"preset {name}")
+
+
+def load_config(path: str | Path) -> SessionConfig:
+    """A session config from a TOML or JSON file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: no such config file")
+    text = p.read_text()
+    if p.suffix == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"{p}: not valid JSON: {err}") from None
+    else:
+        data = _read_toml(text, str(p))
+    return validate_config(data, source=str(p))
+
+
+def apply_overrides(config: SessionConfig, overrides: list[str]) -> SessionConfig:
+    """Apply ``KEY=VALUE`` overrides (dotted keys, VALUE parsed as JSON, else a string)."""
+    data = config.model_dump(mode="json")
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            if not isinstance(node, dict) or part not in node:
+                raise ConfigError(f"override {item!r}: no setting {key!r}")
+            node = node[part]
+        if not isinstance(node, dict) or parts[-1] not in node:
+            raise ConfigError(f"override {item!r}: no setting {key!r}")
+        node[parts[-1]] = value
+    return validate_config(data, source="override")
