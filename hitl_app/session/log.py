@@ -1,0 +1,745 @@
+"""The session log: one crash-safe MCAP file per session, written by a background thread.
+
+A session log is an MCAP file with JSON messages (``message_encoding="json"``), one
+``jsonschema`` schema per channel, zstd-compressed chunks, and this layout
+(``LAYOUT_VERSION = "hitl_app.session/1"``):
+
+===========================  ============================================================
+record                       content
+===========================  ============================================================
+metadata ``hitl_app.session``  study, participant, session, condition, seed, versions,
+                             start time (ISO and ns), ``layout``; written and flushed at open
+attachment ``config.json``   the full session config; written and flushed at open, before
+                             any message, so that a crashed file still has it
+messages                     one channel per topic of :data:`CHANNELS` (plus
+                             :meth:`SessionLogWriter.add_channel`); every message has ``t``
+metadata ``hitl_app.session_end``  reason, ticks, messages, ``t_end_s``, end time; at close
+===========================  ============================================================
+
+Times. A message's payload has the session time ``t`` in seconds (the loop clock). Its MCAP
+``log_time`` is ``log_time_origin_ns + round(t * 1e9)`` with the wall-clock origin recorded
+in the metadata, so that Foxglove shows wall time while offline analysis uses ``t``.
+
+Non-finite values. JSON has no NaN or Infinity, Python's ``json`` writes them anyway by
+default, and Foxglove rejects both the literals and ``"type": ["number", "null"]``. So a field
+whose value holds a non-finite float anywhere (a scalar, or any element of a list) is dropped
+from that message and its name (dotted for nested objects, e.g. ``"timestamp.sec"``) is added
+to the message's ``nonfinite`` string array. Every field keeps a single schema type, Foxglove
+plots a gap, and :meth:`hitl_app.session.logfile.SessionData.arrays` gives NaN there. The kind
+(NaN, +inf, -inf) is not kept. ``t`` and ``nonfinite`` are reserved field names.
+
+Crash safety. The mcap writer buffers a whole chunk (1 MiB, about 40 s here) before it writes
+anything; the thread therefore calls ``writer.flush()`` (mcap >= 1.5, which closes the chunk)
+and ``os.fsync`` every ``flush_period_s`` of log time or of wall time, whichever comes first.
+A ``kill -9`` loses the messages of the open chunk and those still queued: at most about
+``flush_period_s`` plus the queue lag. :func:`hitl_app.session.logfile.read_session` reads such
+a file and :func:`hitl_app.session.logfile.recover_session` writes an indexed copy.
+
+Cost on the loop. :meth:`SessionLogWriter.log` checks the topic and puts a tuple on a queue
+(about a microsecond); serialisation, compression, writing and fsync happen on the thread.
+The fields dict and its values are handed over: do not mutate them after the call.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import math
+import os
+import platform
+import queue
+import re
+import threading
+import time
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from hitl_app.errors import HitlError
+
+LAYOUT_NAME = "hitl_app.session"
+LAYOUT_NUMBER = 1
+LAYOUT_VERSION = f"{LAYOUT_NAME}/{LAYOUT_NUMBER}"
+SESSION_METADATA = "hitl_app.session"
+END_METADATA = "hitl_app.session_end"
+CONFIG_ATTACHMENT = "config.json"
+PROFILE = "hitl_app"
+RESERVED_FIELDS = ("t", "nonfinite")
+TICK_TOPIC = "/plant/state"
+EVENTS_TOPIC = "/events"
+
+
+class SessionLogError(HitlError, RuntimeError):
+    """The session log writer was misused or its thread failed (the message says why)."""
+
+
+# --------------------------------------------------------------------------- schema helpers
+def number(unit: str, description: str) -> dict[str, Any]:
+    """A JSON-schema number field whose description ends with its unit, ``"... [m]"``."""
+    return {"type": "number", "description": f"{description} [{unit}]"}
+
+
+def integer(unit: str, description: str) -> dict[str, Any]:
+    """A JSON-schema integer field whose description ends with its unit."""
+    return {"type": "integer", "description": f"{description} [{unit}]"}
+
+
+def vector(units: str, description: str) -> dict[str, Any]:
+    """A JSON-schema array of numbers; ``units`` names each element's unit, ``"d_m m, psi rad"``."""
+    return {"type": "array", "items": {"type": "number"}, "description": f"{description} [{units}]"}
+
+
+def boolean(description: str) -> dict[str, Any]:
+    """A JSON-schema boolean field."""
+    return {"type": "boolean", "description": description}
+
+
+def string(description: str) -> dict[str, Any]:
+    """A JSON-schema string field."""
+    return {"type": "string", "description": description}
+
+
+def channel_schema(
+    title: str, description: str, properties: Mapping[str, dict[str, Any]]
+) -> dict[str, Any]:
+    """A channel's ``jsonschema``: ``properties`` plus the reserved ``t`` and ``nonfinite``.
+
+    Parameters
+    ----------
+    title
+        Schema name shown by Foxglove, e.g. ``"hitl_app.PlantState"``.
+    description
+        One line on what a message of the channel is.
+    properties
+        Field name -> JSON-schema of the field, one ``"type"`` each, unit in the description
+        (use :func:`number`, :func:`vector`, ...).
+    """
+    clash = [name for name in RESERVED_FIELDS if name in properties]
+    if clash:
+        raise SessionLogError(f"schema {title}: field names {clash} are reserved")
+    return {
+        "title": title,
+        "description": description,
+        "type": "object",
+        "properties": {
+            "t": number("s", "session time (loop clock) of the message"),
+            **properties,
+            "nonfinite": {
+                "type": "array",
+                "items": {"type": "string"},
+                "description": "names of fields dropped from this message: non-finite values",
+            },
+        },
+    }
+
+
+GAIN_UNITS = "input/m, input/m, input/rad"
+
+#: foxglove.Log (https://github.com/foxglove/schemas), plus the reserved ``t`` and ``nonfinite``.
+FOXGLOVE_LOG_SCHEMA: dict[str, Any] = {
+    "title": "foxglove.Log",
+    "description": "A log message",
+    "type": "object",
+    "properties": {
+        "t": number("s", "session time (loop clock) of the message"),
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "description": "Timestamp of log message (wall clock)",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+            },
+        },
+        "level": {
+            "type": "integer",
+            "title": "foxglove.LogLevel",
+            "description": "Log level: 0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal",
+            "oneOf": [
+                {"title": name, "const": value}
+                for value, name in enumerate(
+                    ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"]
+                )
+            ],
+        },
+        "message": {"type": "string", "description": "Log message"},
+        "name": {"type": "string", "description": "Process or node name"},
+        "file": {"type": "string", "description": "Filename"},
+        "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
+        "nonfinite": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "names of fields dropped from this message: non-finite values",
+        },
+    },
+}
+
+LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+#: The hitl_app channels: topic -> jsonschema. Add a field by adding a property here; add a
+#: channel with a new entry (or at run time with :meth:`SessionLogWriter.add_channel`).
+CHANNELS: dict[str, dict[str, Any]] = {
+    "/plant/state": channel_schema(
+        "hitl_app.PlantState",
+        "state of the vehicle-manipulator after the tick's step (error frame)",
+        {
+            "tick": integer("1", "loop tick index"),
+            "x": vector("d_m m, d_v m, psi rad", "state x = [d_m, d_v, psi]"),
+        },
+    ),
+    "/track/reference": channel_schema(
+        "hitl_app.TrackReference",
+        "the references of the tick in world coordinates",
+        {
+            "vehicle_ref": vector("x m, y m", "vehicle reference point (road centre), world"),
+            "manipulator_ref": vector("x m, y m", "manipulator reference point, world"),
+        },
+    ),
+    "/input/raw": channel_schema(
+        "hitl_app.InputRaw",
+        "the participant's input device reading and its mapping to u_h",
+        {
+            "device": string("input device name (gamepad, keyboard, simulated, ...)"),
+            "raw": number("device units", "raw axis value read from the device"),
+            "u_h": number("input units", "human input after mapping and clamping"),
+            "clamped": boolean("u_h was clamped to its range"),
+            "input_nonfinite": boolean("the raw value was not finite; u_h held or zeroed"),
+            "dropped": boolean("no fresh sample this tick; the last value was held"),
+        },
+    ),
+    "/control": channel_schema(
+        "hitl_app.Control",
+        "the inputs applied this tick, u_h and u_a with u_i = -K_i x",
+        {
+            "u_h": number("input units", "human input applied"),
+            "u_a": number("input units", "automation input applied"),
+        },
+    ),
+    "/estimate": channel_schema(
+        "hitl_app.Estimate",
+        "recursive least-squares estimate of the feedback gains",
+        {
+            "K_h_hat": vector(GAIN_UNITS, "estimated human gain K_h (u_h = -K_h x)"),
+            "K_a_hat": vector(GAIN_UNITS, "estimated automation gain; absent if not estimated"),
+            "P_trace": number("1", "trace of the RLS covariance"),
+            "cond": number("1", "condition number of the RLS covariance"),
+        },
+    ),
+    "/identification": channel_schema(
+        "hitl_app.Identification",
+        "inverse LQ game: the human's cost identified from the estimated gain",
+        {
+            "Q_h_hat": vector("1", "diagonal of the identified state weight Q_h"),
+            "R": vector("1", "input weights of the identified human cost (R_hh, R_ha)"),
+            "status": string("solver status"),
+            "found": boolean("an admissible cost was found"),
+            "identifiability": number("1", "identifiability measure of the problem"),
+            "residual": number("1", "residual of the identification equations"),
+        },
+    ),
+    "/design": channel_schema(
+        "hitl_app.Design",
+        "automation design for the global objective and the stability guard's verdict",
+        {
+            "Q_a": vector("1", "diagonal of the automation's designed state weight Q_a"),
+            "K_a": vector(GAIN_UNITS, "designed automation gain K_a"),
+            "K_h_pred": vector(GAIN_UNITS, "human gain predicted by the Nash equilibrium"),
+            "J_g": number("1", "global cost of the design"),
+            "accepted": boolean("the design passed the guard and is applied"),
+            "reason": string("why the design was accepted or rejected"),
+            "tick_applied": integer("1", "tick from which K_a is applied; absent if rejected"),
+        },
+    ),
+    "/eigenvalues": channel_schema(
+        "hitl_app.Eigenvalues",
+        "eigenvalues of the closed loop A - B_h K_h_hat - B_a K_a",
+        {
+            "real": vector("1/s", "real parts"),
+            "imag": vector("rad/s", "imaginary parts"),
+        },
+    ),
+    "/timing": channel_schema(
+        "hitl_app.Timing",
+        "the loop's timing of the tick (monotonic loop clock)",
+        {
+            "tick": integer("1", "loop tick index"),
+            "scheduled": number("s", "absolute deadline the tick was scheduled for"),
+            "wake": number("s", "time the loop actually woke"),
+            "jitter": number("s", "wake - scheduled"),
+            "compute": number("s", "time spent computing the tick"),
+        },
+    ),
+    EVENTS_TOPIC: FOXGLOVE_LOG_SCHEMA,
+}
+
+
+# --------------------------------------------------------------------------- file names
+_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+_MAX_ID = 64
+
+
+def sanitize_id(value: object, *, name: str) -> str:
+    """``value`` as a file-name part: runs of characters outside ``[A-Za-z0-9_-]`` become ``-``.
+
+    Raises :class:`SessionLogError` naming ``name`` when nothing usable is left.
+    """
+    text = _UNSAFE.sub("-", str(value)).strip("-")[:_MAX_ID]
+    if not text:
+        raise SessionLogError(f"{name} {value!r} has no character usable in a file name")
+    return text
+
+
+def session_log_path(
+    sessions_dir: str | Path, *, study: str, participant: str, session: str | int, condition: str
+) -> Path:
+    """The first free log path ``STUDY_PARTICIPANT_SESSION_CONDITION[-N].mcap``.
+
+    Ids are sanitised with :func:`sanitize_id`. A name that exists gets the suffix ``-2``,
+    ``-3``, ... The file is not created: open it with exclusive creation (mode ``"xb"``), as
+    :meth:`SessionLogWriter.create` does, so that a race cannot overwrite either.
+    """
+    stem = "_".join(
+        sanitize_id(v, name=n)
+        for n, v in (
+            ("study", study),
+            ("participant", participant),
+            ("session", session),
+            ("condition", condition),
+        )
+    )
+    return free_path(Path(sessions_dir), stem, ".mcap")
+
+
+def free_path(directory: Path, stem: str, suffix: str) -> Path:
+    """``directory/stem+suffix``, or with ``-2``, ``-3``, ... appended to ``stem`` if taken."""
+    candidate = directory / f"{stem}{suffix}"
+    n = 2
+    while candidate.exists():
+        candidate = directory / f"{stem}-{n}{suffix}"
+        n += 1
+    return candidate
+
+
+# --------------------------------------------------------------------------- serialisation
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and lists (``json`` ``default`` hook)."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "item"):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def _finite(value: Any) -> bool:
+    """Whether every float inside ``value`` (number or nested list) is finite."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, list | tuple):
+        return all(_finite(v) for v in value)
+    if hasattr(value, "tolist"):
+        return _finite(value.tolist())
+    return True
+
+
+def sanitize_fields(fields: Mapping[str, Any], nonfinite: list[str], prefix: str = "") -> dict:
+    """A copy of ``fields`` without non-finite values; dropped names are appended to ``nonfinite``.
+
+    numpy values become Python ones; a field holding a non-finite float anywhere is dropped
+    (nested objects are walked, their names dotted: ``"a.b"``).
+    """
+    out: dict[str, Any] = {}
+    for key, value in fields.items():
+        if hasattr(value, "tolist"):
+            value = value.tolist()
+        if isinstance(value, Mapping):
+            out[key] = sanitize_fields(value, nonfinite, f"{prefix}{key}.")
+        elif _finite(value):
+            out[key] = value
+        else:
+            nonfinite.append(f"{prefix}{key}")
+    return out
+
+
+def encode_message(t_s: float, fields: Mapping[str, Any]) -> bytes:
+    """The JSON bytes of one message: ``{"t": t_s, **fields}``, never a NaN or Infinity literal.
+
+    The fast path serialises directly; a ``ValueError`` from ``allow_nan=False`` sends the
+    message through :func:`sanitize_fields`, which drops non-finite fields into ``nonfinite``.
+    """
+    payload = {"t": t_s, **fields}
+    try:
+        text = json.dumps(payload, allow_nan=False, default=_plain, separators=(",", ":"))
+    except ValueError:
+        nonfinite = list(payload.pop("nonfinite", []) or [])
+        payload = sanitize_fields(payload, nonfinite)
+        payload["nonfinite"] = nonfinite
+        text = json.dumps(payload, allow_nan=False, default=_plain, separators=(",", ":"))
+    return text.encode()
+
+
+def _versions() -> dict[str, str]:
+    out = {"version.python": platform.python_version()}
+    for dist in ("hitl-app", "numpy", "scipy", "mcap", "zstandard", "pydantic", "osqp", "viser"):
+        try:
+            out[f"version.{dist}"] = importlib_metadata.version(dist)
+        except importlib_metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def _config_bytes(config: Any) -> bytes:
+    """The config as JSON bytes: a pydantic model, a JSON string, or a plain mapping."""
+    if hasattr(config, "model_dump_json"):
+        return config.model_dump_json(indent=2).encode()
+    if isinstance(config, bytes):
+        text = config.decode()
+    elif isinstance(config, str):
+        text = config
+    else:
+        text = json.dumps(config, indent=2, allow_nan=False, default=_plain)
+    json.loads(text)  # a config that is not JSON is a programming error: fail at open
+    return text.encode()
+
+
+# --------------------------------------------------------------------------- the writer
+_ADD_CHANNEL = object()
+_CLOSE = object()
+
+
+class SessionLogWriter:
+    """Writes one session's MCAP log from a background thread.
+
+    ``log(topic, t_s, fields)`` only queues the message; the thread serialises it (JSON,
+    non-finite values dropped into ``nonfinite``), writes it into zstd chunks and flushes and
+    fsyncs every ``flush_period_s`` of log or wall time. An error on the thread is raised by
+    the next :meth:`log`, :meth:`add_channel` or :meth:`close` as :class:`SessionLogError`.
+
+    Parameters
+    ----------
+    path
+        The file to create; it must not exist (opened with mode ``"xb"``). Use
+        :meth:`create` to build a safe, free name inside a sessions directory.
+    study, participant, session, condition
+        Ids written to the ``hitl_app.session`` metadata.
+    config
+        The full session config (pydantic model, JSON string or mapping), attached as
+        ``config.json`` at open.
+    seed
+        Seed of the session's random draws, recorded in the metadata.
+    channels
+        Topic -> jsonschema registered at open; :data:`CHANNELS` by default.
+    extra_metadata
+        More string key-values for the ``hitl_app.session`` record.
+    flush_period_s
+        Largest log time and wall time between two flushes (and fsyncs), s.
+    fsync
+        Call ``os.fsync`` after each flush (protects against power loss, not only kill).
+    chunk_size
+        Upper bound of a chunk before the period ends, bytes.
+
+    Examples
+    --------
+    >>> with SessionLogWriter.create("sessions", study="s", participant="P01", session=1,
+    ...                              condition="adaptive", config={}) as log:  # doctest: +SKIP
+    ...     log.log("/control", 0.04, {"u_h": 0.1, "u_a": -0.2})
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        study: str,
+        participant: str,
+        session: str | int,
+        condition: str,
+        config: Any,
+        seed: int | None = None,
+        channels: Mapping[str, Mapping[str, Any]] = CHANNELS,
+        extra_metadata: Mapping[str, str] | None = None,
+        flush_period_s: float = 0.5,
+        fsync: bool = True,
+        chunk_size: int = 1024 * 1024,
+    ) -> None:
+        if not flush_period_s > 0:
+            raise SessionLogError(f"flush_period_s must be > 0, got {flush_period_s}")
+        config_data = _config_bytes(config)
+        self.path = Path(path)
+        self._flush_period_s = float(flush_period_s)
+        self._fsync = fsync
+        self._origin_ns = time.time_ns()
+        self._topics: set[str] = set()
+        self._channel_ids: dict[str, int] = {}
+        self._counts: dict[str, int] = {}
+        self._queue: queue.SimpleQueue[tuple[Any, Any, Any]] = queue.SimpleQueue()
+        self._error: BaseException | None = None
+        self._error_lock = threading.Lock()
+        self._closed = False
+        self._end: dict[str, str] | None = None
+        self._t_end_s = 0.0
+
+        self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - owned by the thread
+        try:
+            self._writer = Writer(
+                self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
+            )
+            versions = _versions()
+            self._writer.start(
+                profile=PROFILE, library=f"hitl_app/{versions.get('version.hitl-app', '?')}"
+            )
+            meta = {
+                "layout": LAYOUT_VERSION,
+                "study": str(study),
+                "participant": str(participant),
+                "session": str(session),
+                "condition": str(condition),
+                "seed": "" if seed is None else str(seed),
+                "start_time": datetime.fromtimestamp(self._origin_ns / 1e9, UTC).isoformat(
+                    timespec="milliseconds"
+                ),
+                "log_time_origin_ns": str(self._origin_ns),
+                **versions,
+                **{str(k): str(v) for k, v in (extra_metadata or {}).items()},
+            }
+            self._writer.add_metadata(SESSION_METADATA, meta)
+            self._writer.add_attachment(
+                create_time=self._origin_ns,
+                log_time=self._origin_ns,
+                name=CONFIG_ATTACHMENT,
+                media_type="application/json",
+                data=config_data,
+            )
+            for topic, schema in channels.items():
+                self._register(topic, schema)
+            self._sync()
+        except BaseException:
+            self._file.close()
+            raise
+        self._thread = threading.Thread(target=self._run, name="session-log", daemon=True)
+        self._thread.start()
+        atexit.register(self._close_at_exit)
+
+    @classmethod
+    def create(
+        cls,
+        sessions_dir: str | Path,
+        *,
+        study: str,
+        participant: str,
+        session: str | int,
+        condition: str,
+        **kwargs: Any,
+    ) -> SessionLogWriter:
+        """A writer on a new file in ``sessions_dir`` named by :func:`session_log_path`.
+
+        The directory is created if needed. If another process takes the name between the
+        check and the exclusive open, the next suffix is tried. ``kwargs`` go to the
+        constructor.
+        """
+        directory = Path(sessions_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        ids = {"study": study, "participant": participant, "session": session}
+        for _ in range(1000):
+            path = session_log_path(directory, condition=condition, **ids)
+            try:
+                return cls(path, condition=condition, **ids, **kwargs)
+            except FileExistsError:
+                continue
+        raise SessionLogError(f"no free log name in {directory} for {path.name}")
+
+    # ----------------------------------------------------------------- caller side
+    def log(self, topic: str, t_s: float, fields: Mapping[str, Any]) -> None:
+        """Queue one message of ``topic`` at session time ``t_s`` (s); cheap, never blocks.
+
+        ``fields`` (field -> value; numpy values allowed) is handed over: do not mutate it
+        afterwards. Raises :class:`SessionLogError` for an unknown topic, a non-finite
+        ``t_s``, a closed writer, or an error the thread met since the last call.
+        """
+        if self._error is not None:
+            self._raise_error()
+        if topic not in self._topics or self._closed:
+            raise SessionLogError(
+                "log() after close()"
+                if self._closed
+                else f"unknown topic {topic!r}: declare it in CHANNELS or with add_channel()"
+            )
+        if not math.isfinite(t_s):
+            raise SessionLogError(f"{topic}: t_s must be finite, got {t_s}")
+        self._queue.put((topic, t_s, fields))
+
+    def log_event(
+        self, t_s: float, message: str, *, level: str = "info", name: str = "hitl_app"
+    ) -> None:
+        """Log a ``foxglove.Log`` message on ``/events`` (level: debug, info, warning, ...)."""
+        if level not in LOG_LEVELS:
+            raise SessionLogError(f"level must be one of {list(LOG_LEVELS)}, got {level!r}")
+        stamp = self._log_time_ns(t_s) if math.isfinite(t_s) else self._origin_ns
+        fields = {
+            "timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
+            "level": LOG_LEVELS[level],
+            "message": str(message),
+            "name": str(name),
+        }
+        self.log(EVENTS_TOPIC, t_s, fields)
+
+    def add_channel(self, topic: str, schema: Mapping[str, Any]) -> None:
+        """Register one more channel; ``schema`` is a jsonschema with ``title`` and ``properties``.
+
+        Build it with :func:`channel_schema` to get the reserved ``t`` and ``nonfinite``.
+        """
+        if self._error is not None:
+            self._raise_error()
+        if self._closed:
+            raise SessionLogError("add_channel() after close()")
+        if topic in self._topics:
+            raise SessionLogError(f"channel {topic!r} is already registered")
+        if not isinstance(schema.get("title"), str) or not isinstance(
+            schema.get("properties"), Mapping
+        ):
+            raise SessionLogError(f"schema of {topic!r} needs a 'title' and 'properties'")
+        self._topics.add(topic)
+        self._queue.put((_ADD_CHANNEL, topic, schema))
+
+    def close(self, reason: str = "completed", *, ticks: int | None = None) -> None:
+        """Write the end record (reason, ticks, end time), finish the file and stop the thread.
+
+        ``ticks`` defaults to the number of ``/plant/state`` messages. Idempotent. Raises
+        :class:`SessionLogError` if the thread met an error that was not reported yet.
+        """
+        if not self._closed:
+            self._closed = True
+            atexit.unregister(self._close_at_exit)
+            self._queue.put((_CLOSE, str(reason), ticks))
+            self._thread.join()
+        if self._error is not None:
+            self._raise_error()
+
+    @property
+    def end_record(self) -> dict[str, str] | None:
+        """The ``hitl_app.session_end`` record written at close, or None before."""
+        return self._end
+
+    def __enter__(self) -> SessionLogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close("completed")
+            return
+        try:
+            self.close(f"exception: {exc_type.__name__}: {exc}")
+        except SessionLogError:
+            pass  # the exception in flight is the one to see
+
+    def _raise_error(self) -> None:
+        with self._error_lock:
+            err, self._error = self._error, None
+        if err is not None:
+            raise SessionLogError(f"session log {self.path.name}: {err}") from err
+
+    def _close_at_exit(self) -> None:
+        try:
+            self.close("interpreter exit")
+        except SessionLogError:
+            pass
+
+    # ----------------------------------------------------------------- thread side
+    def _log_time_ns(self, t_s: float) -> int:
+        return max(0, self._origin_ns + round(t_s * 1e9))
+
+    def _register(self, topic: str, schema: Mapping[str, Any]) -> None:
+        schema_id = self._writer.register_schema(
+            name=str(schema["title"]),
+            encoding="jsonschema",
+            data=json.dumps(schema, separators=(",", ":")).encode(),
+        )
+        self._channel_ids[topic] = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=schema_id
+        )
+        self._counts[topic] = 0
+        self._topics.add(topic)
+
+    def _sync(self) -> None:
+        self._writer.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def _report(self, err: BaseException) -> None:
+        with self._error_lock:
+            if self._error is None:
+                self._error = err
+
+    def _run(self) -> None:
+        period = self._flush_period_s
+        get = self._queue.get
+        dirty = False
+        last_wall = time.monotonic()
+        last_t = -math.inf
+        broken = False  # after an I/O error nothing more is written
+        while True:
+            try:
+                topic, a, b = get(timeout=period)
+            except queue.Empty:
+                topic = None
+            if topic is _CLOSE:
+                if not broken:
+                    try:
+                        self._finish(reason=a, ticks=b)
+                    except Exception as err:  # noqa: BLE001 - reported to the caller
+                        self._report(err)
+                self._file.close()
+                return
+            if broken:
+                continue
+            try:
+                if topic is _ADD_CHANNEL:
+                    self._register(a, b)
+                elif topic is not None:
+                    try:
+                        data = encode_message(a, b)
+                    except (TypeError, ValueError) as err:
+                        self._report(SessionLogError(f"{topic} at t={a}: {err}; message dropped"))
+                        continue
+                    log_time = self._log_time_ns(a)
+                    self._writer.add_message(
+                        self._channel_ids[topic], log_time, data, log_time, self._counts[topic]
+                    )
+                    self._counts[topic] += 1
+                    self._t_end_s = max(self._t_end_s, a)
+                    dirty = True
+                    if last_t == -math.inf:
+                        last_t = a
+                now = time.monotonic()
+                if dirty and (now - last_wall >= period or self._t_end_s - last_t >= period):
+                    self._sync()
+                    dirty = False
+                    last_wall = now
+                    last_t = self._t_end_s
+            except Exception as err:  # noqa: BLE001 - reported to the caller
+                broken = True
+                self._report(err)
+
+    def _finish(self, *, reason: str, ticks: int | None) -> None:
+        messages = sum(self._counts.values())
+        self._end = {
+            "reason": reason,
+            "ticks": str(self._counts.get(TICK_TOPIC, 0) if ticks is None else ticks),
+            "messages": str(messages),
+            "t_end_s": repr(self._t_end_s),
+            "end_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
+        }
+        self._writer.flush()
+        self._writer.add_metadata(END_METADATA, self._end)
+        self._writer.finish()
+        self._file.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
