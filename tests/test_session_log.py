@@ -427,3 +427,28 @@ def test_log_call_is_cheap_and_a_session_is_small(tmp_path: Path) -> None:
     assert data.ticks == 3000 and int(data.end["messages"]) == 30000
     assert per_call_us < 50
     assert 0.2e6 < size < 4e6
+
+
+def test_a_log_cut_anywhere_reads_or_gives_log_format_error(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    whole = tmp_path / "whole.mcap"
+    with writer(whole, flush_period_s=0.2) as log:
+        for k in range(100):
+            for topic, fields in tick_messages(k, rng).items():
+                log.log(topic, 0.04 * k, fields)
+    blob = whole.read_bytes()
+    ticks = []
+    for i, cut in enumerate(np.linspace(1, len(blob) - 1, 40).astype(int)):
+        part = tmp_path / f"cut{i}.mcap"
+        part.write_bytes(blob[:cut])
+        try:
+            data = read_session(part)
+        except LogFormatError as err:  # cut before the metadata: nothing to read
+            assert part.name in str(err) and "\n" not in str(err)
+            assert cut < 1000
+            continue
+        assert data.truncated and data.config == CONFIG
+        assert data.crashed == (data.end is None)
+        ticks.append(data.ticks)
+    assert ticks == sorted(ticks) and len(ticks) >= 35
+    assert ticks[0] < 100 and ticks[-1] == 100  # the last cuts are in the summary

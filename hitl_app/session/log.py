@@ -4,17 +4,13 @@ A session log is an MCAP file with JSON messages (``message_encoding="json"``), 
 ``jsonschema`` schema per channel, zstd-compressed chunks, and this layout
 (``LAYOUT_VERSION = "hitl_app.session/1"``):
 
-===========================  ============================================================
-record                       content
-===========================  ============================================================
-metadata ``hitl_app.session``  study, participant, session, condition, seed, versions,
-                             start time (ISO and ns), ``layout``; written and flushed at open
-attachment ``config.json``   the full session config; written and flushed at open, before
-                             any message, so that a crashed file still has it
-messages                     one channel per topic of :data:`CHANNELS` (plus
-                             :meth:`SessionLogWriter.add_channel`); every message has ``t``
-metadata ``hitl_app.session_end``  reason, ticks, messages, ``t_end_s``, end time; at close
-===========================  ============================================================
+- metadata ``hitl_app.session``: study, participant, session, condition, seed, package
+  versions, start time (ISO and ns), ``layout``; written and flushed at open;
+- attachment ``config.json``: the full session config; written and flushed at open, before
+  any message, so that a crashed file still has it;
+- messages: one channel per topic of :data:`CHANNELS` (plus
+  :meth:`SessionLogWriter.add_channel`); every message has ``t``;
+- metadata ``hitl_app.session_end``: reason, ticks, messages, ``t_end_s``, end time; at close.
 
 Times. A message's payload has the session time ``t`` in seconds (the loop clock). Its MCAP
 ``log_time`` is ``log_time_origin_ns + round(t * 1e9)`` with the wall-clock origin recorded
