@@ -1,1 +1,33 @@
-"""games"""
+"""The maths of shared control as an LQ differential game (numpy, scipy and osqp only).
+
+- :func:`solve_nash`: the stabilising feedback Nash equilibrium of an N-player LQ game.
+- :class:`RecursiveLeastSquares`, :func:`rls_update`: online estimates of feedback gains.
+- :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
+- :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective.
+
+Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` weighs player
+j's input in player i's cost.
+"""
+
+from hitl_app.games.design import AutomationDesign, design_automation, global_cost
+from hitl_app.games.inverse import CostEstimate, identify_cost, nash_condition_matrix
+from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
+from hitl_app.games.nash import NashSolution, lqr_gain, nash_residual, solve_nash
+from hitl_app.games.rls import RecursiveLeastSquares, rls_update
+
+__all__ = [
+    "AutomationDesign",
+    "CostEstimate",
+    "LyapunovOperator",
+    "NashSolution",
+    "RecursiveLeastSquares",
+    "design_automation",
+    "global_cost",
+    "identify_cost",
+    "lqr_gain",
+    "nash_condition_matrix",
+    "nash_residual",
+    "rls_update",
+    "solve_lyapunov",
+    "solve_nash",
+]

@@ -1,0 +1,307 @@
+"""Design of the automation's cost for a global objective (Flad et al. 2014; paper eq. 12-13).
+
+The pair (human, automation) plays the Nash equilibrium of their costs. The automation's cost
+is the designer's choice: :func:`design_automation` picks the diagonal ``Q_a`` (``R_aa = I``;
+with ``R_aa`` free the optimum is a ray, since scaling the whole cost leaves the equilibrium
+unchanged) whose equilibrium minimises the global objective
+
+    J_g = trace(P_g X0),   A_cl' P_g + P_g A_cl + Q_g + Σ_i K_i' R_g,i K_i = 0,
+
+evaluated on the Nash closed loop ``A_cl = A - B_h K_h - B_a K_a`` (:func:`global_cost`).
+With ``X0 = x0 x0'`` this is the cost ``x0' P_g x0`` of one initial state (the paper's
+published gains need ``x0 = [0.5, 1, 0.1]``); with ``X0 = I`` the expected cost over
+``x0 ~ N(0, I)``.
+
+The search runs over ``z = log q`` (so ``q > 0``) with the exact gradient: the equilibrium's
+sensitivity ``dK/dq = -(∂F/∂K)^-1 ∂F/∂q`` comes from the Newton Jacobian of the Nash solver,
+and ``∂J_g/∂K_i = 2 (R_g,i K_i - B_i' P_g) Y`` from the adjoint Gramian
+``A_cl Y + Y A_cl' + X0 = 0``. A BFGS iteration with backtracking uses them; a warm start
+carries the previous design's ``z``, equilibrium and inverse Hessian, so a small change of the
+human's cost costs a few Nash solves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hitl_app.errors import NashError, ShapeError
+from hitl_app.games._checks import as_matrix, as_sequence, check_game, check_symmetric_psd
+from hitl_app.games.lyapunov import LyapunovOperator
+from hitl_app.games.nash import NashSolution, _Game, _jacobian, _solve
+
+
+def _global_terms(A_cl, B_all, K_all, Q_g, Rg_big, X0):
+    """J_g, P_g and the Lyapunov operator of the closed loop (J_g = inf when unstable)."""
+    if np.max(np.linalg.eigvals(A_cl).real) >= 0:
+        return float("inf"), None, None
+    op = LyapunovOperator(A_cl)
+    P_g = op.solve(Q_g + K_all.T @ Rg_big @ K_all)
+    return float(np.sum(P_g * X0)), P_g, op
+
+
+def _check_global(n, Bs, Q_g, R_g, X0):
+    Q_g = check_symmetric_psd(as_matrix(Q_g, "Q_g", (n, n)), "Q_g")
+    R_g = as_sequence(R_g, "R_g")
+    if len(R_g) != len(Bs):
+        raise ShapeError(f"R_g must have one weight per player ({len(Bs)}), got {len(R_g)}")
+    R_g = [
+        check_symmetric_psd(as_matrix(r, f"R_g[{i}]", (b.shape[1], b.shape[1])), f"R_g[{i}]")
+        for i, (r, b) in enumerate(zip(R_g, Bs, strict=True))
+    ]
+    X0 = np.eye(n) if X0 is None else as_matrix(X0, "X0", (n, n))
+    X0 = check_symmetric_psd(X0, "X0")
+    m = [b.shape[1] for b in Bs]
+    rows = np.cumsum([0] + m)
+    Rg_big = np.zeros((rows[-1], rows[-1]))
+    for i, r in enumerate(R_g):
+        Rg_big[rows[i] : rows[i + 1], rows[i] : rows[i + 1]] = r
+    return Q_g, R_g, X0, Rg_big
+
+
+def global_cost(A, B, K, Q_g, R_g, *, X0=None) -> float:
+    """The global objective J_g = trace(P_g X0) of the closed loop ``A - Σ B_i K_i``.
+
+    Parameters
+    ----------
+    A : (n, n) array
+    B : list of (n, m_i) arrays
+    K : list of (m_i, n) arrays (u_i = -K_i x)
+    Q_g : (n, n) symmetric PSD array
+    R_g : list of (m_i, m_i) arrays, one weight per player
+    X0 : (n, n) symmetric PSD array, optional; the identity by default
+
+    Returns
+    -------
+    float
+        ``inf`` when the closed loop is not asymptotically stable.
+    """
+    A = as_matrix(A, "A", (None, None))
+    n = A.shape[0]
+    Bs = [as_matrix(b, f"B[{i}]", (n, None)) for i, b in enumerate(as_sequence(B, "B"))]
+    Ks = as_sequence(K, "K")
+    if len(Ks) != len(Bs):
+        raise ShapeError(f"K must have {len(Bs)} entries, got {len(Ks)}")
+    Ks = [as_matrix(k, f"K[{i}]", (b.shape[1], n)) for i, (k, b) in enumerate(zip(Ks, Bs, strict=True))]
+    Q_g, _, X0, Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
+    B_all, K_all = np.hstack(Bs), np.vstack(Ks)
+    J, _, _ = _global_terms(A - B_all @ K_all, B_all, K_all, Q_g, Rg_big, X0)
+    return J
+
+
+@dataclass(frozen=True)
+class AutomationDesign:
+    """The automation's designed cost and the equilibrium it gives.
+
+    Attributes
+    ----------
+    Q_a : (n, n) diagonal array
+    R_aa : (m_a, m_a) array (the identity)
+    K_a, K_h : gains of the equilibrium (u = -K x)
+    J_g : float, the global objective at the design
+    iterations : int, BFGS iterations
+    evaluations : int, Nash solves
+    converged : bool, the gradient test passed
+    gradient : (n,) array, dJ_g/d log q at the design
+    nash : NashSolution of the designed pair
+    status : str
+    """
+
+    Q_a: np.ndarray
+    R_aa: np.ndarray
+    K_a: np.ndarray
+    K_h: np.ndarray
+    J_g: float
+    iterations: int
+    evaluations: int
+    converged: bool
+    gradient: np.ndarray
+    nash: NashSolution
+    status: str
+    hess_inv: np.ndarray = field(repr=False)
+
+    @property
+    def q_a(self) -> np.ndarray:
+        """The diagonal of Q_a."""
+        return np.diag(self.Q_a).copy()
+
+
+class _Objective:
+    """J_g(z) and its gradient for z = log diag(Q_a), with the equilibrium warm-started."""
+
+    def __init__(self, game: _Game, Q_g, Rg_big, X0, player: int, K_warm):
+        self.game, self.Q_g, self.Rg_big, self.X0 = game, Q_g, Rg_big, X0
+        self.player = player
+        self.K_warm = K_warm
+        self.evaluations = 0
+        n = game.n
+        self.E = np.zeros((n, n, n))
+        self.E[np.arange(n), np.arange(n), np.arange(n)] = 1.0
+
+    def __call__(self, z: np.ndarray):
+        """(J, grad, nash) at z; J = inf and grad = None where no equilibrium is found."""
+        g = self.game
+        q = np.exp(z)
+        g.Qs[self.player] = np.diag(q)
+        g.Q[self.player] = g.Qs[self.player]
+        self.evaluations += 1
+        try:
+            sol = _solve(g, self.K_warm, tol=1e-11, max_newton=20, max_sweeps=200, psd_tol=1e-9)
+        except NashError:
+            return float("inf"), None, None
+        K_all = np.concatenate(sol.K)
+        A_cl = sol.A_cl
+        J, P_g, op = _global_terms(A_cl, g.B_all, K_all, self.Q_g, self.Rg_big, self.X0)
+        if not np.isfinite(J):
+            return J, None, None
+        P = np.stack(sol.P)
+        n, a = g.n, self.player
+        # dJ/dK = 2 (R_g K - B' P_g) Y, Y the adjoint Gramian
+        Y = op.solve_adjoint(self.X0)
+        dJ_dK = 2.0 * (self.Rg_big @ K_all - g.B_all.T @ P_g) @ Y  # (M, n)
+        # dK/dq = -J^-1 dF/dq; dF_a/dq_k = -R_aa^-1 B_a' dP_a/dq_k, dP_a/dq_k = lyap(e_k e_k')
+        Jac = _jacobian(g, K_all, P, op)
+        dPa = op.solve(self.E)  # (n, n, n)
+        dF = np.zeros((g.M * n, n))
+        rows = slice(g.rows[a] * n, g.rows[a + 1] * n)
+        dF[rows] = -np.einsum("ka,xab->kbx", g.Rinv_Bt[a], dPa).reshape(-1, n)
+        dK = -np.linalg.solve(Jac, dF)  # (M n, n)
+        grad_q = dK.T @ dJ_dK.ravel()
+        self.K_warm = K_all
+        return J, grad_q * q, sol
+
+
+def design_automation(
+    A,
+    B,
+    Q_h,
+    R_hh,
+    Q_g,
+    R_g,
+    *,
+    X0=None,
+    warm_start: AutomationDesign | None = None,
+    q0=None,
+    R_cross=None,
+    gtol: float = 1e-7,
+    max_iter: int = 100,
+) -> AutomationDesign:
+    """The diagonal automation cost Q_a (R_aa = I) whose Nash equilibrium minimises J_g.
+
+    Parameters
+    ----------
+    A : (n, n) array
+    B : [B_h, B_a], (n, m_h) and (n, m_a) arrays
+    Q_h : (n, n) symmetric PSD, the human's (identified) state weight
+    R_hh : (m_h, m_h) positive definite, the human's input weight
+    Q_g : (n, n) symmetric PSD, the global state weight
+    R_g : [R_g,h, R_g,a], the global input weights
+    X0 : (n, n), optional
+        Initial-state weight of J_g = trace(P_g X0); the identity by default.
+    warm_start : AutomationDesign, optional
+        A previous design (for a nearby Q_h): its Q_a, equilibrium and curvature are reused.
+    q0 : (n,) array, optional
+        Cold start for diag(Q_a); diag(Q_g) (floored at 1e-3) by default.
+    R_cross : [[R_hh, R_ha], [R_ah, R_aa]] cross weights, optional; zero by default.
+    gtol : float
+        Converged when every |dJ_g / d log q_k| <= gtol * J_g.
+    max_iter : int
+        BFGS iteration bound.
+
+    Returns
+    -------
+    AutomationDesign
+        ``converged=False`` (with the best design reached) when the iteration bound is hit.
+
+    Raises
+    ------
+    NashError
+        When not even the starting point has a stabilising equilibrium.
+    """
+    Bs = as_sequence(B, "B")
+    if len(Bs) != 2:
+        raise ShapeError(f"B must be [B_h, B_a], got {len(Bs)} entries")
+    A_ = as_matrix(A, "A", (None, None))
+    n = A_.shape[0]
+    m_h = as_matrix(Bs[0], "B[0]", (n, None)).shape[1]
+    m_a = as_matrix(Bs[1], "B[1]", (n, None)).shape[1]
+    if R_cross is None:
+        R = [[R_hh, np.zeros((m_a, m_a))], [np.zeros((m_h, m_h)), np.eye(m_a)]]
+    else:
+        R = [[R_hh, R_cross[0][1]], [R_cross[1][0], np.eye(m_a)]]
+    Q_start = np.diag(np.maximum(np.diag(as_matrix(Q_g, "Q_g", (n, n))), 1e-3))
+    A_, Bs, Qs, R = check_game(A_, Bs, [Q_h, Q_start], R)
+    Q_g, _, X0, Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
+    game = _Game(A_, Bs, Qs, R)
+    game.Q = list(game.Q)
+
+    if warm_start is not None:
+        z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
+        K_warm = np.concatenate(warm_start.nash.K)
+        H = warm_start.hess_inv.copy()
+    else:
+        z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
+        K_warm = None
+        H = None
+    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm)
+    J, grad, sol = f(z)
+    if grad is None and warm_start is not None:  # the old design does not fit: start cold
+        f.K_warm = None
+        z = np.log(np.diag(Q_start))
+        J, grad, sol = f(z)
+    if grad is None:
+        raise NashError("design_automation: no stabilising equilibrium at the starting point")
+    if H is None:
+        H = np.eye(n) / max(float(np.linalg.norm(grad)), 1e-12) * 0.5
+    converged = False
+    status = "iteration limit"
+    it = 0
+    for it in range(1, max_iter + 1):
+        if np.max(np.abs(grad)) <= gtol * max(J, 1e-300):
+            converged, status = True, "converged"
+            it -= 1
+            break
+        p = -H @ grad
+        if grad @ p >= 0:  # not a descent direction: reset the curvature
+            H = np.eye(n) / max(float(np.linalg.norm(grad)), 1e-12)
+            p = -H @ grad
+        step_max = 2.0  # at most a factor e^2 per iteration in any weight
+        norm_p = float(np.max(np.abs(p)))
+        if norm_p > step_max:
+            p *= step_max / norm_p
+        t = 1.0
+        while t > 1e-8:
+            z_new = z + t * p
+            J_new, grad_new, sol_new = f(z_new)
+            if grad_new is not None and J_new <= J + 1e-4 * t * float(grad @ p):
+                break
+            t *= 0.5
+        else:
+            status = "line search failed"
+            break
+        s_, y_ = z_new - z, grad_new - grad
+        sy = float(s_ @ y_)
+        if sy > 1e-12 * float(np.linalg.norm(s_) * np.linalg.norm(y_)):
+            rho = 1.0 / sy
+            V = np.eye(n) - rho * np.outer(s_, y_)
+            H = V @ H @ V.T + rho * np.outer(s_, s_)
+        z, J, grad, sol = z_new, J_new, grad_new, sol_new
+    else:
+        it = max_iter
+    # the last accepted equilibrium is sol at z; report the design at z
+    q = np.exp(z)
+    return AutomationDesign(
+        Q_a=np.diag(q),
+        R_aa=np.eye(m_a),
+        K_a=sol.K[1].copy(),
+        K_h=sol.K[0].copy(),
+        J_g=float(J),
+        iterations=it,
+        evaluations=f.evaluations,
+        converged=converged,
+        gradient=grad.copy(),
+        nash=sol,
+        status=status,
+        hess_inv=H,
+    )
