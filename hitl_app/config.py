@@ -169,7 +169,9 @@ class ControllerConfig(StrictModel):
     )
     stability_margin: NonNegFloat = Field(
         default=0.05,
-        description="a new gain is applied only if max Re eig(A - B_h K_h_hat - B_a K_a) <= -margin, 1/s",
+        description=(
+            "a new gain is applied only if max Re eig(A - B_h K_h_hat - B_a K_a) <= -margin, 1/s"
+        ),
     )
     min_identifiability: NonNegFloat = Field(
         default=1e-4, description="identifications with a smaller identifiability are rejected"

@@ -85,7 +85,9 @@ def check_game(
     Qs = as_sequence(Q, "Q")
     Rs = as_sequence(R, "R")
     if len(Qs) != N or len(Rs) != N:
-        raise ShapeError(f"B, Q and R must have one entry per player: got {N}, {len(Qs)}, {len(Rs)}")
+        raise ShapeError(
+            f"B, Q and R must have one entry per player: got {N}, {len(Qs)}, {len(Rs)}"
+        )
     Qs = [check_symmetric_psd(as_matrix(q, f"Q[{i}]", (n, n)), f"Q[{i}]") for i, q in enumerate(Qs)]
     m = [b.shape[1] for b in Bs]
     R_full: list[list[np.ndarray]] = []

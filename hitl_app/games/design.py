@@ -83,7 +83,10 @@ def global_cost(A, B, K, Q_g, R_g, *, X0=None) -> float:
     Ks = as_sequence(K, "K")
     if len(Ks) != len(Bs):
         raise ShapeError(f"K must have {len(Bs)} entries, got {len(Ks)}")
-    Ks = [as_matrix(k, f"K[{i}]", (b.shape[1], n)) for i, (k, b) in enumerate(zip(Ks, Bs, strict=True))]
+    Ks = [
+        as_matrix(k, f"K[{i}]", (b.shape[1], n))
+        for i, (k, b) in enumerate(zip(Ks, Bs, strict=True))
+    ]
     Q_g, _, X0, Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
     B_all, K_all = np.hstack(Bs), np.vstack(Ks)
     J, _, _ = _global_terms(A - B_all @ K_all, B_all, K_all, Q_g, Rg_big, X0)

@@ -198,7 +198,11 @@ def identify_cost(
     )
     res = solver.solve()
     status = str(res.info.status)
-    if res.x is None or not np.isfinite(res.x).all() or status not in ("solved", "solved inaccurate"):
+    if (
+        res.x is None
+        or not np.isfinite(res.x).all()
+        or status not in ("solved", "solved inaccurate")
+    ):
         return _not_found(n, m, f"osqp: {status}")
     q = np.maximum(res.x, 0.0) / scale
     residual = float(np.linalg.norm(G @ q - h) / max(np.linalg.norm(h), 1e-300))

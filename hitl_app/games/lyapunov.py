@@ -30,7 +30,10 @@ class LyapunovOperator:
         eye = np.eye(n)
         # column-major vec: vec(G X) = (I kron G) vec X,  vec(X G') = (G kron I) vec X;
         # the two Kronecker products written as one broadcast (np.kron is slow at this size)
-        L = (eye[:, None, :, None] * G[None, :, None, :] + G[:, None, :, None] * eye[None, :, None, :])
+        L = (
+            eye[:, None, :, None] * G[None, :, None, :]
+            + G[:, None, :, None] * eye[None, :, None, :]
+        )
         L = L.reshape(n * n, n * n)
         # an explicit inverse: n^2 <= 100 here, and every solve is then one matrix product;
         # callers verify their final residuals, so conditioning problems cannot pass unseen
@@ -47,7 +50,6 @@ class LyapunovOperator:
         X = (Cs.reshape(len(Cs), n * n) @ self._inv.T).reshape(len(Cs), n, n)
         X = -0.5 * (X + X.transpose(0, 2, 1))  # the solutions of symmetric C are symmetric
         return X[0] if single else X
-
 
     def solve_adjoint(self, C: np.ndarray) -> np.ndarray:
         """Y with ``F Y + Y F' + C = 0`` (the adjoint equation: the operator's transpose)."""

@@ -305,7 +305,9 @@ def solve_nash(
         warm = np.concatenate(
             [as_matrix(k, f"K0[{i}]", (game.m[i], game.n)) for i, k in enumerate(K0)]
         )
-    return _solve(game, warm, tol=tol, max_newton=max_newton, max_sweeps=max_sweeps, psd_tol=psd_tol)
+    return _solve(
+        game, warm, tol=tol, max_newton=max_newton, max_sweeps=max_sweeps, psd_tol=psd_tol
+    )
 
 
 def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSolution:
@@ -376,4 +378,6 @@ def _accept(game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol) -> NashS
 
 def lqr_gain(A, B, Q, R) -> np.ndarray:
     """The one-player case: the LQR gain from scipy's CARE (for comparison and baselines)."""
-    return _care_gain(np.asarray(A, float), np.asarray(B, float), np.asarray(Q, float), np.asarray(R, float))
+    return _care_gain(
+        np.asarray(A, float), np.asarray(B, float), np.asarray(Q, float), np.asarray(R, float)
+    )

@@ -115,7 +115,9 @@ class RecursiveLeastSquares:
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float).reshape(-1)
         if x.shape != (self.n,) or u.shape != (self.m,):
-            raise ShapeError(f"x must have {self.n} and u {self.m} entries, got {x.shape}, {u.shape}")
+            raise ShapeError(
+                f"x must have {self.n} and u {self.m} entries, got {x.shape}, {u.shape}"
+            )
         K, P, ok = rls_update(
             self.K,
             self.P,
