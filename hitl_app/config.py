@@ -111,7 +111,11 @@ class HumanConfig(StrictModel):
         description="changes of the human's cost over the run",
     )
     noise_std: NonNegFloat = Field(
-        default=0.05, description="std of the motor noise added to u_h (input units)"
+        default=0.01,
+        description=(
+            "std of the motor noise added to u_h (input units); it limits how fast the RLS"
+            " estimate settles: see the README's excitation table"
+        ),
     )
     noise_corr_s: NonNegFloat = Field(
         default=0.0,

@@ -193,10 +193,10 @@ def identify_cost(
         verbose=False,
         eps_abs=eps,
         eps_rel=eps,
-        polish=False,
+        polishing=False,
         max_iter=max_iter,
     )
-    res = solver.solve()
+    res = solver.solve(raise_error=False)
     status = str(res.info.status)
     if (
         res.x is None

@@ -59,7 +59,7 @@ def rls_update(
     denom = forgetting + float(x @ Px)
     e = -u - K @ x
     K_new = K + np.outer(e, Px / denom)
-    P_new = (P - np.outer(Px, Px / denom)) / forgetting
+    P_new = (P - np.outer(Px, Px) / denom) / forgetting
     tr = float(P_new.trace())
     if tr > max_trace:
         P_new *= max_trace / tr

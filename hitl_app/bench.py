@@ -1,0 +1,222 @@
+"""``hitl-app bench``: the speed of every operation that has a target, beside its baseline.
+
+Each benchmark times one operation over many repeats with ``time.perf_counter`` and reports
+the median and the 99th percentile; baselines run in the same process, interleaved in the same
+run, so the ratio between them is meaningful on a shared, noisy machine. Groups:
+
+- ``games``: Nash solve cold and warm against best-response iteration with scipy's CARE;
+  identify_cost; design_automation cold and warm against Nelder-Mead over diag(Q_a) with a
+  Nash solve inside; one RLS update.
+- further groups (``sim``, ``loop``, ...) are registered by the layers that own them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.optimize as so
+
+from hitl_app.config import load_preset
+from hitl_app.games import (
+    RecursiveLeastSquares,
+    design_automation,
+    global_cost,
+    identify_cost,
+    solve_nash,
+)
+from hitl_app.games._checks import check_game
+from hitl_app.games.nash import _best_response, _Game, _joint_stabilising_gain
+
+
+@dataclass
+class Timing:
+    """Median and p99 of one operation, in milliseconds, with its target if it has one."""
+
+    name: str
+    p50_ms: float
+    p99_ms: float
+    repeats: int
+    target: str = ""
+    baseline: str = ""
+    ratio: float | None = None  # baseline p50 / this p50
+    met: bool | None = None
+
+    def row(self) -> str:
+        ratio = f"{self.ratio:7.1f}x" if self.ratio is not None else " " * 8
+        met = {True: "ok", False: "MISSED", None: ""}[self.met]
+        return (
+            f"{self.name:<44} {self.p50_ms:10.3f} {self.p99_ms:10.3f} {ratio}  "
+            f"{self.target:<22} {met}"
+        )
+
+
+def time_calls(fn: Callable[[int], object], repeats: int, *, warmup: int = 3) -> np.ndarray:
+    """Wall time in ms of ``fn(k)`` for k = 0..repeats-1 (after a few warm-up calls)."""
+    for k in range(warmup):
+        fn(k)
+    out = np.empty(repeats)
+    for k in range(repeats):
+        t0 = time.perf_counter()
+        fn(k)
+        out[k] = (time.perf_counter() - t0) * 1e3
+    return out
+
+
+def _timing(name, samples, *, target_ms=None, target_p99_ms=None, baseline=None) -> Timing:
+    p50, p99 = float(np.median(samples)), float(np.percentile(samples, 99))
+    t = Timing(name, p50, p99, len(samples))
+    met = None
+    if target_ms is not None:
+        t.target = f"p50 <= {target_ms:g} ms"
+        met = p50 <= target_ms
+    if target_p99_ms is not None:
+        t.target += f", p99 <= {target_p99_ms:g} ms"
+        met = bool(met) and p99 <= target_p99_ms
+    t.met = met
+    if baseline is not None:
+        t.baseline = baseline.name
+        t.ratio = baseline.p50_ms / p50 if p50 > 0 else None
+    return t
+
+
+def _paper_game():
+    cfg = load_preset("paper")
+    g = cfg.game.matrices()
+    Q_h = np.diag(cfg.human.Q_h)
+    return cfg, g, Q_h
+
+
+def _nelder_mead_design(A, B, Q_h, Q_g, R_g, X0, z0):
+    """The baseline design: Nelder-Mead over log diag(Q_a) with a cold Nash solve inside."""
+    R = [np.eye(1), np.eye(1)]
+
+    def f(z):
+        try:
+            sol = solve_nash(A, B, [Q_h, np.diag(np.exp(z))], R)
+        except Exception:
+            return np.inf
+        return global_cost(A, B, sol.K, Q_g, R_g, X0=X0)
+
+    return so.minimize(f, z0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-10})
+
+
+def bench_games(*, quick: bool = False) -> list[Timing]:
+    """The maths layer: Nash, identification, design, RLS."""
+    cfg, g, Q_h = _paper_game()
+    A, B, Q_g, R_g, X0 = g["A"], g["B"], g["Q_g"], g["R_g"], g["X0"]
+    R = [np.eye(1), np.eye(1)]
+    base = design_automation(A, B, Q_h, np.eye(1), Q_g, R_g, X0=X0)
+    Q_a = base.Q_a
+    nash0 = base.nash
+    rng = np.random.default_rng(0)
+    n_fast = 60 if quick else 400
+    n_slow = 5 if quick else 30
+    out: list[Timing] = []
+
+    # Nash: 1 % change of Q_h, a fresh direction every call
+    def perturbed(k):
+        return Q_h * (1 + 0.01 * np.sign(np.sin(k + 1)))
+
+    def best_response(Qh, K_start):
+        game = _Game(*check_game(A, B, [Qh, Q_a], R))
+        K0 = _joint_stabilising_gain(game) if K_start is None else K_start
+        return _best_response(game, K0, sweeps=2000, tol=1e-10)
+
+    K_all0 = np.concatenate(nash0.K)
+    br_cold = time_calls(lambda k: best_response(perturbed(k), None), n_slow)
+    br_warm = time_calls(lambda k: best_response(perturbed(k), K_all0), n_slow * 4)
+    t_br_cold = _timing("baseline: best response (scipy CARE), cold", br_cold)
+    t_br_warm = _timing("baseline: best response (scipy CARE), warm", br_warm)
+    cold = time_calls(lambda k: solve_nash(A, B, [perturbed(k), Q_a], R), n_slow * 4)
+    warm = time_calls(lambda k: solve_nash(A, B, [perturbed(k), Q_a], R, K0=nash0), n_fast)
+    out += [
+        t_br_cold,
+        _timing("solve_nash cold", cold, baseline=t_br_cold),
+        t_br_warm,
+        _timing("solve_nash warm (1 % change of Q_h)", warm, target_ms=1.0, baseline=t_br_warm),
+    ]
+
+    K_noisy = [nash0.K[0] * (1 + 0.01 * rng.normal(size=(n_fast + 3, 1, 3))), nash0.K[1]]
+    ident = time_calls(lambda k: identify_cost(A, B, [K_noisy[0][k], K_noisy[1]], 0), n_fast)
+    out.append(_timing("identify_cost (OSQP)", ident, target_ms=2.0))
+
+    z0 = np.log(np.diag(Q_g))
+    nm_cold = time_calls(
+        lambda k: _nelder_mead_design(A, B, perturbed(k), Q_g, R_g, X0, z0), max(3, n_slow // 5)
+    )
+    nm_warm = time_calls(
+        lambda k: _nelder_mead_design(A, B, Q_h * 1.02, Q_g, R_g, X0, np.log(base.q_a)),
+        max(3, n_slow // 5),
+    )
+    t_nm_cold = _timing("baseline: Nelder-Mead design, cold", nm_cold)
+    t_nm_warm = _timing("baseline: Nelder-Mead design, warm", nm_warm)
+    d_cold = time_calls(
+        lambda k: design_automation(A, B, perturbed(k), np.eye(1), Q_g, R_g, X0=X0), n_slow
+    )
+
+    def warm_design(k):
+        scale = 1 + 0.02 * np.sin(0.7 * k + 1)  # a small change of Q_h, as between adaptations
+        return design_automation(A, B, Q_h * scale, np.eye(1), Q_g, R_g, X0=X0, warm_start=base)
+
+    d_warm = time_calls(warm_design, n_fast // 2)
+    out += [
+        t_nm_cold,
+        _timing("design_automation cold", d_cold, baseline=t_nm_cold),
+        t_nm_warm,
+        _timing(
+            "design_automation warm (2 % change of Q_h)",
+            d_warm,
+            target_ms=10.0,
+            target_p99_ms=40.0,
+            baseline=t_nm_warm,
+        ),
+    ]
+    if out[-1].ratio is not None and out[-1].ratio < 20:
+        out[-1].met = False  # the target also asks for 20x over the baseline
+
+    est = RecursiveLeastSquares(3, 1, forgetting=cfg.controller.forgetting)
+    xs = rng.normal(size=(n_fast * 10 + 3, 3))
+    K_true = nash0.K[0]
+    us = -(xs @ K_true.T)
+    out.append(
+        _timing(
+            "RLS update (one sample)",
+            time_calls(lambda k: est.update(xs[k], us[k]), n_fast * 10),
+            target_ms=0.05,
+        )
+    )
+    return out
+
+
+GROUPS: dict[str, Callable[..., list[Timing]]] = {"games": bench_games}
+
+
+def register(name: str, fn: Callable[..., list[Timing]]) -> None:
+    """Add a benchmark group (the layers above games register theirs)."""
+    GROUPS[name] = fn
+
+
+def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:
+    """Run the named groups (all by default); returns {group: [Timing, ...]}."""
+    names = list(GROUPS) if not groups else groups
+    unknown = [g for g in names if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"unknown benchmark group(s) {unknown}; known: {', '.join(GROUPS)}")
+    return {name: GROUPS[name](quick=quick) for name in names}
+
+
+def format_report(results: dict[str, list[Timing]]) -> str:
+    lines = [
+        f"{'operation':<44} {'p50 ms':>10} {'p99 ms':>10} {'speedup':>8}  {'target':<22}",
+    ]
+    for group, timings in results.items():
+        lines.append(f"-- {group}")
+        lines += [t.row() for t in timings]
+    return "\n".join(lines)
+
+
+def as_json(results: dict[str, list[Timing]]) -> dict:
+    return {g: [asdict(t) for t in ts] for g, ts in results.items()}

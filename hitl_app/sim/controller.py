@@ -1,0 +1,304 @@
+"""The adaptive shared controller: estimate -> identify -> design -> stability guard.
+
+Every tick the automation applies ``u_a = -K_a x`` (optionally saturated) and folds the
+sample (x, u_h) into the RLS estimate ``K̂_h`` of the participant's gain (and, with
+``estimate_K_a``, (x, u_a) into ``K̂_a`` as the paper does; by default the automation uses the
+gain it applies, which it knows exactly, so no estimation error enters the identification).
+Every adaptation period (``adaptation_period_s``, the paper's 1 s, down to every tick) it
+
+1. identifies the participant's cost ``Q̂_h`` from (K̂_h, K_a) (:func:`identify_cost`),
+2. re-designs its own cost ``Q_a`` for the global objective (:func:`design_automation`,
+   warm-started from the design in force),
+3. applies the new gain only if the guard passes: the identification was found with
+   ``identifiability >= min_identifiability``, the design converged, the loop the automation
+   believes in, ``A - B_h K̂_h - B_a K_a,new``, has ``max Re λ <= -stability_margin``, and the
+   gain moved by at most ``max_gain_step``. Otherwise the gain in force stays and the reason is
+   recorded.
+
+Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
+paper's non-adaptive case: estimation runs for the record, the gain never changes);
+``oracle`` (simulation only: re-designs at once with the true human cost whenever it changes,
+the upper bound of what adaptation can reach).
+
+The adaptation itself is the pure :meth:`AdaptationProblem.run` on an
+:class:`AdaptationJob` snapshot, so the real-time session can run it in a worker and apply
+the result at a later tick (:meth:`SharedController.apply`), recording that tick, and replay
+reproduces it by applying at the same tick. Deterministic and clock-free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hitl_app.config import SessionConfig
+from hitl_app.errors import NashError
+from hitl_app.games import (
+    AutomationDesign,
+    CostEstimate,
+    RecursiveLeastSquares,
+    design_automation,
+    identify_cost,
+)
+
+
+@dataclass(frozen=True)
+class AdaptationJob:
+    """What an adaptation needs, frozen at the tick it starts."""
+
+    tick: int
+    t: float
+    K_h_hat: np.ndarray
+    K_a: np.ndarray
+    warm: AutomationDesign | None
+    q_h_known: np.ndarray | None = None  # oracle: the true cost, no identification
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """The outcome of one adaptation (accepted or not), for the log."""
+
+    tick: int
+    t: float
+    K_h_hat: np.ndarray
+    estimate: CostEstimate | None
+    design: AutomationDesign | None
+    accepted: bool
+    reason: str
+    max_eig_real: float
+    tick_applied: int = -1
+    code: str = "accepted"  # accepted, identification_failed, not_identifiable, design_failed,
+    #                         design_not_converged, unstable, gain_step
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """What the controller did in one tick."""
+
+    u_a: float
+    K_a: np.ndarray
+    K_h_hat: np.ndarray
+    rls_trace: float
+    rls_updated: bool
+    eig_real: np.ndarray | None  # of A - B_h K̂_h - B_a K_a (the loop the automation believes
+    #                              in), when asked for
+    adaptation: Adaptation | None
+    K_a_hat: np.ndarray | None = None
+
+
+class AdaptationProblem:
+    """The fixed part of every adaptation: the game, the global objective, the guard."""
+
+    def __init__(self, config: SessionConfig) -> None:
+        g = config.game.matrices()
+        self.A, self.B = g["A"], g["B"]
+        self.Q_g, self.R_g, self.X0 = g["Q_g"], g["R_g"], g["X0"]
+        c = config.controller
+        self.margin = c.stability_margin
+        self.min_identifiability = c.min_identifiability
+        self.max_gain_step = c.max_gain_step
+
+    def closed_loop_eig_real(self, K_h: np.ndarray, K_a: np.ndarray) -> np.ndarray:
+        A_cl = self.A - self.B[0] @ K_h - self.B[1] @ K_a
+        return np.sort(np.linalg.eigvals(A_cl).real)
+
+    def design(self, q_h: np.ndarray, warm: AutomationDesign | None) -> AutomationDesign:
+        return design_automation(
+            self.A,
+            self.B,
+            np.diag(q_h),
+            np.eye(1),
+            self.Q_g,
+            self.R_g,
+            X0=self.X0,
+            warm_start=warm,
+        )
+
+    def run(self, job: AdaptationJob) -> Adaptation:
+        """Identify, design and check; never raises for numerical reasons."""
+
+        def rejected(code, reason, estimate=None, design=None, eig=float("nan")):
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, estimate, design, False, reason, eig, code=code
+            )
+
+        estimate = None
+        if job.q_h_known is None:
+            estimate = identify_cost(self.A, self.B, [job.K_h_hat, job.K_a], 0)
+            if not estimate.found:
+                return rejected(
+                    "identification_failed", f"identification failed: {estimate.status}", estimate
+                )
+            if estimate.identifiability < self.min_identifiability:
+                return rejected(
+                    "not_identifiable",
+                    f"identifiability {estimate.identifiability:.2g} below"
+                    f" {self.min_identifiability:.2g}",
+                    estimate,
+                )
+            q_h = estimate.q
+        else:
+            q_h = job.q_h_known
+        try:
+            design = self.design(q_h, job.warm)
+        except (NashError, np.linalg.LinAlgError) as err:
+            return rejected("design_failed", f"design failed: {err}", estimate)
+        if not design.converged:
+            return rejected(
+                "design_not_converged",
+                f"design did not converge ({design.status})",
+                estimate,
+                design,
+            )
+        eig = float(self.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
+        if not eig <= -self.margin:
+            return rejected(
+                "unstable",
+                f"stability guard: max Re eig {eig:.3g} > -{self.margin:g}",
+                estimate,
+                design,
+                eig,
+            )
+        step = float(np.linalg.norm(design.K_a - job.K_a))
+        if self.max_gain_step is not None and step > self.max_gain_step:
+            return rejected(
+                "gain_step",
+                f"gain step {step:.3g} above {self.max_gain_step:g}",
+                estimate,
+                design,
+                eig,
+            )
+        return Adaptation(job.tick, job.t, job.K_h_hat, estimate, design, True, "accepted", eig)
+
+
+class SharedController:
+    """The automation's side of the shared control, one tick at a time.
+
+    Parameters
+    ----------
+    config : SessionConfig
+    true_cost : callable t -> diag(Q_h), optional
+        The simulated human's true cost, needed by the ``oracle`` mode only.
+    """
+
+    def __init__(self, config: SessionConfig, *, true_cost=None) -> None:
+        c = config.controller
+        self.mode = c.mode
+        self.problem = AdaptationProblem(config)
+        self.dt = config.dt
+        self.period_ticks = max(1, int(round(c.adaptation_period_s / self.dt)))
+        self.u_a_max = c.u_a_max
+        self.true_cost = true_cost
+        if self.mode == "oracle" and true_cost is None:
+            raise ValueError("the oracle mode needs the true human cost (simulation only)")
+        # the offline design for the configured initial human: the fixed mode's gain and the
+        # adaptive mode's starting point
+        self.initial = self.problem.design(np.asarray(config.human.Q_h, float), None)
+        self.design = self.initial
+        self.K_a = self.initial.K_a.copy()
+        n = self.problem.A.shape[0]
+        kw = dict(
+            forgetting=c.forgetting,
+            initial_covariance=c.rls_initial_covariance,
+            max_trace=c.rls_max_trace,
+            min_excitation=c.rls_min_excitation,
+        )
+        self.rls = RecursiveLeastSquares(n, 1, K0=self.initial.K_h, **kw)
+        self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
+        self._oracle_q: np.ndarray | None = np.asarray(config.human.Q_h, float)
+        self.accepted = 0
+        self.rejected = 0
+        self.reasons: dict[str, int] = {}
+
+    @property
+    def q_a(self) -> np.ndarray:
+        """diag(Q_a) of the design in force."""
+        return self.design.q_a
+
+    def control(self, x: np.ndarray) -> float:
+        u = -float(self.K_a[0] @ x)
+        if self.u_a_max is not None:
+            u = min(max(u, -self.u_a_max), self.u_a_max)
+        return u
+
+    def due(self, k: int) -> bool:
+        """Whether an adaptation starts at tick k (adaptive mode; k >= 1)."""
+        return self.mode == "adaptive" and k > 0 and k % self.period_ticks == 0
+
+    def job(self, k: int, t: float) -> AdaptationJob:
+        """The snapshot an adaptation started at tick k works on."""
+        K_a = self.rls_a.K if self.rls_a is not None else self.K_a
+        return AdaptationJob(k, t, self.rls.K.copy(), K_a.copy(), self.design)
+
+    def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
+        """Put an adaptation's gain in force from tick ``k_applied`` on (if accepted).
+
+        The stability guard is checked again against the estimate of now, since the gain
+        changes now.
+        """
+        accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
+        code = result.code
+        if accepted:
+            eig = float(self.problem.closed_loop_eig_real(self.rls.K, result.design.K_a).max())
+            if not eig <= -self.problem.margin:
+                accepted, code = False, "unstable"
+                reason = f"stability guard at apply: max Re eig {eig:.3g}"
+        if accepted:
+            self.design = result.design
+            self.K_a = result.design.K_a.copy()
+            self.accepted += 1
+        else:
+            self.rejected += 1
+            self.reasons[code] = self.reasons.get(code, 0) + 1
+        return Adaptation(
+            result.tick,
+            result.t,
+            result.K_h_hat,
+            result.estimate,
+            result.design,
+            accepted,
+            reason,
+            eig,
+            k_applied,
+            code,
+        )
+
+    def step(
+        self, k: int, t: float, x: np.ndarray, u_h: float, *, adapt: bool = True, eig: bool = True
+    ) -> ControlStep:
+        """One tick: the automation's input for x, the estimate update, and (when due and
+        ``adapt``) an adaptation run at once, its gain in force from the next tick. With
+        ``eig`` the eigenvalues of the believed closed loop are computed (30 µs)."""
+        u_a = self.control(x)
+        updated = self.rls.update(x, u_h)
+        if self.rls_a is not None:
+            self.rls_a.update(x, u_a)
+        adaptation = None
+        if adapt and self.due(k):
+            adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
+        elif self.mode == "oracle":
+            q_true = np.asarray(self.true_cost(t), float)
+            if not np.array_equal(q_true, self._oracle_q):
+                self._oracle_q = q_true
+                job = AdaptationJob(k, t, self.rls.K.copy(), self.K_a.copy(), self.design, q_true)
+                result = self.problem.run(job)
+                # the oracle's guard uses the true equilibrium, not the lagging estimate
+                if result.accepted:
+                    self.design, self.K_a = result.design, result.design.K_a.copy()
+                    self.accepted += 1
+                    result = Adaptation(**{**result.__dict__, "tick_applied": k + 1})
+                else:
+                    self.rejected += 1
+                adaptation = result
+        eig_real = self.problem.closed_loop_eig_real(self.rls.K, self.K_a) if eig else None
+        return ControlStep(
+            u_a=u_a,
+            K_a=self.K_a,
+            K_h_hat=self.rls.K.copy(),
+            rls_trace=self.rls.trace,
+            rls_updated=updated,
+            eig_real=eig_real,
+            adaptation=adaptation,
+            K_a_hat=None if self.rls_a is None else self.rls_a.K.copy(),
+        )

@@ -1,0 +1,210 @@
+"""Headless runs: plant, track, simulated participant and controller, tick by tick, no clock.
+
+:func:`run_headless` steps one mode over a scenario as fast as the arithmetic allows and
+returns every tick's values as arrays (:class:`Run`); an ``on_tick`` callback sees each
+:class:`TickRecord` as it happens (the session layer logs them). :func:`summarize` turns a run
+into the figures the paper compares: the RMSE of the manipulator deviation over the whole run
+and before and after the human's change, the global objective actually incurred, the
+adaptations, the time the estimate needs to settle, and the worst closed-loop eigenvalue.
+Same config and seed, bit-identical arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hitl_app.config import SessionConfig
+from hitl_app.sim.controller import Adaptation, ControlStep, SharedController
+from hitl_app.sim.human import SimulatedHuman
+from hitl_app.sim.plant import VehicleManipulator
+from hitl_app.sim.track import Track, build_track
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One tick of a run: the state at the tick's start and what everyone did."""
+
+    k: int
+    t: float
+    s: float  # arc length driven, m
+    x: np.ndarray  # state at t
+    w: np.ndarray  # disturbance held over the tick
+    u_h: float
+    u_a: float
+    control: ControlStep
+    K_h_true: np.ndarray
+    q_h_true: np.ndarray
+
+
+@dataclass
+class Run:
+    """Arrays of a whole run, one row per tick (ticks = duration * rate)."""
+
+    mode: str
+    config: SessionConfig
+    t: np.ndarray
+    x: np.ndarray
+    u_h: np.ndarray
+    u_a: np.ndarray
+    K_h_hat: np.ndarray
+    K_h_true: np.ndarray
+    K_a: np.ndarray
+    q_a: np.ndarray
+    q_h_true: np.ndarray
+    q_h_hat: np.ndarray  # the last identified cost in force (NaN before the first)
+    rls_trace: np.ndarray
+    eig_est: np.ndarray  # real parts of eig(A - B_h K̂_h - B_a K_a)
+    eig_true: np.ndarray  # real parts of eig(A - B_h K_h - B_a K_a)
+    adaptations: list[Adaptation] = field(default_factory=list)
+
+
+def closed_loop_eig_real(A, B_h, B_a, K_h, K_a) -> np.ndarray:
+    """Sorted real parts of eig(A - B_h K_h - B_a K_a) for stacks K_h, K_a of shape (T, n)."""
+    A_cl = A[None] - B_h[None] * K_h[:, None, :] - B_a[None] * K_a[:, None, :]
+    return np.sort(np.linalg.eigvals(A_cl).real, axis=1)
+
+
+def run_headless(
+    config: SessionConfig,
+    mode: str | None = None,
+    *,
+    track: Track | None = None,
+    on_tick: Callable[[TickRecord], None] | None = None,
+) -> Run:
+    """Run ``mode`` (default: ``config.controller.mode``) over the scenario with the simulated
+    participant; deterministic in ``config.seed``."""
+    if mode is not None and mode != config.controller.mode:
+        config = config.model_copy(
+            update={"controller": config.controller.model_copy(update={"mode": mode})}
+        )
+    mode = config.controller.mode
+    dt = config.dt
+    track = track if track is not None else build_track(config.scenario, config.seed)
+    plant = VehicleManipulator.from_config(config)
+    g = config.game.matrices()
+    A, B_h, B_a = g["A"], g["B"][0], g["B"][1]
+    human = SimulatedHuman(config.human, A, B_h, B_a, dt=dt, seed=config.seed)
+    controller = SharedController(config, true_cost=human.cost_at)
+    ticks = int(round(config.scenario.duration_s / dt))
+    n = A.shape[0]
+
+    def arr(*shape):
+        return np.full((ticks, *shape), np.nan)
+
+    out = Run(
+        mode,
+        config,
+        np.arange(ticks) * dt,
+        arr(n),
+        arr(),
+        arr(),
+        arr(n),
+        arr(n),
+        arr(n),
+        arr(n),
+        arr(n),
+        arr(n),
+        arr(),
+        arr(n),
+        arr(n),
+    )
+    x = plant.reset(seed=config.seed)
+    q_hat = np.full(n, np.nan)
+    w = np.zeros(2)
+    for k in range(ticks):
+        t = k * dt
+        human.respond_to(t, controller.q_a)
+        u_h = human.act(x)
+        step = controller.step(k, t, x, u_h, eig=False)
+        a = step.adaptation
+        if a is not None:
+            out.adaptations.append(a)
+            if a.accepted and a.estimate is not None:
+                q_hat = a.estimate.q
+        track.disturbance(t, t + dt, out=w)
+        s = track.arc_length(t)
+        if on_tick is not None:
+            on_tick(TickRecord(k, t, s, x, w.copy(), u_h, step.u_a, step, human.K.copy(), human.q))
+        out.x[k] = x
+        out.u_h[k] = u_h
+        out.u_a[k] = step.u_a
+        out.K_h_hat[k] = step.K_h_hat[0]
+        out.K_h_true[k] = human.K[0]
+        out.K_a[k] = step.K_a[0]
+        out.q_a[k] = controller.q_a
+        out.q_h_true[k] = human.q
+        out.q_h_hat[k] = q_hat
+        out.rls_trace[k] = step.rls_trace
+        x = plant.step(u_h, step.u_a, w)
+    out.eig_est = closed_loop_eig_real(A, B_h, B_a, out.K_h_hat, out.K_a)
+    out.eig_true = closed_loop_eig_real(A, B_h, B_a, out.K_h_true, out.K_a)
+    return out
+
+
+def change_time(config: SessionConfig) -> float | None:
+    """Time of the first change of the simulated human's cost (None if it never changes)."""
+    return config.human.schedule[0].t_s if config.human.schedule else None
+
+
+def settle_time(run: Run, t0: float, *, tol: float = 0.10) -> float | None:
+    """Seconds after t0 until |K̂_h - K_h| / |K_h| stays within ``tol`` to the end."""
+    err = np.linalg.norm(run.K_h_hat - run.K_h_true, axis=1) / np.linalg.norm(run.K_h_true, axis=1)
+    after = run.t >= t0
+    idx = np.flatnonzero(after)
+    if len(idx) == 0:
+        return None
+    bad = idx[err[idx] > tol]
+    if len(bad) == 0:
+        return 0.0
+    last_bad = bad[-1]
+    if last_bad == idx[-1]:
+        return None
+    return float(run.t[last_bad + 1] - t0)
+
+
+def incurred_global_cost(run: Run) -> float:
+    """J_g actually incurred: ∫ x'Q_g x + R_g,h u_h^2 + R_g,a u_a^2 dt (as trace(P_g X0),
+    without the paper's factor 1/2)."""
+    cfg = run.config.game
+    q = np.asarray(cfg.Q_g)
+    integrand = (run.x**2) @ q + cfg.R_g[0] * run.u_h**2 + cfg.R_g[1] * run.u_a**2
+    return float(np.sum(integrand) * run.config.dt)
+
+
+def _rmse(v: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(v**2))) if len(v) else None
+
+
+def summarize(run: Run) -> dict:
+    """The per-mode figures of ``summary.json``."""
+    t_ch = change_time(run.config)
+    d_m = run.x[:, 0]
+    before = d_m[run.t < t_ch] if t_ch is not None else d_m
+    after = d_m[run.t >= t_ch] if t_ch is not None else d_m[:0]
+    reasons: dict[str, int] = {}
+    for a in run.adaptations:
+        if not a.accepted:
+            reasons[a.code] = reasons.get(a.code, 0) + 1
+    final_err = float(
+        np.linalg.norm(run.K_h_hat[-1] - run.K_h_true[-1]) / np.linalg.norm(run.K_h_true[-1])
+    )
+    return {
+        "rmse": _rmse(d_m),
+        "rmse_before": _rmse(before),
+        "rmse_after": _rmse(after),
+        "J_g": incurred_global_cost(run),
+        "adaptations_accepted": sum(a.accepted for a in run.adaptations),
+        "adaptations_rejected": sum(not a.accepted for a in run.adaptations),
+        "rejection_reasons": reasons,
+        "settle_s": settle_time(run, t_ch) if t_ch is not None else None,
+        "final_K_h_rel_error": final_err,
+        "max_eig_real": float(np.max(run.eig_true)),
+        "final_K_a": run.K_a[-1].tolist(),
+        "final_Q_a": run.q_a[-1].tolist(),
+        "final_K_h": run.K_h_true[-1].tolist(),
+        "final_K_h_hat": run.K_h_hat[-1].tolist(),
+        "ticks": len(run.t),
+    }

@@ -1,0 +1,106 @@
+"""The paper's simulation study: adaptive against fixed against oracle, with fixed seeds."""
+
+import numpy as np
+import pytest
+
+from hitl_app.config import apply_overrides, load_preset
+from hitl_app.games import solve_nash
+from hitl_app.sim.controller import AdaptationJob, SharedController
+from hitl_app.sim.human import SimulatedHuman
+from hitl_app.sim.simulate import run_headless, settle_time, summarize
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    cfg = load_preset("paper")
+    return {mode: run_headless(cfg, mode) for mode in ("fixed", "adaptive", "oracle")}
+
+
+@pytest.fixture(scope="module")
+def paper_summary(paper_runs):
+    return {mode: summarize(run) for mode, run in paper_runs.items()}
+
+
+def test_adaptation_beats_fixed_after_the_change(paper_summary):
+    f, a, o = (paper_summary[m]["rmse_after"] for m in ("fixed", "adaptive", "oracle"))
+    # measured (seed 0): fixed 0.0459, adaptive 0.0337, oracle 0.0324
+    assert a < 0.85 * f
+    assert o <= a * 1.001
+    assert (f - a) / (f - o) >= 0.8  # at least 80 % of the oracle's improvement
+    # before the change the adaptive and fixed automations are alike
+    assert paper_summary["adaptive"]["rmse_before"] == pytest.approx(
+        paper_summary["fixed"]["rmse_before"], rel=0.1
+    )
+
+
+def test_no_adaptation_is_rejected_for_instability(paper_summary):
+    s = paper_summary["adaptive"]
+    assert s["adaptations_accepted"] >= 100  # one a second over 120 s, a few rejected
+    assert "unstable" not in s["rejection_reasons"]
+    assert all(m["max_eig_real"] < -0.1 for m in paper_summary.values())
+
+
+def test_estimate_converges_after_the_change(paper_runs, paper_summary):
+    run = paper_runs["adaptive"]
+    s = paper_summary["adaptive"]
+    assert s["settle_s"] is not None and s["settle_s"] <= 10.0  # measured 5.0 s
+    assert s["final_K_h_rel_error"] < 0.05
+    # the human became less attentive: its gain fell, the automation's rose (paper section 4)
+    assert run.K_h_true[-1, 0] < 0.3 * run.K_h_true[0, 0]
+    assert run.K_a[-1, 0] > run.K_a[0, 0]
+    assert run.q_a[-1, 0] > run.q_a[0, 0]
+
+
+def test_fixed_mode_never_changes_its_gain(paper_runs):
+    run = paper_runs["fixed"]
+    assert np.all(run.K_a == run.K_a[0])
+    np.testing.assert_allclose(run.K_a[0], [4.39, 0.69, 1.62], atol=0.005)
+
+
+def test_same_seed_same_bits_and_another_seed_differs():
+    cfg = apply_overrides(load_preset("paper"), ["scenario.duration_s=20"])
+    a, b = run_headless(cfg, "adaptive"), run_headless(cfg, "adaptive")
+    for name in ("x", "u_h", "u_a", "K_h_hat", "K_a", "q_a"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    c = run_headless(apply_overrides(cfg, ["seed=1"]), "adaptive")
+    assert not np.array_equal(a.u_h, c.u_h)
+
+
+def test_simulated_human_plays_nash_against_the_current_automation():
+    cfg = load_preset("paper")
+    g = cfg.game.matrices()
+    human = SimulatedHuman(cfg.human, g["A"], g["B"][0], g["B"][1], dt=cfg.dt, seed=0)
+    q_a = np.array([35.49, 1.044, 3.589])
+    human.respond_to(0.0, q_a)
+    np.testing.assert_allclose(human.K.ravel(), [3.16, -0.69, -1.88], atol=0.005)
+    assert human.respond_to(59.0, q_a) is False  # nothing changed
+    human.respond_to(60.0, q_a)
+    np.testing.assert_allclose(human.K.ravel(), [0.72, -0.38, -1.14], atol=0.005)
+    sol = solve_nash(g["A"], g["B"], [np.diag([0.5, 0.2, 0.2]), np.diag(q_a)], [np.eye(1)] * 2)
+    np.testing.assert_allclose(human.K, sol.K[0], atol=1e-9)
+
+
+def test_guard_rejects_a_destabilising_gain_and_keeps_the_old_one():
+    cfg = load_preset("paper")
+    ctrl = SharedController(cfg)
+    K_before = ctrl.K_a.copy()
+    # an estimate that makes every design look unstable to the guard
+    job = AdaptationJob(25, 1.0, np.array([[-40.0, 0.0, 0.0]]), ctrl.K_a.copy(), ctrl.design)
+    result = ctrl.apply(ctrl.problem.run(job), 26)
+    assert not result.accepted and result.code in {"unstable", "identification_failed"}
+    assert np.array_equal(ctrl.K_a, K_before)
+    assert ctrl.rejected == 1
+
+
+def test_settle_time_definition():
+    class R:
+        t = np.arange(10.0)
+        K_h_true = np.ones((10, 3))
+        K_h_hat = np.ones((10, 3))
+
+    r = R()
+    r.K_h_hat = r.K_h_hat.copy()
+    r.K_h_hat[:7] *= 1.5  # bad until t = 6, good from t = 7
+    assert settle_time(r, 2.0) == 5.0
+    r.K_h_hat[-1] *= 2  # bad at the end: never settles
+    assert settle_time(r, 2.0) is None
