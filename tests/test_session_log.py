@@ -20,6 +20,7 @@ from hitl_app.errors import LogFormatError
 from hitl_app.session.log import (
     CHANNELS,
     CONFIG_ATTACHMENT,
+    EVENTS_TOPIC,
     LAYOUT_VERSION,
     SessionLogError,
     SessionLogWriter,
@@ -34,56 +35,33 @@ IDS = {"study": "pilot", "participant": "P01", "session": 3, "condition": "adapt
 CONFIG = {"rate_hz": 25.0, "seed": 7, "controller": {"forgetting": 0.985}}
 
 
+def _example(schema: dict, name: str, k: int, rng: np.random.Generator):
+    kind = schema["type"]
+    if kind == "number":
+        return float(rng.normal())
+    if kind == "integer":
+        return k
+    if kind == "boolean":
+        return k % 2 == 0
+    if kind == "string":
+        return f"{name} {k}"
+    if kind == "array":
+        if schema.get("items", {}).get("type") == "string":
+            return ["clamped"] if k % 7 == 0 else []
+        return rng.normal(size=3).tolist()
+    raise AssertionError(f"no example for {name}: {schema}")
+
+
 def tick_messages(k: int, rng: np.random.Generator) -> dict[str, dict]:
-    """One tick's message on every hitl_app channel but /events, with varying values."""
-    t = 0.04 * k
-    return {
-        "/plant/state": {"tick": k, "x": rng.normal(size=3)},
-        "/track/reference": {
-            "vehicle_ref": [0.9 * t, 0.01 * k],
-            "manipulator_ref": [0.9 * t, 1.5 + 0.01 * k],
-        },
-        "/input/raw": {
-            "device": "gamepad",
-            "raw": float(rng.uniform(-1, 1)),
-            "u_h": float(rng.uniform(-1, 1)),
-            "clamped": k % 7 == 0,
-            "input_nonfinite": False,
-            "dropped": k % 11 == 0,
-        },
-        "/control": {"u_h": float(rng.normal()), "u_a": float(rng.normal())},
-        "/estimate": {
-            "K_h_hat": rng.normal(size=3).tolist(),
-            "K_a_hat": rng.normal(size=3).tolist(),
-            "P_trace": float(rng.uniform(1, 100)),
-            "cond": float(rng.uniform(1, 1e4)),
-        },
-        "/identification": {
-            "Q_h_hat": [50.0, 0.2, 0.2],
-            "R": [1.0, 0.0],
-            "status": "solved",
-            "found": True,
-            "identifiability": 0.3,
-            "residual": 1e-9 * k,
-        },
-        "/design": {
-            "Q_a": [1.0, 2.0, 3.0],
-            "K_a": rng.normal(size=3).tolist(),
-            "K_h_pred": rng.normal(size=3).tolist(),
-            "J_g": float(rng.uniform(0, 10)),
-            "accepted": k % 2 == 0,
-            "reason": "stable margin 0.3",
-            "tick_applied": k + 1,
-        },
-        "/eigenvalues": {"real": [-1.0, -0.5 - 0.001 * k, -0.5], "imag": [0.0, 0.3, -0.3]},
-        "/timing": {
-            "tick": k,
-            "scheduled": t,
-            "wake": t + 1e-4,
-            "jitter": 1e-4,
-            "compute": 2e-3,
-        },
-    }
+    """One tick's message on every hitl_app channel but /events, every field of its schema
+    filled with a varying value of the field's type."""
+    out = {}
+    for topic, schema in CHANNELS.items():
+        if topic == EVENTS_TOPIC:
+            continue
+        props = {n: p for n, p in schema["properties"].items() if n not in ("t", "nonfinite")}
+        out[topic] = {n: _example(p, n, k, rng) for n, p in props.items()}
+    return out
 
 
 def writer(path: Path, **kwargs) -> SessionLogWriter:
@@ -112,7 +90,7 @@ def test_round_trip_of_every_channel(tmp_path: Path) -> None:
     assert data.config == CONFIG
     assert data.end is not None and data.end["reason"] == "completed"
     assert data.end["ticks"] == "50" and data.ticks == 50
-    assert int(data.end["messages"]) == 9 * 50 + 5
+    assert int(data.end["messages"]) == (len(CHANNELS) - 1) * 50 + 5
     assert set(data.schemas) == set(CHANNELS)
 
     for topic, fields_list in sent.items():
@@ -408,7 +386,7 @@ def test_foreign_files_give_a_one_line_error(tmp_path: Path, kind: str, match: s
 # --------------------------------------------------------------------------- costs
 def test_log_call_is_cheap_and_a_session_is_small(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    ticks = [tick_messages(k, rng) for k in range(3000)]  # 120 s at 25 Hz, 9 messages a tick
+    ticks = [tick_messages(k, rng) for k in range(3000)]  # 120 s at 25 Hz, a message per channel a tick
     log = writer(tmp_path / "s.mcap")
     spent = 0.0
     for k, messages in enumerate(ticks):
@@ -420,11 +398,12 @@ def test_log_call_is_cheap_and_a_session_is_small(tmp_path: Path) -> None:
         if k < 25:
             time.sleep(0.04)  # a paced second, as the loop does; the rest as fast as it goes
     log.close()
-    per_call_us = spent / (3000 * 10) * 1e6
+    per_tick = len(ticks[0]) + 1
+    per_call_us = spent / (3000 * per_tick) * 1e6
     size = (tmp_path / "s.mcap").stat().st_size
     data = read_session(tmp_path / "s.mcap")
     print(f"\nlog(): {per_call_us:.1f} us per call; 120 s at 25 Hz: {size / 1e6:.2f} MB")
-    assert data.ticks == 3000 and int(data.end["messages"]) == 30000
+    assert data.ticks == 3000 and int(data.end["messages"]) == 3000 * per_tick
     assert per_call_us < 50
     assert 0.2e6 < size < 4e6
 
