@@ -62,9 +62,8 @@ def cmd_design(args) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
-    print(
-        f"Offline design of the automation for {out['preset']} (J_g = trace(P_g X0), X0 = {out['X0']})"
-    )
+    print(f"Offline design of the automation for {out['preset']}")
+    print(f"  J_g = trace(P_g X0), X0 = {out['X0']}")
     print(f"  human     Q_h = diag{_fmt(cfg.human.Q_h)}, R_hh = {cfg.human.R_hh:g}")
     print(f"  global    Q_g = diag{_fmt(cfg.game.Q_g)}, R_g = diag{_fmt(cfg.game.R_g)}")
     print(f"  automation Q_a = diag{_fmt(d.q_a)}, R_aa = 1")
@@ -95,6 +94,189 @@ def cmd_bench(args) -> int:
     else:
         print(format_report(results))
     return 0
+
+
+# --------------------------------------------------------------------------- simulate
+def cmd_simulate(args) -> int:
+    from hitl_app.config import apply_overrides, load_preset
+    from hitl_app.report import write_summary_table
+    from hitl_app.session.headless import MODES, simulate_modes
+
+    cfg = load_preset(args.scenario) if not args.config else _load(args)
+    overrides = list(args.set or [])
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    cfg = apply_overrides(cfg, overrides)
+    modes = tuple(m for m in (args.modes or ",".join(MODES)).split(",") if m)
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise HitlError(f"unknown mode(s) {bad}; known: {', '.join(MODES)}")
+    out, summary = simulate_modes(
+        cfg, args.out, modes=modes, sessions_root=args.sessions, figures=not args.no_figures
+    )
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(write_summary_table(summary))
+    share = summary.get("adaptive_share_of_oracle_improvement")
+    if share is not None:
+        print(
+            f"adaptive reaches {100 * share:.0f} % of the oracle's improvement over fixed"
+            " after the change (RMSE of d_m)"
+        )
+    print(f"written to {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------- run
+def cmd_run(args) -> int:
+    from hitl_app.session.runtime import LiveSession, run_live
+
+    cfg = _load(args)
+    if args.participant != "sim":
+        raise HitlError(
+            "hitl-app run drives the simulated participant (--participant sim);"
+            " people steer through hitl-app serve"
+        )
+    session = LiveSession(
+        cfg,
+        source="sim",
+        sessions_dir=args.sessions,
+        study=args.study,
+        participant=args.participant_id,
+        session=args.session,
+        condition=args.condition,
+        duration_s=args.duration,
+    )
+    print(f"logging to {session.path}", flush=True)
+    result = run_live(session)
+    timing = result.timing
+    report = {
+        "log": str(result.path),
+        "reason": result.reason,
+        "ticks": result.ticks,
+        "overruns": timing.get("overruns"),
+        "missed": timing.get("missed"),
+        "jitter_p50_ms": timing.get("jitter_p50_ms"),
+        "jitter_p99_ms": timing.get("jitter_p99_ms"),
+        "compute_p50_ms": timing.get("compute_p50_ms"),
+        "compute_p99_ms": timing.get("compute_p99_ms"),
+        "adaptations_accepted": result.adaptations_accepted,
+        "adaptations_rejected": result.adaptations_rejected,
+        "adaptation_ms": result.adaptation_compute_ms,
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"session {result.reason}: {result.ticks} ticks -> {result.path}")
+    print(
+        "timing: overruns {overruns}, missed {missed}; jitter p50 {j50:.3f} ms, p99 {j99:.3f} ms;"
+        " compute p50 {c50:.3f} ms, p99 {c99:.3f} ms".format(
+            overruns=report["overruns"],
+            missed=report["missed"],
+            j50=report["jitter_p50_ms"] or 0,
+            j99=report["jitter_p99_ms"] or 0,
+            c50=report["compute_p50_ms"] or 0,
+            c99=report["compute_p99_ms"] or 0,
+        )
+    )
+    a = result.adaptation_compute_ms
+    if a.get("count"):
+        print(
+            f"adaptations: {result.adaptations_accepted} accepted,"
+            f" {result.adaptations_rejected} rejected; compute p50 {a['p50']:.2f} ms,"
+            f" p99 {a['p99']:.2f} ms"
+        )
+    return 0
+
+
+# --------------------------------------------------------------------------- replay, recover
+def cmd_replay(args) -> int:
+    from hitl_app.session.replay import replay_session
+
+    result = replay_session(args.file, args.set or [])
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, allow_nan=False, default=float))
+        return 0
+    print(
+        f"{args.file}: {summary['ticks']} ticks ({summary['duration_s']:.1f} s)"
+        f"{', CRASHED (no end record)' if summary['crashed'] else ''}"
+    )
+    print(
+        f"  participant {summary['participant']}, session {summary['session']},"
+        f" condition {summary['condition']}"
+    )
+    print(
+        f"  RMSE d_m = {summary['rmse']:.4g} m"
+        + (
+            f" (before {summary['rmse_before']:.4g}, after {summary['rmse_after']:.4g})"
+            if summary.get("rmse_after") is not None
+            else ""
+        )
+    )
+    print(
+        f"  adaptations: {summary['adaptations_accepted']} accepted,"
+        f" {summary['adaptations_rejected']} rejected"
+        f" ({'as logged' if summary['faithful'] else 'what-if: ' + ' '.join(args.set)})"
+    )
+    if summary["final_K_h_hat"] is not None:
+        print(
+            f"  final K_h_hat = {_fmt(summary['final_K_h_hat'], 3)},"
+            f" K_a = {_fmt(summary['final_K_a'], 3)}"
+        )
+    print(f"  re-run vs logged estimates: max |diff| = {summary['max_abs_diff']:.3g}")
+    if summary["timing"]:
+        tm = summary["timing"]
+        print(
+            f"  loop: jitter p50 {tm['jitter_p50_ms']:.3f} ms, p99 {tm['jitter_p99_ms']:.3f} ms,"
+            f" overruns {tm['overruns']}"
+        )
+    return 0
+
+
+def cmd_recover(args) -> int:
+    from hitl_app.session.logfile import recover_session
+
+    out = recover_session(args.file)
+    print(f"{out}" if out != Path(args.file) else f"{args.file} is complete: nothing to recover")
+    return 0
+
+
+def _register_session_commands(sub) -> None:
+    p = sub.add_parser("simulate", help="the paper's study headless: adaptive, fixed, oracle")
+    p.add_argument("--scenario", default="paper", help="scenario preset (default: paper)")
+    p.add_argument("--config", type=Path, help="a config file instead of a preset")
+    p.add_argument("--out", type=Path, help="output folder (default: a new one under sessions/)")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, help="seed (default: the preset's)")
+    p.add_argument("--modes", help="comma-separated subset of adaptive,fixed,oracle")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--json", action="store_true", help="print summary.json")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("run", help="a headless real-time session with the simulated participant")
+    _add_config_args(p)
+    p.add_argument("--participant", default="sim", choices=["sim"], help="who steers")
+    p.add_argument("--participant-id", default="SIM01", help="participant id in the log")
+    p.add_argument("--study", default="adhoc", help="study id in the log")
+    p.add_argument("--session", default="1", help="session id in the log")
+    p.add_argument("--condition", help="condition (default: the controller mode)")
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("replay", help="re-run estimation, identification and design from a log")
+    p.add_argument("file", type=Path)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if override")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("recover", help="write a valid, indexed copy of a crashed log beside it")
+    p.add_argument("file", type=Path)
+    p.set_defaults(func=cmd_recover)
 
 
 # --------------------------------------------------------------------------- parser
@@ -132,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = []
+EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_register_session_commands]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,6 +329,8 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as err:
         print(f"hitl-app {args.command}: error: {err.filename}: no such file", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:
+        return 0
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130

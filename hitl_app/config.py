@@ -238,6 +238,50 @@ class ScenarioConfig(StrictModel):
     )
 
 
+# --------------------------------------------------------------------------- the input device
+class InputConfig(StrictModel):
+    """How a device's reading becomes u_h: dead zone, scaling, clamping, staleness."""
+
+    device: Literal["slider", "gamepad", "keyboard", "simulated"] = Field(
+        default="slider", description="the participant's input device"
+    )
+    dead_zone: NonNegFloat = Field(
+        default=0.0, description="readings with |value| below this count as 0 (device units)"
+    )
+    gain: PositiveFloat = Field(default=1.0, description="u_h per device unit")
+    u_max: PositiveFloat = Field(default=5.0, description="u_h is clamped to [-u_max, u_max]")
+    full_scale: PositiveFloat = Field(
+        default=1.0, description="the device's full deflection (device units)"
+    )
+    stale_after_s: PositiveFloat | None = Field(
+        default=None,
+        description=(
+            "a reading older than this counts as neutral, s; null: hold the last reading"
+            " (right for a slider, which sends only while dragged; about 0.2 s for a gamepad)"
+        ),
+    )
+    keyboard_step: PositiveFloat = Field(
+        default=0.5, description="u_h while an arrow key is held (input units)"
+    )
+
+
+class LiveConfig(StrictModel):
+    """Settings of a live (real-time) session."""
+
+    pause_grace_s: NonNegFloat = Field(
+        default=2.0,
+        description="the participant's page may be away this long before the session pauses, s",
+    )
+    adaptation: Literal["auto", "inline", "worker"] = Field(
+        default="auto",
+        description=(
+            "where an adaptation runs: inline in the tick, in a worker thread (its gain applied"
+            " at a later tick, recorded), or auto: inline while it fits half a tick"
+        ),
+    )
+    countdown_s: NonNegFloat = Field(default=3.0, description="countdown before a trial, s")
+
+
 # --------------------------------------------------------------------------- a session
 class SessionConfig(StrictModel):
     """Everything a session (simulated or live) needs; dumped into its log."""
@@ -247,6 +291,8 @@ class SessionConfig(StrictModel):
     game: GameConfig = GameConfig()
     human: HumanConfig = HumanConfig()
     controller: ControllerConfig = ControllerConfig()
+    input: InputConfig = InputConfig()
+    live: LiveConfig = LiveConfig()
     scenario: ScenarioConfig
 
     @property

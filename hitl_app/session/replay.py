@@ -1,0 +1,186 @@
+"""Offline replay of a logged session: re-run estimation, identification and design.
+
+:func:`replay_session` reads a finished or crashed log (:func:`read_session`), rebuilds the
+arrays and feeds the logged ``(x, u_h)`` of every tick through the same controller code the
+session ran. With the logged config, adaptations start at the logged ticks and take effect at
+the logged ticks (``/design``: ``tick``, ``tick_applied``), so the re-run reproduces the online
+estimates exactly (``max_abs_diff == 0``). With overrides (``--set
+controller.forgetting=0.99``, another adaptation period, ...) it answers what-if questions on
+the same data: the adaptations then run when due and take effect at the next tick. The states
+stay the logged ones: a replay re-analyses the session, it does not re-simulate the participant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hitl_app.config import SessionConfig, apply_overrides, validate_config
+from hitl_app.errors import ConfigError, LogFormatError
+from hitl_app.session.logfile import SessionData, read_session
+from hitl_app.sim.controller import Adaptation, SharedController
+
+
+@dataclass
+class ReplayResult:
+    """The re-run of one session log."""
+
+    path: Path
+    config: SessionConfig
+    faithful: bool  # no overrides: adaptations at the logged ticks
+    ticks: int
+    crashed: bool
+    t: np.ndarray
+    x: np.ndarray
+    u_h: np.ndarray
+    u_a: np.ndarray
+    K_h_hat: np.ndarray  # re-run
+    K_h_hat_logged: np.ndarray
+    K_a: np.ndarray  # re-run, in force at each tick
+    adaptations: list[Adaptation] = field(default_factory=list)
+    metadata: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=dict)
+
+    @property
+    def max_abs_diff(self) -> float:
+        """Largest |re-run - logged| over the estimates of every tick."""
+        if not len(self.K_h_hat):
+            return 0.0
+        return float(np.max(np.abs(self.K_h_hat - self.K_h_hat_logged)))
+
+    def summary(self) -> dict:
+        cfg = self.config
+        t_change = cfg.human.schedule[0].t_s if cfg.human.schedule else None
+        sim = self.metadata.get("participant_kind") == "simulated"
+        d_m = self.x[:, 0]
+
+        def rmse(v):
+            return float(np.sqrt(np.mean(v**2))) if len(v) else None
+
+        out = {
+            "path": str(self.path),
+            "participant": self.metadata.get("participant"),
+            "session": self.metadata.get("session"),
+            "condition": self.metadata.get("condition"),
+            "ticks": self.ticks,
+            "duration_s": self.ticks * cfg.dt,
+            "crashed": self.crashed,
+            "faithful": self.faithful,
+            "max_abs_diff": self.max_abs_diff,
+            "rmse": rmse(d_m),
+            "adaptations_accepted": sum(a.accepted for a in self.adaptations),
+            "adaptations_rejected": sum(not a.accepted for a in self.adaptations),
+            "final_K_h_hat": self.K_h_hat[-1].tolist() if self.ticks else None,
+            "final_K_a": self.K_a[-1].tolist() if self.ticks else None,
+            "timing": self.timing,
+        }
+        if sim and t_change is not None:
+            out["rmse_before"] = rmse(d_m[self.t < t_change])
+            out["rmse_after"] = rmse(d_m[self.t >= t_change])
+        return out
+
+
+def _ticks_of(data: SessionData, topic: str) -> dict[int, int]:
+    return {int(m["tick"]): i for i, m in enumerate(data.messages.get(topic, []))}
+
+
+def _timing_summary(data: SessionData) -> dict:
+    msgs = data.messages.get("/timing", [])
+    if not msgs:
+        return {}
+    jitter = np.array([m.get("jitter", np.nan) for m in msgs], float) * 1e3
+    compute = np.array([m.get("compute", np.nan) for m in msgs], float) * 1e3
+    period = 1.0 / float(data.config.get("rate_hz", 25.0))
+    return {
+        "jitter_p50_ms": float(np.nanmedian(jitter)),
+        "jitter_p99_ms": float(np.nanpercentile(jitter, 99)),
+        "compute_p50_ms": float(np.nanmedian(compute)),
+        "compute_p99_ms": float(np.nanpercentile(compute, 99)),
+        "overruns": int(np.sum(compute > period * 1e3)),
+    }
+
+
+def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> ReplayResult:
+    """Re-run a session log's estimation, identification and design (module docstring).
+
+    Raises
+    ------
+    LogFormatError
+        Not a hitl_app session log, a newer layout, or a log without a usable config.
+    ConfigError
+        An override names no setting or has a bad value.
+    """
+    data = read_session(path)
+    try:
+        config = validate_config(data.config, source=f"{path}: logged config")
+    except ConfigError as err:
+        raise LogFormatError(str(err)) from None
+    config = apply_overrides(config, list(overrides))
+    faithful = not overrides
+
+    state_idx = _ticks_of(data, "/plant/state")
+    control_idx = _ticks_of(data, "/control")
+    est_idx = _ticks_of(data, "/estimate")
+    n_ticks = 0
+    while n_ticks in state_idx and n_ticks in control_idx and n_ticks in est_idx:
+        n_ticks += 1
+    S, C, E = data.messages["/plant/state"], data.messages["/control"], data.messages["/estimate"]
+    n = len(config.game.A)
+    x = np.array([S[state_idx[k]]["x"] for k in range(n_ticks)], float).reshape(n_ticks, n)
+    u_h = np.array([C[control_idx[k]]["u_h"] for k in range(n_ticks)], float)
+    u_a = np.array([C[control_idx[k]]["u_a"] for k in range(n_ticks)], float)
+    K_logged = np.array([E[est_idx[k]]["K_h_hat"] for k in range(n_ticks)], float)
+    K_logged = K_logged.reshape(n_ticks, n)
+
+    true_cost = None
+    if config.controller.mode == "oracle":
+        H = data.messages.get("/sim/human", [])
+        if not H:
+            raise LogFormatError(f"{path}: an oracle session without /sim/human cannot be replayed")
+        q_by_tick = {int(m["tick"]): np.array(m["Q_h"], float) for m in H}
+
+        def true_cost(t, _dt=config.dt):
+            return q_by_tick.get(int(round(t / _dt)), q_by_tick[max(q_by_tick)])
+
+    controller = SharedController(config, true_cost=true_cost)
+    starts: dict[int, int] = {}
+    if faithful and config.controller.mode == "adaptive":
+        for m in data.messages.get("/design", []):
+            if "tick" in m and "tick_applied" in m:
+                starts[int(m["tick"])] = int(m["tick_applied"])
+    pending: dict[int, list[Adaptation]] = {}
+    K_hat = np.empty((n_ticks, n))
+    K_a = np.empty((n_ticks, n))
+    adaptations: list[Adaptation] = []
+    dt = config.dt
+    for k in range(n_ticks):
+        t = k * dt
+        for result in pending.pop(k, []):
+            adaptations.append(controller.apply(result, k))
+        K_a[k] = controller.K_a[0]
+        step = controller.step(k, t, x[k], float(u_h[k]), adapt=not faithful, eig=False)
+        if step.adaptation is not None:
+            adaptations.append(step.adaptation)
+        if faithful and k in starts:
+            result = controller.problem.run(controller.job(k, t))
+            pending.setdefault(starts[k], []).append(result)
+        K_hat[k] = step.K_h_hat[0]
+    return ReplayResult(
+        path=Path(path),
+        config=config,
+        faithful=faithful,
+        ticks=n_ticks,
+        crashed=data.crashed,
+        t=np.arange(n_ticks) * dt,
+        x=x,
+        u_h=u_h,
+        u_a=u_a,
+        K_h_hat=K_hat,
+        K_h_hat_logged=K_logged,
+        K_a=K_a,
+        adaptations=adaptations,
+        metadata=dict(data.metadata),
+        timing=_timing_summary(data),
+    )

@@ -1,0 +1,371 @@
+"""A live session: plant, controller and participant against the clock, logged as it runs.
+
+:class:`LiveSession` runs the deterministic simulation pieces (``hitl_app.sim``) in a
+:class:`~hitl_app.session.loop.FixedRateLoop` at the config's rate. Each tick it
+
+1. takes in a finished adaptation (worker mode), recording the tick it takes effect,
+2. reads the participant's latest input as a snapshot (never waits for a device),
+3. applies ``u_a = -K_a x``, updates the estimate, starts an adaptation when one is due
+   (inline when it fits the tick budget, else in a worker thread),
+4. logs the tick through the writer thread, and steps the plant.
+
+Nothing on the tick blocks on disk, the browser or a slow solve. The stability guard applies
+to every change of gain. A pause stops the plant (nothing steps, nothing is logged) and is an
+event in the log; so are resume, input loss and the end with its reason. The latest state is
+kept in :attr:`LiveSession.snapshot` for the GUI, which only reads it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hitl_app.config import SessionConfig
+from hitl_app.session.inputs import InputSample, InputSource
+from hitl_app.session.log import SessionLogWriter
+from hitl_app.session.loop import Clock, FixedRateLoop, MonotonicClock
+from hitl_app.session.recorder import SessionRecorder
+from hitl_app.sim.controller import Adaptation, SharedController
+from hitl_app.sim.human import SimulatedHuman
+from hitl_app.sim.plant import VehicleManipulator, world_pose
+from hitl_app.sim.track import build_track
+
+
+class SimulatedParticipant:
+    """The optimal LQ participant as an input source of a live session."""
+
+    device = "simulated"
+
+    def __init__(self, human: SimulatedHuman, controller: SharedController, session_time) -> None:
+        self.human = human
+        self.controller = controller
+        self.session_time = session_time  # the participant lives in session time, not clock time
+
+    def read(self, t: float, x: np.ndarray | None) -> InputSample:
+        self.human.respond_to(self.session_time(), self.controller.q_a)
+        u = self.human.act(x)
+        return InputSample(u_h=u, device=self.device, raw=u)
+
+
+@dataclass
+class Snapshot:
+    """The latest tick, for display: plain values, replaced whole each tick."""
+
+    k: int = 0
+    t: float = 0.0
+    s: float = 0.0
+    x: tuple = (0.0, 0.0, 0.0)
+    u_h: float = 0.0
+    u_a: float = 0.0
+    K_h_hat: tuple = ()
+    K_a: tuple = ()
+    q_a: tuple = ()
+    q_h_hat: tuple = ()
+    eig_real: tuple = ()
+    device: str = ""
+    flags: tuple = ()
+    vehicle: tuple = (0.0, 0.0)
+    heading: float = 0.0
+    tip: tuple = (0.0, 0.0)
+    reference: tuple = (0.0, 0.0)
+    jitter_ms: float = 0.0
+    compute_ms: float = 0.0
+    state: str = "created"  # created, running, paused, ended
+
+
+@dataclass
+class SessionResult:
+    """What a finished live session reports."""
+
+    path: Path
+    reason: str
+    ticks: int
+    timing: dict
+    adaptations_accepted: int
+    adaptations_rejected: int
+    adaptation_compute_ms: dict = field(default_factory=dict)
+
+
+class LiveSession:
+    """One participant's session in real time.
+
+    Parameters
+    ----------
+    config : SessionConfig
+    source : InputSource or ``"sim"``
+        The participant's input; ``"sim"`` plugs in the simulated participant.
+    sessions_dir : directory of the session logs
+    study, participant, session, condition : ids, in the file name and the metadata
+    duration_s : float, optional; the scenario's duration by default
+    clock : Clock, optional (a :class:`~hitl_app.session.loop.FakeClock` in tests)
+    extra_metadata : more key-values for the log's metadata record
+    """
+
+    def __init__(
+        self,
+        config: SessionConfig,
+        *,
+        source: InputSource | str,
+        sessions_dir: str | Path,
+        study: str = "adhoc",
+        participant: str = "P00",
+        session: str | int = 1,
+        condition: str | None = None,
+        duration_s: float | None = None,
+        clock: Clock | None = None,
+        extra_metadata: dict | None = None,
+    ) -> None:
+        self.config = config
+        self.dt = config.dt
+        self.track = build_track(config.scenario, config.seed)
+        self.plant = VehicleManipulator.from_config(config)
+        g = config.game.matrices()
+        self.human: SimulatedHuman | None = None
+        if source == "sim":
+            self.human = SimulatedHuman(
+                config.human, g["A"], g["B"][0], g["B"][1], dt=self.dt, seed=config.seed
+            )
+        self.controller = SharedController(
+            config, true_cost=self.human.cost_at if self.human is not None else None
+        )
+        self.source: InputSource = (
+            SimulatedParticipant(self.human, self.controller, lambda: self.k * self.dt)
+            if source == "sim"
+            else source
+        )
+        self.duration_s = float(duration_s or config.scenario.duration_s)
+        self.total_ticks = int(round(self.duration_s / self.dt))
+        condition = condition or config.controller.mode
+        meta = {"participant_kind": "simulated" if source == "sim" else "person"}
+        meta |= {k: str(v) for k, v in (extra_metadata or {}).items()}
+        self.writer = SessionLogWriter.create(
+            sessions_dir,
+            study=study,
+            participant=participant,
+            session=session,
+            condition=condition,
+            config=config,
+            seed=config.seed,
+            extra_metadata=meta,
+        )
+        self.path = self.writer.path
+        self.recorder = SessionRecorder(self.writer, self.track)
+        self.loop = FixedRateLoop(
+            self._tick, rate_hz=config.rate_hz, clock=clock or MonotonicClock()
+        )
+        self.clock = self.loop.clock
+        self._worker: concurrent.futures.ThreadPoolExecutor | None = None
+        self._pending: tuple[concurrent.futures.Future, float] | None = None
+        self._inline_ms = 0.0  # running estimate of an adaptation's cost
+        self._adapt_ms: list[float] = []
+        self.x = self.plant.reset(seed=config.seed)
+        self.k = 0  # session ticks (not counting pauses)
+        self.q_h_hat: np.ndarray | None = None
+        self.snapshot = Snapshot()
+        self.reason = "completed"
+        self._lock = threading.Lock()
+        self._last_compute = 0.0
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Do every first-call cost (the participant's first equilibrium, the solvers' first
+        setup, the first world pose) before the clock starts, not in tick 0."""
+        if self.human is not None:
+            self.human.respond_to(0.0, self.controller.q_a)
+        self.controller.problem.run(self.controller.job(0, 0.0))  # pure: result discarded
+        world_pose(self.track, 0.0, self.x)
+        self.track.disturbance(0.0, self.dt)
+
+    # ------------------------------------------------------------------ control
+    def pause(self, why: str = "paused by the experimenter") -> None:
+        if self.snapshot.state == "running":
+            self.loop.pause()
+            self.snapshot.state = "paused"
+            self.recorder.event(self.k * self.dt, f"pause: {why}")
+
+    def resume(self, why: str = "resumed") -> None:
+        if self.snapshot.state == "paused":
+            self.loop.resume()
+            self.snapshot.state = "running"
+            self.recorder.event(self.k * self.dt, f"resume: {why}")
+
+    def stop(self, reason: str = "stopped") -> None:
+        """End the session (thread-safe); the log is finished with ``reason``."""
+        with self._lock:
+            if self.reason == "completed":
+                self.reason = reason
+        self.loop.stop()
+
+    def event(self, message: str, *, level: str = "info") -> None:
+        """A session event on the log's ``/events`` channel (thread-safe)."""
+        self.recorder.event(self.k * self.dt, message, level=level)
+
+    # ------------------------------------------------------------------ the tick
+    def _adaptation_mode(self) -> str:
+        mode = self.config.live.adaptation
+        if mode == "auto":
+            return "inline" if self._inline_ms <= 0.5 * self.dt * 1e3 else "worker"
+        return mode
+
+    def _take_in(self, result: Adaptation, compute_s: float, k_applied: int) -> None:
+        applied = self.controller.apply(result, k_applied)
+        if applied.accepted and applied.estimate is not None:
+            self.q_h_hat = applied.estimate.q
+        self.recorder.adaptation(self.k * self.dt, applied, compute_s=compute_s)
+
+    def _run_timed(self, job):
+        t0 = time.perf_counter()
+        result = self.controller.problem.run(job)
+        return result, time.perf_counter() - t0
+
+    def _tick(self, loop_k: int, t_sched: float) -> None:
+        c0 = time.perf_counter()
+        k, dt, x = self.k, self.dt, self.x
+        t = k * dt
+        if self._pending is not None and self._pending[0].done():
+            result, compute_s = self._pending[0].result()
+            self._pending = None
+            self._note_cost(compute_s)
+            self._take_in(result, compute_s, k)
+        sample = self.source.read(self.clock.now(), x)
+        u_h = sample.u_h
+        step = self.controller.step(k, t, x, u_h, adapt=False, eig=True)
+        if self.controller.due(k):
+            job = self.controller.job(k, t)
+            if self._adaptation_mode() == "inline":
+                result, compute_s = self._run_timed(job)
+                self._note_cost(compute_s)
+                # u_a of this tick is out: the gain is in force from the next tick, as in the
+                # headless runs
+                self._take_in(result, compute_s, k + 1)
+            elif self._pending is None:
+                if self._worker is None:
+                    self._worker = concurrent.futures.ThreadPoolExecutor(1, "hitl-adapt")
+                self._pending = (self._worker.submit(self._run_timed, job), t)
+            else:
+                self.recorder.event(t, "adaptation skipped: the previous one is still running")
+        w = self.track.disturbance(t, t + dt)
+        s = self.track.arc_length(t)
+        truth = None
+        if self.human is not None:
+            truth = (self.human.K, self.human.q)
+        self.recorder.tick(
+            k,
+            t,
+            s,
+            x,
+            w,
+            u_h,
+            step,
+            device=sample.device,
+            raw=_num(sample.raw),
+            flags=sample.flags,
+            age=sample.age_s,
+            truth=truth,
+        )
+        wake = self.loop.wake_time
+        self.recorder.timing(k, t, loop_k, t_sched, wake, self._last_compute)
+        self.x = self.plant.step(u_h, step.u_a, w)
+        self.k = k + 1
+        pose = world_pose(self.track, s, x)
+        self.snapshot = Snapshot(
+            k=k,
+            t=t,
+            s=s,
+            x=tuple(x),
+            u_h=u_h,
+            u_a=step.u_a,
+            K_h_hat=tuple(step.K_h_hat[0]),
+            K_a=tuple(step.K_a[0]),
+            q_a=tuple(self.controller.q_a),
+            q_h_hat=() if self.q_h_hat is None else tuple(self.q_h_hat),
+            eig_real=tuple(step.eig_real),
+            device=sample.device,
+            flags=tuple(sample.flags),
+            vehicle=tuple(pose.vehicle),
+            heading=float(pose.vehicle_heading),
+            tip=tuple(pose.tip),
+            reference=tuple(pose.reference),
+            jitter_ms=(wake - t_sched) * 1e3,
+            compute_ms=self._last_compute * 1e3,
+            state=self.snapshot.state,
+        )
+        if self.k >= self.total_ticks:
+            self.loop.stop()
+        self._last_compute = time.perf_counter() - c0
+
+    def _note_cost(self, compute_s: float) -> None:
+        ms = compute_s * 1e3
+        self._adapt_ms.append(ms)
+        if len(self._adapt_ms) > 10_000:
+            del self._adapt_ms[:5000]
+        self._inline_ms = ms if self._inline_ms == 0 else 0.8 * self._inline_ms + 0.2 * ms
+
+    # ------------------------------------------------------------------ running
+    async def run(self) -> SessionResult:
+        """Run to the end (duration, stop or error); the log is finished in every case."""
+        old_interval = sys.getswitchinterval()
+        sys.setswitchinterval(0.001)  # a worker thread may hold the GIL for at most 1 ms
+        self.snapshot.state = "running"
+        self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
+        try:
+            timing = await self.loop.run(max_ticks=None)
+        except BaseException as err:
+            self.reason = f"error: {type(err).__name__}: {err}"
+            raise
+        finally:
+            sys.setswitchinterval(old_interval)
+            self.snapshot.state = "ended"
+            if self._worker is not None:
+                self._worker.shutdown(wait=False, cancel_futures=True)
+            if self.k >= self.total_ticks and self.reason == "completed":
+                self.reason = "completed"
+            elif self.reason == "completed":
+                self.reason = "stopped"
+            self.recorder.event(self.k * self.dt, f"end: {self.reason}")
+            self.writer.close(reason=self.reason, ticks=self.k)
+        ms = np.array(self._adapt_ms) if self._adapt_ms else np.zeros(0)
+        return SessionResult(
+            path=self.path,
+            reason=self.reason,
+            ticks=self.k,
+            timing=timing,
+            adaptations_accepted=self.controller.accepted,
+            adaptations_rejected=self.controller.rejected,
+            adaptation_compute_ms={
+                "count": int(len(ms)),
+                "p50": float(np.median(ms)) if len(ms) else None,
+                "p99": float(np.percentile(ms, 99)) if len(ms) else None,
+            },
+        )
+
+
+def _num(v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return 0.0
+    return f if np.isfinite(f) else 0.0
+
+
+def run_live(session: LiveSession) -> SessionResult:
+    """Run a live session on a fresh event loop, stopping cleanly on Ctrl-C or SIGTERM."""
+    import signal
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        for sig, name in ((signal.SIGINT, "SIGINT"), (signal.SIGTERM, "SIGTERM")):
+            try:
+                loop.add_signal_handler(sig, session.stop, f"stopped by {name}")
+            except (NotImplementedError, RuntimeError):  # not the main thread
+                pass
+        return await session.run()
+
+    return asyncio.run(main())
