@@ -1,0 +1,188 @@
+"""Live sessions: logged as they run, replayed exactly, crash-safe, robust to bad input."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from hitl_app.config import apply_overrides, load_preset
+from hitl_app.session.inputs import LatestValueInput
+from hitl_app.session.logfile import read_session, recover_session
+from hitl_app.session.loop import FakeClock
+from hitl_app.session.replay import replay_session
+from hitl_app.session.runtime import LiveSession
+
+
+def short(preset="paper", *extra):
+    # 12 s with the human's change at 6 s: both sides of the change in a short run
+    return apply_overrides(
+        load_preset(preset),
+        ['human.schedule=[{"t_s": 6.0, "Q_h": [0.5, 0.2, 0.2]}]', *extra],
+    )
+
+
+def run_session(cfg, tmp_path, *, source="sim", clock=None, duration=12.0, **kw):
+    session = LiveSession(
+        cfg,
+        source=source,
+        sessions_dir=tmp_path,
+        participant="P07",
+        session=2,
+        duration_s=duration,
+        clock=clock or FakeClock(),
+        **kw,
+    )
+    result = asyncio.run(session.run())
+    return session, result
+
+
+@pytest.mark.parametrize("adaptation", ["inline", "worker"])
+def test_replay_reproduces_the_online_estimates_exactly(tmp_path, adaptation):
+    cfg = short("paper", f"live.adaptation={adaptation!r}".replace("'", '"'))
+    session, result = run_session(cfg, tmp_path)
+    assert result.reason == "completed" and result.ticks == 300
+    # inline: one adaptation a second; worker (fake clock: ticks take no time): fewer, each
+    # taken in at whatever later tick it finished, as logged
+    assert result.adaptations_accepted + result.adaptations_rejected >= (
+        11 if adaptation == "inline" else 2
+    )
+    replay = replay_session(result.path)
+    assert replay.ticks == 300 and not replay.crashed
+    assert replay.max_abs_diff == 0.0  # same code path, same numbers, bit for bit
+    logged_K_a = read_session(result.path).arrays("/control")["K_a"]
+    assert np.array_equal(replay.K_a, logged_K_a)
+    assert sum(a.accepted for a in replay.adaptations) == result.adaptations_accepted
+    # a what-if on the same data: another forgetting factor gives other estimates
+    what_if = replay_session(result.path, ["controller.forgetting=0.95"])
+    assert not what_if.faithful and what_if.max_abs_diff > 1e-3
+
+
+def test_session_log_has_metadata_config_events_and_every_tick(tmp_path):
+    cfg = short()
+    session, result = run_session(cfg, tmp_path)
+    data = read_session(result.path)
+    assert data.metadata["participant"] == "P07" and data.metadata["session"] == "2"
+    assert data.metadata["condition"] == "adaptive"
+    assert data.metadata["participant_kind"] == "simulated"
+    assert data.config["controller"]["mode"] == "adaptive"
+    assert data.config == json.loads(cfg.model_dump_json())
+    ticks = data.arrays("/plant/state")["tick"]
+    assert np.array_equal(ticks, np.arange(300))
+    events = [m["message"] for m in data.messages["/events"]]
+    assert events[0].startswith("start") and events[-1] == "end: completed"
+    assert data.end["reason"] == "completed"
+    # the file name is the app's, from the ids
+    assert result.path.name == "adhoc_P07_2_adaptive.mcap"
+
+
+def test_a_second_session_never_overwrites_the_first(tmp_path):
+    cfg = short()
+    _, first = run_session(cfg, tmp_path, duration=1.0)
+    before = first.path.read_bytes()
+    _, second = run_session(cfg, tmp_path, duration=1.0)
+    assert second.path != first.path and first.path.read_bytes() == before
+
+
+def test_bad_device_values_are_clamped_or_dropped_and_flagged(tmp_path):
+    cfg = short()
+    clock = FakeClock()
+    device = LatestValueInput(u_max=cfg.input.u_max, device="gamepad", clock=clock.now)
+    pushes = [0.5, float("nan"), 1e9, float("inf"), "left", None, -2.0, -1e12]
+    for i, value in enumerate(pushes):
+        clock.call_at(0.2 + 0.2 * i, lambda v=value: device.push(v, "gamepad"))
+    _, result = run_session(cfg, tmp_path, source=device, clock=clock, duration=2.0)
+    data = read_session(result.path)
+    raw = data.messages["/input/raw"]
+    u_h = np.array([m["u_h"] for m in raw])
+    assert np.isfinite(u_h).all() and np.abs(u_h).max() <= cfg.input.u_max
+    flags = set().union(*(m["flags"] for m in raw))
+    assert {"nonfinite", "invalid", "clamped"} <= flags
+    assert np.isfinite(data.arrays("/plant/state")["x"]).all()
+    # the file itself holds no NaN or Infinity literal
+    assert b"NaN" not in result.path.read_bytes() and b"Infinity" not in result.path.read_bytes()
+
+
+def test_pause_stops_the_plant_and_is_logged(tmp_path):
+    cfg = short()
+    clock = FakeClock()
+    session = LiveSession(cfg, source="sim", sessions_dir=tmp_path, duration_s=2.0, clock=clock)
+    clock.call_at(0.5, lambda: session.pause("participant away"))
+    clock.call_at(1.5, lambda: session.resume("participant back"))
+    result = asyncio.run(session.run())
+    data = read_session(result.path)
+    assert result.ticks == 50  # the paused second did not count
+    msgs = [m["message"] for m in data.messages["/events"]]
+    assert "pause: participant away" in msgs and "resume: participant back" in msgs
+    loop_ticks = data.arrays("/timing")["loop_tick"]
+    assert np.max(np.diff(loop_ticks)) >= 20  # the loop's deadlines went on while paused
+
+
+def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
+    """A real ``hitl-app run`` killed with SIGKILL: every tick but the last second survives."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hitl_app", "run", "--participant", "sim", "--preset", "paper",
+         "--duration", "120", "--sessions", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        t_started = time.monotonic()
+        assert line.startswith("logging to "), line + proc.stderr.read()
+        time.sleep(3.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        t_killed = time.monotonic()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    path = Path(line[len("logging to "):].strip())
+    expected = (t_killed - t_started) * 25
+    data = read_session(path)
+    assert data.crashed and data.metadata["participant"] == "SIM01"
+    assert data.config["scenario"]["name"] == "paper"
+    replay = replay_session(path)
+    assert replay.crashed and replay.max_abs_diff == 0.0
+    assert expected - 25 - 3 <= replay.ticks <= expected + 3, (replay.ticks, expected)
+    recovered = recover_session(path)
+    with open(recovered, "rb") as f:
+        n = sum(1 for _ in make_reader(f).iter_messages())
+    assert n >= replay.ticks * 6
+    assert read_session(recovered).end["recovered"] == "true"
+    assert path.exists()  # the original stays as it was
+
+
+def test_replay_cli_json_and_clear_errors(tmp_path):
+    _, result = run_session(short(), tmp_path, duration=2.0)
+    out = subprocess.run(
+        [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--json"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["ticks"] == 50 and summary["crashed"] is False
+    assert summary["max_abs_diff"] == 0.0
+    foreign = tmp_path / "notes.mcap"
+    foreign.write_text("not a log")
+    for path, words in ((foreign, "not an MCAP"), (tmp_path / "missing.mcap", "no such file")):
+        out = subprocess.run(
+            [sys.executable, "-m", "hitl_app", "replay", str(path)],
+            capture_output=True, text=True, timeout=60,
+        )
+        assert out.returncode == 2 and words in out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+    bad = subprocess.run(
+        [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--set", "controller.x=1"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert bad.returncode == 2 and "controller.x" in bad.stderr
