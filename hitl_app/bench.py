@@ -54,6 +54,7 @@ class Timing:
 
 
 def time_calls(fn: Callable[[int], object], repeats: int, *, warmup: int = 3) -> np.ndarray:
+    # (warm-up calls: first-call costs such as solver setup do not count)
     """Wall time in ms of ``fn(k)`` for k = 0..repeats-1 (after a few warm-up calls)."""
     for k in range(warmup):
         fn(k)
@@ -145,11 +146,14 @@ def bench_games(*, quick: bool = False) -> list[Timing]:
 
     z0 = np.log(np.diag(Q_g))
     nm_cold = time_calls(
-        lambda k: _nelder_mead_design(A, B, perturbed(k), Q_g, R_g, X0, z0), max(3, n_slow // 5)
+        lambda k: _nelder_mead_design(A, B, perturbed(k), Q_g, R_g, X0, z0),
+        max(3, n_slow // 5),
+        warmup=1,
     )
     nm_warm = time_calls(
         lambda k: _nelder_mead_design(A, B, Q_h * 1.02, Q_g, R_g, X0, np.log(base.q_a)),
         max(3, n_slow // 5),
+        warmup=1,
     )
     t_nm_cold = _timing("baseline: Nelder-Mead design, cold", nm_cold)
     t_nm_warm = _timing("baseline: Nelder-Mead design, warm", nm_warm)
@@ -191,7 +195,180 @@ def bench_games(*, quick: bool = False) -> list[Timing]:
     return out
 
 
-GROUPS: dict[str, Callable[..., list[Timing]]] = {"games": bench_games}
+def _single(name: str, value: float, *, unit: str = "ms", target: str = "", met=None) -> Timing:
+    """A figure measured once (a whole run): reported in the p50 column."""
+    t = Timing(name, value, value, 1, target=target, met=met)
+    t.baseline = unit
+    return t
+
+
+def bench_sim(*, quick: bool = False) -> list[Timing]:
+    """Headless runs of the 120 s paper scenario per mode, adapting every second and every
+    tick; target: <= 2 s per mode (60x real time), <= 10 s adapting every tick."""
+    from hitl_app.config import apply_overrides
+    from hitl_app.sim.simulate import run_headless
+
+    cfg = load_preset("paper")
+    if quick:
+        cfg = apply_overrides(cfg, ["scenario.duration_s=30", "human.schedule=[]"])
+    scale = 120.0 / cfg.scenario.duration_s
+    out = []
+    for mode in ("fixed", "adaptive", "oracle"):
+        t0 = time.perf_counter()
+        run_headless(cfg, mode)
+        wall = (time.perf_counter() - t0) * scale
+        out.append(
+            _single(
+                f"simulate 120 s paper, {mode}", wall * 1e3, target="<= 2000 ms", met=wall <= 2.0
+            )
+        )
+    every = apply_overrides(cfg, [f"controller.adaptation_period_s={cfg.dt}"])
+    t0 = time.perf_counter()
+    run_headless(every, "adaptive")
+    wall = (time.perf_counter() - t0) * scale
+    out.append(
+        _single(
+            "simulate 120 s paper, adaptive every tick",
+            wall * 1e3,
+            target="<= 10000 ms",
+            met=wall <= 10.0,
+        )
+    )
+    return out
+
+
+def _loop_run(cfg, duration_s: float) -> dict:
+    import asyncio
+    import tempfile
+
+    from hitl_app.session.runtime import LiveSession
+
+    with tempfile.TemporaryDirectory() as tmp:
+        session = LiveSession(cfg, source="sim", sessions_dir=tmp, duration_s=duration_s)
+        result = asyncio.run(session.run())
+    return result.timing | {"adapt": result.adaptation_compute_ms}
+
+
+def bench_session(*, quick: bool = False) -> list[Timing]:
+    """Real-time sessions with the simulated participant and logging on: jitter and compute
+    per tick, overruns; adaptation every second (targets: jitter p99 <= 2 ms, no overrun)
+    and every tick (stretch: no overrun)."""
+    from hitl_app.config import apply_overrides
+
+    duration = 10.0 if quick else 60.0
+    out = []
+    base = load_preset("paper")
+    for label, overrides in (
+        ("every second", []),
+        ("every tick", [f"controller.adaptation_period_s={base.dt}"]),
+    ):
+        rep = _loop_run(apply_overrides(base, overrides), duration)
+        out.append(
+            _single(f"loop {duration:g} s, adapting {label}: jitter p50", rep["jitter_p50_ms"])
+        )
+        ok = rep["jitter_p99_ms"] <= 2.0
+        out.append(
+            _single(
+                f"loop {duration:g} s, adapting {label}: jitter p99",
+                rep["jitter_p99_ms"],
+                target="<= 2 ms",
+                met=ok,
+            )
+        )
+        out.append(_single(f"loop, adapting {label}: compute p50", rep["compute_p50_ms"]))
+        out.append(_single(f"loop, adapting {label}: compute p99", rep["compute_p99_ms"]))
+        out.append(
+            _single(
+                f"loop, adapting {label}: overruns",
+                float(rep["overruns"]),
+                unit="ticks",
+                target="0",
+                met=rep["overruns"] == 0,
+            )
+        )
+    return out
+
+
+def bench_replay(*, quick: bool = False) -> list[Timing]:
+    """Replay of a logged 120 s adaptive session (estimation, identification and design
+    re-run); target: at least 200x real time. Baseline: reading the log alone."""
+    import tempfile
+    from pathlib import Path
+
+    from hitl_app.session.headless import log_run
+    from hitl_app.session.logfile import read_session
+    from hitl_app.session.replay import replay_session
+
+    cfg = load_preset("paper")
+    with tempfile.TemporaryDirectory() as tmp:
+        _, path = log_run(cfg, "adaptive", Path(tmp), study="bench")
+        n = 2 if quick else 5
+        read = time_calls(lambda k: read_session(path), n, warmup=1)
+        rep = time_calls(lambda k: replay_session(path), n, warmup=1)
+    t_read = _timing("read a 120 s session log (all channels)", read)
+    t_rep = _timing("replay a 120 s session (faithful)", rep, target_ms=600.0)
+    t_rep.target = "p50 <= 600 ms (200x)"
+    t_rep.ratio = 120.0 / (t_rep.p50_ms / 1e3)
+    t_rep.baseline = "x real time"
+    return [t_read, t_rep]
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    import os
+
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def bench_memory(*, quick: bool = False) -> list[Timing]:
+    """Resident size over a long simulated session (fake clock, logging on): it stays flat."""
+    import asyncio
+    import tempfile
+
+    from hitl_app.session.loop import FakeClock
+    from hitl_app.session.runtime import LiveSession
+
+    duration = 600.0 if quick else 3600.0
+    cfg = load_preset("paper")
+    samples: list[tuple[float, float]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        clock = FakeClock()
+        session = LiveSession(cfg, source="sim", sessions_dir=tmp, duration_s=duration, clock=clock)
+        for i in range(1, 13):
+            clock.call_at(duration * i / 12, lambda: samples.append((session.k, _rss_mb())))
+        asyncio.run(session.run())
+        size = sum(p.stat().st_size for p in __import__("pathlib").Path(tmp).glob("*.mcap"))
+    (k1, m1), (k2, m2) = samples[1], samples[-1]
+    growth_kb_per_min = (m2 - m1) * 1024 / ((k2 - k1) / 25 / 60)
+    return [
+        _single(f"RSS after {duration / 60:g} min simulated session", m2, unit="MiB"),
+        _single(
+            "RSS growth after the first minutes",
+            growth_kb_per_min,
+            unit="KiB/min",
+            target="flat (< 100 KiB/min)",
+            met=growth_kb_per_min < 100,
+        ),
+        _single("log on disk", size / 2**20, unit="MiB"),
+    ]
+
+
+def bench_gui(*, quick: bool = False) -> list[Timing]:
+    """The loop with a browser connected (hitl_app.gui.bench)."""
+    from hitl_app.gui.bench import bench_gui as run
+
+    return run(quick=quick)
+
+
+GROUPS: dict[str, Callable[..., list[Timing]]] = {
+    "games": bench_games,
+    "sim": bench_sim,
+    "replay": bench_replay,
+    "session": bench_session,
+    "memory": bench_memory,
+    "gui": bench_gui,
+}
 
 
 def register(name: str, fn: Callable[..., list[Timing]]) -> None:

@@ -180,6 +180,23 @@ class ControllerConfig(StrictModel):
     min_identifiability: NonNegFloat = Field(
         default=1e-4, description="identifications with a smaller identifiability are rejected"
     )
+    max_weight: PositiveFloat = Field(
+        default=1e4,
+        description=(
+            "identified weights above this are implausible (the estimate and the automation's"
+            " gain do not fit together) and the adaptation is rejected"
+        ),
+    )
+    design_tolerance: PositiveFloat = Field(
+        default=1e-4,
+        description=(
+            "online designs stop when |dJ_g/d log q| <= this * J_g; the identified cost is"
+            " uncertain by far more (the offline design uses 1e-7)"
+        ),
+    )
+    design_max_iterations: Annotated[int, Field(ge=1)] = Field(
+        default=30, description="bound on the BFGS iterations of one online design"
+    )
     max_gain_step: PositiveFloat | None = Field(
         default=None, description="largest change of |K_a| accepted at one adaptation; null: any"
     )

@@ -170,3 +170,20 @@ def test_rls_rejects_nonfinite_samples_without_corruption():
     assert np.isfinite(est.K).all()
     with pytest.raises(ShapeError, match="x must have 3"):
         est.update(np.ones(2), [0.0])
+
+
+def test_the_direct_osqp_call_matches_osqps_public_api():
+    from hitl_app.games.inverse import solve_nonnegative_qp
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        G = rng.normal(size=(5, 3))
+        H, f = G.T @ G, rng.normal(size=3)
+        x1, s1 = solve_nonnegative_qp(H, f, direct=True)
+        x2, s2 = solve_nonnegative_qp(H, f, direct=False)
+        assert s1 == s2 == "solved"
+        np.testing.assert_allclose(x1, x2, atol=1e-9)
+        assert np.all(x1 >= -1e-9)
+        # KKT: the gradient is >= 0 and complementary to x
+        g = H @ np.maximum(x1, 0) + f
+        assert np.all(g >= -1e-6) and np.all(np.abs(g * np.maximum(x1, 0)) < 1e-6)

@@ -12,7 +12,13 @@ j's input in player i's cost.
 from hitl_app.games.design import AutomationDesign, design_automation, global_cost
 from hitl_app.games.inverse import CostEstimate, identify_cost, nash_condition_matrix
 from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
-from hitl_app.games.nash import NashSolution, lqr_gain, nash_residual, solve_nash
+from hitl_app.games.nash import (
+    NashSolution,
+    closed_loop_eigenvalues,
+    lqr_gain,
+    nash_residual,
+    solve_nash,
+)
 from hitl_app.games.rls import RecursiveLeastSquares, rls_update
 
 __all__ = [
@@ -21,6 +27,7 @@ __all__ = [
     "LyapunovOperator",
     "NashSolution",
     "RecursiveLeastSquares",
+    "closed_loop_eigenvalues",
     "design_automation",
     "global_cost",
     "identify_cost",

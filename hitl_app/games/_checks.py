@@ -8,6 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from hitl_app.errors import ShapeError
+from hitl_app.games import _lapack
 
 
 def _shape(a: np.ndarray) -> str:
@@ -55,7 +56,7 @@ def check_symmetric_psd(a: np.ndarray, name: str, *, definite: bool = False) -> 
             smallest = float(d.min())
         else:
             a = 0.5 * (a + a.T)
-            smallest = float(np.linalg.eigvalsh(a)[0])
+            smallest = float(_lapack.eigvalsh(a)[0])
     if definite and smallest <= 0:
         raise ShapeError(f"{name} must be positive definite, smallest eigenvalue {smallest:.3g}")
     if not definite and smallest < -1e-10 * scale:

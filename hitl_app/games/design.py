@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hitl_app.errors import NashError, ShapeError
+from hitl_app.games import _lapack
 from hitl_app.games._checks import as_matrix, as_sequence, check_game, check_symmetric_psd
 from hitl_app.games.lyapunov import LyapunovOperator
 from hitl_app.games.nash import NashSolution, _Game, _jacobian, _solve
@@ -34,7 +35,7 @@ from hitl_app.games.nash import NashSolution, _Game, _jacobian, _solve
 
 def _global_terms(A_cl, B_all, K_all, Q_g, Rg_big, X0):
     """J_g, P_g and the Lyapunov operator of the closed loop (J_g = inf when unstable)."""
-    if np.max(np.linalg.eigvals(A_cl).real) >= 0:
+    if _lapack.max_real_eig(A_cl) >= 0:
         return float("inf"), None, None
     op = LyapunovOperator(A_cl)
     P_g = op.solve(Q_g + K_all.T @ Rg_big @ K_all)
@@ -133,11 +134,14 @@ class AutomationDesign:
 class _Objective:
     """J_g(z) and its gradient for z = log diag(Q_a), with the equilibrium warm-started."""
 
-    def __init__(self, game: _Game, Q_g, Rg_big, X0, player: int, K_warm):
+    def __init__(self, game: _Game, Q_g, Rg_big, X0, player: int, K_warm, *, nash_tol: float):
         self.game, self.Q_g, self.Rg_big, self.X0 = game, Q_g, Rg_big, X0
         self.player = player
         self.K_warm = K_warm
+        self.nash_tol = nash_tol
         self.evaluations = 0
+        self._z_last: np.ndarray | None = None
+        self._dK_dz: np.ndarray | None = None  # sensitivity of the equilibrium at _z_last
         n = game.n
         self.E = np.zeros((n, n, n))
         self.E[np.arange(n), np.arange(n), np.arange(n)] = 1.0
@@ -149,8 +153,12 @@ class _Objective:
         g.Qs[self.player] = np.diag(q)
         g.Q[self.player] = g.Qs[self.player]
         self.evaluations += 1
+        K_start = self.K_warm
+        if K_start is not None and self._dK_dz is not None:
+            # first-order prediction of the equilibrium at z: Newton then needs a step or two
+            K_start = K_start + (self._dK_dz @ (z - self._z_last)).reshape(K_start.shape)
         try:
-            sol = _solve(g, self.K_warm, tol=1e-11, max_newton=20, max_sweeps=200, psd_tol=1e-9)
+            sol = _solve(g, K_start, tol=self.nash_tol, max_newton=20, max_sweeps=200, psd_tol=1e-9)
         except NashError:
             return float("inf"), None, None
         K_all = np.concatenate(sol.K)
@@ -169,10 +177,14 @@ class _Objective:
         dF = np.zeros((g.M * n, n))
         rows = slice(g.rows[a] * n, g.rows[a + 1] * n)
         dF[rows] = -np.einsum("ka,xab->kbx", g.Rinv_Bt[a], dPa).reshape(-1, n)
-        dK = -np.linalg.solve(Jac, dF)  # (M n, n)
+        dK = -_lapack.solve(Jac, dF)  # (M n, n)
         grad_q = dK.T @ dJ_dK.ravel()
         self.K_warm = K_all
+        self._z_last, self._dK_dz = z.copy(), dK * q  # dK/dz = dK/dq diag(q)
         return J, grad_q * q, sol
+
+
+_Z_MIN, _Z_MAX = np.log(1e-8), np.log(1e8)  # the search keeps every weight in [1e-8, 1e8]
 
 
 def design_automation(
@@ -247,10 +259,10 @@ def design_automation(
         z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
         K_warm = None
         H = None
-    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm)
+    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=min(1e-9, gtol * 1e-3))
     J, grad, sol = f(z)
     if grad is None and warm_start is not None:  # the old design does not fit: start cold
-        f.K_warm = None
+        f.K_warm, f._dK_dz = None, None
         z = np.log(np.diag(Q_start))
         J, grad, sol = f(z)
     if grad is None:
@@ -275,7 +287,7 @@ def design_automation(
             p *= step_max / norm_p
         t = 1.0
         while t > 1e-8:
-            z_new = z + t * p
+            z_new = np.clip(z + t * p, _Z_MIN, _Z_MAX)
             J_new, grad_new, sol_new = f(z_new)
             if grad_new is not None and J_new <= J + 1e-4 * t * float(grad @ p):
                 break

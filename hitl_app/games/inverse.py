@@ -29,6 +29,7 @@ spread of q_3 for 1 % gain noise; 0.27 and 4 % for Q_h = diag(50, 50, 50)).
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ import osqp
 import scipy.sparse as sp
 
 from hitl_app.errors import ShapeError
+from hitl_app.games import _lapack
 from hitl_app.games._checks import as_matrix, as_sequence
 from hitl_app.games.lyapunov import LyapunovOperator
 
@@ -111,6 +113,86 @@ def nash_condition_matrix(
     return BtP.reshape(n + 1, -1).T
 
 
+def _osqp_public(H, f, eps, max_iter):
+    n = len(f)
+    solver = osqp.OSQP()
+    solver.setup(
+        sp.csc_matrix(np.triu(H)),
+        f,
+        sp.identity(n, format="csc"),
+        np.zeros(n),
+        np.full(n, np.inf),
+        verbose=False,
+        eps_abs=eps,
+        eps_rel=eps,
+        polishing=False,
+        max_iter=max_iter,
+    )
+    res = solver.solve(raise_error=False)
+    return (None if res.x is None else np.array(res.x)), str(res.info.status)
+
+
+class _DirectOSQP:
+    """OSQP's compiled solver without the Python wrapper's per-call sparse conversions
+    (about 2 ms of the wrapper's setup against 0.2 ms here); same settings, same solver."""
+
+    def __init__(self) -> None:
+        from osqp.interface import _ALGEBRA_MODULES
+
+        self.ext = importlib.import_module(_ALGEBRA_MODULES["builtin"])
+        self.itype = np.int64 if self.ext.OSQP_USE_LONG == 1 else np.int32
+        self.infty = float(self.ext.OSQP_INFTY)
+        self._patterns: dict[int, tuple] = {}
+
+    def pattern(self, n: int):
+        if n not in self._patterns:
+            rows, cols = np.triu_indices(n)
+            order = np.lexsort((rows, cols))  # CSC: by column, then row
+            r, c = rows[order], cols[order]
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=n))])
+            eye = sp.csc_matrix(
+                (np.ones(n), np.arange(n).astype(self.itype), np.arange(n + 1).astype(self.itype)),
+                shape=(n, n),
+            )
+            self._patterns[n] = (r, c, indptr.astype(self.itype), self.ext.CSC(eye))
+        return self._patterns[n]
+
+    def __call__(self, H, f, eps, max_iter):
+        ext, n = self.ext, len(f)
+        r, c, indptr, A = self.pattern(n)
+        P = sp.csc_matrix((H[r, c], r.astype(self.itype), indptr), shape=(n, n))
+        st = ext.OSQPSettings()
+        ext.osqp_set_default_settings(st)
+        st.verbose, st.eps_abs, st.eps_rel, st.polishing, st.max_iter = (
+            False,
+            eps,
+            eps,
+            False,
+            max_iter,
+        )
+        solver = ext.OSQPSolver(
+            ext.CSC(P), np.asarray(f, float), A, np.zeros(n), np.full(n, self.infty), n, n, st
+        )
+        solver.solve()
+        return np.array(solver.solution.x), str(solver.info.status)
+
+
+try:
+    _osqp_direct: _DirectOSQP | None = _DirectOSQP()
+except Exception:  # noqa: BLE001 - another osqp layout: the public API serves
+    _osqp_direct = None
+
+
+def solve_nonnegative_qp(H, f, *, eps=1e-10, max_iter=20000, direct=True):
+    """min 1/2 q' H q + f' q subject to q >= 0 with OSQP; returns (q or None, status)."""
+    if direct and _osqp_direct is not None:
+        try:
+            return _osqp_direct(H, f, eps, max_iter)
+        except (AttributeError, TypeError, ValueError):
+            pass
+    return _osqp_public(H, f, eps, max_iter)
+
+
 def identify_cost(
     A,
     B,
@@ -168,7 +250,7 @@ def identify_cost(
     if not all(np.isfinite(k).all() for k in K):
         return _not_found(n, m, "non-finite gains")
     A_cl = A - sum(Bj @ Kj for Bj, Kj in zip(B, K, strict=True))
-    if np.max(np.linalg.eigvals(A_cl).real) >= 0:
+    if _lapack.max_real_eig(A_cl) >= 0:
         return _not_found(n, m, "unstable closed loop: the gains are no stabilising equilibrium")
     try:
         M = nash_condition_matrix(A, B, K, player, R_cross)
@@ -182,29 +264,10 @@ def identify_cost(
     scale = col_norm[:n]  # solve for q~ = q * scale: unit columns, better conditioned
     Gs = G / scale
     H = Gs.T @ Gs
-    Hm = sp.csc_matrix(np.triu(H))
-    solver = osqp.OSQP()
-    solver.setup(
-        Hm,
-        -(Gs.T @ h),
-        sp.identity(n, format="csc"),
-        np.zeros(n),
-        np.full(n, np.inf),
-        verbose=False,
-        eps_abs=eps,
-        eps_rel=eps,
-        polishing=False,
-        max_iter=max_iter,
-    )
-    res = solver.solve(raise_error=False)
-    status = str(res.info.status)
-    if (
-        res.x is None
-        or not np.isfinite(res.x).all()
-        or status not in ("solved", "solved inaccurate")
-    ):
+    x, status = solve_nonnegative_qp(H, -(Gs.T @ h), eps=eps, max_iter=max_iter)
+    if x is None or not np.isfinite(x).all() or status not in ("solved", "solved inaccurate"):
         return _not_found(n, m, f"osqp: {status}")
-    q = np.maximum(res.x, 0.0) / scale
+    q = np.maximum(x, 0.0) / scale
     residual = float(np.linalg.norm(G @ q - h) / max(np.linalg.norm(h), 1e-300))
     theta = np.append(np.maximum(q, 1e-6 * max(float(q.max()), 1e-300)), 1.0)
     sv = np.linalg.svd(M * theta, compute_uv=False)

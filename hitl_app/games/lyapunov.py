@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hitl_app.games import _lapack
+
 
 class LyapunovOperator:
     """The map ``X -> F' X + X F`` on n x n matrices, factorised once.
@@ -37,7 +39,7 @@ class LyapunovOperator:
         L = L.reshape(n * n, n * n)
         # an explicit inverse: n^2 <= 100 here, and every solve is then one matrix product;
         # callers verify their final residuals, so conditioning problems cannot pass unseen
-        self._inv = np.linalg.inv(L)
+        self._inv = _lapack.inv(L)
 
     def solve(self, C: np.ndarray) -> np.ndarray:
         """X with ``F' X + X F + C = 0`` for symmetric C of shape (n, n) or a stack (k, n, n)."""

@@ -25,6 +25,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from hitl_app.errors import NashError, ShapeError
+from hitl_app.games import _lapack
 from hitl_app.games._checks import as_matrix, check_game
 from hitl_app.games.lyapunov import LyapunovOperator
 
@@ -146,7 +147,7 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
     for it in range(1, max_iter + 1):
         J = _jacobian(game, K_all, P, op)
         try:
-            step = np.linalg.solve(J, -F.ravel()).reshape(K_all.shape)
+            step = _lapack.solve(J, -F.ravel()).reshape(K_all.shape)
         except np.linalg.LinAlgError:
             return K_all, P, A_cl, it, False
         t = 1.0
@@ -217,7 +218,7 @@ def _care_gain(A, B, Q, R) -> np.ndarray:
 
 
 def _is_hurwitz(M: np.ndarray) -> bool:
-    return bool(np.max(np.linalg.eigvals(M).real) < 0)
+    return _lapack.max_real_eig(M) < 0
 
 
 def _joint_stabilising_gain(game: _Game) -> np.ndarray:
@@ -354,10 +355,10 @@ def _accept(game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol) -> NashS
     """The solution if it is converged, stabilising and every P_i is PSD; else None."""
     if not ok:
         return None
-    eig = np.linalg.eigvals(A_cl)
+    eig = _lapack.eigvals(A_cl)
     if not np.max(eig.real) < 0:
         return None
-    w = np.linalg.eigvalsh(P)  # (N, n)
+    w = np.stack([_lapack.eigvalsh(p) for p in P])  # (N, n)
     scale = np.maximum(1.0, np.max(np.abs(P), axis=(1, 2)))
     if np.any(w[:, 0] < -psd_tol * scale):
         return None
@@ -374,6 +375,14 @@ def _accept(game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol) -> NashS
         eigenvalues=eig,
         stable=True,
     )
+
+
+def closed_loop_eigenvalues(A, B, K) -> np.ndarray:
+    """Eigenvalues of ``A - Σ_i B_i K_i`` (no argument checks: for the real-time path)."""
+    A_cl = np.array(A, dtype=float)
+    for Bi, Ki in zip(B, K, strict=True):
+        A_cl -= Bi @ Ki
+    return _lapack.eigvals(A_cl)
 
 
 def lqr_gain(A, B, Q, R) -> np.ndarray:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from hitl_app.errors import ShapeError
+from hitl_app.games import _lapack
 
 
 def rls_update(
@@ -142,5 +143,5 @@ class RecursiveLeastSquares:
     @property
     def condition(self) -> float:
         """Condition number of P: large when some state directions are not excited."""
-        w = np.linalg.eigvalsh(self.P)
+        w = _lapack.eigvalsh(self.P)
         return float(w[-1] / w[0]) if w[0] > 0 else float("inf")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -175,7 +176,9 @@ def _read_indexed(f: io.BufferedReader) -> _RawLog | None:
             schemas=dict(summary.schemas),
             channels=dict(summary.channels),
         )
-        raw.messages = [m for _, _, m in reader.iter_messages(log_time_order=True)]
+        # file order, then a stable sort: much faster than the reader's log-time heap
+        raw.messages = [m for _, _, m in reader.iter_messages(log_time_order=False)]
+        raw.messages.sort(key=lambda m: m.log_time)
         raw.metadata = list(reader.iter_metadata())
         raw.attachments = list(reader.iter_attachments())
     except Exception:  # noqa: BLE001 - any damage: read it linearly instead
@@ -244,13 +247,15 @@ def _check_layout(path: Path, layout: str) -> None:
 
 
 # --------------------------------------------------------------------------- public
-def read_session(path: str | Path) -> SessionData:
+def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionData:
     """Read a session log, finished or crashed.
 
     Parameters
     ----------
     path
         An MCAP file written by :class:`hitl_app.session.log.SessionLogWriter`.
+    topics
+        Decode only these topics (the others are listed with no messages); all by default.
 
     Returns
     -------
@@ -287,8 +292,11 @@ def read_session(path: str | Path) -> SessionData:
                 schemas[channel.topic] = json.loads(schema.data)
             except ValueError:
                 raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
+    wanted = None if topics is None else set(topics)
     for message in raw.messages:
         channel = raw.channels.get(message.channel_id)
+        if wanted is not None and channel is not None and channel.topic not in wanted:
+            continue
         if channel is None:
             raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
         if channel.message_encoding != "json":

@@ -23,6 +23,11 @@ from hitl_app.session.logfile import SessionData, read_session
 from hitl_app.sim.controller import Adaptation, SharedController
 
 
+#: The channels a replay reads (the others are not decoded).
+REPLAY_TOPICS = ("/plant/state", "/control", "/estimate", "/design", "/sim/human", "/timing",
+                 "/events")
+
+
 @dataclass
 class ReplayResult:
     """The re-run of one session log."""
@@ -112,7 +117,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     ConfigError
         An override names no setting or has a bad value.
     """
-    data = read_session(path)
+    data = read_session(path, topics=REPLAY_TOPICS)
     try:
         config = validate_config(data.config, source=f"{path}: logged config")
     except ConfigError as err:

@@ -38,6 +38,7 @@ from hitl_app.games import (
     AutomationDesign,
     CostEstimate,
     RecursiveLeastSquares,
+    closed_loop_eigenvalues,
     design_automation,
     identify_cost,
 )
@@ -68,8 +69,9 @@ class Adaptation:
     reason: str
     max_eig_real: float
     tick_applied: int = -1
-    code: str = "accepted"  # accepted, identification_failed, not_identifiable, design_failed,
-    #                         design_not_converged, unstable, gain_step
+    code: str = "accepted"  # accepted, identification_failed, not_identifiable,
+    #                         implausible_cost, design_failed, design_not_converged,
+    #                         unstable, gain_step
 
 
 @dataclass(frozen=True)
@@ -98,12 +100,19 @@ class AdaptationProblem:
         self.margin = c.stability_margin
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
+        self.max_weight = c.max_weight
+        self.gtol = c.design_tolerance
+        self.max_iter = c.design_max_iterations
 
     def closed_loop_eig_real(self, K_h: np.ndarray, K_a: np.ndarray) -> np.ndarray:
-        A_cl = self.A - self.B[0] @ K_h - self.B[1] @ K_a
-        return np.sort(np.linalg.eigvals(A_cl).real)
+        return np.sort(closed_loop_eigenvalues(self.A, self.B, [K_h, K_a]).real)
 
-    def design(self, q_h: np.ndarray, warm: AutomationDesign | None) -> AutomationDesign:
+    def design(
+        self, q_h: np.ndarray, warm: AutomationDesign | None, *, online: bool = True
+    ) -> AutomationDesign:
+        """The automation design for the human cost diag(q_h); online designs are warm and
+        stop at ``design_tolerance``, the offline one converges tightly."""
+        kw = {"gtol": self.gtol, "max_iter": self.max_iter} if online else {}
         return design_automation(
             self.A,
             self.B,
@@ -113,6 +122,7 @@ class AdaptationProblem:
             self.R_g,
             X0=self.X0,
             warm_start=warm,
+            **kw,
         )
 
     def run(self, job: AdaptationJob) -> Adaptation:
@@ -135,6 +145,12 @@ class AdaptationProblem:
                     "not_identifiable",
                     f"identifiability {estimate.identifiability:.2g} below"
                     f" {self.min_identifiability:.2g}",
+                    estimate,
+                )
+            if float(estimate.q.max()) > self.max_weight:
+                return rejected(
+                    "implausible_cost",
+                    f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
                     estimate,
                 )
             q_h = estimate.q
@@ -194,7 +210,7 @@ class SharedController:
             raise ValueError("the oracle mode needs the true human cost (simulation only)")
         # the offline design for the configured initial human: the fixed mode's gain and the
         # adaptive mode's starting point
-        self.initial = self.problem.design(np.asarray(config.human.Q_h, float), None)
+        self.initial = self.problem.design(np.asarray(config.human.Q_h, float), None, online=False)
         self.design = self.initial
         self.K_a = self.initial.K_a.copy()
         n = self.problem.A.shape[0]
