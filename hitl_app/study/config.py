@@ -243,9 +243,7 @@ class SimulatedConfig(StrictModel):
 class StudyConfig(StrictModel):
     """A within-participant study of shared-control conditions (see the module docstring)."""
 
-    id: str = Field(
-        default="study", pattern=SAFE_ID, description="study id: folder and file names"
-    )
+    id: str = Field(default="study", pattern=SAFE_ID, description="study id: folder and file names")
     description: str = Field(default="", description="free text for the experimenter")
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every draw, 1")
     rate_hz: PositiveFloat = Field(default=25.0, description="loop rate of every trial, Hz")
@@ -343,9 +341,7 @@ def change_time(
         return None
     if c.kind == "fixed":
         return c.min_s
-    ss = np.random.SeedSequence(
-        [study.seed, participant_index, trial_index, int(practice), 0x71AE]
-    )
+    ss = np.random.SeedSequence([study.seed, participant_index, trial_index, int(practice), 0x71AE])
     return float(np.random.default_rng(ss).uniform(c.min_s, c.max_s))
 
 
@@ -384,7 +380,8 @@ def trial_config(
         before, after = participant_cost(study, participant_index)
         t_change = change_time(study, participant_index, trial_index, practice)
         schedule = (
-            [CostChange(t_s=t_change, Q_h=after)] if after is not None and t_change is not None
+            [CostChange(t_s=t_change, Q_h=after)]
+            if after is not None and t_change is not None
             else []
         )
     else:

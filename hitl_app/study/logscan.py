@@ -203,9 +203,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
     return LogScan(path, meta, end, config, messages)
 
 
-def scan_log(
-    path: str | Path, topics: Iterable[str] = (), *, config: bool = False
-) -> LogScan:
+def scan_log(path: str | Path, topics: Iterable[str] = (), *, config: bool = False) -> LogScan:
     """Read a session log's metadata, end record, optionally its config, and ``topics``.
 
     Parameters

@@ -275,7 +275,7 @@ class ParticipantPlan:
 
     def pending(self, state: StudyState) -> list[Step]:
         """The steps still to run: trials without a completed log, and the breaks before
-        trials never started."""
+        trials never started (a trial that crashed is redone without its break)."""
         done = state.done_numbers(self.participant)
         tried = state.tried_numbers(self.participant)
         out: list[Step] = []
@@ -285,9 +285,7 @@ class ParticipantPlan:
                     out.append(s)
             else:
                 nxt = next((t for t in self.steps[i + 1 :] if t.is_trial), None)
-                if nxt is not None and nxt.number not in tried and any(
-                    t.number in done for t in self.steps[:i] if t.is_trial
-                ):
+                if nxt is not None and nxt.number not in tried:
                     out.append(s)
         return out
 

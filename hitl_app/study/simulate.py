@@ -60,7 +60,8 @@ def plan_simulated(study: StudyConfig, folder: Path, n: int) -> list[Participant
             pid = f"SIM{k:03d}"
         taken.add(pid)
         order = order_of(study, row)
-        plans.append(ParticipantPlan(study, pid, index, row, order, False, build_steps(study, order)))
+        steps = build_steps(study, order)
+        plans.append(ParticipantPlan(study, pid, index, row, order, False, steps))
     return plans
 
 

@@ -1,0 +1,558 @@
+"""Cross-session analysis of a study folder: ``trials.csv``, ``stats.json``, ``comparison.png``.
+
+:func:`summarize_study` reads every session log in a folder (finished and crashed ones; a
+crashed trial is kept and flagged; files that are no log of the study are skipped with a
+warning line), one row per trial (:data:`COLUMNS`), and compares two conditions paired by
+participant (:func:`paired_stats`): the mean difference ``A - B`` with its 95 % confidence
+interval from the t distribution, Cohen's ``d_z`` (mean difference over its standard
+deviation), a paired t-test and a Wilcoxon signed-rank test (``scipy.stats``), ``n``, the
+participants left out and why, and the ``n`` a paired t-test needs for 80 % power at alpha
+0.05 if ``d_z`` were the true effect (:func:`n_for_power`). A participant's value in a
+condition is the mean over their measured (not practice) trials that completed; pilot
+participants are left out unless asked for. The three files are derived data and are
+rewritten on every call; the logs are only read.
+
+Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
+
+- ``rmse_m``: RMSE of the manipulator deviation ``d_m = x[0]`` over the trial, m;
+- ``J_g``: the global objective incurred, ``sum_k (x_k' Q_g x_k + R_g,h u_h,k^2 +
+  R_g,a u_a,k^2) dt`` from ``/plant/state`` and ``/control`` with the logged ``Q_g, R_g``;
+- ``adaptations_accepted``, ``adaptations_rejected``: ``/design`` verdicts;
+- ``settle_s``: for simulated participants, the time after the first change of the true
+  ``Q_h`` (``/sim/human``) until ``|K_h_hat - K_h| / |K_h|`` (``/estimate``) stays within 10 %
+  to the end of the trial; empty when there is no change, no truth, or it never settles;
+- ``jitter_p50_ms``, ``jitter_p99_ms``, ``compute_p99_ms``, ``overruns``: ``/timing`` (live
+  sessions), empty otherwise.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hitl_app.errors import HitlError, LogFormatError
+from hitl_app.session.headless import Progress
+from hitl_app.study.logscan import LogScan, scan_log
+
+TOPICS = ("/plant/state", "/control", "/design", "/estimate", "/sim/human", "/timing")
+SETTLE_TOL = 0.10
+
+#: Columns of ``trials.csv`` (units: m, s, ms; flags true/false; empty: not applicable).
+COLUMNS = (
+    "study",
+    "participant",
+    "participant_index",
+    "condition",
+    "mode",
+    "order",
+    "order_row",
+    "order_position",
+    "trial",
+    "trial_index",
+    "block",
+    "repetition",
+    "practice",
+    "pilot",
+    "scenario",
+    "seed",
+    "duration_s",
+    "rmse_m",
+    "J_g",
+    "adaptations_accepted",
+    "adaptations_rejected",
+    "change_s",
+    "settle_s",
+    "jitter_p50_ms",
+    "jitter_p99_ms",
+    "compute_p99_ms",
+    "overruns",
+    "crashed",
+    "end_reason",
+    "log",
+)
+
+METRICS = {"rmse_m": "RMSE of d_m [m]", "J_g": "J_g incurred [1]"}
+
+
+class StudySummaryError(HitlError, ValueError):
+    """The folder holds nothing to summarise (the message says why)."""
+
+
+# --------------------------------------------------------------------------- one trial
+def _settle(t: np.ndarray, K_hat: np.ndarray, K: np.ndarray, t0: float) -> float | None:
+    err = np.linalg.norm(K_hat - K, axis=1) / np.linalg.norm(K, axis=1)
+    idx = np.flatnonzero(t >= t0)
+    if len(idx) == 0:
+        return None
+    bad = idx[~(err[idx] <= SETTLE_TOL)]
+    if len(bad) == 0:
+        return 0.0
+    if bad[-1] == idx[-1]:
+        return None
+    return float(t[bad[-1] + 1] - t0)
+
+
+def _by_tick(msgs: list[dict[str, Any]], key: str) -> dict[int, Any]:
+    return {int(m["tick"]): m[key] for m in msgs if "tick" in m and key in m}
+
+
+def trial_row(scan: LogScan) -> dict[str, Any]:
+    """One ``trials.csv`` row (:data:`COLUMNS`) from a log scanned with :data:`TOPICS`."""
+    m, cfg, msgs = scan.metadata, scan.config, scan.messages
+    rate = float(cfg.get("rate_hz", 25.0))
+    dt = 1.0 / rate
+    game = cfg.get("game", {})
+    q_g = np.asarray(game.get("Q_g", [35.0, 1.0, 3.0]), float)
+    r_g = np.asarray(game.get("R_g", [1.0, 1.0]), float)
+    x_by = _by_tick(msgs["/plant/state"], "x")
+    uh_by = _by_tick(msgs["/control"], "u_h")
+    ua_by = _by_tick(msgs["/control"], "u_a")
+    ticks = sorted(k for k in x_by if k in uh_by and k in ua_by)
+    x = np.array([x_by[k] for k in ticks], float).reshape(len(ticks), -1)
+    u_h = np.array([uh_by[k] for k in ticks], float)
+    u_a = np.array([ua_by[k] for k in ticks], float)
+    rmse = float(np.sqrt(np.mean(x[:, 0] ** 2))) if len(ticks) else None
+    J_g = (
+        float(np.sum((x**2) @ q_g + r_g[0] * u_h**2 + r_g[1] * u_a**2) * dt)
+        if len(ticks) and x.shape[1] == len(q_g)
+        else None
+    )
+    design = msgs["/design"]
+    accepted = sum(1 for d in design if d.get("accepted") is True)
+    change = settle = None
+    truth_K, truth_Q = _by_tick(msgs["/sim/human"], "K_h"), _by_tick(msgs["/sim/human"], "Q_h")
+    est = _by_tick(msgs["/estimate"], "K_h_hat")
+    if truth_Q:
+        ks = sorted(truth_Q)
+        q0 = truth_Q[ks[0]]
+        k_change = next((k for k in ks if truth_Q[k] != q0), None)
+        if k_change is not None:
+            change = k_change * dt
+            common = [k for k in ks if k in est and k in truth_K]
+            if common:
+                settle = _settle(
+                    np.array(common, float) * dt,
+                    np.array([est[k] for k in common], float),
+                    np.array([truth_K[k] for k in common], float),
+                    change,
+                )
+    timing = msgs["/timing"]
+    jit50 = jit99 = comp99 = overruns = None
+    if timing:
+        jitter = np.array([t.get("jitter", math.nan) for t in timing], float) * 1e3
+        compute = np.array([t.get("compute", math.nan) for t in timing], float) * 1e3
+        jit50 = float(np.nanmedian(jitter))
+        jit99 = float(np.nanpercentile(jitter, 99))
+        comp99 = float(np.nanpercentile(compute, 99))
+        overruns = int(np.sum(compute > dt * 1e3))
+    return {
+        "study": m.get("study", ""),
+        "participant": m.get("participant", ""),
+        "participant_index": int(m.get("participant_index", "0") or 0),
+        "condition": m.get("condition", ""),
+        "mode": m.get("mode", cfg.get("controller", {}).get("mode", "")),
+        "order": m.get("condition_order", ""),
+        "order_row": m.get("order_row", ""),
+        "order_position": m.get("order_position", ""),
+        "trial": int(m.get("trial_number", "0") or 0),
+        "trial_index": m.get("trial_index", ""),
+        "block": m.get("block", ""),
+        "repetition": m.get("repetition", ""),
+        "practice": m.get("practice") == "true",
+        "pilot": m.get("pilot") == "true",
+        "scenario": cfg.get("scenario", {}).get("name", ""),
+        "seed": m.get("seed", ""),
+        "duration_s": len(ticks) * dt,
+        "rmse_m": rmse,
+        "J_g": J_g,
+        "adaptations_accepted": accepted,
+        "adaptations_rejected": len(design) - accepted,
+        "change_s": change,
+        "settle_s": settle,
+        "jitter_p50_ms": jit50,
+        "jitter_p99_ms": jit99,
+        "compute_p99_ms": comp99,
+        "overruns": overruns,
+        "crashed": scan.crashed,
+        "end_reason": "" if scan.end is None else scan.end.get("reason", ""),
+        "log": scan.path.name,
+    }
+
+
+def read_trial(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """(row, None) for a log of a study trial, (None, reason) for anything else."""
+    try:
+        scan = scan_log(path, TOPICS, config=True)
+    except (LogFormatError, OSError) as err:
+        return None, str(err)
+    if "trial_number" not in scan.metadata or "condition_order" not in scan.metadata:
+        return None, f"{path}: a session log without study protocol metadata"
+    if scan.end is not None and scan.end.get("recovered") == "true":
+        return None, f"{path}: a recovered copy (its original is read)"
+    return trial_row(scan), None
+
+
+def _read_chunk(paths: list[Path]) -> list[tuple[dict[str, Any] | None, str | None]]:
+    return [read_trial(p) for p in paths]
+
+
+def read_trials(
+    folder: str | Path, *, jobs: int | None = None, progress: bool = True
+) -> tuple[list[dict[str, Any]], list[str]]:
+    """Rows of every study trial in ``folder`` (sorted by participant, trial) and the reasons
+    files were skipped. Reads in ``jobs`` processes (default: all cores) when there are many."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise StudySummaryError(f"{folder}: no such folder")
+    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix == ".mcap")
+    jobs = max(1, int(jobs or os.cpu_count() or 1))
+    bar = Progress(len(paths), "summary") if progress else None
+    results: list[tuple[dict[str, Any] | None, str | None]] = []
+    if jobs == 1 or len(paths) < 8:
+        for i, p in enumerate(paths):
+            results.append(read_trial(p))
+            if bar:
+                bar.update(i + 1)
+    else:
+        size = max(1, min(8, len(paths) // (4 * jobs)))
+        chunks = [paths[i : i + size] for i in range(0, len(paths), size)]
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for chunk_result in pool.map(_read_chunk, chunks):
+                results.extend(chunk_result)
+                if bar:
+                    bar.update(len(results))
+    if bar:
+        bar.close()
+    rows = [r for r, _ in results if r is not None]
+    skipped = [why for r, why in results if r is None and why]
+    studies = Counter(r["study"] for r in rows)
+    if len(studies) > 1:
+        main = folder.name if folder.name in studies else studies.most_common(1)[0][0]
+        skipped += [
+            f"{folder / r['log']}: a log of study {r['study']!r}, not {main!r}"
+            for r in rows
+            if r["study"] != main
+        ]
+        rows = [r for r in rows if r["study"] == main]
+    rows.sort(key=lambda r: (r["participant_index"], r["participant"], r["trial"], r["log"]))
+    return rows, skipped
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ""
+    return str(v)
+
+
+def trials_csv(rows: list[dict[str, Any]]) -> str:
+    """The CSV text of the rows (header :data:`COLUMNS`)."""
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for r in rows:
+        w.writerow([_cell(r.get(c)) for c in COLUMNS])
+    return out.getvalue()
+
+
+# --------------------------------------------------------------------------- statistics
+def n_for_power(d_z: float, *, power: float = 0.8, alpha: float = 0.05, n_max: int = 10000):
+    """Smallest n for which a two-sided paired t-test at ``alpha`` has ``power`` when the
+    true standardised effect is ``d_z`` (non-central t); None if beyond ``n_max``."""
+    from scipy import stats
+
+    if not math.isfinite(d_z) or d_z == 0:
+        return None
+    d = abs(d_z)
+    for n in range(2, n_max + 1):
+        df = n - 1
+        tc = stats.t.ppf(1 - alpha / 2, df)
+        nc = d * math.sqrt(n)
+        p = 1 - stats.nct.cdf(tc, df, nc) + stats.nct.cdf(-tc, df, nc)
+        if p >= power:
+            return n
+    return None
+
+
+def _f(v: float) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    """Paired statistics of ``a - b`` (see the module docstring)."""
+    from scipy import stats
+
+    d = np.asarray(a, float) - np.asarray(b, float)
+    n = len(d)
+    out: dict[str, Any] = {
+        "n": n,
+        "mean_a": _f(np.mean(a)) if n else None,
+        "mean_b": _f(np.mean(b)) if n else None,
+        "mean_difference": _f(np.mean(d)) if n else None,
+        "sd_difference": None,
+        "ci95": None,
+        "cohens_dz": None,
+        "t": None,
+        "t_test_p": None,
+        "wilcoxon_W": None,
+        "wilcoxon_p": None,
+        "n_for_80pct_power": None,
+        "notes": [],
+    }
+    if n < 2:
+        out["notes"].append(f"n = {n}: at least 2 pairs are needed for the tests")
+        return out
+    sd = float(np.std(d, ddof=1))
+    mean = float(np.mean(d))
+    half = float(stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n))
+    out["sd_difference"] = sd
+    out["ci95"] = [mean - half, mean + half]
+    if sd > 0:
+        dz = mean / sd
+        out["cohens_dz"] = dz
+        res = stats.ttest_rel(a, b)
+        out["t"], out["t_test_p"] = _f(res.statistic), _f(res.pvalue)
+        out["n_for_80pct_power"] = n_for_power(dz)
+    else:
+        out["notes"].append("every difference is the same: no t-test")
+    if np.any(d != 0):
+        try:
+            w = stats.wilcoxon(a, b)
+            out["wilcoxon_W"], out["wilcoxon_p"] = _f(w.statistic), _f(w.pvalue)
+        except ValueError as err:
+            out["notes"].append(f"wilcoxon: {err}")
+    else:
+        out["notes"].append("every difference is zero: no Wilcoxon test")
+    return out
+
+
+def default_pair(rows: list[dict[str, Any]]) -> tuple[str, str]:
+    """The conditions compared by default: ``adaptive`` and ``fixed`` (by name, else by
+    mode: the first adaptive-mode and the first fixed-mode condition)."""
+    names = list(dict.fromkeys(r["condition"] for r in rows))
+    modes = {r["condition"]: r["mode"] for r in rows}
+    a = (
+        "adaptive"
+        if "adaptive" in names
+        else next((c for c in names if modes[c] == "adaptive"), None)
+    )
+    b = "fixed" if "fixed" in names else next((c for c in names if modes[c] == "fixed"), None)
+    if a is None or b is None:
+        if len(names) < 2:
+            raise StudySummaryError(f"need two conditions to compare, found {names}")
+        a, b = names[0], names[1]
+    return a, b
+
+
+def paired_stats(
+    rows: list[dict[str, Any]],
+    *,
+    compare: tuple[str, str] | None = None,
+    include_pilots: bool = False,
+    metrics: tuple[str, ...] = tuple(METRICS),
+) -> dict[str, Any]:
+    """Condition ``A`` against ``B`` paired by participant, per metric; pairs left out, why."""
+    a, b = compare or default_pair(rows)
+    per: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    pilots: set[str] = set()
+    for r in rows:
+        if r["practice"]:
+            continue
+        if r["pilot"]:
+            pilots.add(r["participant"])
+        per.setdefault(r["participant"], {}).setdefault(r["condition"], []).append(r)
+    excluded: list[dict[str, str]] = []
+    pairs: list[tuple[str, dict[str, float], dict[str, float]]] = []
+    for pid in sorted(per, key=lambda p: (per[p][next(iter(per[p]))][0]["participant_index"], p)):
+        if pid in pilots and not include_pilots:
+            excluded.append({"participant": pid, "reason": "pilot"})
+            continue
+        values = {}
+        why = None
+        for cond in (a, b):
+            trials = per[pid].get(cond, [])
+            ok = [t for t in trials if not t["crashed"] and t["end_reason"] == "completed"]
+            if not trials:
+                why = f"no trial of {cond}"
+            elif not ok:
+                why = f"no completed trial of {cond} ({len(trials)} crashed or stopped)"
+            if why:
+                break
+            values[cond] = {
+                m: float(np.mean([t[m] for t in ok if t[m] is not None] or [math.nan]))
+                for m in metrics
+            }
+        if why:
+            excluded.append({"participant": pid, "reason": why})
+            continue
+        pairs.append((pid, values[a], values[b]))
+    out: dict[str, Any] = {
+        "compare": [a, b],
+        "difference": f"{a} - {b}",
+        "unit_of_analysis": "participant: mean over their completed, non-practice trials",
+        "include_pilots": include_pilots,
+        "participants": [p for p, _, _ in pairs],
+        "excluded": excluded,
+        "metrics": {},
+    }
+    for m in metrics:
+        va = np.array([x[m] for _, x, _ in pairs], float)
+        vb = np.array([y[m] for _, _, y in pairs], float)
+        keep = np.isfinite(va) & np.isfinite(vb)
+        res = paired_test(va[keep], vb[keep])
+        res["label"] = METRICS.get(m, m)
+        res["values"] = {
+            p: [float(x[m]), float(y[m])] for (p, x, y), k in zip(pairs, keep, strict=True) if k
+        }
+        out["metrics"][m] = res
+    return out
+
+
+# --------------------------------------------------------------------------- figure
+def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
+    """``comparison.png``: per metric, box plots of the two conditions and one line per
+    participant joining their two values."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a, b = stats_["compare"]
+    metrics = list(stats_["metrics"])
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.2), squeeze=False)
+    for ax, m in zip(axes[0], metrics, strict=True):
+        res = stats_["metrics"][m]
+        vals = np.array(list(res["values"].values()), float).reshape(-1, 2)
+        if len(vals):
+            ax.boxplot([vals[:, 0], vals[:, 1]], positions=[0, 1], widths=0.35, showfliers=False)
+            for va, vb in vals:
+                ax.plot([0, 1], [va, vb], "-o", color="0.55", lw=0.8, ms=3, alpha=0.8)
+        ax.set_xticks([0, 1], [a, b])
+        ax.set_xlim(-0.5, 1.5)
+        ax.set_ylabel(res["label"])
+        title = f"n = {res['n']}"
+        if res["mean_difference"] is not None and res["ci95"] is not None:
+            lo, hi = res["ci95"]
+            title += f"; {a} - {b} = {res['mean_difference']:.3g} [{lo:.3g}, {hi:.3g}]"
+        if res["t_test_p"] is not None:
+            title += f"\npaired t p = {res['t_test_p']:.3g}, d_z = {res['cohens_dz']:.2f}"
+        ax.set_title(title, fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle("Conditions paired by participant", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- the folder
+@dataclass
+class StudySummary:
+    """What :func:`summarize_study` read and wrote."""
+
+    folder: Path
+    rows: list[dict[str, Any]]
+    stats: dict[str, Any]
+    skipped: list[str] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+
+
+def summarize_study(
+    folder: str | Path,
+    *,
+    include_pilots: bool = False,
+    compare: tuple[str, str] | None = None,
+    jobs: int | None = None,
+    progress: bool = True,
+    figure: bool = True,
+    warn: bool = True,
+) -> StudySummary:
+    """Read a study folder, write ``trials.csv``, ``stats.json`` and ``comparison.png``.
+
+    Parameters
+    ----------
+    folder
+        ``sessions/<study id>``.
+    include_pilots
+        Count pilot participants in the statistics (they are always in ``trials.csv``).
+    compare
+        The two conditions ``(A, B)`` compared as ``A - B``; default :func:`default_pair`.
+    jobs
+        Processes that read logs (default: all cores).
+    progress
+        A progress bar on stderr when it is a terminal.
+    figure
+        Write ``comparison.png``.
+    warn
+        Print one ``warning:`` line on stderr per skipped file.
+    """
+    folder = Path(folder)
+    rows, skipped = read_trials(folder, jobs=jobs, progress=progress)
+    if warn:
+        for why in skipped:
+            print(f"warning: skipped {why}", file=sys.stderr)
+    if not rows:
+        raise StudySummaryError(f"{folder}: no session log of a study trial")
+    names = {r["condition"] for r in rows}
+    if compare is not None:
+        unknown = [c for c in compare if c not in names]
+        if unknown:
+            raise StudySummaryError(f"no condition {unknown} in {folder}; found {sorted(names)}")
+    st = paired_stats(rows, compare=compare, include_pilots=include_pilots)
+    st["study"] = rows[0]["study"]
+    st["logs"] = len(rows)
+    st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
+    st["skipped_files"] = skipped
+    summary = StudySummary(folder, rows, st, skipped)
+    (folder / "trials.csv").write_text(trials_csv(rows))
+    (folder / "stats.json").write_text(json.dumps(st, indent=2, allow_nan=False))
+    summary.files = [folder / "trials.csv", folder / "stats.json"]
+    if figure:
+        summary.files.append(comparison_figure(st, folder / "comparison.png"))
+    return summary
+
+
+def format_stats(st: dict[str, Any]) -> str:
+    """The statistics as a few lines of text."""
+    a, b = st["compare"]
+    lines = [
+        f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
+        f" {len(st.get('crashed_logs', []))} crashed; {len(st['participants'])} pairs"
+        f" ({a} - {b}), {len(st['excluded'])} excluded"
+    ]
+    for e in st["excluded"]:
+        lines.append(f"  excluded {e['participant']}: {e['reason']}")
+    for r in st["metrics"].values():
+        if r["mean_difference"] is None:
+            lines.append(f"  {r['label']}: n = {r['n']}")
+            continue
+        text = f"  {r['label']}: n = {r['n']}, mean {a} {r['mean_a']:.4g}, {b} {r['mean_b']:.4g};"
+        text += f" difference {r['mean_difference']:.4g}"
+        if r["ci95"]:
+            text += f" (95 % CI [{r['ci95'][0]:.4g}, {r['ci95'][1]:.4g}])"
+        if r["cohens_dz"] is not None:
+            text += f"; d_z = {r['cohens_dz']:.3g}; paired t({r['n'] - 1}) = {r['t']:.3g},"
+            text += f" p = {r['t_test_p']:.3g}"
+        if r["wilcoxon_p"] is not None:
+            text += f"; Wilcoxon W = {r['wilcoxon_W']:.3g}, p = {r['wilcoxon_p']:.3g}"
+        lines.append(text)
+        if r["n_for_80pct_power"] is not None:
+            lines.append(
+                f"    power: n = {r['n_for_80pct_power']} participants for 80 % power at"
+                f" alpha 0.05 (two-sided paired t-test, d_z = {r['cohens_dz']:.3g})"
+            )
+    return "\n".join(lines)
