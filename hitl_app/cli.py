@@ -334,3 +334,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+# --------------------------------------------------------------------------- study, config
+def _register_study(sub) -> None:
+    from hitl_app.study.cli import register_study_commands
+
+    register_study_commands(sub)
+
+
+EXTRA_COMMANDS.append(_register_study)
