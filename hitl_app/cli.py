@@ -336,6 +336,57 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+# --------------------------------------------------------------------------- serve (hitl_app.gui)
+def cmd_serve(args) -> int:
+    from hitl_app.gui.app import ServeOptions, serve
+
+    cfg = _load(args) if (args.config or args.set) else None
+    opts = ServeOptions(
+        preset=args.preset,
+        config=cfg,
+        host=args.host,
+        port=args.port,
+        console_host=args.console_host,
+        console_port=args.console_port,
+        page_port=args.page_port,
+        sessions_dir=args.sessions,
+        participant=args.participant_id,
+        study=args.study,
+        mode=args.condition,
+        device=args.device,
+        duration_s=args.duration,
+        autostart=not args.manual,
+        simulated=args.pilot,
+    )
+    return serve(opts, echo=lambda s: print(s, flush=True))
+
+
+def _register_serve(sub) -> None:
+    p = sub.add_parser("serve", help="the study: participant view, experimenter console, gamepad")
+    _add_config_args(p)
+    p.add_argument("--host", default="127.0.0.1", help="address of the participant's pages")
+    p.add_argument("--port", type=int, default=8080, help="participant view (viser) port")
+    p.add_argument("--page-port", type=int, default=8090, help="wrapper page + gamepad port")
+    p.add_argument(
+        "--console-host", default="127.0.0.1", help="console address (default: localhost only)"
+    )
+    p.add_argument("--console-port", type=int, default=8081, help="experimenter console port")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
+    p.add_argument("--participant-id", default="P01", help="participant id of the first session")
+    p.add_argument("--study", default="adhoc", help="study id in the logs")
+    p.add_argument("--condition", choices=["adaptive", "fixed"], help="controller mode")
+    p.add_argument("--device", choices=["slider", "gamepad", "keyboard"], help="input device")
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    p.add_argument(
+        "--manual", action="store_true", help="start sessions from the console only (no autostart)"
+    )
+    p.add_argument("--pilot", action="store_true", help="autostart with the simulated participant")
+    p.set_defaults(func=cmd_serve)
+
+
+EXTRA_COMMANDS.append(_register_serve)
+
+
 # --------------------------------------------------------------------------- study, config
 def _register_study(sub) -> None:
     from hitl_app.study.cli import register_study_commands

@@ -1,0 +1,610 @@
+"""``hitl-app serve``: the participant view, the console and the side server on one asyncio loop.
+
+:class:`ServeApp` owns, for the life of the process,
+
+- the participant's viser server (:class:`~hitl_app.gui.participant.ParticipantView`),
+- the experimenter's viser server (:class:`~hitl_app.gui.experimenter.ExperimenterConsole`),
+  bound to localhost unless told otherwise,
+- the side server (:class:`~hitl_app.gui.gamepad.SideServer`): the wrapper page and the
+  gamepad / keys / visibility websocket,
+
+and runs one :class:`~hitl_app.session.runtime.LiveSession` at a time on the same loop:
+countdown, run, end screen. Everything that touches a session happens on that loop: viser
+callbacks (thread pool) hand their events over with ``loop.call_soon_threadsafe``; input
+values go straight into the thread-safe :class:`~hitl_app.gui.hub.InputHub`.
+
+Faults. When the participant is away (:mod:`hitl_app.gui.presence`) the input is neutral at
+once and the log gets an event; after ``LiveConfig.pause_grace_s`` the session pauses, and it
+resumes when the participant is back. A stop (Ctrl-C, SIGTERM, :meth:`ServeApp.request_stop`)
+ends the running session with the reason in its log before the servers shut down.
+
+The display runs in its own task, half a tick after each tick's deadline so that drawing never
+delays a tick: one atomic scene update a tick, plots about 4 times a second, status twice.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from hitl_app.config import SessionConfig, load_preset
+from hitl_app.errors import HitlError
+from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
+from hitl_app.gui.gamepad import SideServer, static_dir
+from hitl_app.gui.hub import InputHub
+from hitl_app.gui.participant import ParticipantView
+from hitl_app.gui.presence import Presence
+from hitl_app.session.runtime import LiveSession, SessionResult
+
+__all__ = ["ServeApp", "ServeOptions"]
+
+PLOT_EVERY = 6  # ticks between plot refreshes (about 4 Hz at 25 Hz)
+STATUS_EVERY = 12
+
+
+@dataclass
+class ServeOptions:
+    """Settings of ``hitl-app serve`` (see the command's ``--help``)."""
+
+    preset: str = "paper"
+    config: SessionConfig | None = None  # a loaded --config/--set config (else the preset)
+    host: str = "127.0.0.1"
+    port: int = 8080
+    console_host: str = "127.0.0.1"
+    console_port: int = 8081
+    page_port: int = 8090
+    sessions_dir: Path = field(default_factory=lambda: Path("sessions"))
+    participant: str = "P01"
+    study: str = "adhoc"
+    mode: str | None = None
+    device: str | None = None
+    duration_s: float | None = None
+    autostart: bool = True
+    simulated: bool = False
+
+
+class ServeApp:
+    """The serve process (see the module docstring).
+
+    Parameters
+    ----------
+    opts : ServeOptions
+    """
+
+    def __init__(self, opts: ServeOptions) -> None:
+        static_dir()  # fail early with a clear message
+        self.opts = opts
+        self.base = opts.config if opts.config is not None else load_preset(opts.preset)
+        self.sessions_dir = Path(opts.sessions_dir)
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.session: LiveSession | None = None
+        self.hub: InputHub | None = None
+        self.settings: SessionSettings | None = None
+        self.phase = "idle"  # idle, countdown, running, ended, break
+        self.results: list[SessionResult] = []
+        self.notes: deque[str] = deque(maxlen=8)
+        self.urls: dict[str, str] = {}
+        self.ready = threading.Event()
+        self.presence = Presence(self._presence_changed)
+        self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
+        self._session_task: asyncio.Task | None = None
+        self._grace: asyncio.TimerHandle | None = None
+        self._paused_for_away = False
+        self._stop_reason: str | None = None
+        self._stopped = asyncio.Event()
+        self._autostarted = False
+        self._ignored: set[tuple[str, int]] = set()
+        self.participant: ParticipantView
+        self.console: ExperimenterConsole
+        self.side: SideServer
+
+    # ------------------------------------------------------------------ plumbing
+    def post(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the app's loop (from any thread)."""
+        assert self.loop is not None
+        self.loop.call_soon_threadsafe(fn)
+
+    def note(self, text: str, *, level: str = "info") -> None:
+        """A line for the console, and an event in the running session's log."""
+        self.notes.append(time.strftime("%H:%M:%S ") + text)
+        s = self.session
+        if s is not None and s.snapshot.state in ("running", "paused"):
+            s.event(text, level=level)
+
+    def default_settings(self) -> SessionSettings:
+        o = self.opts
+        return SessionSettings(
+            participant=o.participant,
+            study=o.study,
+            preset=o.preset,
+            scenario=o.preset,
+            condition=o.mode or self.base.controller.mode,
+            duration_s=o.duration_s,
+            device=o.device or self.base.input.device,
+            simulated=o.simulated,
+            block="trial",
+            trial=1,
+            trials=1,
+        )
+
+    @property
+    def active(self) -> bool:
+        return self._session_task is not None and not self._session_task.done()
+
+    # ------------------------------------------------------------------ servers
+    async def _start_servers(self) -> None:
+        o = self.opts
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner regardless
+            pserver = viser.ViserServer(host=o.host, port=o.port, verbose=False)
+            cserver = viser.ViserServer(host=o.console_host, port=o.console_port, verbose=False)
+        self.participant = ParticipantView(
+            pserver,
+            is_participant=self.presence.is_participant_view,
+            on_slider=self._on_slider,
+            full_scale=self.base.input.full_scale,
+        )
+        self.participant.set_track(_track_of(self.base))
+        self.participant.show_screen("waiting")
+        pserver.on_client_connect(lambda c: self.post(lambda: self._view_connect(c)))
+        pserver.on_client_disconnect(lambda c: self.post(lambda: self._view_disconnect(c)))
+        d = self.default_settings()
+        self.console = ExperimenterConsole(
+            cserver,
+            actions=self,
+            post=self.post,
+            sessions_dir=self.sessions_dir,
+            defaults={
+                "participant": d.participant,
+                "study": d.study,
+                "preset": o.preset,
+                "mode": d.condition,
+                "duration_s": o.duration_s or self.base.scenario.duration_s,
+                "device": d.device,
+            },
+            rate_hz=self.base.rate_hz,
+        )
+        self.side = SideServer(
+            viser_port=pserver.get_port,
+            on_connect=self._socket_connect,
+            on_disconnect=self._socket_disconnect,
+            on_message=self._socket_message,
+            on_malformed=self._socket_malformed,
+        )
+        page_port = await self.side.start(o.host, o.page_port)
+        shown = "localhost" if o.host in ("127.0.0.1", "localhost") else o.host
+        self.urls = {
+            "participant": f"http://{shown}:{page_port}/",
+            "view": f"http://{shown}:{pserver.get_port()}/",
+            "console": f"http://{o.console_host}:{cserver.get_port()}/",
+        }
+
+    async def _stop_servers(self) -> None:
+        await self.side.stop()
+        for srv in (self.participant.server, self.console.server):
+            try:
+                srv.stop()
+            except Exception:  # a server that failed to start has nothing to stop
+                pass
+
+    # ------------------------------------------------------------------ running
+    async def run(self) -> None:
+        """Serve until :meth:`request_stop`; the running session's log is finished first."""
+        self.loop = asyncio.get_running_loop()
+        self._stopped = asyncio.Event()
+        await self._start_servers()
+        display = asyncio.create_task(self._display(), name="hitl-display")
+        self.ready.set()
+        try:
+            await self._stopped.wait()
+        finally:
+            if self.session is not None and self.active:
+                self.session.stop(self._stop_reason or "stopped")
+            if self._session_task is not None:
+                try:
+                    await asyncio.wait_for(asyncio.shield(self._session_task), 10.0)
+                except (TimeoutError, asyncio.CancelledError, Exception):
+                    pass
+            display.cancel()
+            await self._stop_servers()
+
+    def request_stop(self, reason: str = "stopped") -> None:
+        """End the session (reason in its log) and the servers; call on the loop."""
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        if self.session is not None and self.active:
+            self.session.stop(reason)
+        self._stopped.set()
+
+    def stop_threadsafe(self, reason: str = "stopped") -> None:
+        self.post(lambda: self.request_stop(reason))
+
+    # ------------------------------------------------------------------ console actions
+    def _config_for(self, st: SessionSettings) -> SessionConfig:
+        if st.preset == self.opts.preset and self.opts.config is not None:
+            cfg = self.opts.config
+        else:
+            cfg = load_preset(st.preset)
+        if st.scenario != st.preset:
+            cfg = cfg.model_copy(update={"scenario": load_preset(st.scenario).scenario})
+        cfg = cfg.model_copy(
+            update={
+                "controller": cfg.controller.model_copy(update={"mode": st.condition}),
+                "input": cfg.input.model_copy(
+                    update={"device": "simulated" if st.simulated else st.device}
+                ),
+            }
+        )
+        return cfg
+
+    def start(self, st: SessionSettings) -> None:
+        """Create the session and start its countdown (console Start; on the loop)."""
+        if self.active:
+            self.console.set_state("A session is running: pause or abort it first.")
+            return
+        try:
+            cfg = self._config_for(st)
+            hub = None if st.simulated else InputHub(cfg.input)
+            meta = {
+                "pilot": "true" if st.simulated else "false",
+                "block": st.block,
+                "label": st.label,
+                "trial": st.trial,
+                "trials": st.trials,
+                "input": json.dumps(hub.describe() if hub else {"kind": "simulated"}),
+                "served_by": "hitl-app serve",
+            }
+            session = LiveSession(
+                cfg,
+                source=hub if hub is not None else "sim",
+                sessions_dir=self.sessions_dir,
+                study=st.study,
+                participant=st.participant,
+                session=st.session_id,
+                condition=st.condition,
+                duration_s=st.duration_s,
+                extra_metadata=meta,
+            )
+        except (HitlError, ValueError) as err:
+            self.console.set_state(f"Cannot start: {err}")
+            return
+        self.session, self.hub, self.settings = session, hub, st
+        self._paused_for_away = False
+        self.presence.set_needs_websocket(hub is not None and st.device in ("gamepad", "keyboard"))
+        if hub is not None:
+            hub.set_away(self.presence.away)
+        self.console.history.clear()
+        self.participant.set_track(session.track)
+        self.participant.set_label(st.label)
+        self.participant.reset_slider()
+        self._session_task = asyncio.create_task(self._run_session(session, st))
+
+    def pause(self) -> None:
+        if self.session is not None and self.active:
+            self.session.pause("paused by the experimenter")
+            self._paused_for_away = False
+
+    def resume(self) -> None:
+        if self.session is not None and self.active:
+            if self.presence.away and self.hub is not None:
+                self.console.set_state("The participant is away: resume when they are back.")
+                return
+            self.session.resume("resumed by the experimenter")
+
+    def abort(self) -> None:
+        if self.session is not None and self.active:
+            self.session.stop("aborted by the experimenter")
+
+    def show_break(self) -> None:
+        if self.active:
+            self.console.set_state("A session is running: no break screen now.")
+            return
+        self.phase = "break"
+        self.participant.show_screen("break")
+
+    async def _run_session(self, session: LiveSession, st: SessionSettings) -> None:
+        self.phase = "countdown"
+        n = int(math.ceil(session.config.live.countdown_s))
+        for i in range(n, 0, -1):
+            if session.reason != "completed":
+                break
+            self.participant.show_screen("countdown", f"{st.label} starts in {i}")
+            await asyncio.sleep(1.0)
+        self.phase = "running"
+        self.participant.show_screen(None)
+        run = asyncio.create_task(session.run(), name="hitl-session")
+        await asyncio.sleep(0)
+        if self.hub is not None and self.presence.away:
+            self._presence_changed(True, self.presence.reasons())
+        try:
+            result = await run
+        except Exception as err:  # the log is finished with the error as its reason
+            self.phase = "ended"
+            self.console.set_state(f"Session failed: {type(err).__name__}: {err}")
+            self.participant.show_screen("end")
+            return
+        finally:
+            self._cancel_grace()
+        self.results.append(result)
+        self.phase = "ended"
+        self.participant.show_screen("end")
+        self.participant.set_deviation(None)
+        self.console.set_state(
+            f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
+        )
+        self.console.refresh_sessions()
+
+    # ------------------------------------------------------------------ presence
+    def _cancel_grace(self) -> None:
+        if self._grace is not None:
+            self._grace.cancel()
+            self._grace = None
+
+    def _presence_changed(self, away: bool, reasons: list[str]) -> None:
+        if self.hub is not None:
+            self.hub.set_away(away)
+        s = self.session
+        live = s is not None and self.hub is not None and self.active
+        if not live or s.snapshot.state not in ("running", "paused"):
+            self.notes.append(time.strftime("%H:%M:%S ") + ("away" if away else "present"))
+            return
+        if away:
+            self.note(f"participant away: {', '.join(reasons)}; input neutral", level="warning")
+            self._cancel_grace()
+            assert self.loop is not None
+            self._grace = self.loop.call_later(s.config.live.pause_grace_s, self._pause_for_away, s)
+        else:
+            self._cancel_grace()
+            self.note("participant back")
+            if self._paused_for_away and s.snapshot.state == "paused":
+                s.resume("participant back")
+            self._paused_for_away = False
+
+    def _pause_for_away(self, s: LiveSession) -> None:
+        self._grace = None
+        if s is self.session and self.presence.away and s.snapshot.state == "running":
+            s.pause(f"participant away: {', '.join(self.presence.reasons())}")
+            self._paused_for_away = True
+
+    # ------------------------------------------------------------------ viser clients
+    def _view_connect(self, client) -> None:
+        role = self.presence.view_connect(client.client_id)
+        self.participant.add_client(client, role)
+        self.note(f"participant view: browser {client.client_id} connected as {role}")
+        if (
+            role == "participant"
+            and self.opts.autostart
+            and not self._autostarted
+            and not self.active
+            and self.session is None
+        ):
+            self._autostarted = True
+            self.start(self.default_settings())
+
+    def _view_disconnect(self, client) -> None:
+        role = self.presence.view_disconnect(client.client_id)
+        self.participant.remove_client(client.client_id)
+        if role is not None:
+            self.note(f"participant view: browser {client.client_id} ({role}) disconnected")
+
+    def _on_slider(self, value: float, cid: int) -> None:
+        """viser's thread pool: the participant's slider pushes, watchers are ignored."""
+        hub = self.hub
+        if self.presence.is_participant_view(cid):
+            if hub is not None:
+                hub.push(value, "slider")
+        elif ("view", cid) not in self._ignored:
+            self._ignored.add(("view", cid))
+            self.post(lambda: self.note(f"slider of watcher browser {cid} ignored"))
+
+    # ------------------------------------------------------------------ side server
+    def _socket_connect(self, cid: int) -> str:
+        role = self.presence.socket_connect(cid)
+        self.sockets[cid] = {"role": role, "t": time.perf_counter()}
+        self.note(f"wrapper page: socket {cid} connected as {role}")
+        return role
+
+    def _socket_disconnect(self, cid: int) -> None:
+        info = self.sockets.pop(cid, {})
+        self.presence.socket_disconnect(cid)
+        self.note(f"wrapper page: socket {cid} ({info.get('role', '?')}) disconnected")
+
+    def _socket_message(self, cid: int, msg: dict, t_rx: float) -> None:
+        info = self.sockets.setdefault(cid, {"role": "?"})
+        kind = msg["type"]
+        info["t"] = t_rx
+        if kind == "visibility":
+            self.presence.visibility(cid, msg["hidden"])
+            info["hidden"] = msg["hidden"]
+            return
+        if kind == "hello":
+            info["page"] = str(msg.get("page", ""))[:32]
+            return
+        if kind == "gamepad":
+            axes = msg.get("axes", [])
+            info.update(pad=str(msg.get("id", ""))[:40], axes=axes, buttons=msg.get("buttons"))
+            value, device = (axes[0] if axes else None), "gamepad"
+        else:  # keys
+            value, device = msg.get("value"), "keyboard"
+            info["keys"] = value
+        hub = self.hub
+        if self.presence.is_participant_socket(cid):
+            if hub is not None:
+                hub.push(value, device, t_rx)
+        elif ("socket", cid) not in self._ignored:
+            self._ignored.add(("socket", cid))
+            self.note(f"{device} input from watcher socket {cid} ignored")
+
+    def _socket_malformed(self, cid: int, why: str) -> None:
+        self.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")
+
+    # ------------------------------------------------------------------ display
+    async def _display(self) -> None:
+        frames = 0
+        last_k = -1
+        while True:
+            s = self.session
+            t0 = s.loop.t0 if s is not None else None
+            if s is None or t0 is None or s.snapshot.state not in ("running", "paused"):
+                await asyncio.sleep(0.2)
+                self._refresh_status()
+                continue
+            period = s.loop.period
+            now = time.perf_counter()
+            nxt = t0 + (math.floor((now - t0) / period) + 0.5) * period
+            if nxt <= now + 1e-4:
+                nxt += period
+            await asyncio.sleep(nxt - now)
+            snap = s.snapshot
+            if snap.state == "paused":
+                self.participant.show_screen("away" if self._paused_for_away else "paused")
+            elif snap.state == "running":
+                self.participant.show_screen(None)
+            if snap.k != last_k:
+                last_k = snap.k
+                self.participant.update(snap)
+                self.console.history.add(snap)
+            frames += 1
+            if frames % PLOT_EVERY == 0:
+                self.console.update_plots()
+            if frames % STATUS_EVERY == 3:
+                self._refresh_status()
+
+    def _refresh_status(self) -> None:
+        if not hasattr(self, "console"):
+            return
+        s, st = self.session, self.settings
+        if s is not None and self.active:
+            snap = s.snapshot
+            state = "countdown" if self.phase == "countdown" else snap.state
+            who = "simulated participant (pilot)" if st and st.simulated else "person"
+            self.console.set_state(
+                f"**{state}** · {st.label if st else ''} · {who} · condition"
+                f" {s.config.controller.mode} · device {st.device if st else ''}\n\n"
+                f"t = {snap.t:6.1f} / {s.duration_s:g} s · tick {snap.k}\n\nLog: `{s.path}`"
+            )
+        p = self.presence.describe()
+        lines = [
+            f"**{'AWAY: ' + ', '.join(p['reasons']) if p['away'] else 'present'}**",
+            "",
+            f"- view: participant browser {p['view_participant']},"
+            f" watchers {p['view_watchers'] or 'none'}",
+            f"- wrapper page socket: participant {p['socket_participant']},"
+            f" watchers {p['socket_watchers'] or 'none'}, hidden {p['hidden']}",
+        ]
+        hub = self.hub
+        if hub is not None and hub.last_sample is not None:
+            smp = hub.last_sample
+            raw = smp.raw if isinstance(smp.raw, int | float) else repr(smp.raw)[:20]
+            age = f"{smp.age_s * 1e3:.0f} ms" if smp.age_s is not None else "-"
+            lines.append(
+                f"- input {smp.device}: raw {raw}, u_h {smp.u_h:+.3f}, age {age},"
+                f" flags {', '.join(sorted(smp.flags)) or 'none'}"
+            )
+            c = hub.mailbox.counts()
+            lines.append(
+                f"- pushes: {c['accepted']} accepted, {c['invalid']} invalid,"
+                f" {c['nonfinite']} non-finite"
+            )
+            lat = hub.latency_ms()[-250:]
+            if len(lat):
+                lines.append(
+                    f"- input latency (arrival to tick): p50 {np.median(lat):.1f} ms,"
+                    f" p99 {np.percentile(lat, 99):.1f} ms"
+                )
+        if self.notes:
+            lines += ["", "Recent:", *[f"- {n}" for n in list(self.notes)[-6:]]]
+        self.console.set_status("\n".join(lines))
+        dev = []
+        now = time.perf_counter()
+        for cid, info in sorted(self.sockets.items()):
+            axes = info.get("axes")
+            ax = (
+                ", ".join(f"{a:+.2f}" if isinstance(a, int | float) else "bad" for a in axes)
+                if axes
+                else "-"
+            )
+            dev.append(
+                f"- socket {cid} ({info.get('role')}): gamepad {info.get('pad', 'none')};"
+                f" axes [{ax}]; keys {info.get('keys', 0)};"
+                f" last message {1e3 * (now - info.get('t', now)):.0f} ms ago"
+            )
+        self.console.set_device_test("\n".join(dev) or "No wrapper page connected.")
+
+    # ------------------------------------------------------------------ threads (tests, bench)
+    def run_in_thread(self, *, timeout: float = 20.0) -> threading.Thread:
+        """Serve on a background thread with its own loop; returns once the servers are up."""
+        err: list[BaseException] = []
+
+        def main() -> None:
+            try:
+                asyncio.run(self.run())
+            except BaseException as e:  # surfaced to the caller below
+                err.append(e)
+                self.ready.set()
+
+        th = threading.Thread(target=main, name="hitl-serve", daemon=True)
+        th.start()
+        if not self.ready.wait(timeout):
+            raise HitlError(f"serve did not start within {timeout} s")
+        if err:
+            raise err[0]
+        return th
+
+    def call(self, fn: Callable[[], object], timeout: float = 10.0) -> object:
+        """Run ``fn`` on the app's loop from another thread and return its result."""
+        assert self.loop is not None
+
+        async def wrap():
+            return fn()
+
+        return asyncio.run_coroutine_threadsafe(wrap(), self.loop).result(timeout)
+
+
+def _track_of(cfg: SessionConfig):
+    from hitl_app.sim.track import build_track
+
+    return build_track(cfg.scenario, cfg.seed)
+
+
+def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
+    """Run ``hitl-app serve`` in the foreground until Ctrl-C or SIGTERM."""
+    import signal
+
+    app = ServeApp(opts)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, app.request_stop, f"stopped by {sig.name}")
+            except (NotImplementedError, RuntimeError):
+                pass
+        task = asyncio.create_task(app.run())
+        while not app.ready.is_set() and not task.done():
+            await asyncio.sleep(0.05)
+        if not task.done():
+            u = app.urls
+            echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
+            echo(f"console      {u['console']}")
+            echo(f"sessions     {app.sessions_dir.resolve()}")
+            if opts.autostart:
+                echo("a session starts when the participant's page connects; Ctrl-C stops")
+        await task
+
+    asyncio.run(main())
+    for r in app.results:
+        echo(f"session {r.reason}: {r.ticks} ticks -> {r.path}")
+    return 0

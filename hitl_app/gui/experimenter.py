@@ -1,0 +1,307 @@
+"""The experimenter's console: a second viser server (localhost only by default).
+
+Panels, top to bottom:
+
+- **Session**: participant id, study, preset, scenario, condition (adaptive | fixed), duration,
+  input device, who steers (the person, or the simulated participant for a pilot), block
+  (practice | trial n of N); Start, Pause, Resume, Abort, Break screen; the session's state
+  and log path.
+- **Participant**: the participant's browsers (viser view, wrapper page, watchers), away
+  state, the input as the loop reads it (device, raw, u_h, flags, age), push counts.
+- **Device test**: the live gamepad axes and buttons and the arrow keys, whatever the active
+  device.
+- **Live plots** (uPlot, refreshed a few times a second, not every tick): d_m, u_h, u_a;
+  K_h_hat against K_a; Q_h_hat; closed-loop eigenvalue real parts; loop jitter and compute.
+- **Recorded sessions**: the log files in the sessions folder, newest first, with paths.
+
+Buttons only post intents to the app on its asyncio loop (``post``); the console computes
+nothing of the controller, it plots :class:`~hitl_app.session.runtime.Snapshot` values.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import viser
+
+from hitl_app.config import preset_names
+from hitl_app.session.runtime import Snapshot
+
+__all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
+
+PLOT_WINDOW_S = 30.0
+_COLOURS = ("#4c9be8", "#e8834c", "#5ac86e", "#c85ab4", "#e8d44c", "#8c8c8c")
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """What the experimenter chose for the next session."""
+
+    participant: str
+    study: str
+    preset: str
+    scenario: str
+    condition: str
+    duration_s: float | None
+    device: str
+    simulated: bool
+    block: str  # "practice" or "trial"
+    trial: int
+    trials: int
+
+    @property
+    def label(self) -> str:
+        return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
+
+    @property
+    def session_id(self) -> str:
+        return "practice" if self.block == "practice" else f"trial{self.trial}"
+
+
+class ConsoleActions(Protocol):
+    """What the console can ask of the app (called on the app's loop)."""
+
+    def start(self, settings: SessionSettings) -> None: ...
+    def pause(self) -> None: ...
+    def resume(self) -> None: ...
+    def abort(self) -> None: ...
+    def show_break(self) -> None: ...
+
+
+class History:
+    """The last ``PLOT_WINDOW_S`` of snapshots as columns for the plots (one thread)."""
+
+    FIELDS = (
+        ["t", "d_m", "u_h", "u_a"]
+        + [f"K_h_hat{i}" for i in range(3)]
+        + [f"K_a{i}" for i in range(3)]
+        + [f"Q_h_hat{i}" for i in range(3)]
+        + [f"eig{i}" for i in range(3)]
+        + ["jitter_ms", "compute_ms"]
+    )
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.data = np.full((capacity, len(self.FIELDS)), np.nan)
+        self.n = 0
+        self.last_k = -1
+
+    def clear(self) -> None:
+        self.n = 0
+        self.last_k = -1
+
+    def add(self, s: Snapshot) -> None:
+        if s.k == self.last_k:
+            return
+        self.last_k = s.k
+
+        def three(v: tuple) -> list[float]:
+            v = list(v)[:3]
+            return v + [math.nan] * (3 - len(v))
+
+        row = [s.t, s.x[0] if s.x else math.nan, s.u_h, s.u_a]
+        row += three(s.K_h_hat) + three(s.K_a) + three(s.q_h_hat) + three(s.eig_real)
+        row += [s.jitter_ms, s.compute_ms]
+        self.data[self.n % self.capacity] = row
+        self.n += 1
+
+    def columns(self, *names: str) -> tuple[np.ndarray, ...]:
+        """Oldest-first columns, rows where every named column is finite."""
+        m = min(self.n, self.capacity)
+        idx = np.arange(self.n - m, self.n) % self.capacity
+        cols = [self.FIELDS.index(n) for n in names]
+        block = self.data[idx][:, cols]
+        ok = np.all(np.isfinite(block), axis=1)
+        block = block[ok]
+        return tuple(np.ascontiguousarray(block[:, j]) for j in range(block.shape[1]))
+
+
+def _series(labels: list[str]) -> tuple[dict, ...]:
+    out: list[dict] = [{"label": "t [s]"}]
+    for i, lab in enumerate(labels):
+        dash = [6, 4] if lab.startswith("K_a") else None
+        s: dict[str, Any] = {"label": lab, "stroke": _COLOURS[i % 3 if dash else i], "width": 1.5}
+        if dash:
+            s["dash"] = dash
+        out.append(s)
+    return tuple(out)
+
+
+# plot title -> (column names, labels)
+PLOTS: dict[str, tuple[list[str], list[str]]] = {
+    "deviation and inputs": (["d_m", "u_h", "u_a"], ["d_m [m]", "u_h", "u_a"]),
+    "K_h_hat (solid) vs K_a (dashed)": (
+        [f"K_h_hat{i}" for i in range(3)] + [f"K_a{i}" for i in range(3)],
+        ["K_h_hat d_m", "K_h_hat d_v", "K_h_hat psi", "K_a d_m", "K_a d_v", "K_a psi"],
+    ),
+    "Q_h_hat (diagonal)": ([f"Q_h_hat{i}" for i in range(3)], ["q d_m", "q d_v", "q psi"]),
+    "closed-loop Re(eig) [1/s]": ([f"eig{i}" for i in range(3)], ["eig 1", "eig 2", "eig 3"]),
+    "loop timing [ms]": (["jitter_ms", "compute_ms"], ["jitter", "compute"]),
+}
+
+
+class ExperimenterConsole:
+    """Widgets of the console and their refresh (see the module docstring).
+
+    Parameters
+    ----------
+    server : viser.ViserServer
+    actions : ConsoleActions
+        Called on the app's loop through ``post``.
+    post : callable (fn) -> None
+        Runs ``fn`` on the app's asyncio loop (``loop.call_soon_threadsafe``).
+    sessions_dir : Path
+    defaults : dict
+        Initial values: ``participant``, ``study``, ``preset``, ``duration_s``, ``device``.
+    rate_hz : float, optional
+        Tick rate, for the plot buffer size.
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        *,
+        actions: ConsoleActions,
+        post: Callable[[Callable[[], None]], None],
+        sessions_dir: Path,
+        defaults: dict,
+        rate_hz: float = 25.0,
+    ) -> None:
+        self.server = server
+        self.actions = actions
+        self.post = post
+        self.sessions_dir = Path(sessions_dir)
+        self.history = History(int(PLOT_WINDOW_S * rate_hz))
+        gui = server.gui
+        gui.configure_theme(
+            show_share_button=False,
+            show_logo=False,
+            control_layout="fixed",
+            control_width="large",
+            dark_mode=False,
+        )
+        gui.set_panel_label("hitl_app console")
+        names = preset_names()
+        preset = defaults.get("preset", "paper")
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Session"):
+            self.participant = gui.add_text("Participant id", defaults.get("participant", "P01"))
+            self.study = gui.add_text("Study", defaults.get("study", "adhoc"))
+            self.preset = gui.add_dropdown("Preset", names, initial_value=preset)
+            self.scenario = gui.add_dropdown("Scenario", names, initial_value=preset)
+            self.condition = gui.add_dropdown(
+                "Condition", ("adaptive", "fixed"), initial_value=defaults.get("mode", "adaptive")
+            )
+            self.duration = gui.add_number(
+                "Duration (s)", float(defaults.get("duration_s", 120.0)), min=1.0, step=1.0
+            )
+            self.device = gui.add_dropdown(
+                "Input device",
+                ("slider", "gamepad", "keyboard"),
+                initial_value=defaults.get("device", "slider"),
+            )
+            self.who = gui.add_dropdown(
+                "Who steers", ("person", "simulated (pilot)"), initial_value="person"
+            )
+            self.block = gui.add_dropdown("Block", ("practice", "trial"), initial_value="trial")
+            self.trial = gui.add_number("Trial n", 1, min=1, step=1)
+            self.trials = gui.add_number("of N", 1, min=1, step=1)
+            self.start_btn = gui.add_button("Start", color="green")
+            self.pause_btn = gui.add_button("Pause")
+            self.resume_btn = gui.add_button("Resume")
+            self.abort_btn = gui.add_button("Abort", color="red")
+            self.break_btn = gui.add_button("Break screen")
+            self.state = gui.add_markdown("No session yet.")
+            self.status = gui.add_markdown("No browser connected.")
+        with tabs.add_tab("Device test"):
+            self.device_test = gui.add_markdown("No gamepad or key messages yet.")
+        with tabs.add_tab("Live plots"):
+            self.plots = {}
+            for title, (cols, labels) in PLOTS.items():
+                empty = tuple(np.zeros(0) for _ in range(len(cols) + 1))
+                self.plots[title] = gui.add_uplot(
+                    empty,
+                    _series(labels),
+                    title=title,
+                    scales={"x": {"time": False}},
+                    aspect=2.2,
+                )
+        with tabs.add_tab("Recorded sessions"):
+            self.refresh_btn = gui.add_button("Refresh list")
+            self.sessions = gui.add_markdown("")
+        self._wire()
+        self.refresh_sessions()
+
+    # ------------------------------------------------------------------ intents
+    def settings(self) -> SessionSettings:
+        """The form's values (read on any thread)."""
+        dur = float(self.duration.value)
+        return SessionSettings(
+            participant=str(self.participant.value).strip() or "P00",
+            study=str(self.study.value).strip() or "adhoc",
+            preset=str(self.preset.value),
+            scenario=str(self.scenario.value),
+            condition=str(self.condition.value),
+            duration_s=dur if math.isfinite(dur) and dur > 0 else None,
+            device=str(self.device.value),
+            simulated=str(self.who.value).startswith("simulated"),
+            block=str(self.block.value),
+            trial=max(int(self.trial.value), 1),
+            trials=max(int(self.trials.value), 1),
+        )
+
+    def _wire(self) -> None:
+        a, post = self.actions, self.post
+
+        def start(_) -> None:
+            st = self.settings()
+            post(lambda: a.start(st))
+
+        self.start_btn.on_click(start)
+        self.pause_btn.on_click(lambda _: post(a.pause))
+        self.resume_btn.on_click(lambda _: post(a.resume))
+        self.abort_btn.on_click(lambda _: post(a.abort))
+        self.break_btn.on_click(lambda _: post(a.show_break))
+        self.refresh_btn.on_click(lambda _: self.refresh_sessions())
+
+    # ------------------------------------------------------------------ refresh
+    def set_state(self, text: str) -> None:
+        if self.state.content != text:
+            self.state.content = text
+
+    def set_status(self, text: str) -> None:
+        if self.status.content != text:
+            self.status.content = text
+
+    def set_device_test(self, text: str) -> None:
+        if self.device_test.content != text:
+            self.device_test.content = text
+
+    def update_plots(self) -> None:
+        """Send the plot window (call a few times a second)."""
+        for title, (cols, _) in PLOTS.items():
+            data = self.history.columns("t", *cols)
+            if len(data[0]) >= 2:
+                self.plots[title].data = data
+
+    def refresh_sessions(self) -> None:
+        """List the session logs, newest first, with their paths."""
+        d = self.sessions_dir
+        files = sorted(d.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True)
+        if not files:
+            self.sessions.content = f"No session logs in `{d.resolve()}` yet."
+            return
+        rows = [f"{len(files)} log(s) in `{d.resolve()}`:", ""]
+        for p in files[:40]:
+            st = p.stat()
+            when = time.strftime("%Y-%m-%d %H:%M", time.localtime(st.st_mtime))
+            rows.append(f"- `{p.resolve()}` ({st.st_size / 1024:.0f} KiB, {when})")
+        if len(files) > 40:
+            rows.append(f"- ... and {len(files) - 40} older")
+        self.sessions.content = "\n".join(rows)

@@ -1,0 +1,133 @@
+"""The participant's input as the session reads it: one active device, neutral while away.
+
+Every device (the viser slider, a gamepad and the arrow keys over the side server's
+websocket) pushes into one :class:`InputHub` from whatever thread it runs on. Only the
+session's active device (``InputConfig.device``) reaches the plant, through a
+:class:`~hitl_app.session.inputs.LatestValueInput` that validates, shapes and flags every
+value; the others are only kept for the console's device test. While the participant is away
+(page closed, tab hidden) the hub reads as the neutral input 0 with the flags ``away`` and
+``neutral``, so the log shows why.
+
+The hub also measures the input latency: for each accepted value, the time from its arrival
+at the server (``t_received``) to the tick that first reads it.
+
+Shaping per device (see :func:`hitl_app.session.inputs.shape_input`):
+
+============  ===========================================================================
+slider        dead zone, gain, ``u_max`` and full scale from ``InputConfig``; held value
+gamepad       the same, axis 0; stale after ``stale_after_s`` (0.25 s when unset)
+keyboard      raw -1, 0 or +1 (left, none, right) times ``keyboard_step``, clamped to u_max
+============  ===========================================================================
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from hitl_app.config import InputConfig
+from hitl_app.session.inputs import InputSample, LatestValueInput
+
+__all__ = ["DEVICES", "GAMEPAD_STALE_S", "InputHub"]
+
+DEVICES = ("slider", "gamepad", "keyboard")
+GAMEPAD_STALE_S = 0.25  # a streaming gamepad that stops sending reads as neutral after this
+
+
+def make_mailbox(cfg: InputConfig, clock: Callable[[], float]) -> LatestValueInput:
+    """The :class:`LatestValueInput` of the active device, shaped as the module table says."""
+    if cfg.device == "keyboard":
+        return LatestValueInput(
+            gain=cfg.keyboard_step, u_max=cfg.u_max, device="keyboard", clock=clock
+        )
+    stale = cfg.stale_after_s
+    if cfg.device == "gamepad" and stale is None:
+        stale = GAMEPAD_STALE_S
+    return LatestValueInput(
+        dead_zone=cfg.dead_zone,
+        gain=cfg.gain,
+        u_max=cfg.u_max,
+        full_scale=cfg.full_scale,
+        stale_after_s=stale,
+        device=cfg.device,
+        clock=clock,
+    )
+
+
+class InputHub:
+    """Input source of a session with a person (:class:`~hitl_app.session.inputs.InputSource`).
+
+    Parameters
+    ----------
+    cfg : InputConfig
+        The session's input settings; ``cfg.device`` is the active device.
+    clock : callable () -> float, optional
+        Time base of ``t_received``; the loop clock's (:func:`time.perf_counter`).
+    """
+
+    def __init__(self, cfg: InputConfig, *, clock: Callable[[], float] = time.perf_counter) -> None:
+        if cfg.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES} for a person, got {cfg.device!r}")
+        self.cfg = cfg
+        self.device = cfg.device
+        self.mailbox = make_mailbox(cfg, clock)
+        self._clock = clock
+        self.away = False
+        self._rx_lock = threading.Lock()
+        self._last_rx: float | None = None  # arrival time of the newest accepted value
+        self._seen_rx: float | None = None
+        self.latency_s: deque[float] = deque(maxlen=100_000)
+        self.last_sample: InputSample | None = None
+        self.latest_by_device: dict[str, tuple[object, float]] = {}
+
+    # ------------------------------------------------------------------ producers
+    def push(self, value: object, device: str, t_received: float | None = None) -> bool:
+        """Offer a value from ``device`` (any thread). Returns whether it reaches the plant."""
+        t = self._clock() if t_received is None else float(t_received)
+        self.latest_by_device[device] = (value, t)
+        if device != self.device:
+            return False
+        ok = self.mailbox.push(value, device, t)
+        if ok:
+            with self._rx_lock:
+                self._last_rx = t
+        return ok
+
+    def set_away(self, away: bool) -> None:
+        """Count the input as neutral (True) or live again (False); any thread."""
+        self.away = bool(away)
+
+    # ------------------------------------------------------------------ the loop
+    def read(self, t: float, x: np.ndarray | None = None) -> InputSample:
+        """The active device's shaped latest value at loop time ``t`` (s); neutral if away."""
+        sample = self.mailbox.read(t, x)
+        rx = self._last_rx
+        if rx is not None and rx != self._seen_rx:
+            self._seen_rx = rx
+            self.latency_s.append(max(t - rx, 0.0))
+        if self.away:
+            sample = InputSample(
+                0.0, sample.device, sample.raw, sample.flags | {"away", "neutral"}, sample.age_s
+            )
+        self.last_sample = sample
+        return sample
+
+    # ------------------------------------------------------------------ reporting
+    def latency_ms(self) -> np.ndarray:
+        """Arrival-to-read latencies of the accepted values so far, ms, shape (n,)."""
+        return np.array(self.latency_s) * 1e3
+
+    def describe(self) -> dict[str, Any]:
+        """Settings for the session log: device, shaping, staleness."""
+        d = self.mailbox.describe()
+        d["kind"] = "person"
+        if self.device == "keyboard":
+            d["keyboard_step"] = self.cfg.keyboard_step
+        if self.device == "gamepad":
+            d["axis"] = 0
+        return d
