@@ -131,9 +131,24 @@ def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
     """A real ``hitl-app run`` killed with SIGKILL: every tick but the last second survives."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hitl_app", "run", "--participant", "sim", "--preset", "paper",
-         "--duration", "120", "--sessions", str(tmp_path)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True,
+        [
+            sys.executable,
+            "-m",
+            "hitl_app",
+            "run",
+            "--participant",
+            "sim",
+            "--preset",
+            "paper",
+            "--duration",
+            "120",
+            "--sessions",
+            str(tmp_path),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        text=True,
     )
     try:
         line = proc.stdout.readline()
@@ -146,7 +161,7 @@ def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    path = Path(line[len("logging to "):].strip())
+    path = Path(line[len("logging to ") :].strip())
     expected = (t_killed - t_started) * 25
     data = read_session(path)
     assert data.crashed and data.metadata["participant"] == "SIM01"
@@ -166,7 +181,9 @@ def test_replay_cli_json_and_clear_errors(tmp_path):
     _, result = run_session(short(), tmp_path, duration=2.0)
     out = subprocess.run(
         [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--json"],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
@@ -177,12 +194,113 @@ def test_replay_cli_json_and_clear_errors(tmp_path):
     for path, words in ((foreign, "not an MCAP"), (tmp_path / "missing.mcap", "no such file")):
         out = subprocess.run(
             [sys.executable, "-m", "hitl_app", "replay", str(path)],
-            capture_output=True, text=True, timeout=60,
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
         assert out.returncode == 2 and words in out.stderr
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
     bad = subprocess.run(
         [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--set", "controller.x=1"],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert bad.returncode == 2 and "controller.x" in bad.stderr
+
+
+def test_input_loss_and_return_are_events(tmp_path):
+    cfg = short()
+    clock = FakeClock()
+    device = LatestValueInput(device="gamepad", stale_after_s=0.2, clock=clock.now)
+    for i in range(10):  # a gamepad streaming for 0.4 s, silent for a second, back again
+        clock.call_at(0.04 * i, lambda: device.push(0.3, "gamepad"))
+        clock.call_at(1.4 + 0.04 * i, lambda: device.push(-0.3, "gamepad"))
+    _, result = run_session(cfg, tmp_path, source=device, clock=clock, duration=2.5)
+    data = read_session(result.path)
+    events = [(m["t"], m["message"]) for m in data.messages["/events"]]
+    lost = [t for t, msg in events if msg.startswith("input lost: gamepad")]
+    back = [t for t, msg in events if msg.startswith("input back: gamepad")]
+    # lost 0.2 s after each burst ends (0.36 s and 1.76 s), back when the second starts
+    assert len(lost) == 2 and len(back) == 1
+    assert 0.5 <= lost[0] <= 0.7 and 1.35 <= back[0] <= 1.5 and 1.9 <= lost[1] <= 2.1
+    raw = data.messages["/input/raw"]
+    stale = [m["u_h"] for m in raw if "stale" in m["flags"]]
+    assert stale and all(u == 0.0 for u in stale)  # neutral while lost
+
+
+def test_simulate_cli_writes_summary_figures_and_logs(tmp_path):
+    out = tmp_path / "sim"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hitl_app",
+            "simulate",
+            "--scenario",
+            "paper",
+            "--out",
+            str(out),
+            "--seed",
+            "3",
+            "--set",
+            "scenario.duration_s=20",
+            "--set",
+            'human.schedule=[{"t_s": 10.0, "Q_h": [0.5, 0.2, 0.2]}]',
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == "paper" and summary["seed"] == 3
+    assert set(summary["modes"]) == {"adaptive", "fixed", "oracle"}
+    keys = {
+        "rmse",
+        "rmse_before",
+        "rmse_after",
+        "J_g",
+        "adaptations_accepted",
+        "adaptations_rejected",
+        "settle_s",
+        "max_eig_real",
+        "wall_s",
+        "log",
+    }
+    for mode, s in summary["modes"].items():
+        assert keys <= set(s), mode
+        assert Path(s["log"]).is_file() and read_session(s["log"]).end["reason"] == "completed"
+        assert s["max_eig_real"] < 0
+    assert summary["modes"]["fixed"]["adaptations_accepted"] == 0
+    assert summary["modes"]["adaptive"]["adaptations_accepted"] >= 15
+    for png in (
+        "trajectories",
+        "human_gains",
+        "automation_gains",
+        "automation_cost",
+        "eigenvalues",
+    ):
+        data = (out / f"{png}.png").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    # the same call again never overwrites: a new folder
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hitl_app",
+            "simulate",
+            "--out",
+            str(out),
+            "--modes",
+            "fixed",
+            "--set",
+            "scenario.duration_s=5",
+            "--no-figures",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert again.returncode == 0, again.stderr
+    assert json.loads((out / "summary.json").read_text())["seed"] == 3

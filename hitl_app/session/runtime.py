@@ -37,6 +37,8 @@ from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator, world_pose
 from hitl_app.sim.track import build_track
 
+_LOST_FLAGS = frozenset({"stale", "no_input"})
+
 
 class SimulatedParticipant:
     """The optimal LQ participant as an input source of a live session."""
@@ -172,6 +174,8 @@ class LiveSession:
         self.reason = "completed"
         self._lock = threading.Lock()
         self._last_compute = 0.0
+        self._had_input = False
+        self._input_lost = False
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -236,6 +240,7 @@ class LiveSession:
             self._take_in(result, compute_s, k)
         sample = self.source.read(self.clock.now(), x)
         u_h = sample.u_h
+        self._watch_input(t, sample)
         step = self.controller.step(k, t, x, u_h, adapt=False, eig=True)
         if self.controller.due(k):
             job = self.controller.job(k, t)
@@ -300,6 +305,22 @@ class LiveSession:
         if self.k >= self.total_ticks:
             self.loop.stop()
         self._last_compute = time.perf_counter() - c0
+
+    def _watch_input(self, t: float, sample: InputSample) -> None:
+        """Log the moments the participant's input is lost (stale, gone) and comes back."""
+        lost = bool(_LOST_FLAGS & set(sample.flags))
+        if not lost:
+            self._had_input = True
+        if lost and self._had_input and not self._input_lost:
+            self._input_lost = True
+            self.recorder.event(
+                t,
+                f"input lost: {sample.device} ({', '.join(sorted(sample.flags))})",
+                level="warning",
+            )
+        elif not lost and self._input_lost:
+            self._input_lost = False
+            self.recorder.event(t, f"input back: {sample.device}")
 
     def _note_cost(self, compute_s: float) -> None:
         ms = compute_s * 1e3
