@@ -1,0 +1,146 @@
+"""The GUI's logic without a browser: protocol, presence, input hub, side server."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+
+import pytest
+import websockets
+
+from hitl_app.config import InputConfig
+from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
+from hitl_app.gui.hub import GAMEPAD_STALE_S, InputHub
+from hitl_app.gui.presence import Presence
+
+
+# --------------------------------------------------------------------------- protocol
+@pytest.mark.parametrize(
+    "text",
+    [
+        "not json",
+        "[1, 2]",
+        '{"type": "nope"}',
+        '{"axes": [0.1]}',
+        '{"type": "gamepad", "axes": 0.5}',
+        '{"type": "gamepad", "axes": [' + ",".join(["0"] * 40) + "]}",
+        '{"type": "visibility", "hidden": "yes"}',
+        '{"type": "keys"}',
+        "x" * 5000,
+    ],
+)
+def test_malformed_messages_are_refused(text):
+    with pytest.raises(MalformedMessage):
+        parse_message(text)
+
+
+def test_bad_values_are_not_malformed():
+    # a NaN, a string or a huge number is the input's business (dropped and flagged there)
+    for axes in ("[NaN]", '["0.5"]', "[1e308]", "[null]"):
+        assert parse_message('{"type": "gamepad", "axes": ' + axes + "}")["type"] == "gamepad"
+
+
+def test_static_files_are_found():
+    d = static_dir()
+    assert (d / "gamepad.js").is_file()
+    assert 'allow="gamepad' in (d / "participant.html").read_text()
+
+
+# --------------------------------------------------------------------------- presence
+def test_first_browser_is_the_participant_and_reload_gets_the_role_back():
+    changes = []
+    p = Presence(lambda away, why: changes.append((away, tuple(why))))
+    assert p.away and p.reasons() == ["page closed"]
+    assert p.view_connect(1) == "participant"
+    assert p.view_connect(2) == "watcher"
+    assert changes == [(False, ())]
+    p.view_disconnect(1)
+    assert changes[-1] == (True, ("page closed",))
+    assert p.view.participant is None and p.view.watchers == {2}  # no takeover by a watcher
+    assert p.view_connect(3) == "participant"
+    assert not p.away
+
+
+def test_hidden_tab_and_lost_controller_page_count_as_away():
+    p = Presence(needs_websocket=True)
+    p.view_connect(1)
+    assert p.reasons() == ["controller page closed"]
+    p.socket_connect(7)
+    assert not p.away
+    p.visibility(8, True)  # a watcher's tab: ignored
+    assert not p.away
+    p.visibility(7, True)
+    assert p.reasons() == ["tab hidden"]
+    p.visibility(7, False)
+    p.socket_disconnect(7)
+    assert p.reasons() == ["controller page closed"]
+
+
+# --------------------------------------------------------------------------- input hub
+def test_hub_takes_the_active_device_only_and_is_neutral_while_away():
+    now = [10.0]
+    hub = InputHub(InputConfig(device="gamepad", dead_zone=0.1, gain=2.0), clock=lambda: now[0])
+    assert hub.mailbox.stale_after_s == GAMEPAD_STALE_S
+    assert not hub.push(0.9, "slider")
+    assert hub.push(0.55, "gamepad", 9.99)
+    s = hub.read(10.0)
+    assert s.device == "gamepad" and s.u_h == pytest.approx(2.0 * (0.55 - 0.1) / 0.9)
+    assert list(hub.latency_s) == [pytest.approx(0.01)]
+    hub.read(10.04)  # same value: no second latency sample
+    assert len(hub.latency_s) == 1
+    hub.set_away(True)
+    s = hub.read(10.05)
+    assert s.u_h == 0.0 and {"away", "neutral"} <= s.flags
+    hub.set_away(False)
+    assert not hub.push(math.nan, "gamepad", 10.06)
+    s = hub.read(10.07)
+    assert "nonfinite" in s.flags and s.u_h != 0.0  # the last good value stays in hand
+
+
+def test_keyboard_is_direction_times_step():
+    hub = InputHub(InputConfig(device="keyboard", keyboard_step=0.7, u_max=5.0))
+    hub.push(-1, "keyboard")
+    assert hub.read(1e9).u_h == pytest.approx(-0.7)
+    hub.push(40, "keyboard")
+    s = hub.read(1e9)
+    assert s.u_h == 5.0 and "clamped" in s.flags
+
+
+# --------------------------------------------------------------------------- side server
+def test_side_server_checks_origin_and_closes_only_the_malformed_socket():
+    got, bad = [], []
+
+    async def main():
+        side = SideServer(
+            viser_port=lambda: 1234,
+            on_connect=lambda cid: "participant",
+            on_disconnect=lambda cid: None,
+            on_message=lambda cid, msg, t: got.append((cid, msg)),
+            on_malformed=lambda cid, why: bad.append((cid, why)),
+        )
+        port = await side.start("127.0.0.1", 0)
+        url, origin = f"ws://127.0.0.1:{port}/ws", f"http://127.0.0.1:{port}"
+        with pytest.raises(websockets.exceptions.InvalidStatus):
+            async with websockets.connect(url, origin="http://evil.example"):
+                pass
+        async with websockets.connect(url, origin=origin) as good:
+            async with websockets.connect(url, origin=origin) as rogue:
+                await rogue.send("{not json")
+                with pytest.raises(websockets.exceptions.ConnectionClosed) as err:
+                    await asyncio.wait_for(rogue.recv(), 5)
+                assert err.value.rcvd.code == 1008
+            await good.send(json.dumps({"type": "gamepad", "axes": [0.25]}))
+            await asyncio.sleep(0.1)
+            assert len(side.connections) == 1  # the good socket is still open
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        writer.write(b"GET /config.json HTTP/1.1\r\nHost: x\r\n\r\n")
+        body = (await reader.read()).decode()
+        writer.close()
+        await side.stop()
+        return body
+
+    body = asyncio.run(main())
+    assert '"viser_port": 1234' in body
+    assert bad and bad[0][1] == "not valid JSON"
+    assert got and got[-1][1]["axes"] == [0.25]
