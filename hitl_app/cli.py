@@ -147,6 +147,7 @@ def cmd_run(args) -> int:
         session=args.session,
         condition=args.condition,
         duration_s=args.duration,
+        on_tick=(lambda snap: print(f"tick {snap.k}", flush=True)) if args.heartbeat else None,
     )
     print(f"logging to {session.path}", flush=True)
     result = run_live(session)
@@ -266,6 +267,9 @@ def _register_session_commands(sub) -> None:
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument(
+        "--heartbeat", action="store_true", help="print 'tick N' after every tick (supervision)"
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="re-run estimation, identification and design from a log")

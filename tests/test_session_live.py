@@ -129,6 +129,8 @@ def test_pause_stops_the_plant_and_is_logged(tmp_path):
 
 def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
     """A real ``hitl-app run`` killed with SIGKILL: every tick but the last second survives."""
+    import threading
+
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [
@@ -144,31 +146,41 @@ def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
             "120",
             "--sessions",
             str(tmp_path),
+            "--heartbeat",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         env=env,
         text=True,
     )
+    seen = {"tick": -1}
+
+    def follow():
+        for line in proc.stdout:
+            if line.startswith("tick "):
+                seen["tick"] = int(line.split()[1])
+
     try:
         line = proc.stdout.readline()
-        t_started = time.monotonic()
         assert line.startswith("logging to "), line + proc.stderr.read()
+        reader = threading.Thread(target=follow, daemon=True)
+        reader.start()
         time.sleep(3.0)
         os.kill(proc.pid, signal.SIGKILL)
-        t_killed = time.monotonic()
         proc.wait(timeout=10)
+        reader.join(timeout=5)
     finally:
         if proc.poll() is None:
             proc.kill()
     path = Path(line[len("logging to ") :].strip())
-    expected = (t_killed - t_started) * 25
+    ran = seen["tick"] + 1  # ticks the child reported done before it died
+    assert ran >= 25
     data = read_session(path)
     assert data.crashed and data.metadata["participant"] == "SIM01"
     assert data.config["scenario"]["name"] == "paper"
     replay = replay_session(path)
     assert replay.crashed and replay.max_abs_diff == 0.0
-    assert expected - 25 - 3 <= replay.ticks <= expected + 3, (replay.ticks, expected)
+    assert ran - 25 <= replay.ticks <= ran + 2, (replay.ticks, ran)
     recovered = recover_session(path)
     with open(recovered, "rb") as f:
         n = sum(1 for _ in make_reader(f).iter_messages())

@@ -108,6 +108,7 @@ class LiveSession:
     duration_s : float, optional; the scenario's duration by default
     clock : Clock, optional (a :class:`~hitl_app.session.loop.FakeClock` in tests)
     extra_metadata : more key-values for the log's metadata record
+    on_tick : callable(Snapshot), optional; called after every tick, on the loop's thread
     """
 
     def __init__(
@@ -123,8 +124,10 @@ class LiveSession:
         duration_s: float | None = None,
         clock: Clock | None = None,
         extra_metadata: dict | None = None,
+        on_tick=None,
     ) -> None:
         self.config = config
+        self.on_tick = on_tick  # called with the Snapshot after every tick (keep it quick)
         self.dt = config.dt
         self.track = build_track(config.scenario, config.seed)
         self.plant = VehicleManipulator.from_config(config)
@@ -302,6 +305,8 @@ class LiveSession:
             compute_ms=self._last_compute * 1e3,
             state=self.snapshot.state,
         )
+        if self.on_tick is not None:
+            self.on_tick(self.snapshot)
         if self.k >= self.total_ticks:
             self.loop.stop()
         self._last_compute = time.perf_counter() - c0
