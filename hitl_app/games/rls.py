@@ -9,21 +9,68 @@ and therefore one covariance ``P`` (n x n)::
     K <- K + e g'
     P <- (P - (P x)(P x)' / (λ + x' P x)) / λ
 
-``P`` is updated in this symmetric form, so it stays symmetric to the last bit. Against
-windup: an update whose regressor has ``|x|^2`` below ``min_excitation`` is skipped (no
-forgetting without information), and ``trace(P)`` is capped at ``max_trace`` (the directions
-that are not excited cannot grow without bound). The memory is about ``1 / (1 - λ)`` samples.
+``P`` is updated in this symmetric form (entry (i, j) and (j, i) are the same floating-point
+operations), so it stays symmetric to the last bit. Against windup: an update whose
+regressor has ``|x|^2`` below ``min_excitation`` is skipped (no forgetting without
+information), and ``trace(P)`` is capped at ``max_trace`` (the directions that are not
+excited cannot grow without bound). The memory is about ``1 / (1 - λ)`` samples.
 
-:func:`rls_update` is the pure update; :class:`RecursiveLeastSquares` is the thin stateful
-wrapper the controller uses.
+The arithmetic runs on plain Python floats: for the 3 x 3 problems of this package that is
+several times faster than numpy's per-call overhead (one update costs about 10 µs), and it is
+the one code path of both :func:`rls_update` (the pure update) and
+:class:`RecursiveLeastSquares` (the thin stateful wrapper the controller uses).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from hitl_app.errors import ShapeError
 from hitl_app.games import _lapack
+
+
+def _step(K, P, x, u, lam, max_trace, min_excitation):
+    """One update on lists: K (m lists of n), P (n lists of n), x (n), u (m).
+
+    Returns (K, P, updated) with new lists, or the inputs unchanged when skipped. Written
+    with plain loops: generator expressions cost more than the arithmetic at this size.
+    """
+    xx = 0.0
+    for v in x:
+        xx += v * v
+    if not (xx >= min_excitation) or xx == math.inf:
+        return K, P, False
+    for v in u:
+        if not math.isfinite(v):
+            return K, P, False
+    Px = []
+    xPx = 0.0
+    for row, xi in zip(P, x, strict=True):
+        acc = 0.0
+        for pij, xj in zip(row, x, strict=True):
+            acc += pij * xj
+        Px.append(acc)
+        xPx += xi * acc
+    denom = lam + xPx
+    g = [v / denom for v in Px]
+    K_new = []
+    for Kr, ur in zip(K, u, strict=True):
+        e = -ur
+        for kj, xj in zip(Kr, x, strict=True):
+            e -= kj * xj
+        K_new.append([kj + e * gj for kj, gj in zip(Kr, g, strict=True)])
+    P_new = []
+    tr = 0.0
+    for i, (row, pxi) in enumerate(zip(P, Px, strict=True)):
+        new_row = [(pij - pxi * pxj / denom) / lam for pij, pxj in zip(row, Px, strict=True)]
+        tr += new_row[i]
+        P_new.append(new_row)
+    if tr > max_trace:
+        s = max_trace / tr
+        P_new = [[v * s for v in row] for row in P_new]
+    return K_new, P_new, True
 
 
 def rls_update(
@@ -53,18 +100,21 @@ def rls_update(
     K_new, P_new : new arrays (the inputs are not modified)
     updated : bool, False when the step was skipped (too little excitation, non-finite data)
     """
-    xx = float(x @ x)
-    if not (xx >= min_excitation) or not np.isfinite(u).all() or xx == np.inf:
+    x_l = [float(v) for v in np.asarray(x, float).ravel()]
+    if not all(math.isfinite(v) for v in x_l):
         return K, P, False
-    Px = P @ x
-    denom = forgetting + float(x @ Px)
-    e = -u - K @ x
-    K_new = K + np.outer(e, Px / denom)
-    P_new = (P - np.outer(Px, Px) / denom) / forgetting
-    tr = float(P_new.trace())
-    if tr > max_trace:
-        P_new *= max_trace / tr
-    return K_new, P_new, True
+    K_l, P_l, ok = _step(
+        np.asarray(K, float).tolist(),
+        np.asarray(P, float).tolist(),
+        x_l,
+        [float(v) for v in np.asarray(u, float).ravel()],
+        forgetting,
+        max_trace,
+        min_excitation,
+    )
+    if not ok:
+        return K, P, False
+    return np.array(K_l), np.array(P_l), True
 
 
 class RecursiveLeastSquares:
@@ -77,7 +127,7 @@ class RecursiveLeastSquares:
     forgetting : float
         λ_f in (0, 1]; the paper uses 0.985.
     initial_covariance : float
-        ``P0 = initial_covariance * I``.
+        ``P0 = initial_covariance * I`` (capped so that trace(P0) <= max_trace).
     max_trace : float
         Cap on ``trace(P)`` (anti-windup).
     min_excitation : float
@@ -105,9 +155,12 @@ class RecursiveLeastSquares:
         self.forgetting = float(forgetting)
         self.max_trace = float(max_trace)
         self.min_excitation = float(min_excitation)
-        self.K = np.zeros((self.m, self.n)) if K0 is None else np.array(K0, float).reshape(m, n)
+        K = np.zeros((self.m, self.n)) if K0 is None else np.array(K0, float).reshape(m, n)
         p0 = min(float(initial_covariance), self.max_trace / self.n)
-        self.P = p0 * np.eye(self.n)
+        self._K = K.tolist()
+        self._P = (p0 * np.eye(self.n)).tolist()
+        self._K_arr: np.ndarray | None = None
+        self._P_arr: np.ndarray | None = None
         self.updates = 0
         self.skipped = 0
 
@@ -119,26 +172,44 @@ class RecursiveLeastSquares:
             raise ShapeError(
                 f"x must have {self.n} and u {self.m} entries, got {x.shape}, {u.shape}"
             )
-        K, P, ok = rls_update(
-            self.K,
-            self.P,
-            x,
-            u,
-            forgetting=self.forgetting,
-            max_trace=self.max_trace,
-            min_excitation=self.min_excitation,
-        )
+        x_l = x.tolist()
+        ok = all(math.isfinite(v) for v in x_l)
         if ok:
-            self.K, self.P = K, P
+            K, P, ok = _step(
+                self._K,
+                self._P,
+                x_l,
+                u.tolist(),
+                self.forgetting,
+                self.max_trace,
+                self.min_excitation,
+            )
+        if ok:
+            self._K, self._P = K, P
+            self._K_arr = self._P_arr = None
             self.updates += 1
         else:
             self.skipped += 1
         return ok
 
     @property
+    def K(self) -> np.ndarray:
+        """The estimate (m x n, u = -K x); a fresh array after each update."""
+        if self._K_arr is None:
+            self._K_arr = np.array(self._K)
+        return self._K_arr
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance (n x n)."""
+        if self._P_arr is None:
+            self._P_arr = np.array(self._P)
+        return self._P_arr
+
+    @property
     def trace(self) -> float:
         """trace(P): falls as the regressor excites the state, rises as it forgets."""
-        return float(self.P.trace())
+        return float(sum(self._P[i][i] for i in range(self.n)))
 
     @property
     def condition(self) -> float:
