@@ -14,12 +14,15 @@ from __future__ import annotations
 import io
 import json
 import math
+import struct
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zstandard
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -160,8 +163,53 @@ class _RawLog:
     truncated: bool = False
 
 
-def _read_indexed(f: io.BufferedReader) -> _RawLog | None:
-    """The records of a finished file through its summary; None if it has none."""
+def _chunk_messages(f: io.BufferedReader, index, wanted: set[int] | None) -> list[Message]:
+    """The messages of one chunk (MCAP spec: Chunk record 0x06, Message record 0x05), parsed
+    with ``struct`` on the decompressed records; about 20x faster than the generic reader,
+    which matters for replay (18,000 messages for 120 s). Other records are skipped."""
+    f.seek(index.chunk_start_offset)
+    blob = f.read(index.chunk_length)
+    if len(blob) != index.chunk_length or blob[0] != 0x06:
+        raise ValueError("not a chunk record")
+    o = 9 + 8 + 8  # opcode, record length, message start and end time
+    uncompressed_size, crc = struct.unpack_from("<QI", blob, o)
+    o += 12
+    (n,) = struct.unpack_from("<I", blob, o)
+    compression = blob[o + 4 : o + 4 + n].decode()
+    o += 4 + n
+    (n,) = struct.unpack_from("<Q", blob, o)
+    records = blob[o + 8 : o + 8 + n]
+    if compression == "zstd":
+        records = zstandard.ZstdDecompressor().decompress(
+            records, max_output_size=uncompressed_size
+        )
+    elif compression == "lz4":
+        import lz4.frame
+
+        records = lz4.frame.decompress(records)
+    elif compression != "":
+        raise ValueError(f"unknown chunk compression {compression!r}")
+    if crc and zlib.crc32(records) != crc:
+        raise ValueError("chunk CRC mismatch")
+    out = []
+    o, end = 0, len(records)
+    unpack = struct.unpack_from
+    while o < end:
+        op = records[o]
+        (length,) = unpack("<Q", records, o + 1)
+        if op == 0x05:
+            channel_id, sequence, log_time, publish_time = unpack("<HIQQ", records, o + 9)
+            if wanted is None or channel_id in wanted:
+                data = records[o + 31 : o + 9 + length]
+                out.append(Message(channel_id, log_time, data, publish_time, sequence))
+        o += 9 + length
+    return out
+
+
+def _read_indexed(f: io.BufferedReader, topics: set[str] | None = None) -> _RawLog | None:
+    """The records of a finished file through its summary; None if it has none.
+
+    With ``topics``, only those topics' messages are kept."""
     f.seek(-len(MCAP_MAGIC), io.SEEK_END)
     if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
         return None
@@ -176,9 +224,16 @@ def _read_indexed(f: io.BufferedReader) -> _RawLog | None:
             schemas=dict(summary.schemas),
             channels=dict(summary.channels),
         )
-        # file order, then a stable sort: much faster than the reader's log-time heap
-        raw.messages = [m for _, _, m in reader.iter_messages(log_time_order=False)]
-        raw.messages.sort(key=lambda m: m.log_time)
+        wanted = None
+        if topics is not None:
+            wanted = {cid for cid, ch in raw.channels.items() if ch.topic in topics}
+        try:
+            for index in summary.chunk_indexes:
+                raw.messages.extend(_chunk_messages(f, index, wanted))
+        except (ValueError, struct.error, zstandard.ZstdError):
+            f.seek(0)  # anything unexpected: the generic reader, file order
+            raw.messages = [m for _, _, m in SeekingReader(f).iter_messages(log_time_order=False)]
+        raw.messages.sort(key=lambda m: m.log_time)  # stable: ties keep the file order
         raw.metadata = list(reader.iter_metadata())
         raw.attachments = list(reader.iter_attachments())
     except Exception:  # noqa: BLE001 - any damage: read it linearly instead
@@ -211,7 +266,7 @@ def _read_linear(f: io.BufferedReader, size: int) -> _RawLog:
     return raw
 
 
-def _read_raw(path: Path) -> _RawLog:
+def _read_raw(path: Path, topics: set[str] | None = None) -> _RawLog:
     """The records of ``path``; :class:`LogFormatError` if it is no hitl_app session log."""
     with open(path, "rb") as f:
         size = f.seek(0, io.SEEK_END)
@@ -220,7 +275,7 @@ def _read_raw(path: Path) -> _RawLog:
         f.seek(0)
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
-        raw = _read_indexed(f) if size > 2 * len(MCAP_MAGIC) else None
+        raw = _read_indexed(f, topics) if size > 2 * len(MCAP_MAGIC) else None
         if raw is None:
             raw = _read_linear(f, size)
     if raw.header is None:
@@ -270,7 +325,7 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
         unknown layout, or holds a message that is not valid JSON.
     """
     path = Path(path)
-    raw = _read_raw(path)
+    raw = _read_raw(path, None if topics is None else set(topics))
     metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
     ends = [m for m in raw.metadata if m.name == END_METADATA]
     config: dict[str, Any] = {}
