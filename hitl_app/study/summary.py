@@ -119,7 +119,8 @@ def trial_row(scan: LogScan) -> dict[str, Any]:
     uh_by = _by_tick(msgs["/control"], "u_h")
     ua_by = _by_tick(msgs["/control"], "u_a")
     ticks = sorted(k for k in x_by if k in uh_by and k in ua_by)
-    x = np.array([x_by[k] for k in ticks], float).reshape(len(ticks), -1)
+    n = len(game.get("A", [])) or len(q_g)
+    x = np.array([x_by[k] for k in ticks], float).reshape(len(ticks), n)
     u_h = np.array([uh_by[k] for k in ticks], float)
     u_a = np.array([ua_by[k] for k in ticks], float)
     rmse = float(np.sqrt(np.mean(x[:, 0] ** 2))) if len(ticks) else None
