@@ -157,7 +157,6 @@ class ServeApp:
             full_scale=self.base.input.full_scale,
         )
         self.participant.set_track(_track_of(self.base))
-        self.participant.show_screen("waiting")
         pserver.on_client_connect(lambda c: self.post(lambda: self._view_connect(c)))
         pserver.on_client_disconnect(lambda c: self.post(lambda: self._view_disconnect(c)))
         d = self.default_settings()

@@ -8,8 +8,8 @@ What the participant sees and nothing else:
   manipulator's reference (a ring marker) and a preview of its next :data:`PREVIEW_S` seconds;
 - the deviation ``d_m`` as a number in metres, coloured green / amber / red (below
   :data:`DEV_OK_M`, below :data:`DEV_WARN_M`, beyond);
-- the block label ("Practice", "Trial n of N"), and full-screen notices for waiting,
-  countdown, pause, break and end (viser modals);
+- the block label ("Practice", "Trial n of N", or a request to wait), and notices over the
+  view for the countdown, pause, break and end (viser modals);
 - the steering slider, for the participant's browser only (watchers get a note instead).
 
 The camera is set from the server per client: straight down from :data:`CAMERA_HEIGHT_M`
@@ -53,8 +53,8 @@ _COL_ARM = (200, 200, 210)
 _DEV_COLOURS = ((90, 200, 110), (235, 180, 60), (235, 80, 70))
 _DEV_HEX = ("#5ac86e", "#ebb43c", "#eb5046")
 
+WAITING = "Please wait: the experimenter starts the next trial."
 SCREENS = {
-    "waiting": ("Please wait", "The experimenter will start the next trial shortly."),
     "countdown": ("Get ready", ""),
     "paused": ("Paused", "The session is paused."),
     "away": (
@@ -124,7 +124,7 @@ class ParticipantView:
         server.gui.set_panel_label("Steering")
         server.scene.set_up_direction("+z")
         server.scene.world_axes.visible = False
-        self.label = server.gui.add_markdown("**Please wait**")
+        self.label = server.gui.add_markdown(f"**{WAITING}**")
         self.deviation = server.gui.add_html(self._dev_html(None))
         self._modal = None
         self._modal_md = None

@@ -1,0 +1,278 @@
+"""``hitl-app serve`` in a real browser: Debian's Chromium driven by Playwright.
+
+One app (in-process, on its own thread and loop, free ports on 127.0.0.1) and one browser
+serve every test; sessions are short. Without /usr/bin/chromium the tests skip, except on CI
+(``CI`` set), where they fail.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hitl_app.config import apply_overrides, load_preset
+from hitl_app.gui.app import ServeApp, ServeOptions
+from hitl_app.gui.experimenter import SessionSettings
+from hitl_app.session.logfile import read_session
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+ARTIFACTS = Path(__file__).parent / "artifacts"
+FAKE_GAMEPAD = """
+window.__axis = 0.6;
+navigator.getGamepads = () => [{id: "fake pad", index: 0, connected: true,
+  axes: [window.__axis, 0, 0, 0], buttons: [{value: 0, pressed: false}]}];
+"""
+
+
+def _need_browser():
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        why = "playwright is not installed (pip install playwright)"
+    else:
+        if CHROMIUM.exists():
+            return
+        why = f"{CHROMIUM} missing (apt-get install chromium)"
+    if os.environ.get("CI"):
+        pytest.fail(f"browser tests need a browser on CI: {why}")
+    pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    _need_browser()
+    cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0", "live.pause_grace_s=0.6"])
+    opts = ServeOptions(
+        config=cfg,
+        port=0,
+        console_port=0,
+        page_port=0,
+        sessions_dir=tmp_path_factory.mktemp("sessions"),
+        autostart=False,
+        duration_s=30.0,
+    )
+    a = ServeApp(opts)
+    th = a.run_in_thread()
+    _APP[:] = [a]
+    yield a
+    a.stop_threadsafe("tests done")
+    th.join(15)
+
+
+@pytest.fixture(scope="module")
+def browser(app):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, timeout=30_000)
+        yield b
+        b.close()
+
+
+_APP: list[ServeApp] = []
+
+
+def wait_for(cond, timeout=15.0, what="condition"):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if cond():
+            return
+        time.sleep(0.05)
+    state = ""
+    if _APP:
+        a = _APP[0]
+        snap = a.session.snapshot if a.session is not None else None
+        state = f"; phase {a.phase}, snapshot {snap}, presence {a.presence.describe()}"
+        state += f", notes {list(a.notes)}"
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}{state}")
+
+
+def start(app: ServeApp, device="slider", duration=30.0, block="trial") -> None:
+    st = SessionSettings(
+        participant="T01",
+        study="browser",
+        preset="paper",
+        scenario="paper",
+        condition="adaptive",
+        duration_s=duration,
+        device=device,
+        simulated=False,
+        block=block,
+        trial=1,
+        trials=2,
+    )
+    app.call(lambda: app.start(st))
+    wait_for(
+        lambda: app.session is not None and app.session.snapshot.state == "running",
+        what="the session to run",
+    )
+
+
+def finish(app: ServeApp) -> Path:
+    path = app.session.path
+    app.call(app.abort)
+    wait_for(lambda: not app.active, what="the session to end")
+    return path
+
+
+def open_participant(browser, app, *, init_script=None):
+    ctx = browser.new_context(viewport={"width": 800, "height": 520})
+    if init_script:
+        ctx.add_init_script(init_script)
+    page = ctx.new_page()
+    page.goto(app.urls["participant"], timeout=15_000)
+    frame = page.frame_locator("#view")
+    frame.locator("canvas").first.wait_for(timeout=20_000)
+    wait_for(lambda: app.presence.view.participant is not None, what="the viser client")
+    return ctx, page, frame
+
+
+def test_participant_page_renders_and_slider_drives_u_h(app, browser):
+    ctx, page, frame = open_participant(browser, app)
+    try:
+        # geometry first, while the scene is still (a busy software renderer answers slowly)
+        thumb = frame.locator(".mantine-Slider-thumb").first
+        thumb.wait_for(timeout=15_000)
+        box = thumb.bounding_box()
+        track = frame.locator(".mantine-Slider-root").first.bounding_box()
+        start(app, device="slider")
+        time.sleep(1.0)
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "participant.png"))
+        y = box["y"] + box["height"] / 2
+        page.mouse.move(box["x"] + box["width"] / 2, y)
+        page.mouse.down()
+        page.mouse.move(track["x"] + track["width"] - 2, y, steps=4)
+        page.mouse.up()
+        wait_for(lambda: app.session.snapshot.u_h > 0.9, what="u_h from the slider")
+        time.sleep(0.3)
+        path = finish(app)
+    finally:
+        ctx.close()
+    raw = read_session(path).arrays("/input/raw")
+    assert set(raw["device"]) == {"slider"}
+    assert raw["u_h"][0] == 0.0
+    assert raw["u_h"].max() == pytest.approx(1.0)  # full right = full scale x gain 1
+    assert np.sum(raw["u_h"] > 0.99) >= 5
+
+
+def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
+    ctx, page, _ = open_participant(browser, app, init_script=FAKE_GAMEPAD)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        start(app, device="gamepad")
+        wait_for(lambda: abs(app.session.snapshot.u_h - 0.6) < 1e-12, what="u_h from the pad")
+        time.sleep(1.0)
+        page.evaluate("window.__axis = -0.3")
+        wait_for(lambda: abs(app.session.snapshot.u_h + 0.3) < 1e-12, what="the new axis value")
+        time.sleep(0.5)
+        path = finish(app)
+    finally:
+        ctx.close()
+    raw = read_session(path).arrays("/input/raw")
+    assert set(raw["device"]) == {"gamepad"}
+    u = raw["u_h"]
+    assert np.sum(np.abs(u - 0.6) < 1e-12) >= 20 and np.sum(np.abs(u + 0.3) < 1e-12) >= 8
+    lat = app.hub.latency_ms()
+    assert len(lat) > 10 and np.median(lat) < 40.0  # within one tick
+
+
+def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
+    ctx = browser.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    before = set(app.sessions_dir.glob("*.mcap"))
+    try:
+        page.goto(app.urls["console"], timeout=15_000)
+        page.get_by_role("button", name="Start").click(timeout=15_000)
+        # nobody on the participant page: the session pauses after the grace time
+        wait_for(lambda: app.active and app.session.snapshot.k >= 10, what="the console's session")
+        page.get_by_role("button", name="Abort").click()
+        wait_for(lambda: not app.active, what="the abort")
+        page.get_by_text("Ended").first.wait_for(timeout=5_000)
+        page.screenshot(path=str(ARTIFACTS / "console.png"))
+    finally:
+        ctx.close()
+    new = set(app.sessions_dir.glob("*.mcap")) - before
+    assert len(new) == 1
+    path = new.pop()
+    assert read_session(path).end["reason"] == "aborted by the experimenter"
+    out = subprocess.run(
+        [sys.executable, "-m", "hitl_app", "replay", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    assert json.loads(out.stdout)["max_abs_diff"] == 0
+
+
+def test_disconnect_and_hidden_tab_pause_and_resume(app, browser):
+    ctx, page, _ = open_participant(browser, app)
+    start(app, device="slider")
+    ctx.close()
+    wait_for(lambda: app.session.snapshot.state == "paused", what="the pause after grace")
+    ctx, page, _ = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.session.snapshot.state == "running", what="the resume")
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        page.evaluate(
+            "Object.defineProperty(document, 'hidden', {value: true, configurable: true});"
+            "document.dispatchEvent(new Event('visibilitychange'));"
+        )
+        wait_for(lambda: app.session.snapshot.state == "paused", what="the pause when hidden")
+        page.evaluate(
+            "Object.defineProperty(document, 'hidden', {value: false, configurable: true});"
+            "document.dispatchEvent(new Event('visibilitychange'));"
+        )
+        wait_for(lambda: app.session.snapshot.state == "running", what="the resume when shown")
+        path = finish(app)
+    finally:
+        ctx.close()
+    data = read_session(path)
+    events = [m["message"] for m in data.messages["/events"]]
+    text = "\n".join(events)
+    assert "participant away: page closed; input neutral" in text
+    assert "pause: participant away: page closed" in text
+    assert "participant away: tab hidden; input neutral" in text
+    assert text.count("resume: participant back") >= 2, text
+    raw = data.arrays("/input/raw")
+    away = np.array(["away" in f for f in raw["flags"]])
+    assert away.any() and np.all(raw["u_h"][away] == 0.0)
+
+
+def test_malformed_message_closes_only_that_socket(app, browser):
+    ctx, page, _ = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        first = app.presence.socket.participant
+        code = page.evaluate(
+            """() => new Promise((done) => {
+                 const ws = new WebSocket("ws://" + location.host + "/ws");
+                 ws.onopen = () => ws.send("{oops");
+                 ws.onclose = (ev) => done(ev.code);
+               })"""
+        )
+        assert code == 1008
+        time.sleep(0.2)
+        assert app.presence.socket.participant == first  # the page's own socket lives on
+        assert any("malformed message: not valid JSON" in n for n in app.notes)
+        assert page.evaluate("fetch('/healthz').then(r => r.status)") == 200
+    finally:
+        ctx.close()
