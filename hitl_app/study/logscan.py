@@ -90,6 +90,17 @@ def _map(buf, pos: int) -> tuple[dict[str, str], int]:
     return out, end
 
 
+def _decode(payloads: list[bytes]) -> list[dict[str, Any]]:
+    """Decode a topic's JSON payloads in one call (one JSON array): much faster than one
+    ``json.loads`` per message."""
+    if not payloads:
+        return []
+    out = json.loads(b"[" + b",".join(payloads) + b"]")
+    if not all(isinstance(m, dict) for m in out):
+        raise _Fallback("a message that is not a JSON object")
+    return out
+
+
 class _Fallback(Exception):
     """The fast path met something it does not handle: use read_session."""
 
@@ -106,8 +117,7 @@ def _scan_records(buf, pos, end, topics, channels, wanted, messages) -> None:
         if op == OP_MESSAGE:
             (cid,) = _U16.unpack_from(buf, body)
             if cid in wanted:
-                payload = json.loads(bytes(buf[body + 22 : pos]))
-                messages[wanted[cid]].append(payload)
+                messages[wanted[cid]].append(bytes(buf[body + 22 : pos]))
         elif op == OP_CHANNEL:
             cid, _ = struct.unpack_from("<HH", buf, body)
             topic, _ = _string(buf, body + 4)
@@ -134,7 +144,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         config: dict[str, Any] = {}
         channels: dict[int, str] = {}
         wanted: dict[int, str] = {}
-        messages: dict[str, list[dict[str, Any]]] = {t: [] for t in topics}
+        messages: dict[str, list[bytes]] = {t: [] for t in topics}
         dctx = zstandard.ZstdDecompressor()
         pos = 8
         while pos + 9 <= size:
@@ -193,6 +203,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                     wanted[cid] = topic
             elif op == OP_MESSAGE and data is not None:
                 _scan_records(data, body - 9, nxt, topics, channels, wanted, messages)
+    decoded = {t: _decode(raw) for t, raw in messages.items()}
     if meta is None:
         raise LogFormatError(
             f"{path}: an MCAP file but not a hitl_app session log"
@@ -200,7 +211,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         )
     if not meta.get("layout", "").startswith(LAYOUT_NAME + "/"):
         raise LogFormatError(f"{path}: unknown log layout {meta.get('layout', '')!r}")
-    return LogScan(path, meta, end, config, messages)
+    return LogScan(path, meta, end, config, decoded)
 
 
 def scan_log(path: str | Path, topics: Iterable[str] = (), *, config: bool = False) -> LogScan:
