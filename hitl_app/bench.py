@@ -322,9 +322,15 @@ def _rss_mb() -> float:
 
 
 def bench_memory(*, quick: bool = False) -> list[Timing]:
-    """Resident size over a long simulated session (fake clock, logging on): it stays flat."""
+    """Resident size over a long simulated session (fake clock, logging on): it stays flat.
+
+    The fake clock runs the session as fast as the machine allows; ``on_tick`` holds the loop
+    back whenever the log writer has more than 500 messages queued, as real time does (a
+    25 Hz session never builds a backlog), so that the figure is the session's memory and not
+    a backlog that only the benchmark creates."""
     import asyncio
     import tempfile
+    from pathlib import Path
 
     from hitl_app.session.loop import FakeClock
     from hitl_app.session.runtime import LiveSession
@@ -334,13 +340,23 @@ def bench_memory(*, quick: bool = False) -> list[Timing]:
     samples: list[tuple[float, float]] = []
     with tempfile.TemporaryDirectory() as tmp:
         clock = FakeClock()
-        session = LiveSession(cfg, source="sim", sessions_dir=tmp, duration_s=duration, clock=clock)
+        holder: dict = {}
+
+        def pace(_snapshot) -> None:
+            q = holder["session"].writer._queue
+            while q.qsize() > 500:
+                time.sleep(0.0005)
+
+        session = LiveSession(
+            cfg, source="sim", sessions_dir=tmp, duration_s=duration, clock=clock, on_tick=pace
+        )
+        holder["session"] = session
         for i in range(1, 13):
             clock.call_at(duration * i / 12, lambda: samples.append((session.k, _rss_mb())))
         asyncio.run(session.run())
-        size = sum(p.stat().st_size for p in __import__("pathlib").Path(tmp).glob("*.mcap"))
+        size = sum(p.stat().st_size for p in Path(tmp).glob("*.mcap"))
     (k1, m1), (k2, m2) = samples[1], samples[-1]
-    growth_kb_per_min = (m2 - m1) * 1024 / ((k2 - k1) / 25 / 60)
+    growth_kb_per_min = (m2 - m1) * 1024 / ((k2 - k1) / cfg.rate_hz / 60)
     return [
         _single(f"RSS after {duration / 60:g} min simulated session", m2, unit="MiB"),
         _single(
