@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -200,7 +201,7 @@ def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
     before = set(app.sessions_dir.glob("*.mcap"))
     try:
         page.goto(app.urls["console"], timeout=15_000)
-        page.get_by_role("button", name="Start").click(timeout=15_000)
+        page.get_by_role("button", name="Start").click(timeout=30_000)
         # nobody on the participant page: the session pauses after the grace time
         wait_for(lambda: app.active and app.session.snapshot.k >= 10, what="the console's session")
         page.get_by_role("button", name="Abort").click()
@@ -248,8 +249,9 @@ def test_disconnect_and_hidden_tab_pause_and_resume(app, browser):
     data = read_session(path)
     events = [m["message"] for m in data.messages["/events"]]
     text = "\n".join(events)
-    assert "participant away: page closed; input neutral" in text
-    assert "pause: participant away: page closed" in text
+    # closing a tab hides it first: the reasons are "tab hidden", then "page closed"
+    assert re.search(r"participant away: (tab hidden, )?page closed; input neutral", text)
+    assert re.search(r"pause: participant away: (tab hidden|page closed)", text)
     assert "participant away: tab hidden; input neutral" in text
     assert text.count("resume: participant back") >= 2, text
     raw = data.arrays("/input/raw")

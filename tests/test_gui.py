@@ -57,6 +57,10 @@ def test_first_browser_is_the_participant_and_reload_gets_the_role_back():
     assert changes == [(False, ())]
     p.view_disconnect(1)
     assert changes[-1] == (True, ("page closed",))
+    p.socket_connect(5)
+    p.visibility(5, True)
+    assert changes[-1] == (True, ("page closed", "tab hidden"))  # reasons change: reported
+    p.visibility(5, False)
     assert p.view.participant is None and p.view.watchers == {2}  # no takeover by a watcher
     assert p.view_connect(3) == "participant"
     assert not p.away

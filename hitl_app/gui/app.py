@@ -18,8 +18,10 @@ once and the log gets an event; after ``LiveConfig.pause_grace_s`` the session p
 resumes when the participant is back. A stop (Ctrl-C, SIGTERM, :meth:`ServeApp.request_stop`)
 ends the running session with the reason in its log before the servers shut down.
 
-The display runs in its own task, half a tick after each tick's deadline so that drawing never
-delays a tick: one atomic scene update a tick, plots about 4 times a second, status twice.
+Every viser call goes through one display thread (:meth:`ServeApp.ui` queues calls from the
+loop), which draws half a tick after each deadline: one atomic scene update a tick, plots about
+4 times a second, status twice. viser's calls can wait on its locks and on slow browsers
+(up to 170 ms measured on a loaded 2-core machine); on the loop that delayed ticks.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import contextlib
 import io
 import json
 import math
+import queue
 import threading
 import time
 from collections import deque
@@ -107,6 +110,8 @@ class ServeApp:
         self._stopped = asyncio.Event()
         self._autostarted = False
         self._ignored: set[tuple[str, int]] = set()
+        self._ui: queue.SimpleQueue = queue.SimpleQueue()
+        self._display_stop = threading.Event()
         self.participant: ParticipantView
         self.console: ExperimenterConsole
         self.side: SideServer
@@ -204,7 +209,9 @@ class ServeApp:
         self.loop = asyncio.get_running_loop()
         self._stopped = asyncio.Event()
         await self._start_servers()
-        display = asyncio.create_task(self._display(), name="hitl-display")
+        self._display_stop.clear()
+        display = threading.Thread(target=self._display, name="hitl-display", daemon=True)
+        display.start()
         self.ready.set()
         try:
             await self._stopped.wait()
@@ -216,7 +223,8 @@ class ServeApp:
                     await asyncio.wait_for(asyncio.shield(self._session_task), 10.0)
                 except (TimeoutError, asyncio.CancelledError, Exception):
                     pass
-            display.cancel()
+            self._display_stop.set()
+            await asyncio.to_thread(display.join, 5.0)
             await self._stop_servers()
 
     def request_stop(self, reason: str = "stopped") -> None:
@@ -251,7 +259,7 @@ class ServeApp:
     def start(self, st: SessionSettings) -> None:
         """Create the session and start its countdown (console Start; on the loop)."""
         if self.active:
-            self.console.set_state("A session is running: pause or abort it first.")
+            self.ui(self.console.set_state, "A session is running: pause or abort it first.")
             return
         try:
             cfg = self._config_for(st)
@@ -277,7 +285,7 @@ class ServeApp:
                 extra_metadata=meta,
             )
         except (HitlError, ValueError) as err:
-            self.console.set_state(f"Cannot start: {err}")
+            self.ui(self.console.set_state, f"Cannot start: {err}")
             return
         self.session, self.hub, self.settings = session, hub, st
         self._paused_for_away = False
@@ -285,9 +293,9 @@ class ServeApp:
         if hub is not None:
             hub.set_away(self.presence.away)
         self.console.history.clear()
-        self.participant.set_track(session.track)
-        self.participant.set_label(st.label)
-        self.participant.reset_slider()
+        self.ui(self.participant.set_track, session.track)
+        self.ui(self.participant.set_label, st.label)
+        self.ui(self.participant.reset_slider)
         self._session_task = asyncio.create_task(self._run_session(session, st))
 
     def pause(self) -> None:
@@ -298,7 +306,7 @@ class ServeApp:
     def resume(self) -> None:
         if self.session is not None and self.active:
             if self.presence.away and self.hub is not None:
-                self.console.set_state("The participant is away: resume when they are back.")
+                self.ui(self.console.set_state, "The participant is away: resume when back.")
                 return
             self.session.resume("resumed by the experimenter")
 
@@ -308,10 +316,10 @@ class ServeApp:
 
     def show_break(self) -> None:
         if self.active:
-            self.console.set_state("A session is running: no break screen now.")
+            self.ui(self.console.set_state, "A session is running: no break screen now.")
             return
         self.phase = "break"
-        self.participant.show_screen("break")
+        self.ui(self.participant.show_screen, "break")
 
     async def _run_session(self, session: LiveSession, st: SessionSettings) -> None:
         self.phase = "countdown"
@@ -319,10 +327,10 @@ class ServeApp:
         for i in range(n, 0, -1):
             if session.reason != "completed":
                 break
-            self.participant.show_screen("countdown", f"{st.label} starts in {i}")
+            self.ui(self.participant.show_screen, "countdown", f"{st.label} starts in {i}")
             await asyncio.sleep(1.0)
         self.phase = "running"
-        self.participant.show_screen(None)
+        self.ui(self.participant.show_screen, None)
         run = asyncio.create_task(session.run(), name="hitl-session")
         await asyncio.sleep(0)
         if self.hub is not None and self.presence.away:
@@ -331,19 +339,20 @@ class ServeApp:
             result = await run
         except Exception as err:  # the log is finished with the error as its reason
             self.phase = "ended"
-            self.console.set_state(f"Session failed: {type(err).__name__}: {err}")
-            self.participant.show_screen("end")
+            self.ui(self.console.set_state, f"Session failed: {type(err).__name__}: {err}")
+            self.ui(self.participant.show_screen, "end")
             return
         finally:
             self._cancel_grace()
         self.results.append(result)
         self.phase = "ended"
-        self.participant.show_screen("end")
-        self.participant.set_deviation(None)
-        self.console.set_state(
-            f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
+        self.ui(self.participant.show_screen, "end")
+        self.ui(self.participant.set_deviation, None)
+        self.ui(
+            self.console.set_state,
+            f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`",
         )
-        self.console.refresh_sessions()
+        self.ui(self.console.refresh_sessions)
 
     # ------------------------------------------------------------------ presence
     def _cancel_grace(self) -> None:
@@ -361,7 +370,8 @@ class ServeApp:
             return
         if away:
             self.note(f"participant away: {', '.join(reasons)}; input neutral", level="warning")
-            self._cancel_grace()
+            if self._grace is not None or self._paused_for_away:
+                return  # still away, for other reasons: the grace time runs on
             assert self.loop is not None
             self._grace = self.loop.call_later(s.config.live.pause_grace_s, self._pause_for_away, s)
         else:
@@ -380,7 +390,7 @@ class ServeApp:
     # ------------------------------------------------------------------ viser clients
     def _view_connect(self, client) -> None:
         role = self.presence.view_connect(client.client_id)
-        self.participant.add_client(client, role)
+        self.ui(self.participant.add_client, client, role)
         self.note(f"participant view: browser {client.client_id} connected as {role}")
         if (
             role == "participant"
@@ -394,7 +404,7 @@ class ServeApp:
 
     def _view_disconnect(self, client) -> None:
         role = self.presence.view_disconnect(client.client_id)
-        self.participant.remove_client(client.client_id)
+        self.ui(self.participant.remove_client, client.client_id)
         if role is not None:
             self.note(f"participant view: browser {client.client_id} ({role}) disconnected")
 
@@ -450,27 +460,49 @@ class ServeApp:
         self.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")
 
     # ------------------------------------------------------------------ display
-    async def _display(self) -> None:
+    def ui(self, fn: Callable[..., object], *args: object) -> None:
+        """Queue a viser call for the display thread (from any thread): the loop never
+        waits on viser's locks or a slow browser."""
+        self._ui.put((fn, args))
+
+    def _drain_ui(self) -> None:
+        while True:
+            try:
+                fn, args = self._ui.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                fn(*args)
+            except Exception as err:  # a browser gone mid-update must not stop the display
+                self.notes.append(f"display: {type(err).__name__}: {err}")
+
+    def _display(self) -> None:
+        """The display thread: half a tick after each deadline, draw the latest snapshot."""
         frames = 0
         last_k = -1
-        while True:
+        while not self._display_stop.is_set():
+            self._drain_ui()
             s = self.session
             t0 = s.loop.t0 if s is not None else None
             if s is None or t0 is None or s.snapshot.state not in ("running", "paused"):
-                await asyncio.sleep(0.2)
-                self._refresh_status()
+                time.sleep(0.1)
+                frames += 1
+                if frames % 2 == 0:
+                    self._refresh_status()
                 continue
             period = s.loop.period
             now = time.perf_counter()
             nxt = t0 + (math.floor((now - t0) / period) + 0.5) * period
             if nxt <= now + 1e-4:
                 nxt += period
-            await asyncio.sleep(nxt - now)
+            time.sleep(nxt - now)
+            self._drain_ui()
             snap = s.snapshot
-            if snap.state == "paused":
-                self.participant.show_screen("away" if self._paused_for_away else "paused")
-            elif snap.state == "running":
-                self.participant.show_screen(None)
+            if self.phase == "running":
+                if snap.state == "paused":
+                    self.participant.show_screen("away" if self._paused_for_away else "paused")
+                elif snap.state == "running":
+                    self.participant.show_screen(None)
             if snap.k != last_k:
                 last_k = snap.k
                 self.participant.update(snap)
@@ -482,8 +514,12 @@ class ServeApp:
                 self._refresh_status()
 
     def _refresh_status(self) -> None:
-        if not hasattr(self, "console"):
-            return
+        try:
+            self._write_status()
+        except RuntimeError:  # a set changed on the loop while we read it: next time
+            pass
+
+    def _write_status(self) -> None:
         s, st = self.session, self.settings
         if s is not None and self.active:
             snap = s.snapshot

@@ -15,7 +15,7 @@ The participant is *away* when any of these holds (the reasons, in the log):
   keyboard) and the participant's websocket is gone.
 
 :class:`Presence` is plain state, called on the asyncio loop only; it reports each change of
-the away state to ``on_change(away, reasons)``.
+the reasons (and so of the away state) to ``on_change(away, reasons)``.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ class Presence:
         self.socket = _Role()
         self.hidden = False
         self.needs_websocket = needs_websocket
-        self._away = self.away
+        self._reasons = tuple(self.reasons())
 
     # ------------------------------------------------------------------ state
     def reasons(self) -> list[str]:
@@ -96,11 +96,11 @@ class Presence:
         return cid == self.socket.participant
 
     def _check(self) -> None:
-        away = self.away
-        if away != self._away:
-            self._away = away
+        reasons = tuple(self.reasons())
+        if reasons != self._reasons:
+            self._reasons = reasons
             if self.on_change is not None:
-                self.on_change(away, self.reasons())
+                self.on_change(bool(reasons), list(reasons))
 
     # ------------------------------------------------------------------ events
     def set_needs_websocket(self, needs: bool) -> None:
