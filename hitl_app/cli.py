@@ -36,14 +36,15 @@ def cmd_design(args) -> int:
 
     cfg = _load(args)
     g = cfg.game.matrices()
-    Q_h = np.diag(cfg.human.Q_h)
+    q_h = cfg.controller.design_Q_h or cfg.human.Q_h  # the human the design assumes
+    Q_h = np.diag(q_h)
     R_hh = np.array([[cfg.human.R_hh]])
     d = design_automation(g["A"], g["B"], Q_h, R_hh, g["Q_g"], g["R_g"], X0=g["X0"])
     out = {
         "preset": args.preset if not getattr(args, "config", None) else str(args.config),
         "X0": "x0 x0'" if cfg.game.x0 is not None else "identity",
         "x0": cfg.game.x0,
-        "Q_h": cfg.human.Q_h,
+        "Q_h": list(q_h),
         "Q_a": d.q_a.tolist(),
         "R_aa": 1.0,
         "K_h": d.K_h.ravel().tolist(),
@@ -64,7 +65,7 @@ def cmd_design(args) -> int:
         return 0
     print(f"Offline design of the automation for {out['preset']}")
     print(f"  J_g = trace(P_g X0), X0 = {out['X0']}")
-    print(f"  human     Q_h = diag{_fmt(cfg.human.Q_h)}, R_hh = {cfg.human.R_hh:g}")
+    print(f"  human     Q_h = diag{_fmt(q_h)}, R_hh = {cfg.human.R_hh:g}")
     print(f"  global    Q_g = diag{_fmt(cfg.game.Q_g)}, R_g = diag{_fmt(cfg.game.R_g)}")
     print(f"  automation Q_a = diag{_fmt(d.q_a)}, R_aa = 1")
     print(f"  K_h = {_fmt(d.K_h.ravel(), 3)}    K_a = {_fmt(d.K_a.ravel(), 3)}")

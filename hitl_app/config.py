@@ -155,6 +155,14 @@ class ControllerConfig(StrictModel):
     adaptation_period_s: PositiveFloat = Field(
         default=1.0, description="time between adaptations, s (one tick at the least)"
     )
+    design_Q_h: list[NonNegFloat] | None = Field(
+        default=None,
+        description=(
+            "diagonal of the human cost the offline design assumes (the fixed mode's gain and"
+            " the adaptive mode's start); null: human.Q_h. A study sets it to the population's"
+            " cost, so that a simulated participant's own cost is not handed to the automation"
+        ),
+    )
     estimate_K_a: bool = Field(
         default=False,
         description=(
@@ -311,6 +319,18 @@ class SessionConfig(StrictModel):
     input: InputConfig = InputConfig()
     live: LiveConfig = LiveConfig()
     scenario: ScenarioConfig
+
+    @model_validator(mode="after")
+    def _dimensions(self) -> SessionConfig:
+        n = self.game.n
+        for name, v in (
+            ("human.Q_h", self.human.Q_h),
+            ("controller.design_Q_h", self.controller.design_Q_h),
+            *((f"human.schedule[{i}].Q_h", c.Q_h) for i, c in enumerate(self.human.schedule)),
+        ):
+            if v is not None and len(v) != n:
+                raise ValueError(f"{name} must have {n} entries (one per state), got {len(v)}")
+        return self
 
     @property
     def dt(self) -> float:

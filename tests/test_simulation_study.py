@@ -104,3 +104,14 @@ def test_settle_time_definition():
     assert settle_time(r, 2.0) == 5.0
     r.K_h_hat[-1] *= 2  # bad at the end: never settles
     assert settle_time(r, 2.0) is None
+
+
+def test_the_automation_designs_for_its_prior_not_the_true_human():
+    cfg = apply_overrides(
+        load_preset("paper"), ["human.Q_h=[5.0, 0.2, 0.2]", "controller.design_Q_h=[50, 0.2, 0.2]"]
+    )
+    ctrl = SharedController(cfg)
+    # the prior's design, the paper's K_a, although this participant is someone else
+    np.testing.assert_allclose(ctrl.K_a.ravel(), [4.39, 0.69, 1.62], atol=0.005)
+    own = SharedController(apply_overrides(cfg, ["controller.design_Q_h=null"]))
+    assert np.abs(own.K_a - ctrl.K_a).max() > 0.1

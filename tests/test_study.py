@@ -161,6 +161,11 @@ def test_presets_and_trial_config():
         study, condition="slow", scenario=sc, participant_index=2, trial_index=1, simulated=False
     )
     assert live.human.Q_h == [50.0, 0.2, 0.2] and live.human.schedule == []
+    # the automation's prior is the population's cost, whoever the participant is
+    assert q[:, 0].std() > 0
+    for p in (0, 7):
+        c = trial_config(study, condition="slow", scenario=sc, participant_index=p, trial_index=0)
+        assert c.controller.design_Q_h == [50.0, 0.2, 0.2]
 
 
 def test_config_check_and_schema_cli(tmp_path, study_file, capsys):

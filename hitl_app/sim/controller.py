@@ -208,9 +208,10 @@ class SharedController:
         self.true_cost = true_cost
         if self.mode == "oracle" and true_cost is None:
             raise ValueError("the oracle mode needs the true human cost (simulation only)")
-        # the offline design for the configured initial human: the fixed mode's gain and the
-        # adaptive mode's starting point
-        self.initial = self.problem.design(np.asarray(config.human.Q_h, float), None, online=False)
+        # the offline design for the human the automation assumes (controller.design_Q_h,
+        # else human.Q_h): the fixed mode's gain and the adaptive mode's starting point
+        prior = c.design_Q_h if c.design_Q_h is not None else config.human.Q_h
+        self.initial = self.problem.design(np.asarray(prior, float), None, online=False)
         self.design = self.initial
         self.K_a = self.initial.K_a.copy()
         n = self.problem.A.shape[0]
@@ -222,7 +223,8 @@ class SharedController:
         )
         self.rls = RecursiveLeastSquares(n, 1, K0=self.initial.K_h, **kw)
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
-        self._oracle_q: np.ndarray | None = np.asarray(config.human.Q_h, float)
+        # the oracle re-designs when the true cost differs from the one designed for
+        self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}

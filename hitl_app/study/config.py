@@ -399,7 +399,10 @@ def trial_config(
         seed=trial_seed(study.seed, participant_index, trial_index, practice),
         game=study.game,
         human=human,
-        controller=study.condition(condition).controller(study.controller),
+        # the automation's prior is the population's cost, never the participant's own
+        controller=study.condition(condition)
+        .controller(study.controller)
+        .model_copy(update={"design_Q_h": list(s.Q_h)}),
         input=study.input,
         live=study.live,
         scenario=scenario,
