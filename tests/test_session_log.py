@@ -386,7 +386,8 @@ def test_foreign_files_give_a_one_line_error(tmp_path: Path, kind: str, match: s
 # --------------------------------------------------------------------------- costs
 def test_log_call_is_cheap_and_a_session_is_small(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
-    ticks = [tick_messages(k, rng) for k in range(3000)]  # 120 s at 25 Hz, a message per channel a tick
+    # 120 s at 25 Hz, a message per channel a tick
+    ticks = [tick_messages(k, rng) for k in range(3000)]
     log = writer(tmp_path / "s.mcap")
     spent = 0.0
     for k, messages in enumerate(ticks):

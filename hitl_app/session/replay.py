@@ -22,10 +22,16 @@ from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.session.logfile import SessionData, read_session
 from hitl_app.sim.controller import Adaptation, SharedController
 
-
 #: The channels a replay reads (the others are not decoded).
-REPLAY_TOPICS = ("/plant/state", "/control", "/estimate", "/design", "/sim/human", "/timing",
-                 "/events")
+REPLAY_TOPICS = (
+    "/plant/state",
+    "/control",
+    "/estimate",
+    "/design",
+    "/sim/human",
+    "/timing",
+    "/events",
+)
 
 
 @dataclass
