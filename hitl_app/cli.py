@@ -83,11 +83,15 @@ def cmd_design(args) -> int:
 
 # --------------------------------------------------------------------------- bench
 def cmd_bench(args) -> int:
+    import contextlib
+
     from hitl_app.bench import as_json, format_report, run_benchmarks
 
     groups = [g for g in (args.only or "").split(",") if g]
     try:
-        results = run_benchmarks(groups or None, quick=args.quick)
+        # libraries print progress (viser: "Server stopped"): keep stdout for the report
+        with contextlib.redirect_stdout(sys.stderr):
+            results = run_benchmarks(groups or None, quick=args.quick)
     except ValueError as err:
         raise HitlError(str(err)) from None
     if args.json:

@@ -52,8 +52,39 @@ def _wait(cond, timeout: float, what: str) -> None:
         time.sleep(0.05)
 
 
+def _renice_browsers(niceness: int) -> int:
+    """Lower the CPU priority of every Chromium process (and so of the ones they spawn)."""
+    import os
+
+    count = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().split(b"\0")[0]
+        except OSError:
+            continue
+        if cmd.endswith(b"chromium") or b"chromium/chromium" in cmd:
+            try:
+                os.setpriority(os.PRIO_PROCESS, int(entry.name), niceness)
+                count += 1
+            except OSError:
+                pass
+    return count
+
+
 def bench_gui(*, quick: bool = False) -> list[Timing]:
-    """Loop jitter, overruns, compute and gamepad latency with a browser and the console on."""
+    """Loop jitter, overruns, compute and gamepad latency with a browser and the console on:
+    once with the browsers at normal priority (participant's and experimenter's browser on
+    this same 2-core machine, rendering WebGL in software) and once with them at the lowest
+    CPU priority, which stands for the lab's setup: the participant's browser on its own
+    machine (a GPU renders the scene)."""
+    out = _bench_gui_once(quick=quick, niceness=0)
+    out += _bench_gui_once(quick=quick, niceness=19)
+    return out
+
+
+def _bench_gui_once(*, quick: bool, niceness: int) -> list[Timing]:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -80,6 +111,8 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
         try:
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                if niceness:
+                    _renice_browsers(niceness)
                 ctx = browser.new_context(viewport={"width": 800, "height": 520})
                 ctx.add_init_script(MOVING_GAMEPAD)
                 page = ctx.new_page()
@@ -105,6 +138,8 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
                 app.call(lambda: app.start(st))
                 _wait(lambda: app.active and app.session.snapshot.state == "running", 30, "start")
                 session = app.session
+                if niceness:
+                    _renice_browsers(niceness)  # the renderers started since
                 time.sleep(duration)
                 report = session.loop.timing_report()
                 arrays = session.loop.timing_arrays()
@@ -115,6 +150,7 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
         finally:
             app.stop_threadsafe("bench done")
             th.join(20)
+    label = "browsers at nice 19" if niceness else "browsers on the same CPUs"
     n = min(len(arrays["jitter_s"]), int(duration * cfg.rate_hz))
     jitter = arrays["jitter_s"][-n:] * 1e3
     compute = arrays["compute_s"][-n:] * 1e3
@@ -122,14 +158,14 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
     ticks = int(report["ticks"])
     return [
         _timing(
-            f"gui: loop jitter, browser+console ({over} overruns/{ticks} ticks)",
+            f"gui jitter, {label} ({over} overruns/{ticks} ticks)",
             jitter,
             target_ms=1.0,
-            target_p99_ms=5.0,
+            target_p99_ms=2.0,
         ),
-        _timing("gui: tick compute, browser+console", compute, target_ms=5.0, target_p99_ms=20.0),
+        _timing(f"gui tick compute, {label}", compute, target_ms=5.0, target_p99_ms=20.0),
         _timing(
-            "gui: gamepad ws arrival -> tick read",
+            f"gui gamepad arrival -> tick, {label}",
             latency if len(latency) else np.array([np.nan]),
             target_ms=1e3 * cfg.dt,
             target_p99_ms=1e3 * cfg.dt,
