@@ -171,13 +171,17 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
         for result in pending.pop(k, []):
             adaptations.append(controller.apply(result, k))
         K_a[k] = controller.K_a[0]
-        step = controller.step(k, t, x[k], float(u_h[k]), adapt=not faithful, eig=False)
-        if step.adaptation is not None:
-            adaptations.append(step.adaptation)
-        if faithful and k in starts:
-            result = controller.problem.run(controller.job(k, t))
-            pending.setdefault(starts[k], []).append(result)
-        K_hat[k] = step.K_h_hat[0]
+        if faithful and controller.mode != "oracle":
+            # the estimates the session made, then its adaptations at their logged ticks
+            controller.observe(x[k], float(u_h[k]), float(u_a[k]))
+            if k in starts:
+                result = controller.problem.run(controller.job(k, t))
+                pending.setdefault(starts[k], []).append(result)
+        else:
+            step = controller.step(k, t, x[k], float(u_h[k]), adapt=not faithful, eig=False)
+            if step.adaptation is not None:
+                adaptations.append(step.adaptation)
+        K_hat[k] = controller.rls.K[0]
     return ReplayResult(
         path=Path(path),
         config=config,

@@ -282,6 +282,14 @@ class SharedController:
             code,
         )
 
+    def observe(self, x: np.ndarray, u_h: float, u_a: float) -> bool:
+        """Fold one tick's sample into the estimates (the part of :meth:`step` that replay
+        re-runs); returns whether the human's estimate was updated."""
+        updated = self.rls.update(x, u_h)
+        if self.rls_a is not None:
+            self.rls_a.update(x, u_a)
+        return updated
+
     def step(
         self, k: int, t: float, x: np.ndarray, u_h: float, *, adapt: bool = True, eig: bool = True
     ) -> ControlStep:
@@ -289,9 +297,7 @@ class SharedController:
         ``adapt``) an adaptation run at once, its gain in force from the next tick. With
         ``eig`` the eigenvalues of the believed closed loop are computed (30 µs)."""
         u_a = self.control(x)
-        updated = self.rls.update(x, u_h)
-        if self.rls_a is not None:
-            self.rls_a.update(x, u_a)
+        updated = self.observe(x, u_h, u_a)
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
