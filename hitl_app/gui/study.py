@@ -1,0 +1,181 @@
+"""The console's study runner: one participant's plan, step by step (no viser, no event loop).
+
+The console's Study tab collects intent (the study, the participant id, pilot, simulated
+participant, auto-advance). The app asks a :class:`StudyRunner` for the next pending step and
+for what a step's :class:`~hitl_app.session.runtime.LiveSession` is built from; the runner only
+asks the protocol (:mod:`hitl_app.study.protocol`): the condition order, the steps, what is
+done and what is left all come from the study folder's logs (:func:`scan_study`), so that a
+restart of ``serve`` followed by "Assign / resume" with the same participant id goes on where
+the participant stopped. The one thing the folder cannot say is which breaks this process
+already held (nothing is logged for a break): the runner keeps those; after a restart a break
+before a trial that never started is held again.
+
+A simulated participant (the study's simulated population, for pilots) is only allowed for a
+pilot participant: checked for a new participant it makes the participant a pilot, and a
+resumed participant who is no pilot is refused (their logs would mix a person and a model).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hitl_app.config import SessionConfig
+from hitl_app.errors import ConfigError
+from hitl_app.study.config import StudyConfig, load_study, study_names
+from hitl_app.study.protocol import (
+    ParticipantPlan,
+    Step,
+    StudyState,
+    assign_participant,
+    scan_study,
+    study_folder,
+)
+
+__all__ = ["FILE_CHOICE", "StudyRequest", "StudyRunner", "format_left", "resolve_study"]
+
+FILE_CHOICE = "(study file below)"
+
+
+def resolve_study(text: str | None) -> StudyConfig | None:
+    """The study ``text`` names (a built-in study, or an existing TOML/JSON file), else None.
+
+    ``hitl-app serve --study`` keeps its older meaning, a plain study id for ad-hoc sessions,
+    whenever the text is neither.
+    """
+    if not text:
+        return None
+    if text in study_names() or Path(text).is_file():
+        return load_study(text)
+    return None
+
+
+def format_left(seconds: float) -> str:
+    """``m:ss`` of the time left, rounded up."""
+    s = max(0, math.ceil(seconds - 1e-9))
+    return f"{s // 60}:{s % 60:02d}"
+
+
+@dataclass(frozen=True)
+class StudyRequest:
+    """What the experimenter chose in the Study tab (read when "Assign / resume" is pressed)."""
+
+    study: str  # a built-in study name or a path
+    participant: str = ""  # empty: the next participant, assigned by the protocol
+    pilot: bool = False
+    simulated: bool = False
+
+
+@dataclass
+class StudyRunner:
+    """A participant's plan in a study folder, and the breaks held in this process."""
+
+    study: StudyConfig
+    folder: Path
+    plan: ParticipantPlan
+    state: StudyState
+    simulated: bool = False
+    held: set[int] = field(default_factory=set)  # indices of breaks held (or ended) here
+
+    @classmethod
+    def assign(cls, req: StudyRequest, sessions_root: str | Path) -> StudyRunner:
+        """Open the study, scan its folder and assign (or resume) the participant."""
+        study = load_study(req.study.strip())
+        folder = study_folder(study, sessions_root)
+        state = scan_study(study, folder)
+        pid = req.participant.strip() or None
+        plan = assign_participant(study, folder, pid, pilot=req.pilot or req.simulated, state=state)
+        if req.simulated and not plan.pilot:
+            raise ConfigError(
+                f"participant {plan.participant} is no pilot: the simulated participant only"
+                " runs pilot participants"
+            )
+        return cls(study, folder, plan, state, simulated=req.simulated)
+
+    # ------------------------------------------------------------------ the sequence
+    def refresh(self) -> None:
+        """Scan the folder again (after a step's log is finished)."""
+        self.state = scan_study(self.study, self.folder)
+
+    def pending(self) -> list[Step]:
+        """The steps left (the protocol's), without the breaks held in this process."""
+        return [s for s in self.plan.pending(self.state) if s.index not in self.held]
+
+    def next_step(self) -> Step | None:
+        """The next step to run; None when the participant is through."""
+        left = self.pending()
+        return left[0] if left else None
+
+    def hold(self, step: Step) -> None:
+        """A break was held (or ended early by the experimenter)."""
+        self.held.add(step.index)
+
+    def label(self, step: Step) -> str:
+        """What the participant page shows: ``Practice``, ``Trial n of N`` or ``Break``."""
+        if step.kind == "break":
+            return "Break"
+        same = [s for s in self.plan.steps if s.kind == step.kind]
+        n = next(i for i, s in enumerate(same) if s.index == step.index) + 1
+        if step.kind == "practice":
+            return "Practice" if len(same) == 1 else f"Practice {n} of {len(same)}"
+        return f"Trial {n} of {len(same)}"
+
+    def session_args(self, step: Step) -> tuple[SessionConfig, dict]:
+        """The step's session config and the ids of its log (:meth:`ParticipantPlan.log_ids`),
+        plus ``sessions_dir``: the keyword arguments of the LiveSession but ``source``."""
+        cfg = self.plan.session_config(step, simulated=self.simulated)
+        ids = dict(self.plan.log_ids(step))
+        ids["extra_metadata"] = dict(ids["extra_metadata"], label=self.label(step))
+        return cfg, {"sessions_dir": self.folder, **ids}
+
+    # ------------------------------------------------------------------ display
+    def status(self, step: Step) -> str:
+        """``done``, ``pending``, ``redo`` (earlier logs, none completed), ``held``, ``passed``."""
+        if step.kind == "break":
+            if step.index in self.held:
+                return "held"
+            return "pending" if step in self.plan.pending(self.state) else "passed"
+        entries = [e for e in self.state.entries(self.plan.participant) if e.number == step.number]
+        if any(e.completed for e in entries):
+            return "done"
+        return "redo" if entries else "pending"
+
+    def markdown(self, current: Step | None = None) -> str:
+        """The plan for the console: order, Latin-square row, every step with its status."""
+        p, st = self.plan, self.study
+        who = "resumed" if p.resumed else "new"
+        flags = [f for f, on in (("pilot", p.pilot), ("simulated", self.simulated)) if on]
+        done = sum(1 for s in p.trials if self.status(s) == "done")
+        lines = [
+            f"**{st.id}** · participant **{p.participant}** ({who}, index {p.index})"
+            + (f" · {', '.join(flags)}" if flags else ""),
+            "",
+            f"Condition order: **{' → '.join(p.order)}** (row {p.row} of the study's"
+            f" {st.counterbalance} design)",
+            "",
+            f"{done} of {len(p.trials)} logged steps done · folder `{self.folder}`",
+            "",
+        ]
+        for s in p.steps:
+            mark = self.status(s)
+            if current is not None and s.index == current.index:
+                mark = "**running**"
+            elif mark == "done":
+                mark = "done ✓"
+            what = self.label(s)
+            if s.kind != "break":
+                what += f" · {s.condition}"
+            extra = ""
+            if s.kind != "break":
+                logs = [e for e in self.state.entries(p.participant) if e.number == s.number]
+                if logs:
+                    extra = " · " + ", ".join(
+                        f"`{e.path.name}`"
+                        + ("" if e.completed else " (crashed)" if e.crashed else " (stopped)")
+                        for e in logs
+                    )
+            lines.append(f"{s.index + 1}. {what} · {s.duration_s:g} s · {mark}{extra}")
+        if not self.pending():
+            lines += ["", "**The participant's study is complete.**"]
+        return "\n".join(lines)
