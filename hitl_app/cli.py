@@ -382,7 +382,16 @@ def _register_serve(sub) -> None:
     p.add_argument("--console-port", type=int, default=8081, help="experimenter console port")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
     p.add_argument("--participant-id", default="P01", help="participant id of the first session")
-    p.add_argument("--study", default="adhoc", help="study id in the logs")
+    p.add_argument(
+        "--study",
+        default="adhoc",
+        metavar="ID_OR_STUDY",
+        help=(
+            "a built-in study (paper-study, quick-study) or a study TOML file: preselected in"
+            " the console's Study tab, which runs it (nothing autostarts; logs in"
+            " SESSIONS/<study id>/); anything else: the study id of ad-hoc sessions' logs"
+        ),
+    )
     p.add_argument("--condition", choices=["adaptive", "fixed"], help="controller mode")
     p.add_argument("--device", choices=["slider", "gamepad", "keyboard"], help="input device")
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")

@@ -9,7 +9,11 @@
   gamepad / keys / visibility websocket,
 
 and runs one :class:`~hitl_app.session.runtime.LiveSession` at a time on the same loop:
-countdown, run, end screen. Everything that touches a session happens on that loop: viser
+countdown, run, end screen. A session is either ad hoc (the console's Session tab) or a step
+of a study (the Study tab): :class:`~hitl_app.gui.study.StudyRunner` says which step is next
+and what its session is built from (the protocol's config, ids and metadata, logged under
+``sessions/<study id>/``); breaks count down on the participant page; with auto-advance the
+next step starts when one completes. Everything that touches a session happens on that loop: viser
 callbacks (thread pool) hand their events over with ``loop.call_soon_threadsafe``; input
 values go straight into the thread-safe :class:`~hitl_app.gui.hub.InputHub`.
 
@@ -47,9 +51,12 @@ from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
 from hitl_app.gui.gamepad import SideServer, static_dir
 from hitl_app.gui.hub import InputHub
-from hitl_app.gui.participant import ParticipantView
+from hitl_app.gui.participant import WAITING, ParticipantView
 from hitl_app.gui.presence import Presence
+from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
 from hitl_app.session.runtime import LiveSession, SessionResult
+from hitl_app.study.config import StudyConfig, study_names
+from hitl_app.study.protocol import Step
 
 __all__ = ["ServeApp", "ServeOptions"]
 
@@ -70,6 +77,8 @@ class ServeOptions:
     page_port: int = 8090
     sessions_dir: Path = field(default_factory=lambda: Path("sessions"))
     participant: str = "P01"
+    # a study id for ad-hoc sessions; or a built-in study name or a study file, preselected in
+    # the console's Study tab (then ad-hoc sessions are "adhoc" and nothing autostarts)
     study: str = "adhoc"
     mode: str | None = None
     device: str | None = None
@@ -90,6 +99,7 @@ class ServeApp:
         static_dir()  # fail early with a clear message
         self.opts = opts
         self.base = opts.config if opts.config is not None else load_preset(opts.preset)
+        self.study: StudyConfig | None = resolve_study(opts.study)  # --study NAME_OR_PATH
         self.sessions_dir = Path(opts.sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -111,6 +121,12 @@ class ServeApp:
         self._autostarted = False
         self._ignored: set[tuple[str, int]] = set()
         self._ui: queue.SimpleQueue = queue.SimpleQueue()
+        self.runner: StudyRunner | None = None  # the assigned participant's plan
+        self.step: Step | None = None  # the study step running (trial or break)
+        self._break_task: asyncio.Task | None = None
+        self._break_cut = False
+        self._auto = False
+        self._advance: asyncio.TimerHandle | None = None
         self._display_stop = threading.Event()
         self.participant: ParticipantView
         self.console: ExperimenterConsole
@@ -133,7 +149,7 @@ class ServeApp:
         o = self.opts
         return SessionSettings(
             participant=o.participant,
-            study=o.study,
+            study="adhoc" if self.study is not None else o.study,
             preset=o.preset,
             scenario=o.preset,
             condition=o.mode or self.base.controller.mode,
@@ -148,6 +164,15 @@ class ServeApp:
     @property
     def active(self) -> bool:
         return self._session_task is not None and not self._session_task.done()
+
+    @property
+    def in_break(self) -> bool:
+        return self._break_task is not None and not self._break_task.done()
+
+    @property
+    def busy(self) -> bool:
+        """A session or a study break is running."""
+        return self.active or self.in_break
 
     # ------------------------------------------------------------------ servers
     async def _start_servers(self) -> None:
@@ -177,6 +202,7 @@ class ServeApp:
                 "mode": d.condition,
                 "duration_s": o.duration_s or self.base.scenario.duration_s,
                 "device": d.device,
+                **self._study_defaults(),
             },
             rate_hz=self.base.rate_hz,
         )
@@ -194,6 +220,14 @@ class ServeApp:
             "view": f"http://{shown}:{pserver.get_port()}/",
             "console": f"http://{o.console_host}:{cserver.get_port()}/",
         }
+
+    def _study_defaults(self) -> dict:
+        text = self.opts.study
+        if self.study is None:
+            return {}
+        if text in study_names() and not Path(text).is_file():
+            return {"study_choice": text}
+        return {"study_choice": FILE_CHOICE, "study_file": str(Path(text).resolve())}
 
     async def _stop_servers(self) -> None:
         await self.side.stop()
@@ -218,6 +252,9 @@ class ServeApp:
         finally:
             if self.session is not None and self.active:
                 self.session.stop(self._stop_reason or "stopped")
+            self._auto = False
+            if self.in_break:
+                self._break_task.cancel()
             if self._session_task is not None:
                 try:
                     await asyncio.wait_for(asyncio.shield(self._session_task), 10.0)
@@ -258,8 +295,8 @@ class ServeApp:
 
     def start(self, st: SessionSettings) -> None:
         """Create the session and start its countdown (console Start; on the loop)."""
-        if self.active:
-            self.ui(self.console.set_state, "A session is running: pause or abort it first.")
+        if self.busy:
+            self.ui(self.console.set_state, "A session or break is running: abort it first.")
             return
         try:
             cfg = self._config_for(st)
@@ -287,6 +324,10 @@ class ServeApp:
         except (HitlError, ValueError) as err:
             self.ui(self.console.set_state, f"Cannot start: {err}")
             return
+        self.step = None
+        self._launch(session, hub, st)
+
+    def _launch(self, session: LiveSession, hub: InputHub | None, st: SessionSettings) -> None:
         self.session, self.hub, self.settings = session, hub, st
         self._paused_for_away = False
         self.presence.set_needs_websocket(hub is not None and st.device in ("gamepad", "keyboard"))
@@ -315,7 +356,7 @@ class ServeApp:
             self.session.stop("aborted by the experimenter")
 
     def show_break(self) -> None:
-        if self.active:
+        if self.busy:
             self.ui(self.console.set_state, "A session is running: no break screen now.")
             return
         self.phase = "break"
@@ -341,6 +382,7 @@ class ServeApp:
             self.phase = "ended"
             self.ui(self.console.set_state, f"Session failed: {type(err).__name__}: {err}")
             self.ui(self.participant.show_screen, "end")
+            self._step_ended(False)
             return
         finally:
             self._cancel_grace()
@@ -353,6 +395,156 @@ class ServeApp:
             f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`",
         )
         self.ui(self.console.refresh_sessions)
+        self._step_ended(result.reason == "completed", f"{st.label}: {result.reason}")
+
+    # ------------------------------------------------------------------ study
+    def _study_says(self, text: str) -> None:
+        self.ui(self.console.set_study_state, text)
+
+    def _show_plan(self) -> None:
+        r = self.runner
+        if r is not None:
+            self.ui(self.console.set_study_plan, r.markdown(self.step))
+
+    def study_assign(self, req: StudyRequest) -> None:
+        """Open the study, assign or resume the participant and show the plan (on the loop)."""
+        if self.busy:
+            self._study_says("A session or break is running: abort it first.")
+            return
+        try:
+            runner = StudyRunner.assign(req, self.sessions_dir)
+        except (HitlError, ValueError, OSError) as err:
+            self._study_says(f"Cannot assign: {err}")
+            return
+        self.runner, self.step = runner, None
+        plan = runner.plan
+        self.ui(self.console.set_study_participant, plan.participant)
+        nxt = runner.next_step()
+        what = "resumed" if plan.resumed else "assigned"
+        self._study_says(
+            f"Participant **{plan.participant}** {what}; "
+            + (f"next: **{runner.label(nxt)}**." if nxt else "nothing left to run.")
+        )
+        self.note(f"study {runner.study.id}: participant {plan.participant} {what}")
+        self._show_plan()
+
+    def study_auto(self, on: bool) -> None:
+        """The auto-advance box changed (unchecked: the current step is the last)."""
+        self._auto = on
+        if not on and self._advance is not None:
+            self._advance.cancel()
+            self._advance = None
+
+    def study_next(self, *, auto: bool = False) -> None:
+        """Run the participant's next pending step (on the loop)."""
+        self._advance = None
+        r = self.runner
+        if r is None:
+            self._study_says("Assign a participant first (**Assign / resume**).")
+            return
+        if self.busy:
+            self._study_says("A session or break is running: wait or abort it first.")
+            return
+        self._auto = auto
+        r.refresh()
+        step = r.next_step()
+        if step is None:
+            self.step = None
+            self._auto = False
+            self._study_says(f"Participant **{r.plan.participant}** has finished the study.")
+            self.ui(self.participant.set_label, "Thank you")
+            self.ui(self.participant.show_screen, "done")
+            self._show_plan()
+            return
+        label = r.label(step)
+        if step.kind == "break":
+            self.step = step
+            self._break_cut = False
+            self._break_task = asyncio.create_task(self._run_break(step))
+            self._show_plan()
+            return
+        try:
+            cfg, args = r.session_args(step)
+            hub = None if r.simulated else InputHub(cfg.input)
+            args["extra_metadata"] |= {
+                "input": json.dumps(hub.describe() if hub else {"kind": "simulated"}),
+                "served_by": "hitl-app serve",
+            }
+            session = LiveSession(cfg, source=hub if hub is not None else "sim", **args)
+        except (HitlError, ValueError, OSError) as err:
+            self._auto = False
+            self._study_says(f"Cannot start {label}: {err}")
+            return
+        trials = [s for s in r.plan.steps if s.kind == step.kind]
+        st = SessionSettings(
+            participant=r.plan.participant,
+            study=r.study.id,
+            preset=r.study.id,
+            scenario=r.study.id,
+            condition=step.condition or "",
+            duration_s=session.duration_s,
+            device="simulated" if r.simulated else cfg.input.device,
+            simulated=r.simulated,
+            block=step.kind,
+            trial=next(i for i, s in enumerate(trials) if s.index == step.index) + 1,
+            trials=len(trials),
+        )
+        self.step = step
+        self._study_says(f"**{label}** ({step.condition}) running · log `{session.path.name}`")
+        self._launch(session, hub, st)
+        self._show_plan()
+
+    def study_abort(self) -> None:
+        """End the running step: a trial's log ends "aborted by the experimenter" (it is redone
+        on resume); a break ends now. Auto-advance stops either way."""
+        self._auto = False
+        if self._advance is not None:
+            self._advance.cancel()
+            self._advance = None
+        if self.in_break:
+            self._break_cut = True
+            assert self._break_task is not None
+            self._break_task.cancel()
+        elif self.step is not None and self.active:
+            self.abort()
+        else:
+            self._study_says("No study step is running.")
+
+    async def _run_break(self, step: Step) -> None:
+        assert self.loop is not None and self.runner is not None
+        self.phase = "break"
+        self.ui(self.participant.set_label, "Break")
+        end = self.loop.time() + step.duration_s
+        try:
+            while (left := end - self.loop.time()) > 0:
+                self.ui(self.participant.show_screen, "break", format_left(left))
+                self._study_says(f"**Break**: {format_left(left)} left")
+                await asyncio.sleep(left - math.ceil(left - 1e-9) + 1.0)  # to the next second
+        except asyncio.CancelledError:
+            if not self._break_cut:
+                raise
+        self.runner.hold(step)
+        self.phase = "idle"
+        self.ui(self.participant.show_screen, None)
+        self.ui(self.participant.set_label, WAITING)
+        how = "ended early by the experimenter" if self._break_cut else "over"
+        self.note(f"break {how}")
+        self._step_ended(not self._break_cut, f"Break {how}")
+
+    def _step_ended(self, completed: bool, what: str = "") -> None:
+        """After a study step: show the plan; with auto-advance go on after a completed one."""
+        if self.step is None or self.runner is None:
+            return
+        self.step = None
+        self.runner.refresh()
+        nxt = self.runner.next_step()
+        self._show_plan()
+        then = f"next: **{self.runner.label(nxt)}**" if nxt else "the participant is through"
+        self._study_says(f"{what} · {then}")
+        if completed and self._auto and self.loop is not None:
+            self._advance = self.loop.call_later(1.0, lambda: self.study_next(auto=self._auto))
+        elif nxt is None and completed:
+            self.ui(self.participant.show_screen, "done")
 
     # ------------------------------------------------------------------ presence
     def _cancel_grace(self) -> None:
@@ -395,6 +587,7 @@ class ServeApp:
         if (
             role == "participant"
             and self.opts.autostart
+            and self.study is None  # a study's sessions start from the console
             and not self._autostarted
             and not self.active
             and self.session is None
@@ -635,7 +828,10 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
             echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")
-            if opts.autostart:
+            if app.study is not None:
+                folder = app.sessions_dir.resolve() / app.study.id
+                echo(f"study        {app.study.id}: run it from the console's Study tab ({folder})")
+            elif opts.autostart:
                 echo("a session starts when the participant's page connects; Ctrl-C stops")
         await task
 

@@ -6,6 +6,12 @@ Panels, top to bottom:
   input device, who steers (the person, or the simulated participant for a pilot), block
   (practice | trial n of N); Start, Pause, Resume, Abort, Break screen; the session's state
   and log path.
+- **Study**: a study (built-in name or TOML file), the participant id (empty: the next one),
+  pilot, simulated participant, auto-advance; "Assign / resume" shows the participant's plan
+  (condition order, Latin-square row, every step done or pending), "Start next step" runs the
+  next pending step (a practice or trial session, or a break with its countdown on the
+  participant page), "Abort step" ends it (a trial's log then ends "aborted by the
+  experimenter", and resume redoes it under a new file name).
 - **Participant**: the participant's browsers (viser view, wrapper page, watchers), away
   state, the input as the loop reads it (device, raw, u_h, flags, age), push counts.
 - **Device test**: the live gamepad axes and buttons and the arrow keys, whatever the active
@@ -31,7 +37,9 @@ import numpy as np
 import viser
 
 from hitl_app.config import preset_names
+from hitl_app.gui.study import FILE_CHOICE, StudyRequest
 from hitl_app.session.runtime import Snapshot
+from hitl_app.study.config import study_names
 
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
 
@@ -72,6 +80,10 @@ class ConsoleActions(Protocol):
     def resume(self) -> None: ...
     def abort(self) -> None: ...
     def show_break(self) -> None: ...
+    def study_assign(self, request: StudyRequest) -> None: ...
+    def study_next(self, *, auto: bool) -> None: ...
+    def study_abort(self) -> None: ...
+    def study_auto(self, on: bool) -> None: ...
 
 
 class History:
@@ -219,6 +231,25 @@ class ExperimenterConsole:
             self.break_btn = gui.add_button("Break screen")
             self.state = gui.add_markdown("No session yet.")
             self.status = gui.add_markdown("No browser connected.")
+        with tabs.add_tab("Study"):
+            choices = (*study_names(), FILE_CHOICE)
+            first = defaults.get("study_choice") or (
+                "quick-study" if "quick-study" in choices else choices[0]
+            )
+            self.study_choice = gui.add_dropdown("Study", choices, initial_value=first)
+            self.study_file = gui.add_text("Study file (TOML)", defaults.get("study_file", ""))
+            self.study_participant = gui.add_text("Participant id (empty: next)", "")
+            self.study_pilot = gui.add_checkbox("Pilot", False)
+            self.study_simulated = gui.add_checkbox("Simulated participant (pilot)", False)
+            self.study_auto_box = gui.add_checkbox("Auto-advance", False)
+            self.assign_btn = gui.add_button("Assign / resume", color="blue")
+            self.next_btn = gui.add_button("Start next step", color="green")
+            self.study_abort_btn = gui.add_button("Abort step", color="red")
+            self.study_state = gui.add_markdown(
+                "Choose a study and a participant id (empty: the next participant), then"
+                " **Assign / resume**. Study, participant, pilot and simulated are read then."
+            )
+            self.study_plan = gui.add_markdown("")
         with tabs.add_tab("Device test"):
             self.device_test = gui.add_markdown("No gamepad or key messages yet.")
         with tabs.add_tab("Live plots"):
@@ -256,6 +287,17 @@ class ExperimenterConsole:
             trials=max(int(self.trials.value), 1),
         )
 
+    def study_request(self) -> StudyRequest:
+        """The Study tab's choice (read on any thread)."""
+        choice = str(self.study_choice.value)
+        study = str(self.study_file.value).strip() if choice == FILE_CHOICE else choice
+        return StudyRequest(
+            study=study,
+            participant=str(self.study_participant.value).strip(),
+            pilot=bool(self.study_pilot.value),
+            simulated=bool(self.study_simulated.value),
+        )
+
     def _wire(self) -> None:
         a, post = self.actions, self.post
 
@@ -270,6 +312,23 @@ class ExperimenterConsole:
         self.break_btn.on_click(lambda _: post(a.show_break))
         self.refresh_btn.on_click(lambda _: self.refresh_sessions())
 
+        def assign(_) -> None:
+            req = self.study_request()
+            post(lambda: a.study_assign(req))
+
+        def next_step(_) -> None:
+            auto = bool(self.study_auto_box.value)
+            post(lambda: a.study_next(auto=auto))
+
+        def auto(_) -> None:
+            on = bool(self.study_auto_box.value)
+            post(lambda: a.study_auto(on))
+
+        self.assign_btn.on_click(assign)
+        self.next_btn.on_click(next_step)
+        self.study_abort_btn.on_click(lambda _: post(a.study_abort))
+        self.study_auto_box.on_update(auto)
+
     # ------------------------------------------------------------------ refresh
     def set_state(self, text: str) -> None:
         if self.state.content != text:
@@ -278,6 +337,19 @@ class ExperimenterConsole:
     def set_status(self, text: str) -> None:
         if self.status.content != text:
             self.status.content = text
+
+    def set_study_state(self, text: str) -> None:
+        if self.study_state.content != text:
+            self.study_state.content = text
+
+    def set_study_plan(self, text: str) -> None:
+        if self.study_plan.content != text:
+            self.study_plan.content = text
+
+    def set_study_participant(self, pid: str) -> None:
+        """Fill in the assigned id, so that a later "Assign / resume" resumes this one."""
+        if self.study_participant.value != pid:
+            self.study_participant.value = pid
 
     def set_device_test(self, text: str) -> None:
         if self.device_test.content != text:
@@ -291,9 +363,10 @@ class ExperimenterConsole:
                 self.plots[title].data = data
 
     def refresh_sessions(self) -> None:
-        """List the session logs, newest first, with their paths."""
+        """List the session logs (ad hoc and in study folders), newest first, with paths."""
         d = self.sessions_dir
-        files = sorted(d.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True)
+        found = [*d.glob("*.mcap"), *d.glob("*/*.mcap")]
+        files = sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
         if not files:
             self.sessions.content = f"No session logs in `{d.resolve()}` yet."
             return

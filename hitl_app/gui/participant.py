@@ -8,8 +8,9 @@ What the participant sees and nothing else:
   manipulator's reference (a ring marker) and a preview of its next :data:`PREVIEW_S` seconds;
 - the deviation ``d_m`` as a number in metres, coloured green / amber / red (below
   :data:`DEV_OK_M`, below :data:`DEV_WARN_M`, beyond);
-- the block label ("Practice", "Trial n of N", or a request to wait), and notices over the
-  view for the countdown, pause, break and end (viser modals);
+- the block label ("Practice", "Trial n of N", "Break", or a request to wait), and notices
+  over the view for the countdown, pause, break (with the time left), the end of a trial and
+  of the study (viser modals);
 - the steering slider, for the participant's browser only (watchers get a note instead).
 
 The camera is set from the server per client: straight down from :data:`CAMERA_HEIGHT_M`
@@ -61,8 +62,9 @@ SCREENS = {
         "Paused",
         "The session paused while this page was hidden or closed. It goes on when you are back.",
     ),
-    "break": ("Break", "Take a short break. The next trial starts when you are ready."),
+    "break": ("Break", "Take a short break. The next trial starts after it."),
     "end": ("Thank you", "This trial is over."),
+    "done": ("Thank you", "The study is over. Thank you for taking part."),
 }
 
 
@@ -264,7 +266,9 @@ class ParticipantView:
             self._modal = self._modal_md = self._screen = None
             return
         title, text = SCREENS[kind]
-        body = f"## {detail}\n\n{text}" if kind == "countdown" else (detail or text)
+        # the countdown and the break's time left in large type above the text
+        big = kind in ("countdown", "break") and detail
+        body = f"## {detail}\n\n{text}" if big else (detail or text)
         if self._screen is not None and self._screen[0] == title and self._modal_md is not None:
             if self._screen[1] != body:
                 self._modal_md.content = body
