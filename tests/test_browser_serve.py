@@ -21,7 +21,9 @@ import pytest
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.experimenter import SessionSettings
+from hitl_app.gui.study import FILE_CHOICE
 from hitl_app.session.logfile import read_session
+from hitl_app.study.logscan import scan_log
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = [
@@ -278,3 +280,102 @@ def test_malformed_message_closes_only_that_socket(app, browser):
         assert page.evaluate("fetch('/healthz').then(r => r.status)") == 200
     finally:
         ctx.close()
+
+
+# 1 practice (2 s), one 3 s trial per condition, a 2 s break between the conditions
+TINY_STUDY = """
+id = "tiny"
+seed = 1
+conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
+[[blocks]]
+name = "paper"
+scenario = "paper"
+duration_s = 3.0
+laps = 1
+[practice]
+trials = 1
+duration_s = 2.0
+[breaks]
+duration_s = 2.0
+[live]
+countdown_s = 0
+[simulated]
+change = { kind = "fixed", min_s = 1.0 }
+"""
+
+
+def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_path):
+    study_file = tmp_path / "tiny.toml"
+    study_file.write_text(TINY_STUDY)
+    folder = app.sessions_dir / "tiny"
+    c = app.console
+    # what --study tiny.toml preselects; a simulated pilot with auto-advance
+    for handle, value in (
+        (c.study_choice, FILE_CHOICE),
+        (c.study_file, str(study_file)),
+        (c.study_simulated, True),
+        (c.study_auto_box, True),
+    ):
+        app.ui(setattr, handle, "value", value)
+    wait_for(lambda: c.study_auto_box.value and c.study_file.value, what="the study form")
+    ctx = browser.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    try:
+        page.goto(app.urls["console"], timeout=15_000)
+        page.get_by_role("tab", name="Study").click(timeout=30_000)
+        page.get_by_role("button", name="Assign / resume", exact=True).click()
+        wait_for(lambda: app.runner is not None, what="the assignment")
+        plan = app.runner.plan
+        assert plan.participant == "P001" and plan.pilot and not plan.resumed
+        page.get_by_text("Condition order").first.wait_for(timeout=5_000)
+        page.get_by_role("button", name="Start next step", exact=True).click()
+        # the practice runs and completes, then the first trial starts by itself
+        wait_for(lambda: app.participant.label.content == "**Practice**", what="the practice")
+        wait_for(
+            lambda: app.step is not None and app.step.number == 2 and app.active
+            and app.session.snapshot.k >= 10,
+            what="the first trial",
+        )  # fmt: skip
+        assert app.participant.label.content == "**Trial 1 of 2**"
+        page.get_by_role("button", name="Abort step", exact=True).click()
+        wait_for(lambda: not app.busy and app.step is None, what="the abort")
+        time.sleep(1.5)  # no auto-advance after an abort
+        assert not app.busy
+        before = {p.name: p.read_bytes() for p in folder.glob("*.mcap")}
+        assert len(before) == 2
+        # resume: the same participant id (filled in by the console) redoes the aborted trial
+        page.get_by_role("button", name="Assign / resume", exact=True).click()
+        wait_for(lambda: app.runner.plan is not plan, what="the resume")
+        assert app.runner.plan.resumed and app.runner.plan.order == plan.order
+        page.get_by_role("button", name="Start next step", exact=True).click()
+        wait_for(lambda: app.phase == "break", what="the break", timeout=20)
+        wait_for(lambda: (app.participant._screen or ("",))[0] == "Break", what="the break screen")
+        assert app.participant.label.content == "**Break**"
+        wait_for(
+            lambda: app.runner.next_step() is None and not app.busy, what="the end", timeout=30
+        )
+        page.get_by_text("The participant's study is complete").first.wait_for(timeout=5_000)
+        page.screenshot(path=str(ARTIFACTS / "console_study.png"))
+    finally:
+        ctx.close()
+    logs = sorted(folder.glob("*.mcap"))
+    assert [p.name for p in logs] == sorted(
+        [
+            f"tiny_P001_01_{plan.order[0]}.mcap",
+            f"tiny_P001_02_{plan.order[0]}.mcap",
+            f"tiny_P001_02_{plan.order[0]}-2.mcap",
+            f"tiny_P001_03_{plan.order[1]}.mcap",
+        ]
+    )
+    assert {n: (folder / n).read_bytes() for n in before} == before  # byte-identical
+    scans = {p.name: scan_log(p) for p in logs}
+    for name, scan in scans.items():
+        m = scan.metadata
+        assert m["study"] == "tiny" and m["participant"] == "P001"
+        assert m["condition_order"] == ",".join(plan.order) and m["pilot"] == "true"
+        assert m["participant_kind"] == "simulated" and m["served_by"] == "hitl-app serve"
+        assert m["practice"] == ("true" if "_01_" in name else "false")
+        assert m["trial_number"] == str(int(name.split("_")[2]))
+    reasons = {n: s.end["reason"] for n, s in scans.items()}
+    assert reasons.pop(f"tiny_P001_02_{plan.order[0]}.mcap") == "aborted by the experimenter"
+    assert set(reasons.values()) == {"completed"}

@@ -1,18 +1,48 @@
-"""The GUI's logic without a browser: protocol, presence, input hub, side server."""
+"""The GUI's logic without a browser: protocol, presence, input hub, side server, the
+console's study runner (assign, steps, labels, resume after an abort or a restart)."""
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import math
+from pathlib import Path
 
 import pytest
 import websockets
 
 from hitl_app.config import InputConfig
+from hitl_app.errors import ConfigError
+from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
 from hitl_app.gui.hub import GAMEPAD_STALE_S, InputHub
 from hitl_app.gui.presence import Presence
+from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
+from hitl_app.session.log import SessionLogWriter
+from hitl_app.study.logscan import scan_log
+from hitl_app.study.simulate import run_step
+
+# 1 practice (2 s), one 3 s trial per condition, a 2 s break between the conditions
+TINY_STUDY = """
+id = "tiny"
+seed = 1
+conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
+[[blocks]]
+name = "paper"
+scenario = "paper"
+duration_s = 3.0
+laps = 1
+[practice]
+trials = 1
+duration_s = 2.0
+[breaks]
+duration_s = 2.0
+[live]
+countdown_s = 0
+[simulated]
+change = { kind = "fixed", min_s = 1.0 }
+"""
 
 
 # --------------------------------------------------------------------------- protocol
@@ -148,3 +178,81 @@ def test_side_server_checks_origin_and_closes_only_the_malformed_socket():
     assert '"viser_port": 1234' in body
     assert bad and bad[0][1] == "not valid JSON"
     assert got and got[-1][1]["axes"] == [0.25]
+
+
+# --------------------------------------------------------------------------- study runner
+def _digest(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in folder.glob("*.mcap")}
+
+
+def test_serve_study_option_names_a_study_or_stays_an_id(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY_STUDY)
+    assert resolve_study("quick-study").id == "quick-study"
+    assert resolve_study(str(path)).id == "tiny"
+    assert resolve_study("adhoc") is None and resolve_study("") is None
+    app = ServeApp(ServeOptions(study=str(path), sessions_dir=tmp_path / "s"))
+    assert app.study.id == "tiny" and app.default_settings().study == "adhoc"
+    assert app._study_defaults() == {"study_choice": FILE_CHOICE, "study_file": str(path)}
+    app = ServeApp(ServeOptions(study="quick-study", sessions_dir=tmp_path / "s"))
+    assert app._study_defaults() == {"study_choice": "quick-study"}
+    app = ServeApp(ServeOptions(study="my-id", sessions_dir=tmp_path / "s"))
+    assert app.study is None and app.default_settings().study == "my-id"
+    assert format_left(59.2) == "1:00" and format_left(0.0) == "0:00"
+
+
+def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY_STUDY)
+    root = tmp_path / "sessions"
+    r = StudyRunner.assign(StudyRequest(str(path), simulated=True), root)
+    plan = r.plan
+    assert r.folder == root / "tiny" and plan.participant == "P001" and plan.pilot
+    assert [r.label(s) for s in plan.steps] == ["Practice", "Trial 1 of 2", "Break", "Trial 2 of 2"]
+    practice, first, brk, second = plan.steps
+    cfg, args = r.session_args(practice)
+    meta = args["extra_metadata"]
+    assert args["sessions_dir"] == root / "tiny" and args["session"] == "01"
+    assert meta["condition_order"] == ",".join(plan.order) and meta["order_row"] == "0"
+    assert meta["practice"] == "true" and meta["pilot"] == "true" and meta["label"] == "Practice"
+    assert cfg.scenario.duration_s == 2.0 and cfg.live.countdown_s == 0
+    assert r.next_step() == practice and "Condition order" in r.markdown()
+
+    # the practice completes; the first trial is aborted by the experimenter
+    run_step(plan, practice, r.folder)
+    cfg, args = r.session_args(first)
+    with SessionLogWriter.create(config=cfg, fsync=False, **args) as w:
+        w.log("/plant/state", 0.0, {"tick": 0, "x": [0.0, 0.0, 0.0], "s": 0.0})
+        aborted = w.path
+        w.close(reason="aborted by the experimenter")
+    r.refresh()
+    assert r.status(practice) == "done" and r.status(first) == "redo" and r.next_step() == first
+    assert "(stopped)" in r.markdown() and aborted.name in r.markdown()
+    before = _digest(r.folder)
+
+    # serve restarts: the same participant id resumes where they stopped
+    r2 = StudyRunner.assign(StudyRequest(str(path), "P001", simulated=True), root)
+    assert r2.plan.resumed and r2.plan.order == plan.order and r2.plan.row == plan.row
+    assert r2.next_step() == first
+    redo = run_step(r2.plan, first, r2.folder)
+    assert redo.name == aborted.name.replace(".mcap", "-2.mcap")
+    r2.refresh()
+    assert r2.next_step() == brk  # the break before a trial never started
+    r2.hold(brk)
+    assert r2.next_step() == second and r2.status(brk) == "held"
+    run_step(r2.plan, second, r2.folder)
+    r2.refresh()
+    assert r2.next_step() is None and "complete" in r2.markdown()
+    after = _digest(r2.folder)
+    assert {k: after[k] for k in before} == before and len(after) == 4
+    ends = {p.name: scan_log(p).end["reason"] for p in r2.folder.glob("*.mcap")}
+    assert ends[aborted.name] == "aborted by the experimenter"
+    assert sorted(ends.values()).count("completed") == 3
+    # the next participant is a person (the pilot left no mark on the balance): once they
+    # have a log, the simulated participant cannot resume them
+    r3 = StudyRunner.assign(StudyRequest(str(path)), root)
+    assert r3.plan.participant == "P002" and not r3.plan.pilot and r3.plan.row == 0
+    assert r3.plan.index == 1 and not r3.simulated
+    run_step(r3.plan, r3.plan.steps[0], r3.folder)
+    with pytest.raises(ConfigError, match="no pilot"):
+        StudyRunner.assign(StudyRequest(str(path), "P002", simulated=True), root)
