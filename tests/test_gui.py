@@ -191,6 +191,8 @@ def test_serve_study_option_names_a_study_or_stays_an_id(tmp_path):
     assert resolve_study("quick-study").id == "quick-study"
     assert resolve_study(str(path)).id == "tiny"
     assert resolve_study("adhoc") is None and resolve_study("") is None
+    with pytest.raises(ConfigError, match="no such study file"):
+        resolve_study(str(tmp_path / "typo.toml"))
     app = ServeApp(ServeOptions(study=str(path), sessions_dir=tmp_path / "s"))
     assert app.study.id == "tiny" and app.default_settings().study == "adhoc"
     assert app._study_defaults() == {"study_choice": FILE_CHOICE, "study_file": str(path)}

@@ -42,11 +42,13 @@ def resolve_study(text: str | None) -> StudyConfig | None:
     """The study ``text`` names (a built-in study, or an existing TOML/JSON file), else None.
 
     ``hitl-app serve --study`` keeps its older meaning, a plain study id for ad-hoc sessions,
-    whenever the text is neither.
+    whenever the text is neither; text that can only be a path (a ``/`` or a ``.toml`` or
+    ``.json`` ending, which no id has) must name a readable study file (:class:`ConfigError`).
     """
     if not text:
         return None
-    if text in study_names() or Path(text).is_file():
+    looks_like_path = "/" in text or "\\" in text or Path(text).suffix in (".toml", ".json")
+    if text in study_names() or Path(text).is_file() or looks_like_path:
         return load_study(text)
     return None
 
