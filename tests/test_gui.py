@@ -255,6 +255,12 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     r3 = StudyRunner.assign(StudyRequest(str(path)), root)
     assert r3.plan.participant == "P002" and not r3.plan.pilot and r3.plan.row == 0
     assert r3.plan.index == 1 and not r3.simulated
-    run_step(r3.plan, r3.plan.steps[0], r3.folder)
+    crashed = run_step(r3.plan, r3.plan.steps[0], r3.folder)
     with pytest.raises(ConfigError, match="no pilot"):
         StudyRunner.assign(StudyRequest(str(path), "P002", simulated=True), root)
+    # serve killed mid-practice: a log without its end record; resume redoes the practice
+    data = crashed.read_bytes()
+    crashed.write_bytes(data[: int(len(data) * 0.6)])
+    r4 = StudyRunner.assign(StudyRequest(str(path), "P002"), root)
+    assert r4.plan.resumed and r4.next_step() == r4.plan.steps[0]
+    assert r4.status(r4.plan.steps[0]) == "redo" and "(crashed)" in r4.markdown()
