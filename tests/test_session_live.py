@@ -316,3 +316,15 @@ def test_simulate_cli_writes_summary_figures_and_logs(tmp_path):
     )
     assert again.returncode == 0, again.stderr
     assert json.loads((out / "summary.json").read_text())["seed"] == 3
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "fixed", "oracle"])
+def test_headless_logs_replay_exactly_in_every_mode(tmp_path, mode):
+    from hitl_app.session.headless import log_run
+
+    run, path = log_run(short(), mode, tmp_path, study="t")
+    replay = replay_session(path)
+    assert replay.ticks == len(run.t) and replay.max_abs_diff == 0.0
+    assert np.array_equal(replay.K_a, run.K_a)  # the gain each tick's u_a was computed with
+    assert np.array_equal(replay.K_a, read_session(path).arrays("/control")["K_a"])
+    assert sum(a.accepted for a in replay.adaptations) == sum(a.accepted for a in run.adaptations)

@@ -23,15 +23,7 @@ from hitl_app.session.logfile import SessionData, read_session
 from hitl_app.sim.controller import Adaptation, SharedController
 
 #: The channels a replay reads (the others are not decoded).
-REPLAY_TOPICS = (
-    "/plant/state",
-    "/control",
-    "/estimate",
-    "/design",
-    "/sim/human",
-    "/timing",
-    "/events",
-)
+REPLAY_TOPICS = ("/plant/state", "/control", "/estimate", "/design", "/timing")
 
 
 @dataclass
@@ -146,8 +138,8 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     K_logged = K_logged.reshape(n_ticks, n)
 
     true_cost = None
-    if config.controller.mode == "oracle":
-        H = data.messages.get("/sim/human", [])
+    if config.controller.mode == "oracle":  # the truth it re-designed with: read it too
+        H = read_session(path, topics=["/sim/human"]).messages.get("/sim/human", [])
         if not H:
             raise LogFormatError(f"{path}: an oracle session without /sim/human cannot be replayed")
         q_by_tick = {int(m["tick"]): np.array(m["Q_h"], float) for m in H}

@@ -79,7 +79,7 @@ class ControlStep:
     """What the controller did in one tick."""
 
     u_a: float
-    K_a: np.ndarray
+    K_a: np.ndarray  # the gain u_a was computed with (an adaptation of this tick acts next tick)
     K_h_hat: np.ndarray
     rls_trace: float
     rls_updated: bool
@@ -296,6 +296,7 @@ class SharedController:
         """One tick: the automation's input for x, the estimate update, and (when due and
         ``adapt``) an adaptation run at once, its gain in force from the next tick. With
         ``eig`` the eigenvalues of the believed closed loop are computed (30 µs)."""
+        K_a_used = self.K_a  # replaced, never mutated, by an adaptation below
         u_a = self.control(x)
         updated = self.observe(x, u_h, u_a)
         adaptation = None
@@ -318,7 +319,7 @@ class SharedController:
         eig_real = self.problem.closed_loop_eig_real(self.rls.K, self.K_a) if eig else None
         return ControlStep(
             u_a=u_a,
-            K_a=self.K_a,
+            K_a=K_a_used,
             K_h_hat=self.rls.K.copy(),
             rls_trace=self.rls.trace,
             rls_updated=updated,
