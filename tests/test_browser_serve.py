@@ -17,25 +17,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from study_fixtures import TINY_STUDY
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.gui.app import ServeApp, ServeOptions
+from hitl_app.gui.bench import CHROMIUM_ARGS
 from hitl_app.gui.experimenter import SessionSettings
 from hitl_app.gui.study import FILE_CHOICE
 from hitl_app.session.logfile import read_session
 from hitl_app.study.logscan import scan_log
 
 CHROMIUM = Path("/usr/bin/chromium")
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+ARGS = CHROMIUM_ARGS  # the launch flags that work here (REFERENCE.md), shared with the bench
 ARTIFACTS = Path(__file__).parent / "artifacts"
 FAKE_GAMEPAD = """
 window.__axis = 0.6;
@@ -280,28 +273,6 @@ def test_malformed_message_closes_only_that_socket(app, browser):
         assert page.evaluate("fetch('/healthz').then(r => r.status)") == 200
     finally:
         ctx.close()
-
-
-# 1 practice (2 s), one 3 s trial per condition, a 2 s break between the conditions
-TINY_STUDY = """
-id = "tiny"
-seed = 1
-conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
-[[blocks]]
-name = "paper"
-scenario = "paper"
-duration_s = 3.0
-laps = 1
-[practice]
-trials = 1
-duration_s = 2.0
-[breaks]
-duration_s = 2.0
-[live]
-countdown_s = 0
-[simulated]
-change = { kind = "fixed", min_s = 1.0 }
-"""
 
 
 def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_path):

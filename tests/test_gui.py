@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import websockets
+from study_fixtures import TINY_STUDY
 
 from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
@@ -22,27 +23,6 @@ from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_le
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.study.logscan import scan_log
 from hitl_app.study.simulate import run_step
-
-# 1 practice (2 s), one 3 s trial per condition, a 2 s break between the conditions
-TINY_STUDY = """
-id = "tiny"
-seed = 1
-conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
-[[blocks]]
-name = "paper"
-scenario = "paper"
-duration_s = 3.0
-laps = 1
-[practice]
-trials = 1
-duration_s = 2.0
-[breaks]
-duration_s = 2.0
-[live]
-countdown_s = 0
-[simulated]
-change = { kind = "fixed", min_s = 1.0 }
-"""
 
 
 # --------------------------------------------------------------------------- protocol
