@@ -305,6 +305,14 @@ class LiveConfig(StrictModel):
         ),
     )
     countdown_s: NonNegFloat = Field(default=3.0, description="countdown before a trial, s")
+    realtime_priority: Annotated[int, Field(ge=1, le=99)] | None = Field(
+        default=10,
+        description=(
+            "SCHED_FIFO priority asked for the loop's thread while a session runs (Linux, as"
+            " root or with CAP_SYS_NICE); the session logs whether it was granted; null: never"
+            " ask. It keeps a browser or the GUI threads on the same CPUs from delaying ticks"
+        ),
+    )
 
 
 # --------------------------------------------------------------------------- a session

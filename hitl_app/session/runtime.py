@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import os
 import sys
 import threading
 import time
@@ -255,7 +256,9 @@ class LiveSession:
                 self._take_in(result, compute_s, k + 1)
             elif self._pending is None:
                 if self._worker is None:
-                    self._worker = concurrent.futures.ThreadPoolExecutor(1, "hitl-adapt")
+                    self._worker = concurrent.futures.ThreadPoolExecutor(
+                        1, "hitl-adapt", initializer=_normal_priority
+                    )
                 self._pending = (self._worker.submit(self._run_timed, job), t)
             else:
                 self.recorder.event(t, "adaptation skipped: the previous one is still running")
@@ -311,6 +314,36 @@ class LiveSession:
             self.loop.stop()
         self._last_compute = time.perf_counter() - c0
 
+    def _ask_realtime_priority(self):
+        """SCHED_FIFO for this thread (the loop's) if the OS grants it; returns the undo."""
+        prio = self.config.live.realtime_priority
+        if (
+            prio is None
+            or not hasattr(os, "sched_setscheduler")
+            or not isinstance(self.clock, MonotonicClock)  # a fake clock never sleeps
+        ):
+            return None
+        try:
+            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (PermissionError, OSError) as err:
+            self.recorder.event(
+                0.0,
+                f"real-time priority {prio} not granted ({err.strerror or err}):"
+                " ticks may be late when the CPUs are busy",
+                level="warning",
+            )
+            return None
+        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop")
+
+        def restore() -> None:
+            try:
+                os.sched_setscheduler(0, old_policy, old_param)
+            except OSError:
+                pass
+
+        return restore
+
     def _watch_input(self, t: float, sample: InputSample) -> None:
         """Log the moments the participant's input is lost (stale, gone) and comes back."""
         lost = bool(_LOST_FLAGS & set(sample.flags))
@@ -338,9 +371,10 @@ class LiveSession:
     async def run(self) -> SessionResult:
         """Run to the end (duration, stop or error); the log is finished in every case."""
         old_interval = sys.getswitchinterval()
-        sys.setswitchinterval(0.001)  # a worker thread may hold the GIL for at most 1 ms
+        sys.setswitchinterval(0.0002)  # another thread may hold the GIL for at most 0.2 ms
         self.snapshot.state = "running"
         self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
+        restore = self._ask_realtime_priority()
         try:
             timing = await self.loop.run(max_ticks=None)
         except BaseException as err:
@@ -348,6 +382,8 @@ class LiveSession:
             raise
         finally:
             sys.setswitchinterval(old_interval)
+            if restore is not None:
+                restore()
             self.snapshot.state = "ended"
             if self._worker is not None:
                 self._worker.shutdown(wait=False, cancel_futures=True)
@@ -371,6 +407,15 @@ class LiveSession:
                 "p99": float(np.percentile(ms, 99)) if len(ms) else None,
             },
         )
+
+
+def _normal_priority() -> None:
+    """A worker thread created by the real-time loop thread does not inherit its priority."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 def _num(v) -> float:
