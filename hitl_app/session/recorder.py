@@ -10,7 +10,7 @@ import numpy as np
 
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.sim.controller import Adaptation, ControlStep
-from hitl_app.sim.plant import world_pose
+from hitl_app.sim.plant import WorldPose, world_pose
 from hitl_app.sim.track import Track
 
 
@@ -46,8 +46,10 @@ class SessionRecorder:
         flags=(),
         age: float | None = None,
         truth: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> None:
-        """The per-tick channels: state, references, input, control, estimate, eigenvalues."""
+    ) -> WorldPose:
+        """The per-tick channels: state, references, input, control, estimate, eigenvalues.
+
+        Returns the tick's world pose (for the display, so it is computed once)."""
         log = self.writer.log
         pose = world_pose(self.track, s, x)
         log("/plant/state", t, {"tick": k, "x": _vec(x), "s": float(s), "w": _vec(w)})
@@ -85,6 +87,7 @@ class SessionRecorder:
             log("/eigenvalues", t, {"tick": k, "real": _vec(step.eig_real)})
         if truth is not None:
             log("/sim/human", t, {"tick": k, "K_h": _vec(truth[0]), "Q_h": _vec(truth[1])})
+        return pose
 
     def adaptation(self, t: float, a: Adaptation, *, compute_s: float | None = None) -> None:
         """``/identification`` (when one ran) and ``/design`` for one adaptation result."""

@@ -267,7 +267,7 @@ class LiveSession:
         truth = None
         if self.human is not None:
             truth = (self.human.K, self.human.q)
-        self.recorder.tick(
+        pose = self.recorder.tick(
             k,
             t,
             s,
@@ -285,7 +285,6 @@ class LiveSession:
         self.recorder.timing(k, t, loop_k, t_sched, wake, self._last_compute)
         self.x = self.plant.step(u_h, step.u_a, w)
         self.k = k + 1
-        pose = world_pose(self.track, s, x)
         self.snapshot = Snapshot(
             k=k,
             t=t,
