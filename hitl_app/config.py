@@ -247,7 +247,7 @@ class ScenarioConfig(StrictModel):
         default=0.9,
         description="vehicle speed, m/s; the model's A[1][2] (lateral rate per heading error)",
     )
-    road: list[RoadSegment] = Field(description="segments of the road centre line")
+    road: list[RoadSegment] = Field(min_length=1, description="segments of the road centre line")
     reference: list[ReferenceEvent] = Field(
         default=[], description="changes of the manipulator reference offset, by arc length"
     )

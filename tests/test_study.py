@@ -184,7 +184,9 @@ def test_config_check_and_schema_cli(tmp_path, study_file, capsys):
     session = tmp_path / "session.toml"
     session.write_text("seed = 1\n[controller]\nforgetting = 2.0\n[scenario]\nroad = []\n")
     assert main(["config", "check", str(session)]) == 2
-    assert f"{session}: controller.forgetting: " in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{session}: controller.forgetting: " in err
+    assert f"{session}: scenario.road: " in err  # a track needs a road
     assert main(["config", "check", str(study_file)]) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1 and "OK (study teststudy" in out
