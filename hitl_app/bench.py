@@ -7,7 +7,8 @@ run, so the ratio between them is meaningful on a shared, noisy machine. Groups:
 - ``games``: Nash solve cold and warm against best-response iteration with scipy's CARE;
   identify_cost; design_automation cold and warm against Nelder-Mead over diag(Q_a) with a
   Nash solve inside; one RLS update.
-- further groups (``sim``, ``loop``, ...) are registered by the layers that own them.
+- ``sim``, ``replay``, ``session``, ``memory``, ``gui``: headless runs, replay, the real-time
+  loop, memory over an hour, and the loop with a browser connected.
 """
 
 from __future__ import annotations
@@ -42,20 +43,22 @@ class Timing:
     target: str = ""
     baseline: str = ""
     ratio: float | None = None  # baseline p50 / this p50
+    unit: str = "ms"  # of p50 and p99
     met: bool | None = None
 
     def row(self) -> str:
         ratio = f"{self.ratio:7.1f}x" if self.ratio is not None else " " * 8
         met = {True: "ok", False: "MISSED", None: ""}[self.met]
+        name = self.name if self.unit == "ms" else f"{self.name} [{self.unit}]"
         return (
-            f"{self.name:<44} {self.p50_ms:10.3f} {self.p99_ms:10.3f} {ratio}  "
+            f"{name:<44} {self.p50_ms:10.3f} {self.p99_ms:10.3f} {ratio}  "
             f"{self.target:<22} {met}"
         )
 
 
 def time_calls(fn: Callable[[int], object], repeats: int, *, warmup: int = 3) -> np.ndarray:
-    # (warm-up calls: first-call costs such as solver setup do not count)
-    """Wall time in ms of ``fn(k)`` for k = 0..repeats-1 (after a few warm-up calls)."""
+    """Wall time in ms of ``fn(k)`` for k = 0..repeats-1, after ``warmup`` calls (first-call
+    costs such as a solver's setup do not count)."""
     for k in range(warmup):
         fn(k)
     out = np.empty(repeats)
@@ -197,9 +200,7 @@ def bench_games(*, quick: bool = False) -> list[Timing]:
 
 def _single(name: str, value: float, *, unit: str = "ms", target: str = "", met=None) -> Timing:
     """A figure measured once (a whole run): reported in the p50 column."""
-    t = Timing(name, value, value, 1, target=target, met=met)
-    t.baseline = unit
-    return t
+    return Timing(name, value, value, 1, target=target, met=met, unit=unit)
 
 
 def bench_sim(*, quick: bool = False) -> list[Timing]:
@@ -308,8 +309,7 @@ def bench_replay(*, quick: bool = False) -> list[Timing]:
     t_read = _timing("read a 120 s session log (all channels)", read)
     t_rep = _timing("replay a 120 s session (faithful)", rep, target_ms=600.0)
     t_rep.target = "p50 <= 600 ms (200x)"
-    t_rep.ratio = 120.0 / (t_rep.p50_ms / 1e3)
-    t_rep.baseline = "x real time"
+    t_rep.ratio = 120.0 / (t_rep.p50_ms / 1e3)  # here: times real time
     return [t_read, t_rep]
 
 
@@ -385,11 +385,6 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "memory": bench_memory,
     "gui": bench_gui,
 }
-
-
-def register(name: str, fn: Callable[..., list[Timing]]) -> None:
-    """Add a benchmark group (the layers above games register theirs)."""
-    GROUPS[name] = fn
 
 
 def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:

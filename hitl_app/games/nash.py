@@ -315,13 +315,18 @@ def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSo
     """solve_nash on a validated game (the design's inner loop calls this directly)."""
     best_residual = float("inf")
     iterations = 0
-    if warm is not None:
-        K, P, A_cl, its, ok = _newton(game, warm, tol=tol, max_iter=max_newton)
+
+    def attempt(K_start, method):
+        nonlocal best_residual, iterations
+        K, P, A_cl, its, ok = _newton(game, K_start, tol=tol, max_iter=max_newton)
         iterations += its
-        sol = _accept(game, K, P, A_cl, ok, "newton", iterations, tol, psd_tol)
-        if sol is not None:
-            return sol
-        best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
+        sol = _accept(game, K, P, A_cl, ok, method, iterations, tol, psd_tol)
+        if sol is None:
+            best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
+        return sol
+
+    if warm is not None and (sol := attempt(warm, "newton")) is not None:
+        return sol
     # cold start: best responses from a jointly stabilising gain, then Newton to polish
     try:
         K = _joint_stabilising_gain(game)
@@ -337,12 +342,8 @@ def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSo
     if np.all(np.isfinite(K_br)) and _is_hurwitz(game.closed_loop(K_br)):
         starts.insert(0, K_br)
     for K_start in starts:
-        K, P, A_cl, its, ok = _newton(game, K_start, tol=tol, max_iter=max_newton)
-        iterations += its
-        sol = _accept(game, K, P, A_cl, ok, "best_response+newton", iterations, tol, psd_tol)
-        if sol is not None:
+        if (sol := attempt(K_start, "best_response+newton")) is not None:
             return sol
-        best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
     raise NashError(
         f"no stabilising Nash equilibrium found: best relative residual {best_residual:.3g}"
         f" after {iterations} iterations",

@@ -168,7 +168,7 @@ class LiveSession:
         )
         self.clock = self.loop.clock
         self._worker: concurrent.futures.ThreadPoolExecutor | None = None
-        self._pending: tuple[concurrent.futures.Future, float] | None = None
+        self._pending: concurrent.futures.Future | None = None
         self._inline_ms = 0.0  # running estimate of an adaptation's cost
         self._adapt_ms: list[float] = []
         self.x = self.plant.reset(seed=config.seed)
@@ -237,8 +237,8 @@ class LiveSession:
         c0 = time.perf_counter()
         k, dt, x = self.k, self.dt, self.x
         t = k * dt
-        if self._pending is not None and self._pending[0].done():
-            result, compute_s = self._pending[0].result()
+        if self._pending is not None and self._pending.done():
+            result, compute_s = self._pending.result()
             self._pending = None
             self._note_cost(compute_s)
             self._take_in(result, compute_s, k)
@@ -259,7 +259,7 @@ class LiveSession:
                     self._worker = concurrent.futures.ThreadPoolExecutor(
                         1, "hitl-adapt", initializer=_normal_priority
                     )
-                self._pending = (self._worker.submit(self._run_timed, job), t)
+                self._pending = self._worker.submit(self._run_timed, job)
             else:
                 self.recorder.event(t, "adaptation skipped: the previous one is still running")
         w = self.track.disturbance(t, t + dt)
@@ -386,9 +386,7 @@ class LiveSession:
             self.snapshot.state = "ended"
             if self._worker is not None:
                 self._worker.shutdown(wait=False, cancel_futures=True)
-            if self.k >= self.total_ticks and self.reason == "completed":
-                self.reason = "completed"
-            elif self.reason == "completed":
+            if self.reason == "completed" and self.k < self.total_ticks:
                 self.reason = "stopped"
             self.recorder.event(self.k * self.dt, f"end: {self.reason}")
             self.writer.close(reason=self.reason, ticks=self.k)

@@ -28,7 +28,7 @@ reproduces it by applying at the same tick. Deterministic and clock-free.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -312,7 +312,7 @@ class SharedController:
                 if result.accepted:
                     self.design, self.K_a = result.design, result.design.K_a.copy()
                     self.accepted += 1
-                    result = Adaptation(**{**result.__dict__, "tick_applied": k + 1})
+                    result = replace(result, tick_applied=k + 1)
                 else:
                     self.rejected += 1
                 adaptation = result
