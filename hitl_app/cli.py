@@ -366,6 +366,7 @@ def cmd_serve(args) -> int:
         duration_s=args.duration,
         autostart=not args.manual,
         simulated=args.pilot,
+        in_process=args.in_process,
     )
     return serve(opts, echo=lambda s: print(s, flush=True))
 
@@ -399,6 +400,14 @@ def _register_serve(sub) -> None:
         "--manual", action="store_true", help="start sessions from the console only (no autostart)"
     )
     p.add_argument("--pilot", action="store_true", help="autostart with the simulated participant")
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help=(
+            "run sessions in the server's process, not in a process of their own (debugging;"
+            " ticks are late more often while a browser is connected)"
+        ),
+    )
     p.set_defaults(func=cmd_serve)
 
 

@@ -186,7 +186,7 @@ def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
     assert set(raw["device"]) == {"gamepad"}
     u = raw["u_h"]
     assert np.sum(np.abs(u - 0.6) < 1e-12) >= 20 and np.sum(np.abs(u + 0.3) < 1e-12) >= 8
-    lat = app.hub.latency_ms()
+    lat = app.session.latency_ms()
     assert len(lat) > 10 and np.median(lat) < 40.0  # within one tick
 
 

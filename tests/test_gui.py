@@ -17,9 +17,9 @@ from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
 from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
-from hitl_app.gui.hub import GAMEPAD_STALE_S, InputHub
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
+from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.study.logscan import scan_log
 from hitl_app.study.simulate import run_step

@@ -8,14 +8,19 @@
 - the side server (:class:`~hitl_app.gui.gamepad.SideServer`): the wrapper page and the
   gamepad / keys / visibility websocket,
 
-and runs one :class:`~hitl_app.session.runtime.LiveSession` at a time on the same loop:
-countdown, run, end screen. A session is either ad hoc (the console's Session tab) or a step
-of a study (the Study tab): :class:`~hitl_app.gui.study.StudyRunner` says which step is next
-and what its session is built from (the protocol's config, ids and metadata, logged under
-``sessions/<study id>/``); breaks count down on the participant page; with auto-advance the
-next step starts when one completes. Everything that touches a session happens on that loop: viser
+and runs one live session at a time: countdown, run, end screen. The session itself (plant,
+controller, loop, log) runs in a :class:`~hitl_app.session.process.SessionProcess`, a child
+process of its own, so that nothing here (viser, the display thread, the GIL they hold) can
+make a tick late; ``--in-process`` keeps it in this process (the benchmark's baseline).
+
+A session is either ad hoc (the console's Session tab) or a step of a study (the Study tab):
+:class:`~hitl_app.gui.study.StudyRunner` says which step is next and what its session is
+built from (the protocol's config, ids and metadata, logged under ``sessions/<study id>/``);
+breaks count down on the participant page; with auto-advance the next step starts when one
+completes. Everything that touches a session happens on the app's asyncio loop: viser
 callbacks (thread pool) hand their events over with ``loop.call_soon_threadsafe``; input
-values go straight into the thread-safe :class:`~hitl_app.gui.hub.InputHub`.
+values go straight to the session (:meth:`RemoteSession.push
+<hitl_app.session.process.RemoteSession.push>`, any thread), stamped with their arrival.
 
 Faults. When the participant is away (:mod:`hitl_app.gui.presence`) the input is neutral at
 once and the log gets an event; after ``LiveConfig.pause_grace_s`` the session pauses, and it
@@ -23,9 +28,10 @@ resumes when the participant is back. A stop (Ctrl-C, SIGTERM, :meth:`ServeApp.r
 ends the running session with the reason in its log before the servers shut down.
 
 Every viser call goes through one display thread (:meth:`ServeApp.ui` queues calls from the
-loop), which draws half a tick after each deadline: one atomic scene update a tick, plots about
+loop), which draws each snapshot as it arrives: one atomic scene update a tick, plots about
 4 times a second, status twice. viser's calls can wait on its locks and on slow browsers
-(up to 170 ms measured on a loaded 2-core machine); on the loop that delayed ticks.
+(up to 170 ms measured on a loaded 2-core machine); on the app's loop they would hold up
+console events and input.
 """
 
 from __future__ import annotations
@@ -33,7 +39,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
-import json
 import math
 import queue
 import threading
@@ -50,18 +55,20 @@ from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
 from hitl_app.gui.gamepad import SideServer, static_dir
-from hitl_app.gui.hub import InputHub
 from hitl_app.gui.participant import WAITING, ParticipantView
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
-from hitl_app.session.runtime import LiveSession, SessionResult
+from hitl_app.session.process import LocalSession, RemoteSession, SessionProcess
+from hitl_app.session.runtime import SessionResult
 from hitl_app.study.config import StudyConfig, study_names
 from hitl_app.study.protocol import Step
 
 __all__ = ["ServeApp", "ServeOptions"]
 
-PLOT_EVERY = 6  # ticks between plot refreshes (about 4 Hz at 25 Hz)
-STATUS_EVERY = 12
+Served = RemoteSession | LocalSession  # a session as the app holds it
+
+PLOT_PERIOD_S = 0.25  # live plots 4 times a second
+STATUS_PERIOD_S = 0.5
 
 
 @dataclass
@@ -85,6 +92,7 @@ class ServeOptions:
     duration_s: float | None = None
     autostart: bool = True
     simulated: bool = False
+    in_process: bool = False  # run sessions in this process (baseline, debugging)
 
 
 class ServeApp:
@@ -103,8 +111,8 @@ class ServeApp:
         self.sessions_dir = Path(opts.sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         self.loop: asyncio.AbstractEventLoop | None = None
-        self.session: LiveSession | None = None
-        self.hub: InputHub | None = None
+        self.host: SessionProcess | None = None if opts.in_process else SessionProcess()
+        self.session: Served | None = None
         self.settings: SessionSettings | None = None
         self.phase = "idle"  # idle, countdown, running, ended, break
         self.results: list[SessionResult] = []
@@ -242,7 +250,15 @@ class ServeApp:
         """Serve until :meth:`request_stop`; the running session's log is finished first."""
         self.loop = asyncio.get_running_loop()
         self._stopped = asyncio.Event()
+        if self.host is not None:
+            self.host.start()  # its imports overlap with the servers' start
         await self._start_servers()
+        if self.host is not None:
+            try:
+                await asyncio.to_thread(self.host.wait_ready)
+            except HitlError:
+                await self._stop_servers()
+                raise
         self._display_stop.clear()
         display = threading.Thread(target=self._display, name="hitl-display", daemon=True)
         display.start()
@@ -263,6 +279,8 @@ class ServeApp:
             self._display_stop.set()
             await asyncio.to_thread(display.join, 5.0)
             await self._stop_servers()
+            if self.host is not None:
+                await asyncio.to_thread(self.host.close)
 
     def request_stop(self, reason: str = "stopped") -> None:
         """End the session (reason in its log) and the servers; call on the loop."""
@@ -300,19 +318,17 @@ class ServeApp:
             return
         try:
             cfg = self._config_for(st)
-            hub = None if st.simulated else InputHub(cfg.input)
             meta = {
                 "pilot": "true" if st.simulated else "false",
                 "block": st.block,
                 "label": st.label,
                 "trial": st.trial,
                 "trials": st.trials,
-                "input": json.dumps(hub.describe() if hub else {"kind": "simulated"}),
                 "served_by": "hitl-app serve",
             }
-            session = LiveSession(
+            session = self._open(
                 cfg,
-                source=hub if hub is not None else "sim",
+                person=not st.simulated,
                 sessions_dir=self.sessions_dir,
                 study=st.study,
                 participant=st.participant,
@@ -321,18 +337,29 @@ class ServeApp:
                 duration_s=st.duration_s,
                 extra_metadata=meta,
             )
-        except (HitlError, ValueError) as err:
+        except (HitlError, ValueError, OSError) as err:
             self.ui(self.console.set_state, f"Cannot start: {err}")
             return
         self.step = None
-        self._launch(session, hub, st)
+        self._launch(session, st)
 
-    def _launch(self, session: LiveSession, hub: InputHub | None, st: SessionSettings) -> None:
-        self.session, self.hub, self.settings = session, hub, st
+    def _open(self, cfg: SessionConfig, *, person: bool, **kwargs) -> Served:
+        """Create a session (its log file and all) in the session process, or here."""
+        if self.host is not None:
+            return self.host.open(cfg, person=person, **kwargs)
+        return LocalSession(cfg, person=person, **kwargs)
+
+    def _person(self) -> Served | None:
+        """The session, if a person's input drives it."""
+        s = self.session
+        return s if s is not None and s.person else None
+
+    def _launch(self, session: Served, st: SessionSettings) -> None:
+        self.session, self.settings = session, st
         self._paused_for_away = False
-        self.presence.set_needs_websocket(hub is not None and st.device in ("gamepad", "keyboard"))
-        if hub is not None:
-            hub.set_away(self.presence.away)
+        self.presence.set_needs_websocket(session.person and st.device in ("gamepad", "keyboard"))
+        if session.person:
+            session.set_away(self.presence.away)
         self.console.history.clear()
         self.ui(self.participant.set_track, session.track)
         self.ui(self.participant.set_label, st.label)
@@ -346,7 +373,7 @@ class ServeApp:
 
     def resume(self) -> None:
         if self.session is not None and self.active:
-            if self.presence.away and self.hub is not None:
+            if self.presence.away and self.session.person:
                 self.ui(self.console.set_state, "The participant is away: resume when back.")
                 return
             self.session.resume("resumed by the experimenter")
@@ -362,7 +389,7 @@ class ServeApp:
         self.phase = "break"
         self.ui(self.participant.show_screen, "break")
 
-    async def _run_session(self, session: LiveSession, st: SessionSettings) -> None:
+    async def _run_session(self, session: Served, st: SessionSettings) -> None:
         self.phase = "countdown"
         n = int(math.ceil(session.config.live.countdown_s))
         for i in range(n, 0, -1):
@@ -374,7 +401,7 @@ class ServeApp:
         self.ui(self.participant.show_screen, None)
         run = asyncio.create_task(session.run(), name="hitl-session")
         await asyncio.sleep(0)
-        if self.hub is not None and self.presence.away:
+        if session.person and self.presence.away:
             self._presence_changed(True, self.presence.reasons())
         try:
             result = await run
@@ -465,12 +492,8 @@ class ServeApp:
             return
         try:
             cfg, args = r.session_args(step)
-            hub = None if r.simulated else InputHub(cfg.input)
-            args["extra_metadata"] |= {
-                "input": json.dumps(hub.describe() if hub else {"kind": "simulated"}),
-                "served_by": "hitl-app serve",
-            }
-            session = LiveSession(cfg, source=hub if hub is not None else "sim", **args)
+            args["extra_metadata"] |= {"served_by": "hitl-app serve"}
+            session = self._open(cfg, person=not r.simulated, **args)
         except (HitlError, ValueError, OSError) as err:
             self._auto = False
             self._study_says(f"Cannot start {label}: {err}")
@@ -491,7 +514,7 @@ class ServeApp:
         )
         self.step = step
         self._study_says(f"**{label}** ({step.condition}) running · log `{session.path.name}`")
-        self._launch(session, hub, st)
+        self._launch(session, st)
         self._show_plan()
 
     def study_abort(self) -> None:
@@ -553,10 +576,10 @@ class ServeApp:
             self._grace = None
 
     def _presence_changed(self, away: bool, reasons: list[str]) -> None:
-        if self.hub is not None:
-            self.hub.set_away(away)
-        s = self.session
-        live = s is not None and self.hub is not None and self.active
+        s = self._person()
+        if s is not None:
+            s.set_away(away)
+        live = s is not None and self.active
         if not live or s.snapshot.state not in ("running", "paused"):
             self.notes.append(time.strftime("%H:%M:%S ") + ("away" if away else "present"))
             return
@@ -573,7 +596,7 @@ class ServeApp:
                 s.resume("participant back")
             self._paused_for_away = False
 
-    def _pause_for_away(self, s: LiveSession) -> None:
+    def _pause_for_away(self, s: Served) -> None:
         self._grace = None
         if s is self.session and self.presence.away and s.snapshot.state == "running":
             s.pause(f"participant away: {', '.join(self.presence.reasons())}")
@@ -603,10 +626,10 @@ class ServeApp:
 
     def _on_slider(self, value: float, cid: int) -> None:
         """viser's thread pool: the participant's slider pushes, watchers are ignored."""
-        hub = self.hub
+        s = self._person()
         if self.presence.is_participant_view(cid):
-            if hub is not None:
-                hub.push(value, "slider")
+            if s is not None:
+                s.push(value, "slider")
         elif ("view", cid) not in self._ignored:
             self._ignored.add(("view", cid))
             self.post(lambda: self.note(f"slider of watcher browser {cid} ignored"))
@@ -641,10 +664,10 @@ class ServeApp:
         else:  # keys
             value, device = msg.get("value"), "keyboard"
             info["keys"] = value
-        hub = self.hub
+        s = self._person()
         if self.presence.is_participant_socket(cid):
-            if hub is not None:
-                hub.push(value, device, t_rx)
+            if s is not None:
+                s.push(value, device, t_rx)
         elif ("socket", cid) not in self._ignored:
             self._ignored.add(("socket", cid))
             self.note(f"{device} input from watcher socket {cid} ignored")
@@ -670,40 +693,35 @@ class ServeApp:
                 self.notes.append(f"display: {type(err).__name__}: {err}")
 
     def _display(self) -> None:
-        """The display thread: half a tick after each deadline, draw the latest snapshot."""
-        frames = 0
+        """The display thread: draw each snapshot as it arrives (a tick's, or a change of
+        state), the plots 4 times a second and the status twice."""
         last_k = -1
+        next_plot = next_status = 0.0
         while not self._display_stop.is_set():
             self._drain_ui()
             s = self.session
-            t0 = s.loop.t0 if s is not None else None
-            if s is None or t0 is None or s.snapshot.state not in ("running", "paused"):
+            if s is None:
                 time.sleep(0.1)
-                frames += 1
-                if frames % 2 == 0:
-                    self._refresh_status()
-                continue
-            period = s.loop.period
-            now = time.perf_counter()
-            nxt = t0 + (math.floor((now - t0) / period) + 0.5) * period
-            if nxt <= now + 1e-4:
-                nxt += period
-            time.sleep(nxt - now)
+            else:
+                s.wait_snapshot(0.1)
             self._drain_ui()
-            snap = s.snapshot
-            if self.phase == "running":
-                if snap.state == "paused":
-                    self.participant.show_screen("away" if self._paused_for_away else "paused")
-                elif snap.state == "running":
-                    self.participant.show_screen(None)
-            if snap.k != last_k:
-                last_k = snap.k
-                self.participant.update(snap)
-                self.console.history.add(snap)
-            frames += 1
-            if frames % PLOT_EVERY == 0:
-                self.console.update_plots()
-            if frames % STATUS_EVERY == 3:
+            now = time.monotonic()
+            snap = s.snapshot if s is not None else None
+            if snap is not None and snap.state in ("running", "paused"):
+                if self.phase == "running":
+                    if snap.state == "paused":
+                        self.participant.show_screen("away" if self._paused_for_away else "paused")
+                    else:
+                        self.participant.show_screen(None)
+                if snap.k != last_k:
+                    last_k = snap.k
+                    self.participant.update(snap)
+                    self.console.history.add(snap)
+                if now >= next_plot:
+                    next_plot = now + PLOT_PERIOD_S
+                    self.console.update_plots()
+            if now >= next_status:
+                next_status = now + STATUS_PERIOD_S
                 self._refresh_status()
 
     def _refresh_status(self) -> None:
@@ -732,21 +750,18 @@ class ServeApp:
             f"- wrapper page socket: participant {p['socket_participant']},"
             f" watchers {p['socket_watchers'] or 'none'}, hidden {p['hidden']}",
         ]
-        hub = self.hub
-        if hub is not None and hub.last_sample is not None:
-            smp = hub.last_sample
-            raw = smp.raw if isinstance(smp.raw, int | float) else repr(smp.raw)[:20]
+        smp = s.input_status if s is not None and s.person else None
+        if smp is not None:
             age = f"{smp.age_s * 1e3:.0f} ms" if smp.age_s is not None else "-"
             lines.append(
-                f"- input {smp.device}: raw {raw}, u_h {smp.u_h:+.3f}, age {age},"
-                f" flags {', '.join(sorted(smp.flags)) or 'none'}"
+                f"- input {smp.device}: raw {smp.raw}, u_h {smp.u_h:+.3f}, age {age},"
+                f" flags {', '.join(smp.flags) or 'none'}"
             )
-            c = hub.mailbox.counts()
             lines.append(
-                f"- pushes: {c['accepted']} accepted, {c['invalid']} invalid,"
-                f" {c['nonfinite']} non-finite"
+                f"- pushes: {smp.accepted} accepted, {smp.invalid} invalid,"
+                f" {smp.nonfinite} non-finite"
             )
-            lat = hub.latency_ms()[-250:]
+            lat = s.latency_ms()[-250:]
             if len(lat):
                 lines.append(
                     f"- input latency (arrival to tick): p50 {np.median(lat):.1f} ms,"

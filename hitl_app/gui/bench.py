@@ -1,13 +1,13 @@
 """``hitl-app bench --only gui``: the live loop with everything on, measured.
 
-A :class:`~hitl_app.gui.app.ServeApp` runs in-process (free ports on 127.0.0.1) with a
-headless Chromium on the participant's wrapper page, whose fake gamepad (an init script in
-place of ``navigator.getGamepads``) streams a changing axis over the websocket, and a second
-page on the console with the live plots open; the session logs as usual. Over 60 s (20 s
-with ``quick``) it reports
+A :class:`~hitl_app.gui.app.ServeApp` runs in the bench's process (free ports on 127.0.0.1)
+with a headless Chromium on the participant's wrapper page, whose fake gamepad (an init
+script in place of ``navigator.getGamepads``) streams a changing axis over the websocket, and
+a second page on the console with the live plots open; the session logs as usual. Over 60 s
+(20 s with ``quick``) each run (:data:`RUNS`) reports
 
-- the loop's jitter (wake-up minus deadline) p50 / p99 and the overruns, from the session
-  loop's own ring buffer;
+- the loop's jitter (wake-up minus deadline) p50 / p99 of every tick, read from the session's
+  log, and the overruns from the session's result;
 - the tick's compute time;
 - the input latency: from a gamepad message arriving at the server to the tick that reads it
   (target: within one tick, 40 ms at 25 Hz).
@@ -73,18 +73,29 @@ def _renice_browsers(niceness: int) -> int:
     return count
 
 
+RUNS = (
+    # (sessions in their own process, browsers' niceness, label)
+    (False, 0, "in-process (baseline), browsers on the same CPUs"),
+    (True, 0, "own process, browsers on the same CPUs"),
+    (True, 19, "own process, browsers at nice 19"),
+)
+
+
 def bench_gui(*, quick: bool = False) -> list[Timing]:
-    """Loop jitter, overruns, compute and gamepad latency with a browser and the console on:
-    once with the browsers at normal priority (participant's and experimenter's browser on
-    this same 2-core machine, rendering WebGL in software) and once with them at the lowest
-    CPU priority, which stands for the lab's setup: the participant's browser on its own
-    machine (a GPU renders the scene)."""
-    out = _bench_gui_once(quick=quick, niceness=0)
-    out += _bench_gui_once(quick=quick, niceness=19)
+    """Loop jitter, overruns, compute and gamepad latency with a browser and the console on,
+    in three runs: the session in the server's process (the baseline), the session in its own
+    process (what ``hitl-app serve`` does) with the participant's and the experimenter's
+    browser on this same 2-core machine rendering WebGL in software, and the same with the
+    browsers at the lowest CPU priority, which stands for the lab's setup (the participant's
+    browser on its own machine, a GPU rendering the scene)."""
+    out: list[Timing] = []
+    for own_process, niceness, label in RUNS:
+        out += _bench_gui_once(quick=quick, niceness=niceness, in_process=not own_process,
+                               label=label)  # fmt: skip
     return out
 
 
-def _bench_gui_once(*, quick: bool, niceness: int) -> list[Timing]:
+def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str) -> list[Timing]:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -93,6 +104,7 @@ def _bench_gui_once(*, quick: bool, niceness: int) -> list[Timing]:
         raise HitlError(f"bench gui needs {CHROMIUM} (apt-get install chromium)")
     from hitl_app.gui.app import ServeApp, ServeOptions
     from hitl_app.gui.experimenter import SessionSettings
+    from hitl_app.session.logfile import read_session
 
     duration = 20.0 if quick else 60.0
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
@@ -105,9 +117,10 @@ def _bench_gui_once(*, quick: bool, niceness: int) -> list[Timing]:
                 page_port=0,
                 sessions_dir=Path(tmp),
                 autostart=False,
+                in_process=in_process,
             )
         )
-        th = app.run_in_thread()
+        th = app.run_in_thread(timeout=60.0)
         try:
             with sync_playwright() as pw:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
@@ -141,28 +154,28 @@ def _bench_gui_once(*, quick: bool, niceness: int) -> list[Timing]:
                 if niceness:
                     _renice_browsers(niceness)  # the renderers started since
                 time.sleep(duration)
-                report = session.loop.timing_report()
-                arrays = session.loop.timing_arrays()
-                latency = app.hub.latency_ms()
                 app.call(app.abort)
                 _wait(lambda: not app.active, 20, "the end")
                 browser.close()
         finally:
             app.stop_threadsafe("bench done")
             th.join(20)
-    label = "browsers at nice 19" if niceness else "browsers on the same CPUs"
-    n = min(len(arrays["jitter_s"]), int(duration * cfg.rate_hz))
-    jitter = arrays["jitter_s"][-n:] * 1e3
-    compute = arrays["compute_s"][-n:] * 1e3
-    over = int(report["overruns"])
-    ticks = int(report["ticks"])
+        result = app.results[-1]
+        timing = read_session(result.path, topics=["/timing"]).arrays("/timing")
+        latency = session.latency_ms()
+    jitter = timing["jitter"] * 1e3  # every tick of the session, from its log
+    compute = timing["compute"][1:] * 1e3  # a tick logs the one before's compute
+    over = int(result.timing["overruns"])
+    ticks = int(result.timing["ticks"])
+    t_jitter = _timing(
+        f"gui jitter, {label} ({over} overruns/{ticks} ticks)",
+        jitter,
+        target_ms=1.0,
+        target_p99_ms=2.0,
+    )
+    t_jitter.met = bool(t_jitter.met) and over == 0  # the target: no overruns either
     return [
-        _timing(
-            f"gui jitter, {label} ({over} overruns/{ticks} ticks)",
-            jitter,
-            target_ms=1.0,
-            target_p99_ms=2.0,
-        ),
+        t_jitter,
         _timing(f"gui tick compute, {label}", compute, target_ms=5.0, target_p99_ms=20.0),
         _timing(
             f"gui gamepad arrival -> tick, {label}",

@@ -82,6 +82,7 @@ class InputHub:
         self._last_rx: float | None = None  # arrival time of the newest accepted value
         self._seen_rx: float | None = None
         self.latency_s: deque[float] = deque(maxlen=100_000)
+        self.last_latency_s: float | None = None  # set by a read that took in a new value
         self.last_sample: InputSample | None = None
         self.latest_by_device: dict[str, tuple[object, float]] = {}
 
@@ -107,9 +108,11 @@ class InputHub:
         """The active device's shaped latest value at loop time ``t`` (s); neutral if away."""
         sample = self.mailbox.read(t, x)
         rx = self._last_rx
+        self.last_latency_s = None
         if rx is not None and rx != self._seen_rx:
             self._seen_rx = rx
-            self.latency_s.append(max(t - rx, 0.0))
+            self.last_latency_s = max(t - rx, 0.0)
+            self.latency_s.append(self.last_latency_s)
         if self.away:
             sample = InputSample(
                 0.0, sample.device, sample.raw, sample.flags | {"away", "neutral"}, sample.age_s

@@ -1,0 +1,620 @@
+"""A live session for a server: in a process of its own (the default), or in the server's.
+
+``hitl-app serve`` runs viser's two servers, the side server and a display thread. In one
+Python process they share the GIL with the 25 Hz loop, and a scene update holding it for a
+few milliseconds makes a tick late (jitter p99 3-14 ms measured with a browser connected).
+So the server hands each session to a :class:`SessionProcess`: a child process (a fresh
+interpreter, started once and reused session after session) that builds the
+:class:`~hitl_app.session.runtime.LiveSession`, runs its loop (SCHED_FIFO when granted) and
+writes its log. The server holds a :class:`RemoteSession` with what it needs:
+
+- **commands** (server to child, a Unix stream socket framed by
+  :class:`multiprocessing.connection.Connection`): the participant's input
+  values with their arrival time, away / back, pause, resume, stop, events. The child reads
+  them between ticks *and* at the start of each tick, before it reads the input, so a value
+  that arrives before a tick's deadline is in that tick (the latency target: within one
+  tick);
+- **snapshots** (child to server, a datagram socket, non-blocking on the child's side): the
+  :class:`~hitl_app.session.runtime.Snapshot` of every tick and of every change of state,
+  with the input's status (raw value, age, counts, latency). When the server falls behind,
+  the socket's queue fills and the child drops snapshots (the display only needs the latest)
+  instead of waiting: the loop never waits for the server;
+- **results** (child to server, the stream socket): the session's path once it is created,
+  and at the end its :class:`~hitl_app.session.runtime.SessionResult` (or the error).
+
+A participant's data does not depend on the server: the child runs in a session of its own
+(a terminal's Ctrl-C or hang-up reaches only the server, which stops the session with the
+reason), stops the session cleanly on SIGTERM, and when the server dies (its end of the
+socket closes) it ends the session with the reason
+``stopped: the server process is gone`` and finishes the log before it exits.
+
+:class:`LocalSession` is the same interface over a LiveSession in the server's own process
+(``hitl-app serve --in-process``): the baseline of ``hitl-app bench --only gui``, and a way to
+debug the session in one process.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import os
+import pickle
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from hitl_app.config import SessionConfig
+from hitl_app.errors import HitlError
+from hitl_app.session.hub import InputHub
+from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
+from hitl_app.sim.track import build_track
+
+__all__ = ["InputStatus", "LocalSession", "RemoteSession", "SessionProcess", "build_session"]
+
+GONE = "stopped: the server process is gone"
+_SNAPSHOT_BYTES = 1 << 16
+
+
+class InputStatus(NamedTuple):
+    """The participant's input at the latest tick, for the console."""
+
+    device: str
+    raw: object  # a number, or a short repr of what the browser sent
+    u_h: float
+    age_s: float | None
+    flags: tuple
+    accepted: int
+    invalid: int
+    nonfinite: int
+
+
+def build_session(
+    config: SessionConfig, *, person: bool, **kwargs: Any
+) -> tuple[LiveSession, InputHub | None]:
+    """The LiveSession of a served session: a person's input through an
+    :class:`~hitl_app.session.hub.InputHub` (``person``) or the simulated participant; the
+    input's settings go into the log's metadata. ``kwargs``: LiveSession's but ``source``."""
+    hub = InputHub(config.input) if person else None
+    meta = dict(kwargs.pop("extra_metadata", None) or {})
+    meta["input"] = json.dumps(hub.describe() if hub is not None else {"kind": "simulated"})
+    session = LiveSession(
+        config, source=hub if hub is not None else "sim", extra_metadata=meta, **kwargs
+    )
+    return session, hub
+
+
+def _input_status(hub: InputHub | None) -> tuple | None:
+    """What the console shows of the input, as plain values (one tick's worth)."""
+    if hub is None or hub.last_sample is None:
+        return None
+    smp = hub.last_sample
+    raw = smp.raw if isinstance(smp.raw, int | float) or smp.raw is None else repr(smp.raw)[:20]
+    c = hub.mailbox.counts()
+    status = InputStatus(
+        smp.device, raw, smp.u_h, smp.age_s, tuple(sorted(smp.flags)),
+        c["accepted"], c["invalid"], c["nonfinite"],
+    )  # fmt: skip
+    return tuple(status), hub.last_latency_s
+
+
+def _result_fields(result: SessionResult) -> dict:
+    d = dataclasses.asdict(result)
+    d["path"] = str(result.path)
+    return d
+
+
+# =========================================================================== server side
+class _Served:
+    """What the server reads of a session, whichever process runs it."""
+
+    config: SessionConfig
+    path: Path
+    track: Any
+    duration_s: float
+    person: bool
+    snapshot: Snapshot
+    input_status: InputStatus | None
+
+    def __init__(self) -> None:
+        self.snapshot = Snapshot()
+        self.input_status = None
+        self._new_snapshot = threading.Event()
+
+    def wait_snapshot(self, timeout: float) -> bool:
+        """Wait for the next snapshot (one reader: the display thread); False on timeout."""
+        got = self._new_snapshot.wait(timeout)
+        self._new_snapshot.clear()
+        return got
+
+
+class LocalSession(_Served):
+    """A served session in this process (see the module docstring)."""
+
+    def __init__(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> None:
+        super().__init__()
+        self.live, self.hub = build_session(config, person=person, **kwargs)
+        self.config, self.person = config, person
+        self.path, self.track, self.duration_s = (
+            self.live.path,
+            self.live.track,
+            self.live.duration_s,
+        )
+        self.live.on_tick = self._ticked
+
+    def _ticked(self, snap: Snapshot) -> None:
+        self.snapshot = snap
+        st = _input_status(self.hub)
+        if st is not None:
+            self.input_status = InputStatus(*st[0])
+        self._new_snapshot.set()
+
+    @property
+    def reason(self) -> str:
+        return self.live.reason
+
+    def push(self, value: object, device: str, t_received: float | None = None) -> None:
+        if self.hub is not None:
+            self.hub.push(value, device, t_received)
+
+    def set_away(self, away: bool) -> None:
+        if self.hub is not None:
+            self.hub.set_away(away)
+
+    def pause(self, why: str) -> None:
+        self.live.pause(why)
+        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
+
+    def resume(self, why: str) -> None:
+        self.live.resume(why)
+        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
+
+    def stop(self, reason: str) -> None:
+        self.live.stop(reason)
+
+    def event(self, message: str, *, level: str = "info") -> None:
+        self.live.event(message, level=level)
+
+    def latency_ms(self) -> np.ndarray:
+        """Input arrival-to-tick latencies so far, ms."""
+        return self.hub.latency_ms() if self.hub is not None else np.zeros(0)
+
+    async def run(self) -> SessionResult:
+        try:
+            return await self.live.run()
+        finally:
+            self.snapshot = dataclasses.replace(self.live.snapshot)
+
+
+class RemoteSession(_Served):
+    """A session that a :class:`SessionProcess` runs; built by :meth:`SessionProcess.open`."""
+
+    def __init__(self, host: SessionProcess, serial: int, config: SessionConfig, person: bool,
+                 info: dict) -> None:  # fmt: skip
+        super().__init__()
+        self._host, self.serial = host, serial
+        self.config, self.person = config, person
+        self.path = Path(info["path"])
+        self.duration_s = float(info["duration_s"])
+        self.track = build_track(config.scenario, config.seed)  # deterministic: the child's
+        self.reason = "completed"
+        self._latency: deque[float] = deque(maxlen=100_000)
+        self._outcome: tuple | None = None
+        self._done: asyncio.Future | None = None
+        self._aloop: asyncio.AbstractEventLoop | None = None
+        self._lock = threading.Lock()
+
+    # -------------------------------------------------------------- from the server
+    def push(self, value: object, device: str, t_received: float | None = None) -> None:
+        """An input value (any thread), stamped with its arrival at the server."""
+        t = time.perf_counter() if t_received is None else float(t_received)
+        self._host._send(("push", self.serial, value, device, t))
+
+    def set_away(self, away: bool) -> None:
+        self._host._send(("away", self.serial, bool(away)))
+
+    def pause(self, why: str) -> None:
+        self._host._send(("pause", self.serial, why))
+
+    def resume(self, why: str) -> None:
+        self._host._send(("resume", self.serial, why))
+
+    def stop(self, reason: str) -> None:
+        if self.reason == "completed":
+            self.reason = reason
+        self._host._send(("stop", self.serial, reason))
+
+    def event(self, message: str, *, level: str = "info") -> None:
+        self._host._send(("event", self.serial, message, level))
+
+    def latency_ms(self) -> np.ndarray:
+        """Input arrival-to-tick latencies so far (all of them once the session ended), ms."""
+        return np.array(self._latency) * 1e3
+
+    async def run(self) -> SessionResult:
+        """Run the session in the child to its end; raises HitlError if it failed there."""
+        self._aloop = asyncio.get_running_loop()
+        with self._lock:
+            self._done = self._aloop.create_future()
+            outcome = self._outcome
+        if outcome is None:
+            self._host._send(("run", self.serial))
+        else:
+            self._done.set_result(outcome)
+        kind, payload = await self._done
+        self.snapshot = dataclasses.replace(self.snapshot, state="ended")
+        self._new_snapshot.set()
+        if kind == "ended":
+            fields = dict(payload)
+            lat = fields.pop("input_latency_s")
+            self._latency = deque(lat, maxlen=max(len(lat), 1))
+            fields["path"] = Path(fields["path"])
+            result = SessionResult(**fields)
+            self.reason = result.reason
+            return result
+        self.reason = payload
+        raise HitlError(payload)
+
+    # -------------------------------------------------------------- from the child
+    def _on_snapshot(self, snap: Snapshot, status: tuple | None) -> None:
+        self.snapshot = snap
+        if status is not None:
+            fields, latency = status
+            self.input_status = InputStatus(*fields)
+            if latency is not None:
+                self._latency.append(latency)
+        self._new_snapshot.set()
+
+    def _finished(self, kind: str, payload) -> None:
+        """The child's last word on this session (its thread): ended, failed or died."""
+        with self._lock:
+            if self._outcome is not None:
+                return
+            self._outcome = (kind, payload)
+            done, aloop = self._done, self._aloop
+        if done is not None and aloop is not None:
+            aloop.call_soon_threadsafe(_settle, done, (kind, payload))
+
+
+def _settle(fut: asyncio.Future, value) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+class SessionProcess:
+    """The child process that runs a server's sessions, one at a time.
+
+    :meth:`start` spawns it (imports take a second or two, so a server starts it first);
+    :meth:`open` creates a session there and returns its :class:`RemoteSession`; a child
+    that died is started again by the next :meth:`open`. :meth:`close` ends it.
+    """
+
+    def __init__(self, *, start_timeout_s: float = 60.0) -> None:
+        self.start_timeout_s = start_timeout_s
+        self._proc: subprocess.Popen | None = None
+        self._conn: Connection | None = None
+        self._snaps: socket.socket | None = None
+        self._send_lock = threading.Lock()
+        self._replies: queue.Queue = queue.Queue()
+        self._ready = False
+        self._serial = 0
+        self._current: RemoteSession | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def start(self) -> None:
+        """Start the child (returns at once; :meth:`wait_ready` waits for it).
+
+        A fresh interpreter (``python -c``), not :mod:`multiprocessing`: its spawn re-imports
+        the caller's main module, which breaks unguarded scripts and notebooks. The child has
+        its own session (no terminal signals: the server tells it why it stops)."""
+        if self.alive():
+            return
+        conn, child_conn = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        snaps, child_snaps = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        child_snaps.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        fds = (child_conn.fileno(), child_snaps.fileno())
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # import what we import
+        proc = subprocess.Popen(
+            [sys.executable, "-c", f"{_CHILD_ENTRY}({fds[0]}, {fds[1]})"],
+            pass_fds=fds,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        child_conn.close()
+        child_snaps.close()
+        self._proc, self._snaps, self._ready = proc, snaps, False
+        self._conn = Connection(conn.detach())
+        self._replies = queue.Queue()
+        threading.Thread(
+            target=self._read_results, args=(self._conn, self._replies, proc),
+            name="hitl-results", daemon=True,
+        ).start()  # fmt: skip
+        threading.Thread(
+            target=self._read_snapshots, args=(snaps,), name="hitl-snapshots", daemon=True
+        ).start()
+
+    def wait_ready(self) -> None:
+        """Block until the child is up; HitlError if it does not come up."""
+        if not self.alive():
+            self.start()
+        if self._ready:
+            return
+        try:
+            kind, *rest = self._replies.get(timeout=self.start_timeout_s)
+        except queue.Empty:
+            raise HitlError(
+                f"the session process did not start within {self.start_timeout_s:g} s"
+            ) from None
+        if kind != "ready":
+            raise HitlError(f"the session process did not start: {rest[-1] if rest else kind}")
+        self._ready = True
+
+    def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> RemoteSession:
+        """Create a session in the child (log file and all); HitlError with the child's
+        one-line reason if it cannot. ``kwargs``: LiveSession's but ``source`` and ``clock``."""
+        cur = self._current
+        if cur is not None and cur._outcome is None and cur._done is not None:
+            raise HitlError("a session is running in the session process")
+        self.wait_ready()
+        self._serial += 1
+        serial = self._serial
+        self._send(("open", serial, config, person, kwargs))
+        while True:
+            try:
+                kind, got, payload = self._replies.get(timeout=self.start_timeout_s)
+            except queue.Empty:
+                raise HitlError("the session process did not answer") from None
+            except ValueError:  # ("died",)
+                raise HitlError("the session process died while creating the session") from None
+            if got == serial:
+                break
+        if kind != "opened":
+            raise HitlError(payload)
+        self._current = RemoteSession(self, serial, config, person, payload)
+        return self._current
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Ask the child to end (a running session ends "stopped"), then wait for it."""
+        proc = self._proc
+        if proc is None:
+            return
+        self._send(("quit",))
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.terminate()  # SIGTERM: the child still finishes the log
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self._proc = None
+        for c in (self._conn, self._snaps):
+            try:
+                c.close()
+            except OSError:
+                pass
+        self._conn = self._snaps = None
+
+    # -------------------------------------------------------------- plumbing
+    def _send(self, msg: tuple) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        with self._send_lock:
+            try:
+                conn.send(msg)
+            except (OSError, ValueError):  # the child is gone: _read_results reports it
+                pass
+
+    def _read_results(self, conn: Connection, replies: queue.Queue, proc) -> None:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break
+            kind = msg[0]
+            if kind in ("ended", "failed"):
+                cur = self._current
+                if cur is not None and cur.serial == msg[1]:
+                    cur._finished(kind, msg[2])
+            else:  # ready, opened, open_failed
+                replies.put(msg)
+        try:
+            code = proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        cur = self._current
+        if cur is not None:
+            cur._finished("died", f"error: the session process died (exit code {code})")
+        replies.put(("died",))
+
+    def _read_snapshots(self, snaps: socket.socket) -> None:
+        snaps.settimeout(0.5)
+        while self._snaps is snaps:
+            try:
+                data = snaps.recv(_SNAPSHOT_BYTES)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not data:
+                continue
+            serial, snap, status = pickle.loads(data)
+            cur = self._current
+            if cur is not None and cur.serial == serial:
+                cur._on_snapshot(snap, status)
+
+
+# =========================================================================== child side
+_CHILD_ENTRY = "from hitl_app.session.process import child_main; child_main"
+
+
+def child_main(conn_fd: int, snaps_fd: int) -> None:
+    """The session process: serve the server's commands until it quits or is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops the session with a reason
+    conn = Connection(conn_fd)
+    snaps = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM, fileno=snaps_fd)
+    asyncio.run(_Child(conn, snaps).main())
+
+
+class _Child:
+    def __init__(self, conn, snaps: socket.socket) -> None:
+        self.conn, self.snaps = conn, snaps
+        snaps.setblocking(False)
+        self.session: LiveSession | None = None
+        self.hub: InputHub | None = None
+        self.serial = 0
+        self.task: asyncio.Task | None = None
+        self.dropped = 0
+        self.quitting = False
+        self.gone = False  # the server's end of the pipe is closed
+
+    async def main(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.done = asyncio.Event()
+        self.loop.add_reader(self.conn.fileno(), self._drain)
+        self.loop.add_signal_handler(signal.SIGTERM, self._quit, "stopped by SIGTERM")
+        self._reply(("ready", 0, os.getpid()))
+        await self.done.wait()
+        if self.task is not None:
+            await asyncio.wait([self.task])
+
+    # ------------------------------------------------------------------ commands
+    def _drain(self, *, in_tick: bool = False) -> None:
+        """Take every command waiting. Input is applied at once; in a tick, the rest runs
+        right after it."""
+        if self.gone:
+            return
+        try:
+            while self.conn.poll(0):
+                msg = self.conn.recv()
+                kind = msg[0]
+                if kind in ("push", "away"):
+                    if msg[1] == self.serial and self.hub is not None:
+                        if kind == "push":
+                            self.hub.push(msg[2], msg[3], msg[4])
+                        else:
+                            self.hub.set_away(msg[2])
+                elif in_tick:
+                    self.loop.call_soon(self._command, msg)
+                else:
+                    self._command(msg)
+        except (EOFError, OSError):
+            self.gone = True
+            self.loop.remove_reader(self.conn.fileno())
+            self._quit(GONE)
+
+    def _command(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "quit":
+            self._quit("stopped")
+            return
+        serial = msg[1]
+        if kind == "open":
+            self._open(serial, *msg[2:])
+            return
+        s = self.session
+        if s is None or serial != self.serial:
+            return  # a command for a session that is over
+        if kind == "run" and self.task is None:
+            self.task = self.loop.create_task(self._run(s, serial))
+        elif kind == "pause":
+            s.pause(msg[2])
+            self._publish(s.snapshot)
+        elif kind == "resume":
+            s.resume(msg[2])
+            self._publish(s.snapshot)
+        elif kind == "stop":
+            s.stop(msg[2])
+        elif kind == "event":
+            s.event(msg[2], level=msg[3])
+
+    def _open(self, serial: int, config: SessionConfig, person: bool, kwargs: dict) -> None:
+        if self.task is not None and not self.task.done():
+            self._reply(("open_failed", serial, "a session is running in the session process"))
+            return
+        try:
+            session, hub = build_session(config, person=person, **kwargs)
+        except Exception as err:  # a bad config or an unwritable folder: say it in one line
+            self._reply(("open_failed", serial, f"{err}"))
+            return
+        self.session, self.hub, self.serial, self.task = session, hub, serial, None
+        if hub is not None:
+            session.source = _DrainingInput(hub, self)
+        session.on_tick = self._publish
+        self._reply(
+            ("opened", serial, {"path": str(session.path), "duration_s": session.duration_s})
+        )
+
+    def _quit(self, reason: str) -> None:
+        if self.quitting:
+            return
+        self.quitting = True
+        s = self.session
+        if s is not None and self.task is not None and not self.task.done():
+            s.stop(reason)
+        elif s is not None and self.task is None:  # opened, never run: finish its log
+            s.stop(reason)
+            self.task = self.loop.create_task(self._run(s, self.serial))
+        self.done.set()
+
+    # ------------------------------------------------------------------ the session
+    async def _run(self, s: LiveSession, serial: int) -> None:
+        try:
+            result = await s.run()
+        except Exception as err:
+            self._reply(("failed", serial, s.reason or f"error: {type(err).__name__}: {err}"))
+        else:
+            fields = _result_fields(result)
+            hub = self.hub if serial == self.serial else None
+            fields["input_latency_s"] = list(hub.latency_s) if hub is not None else []
+            self._reply(("ended", serial, fields))
+        self._publish(s.snapshot)
+
+    def _publish(self, snap: Snapshot) -> None:
+        """Send the tick's snapshot; never waits (a full queue drops it)."""
+        try:
+            self.snaps.send(pickle.dumps((self.serial, snap, _input_status(self.hub)), 5))
+        except BlockingIOError:
+            self.dropped += 1
+        except OSError:
+            pass
+
+    def _reply(self, msg: tuple) -> None:
+        if self.gone:
+            return
+        try:
+            self.conn.send(msg)
+        except (OSError, ValueError):
+            pass
+
+
+class _DrainingInput:
+    """The hub as the session's input source, taking the waiting commands first."""
+
+    def __init__(self, hub: InputHub, child: _Child) -> None:
+        self.hub, self.child = hub, child
+        self.device = hub.device
+
+    def read(self, t: float, x):
+        self.child._drain(in_tick=True)
+        return self.hub.read(t, x)
