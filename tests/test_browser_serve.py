@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -350,3 +351,38 @@ def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_pa
     reasons = {n: s.end["reason"] for n, s in scans.items()}
     assert reasons.pop(f"tiny_P001_02_{plan.order[0]}.mcap") == "aborted by the experimenter"
     assert set(reasons.values()) == {"completed"}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser, tmp_path, sig):
+    # the command as a person runs it: a session starts when the participant's page opens;
+    # Ctrl-C (SIGINT) or SIGTERM ends it, and its log says so
+    serve = subprocess.Popen(
+        [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
+         "--page-port", "0", "--sessions", str(tmp_path), "--duration", "60",
+         "--set", "live.countdown_s=0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    ctx = None
+    try:
+        line = serve.stdout.readline()
+        url = re.search(r"participant\s+(http://\S+)", line)
+        assert url, line + serve.stderr.read() if serve.poll() is not None else line
+        ctx = browser.new_context(viewport={"width": 800, "height": 520})
+        ctx.new_page().goto(url.group(1), timeout=15_000)
+        wait_for(lambda: list(tmp_path.glob("*.mcap")), what="the session's log")
+        path = next(tmp_path.glob("*.mcap"))
+        time.sleep(1.5)  # a few ticks in
+        serve.send_signal(sig)
+        out, err = serve.communicate(timeout=30)
+    finally:
+        if ctx is not None:
+            ctx.close()
+        if serve.poll() is None:
+            serve.kill()
+            serve.wait()
+    assert serve.returncode == 0, err
+    data = read_session(path)
+    name = signal.Signals(sig).name
+    assert data.end["reason"] == f"stopped by {name}" and int(data.end["ticks"]) >= 25
+    assert f"session stopped by {name}" in out and str(path.name) in out

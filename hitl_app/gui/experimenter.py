@@ -194,10 +194,10 @@ class ExperimenterConsole:
         gui.configure_theme(
             show_share_button=False,
             show_logo=False,
-            control_layout="fixed",
             control_width="large",
             dark_mode=False,
         )
+        gui.main_panel.dock_right()  # what control_layout="fixed" was (deprecated in viser 1.1)
         gui.set_panel_label("hitl_app console")
         names = preset_names()
         preset = defaults.get("preset", "paper")
