@@ -168,7 +168,7 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
     over = int(result.timing["overruns"])
     ticks = int(result.timing["ticks"])
     t_jitter = _timing(
-        f"gui jitter, {label} ({over} overruns/{ticks} ticks)",
+        f"gui jitter, {label} ({over} overruns/{ticks} ticks, max {jitter.max():.2f} ms)",
         jitter,
         target_ms=1.0,
         target_p99_ms=2.0,

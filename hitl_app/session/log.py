@@ -547,6 +547,11 @@ class SessionLogWriter:
         self._thread.start()
         atexit.register(self._close_at_exit)
 
+    @property
+    def thread_id(self) -> int | None:
+        """The writer thread's OS thread id (for its scheduling priority)."""
+        return self._thread.native_id
+
     @classmethod
     def create(
         cls,

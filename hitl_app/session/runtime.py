@@ -314,7 +314,12 @@ class LiveSession:
         self._last_compute = time.perf_counter() - c0
 
     def _ask_realtime_priority(self):
-        """SCHED_FIFO for this thread (the loop's) if the OS grants it; returns the undo."""
+        """SCHED_FIFO for this thread (the loop's) and, one level below, for the log's writer
+        thread, if the OS grants it; returns the undo.
+
+        The writer shares the GIL with the loop: at normal priority, a browser on the same
+        cores can preempt it while it holds the GIL, and the loop then waits for the whole
+        time slice (tick compute max 18 ms measured with Chromium rendering beside it)."""
         prio = self.config.live.realtime_priority
         if (
             prio is None
@@ -333,7 +338,14 @@ class LiveSession:
                 level="warning",
             )
             return None
-        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop")
+        writer = self.writer.thread_id
+        try:
+            if writer is not None:
+                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(max(prio - 1, 1)))
+            also = f", {max(prio - 1, 1)} for the log writer"
+        except OSError:  # the loop's priority alone still helps
+            also = ""
+        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
 
         def restore() -> None:
             try:
