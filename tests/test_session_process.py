@@ -20,7 +20,7 @@ import pytest
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.session.logfile import read_session
-from hitl_app.session.process import GONE, SessionProcess
+from hitl_app.session.process import GONE, LocalSession, SessionProcess
 from hitl_app.session.replay import replay_session
 
 
@@ -36,9 +36,16 @@ def host():
     h.close()
 
 
-def test_a_person_session_runs_in_the_child_with_input_pause_and_stop(host, tmp_path):
+@pytest.mark.parametrize("where", ["child", "here"])
+def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
+    # the same interface whichever process runs the session (here: serve --in-process)
+    def open_session(**kw):
+        if where == "child":
+            return host.open(person_cfg(), person=True, **kw)
+        return LocalSession(person_cfg(), person=True, **kw)
+
     async def main():
-        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C01")
+        s = open_session(sessions_dir=tmp_path, participant="C01")
         assert s.path.parent == tmp_path and s.path.exists()
         run = asyncio.create_task(s.run())
         values = [0.1 * (i % 7) - 0.3 for i in range(30)] + [float("nan"), "oops"]
@@ -173,3 +180,23 @@ def test_a_killed_server_still_gets_its_session_log_finished(tmp_path):
     data = read_session(path)
     assert not data.crashed and data.end["reason"] == GONE
     assert int(data.end["ticks"]) >= 25
+
+
+def test_a_killed_session_process_fails_the_run_in_one_line_and_the_log_recovers(host, tmp_path):
+    async def main():
+        s = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, participant="C08")
+        run = asyncio.create_task(s.run())
+        while s.snapshot.k < 50:  # two seconds in: the log has flushed at least once
+            await asyncio.sleep(0.02)
+        os.kill(host.pid, signal.SIGKILL)
+        with pytest.raises(HitlError) as err:
+            await run
+        return s, str(err.value)
+
+    s, why = asyncio.run(main())
+    assert why == "error: the session process died (exit code -9)"
+    data = read_session(s.path)  # no end record, but readable: at most a second is lost
+    assert data.crashed and len(data.arrays("/timing")["tick"]) >= 50 - 25
+    s2 = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, participant="C09",
+                   duration_s=0.4)  # fmt: skip
+    assert asyncio.run(s2.run()).reason == "completed"  # a fresh child took over
