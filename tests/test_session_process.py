@@ -103,11 +103,20 @@ def test_sessions_follow_one_another_and_a_bad_folder_is_one_line(host, tmp_path
         "completed", 25, "completed", 25,
     )  # fmt: skip
     assert first.path != second.path
+    # a session opened and never run still gets its log finished, with the reason
+    unrun = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0x")
+    host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0y")
+    end = read_session(unrun.path).end
+    assert end["reason"] == "not started: the server opened another session"
+    assert end["ticks"] == "0"
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     with pytest.raises(HitlError) as err:
         host.open(cfg, person=False, sessions_dir=blocker / "sub", participant="C04")
     assert "\n" not in str(err.value) and "a-file" in str(err.value)
+    last = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0z")
+    host.close()  # the server quits before running it: its log is finished all the same
+    assert read_session(last.path).end["reason"] == "stopped"
 
 
 def test_sigterm_to_the_child_ends_the_session_cleanly_and_the_next_open_restarts(host, tmp_path):

@@ -47,6 +47,7 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections import deque
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -524,6 +525,12 @@ class _Child:
             self._quit(GONE)
 
     def _command(self, msg: tuple) -> None:
+        try:
+            self._apply(msg)
+        except Exception:  # a bug must not leave the session or its log unattended
+            traceback.print_exc()
+
+    def _apply(self, msg: tuple) -> None:
         kind = msg[0]
         if kind == "quit":
             self._quit("stopped")
@@ -552,6 +559,9 @@ class _Child:
         if self.task is not None and not self.task.done():
             self._reply(("open_failed", serial, "a session is running in the session process"))
             return
+        if self.session is not None and self.task is None:  # opened, never run
+            self.session.abandon("not started: the server opened another session")
+            self.session = self.hub = None
         try:
             session, hub = build_session(config, person=person, **kwargs)
         except Exception as err:  # a bad config or an unwritable folder: say it in one line
@@ -573,8 +583,9 @@ class _Child:
         if s is not None and self.task is not None and not self.task.done():
             s.stop(reason)
         elif s is not None and self.task is None:  # opened, never run: finish its log
-            s.stop(reason)
-            self.task = self.loop.create_task(self._run(s, self.serial))
+            s.abandon(reason)
+            self.session = self.hub = None
+            self._reply(("failed", self.serial, reason))
         self.done.set()
 
     # ------------------------------------------------------------------ the session

@@ -211,6 +211,17 @@ class LiveSession:
                 self.reason = reason
         self.loop.stop()
 
+    def abandon(self, reason: str) -> None:
+        """Finish the log of a session that was created but never run (no tick)."""
+        if self.snapshot.state != "created":
+            raise RuntimeError(
+                f"abandon() is for a session that never ran; this one is {self.snapshot.state}"
+            )
+        self.reason = reason
+        self.snapshot.state = "ended"
+        self.recorder.event(0.0, f"end: {reason}")
+        self.writer.close(reason=reason, ticks=0)
+
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
         self.recorder.event(self.k * self.dt, message, level=level)
