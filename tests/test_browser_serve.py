@@ -200,6 +200,7 @@ def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
         page.get_by_role("button", name="Start").click(timeout=30_000)
         # nobody on the participant page: the session pauses after the grace time
         wait_for(lambda: app.active and app.session.snapshot.k >= 10, what="the console's session")
+        wait_for(lambda: app.session.snapshot.state == "paused", what="the pause: nobody there")
         page.get_by_role("button", name="Abort").click()
         wait_for(lambda: not app.active, what="the abort")
         page.get_by_text("Ended").first.wait_for(timeout=5_000)
@@ -209,7 +210,10 @@ def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
     new = set(app.sessions_dir.glob("*.mcap")) - before
     assert len(new) == 1
     path = new.pop()
-    assert read_session(path).end["reason"] == "aborted by the experimenter"
+    data = read_session(path)
+    assert data.end["reason"] == "aborted by the experimenter"
+    events = [m["message"] for m in data.messages["/events"]]
+    assert any(e.startswith("pause: participant away: page closed") for e in events), events
     out = subprocess.run(
         [sys.executable, "-m", "hitl_app", "replay", str(path), "--json"],
         capture_output=True,

@@ -9,18 +9,21 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
+from hitl_app.session.hub import InputHub
 from hitl_app.session.logfile import read_session
-from hitl_app.session.process import GONE, LocalSession, SessionProcess
+from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
 from hitl_app.session.replay import replay_session
 
 
@@ -58,7 +61,11 @@ def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
         paused = s.snapshot.state
         s.resume("test resume")
         s.event("a note from the console")
+        await asyncio.sleep(0.2)
+        s.set_away(True)  # the page is gone: the input is neutral, flagged, until back
         await asyncio.sleep(0.3)
+        s.set_away(False)
+        await asyncio.sleep(0.2)
         s.stop("stopped by the test")
         return s, await run, paused, values
 
@@ -73,12 +80,16 @@ def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
     assert set(raw["device"]) == {"slider"}
     # the values read are the pushed ones in their order (latest value: one pushed twice
     # within a tick is read once), the last one held to the end; the gamepad's 5.0 never
-    seen = [v for i, v in enumerate(raw["u_h"]) if i == 0 or v != raw["u_h"][i - 1]]
+    live = [v for v, f in zip(raw["u_h"], raw["flags"], strict=True) if "away" not in f]
+    seen = [v for i, v in enumerate(live) if i == 0 or v != live[i - 1]]
     it = iter(values[:30])
     assert all(any(abs(v - p) < 1e-12 for p in it) for v in seen[1:])  # a subsequence
     assert len(seen) >= 15 and abs(raw["u_h"][-1] - values[29]) < 1e-12
     flags = [set(f) for f in raw["flags"]]
     assert any("nonfinite" in f for f in flags) and any("invalid" in f for f in flags)
+    away = np.array(["away" in f for f in flags])
+    assert 4 <= away.sum() <= 12 and np.all(raw["u_h"][away] == 0.0)
+    assert not away[-3:].any() and raw["u_h"][-1] != 0.0  # back: the held value again
     events = [m["message"] for m in data.messages["/events"]]
     for text in ("pause: test pause", "resume: test resume", "a note from the console"):
         assert text in events
@@ -209,3 +220,88 @@ def test_a_killed_session_process_fails_the_run_in_one_line_and_the_log_recovers
     s2 = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, participant="C09",
                    duration_s=0.4)  # fmt: skip
     assert asyncio.run(s2.run()).reason == "completed"  # a fresh child took over
+
+
+def test_a_value_that_arrived_before_the_tick_is_in_that_tick():
+    # the child reads its commands at the start of every tick, before the input: a value
+    # waiting on the socket when a tick starts is that tick's, whatever the event loop did
+    from multiprocessing import Pipe
+
+    server, child_end = Pipe()
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    child = _Child(child_end, b)
+    child.hub, child.serial = InputHub(person_cfg().input), 7
+    source = _DrainingInput(child.hub, child)
+    assert source.read(0.0, None).u_h == 0.0  # nothing yet
+    server.send(("push", 7, 0.4, "slider", 0.0))
+    server.send(("push", 6, -0.9, "slider", 0.0))  # an older session's: ignored
+    server.send(("away", 7, False))
+    assert source.read(0.01, None).u_h == 0.4
+    server.send(("push", 7, 0.25, "slider", 0.02))
+    server.send(("away", 7, True))
+    sample = source.read(0.03, None)
+    assert sample.u_h == 0.0 and "away" in sample.flags and sample.raw == 0.25
+    for c in (server, child_end, a, b):
+        c.close()
+
+
+def test_stop_before_run_close_while_running_and_one_session_at_a_time(host, tmp_path):
+    cfg = load_preset("paper")
+
+    async def main():
+        early = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C10")
+        early.stop("aborted in the countdown")
+        assert early.reason == "aborted in the countdown"  # at once, before the child says so
+        r = await early.run()
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C11")
+        run = asyncio.create_task(s.run())
+        while s.snapshot.k < 10:
+            await asyncio.sleep(0.02)
+        with pytest.raises(HitlError, match="a session is running"):
+            host.open(cfg, person=False, sessions_dir=tmp_path, participant="C12")
+        await asyncio.to_thread(host.close)  # the server quits mid-session
+        return r, s, await run
+
+    r, s, result = asyncio.run(main())
+    assert (r.reason, r.ticks) == ("aborted in the countdown", 0)
+    assert read_session(r.path).end["reason"] == "aborted in the countdown"
+    assert result.reason == "stopped" and read_session(s.path).end["reason"] == "stopped"
+    assert len(list(tmp_path.glob("*C12*"))) == 0  # the refused open wrote nothing
+
+
+def test_a_cancelled_run_stops_the_session_in_the_child(host, tmp_path):
+    cfg = load_preset("paper")
+
+    async def main():
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C13")
+        with pytest.raises(TimeoutError):
+            await asyncio.wait_for(s.run(), 0.5)
+        return s
+
+    s = asyncio.run(main())
+    for _ in range(100):
+        end = read_session(s.path).end
+        if end is not None:
+            break
+        time.sleep(0.05)
+    assert end["reason"] == "stopped: the server cancelled the session"
+    assert int(end["ticks"]) < 25
+    s2 = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C14", duration_s=0.4)
+    assert asyncio.run(s2.run()).ticks == 10  # the host still works, on a new event loop
+
+
+def test_a_hung_child_never_blocks_the_server(host, tmp_path):
+    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C15")
+    os.kill(host.pid, signal.SIGSTOP)  # it stops reading its commands
+    try:
+        t0 = time.monotonic()
+        for i in range(5000):  # far more than a socket buffer holds
+            s.push(0.001 * i, "slider")
+        pushing = time.monotonic() - t0
+        t0 = time.monotonic()
+        host.close(timeout=0.5, grace_s=0.5)  # quit, then SIGTERM, then SIGKILL
+        closing = time.monotonic() - t0
+    finally:
+        if host.alive():
+            os.kill(host.pid, signal.SIGKILL)
+    assert pushing < 2.0 and closing < 5.0

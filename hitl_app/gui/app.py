@@ -252,12 +252,18 @@ class ServeApp:
         self._stopped = asyncio.Event()
         if self.host is not None:
             self.host.start()  # its imports overlap with the servers' start
-        await self._start_servers()
+        try:
+            await self._start_servers()
+        except BaseException:
+            if self.host is not None:
+                await asyncio.to_thread(self.host.close, 2.0)
+            raise
         if self.host is not None:
             try:
                 await asyncio.to_thread(self.host.wait_ready)
             except HitlError:
                 await self._stop_servers()
+                await asyncio.to_thread(self.host.close, 2.0)
                 raise
         self._display_stop.clear()
         display = threading.Thread(target=self._display, name="hitl-display", daemon=True)
@@ -407,7 +413,8 @@ class ServeApp:
             result = await run
         except Exception as err:  # the log is finished with the error as its reason
             self.phase = "ended"
-            self.ui(self.console.set_state, f"Session failed: {type(err).__name__}: {err}")
+            why = str(err) if isinstance(err, HitlError) else f"{type(err).__name__}: {err}"
+            self.ui(self.console.set_state, f"Session failed: {why}")
             self.ui(self.participant.show_screen, "end")
             self._step_ended(False)
             return

@@ -195,66 +195,92 @@ class LocalSession(_Served):
             return await self.live.run()
         finally:
             self.snapshot = dataclasses.replace(self.live.snapshot)
+            self._new_snapshot.set()
 
 
 class RemoteSession(_Served):
-    """A session that a :class:`SessionProcess` runs; built by :meth:`SessionProcess.open`."""
+    """A session that a :class:`SessionProcess` runs; built by :meth:`SessionProcess.open`.
 
-    def __init__(self, host: SessionProcess, serial: int, config: SessionConfig, person: bool,
+    The server commands every change of state, so this side keeps the state itself
+    (created, running, paused, ended, by LiveSession's rules) and lays it over the child's
+    snapshots: a pause is seen at once, never undone by a tick's snapshot still on its way,
+    and never lost with a dropped datagram."""
+
+    def __init__(self, link: _Link, serial: int, config: SessionConfig, person: bool,
                  info: dict) -> None:  # fmt: skip
         super().__init__()
-        self._host, self.serial = host, serial
+        self._link, self.serial = link, serial
         self.config, self.person = config, person
         self.path = Path(info["path"])
         self.duration_s = float(info["duration_s"])
         self.track = build_track(config.scenario, config.seed)  # deterministic: the child's
         self.reason = "completed"
+        self._state = "created"
         self._latency: deque[float] = deque(maxlen=100_000)
         self._outcome: tuple | None = None
         self._done: asyncio.Future | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
 
+    @property
+    def running(self) -> bool:
+        """run() was called and the child has not said its last word."""
+        return self._done is not None and self._outcome is None
+
     # -------------------------------------------------------------- from the server
     def push(self, value: object, device: str, t_received: float | None = None) -> None:
         """An input value (any thread), stamped with its arrival at the server."""
         t = time.perf_counter() if t_received is None else float(t_received)
-        self._host._send(("push", self.serial, value, device, t))
+        self._link.send(("push", self.serial, value, device, t))
 
     def set_away(self, away: bool) -> None:
-        self._host._send(("away", self.serial, bool(away)))
+        self._link.send(("away", self.serial, bool(away)))
+
+    def _set_state(self, state: str) -> None:
+        self._state = state
+        self.snapshot = dataclasses.replace(self.snapshot, state=state)
+        self._new_snapshot.set()
 
     def pause(self, why: str) -> None:
-        self._host._send(("pause", self.serial, why))
+        if self._state == "running":
+            self._set_state("paused")
+            self._link.send(("pause", self.serial, why))
 
     def resume(self, why: str) -> None:
-        self._host._send(("resume", self.serial, why))
+        if self._state == "paused":
+            self._set_state("running")
+            self._link.send(("resume", self.serial, why))
 
     def stop(self, reason: str) -> None:
         if self.reason == "completed":
             self.reason = reason
-        self._host._send(("stop", self.serial, reason))
+        self._link.send(("stop", self.serial, reason))
 
     def event(self, message: str, *, level: str = "info") -> None:
-        self._host._send(("event", self.serial, message, level))
+        self._link.send(("event", self.serial, message, level))
 
     def latency_ms(self) -> np.ndarray:
         """Input arrival-to-tick latencies so far (all of them once the session ended), ms."""
         return np.array(self._latency) * 1e3
 
     async def run(self) -> SessionResult:
-        """Run the session in the child to its end; raises HitlError if it failed there."""
+        """Run the session in the child to its end; HitlError if it failed there. Cancelled,
+        it stops the session in the child (the log says so) and re-raises."""
         self._aloop = asyncio.get_running_loop()
         with self._lock:
             self._done = self._aloop.create_future()
             outcome = self._outcome
         if outcome is None:
-            self._host._send(("run", self.serial))
+            self._link.send(("run", self.serial))
+            self._set_state("running")  # as LiveSession.run does before its first tick
         else:
             self._done.set_result(outcome)
-        kind, payload = await self._done
-        self.snapshot = dataclasses.replace(self.snapshot, state="ended")
-        self._new_snapshot.set()
+        try:
+            kind, payload = await self._done
+        except asyncio.CancelledError:
+            self.stop("stopped: the server cancelled the session")
+            raise
+        self._set_state("ended")
         if kind == "ended":
             fields = dict(payload)
             lat = fields.pop("input_latency_s")
@@ -268,6 +294,8 @@ class RemoteSession(_Served):
 
     # -------------------------------------------------------------- from the child
     def _on_snapshot(self, snap: Snapshot, status: tuple | None) -> None:
+        if snap.state != self._state:
+            snap = dataclasses.replace(snap, state=self._state)
         self.snapshot = snap
         if status is not None:
             fields, latency = status
@@ -284,7 +312,10 @@ class RemoteSession(_Served):
             self._outcome = (kind, payload)
             done, aloop = self._done, self._aloop
         if done is not None and aloop is not None:
-            aloop.call_soon_threadsafe(_settle, done, (kind, payload))
+            try:
+                aloop.call_soon_threadsafe(_settle, done, (kind, payload))
+            except RuntimeError:  # that event loop is closed: nobody waits any more
+                pass
 
 
 def _settle(fut: asyncio.Future, value) -> None:
@@ -292,31 +323,121 @@ def _settle(fut: asyncio.Future, value) -> None:
         fut.set_result(value)
 
 
+_OUTBOX = 2000  # messages; a child that leaves this many unread is hung
+
+
+class _Link:
+    """One child process and its channels, with the threads that serve them.
+
+    Sends go through an outbox and a writer thread, so no caller (viser's threads pushing
+    input, the app's loop) ever blocks on a child that stopped reading; when the outbox is
+    full, messages are dropped and counted."""
+
+    def __init__(self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket) -> None:
+        self.proc, self.conn, self.snaps = proc, conn, snaps
+        self.replies: queue.Queue = queue.Queue()  # ready, opened, open_failed, died
+        self.outbox: queue.Queue = queue.Queue(maxsize=_OUTBOX)
+        self.ready = False
+        self.closed = False
+        self.dropped = 0
+        self.current: RemoteSession | None = None
+        for target, name in (
+            (self._write, "hitl-commands"),
+            (self._read_results, "hitl-results"),
+            (self._read_snapshots, "hitl-snapshots"),
+        ):
+            threading.Thread(target=target, name=name, daemon=True).start()
+
+    def send(self, msg: tuple) -> None:
+        try:
+            self.outbox.put_nowait(msg)
+        except queue.Full:
+            self.dropped += 1
+
+    def shut(self) -> None:
+        """Close the channels (the threads end with them)."""
+        self.closed = True
+        try:
+            self.outbox.put_nowait(None)
+        except queue.Full:
+            pass
+        for c in (self.conn, self.snaps):
+            try:
+                c.close()
+            except OSError:
+                pass
+
+    def _write(self) -> None:
+        while (msg := self.outbox.get()) is not None:
+            try:
+                self.conn.send(msg)
+            except (OSError, ValueError):  # the child is gone: _read_results reports it
+                return
+
+    def _read_results(self) -> None:
+        while True:
+            try:
+                msg = self.conn.recv()
+            except (EOFError, OSError, ValueError):
+                break
+            except Exception:  # a message we cannot unpickle: skip it, keep reading
+                traceback.print_exc()
+                continue
+            kind = msg[0]
+            if kind in ("ended", "failed"):
+                cur = self.current
+                if cur is not None and cur.serial == msg[1]:
+                    cur._finished(kind, msg[2])
+            else:
+                self.replies.put(msg)
+        try:
+            code = self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        cur = self.current
+        if cur is not None:
+            cur._finished("died", f"error: the session process died (exit code {code})")
+        self.replies.put(("died", code))
+
+    def _read_snapshots(self) -> None:
+        snaps = self.snaps
+        snaps.settimeout(0.5)
+        while not self.closed:
+            try:
+                data = snaps.recv(_SNAPSHOT_BYTES)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            try:
+                serial, snap, status = pickle.loads(data)
+            except Exception:  # empty, truncated or foreign: the next one will do
+                continue
+            cur = self.current
+            if cur is not None and cur.serial == serial:
+                cur._on_snapshot(snap, status)
+
+
 class SessionProcess:
     """The child process that runs a server's sessions, one at a time.
 
-    :meth:`start` spawns it (imports take a second or two, so a server starts it first);
+    :meth:`start` spawns it (imports take a second or so, so a server starts it first);
     :meth:`open` creates a session there and returns its :class:`RemoteSession`; a child
     that died is started again by the next :meth:`open`. :meth:`close` ends it.
     """
 
-    def __init__(self, *, start_timeout_s: float = 60.0) -> None:
+    def __init__(self, *, start_timeout_s: float = 60.0, open_timeout_s: float = 10.0) -> None:
         self.start_timeout_s = start_timeout_s
-        self._proc: subprocess.Popen | None = None
-        self._conn: Connection | None = None
-        self._snaps: socket.socket | None = None
-        self._send_lock = threading.Lock()
-        self._replies: queue.Queue = queue.Queue()
-        self._ready = False
+        self.open_timeout_s = open_timeout_s
+        self._link: _Link | None = None
         self._serial = 0
-        self._current: RemoteSession | None = None
 
     @property
     def pid(self) -> int | None:
-        return self._proc.pid if self._proc is not None else None
+        return self._link.proc.pid if self._link is not None else None
 
     def alive(self) -> bool:
-        return self._proc is not None and self._proc.poll() is None
+        return self._link is not None and self._link.proc.poll() is None
 
     def start(self) -> None:
         """Start the child (returns at once; :meth:`wait_ready` waits for it).
@@ -326,143 +447,101 @@ class SessionProcess:
         its own session (no terminal signals: the server tells it why it stops)."""
         if self.alive():
             return
+        if self._link is not None:  # a dead child's channels
+            self._link.shut()
         conn, child_conn = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         snaps, child_snaps = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
         child_snaps.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         fds = (child_conn.fileno(), child_snaps.fileno())
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # import what we import
-        proc = subprocess.Popen(
-            [sys.executable, "-c", f"{_CHILD_ENTRY}({fds[0]}, {fds[1]})"],
-            pass_fds=fds,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        child_conn.close()
-        child_snaps.close()
-        self._proc, self._snaps, self._ready = proc, snaps, False
-        self._conn = Connection(conn.detach())
-        self._replies = queue.Queue()
-        threading.Thread(
-            target=self._read_results, args=(self._conn, self._replies, proc),
-            name="hitl-results", daemon=True,
-        ).start()  # fmt: skip
-        threading.Thread(
-            target=self._read_snapshots, args=(snaps,), name="hitl-snapshots", daemon=True
-        ).start()
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-c", f"{_CHILD_ENTRY}({fds[0]}, {fds[1]})"],
+                pass_fds=fds,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
+        except OSError as err:
+            for s in (conn, snaps):
+                s.close()
+            raise HitlError(f"cannot start the session process: {err}") from None
+        finally:
+            child_conn.close()
+            child_snaps.close()
+        self._link = _Link(proc, Connection(conn.detach()), snaps)
 
     def wait_ready(self) -> None:
-        """Block until the child is up; HitlError if it does not come up."""
+        """Block until the child is up (starting it if needed); HitlError if it is not."""
         if not self.alive():
             self.start()
-        if self._ready:
+        link = self._link
+        if link.ready:
             return
         try:
-            kind, *rest = self._replies.get(timeout=self.start_timeout_s)
+            kind, *rest = link.replies.get(timeout=self.start_timeout_s)
         except queue.Empty:
             raise HitlError(
                 f"the session process did not start within {self.start_timeout_s:g} s"
             ) from None
         if kind != "ready":
-            raise HitlError(f"the session process did not start: {rest[-1] if rest else kind}")
-        self._ready = True
+            code = rest[-1] if rest else None
+            raise HitlError(
+                f"the session process exited (code {code}) before it was ready:"
+                " its error is on stderr"
+            )
+        link.ready = True
 
     def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> RemoteSession:
         """Create a session in the child (log file and all); HitlError with the child's
         one-line reason if it cannot. ``kwargs``: LiveSession's but ``source`` and ``clock``."""
-        cur = self._current
-        if cur is not None and cur._outcome is None and cur._done is not None:
+        cur = self._link.current if self._link is not None else None
+        if cur is not None and cur.running:
             raise HitlError("a session is running in the session process")
         self.wait_ready()
+        link = self._link
         self._serial += 1
         serial = self._serial
-        self._send(("open", serial, config, person, kwargs))
+        link.send(("open", serial, config, person, kwargs))
         while True:
             try:
-                kind, got, payload = self._replies.get(timeout=self.start_timeout_s)
+                reply = link.replies.get(timeout=self.open_timeout_s)
             except queue.Empty:
-                raise HitlError("the session process did not answer") from None
-            except ValueError:  # ("died",)
-                raise HitlError("the session process died while creating the session") from None
-            if got == serial:
+                raise HitlError(
+                    f"the session process did not answer within {self.open_timeout_s:g} s"
+                ) from None
+            if reply[0] == "died":
+                raise HitlError(
+                    f"the session process died (exit code {reply[1]}) creating the session"
+                )
+            if reply[1] == serial:
                 break
+        kind, _, payload = reply
         if kind != "opened":
             raise HitlError(payload)
-        self._current = RemoteSession(self, serial, config, person, payload)
-        return self._current
+        link.current = RemoteSession(link, serial, config, person, payload)
+        return link.current
 
-    def close(self, timeout: float = 10.0) -> None:
-        """Ask the child to end (a running session ends "stopped"), then wait for it."""
-        proc = self._proc
-        if proc is None:
+    def close(self, timeout: float = 10.0, *, grace_s: float = 5.0) -> None:
+        """Ask the child to end (a running session ends "stopped") and wait ``timeout``;
+        then SIGTERM (the child still finishes the log) and ``grace_s`` more; then SIGKILL."""
+        link = self._link
+        if link is None:
             return
-        self._send(("quit",))
+        self._link = None
+        link.send(("quit",))
+        proc = link.proc
         try:
             proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            proc.terminate()  # SIGTERM: the child still finishes the log
+            proc.terminate()
             try:
-                proc.wait(5.0)
+                proc.wait(grace_s)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        self._proc = None
-        for c in (self._conn, self._snaps):
-            try:
-                c.close()
-            except OSError:
-                pass
-        self._conn = self._snaps = None
-
-    # -------------------------------------------------------------- plumbing
-    def _send(self, msg: tuple) -> None:
-        conn = self._conn
-        if conn is None:
-            return
-        with self._send_lock:
-            try:
-                conn.send(msg)
-            except (OSError, ValueError):  # the child is gone: _read_results reports it
-                pass
-
-    def _read_results(self, conn: Connection, replies: queue.Queue, proc) -> None:
-        while True:
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                break
-            kind = msg[0]
-            if kind in ("ended", "failed"):
-                cur = self._current
-                if cur is not None and cur.serial == msg[1]:
-                    cur._finished(kind, msg[2])
-            else:  # ready, opened, open_failed
-                replies.put(msg)
-        try:
-            code = proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            code = None
-        cur = self._current
-        if cur is not None:
-            cur._finished("died", f"error: the session process died (exit code {code})")
-        replies.put(("died",))
-
-    def _read_snapshots(self, snaps: socket.socket) -> None:
-        snaps.settimeout(0.5)
-        while self._snaps is snaps:
-            try:
-                data = snaps.recv(_SNAPSHOT_BYTES)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if not data:
-                continue
-            serial, snap, status = pickle.loads(data)
-            cur = self._current
-            if cur is not None and cur.serial == serial:
-                cur._on_snapshot(snap, status)
+        link.shut()
 
 
 # =========================================================================== child side
@@ -561,11 +640,12 @@ class _Child:
             return
         if self.session is not None and self.task is None:  # opened, never run
             self.session.abandon("not started: the server opened another session")
+            self._reply(("failed", self.serial, self.session.reason))
             self.session = self.hub = None
         try:
             session, hub = build_session(config, person=person, **kwargs)
         except Exception as err:  # a bad config or an unwritable folder: say it in one line
-            self._reply(("open_failed", serial, f"{err}"))
+            self._reply(("open_failed", serial, _one_line(err)))
             return
         self.session, self.hub, self.serial, self.task = session, hub, serial, None
         if hub is not None:
@@ -579,21 +659,23 @@ class _Child:
         if self.quitting:
             return
         self.quitting = True
-        s = self.session
-        if s is not None and self.task is not None and not self.task.done():
-            s.stop(reason)
-        elif s is not None and self.task is None:  # opened, never run: finish its log
-            s.abandon(reason)
-            self.session = self.hub = None
-            self._reply(("failed", self.serial, reason))
-        self.done.set()
+        try:
+            s = self.session
+            if s is not None and self.task is not None and not self.task.done():
+                s.stop(reason)
+            elif s is not None and self.task is None:  # opened, never run: finish its log
+                s.abandon(reason)
+                self._reply(("failed", self.serial, s.reason))
+                self.session = self.hub = None
+        finally:
+            self.done.set()
 
     # ------------------------------------------------------------------ the session
     async def _run(self, s: LiveSession, serial: int) -> None:
         try:
             result = await s.run()
         except Exception as err:
-            self._reply(("failed", serial, s.reason or f"error: {type(err).__name__}: {err}"))
+            self._reply(("failed", serial, _one_line(s.reason or f"error: {_one_line(err)}")))
         else:
             fields = _result_fields(result)
             hub = self.hub if serial == self.serial else None
@@ -617,6 +699,15 @@ class _Child:
             self.conn.send(msg)
         except (OSError, ValueError):
             pass
+
+
+def _one_line(err: BaseException | str) -> str:
+    """An error as one line: the message, with its type unless it is one of ours or a
+    ValueError / OSError (whose messages name the problem)."""
+    if isinstance(err, BaseException):
+        known = isinstance(err, HitlError | ValueError | OSError)
+        err = str(err) if known and str(err) else f"{type(err).__name__}: {err}"
+    return " ".join(err.split())
 
 
 class _DrainingInput:

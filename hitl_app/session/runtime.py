@@ -217,10 +217,12 @@ class LiveSession:
             raise RuntimeError(
                 f"abandon() is for a session that never ran; this one is {self.snapshot.state}"
             )
-        self.reason = reason
+        with self._lock:
+            if self.reason == "completed":  # an earlier stop's reason stands
+                self.reason = reason
         self.snapshot.state = "ended"
-        self.recorder.event(0.0, f"end: {reason}")
-        self.writer.close(reason=reason, ticks=0)
+        self.recorder.event(0.0, f"end: {self.reason}")
+        self.writer.close(reason=self.reason, ticks=0)
 
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
@@ -349,13 +351,14 @@ class LiveSession:
                 level="warning",
             )
             return None
-        writer = self.writer.thread_id
-        try:
-            if writer is not None:
-                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(max(prio - 1, 1)))
-            also = f", {max(prio - 1, 1)} for the log writer"
-        except OSError:  # the loop's priority alone still helps
-            also = ""
+        writer, also = self.writer.thread_id, ""
+        if writer is not None:
+            wprio = max(prio - 1, 1)
+            try:
+                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(wprio))
+                also = f", {wprio} for the log writer"
+            except OSError:  # the loop's priority alone still helps
+                pass
         self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
 
         def restore() -> None:
