@@ -244,3 +244,11 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     r4 = StudyRunner.assign(StudyRequest(str(path), "P002"), root)
     assert r4.plan.resumed and r4.next_step() == r4.plan.steps[0]
     assert r4.status(r4.plan.steps[0]) == "redo" and "(crashed)" in r4.markdown()
+
+
+def test_console_shows_any_browser_value_without_failing():
+    from hitl_app.gui.app import _shown
+
+    assert [_shown(v) for v in (0.25, -1, 10**400, float("nan"), True, "x", None, [1])] == [
+        "+0.25", "-1.00", "bad", "bad", "bad", "bad", "bad", "bad",
+    ]  # fmt: skip

@@ -305,3 +305,66 @@ def test_a_hung_child_never_blocks_the_server(host, tmp_path):
         if host.alive():
             os.kill(host.pid, signal.SIGKILL)
     assert pushing < 2.0 and closing < 5.0
+
+
+def test_a_pause_at_once_after_run_and_a_resume_after_stop_are_as_in_process(host, tmp_path):
+    # the app pauses right after run() when the participant is away at the start
+    async def main():
+        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C16")
+        run = asyncio.create_task(s.run())
+        await asyncio.sleep(0)
+        s.pause("participant away: page closed")
+        assert s.snapshot.state == "paused"  # the server's view, at once
+        await asyncio.sleep(0.5)
+        s.stop("aborted by the experimenter")
+        s.resume("participant back")  # too late: a stop was asked
+        return s, await run
+
+    s, result = asyncio.run(main())
+    assert result.ticks <= 3 and result.reason == "aborted by the experimenter"
+    events = [m["message"] for m in read_session(s.path).messages["/events"]]
+    assert "pause: participant away: page closed" in events
+    assert not any(e.startswith("resume:") for e in events), events
+
+
+def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
+    deep: list = []
+    for _ in range(600):  # json.loads takes this (the side server's limit is 4 KiB); pickle not
+        deep = [deep]
+
+    async def main():
+        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C17")
+        run = asyncio.create_task(s.run())
+        s.push(deep, "slider")
+        s.push(10**400, "slider")  # an int too big for a float
+        s.push({"x": 1}, "slider")
+        await asyncio.sleep(0.2)
+        s.push(0.5, "slider")
+        await asyncio.sleep(0.2)
+        s.stop("stopped by the test")
+        return s, await asyncio.wait_for(run, 10)
+
+    s, result = asyncio.run(main())
+    assert result.reason == "stopped by the test"
+    assert s.input_status.invalid == 2 and s.input_status.nonfinite == 1
+    raw = read_session(s.path).arrays("/input/raw")
+    assert raw["u_h"][-1] == 0.5
+
+
+def test_commands_are_never_dropped_even_when_input_is(host, tmp_path):
+    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C18")
+
+    async def main():
+        run = asyncio.create_task(s.run())
+        while s.snapshot.k < 5:
+            await asyncio.sleep(0.02)
+        os.kill(host.pid, signal.SIGSTOP)
+        for i in range(5000):
+            s.push(0.0001 * i, "slider")
+        s.stop("stopped while the child was frozen")
+        os.kill(host.pid, signal.SIGCONT)
+        return await asyncio.wait_for(run, 20)
+
+    result = asyncio.run(main())
+    assert s.dropped_inputs > 0  # input beyond the outbox's bound
+    assert result.reason == "stopped while the child was frozen"

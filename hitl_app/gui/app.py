@@ -122,6 +122,8 @@ class ServeApp:
         self.presence = Presence(self._presence_changed)
         self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
         self._session_task: asyncio.Task | None = None
+        self._opening = False  # a session is being created (off the loop)
+        self._opening_task: asyncio.Task | None = None
         self._grace: asyncio.TimerHandle | None = None
         self._paused_for_away = False
         self._stop_reason: str | None = None
@@ -179,8 +181,8 @@ class ServeApp:
 
     @property
     def busy(self) -> bool:
-        """A session or a study break is running."""
-        return self.active or self.in_break
+        """A session is being created or running, or a study break is."""
+        return self._opening or self.active or self.in_break
 
     # ------------------------------------------------------------------ servers
     async def _start_servers(self) -> None:
@@ -277,6 +279,8 @@ class ServeApp:
             self._auto = False
             if self.in_break:
                 self._break_task.cancel()
+            if self._opening_task is not None and not self._opening_task.done():
+                await asyncio.wait([self._opening_task], timeout=15.0)  # then it is stopped
             if self._session_task is not None:
                 try:
                     await asyncio.wait_for(asyncio.shield(self._session_task), 10.0)
@@ -324,36 +328,67 @@ class ServeApp:
             return
         try:
             cfg = self._config_for(st)
-            meta = {
-                "pilot": "true" if st.simulated else "false",
-                "block": st.block,
-                "label": st.label,
-                "trial": st.trial,
-                "trials": st.trials,
-                "served_by": "hitl-app serve",
-            }
-            session = self._open(
-                cfg,
-                person=not st.simulated,
-                sessions_dir=self.sessions_dir,
-                study=st.study,
-                participant=st.participant,
-                session=st.session_id,
-                condition=st.condition,
-                duration_s=st.duration_s,
-                extra_metadata=meta,
-            )
         except (HitlError, ValueError, OSError) as err:
             self.ui(self.console.set_state, f"Cannot start: {err}")
             return
-        self.step = None
-        self._launch(session, st)
+        meta = {
+            "pilot": "true" if st.simulated else "false",
+            "block": st.block,
+            "label": st.label,
+            "trial": st.trial,
+            "trials": st.trials,
+            "served_by": "hitl-app serve",
+        }
+
+        def launch(session: Served) -> None:
+            self.step = None
+            self._launch(session, st)
+
+        self._open_then(
+            launch,
+            lambda err: self.ui(self.console.set_state, f"Cannot start: {err}"),
+            cfg,
+            person=not st.simulated,
+            sessions_dir=self.sessions_dir,
+            study=st.study,
+            participant=st.participant,
+            session=st.session_id,
+            condition=st.condition,
+            duration_s=st.duration_s,
+            extra_metadata=meta,
+        )
 
     def _open(self, cfg: SessionConfig, *, person: bool, **kwargs) -> Served:
         """Create a session (its log file and all) in the session process, or here."""
         if self.host is not None:
             return self.host.open(cfg, person=person, **kwargs)
         return LocalSession(cfg, person=person, **kwargs)
+
+    def _open_then(
+        self,
+        then: Callable[[Served], None],
+        fail: Callable[[Exception], None],
+        cfg: SessionConfig,
+        **kwargs,
+    ) -> None:
+        """Create the session off the loop (a session process that restarts takes a second,
+        one that hangs up to its timeout: the pages and the console stay live meanwhile),
+        then ``then(session)`` on the loop, or ``fail(err)``. Busy until then."""
+
+        async def go() -> None:
+            try:
+                session = await asyncio.to_thread(self._open, cfg, **kwargs)
+            except (HitlError, ValueError, OSError) as err:
+                fail(err)
+                return
+            finally:
+                self._opening = False
+            if self._stop_reason is not None:  # the server stopped meanwhile: log why
+                session.stop(self._stop_reason)
+            then(session)
+
+        self._opening = True
+        self._opening_task = asyncio.create_task(go())
 
     def _person(self) -> Served | None:
         """The session, if a person's input drives it."""
@@ -497,14 +532,27 @@ class ServeApp:
             self._break_task = asyncio.create_task(self._run_break(step))
             self._show_plan()
             return
-        try:
-            cfg, args = r.session_args(step)
-            args["extra_metadata"] |= {"served_by": "hitl-app serve"}
-            session = self._open(cfg, person=not r.simulated, **args)
-        except (HitlError, ValueError, OSError) as err:
+
+        def fail(err: Exception) -> None:
             self._auto = False
             self._study_says(f"Cannot start {label}: {err}")
+
+        try:
+            cfg, args = r.session_args(step)
+        except (HitlError, ValueError, OSError) as err:
+            fail(err)
             return
+        args["extra_metadata"] |= {"served_by": "hitl-app serve"}
+        self._open_then(
+            lambda session: self._launch_step(r, step, cfg, session),
+            fail,
+            cfg,
+            person=not r.simulated,
+            **args,
+        )
+
+    def _launch_step(self, r: StudyRunner, step: Step, cfg: SessionConfig, session: Served) -> None:
+        label = r.label(step)
         trials = [s for s in r.plan.steps if s.kind == step.kind]
         st = SessionSettings(
             participant=r.plan.participant,
@@ -702,7 +750,7 @@ class ServeApp:
     def _display(self) -> None:
         """The display thread: draw each snapshot as it arrives (a tick's, or a change of
         state), the plots 4 times a second and the status twice."""
-        last_k = -1
+        last_k = [-1]
         next_plot = next_status = 0.0
         while not self._display_stop.is_set():
             self._drain_ui()
@@ -713,29 +761,40 @@ class ServeApp:
                 s.wait_snapshot(0.1)
             self._drain_ui()
             now = time.monotonic()
-            snap = s.snapshot if s is not None else None
-            if snap is not None and snap.state in ("running", "paused"):
-                if self.phase == "running":
-                    if snap.state == "paused":
-                        self.participant.show_screen("away" if self._paused_for_away else "paused")
-                    else:
-                        self.participant.show_screen(None)
-                if snap.k != last_k:
-                    last_k = snap.k
-                    self.participant.update(snap)
-                    self.console.history.add(snap)
-                if now >= next_plot:
+            try:
+                if self._draw(s, last_k) and now >= next_plot:
                     next_plot = now + PLOT_PERIOD_S
                     self.console.update_plots()
+            except Exception as err:  # a bug or a browser gone mid-update: draw on
+                self.notes.append(f"display: {type(err).__name__}: {err}")
             if now >= next_status:
                 next_status = now + STATUS_PERIOD_S
                 self._refresh_status()
+
+    def _draw(self, s: Served | None, last_k: list[int]) -> bool:
+        """The session's latest snapshot on the participant page and into the plots'
+        history; False when no session is running."""
+        snap = s.snapshot if s is not None else None
+        if snap is None or snap.state not in ("running", "paused"):
+            return False
+        if self.phase == "running":
+            if snap.state == "paused":
+                self.participant.show_screen("away" if self._paused_for_away else "paused")
+            else:
+                self.participant.show_screen(None)
+        if snap.k != last_k[0]:
+            last_k[0] = snap.k
+            self.participant.update(snap)
+            self.console.history.add(snap)
+        return True
 
     def _refresh_status(self) -> None:
         try:
             self._write_status()
         except RuntimeError:  # a set changed on the loop while we read it: next time
             pass
+        except Exception as err:  # never the end of the display thread
+            self.notes.append(f"status: {type(err).__name__}: {err}")
 
     def _write_status(self) -> None:
         s, st = self.session, self.settings
@@ -764,11 +823,12 @@ class ServeApp:
                 f"- input {smp.device}: raw {smp.raw}, u_h {smp.u_h:+.3f}, age {age},"
                 f" flags {', '.join(smp.flags) or 'none'}"
             )
+            dropped = f", {s.dropped_inputs} dropped (the session process is not reading)"
             lines.append(
                 f"- pushes: {smp.accepted} accepted, {smp.invalid} invalid,"
-                f" {smp.nonfinite} non-finite"
+                f" {smp.nonfinite} non-finite{dropped if s.dropped_inputs else ''}"
             )
-            lat = s.latency_ms()[-250:]
+            lat = s.latency_ms(last=250)
             if len(lat):
                 lines.append(
                     f"- input latency (arrival to tick): p50 {np.median(lat):.1f} ms,"
@@ -781,14 +841,10 @@ class ServeApp:
         now = time.perf_counter()
         for cid, info in sorted(self.sockets.items()):
             axes = info.get("axes")
-            ax = (
-                ", ".join(f"{a:+.2f}" if isinstance(a, int | float) else "bad" for a in axes)
-                if axes
-                else "-"
-            )
+            ax = ", ".join(_shown(a) for a in axes[:8]) if isinstance(axes, list) and axes else "-"
             dev.append(
                 f"- socket {cid} ({info.get('role')}): gamepad {info.get('pad', 'none')};"
-                f" axes [{ax}]; keys {info.get('keys', 0)};"
+                f" axes [{ax}]; keys {_shown(info.get('keys', 0))};"
                 f" last message {1e3 * (now - info.get('t', now)):.0f} ms ago"
             )
         self.console.set_device_test("\n".join(dev) or "No wrapper page connected.")
@@ -821,6 +877,17 @@ class ServeApp:
             return fn()
 
         return asyncio.run_coroutine_threadsafe(wrap(), self.loop).result(timeout)
+
+
+def _shown(v: object) -> str:
+    """A device value from a browser, for the console: a finite number, or "bad"."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return "bad"
+    try:
+        f = float(v)
+    except OverflowError:
+        return "bad"
+    return f"{f:+.2f}" if math.isfinite(f) else "bad"
 
 
 def _track_of(cfg: SessionConfig):

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import json
 import os
 import pickle
@@ -107,6 +108,12 @@ def _input_status(hub: InputHub | None) -> tuple | None:
         c["accepted"], c["invalid"], c["nonfinite"],
     )  # fmt: skip
     return tuple(status), hub.last_latency_s
+
+
+def _recent(values: deque, last: int | None) -> np.ndarray:
+    if last is None or last >= len(values):
+        return np.array(values, dtype=float)
+    return np.array(list(itertools.islice(reversed(values), last))[::-1], dtype=float)
 
 
 def _result_fields(result: SessionResult) -> dict:
@@ -186,9 +193,13 @@ class LocalSession(_Served):
     def event(self, message: str, *, level: str = "info") -> None:
         self.live.event(message, level=level)
 
-    def latency_ms(self) -> np.ndarray:
-        """Input arrival-to-tick latencies so far, ms."""
-        return self.hub.latency_ms() if self.hub is not None else np.zeros(0)
+    def latency_ms(self, last: int | None = None) -> np.ndarray:
+        """Input arrival-to-tick latencies so far (or the ``last`` ones), ms."""
+        return _recent(self.hub.latency_s, last) * 1e3 if self.hub is not None else np.zeros(0)
+
+    @property
+    def dropped_inputs(self) -> int:
+        return 0
 
     async def run(self) -> SessionResult:
         try:
@@ -229,25 +240,29 @@ class RemoteSession(_Served):
 
     # -------------------------------------------------------------- from the server
     def push(self, value: object, device: str, t_received: float | None = None) -> None:
-        """An input value (any thread), stamped with its arrival at the server."""
+        """An input value (any thread), stamped with its arrival at the server. What is not
+        a plain number goes on as a short placeholder the child counts as invalid, so no
+        browser message can be too deep or too big to send."""
         t = time.perf_counter() if t_received is None else float(t_received)
-        self._link.send(("push", self.serial, value, device, t))
+        self._link.send(("push", self.serial, _plain_value(value), str(device)[:32], t), push=True)
 
     def set_away(self, away: bool) -> None:
         self._link.send(("away", self.serial, bool(away)))
 
     def _set_state(self, state: str) -> None:
-        self._state = state
-        self.snapshot = dataclasses.replace(self.snapshot, state=state)
+        with self._lock:
+            self._state = state
+            self.snapshot = dataclasses.replace(self.snapshot, state=state)
         self._new_snapshot.set()
 
     def pause(self, why: str) -> None:
-        if self._state == "running":
+        """As LiveSession.pause: only while running, and not once a stop is asked."""
+        if self._state == "running" and self.reason == "completed":
             self._set_state("paused")
             self._link.send(("pause", self.serial, why))
 
     def resume(self, why: str) -> None:
-        if self._state == "paused":
+        if self._state == "paused" and self.reason == "completed":
             self._set_state("running")
             self._link.send(("resume", self.serial, why))
 
@@ -256,12 +271,18 @@ class RemoteSession(_Served):
             self.reason = reason
         self._link.send(("stop", self.serial, reason))
 
+    @property
+    def dropped_inputs(self) -> int:
+        """Input values dropped because the child was not reading (0 unless it hung)."""
+        return self._link.dropped
+
     def event(self, message: str, *, level: str = "info") -> None:
         self._link.send(("event", self.serial, message, level))
 
-    def latency_ms(self) -> np.ndarray:
-        """Input arrival-to-tick latencies so far (all of them once the session ended), ms."""
-        return np.array(self._latency) * 1e3
+    def latency_ms(self, last: int | None = None) -> np.ndarray:
+        """Input arrival-to-tick latencies so far (all once the session ended; or the
+        ``last`` ones), ms."""
+        return _recent(self._latency, last) * 1e3
 
     async def run(self) -> SessionResult:
         """Run the session in the child to its end; HitlError if it failed there. Cancelled,
@@ -294,9 +315,10 @@ class RemoteSession(_Served):
 
     # -------------------------------------------------------------- from the child
     def _on_snapshot(self, snap: Snapshot, status: tuple | None) -> None:
-        if snap.state != self._state:
-            snap = dataclasses.replace(snap, state=self._state)
-        self.snapshot = snap
+        with self._lock:  # against _set_state: a late snapshot never undoes a state
+            if snap.state != self._state:
+                snap = dataclasses.replace(snap, state=self._state)
+            self.snapshot = snap
         if status is not None:
             fields, latency = status
             self.input_status = InputStatus(*fields)
@@ -318,12 +340,22 @@ class RemoteSession(_Served):
                 pass
 
 
+def _plain_value(value: object) -> object:
+    """A browser's value as it may cross to the child: numbers as they are (a huge int
+    included: the child flags it), a short string, or the placeholder ``<type>``."""
+    if value is None or isinstance(value, int | float):
+        return value
+    if isinstance(value, str):
+        return value[:32]
+    return f"<{type(value).__name__}>"
+
+
 def _settle(fut: asyncio.Future, value) -> None:
     if not fut.done():
         fut.set_result(value)
 
 
-_OUTBOX = 2000  # messages; a child that leaves this many unread is hung
+_OUTBOX = 2000  # queued messages beyond which input values are dropped
 
 
 class _Link:
@@ -336,31 +368,33 @@ class _Link:
     def __init__(self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket) -> None:
         self.proc, self.conn, self.snaps = proc, conn, snaps
         self.replies: queue.Queue = queue.Queue()  # ready, opened, open_failed, died
-        self.outbox: queue.Queue = queue.Queue(maxsize=_OUTBOX)
+        self.outbox: queue.Queue = queue.Queue()
         self.ready = False
         self.closed = False
         self.dropped = 0
         self.current: RemoteSession | None = None
+        self.writer = threading.Thread(target=self._write, name="hitl-commands", daemon=True)
+        self.writer.start()
         for target, name in (
-            (self._write, "hitl-commands"),
             (self._read_results, "hitl-results"),
             (self._read_snapshots, "hitl-snapshots"),
         ):
             threading.Thread(target=target, name=name, daemon=True).start()
 
-    def send(self, msg: tuple) -> None:
-        try:
-            self.outbox.put_nowait(msg)
-        except queue.Full:
+    def send(self, msg: tuple, *, push: bool = False) -> None:
+        """Queue a message for the child. Input values are dropped (and counted) while
+        ``_OUTBOX`` messages wait: the child only needs the latest, and one that leaves
+        that many unread is hung. Commands are never dropped."""
+        if push and self.outbox.qsize() >= _OUTBOX:
             self.dropped += 1
+            return
+        self.outbox.put(msg)
 
     def shut(self) -> None:
         """Close the channels (the threads end with them)."""
         self.closed = True
-        try:
-            self.outbox.put_nowait(None)
-        except queue.Full:
-            pass
+        self.outbox.put(None)
+        self.writer.join(1.0)  # a writer stuck on a hung child is unblocked by the close
         for c in (self.conn, self.snaps):
             try:
                 c.close()
@@ -370,8 +404,13 @@ class _Link:
     def _write(self) -> None:
         while (msg := self.outbox.get()) is not None:
             try:
-                self.conn.send(msg)
-            except (OSError, ValueError):  # the child is gone: _read_results reports it
+                data = pickle.dumps(msg, 5)
+            except Exception:  # a bug: this message is lost, the others go on
+                traceback.print_exc()
+                continue
+            try:
+                self.conn.send_bytes(data)
+            except Exception:  # the child is gone (_read_results reports it), or we closed
                 return
 
     def _read_results(self) -> None:
@@ -623,6 +662,10 @@ class _Child:
             return  # a command for a session that is over
         if kind == "run" and self.task is None:
             self.task = self.loop.create_task(self._run(s, serial))
+        elif s.snapshot.state == "ended":
+            return  # a command that crossed the end: nothing left to do
+        elif kind in ("pause", "resume") and s.snapshot.state == "created" and self.task:
+            self.loop.call_soon(self._command, msg)  # after the run's first step
         elif kind == "pause":
             s.pause(msg[2])
             self._publish(s.snapshot)

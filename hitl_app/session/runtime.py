@@ -193,13 +193,14 @@ class LiveSession:
 
     # ------------------------------------------------------------------ control
     def pause(self, why: str = "paused by the experimenter") -> None:
-        if self.snapshot.state == "running":
+        """Stop the plant and the log until :meth:`resume` (not once a stop is asked)."""
+        if self.snapshot.state == "running" and self.reason == "completed":
             self.loop.pause()
             self.snapshot.state = "paused"
             self.recorder.event(self.k * self.dt, f"pause: {why}")
 
     def resume(self, why: str = "resumed") -> None:
-        if self.snapshot.state == "paused":
+        if self.snapshot.state == "paused" and self.reason == "completed":
             self.loop.resume()
             self.snapshot.state = "running"
             self.recorder.event(self.k * self.dt, f"resume: {why}")
@@ -398,9 +399,10 @@ class LiveSession:
         old_interval = sys.getswitchinterval()
         sys.setswitchinterval(0.0002)  # another thread may hold the GIL for at most 0.2 ms
         self.snapshot.state = "running"
-        self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
-        restore = self._ask_realtime_priority()
+        restore = None
         try:
+            self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
+            restore = self._ask_realtime_priority()
             timing = await self.loop.run(max_ticks=None)
         except BaseException as err:
             self.reason = f"error: {type(err).__name__}: {err}"
