@@ -1,5 +1,7 @@
 // hitl_app wrapper page: gamepad, arrow keys and visibility to the side server's websocket.
-// Protocol (JSON text): hello, gamepad {axes, buttons, id}, keys {value}, visibility {hidden}.
+// Protocol (JSON text): hello, gamepad {axes, buttons, id}, keys {value}, visibility {hidden};
+// from the server: device {device}, the session's input device. With "keyboard" a shield
+// covers the view: a click on the scene keeps the focus (and the arrow keys) on this page.
 // The socket reconnects by itself (0.5 s, doubling to 5 s). The server reads axis 0.
 (function () {
   "use strict";
@@ -36,6 +38,30 @@
       retryMs = Math.min(retryMs * 2, 5000);
     };
     sock.onerror = () => sock.close();
+    sock.onmessage = (ev) => {
+      let msg = null;
+      try { msg = JSON.parse(ev.data); } catch (e) { return; }
+      if (msg && msg.type === "device") keyboardMode(msg.device === "keyboard");
+    };
+  }
+
+  function keyboardMode(on) {
+    let shield = el("shield");
+    if (on && !shield) {
+      shield = document.createElement("div");
+      shield.id = "shield";
+      shield.title = "steer with the arrow keys";
+      shield.addEventListener("mousedown", (ev) => { ev.preventDefault(); el("bar").focus(); });
+      document.body.appendChild(shield);
+    } else if (!on && shield) {
+      shield.remove();
+    }
+    if (on) {
+      if (document.activeElement !== el("bar")) el("bar").focus();
+      show("keys", "arrow keys: ready", "ok");
+    } else {
+      show("keys", "arrow keys: click this bar first", "");
+    }
   }
 
   function finite(v) { return typeof v === "number" && Number.isFinite(v) ? v : null; }

@@ -191,6 +191,37 @@ def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
     assert len(lat) > 10 and np.median(lat) < 40.0  # within one tick
 
 
+def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
+    ctx, page, frame = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        page.mouse.click(400, 200)  # a click on the scene: the focus goes into the view's frame
+        assert page.evaluate("document.activeElement.id") == "view"
+        start(app, device="keyboard")
+        page.locator("#shield").wait_for(state="attached", timeout=5_000)
+        assert page.evaluate("document.activeElement.id") == "bar"  # the keys are ours again
+        page.mouse.click(400, 200)  # the participant clicks on the scene again
+        assert page.evaluate("document.activeElement.id") == "bar"
+        page.keyboard.down("ArrowRight")
+        wait_for(lambda: app.session.snapshot.u_h == 0.5, what="u_h from the right arrow")
+        time.sleep(0.3)
+        page.keyboard.up("ArrowRight")
+        page.keyboard.down("ArrowLeft")
+        wait_for(lambda: app.session.snapshot.u_h == -0.5, what="u_h from the left arrow")
+        time.sleep(0.3)
+        page.keyboard.up("ArrowLeft")
+        wait_for(lambda: app.session.snapshot.u_h == 0.0, what="u_h back to neutral")
+        path = finish(app)
+        page.locator("#shield").wait_for(state="detached", timeout=5_000)  # the view is free
+    finally:
+        ctx.close()
+    raw = read_session(path).arrays("/input/raw")
+    assert set(raw["device"]) == {"keyboard"}
+    u = raw["u_h"]
+    assert np.sum(u == 0.5) >= 5 and np.sum(u == -0.5) >= 5  # keyboard_step, held
+    assert u[-1] == 0.0
+
+
 def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
     ctx = browser.new_context(viewport={"width": 1200, "height": 900})
     page = ctx.new_page()

@@ -122,6 +122,7 @@ class ServeApp:
         self.presence = Presence(self._presence_changed)
         self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
         self._session_task: asyncio.Task | None = None
+        self.device = "none"  # the running session's input device, as the pages know it
         self._opening = False  # a session is being created (off the loop)
         self._opening_task: asyncio.Task | None = None
         self._grace: asyncio.TimerHandle | None = None
@@ -395,7 +396,13 @@ class ServeApp:
         s = self.session
         return s if s is not None and s.person else None
 
+    def _announce_device(self, device: str) -> None:
+        """Tell the wrapper pages the session's device (keyboard: they shield the view)."""
+        self.device = device
+        asyncio.create_task(self.side.send_all({"type": "device", "device": device}))
+
     def _launch(self, session: Served, st: SessionSettings) -> None:
+        self._announce_device(st.device if session.person else "simulated")
         self.session, self.settings = session, st
         self._paused_for_away = False
         self.presence.set_needs_websocket(session.person and st.device in ("gamepad", "keyboard"))
@@ -455,6 +462,7 @@ class ServeApp:
             return
         finally:
             self._cancel_grace()
+            self._announce_device("none")
         self.results.append(result)
         self.phase = "ended"
         self.ui(self.participant.show_screen, "end")
@@ -692,6 +700,7 @@ class ServeApp:
     # ------------------------------------------------------------------ side server
     def _socket_connect(self, cid: int) -> str:
         role = self.presence.socket_connect(cid)
+        asyncio.create_task(self.side.send(cid, {"type": "device", "device": self.device}))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
         self.note(f"wrapper page: socket {cid} connected as {role}")
         return role

@@ -20,6 +20,11 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 ``visibility``  ``{"type": "visibility", "hidden": bool}`` (the page's visibilitychange)
 ==============  ===========================================================================
 
+From the server, one message: ``{"type": "device", "device": str}``, the session's input
+device, on connect and whenever a session starts or ends. With ``"keyboard"`` the page lays a
+shield over the view, so that a click on the scene cannot move the focus (and the arrow
+keys) into the view's frame, whose key events this page cannot see.
+
 A value that is not a finite number is not malformed: it goes to the input, which drops and
 flags it. A malformed message (not JSON, not an object, an unknown type, a field of the wrong
 kind) closes that socket only, with code 1008 and the reason; the server runs on.
@@ -246,10 +251,15 @@ class SideServer:
             self.on_disconnect(cid)
 
     async def send_all(self, message: dict) -> None:
-        """Send a JSON message to every page (status shown by the wrapper page)."""
-        text = json.dumps(message)
-        for conn in list(self.connections.values()):
+        """Send a JSON message to every page."""
+        for cid in list(self.connections):
+            await self.send(cid, message)
+
+    async def send(self, cid: int, message: dict) -> None:
+        """Send a JSON message to one page (gone: nothing happens)."""
+        conn = self.connections.get(cid)
+        if conn is not None:
             try:
-                await conn.send(text)
+                await conn.send(json.dumps(message))
             except ConnectionClosed:
                 pass
