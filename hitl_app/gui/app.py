@@ -123,6 +123,7 @@ class ServeApp:
         self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
         self._session_task: asyncio.Task | None = None
         self.device = "none"  # the running session's input device, as the pages know it
+        self._tasks: set[asyncio.Task] = set()
         self._opening = False  # a session is being created (off the loop)
         self._opening_task: asyncio.Task | None = None
         self._grace: asyncio.TimerHandle | None = None
@@ -148,6 +149,12 @@ class ServeApp:
         """Run ``fn`` on the app's loop (from any thread)."""
         assert self.loop is not None
         self.loop.call_soon_threadsafe(fn)
+
+    def _spawn(self, coro) -> None:
+        """Run ``coro`` as a task held until it is done (asyncio keeps only weak references)."""
+        task = asyncio.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     def note(self, text: str, *, level: str = "info") -> None:
         """A line for the console, and an event in the running session's log."""
@@ -399,7 +406,7 @@ class ServeApp:
     def _announce_device(self, device: str) -> None:
         """Tell the wrapper pages the session's device (keyboard: they shield the view)."""
         self.device = device
-        asyncio.create_task(self.side.send_all({"type": "device", "device": device}))
+        self._spawn(self.side.send_all({"type": "device", "device": device}))
 
     def _launch(self, session: Served, st: SessionSettings) -> None:
         self._announce_device(st.device if session.person else "simulated")
@@ -700,7 +707,7 @@ class ServeApp:
     # ------------------------------------------------------------------ side server
     def _socket_connect(self, cid: int) -> str:
         role = self.presence.socket_connect(cid)
-        asyncio.create_task(self.side.send(cid, {"type": "device", "device": self.device}))
+        self._spawn(self.side.send(cid, {"type": "device", "device": self.device}))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
         self.note(f"wrapper page: socket {cid} connected as {role}")
         return role

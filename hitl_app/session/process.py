@@ -96,8 +96,9 @@ def build_session(
     return session, hub
 
 
-def _input_status(hub: InputHub | None) -> tuple | None:
-    """What the console shows of the input, as plain values (one tick's worth)."""
+def _input_status(hub: InputHub | None) -> tuple[InputStatus, float | None] | None:
+    """What the console shows of the input at this tick, and the latency of the value the
+    tick took in (None if it took in none)."""
     if hub is None or hub.last_sample is None:
         return None
     smp = hub.last_sample
@@ -107,7 +108,7 @@ def _input_status(hub: InputHub | None) -> tuple | None:
         smp.device, raw, smp.u_h, smp.age_s, tuple(sorted(smp.flags)),
         c["accepted"], c["invalid"], c["nonfinite"],
     )  # fmt: skip
-    return tuple(status), hub.last_latency_s
+    return status, hub.last_latency_s
 
 
 def _recent(values: deque, last: int | None) -> np.ndarray:
@@ -164,7 +165,7 @@ class LocalSession(_Served):
         self.snapshot = snap
         st = _input_status(self.hub)
         if st is not None:
-            self.input_status = InputStatus(*st[0])
+            self.input_status = st[0]
         self._new_snapshot.set()
 
     @property
@@ -320,8 +321,7 @@ class RemoteSession(_Served):
                 snap = dataclasses.replace(snap, state=self._state)
             self.snapshot = snap
         if status is not None:
-            fields, latency = status
-            self.input_status = InputStatus(*fields)
+            self.input_status, latency = status
             if latency is not None:
                 self._latency.append(latency)
         self._new_snapshot.set()
