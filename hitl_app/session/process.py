@@ -233,6 +233,7 @@ class RemoteSession(_Served):
         self._done: asyncio.Future | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
+        self._over = threading.Event()  # the child's last word arrived
 
     @property
     def running(self) -> bool:
@@ -333,6 +334,7 @@ class RemoteSession(_Served):
                 return
             self._outcome = (kind, payload)
             done, aloop = self._done, self._aloop
+        self._over.set()
         if done is not None and aloop is not None:
             try:
                 aloop.call_soon_threadsafe(_settle, done, (kind, payload))
@@ -536,6 +538,8 @@ class SessionProcess:
         """Create a session in the child (log file and all); HitlError with the child's
         one-line reason if it cannot. ``kwargs``: LiveSession's but ``source`` and ``clock``."""
         cur = self._link.current if self._link is not None else None
+        if cur is not None and cur.running and cur.reason != "completed":
+            cur._over.wait(self.open_timeout_s)  # stopped, finishing its log: wait for it
         if cur is not None and cur.running:
             raise HitlError("a session is running in the session process")
         self.wait_ready()
