@@ -286,7 +286,22 @@ class InputConfig(StrictModel):
         ),
     )
     keyboard_step: PositiveFloat = Field(
-        default=0.5, description="u_h while an arrow key is held (input units)"
+        default=1.0,
+        description=(
+            "the keyboard's full scale: u_h that a held arrow key ramps to (input units; the"
+            " slider's full deflection gives gain * full_scale)"
+        ),
+    )
+    keyboard_rise_per_s: PositiveFloat = Field(
+        default=2.0,
+        description=(
+            "rate at which a held arrow key drives u_h towards the full scale, input units/s"
+            " (hitl_app.sim.devices.keyboard_ramp)"
+        ),
+    )
+    keyboard_fall_per_s: PositiveFloat = Field(
+        default=4.0,
+        description="rate at which u_h returns to 0 after the key is released, input units/s",
     )
 
 
