@@ -9,6 +9,8 @@ run, so the ratio between them is meaningful on a shared, noisy machine. Groups:
   Nash solve inside; one RLS update.
 - ``sim``, ``replay``, ``session``, ``memory``, ``gui``: headless runs, replay, the real-time
   loop, memory over an hour, and the loop with a browser connected.
+- ``robust``: one adaptation with the robust estimator and guard beside the paper's, and the
+  robustness grid of participant models (``hitl_app.sim.robustness``).
 """
 
 from __future__ import annotations
@@ -77,8 +79,8 @@ def _timing(name, samples, *, target_ms=None, target_p99_ms=None, baseline=None)
         t.target = f"p50 <= {target_ms:g} ms"
         met = p50 <= target_ms
     if target_p99_ms is not None:
-        t.target += f", p99 <= {target_p99_ms:g} ms"
-        met = bool(met) and p99 <= target_p99_ms
+        t.target = ", ".join(filter(None, [t.target, f"p99 <= {target_p99_ms:g} ms"]))
+        met = (met is None or met) and p99 <= target_p99_ms
     t.met = met
     if baseline is not None:
         t.baseline = baseline.name
@@ -370,6 +372,102 @@ def bench_memory(*, quick: bool = False) -> list[Timing]:
     ]
 
 
+def robustness_results(seeds: list[int], *, jobs: int = 2) -> list:
+    """Every cell of :data:`hitl_app.sim.robustness.CELLS` for every seed, in processes."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hitl_app.sim.robustness import CELLS, run_cell
+
+    work = [(c, s) for c in CELLS for s in seeds]
+    if jobs <= 1:
+        return [run_cell(c, s) for c, s in work]
+    with ProcessPoolExecutor(jobs) as ex:
+        return list(ex.map(run_cell, *zip(*work, strict=True)))
+
+
+def bench_robust(*, quick: bool = False) -> list[Timing]:
+    """One adaptation with the robust estimator and guard against the paper's (plain RLS,
+    identify, design, stability at the point estimate), p99 <= 20 ms; then the robustness
+    grid (hitl_app.sim.robustness), adaptive / fixed and the share of the oracle per cell."""
+    from hitl_app.config import apply_overrides, with_participant_model
+    from hitl_app.sim.controller import SharedController
+    from hitl_app.sim.human import SimulatedHuman
+    from hitl_app.sim.plant import VehicleManipulator
+    from hitl_app.sim.robustness import format_table, summarize_cells
+    from hitl_app.sim.track import build_track
+
+    plain = [
+        "controller.max_delay_s=0",
+        "controller.lag_candidates_s=[0]",
+        "controller.remnant_corr_candidates_s=[0]",
+        "controller.min_fit=-1e9",
+        "controller.confidence_sigma=0",
+        "controller.max_log_step=null",
+    ]
+    cfg = with_participant_model(load_preset("paper"), "typical")
+    out = []
+    timings = {}
+    for label, c in (("robust", cfg), ("paper's", apply_overrides(cfg, plain))):
+        # the headless run of the typical participant, each adaptation timed on its own
+        jobs = []
+        g = c.game.matrices()
+        ctl = SharedController(c)
+        human = SimulatedHuman(
+            c.human, g["A"], g["B"][0], g["B"][1], dt=c.dt, seed=c.seed, keys=c.input
+        )
+        plant, track = VehicleManipulator.from_config(c), build_track(c.scenario, c.seed)
+        x, w = plant.reset(seed=c.seed), np.zeros(2)
+        ticks = int(round((30 if quick else 120) / c.dt))
+        for k in range(ticks):
+            t = k * c.dt
+            human.respond_to(t, ctl.q_a)
+            u = human.act(x)
+            step = ctl.step(k, t, x, u, end_stop=human.saturated, adapt=False, eig=False)
+            if ctl.due(k):
+                job = ctl.job(k, t)
+                t0 = time.perf_counter()
+                result = ctl.problem.run(job)
+                jobs.append((time.perf_counter() - t0) * 1e3)
+                ctl.apply(result, k + 1)
+            track.disturbance(t, t + c.dt, out=w)
+            x = plant.step(u, step.u_a, w)
+        timings[label] = np.array(jobs)
+    base = _timing("one adaptation, paper's guard (typical)", timings["paper's"])
+    out.append(base)
+    out.append(
+        _timing(
+            "one adaptation, robust guard (typical)",
+            timings["robust"],
+            target_p99_ms=20.0,
+            baseline=base,
+        )
+    )
+    rows = summarize_cells(robustness_results([0] if quick else [0, 1, 2]))
+    for r in rows:
+        out.append(
+            _single(
+                f"robust: {r['cell']}, adaptive / fixed",
+                r["adaptive_over_fixed"],
+                unit="x",
+                target="<= 1.02",
+                met=r["no_harm"],
+            )
+        )
+        if "half_of_oracle" in r or "ninety_percent" in r:
+            need = 0.9 if "ninety_percent" in r else 0.5
+            out.append(
+                _single(
+                    f"robust: {r['cell']}, share of the oracle",
+                    r["share_of_oracle"],
+                    unit="1",
+                    target=f">= {need:g}",
+                    met=bool(r["share_of_oracle"] >= need),
+                )
+            )
+    print(format_table(rows))
+    return out
+
+
 def bench_gui(*, quick: bool = False) -> list[Timing]:
     """The loop with a browser connected (hitl_app.gui.bench)."""
     from hitl_app.gui.bench import bench_gui as run
@@ -384,6 +482,7 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "session": bench_session,
     "memory": bench_memory,
     "gui": bench_gui,
+    "robust": bench_robust,
 }
 
 

@@ -125,7 +125,34 @@ class HumanConfig(StrictModel):
         default=0.0, description="delay between the state and the human's reaction, s"
     )
     u_max: PositiveFloat | None = Field(
-        default=None, description="saturation of the human's input (input units); null for none"
+        default=None,
+        description=(
+            "the device's end stop: u_h saturates at +-u_max (input units; the slider's full"
+            " deflection is 1.0); null for none"
+        ),
+    )
+    lag_s: NonNegFloat = Field(
+        default=0.0,
+        description=(
+            "neuromuscular lag: time constant of the first-order filter between the"
+            " participant's command and the device, s (about 0.1 s: McRuer & Jex 1967)"
+        ),
+    )
+    device: Literal["continuous", "keyboard"] = Field(
+        default="continuous",
+        description=(
+            "continuous: a stick or slider (saturating at u_max); keyboard: on/off arrow keys,"
+            " pressed while the wanted input exceeds keyboard_threshold, with the live"
+            " keyboard's ramp (input.keyboard_step, keyboard_rise_per_s, keyboard_fall_per_s)"
+        ),
+    )
+    keyboard_threshold: NonNegFloat = Field(
+        default=0.15,
+        description="a keyboard participant holds a key while |wanted u_h| exceeds this",
+    )
+    model: str = Field(
+        default="ideal",
+        description="name of the participant model these settings came from (for the record)",
     )
 
     @field_validator("schedule")
@@ -204,6 +231,68 @@ class ControllerConfig(StrictModel):
     )
     design_max_iterations: Annotated[int, Field(ge=1)] = Field(
         default=30, description="bound on the BFGS iterations of one online design"
+    )
+    max_delay_s: NonNegFloat = Field(
+        default=0.4,
+        description=(
+            "the participant's reaction delay is estimated among 0 .. this, s (a bank of RLS"
+            " estimators on the delayed state); 0: the paper's estimator, no delay"
+        ),
+    )
+    lag_candidates_s: list[NonNegFloat] = Field(
+        default=[0.0, 0.05, 0.1, 0.2],
+        min_length=1,
+        description=(
+            "time constants of the participant's neuromuscular lag the estimator tries, s"
+            " (one RLS estimator per lag and delay); [0]: no lag"
+        ),
+    )
+    remnant_corr_candidates_s: list[NonNegFloat] = Field(
+        default=[0.0, 0.2, 0.5],
+        min_length=1,
+        description=(
+            "correlation times of the participant's remnant the estimator tries, s (each"
+            " prewhitens the regression: a coloured remnant biases plain least squares); [0]:"
+            " white"
+        ),
+    )
+    delay_selection_forgetting: float = Field(
+        default=0.998,
+        gt=0.5,
+        le=1.0,
+        description="forgetting factor of the prediction errors that choose the delay",
+    )
+    min_fit: Annotated[float, Field(le=1.0)] = Field(
+        default=0.9,
+        description=(
+            "adapt only while the estimate explains at least this share of the mean square of"
+            " u_h (1), over the delay selection's window (about 20 s: a change of the"
+            " participant's gain lowers it only briefly); below it the participant is not an"
+            " LQ player the automation can identify (on/off keys: 0.6-0.8)"
+        ),
+    )
+    fallback_after_s: NonNegFloat = Field(
+        default=10.0,
+        description=(
+            "the offline design is restored once the fit has stayed below min_fit this long, s"
+            " (a short drop, as right after a change of the participant's cost, only pauses"
+            " the adaptation)"
+        ),
+    )
+    confidence_sigma: NonNegFloat = Field(
+        default=1.0,
+        description=(
+            "half-width of the estimate's confidence set, in standard deviations: the"
+            " stability guard holds at every vertex, and the predicted improvement of J_g"
+            " must exceed its spread over them; 0: the point estimate only"
+        ),
+    )
+    max_log_step: PositiveFloat | None = Field(
+        default=1.0,
+        description=(
+            "trust region: the largest change of ln q_a (any entry) at one adaptation; a"
+            " design further away is taken this far along the way; null: any"
+        ),
     )
     max_gain_step: PositiveFloat | None = Field(
         default=None, description="largest change of |K_a| accepted at one adaptation; null: any"
@@ -412,6 +501,39 @@ def load_config(path: str | Path) -> SessionConfig:
     else:
         data = _read_toml(text, str(p))
     return validate_config(data, source=str(p))
+
+
+def participant_model_names() -> list[str]:
+    """Names of the built-in participant models (``hitl_app/presets/participants/*.toml``)."""
+    files = resources.files("hitl_app") / "presets" / "participants"
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def participant_model(name: str) -> dict[str, Any]:
+    """The settings of the built-in participant model ``name``: :class:`HumanConfig` fields
+    other than the cost (``Q_h``, ``R_hh``, ``schedule``), which stay the scenario's."""
+    if name not in participant_model_names():
+        raise ConfigError(
+            f"unknown participant model {name!r}; known: {', '.join(participant_model_names())}"
+        )
+    text = (resources.files("hitl_app") / "presets" / "participants" / f"{name}.toml").read_text()
+    data = _read_toml(text, f"participant model {name}")
+    for key in ("Q_h", "R_hh", "schedule"):
+        if key in data:
+            raise ConfigError(f"participant model {name}: {key} belongs to the scenario, not here")
+    data["model"] = name
+    return data
+
+
+def with_participant_model(config: SessionConfig, name: str) -> SessionConfig:
+    """``config`` with its simulated participant replaced by the model ``name`` (its cost and
+    cost schedule kept)."""
+    human = config.human.model_dump(mode="json")
+    keep = {k: human[k] for k in ("Q_h", "R_hh", "schedule")}
+    fresh = HumanConfig().model_dump(mode="json") | participant_model(name) | keep
+    data = config.model_dump(mode="json")
+    data["human"] = fresh
+    return validate_config(data, source=f"participant model {name}")
 
 
 def apply_overrides(config: SessionConfig, overrides: list[str]) -> SessionConfig:

@@ -1,7 +1,9 @@
 """The maths of shared control as an LQ differential game (numpy, scipy and osqp only).
 
 - :func:`solve_nash`: the stabilising feedback Nash equilibrium of an N-player LQ game.
-- :class:`RecursiveLeastSquares`, :func:`rls_update`: online estimates of feedback gains.
+- :class:`RecursiveLeastSquares`, :func:`rls_update`: online estimates of feedback gains;
+  :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late.
+- :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays.
 - :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
 - :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective.
 
@@ -9,6 +11,7 @@ Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` wei
 j's input in player i's cost.
 """
 
+from hitl_app.games.delayed import delayed_loop_abscissa, zoh
 from hitl_app.games.design import AutomationDesign, design_automation, global_cost
 from hitl_app.games.inverse import CostEstimate, identify_cost, nash_condition_matrix
 from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
@@ -19,15 +22,17 @@ from hitl_app.games.nash import (
     nash_residual,
     solve_nash,
 )
-from hitl_app.games.rls import RecursiveLeastSquares, rls_update
+from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rls_update
 
 __all__ = [
     "AutomationDesign",
     "CostEstimate",
+    "DelayedGainEstimator",
     "LyapunovOperator",
     "NashSolution",
     "RecursiveLeastSquares",
     "closed_loop_eigenvalues",
+    "delayed_loop_abscissa",
     "design_automation",
     "global_cost",
     "identify_cost",
@@ -37,4 +42,5 @@ __all__ = [
     "rls_update",
     "solve_lyapunov",
     "solve_nash",
+    "zoh",
 ]

@@ -216,3 +216,263 @@ class RecursiveLeastSquares:
         """Condition number of P: large when some state directions are not excited."""
         w = _lapack.eigvalsh(self.P)
         return float(w[-1] / w[0]) if w[0] > 0 else float("inf")
+
+
+class DelayedGainEstimator:
+    """The gain of a player who sees the state late, acts slowly and is coloured-noisy.
+
+    A bank of recursive least-squares estimates (the update of :func:`rls_update`, run for
+    all members at once), one for each candidate delay ``d = 0 .. max_delay`` ticks,
+    first-order lag pole ``a`` in ``lags`` and remnant pole ``r`` in ``remnant_poles``
+    (each ``e^(-dt/T)``, 0 for none), of the player ::
+
+        u_k = -K f_{k-d} + n_k,   f_k = a f_{k-1} + (1 - a) x_k,   n_k = r n_{k-1} + e_k
+
+    which is exact for ``u = lag(-K x(t - d dt) + remnant)`` (the lag commutes with the
+    constant gain). Each member regresses the prewhitened input on the prewhitened regressor
+    (generalised least squares: a coloured remnant in a closed loop is correlated with the
+    state and biases plain least squares)::
+
+        u_k - r u_{k-1} = -K (f_{k-d} - r f_{k-d-1}) + e_k
+
+    The member in force is chosen in two steps, with exponentially weighted sums
+    (``μ`` the ``selection_forgetting``, slower than the gain's: a person's delay changes
+    less than their gain): the delay and lag whose gain best explains ``u``, the smallest
+    ``S = Σ_l μ^(k-l) |u_l + K f_{l-d}|^2`` over their remnant poles; then, of those, the
+    remnant pole with the smallest innovation ``Σ_l μ^(k-l) |e_l|^2`` (a coloured one only
+    by a margin). (A remnant pole alone
+    would also predict a lagged player's input well, and take the lag's place.) Regressing
+    on the wrong delay biases the gain (the paper's estimator, d = 0 with no lag and white
+    noise, fits a delayed person badly and identifies a cost they do not have).
+
+    Samples can be left out (:meth:`update` with ``use=False``): a device at its end stop
+    reports the stop, not the person's intent, so such samples would bias every row. The
+    state still enters the delay line.
+
+    Goodness of fit, over the gain's forgetting window ``λ``: :attr:`fit` is
+    ``1 - Σ λ^(k-l) |u_l + K f_{l-d}|^2 / Σ λ^(k-l) |u_l|^2`` for the member in force, the
+    share of the mean square of ``u`` that the gain accounts for (1 for a perfect linear
+    player, 0 or less for one it cannot explain; the remnant model does not count).
+    :meth:`covariance` is ``σ^2 P``, the covariance of each row of the estimate, with
+    ``σ^2`` the weighted mean squared innovation.
+
+    Parameters
+    ----------
+    n, m : int
+        State and input dimensions.
+    max_delay : int
+        The largest candidate delay, ticks (0 with ``lags = remnant_poles = (0,)``: the
+        plain estimator).
+    lags, remnant_poles : sequence of float, optional
+        Candidate poles in [0, 1) (default ``(0.0,)``: none).
+    forgetting, initial_covariance, max_trace, min_excitation, K0
+        As :class:`RecursiveLeastSquares`, for every member.
+    selection_forgetting : float
+        ``μ`` in (0, 1] for the members' selection (default 0.998: about 20 s at 25 Hz).
+    remnant_margin : float
+        A coloured remnant is taken only when its innovation is below this share of the
+        white remnant's (default 0.7): a change of the player's gain leaves a coloured
+        tracking error for a few seconds, which a truly coloured remnant beats by far (an
+        AR(1) remnant of pole r has (1 - r^2) of its variance as innovation).
+    """
+
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        *,
+        max_delay: int,
+        lags: tuple[float, ...] | list[float] = (0.0,),
+        remnant_poles: tuple[float, ...] | list[float] = (0.0,),
+        remnant_margin: float = 0.7,
+        forgetting: float = 0.985,
+        selection_forgetting: float = 0.998,
+        initial_covariance: float = 100.0,
+        max_trace: float = 1e4,
+        min_excitation: float = 1e-12,
+        K0: np.ndarray | None = None,
+    ) -> None:
+        if max_delay < 0:
+            raise ShapeError(f"max_delay must be >= 0 ticks, got {max_delay}")
+        if not (0.0 < forgetting <= 1.0 and 0.0 < selection_forgetting <= 1.0):
+            raise ShapeError(
+                f"forgetting factors must be in (0, 1], got {forgetting}, {selection_forgetting}"
+            )
+        if not (initial_covariance > 0 and max_trace > 0):
+            raise ShapeError("initial_covariance and max_trace must be positive")
+        lags = tuple(float(a) for a in lags)
+        poles = tuple(float(r) for r in remnant_poles)
+        for name, v in (("lags", lags), ("remnant_poles", poles)):
+            if not v or not all(0.0 <= a < 1.0 for a in v):
+                raise ShapeError(f"{name} must be poles in [0, 1), got {v}")
+        self.n, self.m = int(n), int(m)
+        self.max_delay = D = int(max_delay)
+        self.lags = np.array(lags)
+        self.remnant_poles = np.array(poles)
+        if not 0.0 < remnant_margin <= 1.0:
+            raise ShapeError(f"remnant_margin must be in (0, 1], got {remnant_margin}")
+        self.remnant_margin = float(remnant_margin)
+        L, C = len(lags), len(poles)
+        self._shape = (L, C, D + 1)  # member index: (lag, remnant pole, delay)
+        M = L * C * (D + 1)
+        self.forgetting = float(forgetting)
+        self.selection_forgetting = float(selection_forgetting)
+        self.max_trace = float(max_trace)
+        self.min_excitation = float(min_excitation)
+        K = np.zeros((self.m, self.n)) if K0 is None else np.array(K0, float).reshape(m, n)
+        p0 = min(float(initial_covariance), self.max_trace / self.n)
+        self._K = np.repeat(K[None], M, axis=0)  # (M, m, n)
+        self._P = np.repeat((p0 * np.eye(self.n))[None], M, axis=0)  # (M, n, n)
+        self._F = np.zeros((L, D + 2, self.n))  # filtered delay lines, newest first
+        self._rho = np.broadcast_to(self.remnant_poles[None, :, None], self._shape).reshape(-1)
+        self._delays = np.broadcast_to(np.arange(D + 1)[None, None, :], self._shape).reshape(-1)
+        self._filled = 0
+        self._u_prev: np.ndarray | None = None  # the last sample's u, if it was used
+        self._sel = np.zeros(M)  # S
+        self._sel_inn = np.zeros(M)  # Σ μ^(k-l) |e_l|^2
+        self._err = np.zeros(M)  # Σ λ^(k-l) |u_l + K f_{l-d}|^2
+        self._inn = np.zeros(M)  # Σ λ^(k-l) |e_l|^2
+        self._uu = 0.0  # Σ λ^(k-l) |u_l|^2
+        self._uu_sel = 0.0  # Σ μ^(k-l) |u_l|^2
+        self._w = 0.0  # Σ λ^(k-l)
+        self.updates = np.zeros(M, int)
+        self.member = 0
+        self.used = 0
+        self.left_out = 0
+
+    def update(self, x: np.ndarray, u: np.ndarray | float, *, use: bool = True) -> bool:
+        """Push the state into the delay lines and, with ``use``, fold in the sample (x, u)
+        for every member; returns whether the member in force was updated."""
+        x = np.asarray(x, float).reshape(-1)
+        u = np.asarray(u, float).reshape(-1)
+        if x.shape != (self.n,) or u.shape != (self.m,):
+            raise ShapeError(
+                f"x must have {self.n} and u {self.m} entries, got {x.shape}, {u.shape}"
+            )
+        if not np.isfinite(x).all():
+            self.left_out += 1  # a non-finite state never enters the delay lines
+            self._u_prev = None
+            return False
+        F = self._F
+        newest = self.lags[:, None] * F[:, 0] + (1.0 - self.lags)[:, None] * x[None, :]
+        F[:, 1:] = F[:, :-1]
+        F[:, 0] = newest
+        self._filled += 1
+        u_prev, self._u_prev = self._u_prev, None
+        if not use or not np.isfinite(u).all():
+            self.left_out += 1
+            return False
+        self._u_prev = u
+        self.used += 1
+        lam, mu = self.forgetting, self.selection_forgetting
+        L, C, D1 = self._shape
+        rho = self._rho
+        # members whose delay line is full, and whose prewhitening has its previous sample
+        av = self._delays + 2 <= self._filled
+        if u_prev is None:
+            av &= rho == 0.0
+        if not av.any():
+            return False
+        Fd = np.broadcast_to(F[:, None, :D1], (L, C, D1, self.n)).reshape(-1, self.n)[av]
+        Fd1 = np.broadcast_to(F[:, None, 1:], (L, C, D1, self.n)).reshape(-1, self.n)[av]
+        r = rho[av]
+        Phi = Fd - r[:, None] * Fd1
+        y = u[None, :] - (r[:, None] * u_prev[None, :] if u_prev is not None else 0.0)
+        K, P = self._K[av], self._P[av]
+        e = -y - np.einsum("dmn,dn->dm", K, Phi)  # innovation (a priori)
+        s = u[None, :] + np.einsum("dmn,dn->dm", K, Fd)  # what the gain does not explain
+        e2 = np.einsum("dm,dm->d", e, e)
+        s2 = np.einsum("dm,dm->d", s, s)
+        self._sel[av] = mu * self._sel[av] + s2
+        self._sel_inn[av] = mu * self._sel_inn[av] + e2
+        self._inn[av] = lam * self._inn[av] + e2
+        self._err[av] = lam * self._err[av] + s2
+        self._uu = lam * self._uu + float(u @ u)
+        self._uu_sel = mu * self._uu_sel + float(u @ u)
+        self._w = lam * self._w + 1.0
+        ok = np.einsum("dn,dn->d", Phi, Phi) >= self.min_excitation
+        if ok.any():
+            Px = np.einsum("dij,dj->di", P, Phi)
+            denom = lam + np.einsum("dn,dn->d", Phi, Px)
+            g = Px / denom[:, None]
+            K_new = K + e[:, :, None] * g[:, None, :]
+            P_new = (P - Px[:, :, None] * Px[:, None, :] / denom[:, None, None]) / lam
+            tr = np.einsum("dii->d", P_new)
+            over = tr > self.max_trace
+            if over.any():
+                P_new[over] *= (self.max_trace / tr[over])[:, None, None]
+            idx = np.flatnonzero(av)[ok]
+            self._K[idx], self._P[idx] = K_new[ok], P_new[ok]
+            self.updates[idx] += 1
+        started = (self.updates > 0).reshape(self._shape)
+        if started.any():
+            # the first of equal errors: no lag, white remnant, least delay
+            S = np.where(started, self._sel.reshape(self._shape), np.inf).min(axis=1)
+            lag, delay = np.unravel_index(int(np.argmin(S)), S.shape)
+            inn = np.where(
+                started[lag, :, delay], self._sel_inn.reshape(self._shape)[lag, :, delay], np.inf
+            )
+            inn = inn / np.where(self.remnant_poles > 0, self.remnant_margin, 1.0)
+            self.member = int(np.ravel_multi_index((lag, int(np.argmin(inn)), delay), self._shape))
+        return bool(self.updates[self.member])
+
+    def _index(self) -> tuple[int, int, int]:
+        return np.unravel_index(self.member, self._shape)
+
+    @property
+    def delay(self) -> int:
+        """The reaction delay in force, ticks."""
+        return int(self._index()[2])
+
+    @property
+    def lag(self) -> float:
+        """The lag pole in force (``e^(-dt/T)``; 0: none)."""
+        return float(self.lags[self._index()[0]])
+
+    @property
+    def remnant_pole(self) -> float:
+        """The remnant pole in force (``e^(-dt/T)``; 0: white)."""
+        return float(self.remnant_poles[self._index()[1]])
+
+    @property
+    def K(self) -> np.ndarray:
+        """The gain estimate of the member in force (m x n, a fresh array)."""
+        return self._K[self.member].copy()
+
+    def K_at(self, delay: int, lag_index: int = 0, remnant_index: int = 0) -> np.ndarray:
+        """The estimate of the member for ``delay`` ticks, ``lags[lag_index]`` and
+        ``remnant_poles[remnant_index]`` (m x n)."""
+        return self._K[np.ravel_multi_index((lag_index, remnant_index, delay), self._shape)].copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        """The RLS covariance of the member in force (n x n)."""
+        return self._P[self.member].copy()
+
+    @property
+    def trace(self) -> float:
+        return float(np.trace(self._P[self.member]))
+
+    @property
+    def fit(self) -> float:
+        """Share of the weighted mean square of u the gain in force explains (<= 1)."""
+        if self._uu <= 0.0:
+            return 0.0
+        return 1.0 - float(self._err[self.member]) / self._uu
+
+    @property
+    def sustained_fit(self) -> float:
+        """The same share over the selection's longer window ``μ`` (<= 1): a change of the
+        player's gain lowers :attr:`fit` for a few seconds, this one far less."""
+        if self._uu_sel <= 0.0:
+            return 0.0
+        return 1.0 - float(self._sel[self.member]) / self._uu_sel
+
+    @property
+    def residual_variance(self) -> float:
+        """σ^2: the weighted mean squared innovation of the member in force."""
+        return float(self._inn[self.member]) / self._w if self._w > 0 else float("inf")
+
+    def covariance(self) -> np.ndarray:
+        """``σ^2 P`` (n x n): the covariance of each row of :attr:`K`."""
+        return self.residual_variance * self._P[self.member]

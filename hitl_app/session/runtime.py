@@ -39,6 +39,7 @@ from hitl_app.sim.plant import VehicleManipulator, world_pose
 from hitl_app.sim.track import build_track
 
 _LOST_FLAGS = frozenset({"stale", "no_input"})
+_CLAMPED = frozenset({"clamped"})
 
 
 class SimulatedParticipant:
@@ -54,7 +55,8 @@ class SimulatedParticipant:
     def read(self, t: float, x: np.ndarray | None) -> InputSample:
         self.human.respond_to(self.session_time(), self.controller.q_a)
         u = self.human.act(x)
-        return InputSample(u_h=u, device=self.device, raw=u)
+        flags = _CLAMPED if self.human.saturated else frozenset()
+        return InputSample(u_h=u, device=self.device, raw=u, flags=flags)
 
 
 @dataclass
@@ -136,7 +138,13 @@ class LiveSession:
         self.human: SimulatedHuman | None = None
         if source == "sim":
             self.human = SimulatedHuman(
-                config.human, g["A"], g["B"][0], g["B"][1], dt=self.dt, seed=config.seed
+                config.human,
+                g["A"],
+                g["B"][0],
+                g["B"][1],
+                dt=self.dt,
+                seed=config.seed,
+                keys=config.input,
             )
         self.controller = SharedController(
             config, true_cost=self.human.cost_at if self.human is not None else None
@@ -259,7 +267,9 @@ class LiveSession:
         sample = self.source.read(self.clock.now(), x)
         u_h = sample.u_h
         self._watch_input(t, sample)
-        step = self.controller.step(k, t, x, u_h, adapt=False, eig=True)
+        step = self.controller.step(
+            k, t, x, u_h, end_stop="clamped" in sample.flags, adapt=False, eig=True
+        )
         if self.controller.due(k):
             job = self.controller.job(k, t)
             if self._adaptation_mode() == "inline":

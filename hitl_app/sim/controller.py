@@ -28,6 +28,7 @@ reproduces it by applying at the same tick. Deterministic and clock-free.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -37,10 +38,15 @@ from hitl_app.errors import NashError
 from hitl_app.games import (
     AutomationDesign,
     CostEstimate,
+    DelayedGainEstimator,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
+    delayed_loop_abscissa,
     design_automation,
+    global_cost,
     identify_cost,
+    solve_nash,
+    zoh,
 )
 
 
@@ -54,6 +60,29 @@ class AdaptationJob:
     K_a: np.ndarray
     warm: AutomationDesign | None
     q_h_known: np.ndarray | None = None  # oracle: the true cost, no identification
+    delay_ticks: int = 0  # the participant's estimated reaction delay
+    lag: float = 0.0  # and lag pole (e^(-dt/T); 0: none)
+    fit: float = 1.0  # share of the mean square of u_h the estimate explains (sustained)
+    covariance: np.ndarray | None = None  # of each row of K_h_hat (n x n)
+    offline: bool = False  # the design in force is the offline one
+    poor_fit_s: float = 0.0  # how long the fit has been below min_fit
+
+
+ADAPTATION_CODES = {
+    "accepted": "the new design is in force",
+    "trust_region": "in force, taken max_log_step along the way to the design",
+    "fallback": "the participant is not explained: the offline design is restored",
+    "poor_fit": "the participant is not explained (fit below min_fit); the offline design stays",
+    "identification_failed": "the inverse LQ game found no admissible cost",
+    "not_identifiable": "identifiability below min_identifiability",
+    "implausible_cost": "an identified weight above max_weight",
+    "design_failed": "the design raised a numerical error",
+    "design_not_converged": "the design did not converge",
+    "unstable": "the loop with the participant's delay is not stable by the margin, at the"
+    " estimate or somewhere in its confidence set",
+    "no_improvement": "the predicted improvement of J_g does not exceed its spread",
+    "gain_step": "the gain moved by more than max_gain_step",
+}
 
 
 @dataclass(frozen=True)
@@ -69,9 +98,9 @@ class Adaptation:
     reason: str
     max_eig_real: float
     tick_applied: int = -1
-    code: str = "accepted"  # accepted, identification_failed, not_identifiable,
-    #                         implausible_cost, design_failed, design_not_converged,
-    #                         unstable, gain_step
+    code: str = "accepted"  # see ADAPTATION_CODES
+    J_g_before: float = float("nan")  # predicted J_g with the gain in force (identified cost)
+    J_g_spread: float = float("nan")  # spread of the predicted improvement over the confidence set
 
 
 @dataclass(frozen=True)
@@ -87,6 +116,9 @@ class ControlStep:
     #                              in), when asked for
     adaptation: Adaptation | None
     K_a_hat: np.ndarray | None = None
+    delay_s: float = 0.0  # the participant's estimated reaction delay
+    fit: float = float("nan")  # share of the mean square of u_h the estimate explains
+    sustained_fit: float = float("nan")  # the same over the delay selection's longer window
 
 
 class AdaptationProblem:
@@ -97,15 +129,28 @@ class AdaptationProblem:
         self.A, self.B = g["A"], g["B"]
         self.Q_g, self.R_g, self.X0 = g["Q_g"], g["R_g"], g["X0"]
         c = config.controller
+        self.dt = config.dt
+        self.Phi, self.Gamma = zoh(self.A, self.B, self.dt)
         self.margin = c.stability_margin
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
         self.max_weight = c.max_weight
+        self.min_fit = c.min_fit
+        self.fallback_after_s = c.fallback_after_s
+        self.sigma = c.confidence_sigma
+        self.max_log_step = c.max_log_step
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
 
     def closed_loop_eig_real(self, K_h: np.ndarray, K_a: np.ndarray) -> np.ndarray:
         return np.sort(closed_loop_eigenvalues(self.A, self.B, [K_h, K_a]).real)
+
+    def abscissa(self, K_h: np.ndarray, K_a: np.ndarray, delay_ticks: int, lag: float) -> float:
+        """Decay rate (1/s) of the sampled loop with the participant ``delay_ticks`` late and
+        lagging with the pole ``lag``."""
+        return delayed_loop_abscissa(
+            self.Phi, self.Gamma, [K_h, K_a], [delay_ticks, 0], self.dt, [lag, 0.0]
+        )
 
     def design(
         self, q_h: np.ndarray, warm: AutomationDesign | None, *, online: bool = True
@@ -125,16 +170,75 @@ class AdaptationProblem:
             **kw,
         )
 
-    def run(self, job: AdaptationJob) -> Adaptation:
-        """Identify, design and check; never raises for numerical reasons."""
+    def predicted_cost(self, q_h: np.ndarray, q_a: np.ndarray, warm=None) -> float:
+        """J_g of the equilibrium the participant of cost diag(q_h) reaches with diag(q_a)."""
+        nash = solve_nash(
+            self.A, self.B, [np.diag(q_h), np.diag(q_a)], [np.eye(1), np.eye(1)], K0=warm
+        )
+        return global_cost(self.A, self.B, nash.K, self.Q_g, self.R_g, X0=self.X0)
 
-        def rejected(code, reason, estimate=None, design=None, eig=float("nan")):
+    def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
+        """The design, or the point ``max_log_step`` along the way to it (trust region)."""
+        if self.max_log_step is None or warm is None:
+            return design, False
+        z_old = np.log(np.maximum(warm.q_a, 1e-12))
+        z_new = np.log(np.maximum(design.q_a, 1e-12))
+        step = z_new - z_old
+        if float(np.max(np.abs(step))) <= self.max_log_step:
+            return design, False
+        q_a = np.exp(z_old + np.clip(step, -self.max_log_step, self.max_log_step))
+        nash = solve_nash(
+            self.A, self.B, [np.diag(q_h), np.diag(q_a)], [np.eye(1), np.eye(1)], K0=warm.nash
+        )
+        J = global_cost(self.A, self.B, nash.K, self.Q_g, self.R_g, X0=self.X0)
+        bounded = replace(
+            design,
+            Q_a=np.diag(q_a),
+            K_a=nash.K[1].copy(),
+            K_h=nash.K[0].copy(),
+            J_g=J,
+            nash=nash,
+            status=f"{design.status}; trust region: ln q_a step bounded at {self.max_log_step:g}",
+        )
+        return bounded, True
+
+    def _vertices(self, job: AdaptationJob) -> list[np.ndarray]:
+        """K_h_hat + sigma * sqrt(l_i) v_i for the eigenpairs of the estimate's covariance."""
+        if job.covariance is None or self.sigma <= 0:
+            return []
+        lam, V = np.linalg.eigh(0.5 * (job.covariance + job.covariance.T))
+        lam = np.maximum(lam, 0.0)
+        return [
+            job.K_h_hat + sign * self.sigma * np.sqrt(lam[i]) * V[:, i][None, :]
+            for i in range(len(lam))
+            for sign in (1.0, -1.0)
+        ]
+
+    def run(self, job: AdaptationJob) -> Adaptation:
+        """Fit, identify, design and check; never raises for numerical reasons."""
+
+        def rejected(code, reason, estimate=None, design=None, eig=float("nan"), **kw):
             return Adaptation(
-                job.tick, job.t, job.K_h_hat, estimate, design, False, reason, eig, code=code
+                job.tick, job.t, job.K_h_hat, estimate, design, False, reason, eig, code=code, **kw
             )
 
+        try:
+            return self._run(job, rejected)
+        except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
+            return rejected("design_failed", f"adaptation failed: {err}")
+
+    def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
-        if job.q_h_known is None:
+        known = job.q_h_known is not None
+        if not known and not job.fit >= self.min_fit:
+            reason = f"fit {job.fit:.2f} below {self.min_fit:g} for {job.poor_fit_s:.1f} s"
+            if job.offline or job.poor_fit_s < self.fallback_after_s:
+                return rejected("poor_fit", f"{reason}: no adaptation")
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, None, None, True, f"{reason}: offline design",
+                float("nan"), code="fallback",
+            )
+        if not known:
             estimate = identify_cost(self.A, self.B, [job.K_h_hat, job.K_a], 0)
             if not estimate.found:
                 return rejected(
@@ -167,15 +271,52 @@ class AdaptationProblem:
                 estimate,
                 design,
             )
-        eig = float(self.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
+        design, bounded = self._bounded(design, q_h, job.warm) if not known else (design, False)
+        if known:
+            eig = float(self.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
+            points = []
+        else:
+            eig = self.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
+            points = self._vertices(job)
+            for K in points:
+                eig = max(eig, self.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
+            where = "over the confidence set" if points else "at the estimate"
             return rejected(
                 "unstable",
-                f"stability guard: max Re eig {eig:.3g} > -{self.margin:g}",
+                f"stability guard (delay {job.delay_ticks * self.dt:.2f} s, {where}):"
+                f" decay rate {eig:.3g} > -{self.margin:g}",
                 estimate,
                 design,
                 eig,
             )
+        J_before = spread = float("nan")
+        if not known and job.warm is not None:
+            J_before = self.predicted_cost(q_h, job.warm.q_a, warm=design.nash)
+            gain = J_before - design.J_g
+            # the improvement at the confidence set's vertices along each principal direction
+            # (one side computed, the other extrapolated: gain -+ (g_i - gain)); it must be
+            # positive at all of them, i.e. the gain exceed its largest change
+            spread = 0.0
+            for K in points[::2]:
+                e = identify_cost(self.A, self.B, [K, job.K_a], 0)
+                if not e.found or float(e.q.max()) > self.max_weight:
+                    spread = float("inf")
+                    break
+                g_i = self.predicted_cost(e.q, job.warm.q_a, warm=design.nash) - (
+                    self.predicted_cost(e.q, design.q_a, warm=design.nash)
+                )
+                spread = max(spread, abs(g_i - gain))
+            if not gain > spread:
+                return rejected(
+                    "no_improvement",
+                    f"predicted improvement of J_g {gain:.3g} not above its spread {spread:.3g}",
+                    estimate,
+                    design,
+                    eig,
+                    J_g_before=J_before,
+                    J_g_spread=spread,
+                )
         step = float(np.linalg.norm(design.K_a - job.K_a))
         if self.max_gain_step is not None and step > self.max_gain_step:
             return rejected(
@@ -185,7 +326,24 @@ class AdaptationProblem:
                 design,
                 eig,
             )
-        return Adaptation(job.tick, job.t, job.K_h_hat, estimate, design, True, "accepted", eig)
+        return Adaptation(
+            job.tick,
+            job.t,
+            job.K_h_hat,
+            estimate,
+            design,
+            True,
+            "accepted, step bounded by the trust region" if bounded else "accepted",
+            eig,
+            code="trust_region" if bounded else "accepted",
+            J_g_before=J_before,
+            J_g_spread=spread,
+        )
+
+
+def _pole(T: float, dt: float) -> float:
+    """The discrete pole e^(-dt/T) of a first-order filter with time constant T (0: none)."""
+    return math.exp(-dt / T) if T > 0 else 0.0
 
 
 class SharedController:
@@ -221,10 +379,22 @@ class SharedController:
             max_trace=c.rls_max_trace,
             min_excitation=c.rls_min_excitation,
         )
-        self.rls = RecursiveLeastSquares(n, 1, K0=self.initial.K_h, **kw)
+        self.max_delay_ticks = int(round(c.max_delay_s / self.dt))
+        self.rls = DelayedGainEstimator(
+            n,
+            1,
+            max_delay=self.max_delay_ticks,
+            lags=[_pole(T, self.dt) for T in c.lag_candidates_s],
+            remnant_poles=[_pole(T, self.dt) for T in c.remnant_corr_candidates_s],
+            selection_forgetting=c.delay_selection_forgetting,
+            K0=self.initial.K_h,
+            **kw,
+        )
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
+        self._poor_since: float | None = None  # time the fit fell below min_fit
+        self._k = 0  # samples observed (the tick of the next one)
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -247,7 +417,19 @@ class SharedController:
     def job(self, k: int, t: float) -> AdaptationJob:
         """The snapshot an adaptation started at tick k works on."""
         K_a = self.rls_a.K if self.rls_a is not None else self.K_a
-        return AdaptationJob(k, t, self.rls.K.copy(), K_a.copy(), self.design)
+        return AdaptationJob(
+            k,
+            t,
+            self.rls.K.copy(),
+            K_a.copy(),
+            self.design,
+            delay_ticks=self.rls.delay,
+            lag=self.rls.lag,
+            fit=self.rls.sustained_fit,
+            covariance=self.rls.covariance(),
+            offline=self.design is self.initial,
+            poor_fit_s=0.0 if self._poor_since is None else t - self._poor_since,
+        )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
         """Put an adaptation's gain in force from tick ``k_applied`` on (if accepted).
@@ -257,48 +439,61 @@ class SharedController:
         """
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
-        if accepted:
-            eig = float(self.problem.closed_loop_eig_real(self.rls.K, result.design.K_a).max())
+        design = self.initial if code == "fallback" else result.design
+        if accepted and code != "fallback":
+            eig = self.problem.abscissa(self.rls.K, design.K_a, self.rls.delay, self.rls.lag)
             if not eig <= -self.problem.margin:
                 accepted, code = False, "unstable"
-                reason = f"stability guard at apply: max Re eig {eig:.3g}"
+                reason = f"stability guard at apply: decay rate {eig:.3g}"
         if accepted:
-            self.design = result.design
-            self.K_a = result.design.K_a.copy()
+            self.design = design
+            self.K_a = design.K_a.copy()
             self.accepted += 1
         else:
             self.rejected += 1
             self.reasons[code] = self.reasons.get(code, 0) + 1
-        return Adaptation(
-            result.tick,
-            result.t,
-            result.K_h_hat,
-            result.estimate,
-            result.design,
-            accepted,
-            reason,
-            eig,
-            k_applied,
-            code,
+        return replace(
+            result,
+            design=design,
+            accepted=accepted,
+            reason=reason,
+            max_eig_real=eig,
+            tick_applied=k_applied,
+            code=code,
         )
 
-    def observe(self, x: np.ndarray, u_h: float, u_a: float) -> bool:
+    def observe(self, x: np.ndarray, u_h: float, u_a: float, *, end_stop: bool = False) -> bool:
         """Fold one tick's sample into the estimates (the part of :meth:`step` that replay
-        re-runs); returns whether the human's estimate was updated."""
-        updated = self.rls.update(x, u_h)
+        re-runs); returns whether the human's estimate was updated. A sample at the device's
+        end stop (``end_stop``) tells the stop, not the participant's intent: it is left out
+        of the human's estimate."""
+        updated = self.rls.update(x, u_h, use=not end_stop)
+        if self.rls.sustained_fit >= self.problem.min_fit:
+            self._poor_since = None
+        elif self._poor_since is None:
+            self._poor_since = self._k * self.dt
+        self._k += 1
         if self.rls_a is not None:
             self.rls_a.update(x, u_a)
         return updated
 
     def step(
-        self, k: int, t: float, x: np.ndarray, u_h: float, *, adapt: bool = True, eig: bool = True
+        self,
+        k: int,
+        t: float,
+        x: np.ndarray,
+        u_h: float,
+        *,
+        end_stop: bool = False,
+        adapt: bool = True,
+        eig: bool = True,
     ) -> ControlStep:
         """One tick: the automation's input for x, the estimate update, and (when due and
         ``adapt``) an adaptation run at once, its gain in force from the next tick. With
         ``eig`` the eigenvalues of the believed closed loop are computed (30 µs)."""
         K_a_used = self.K_a  # replaced, never mutated, by an adaptation below
         u_a = self.control(x)
-        updated = self.observe(x, u_h, u_a)
+        updated = self.observe(x, u_h, u_a, end_stop=end_stop)
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
@@ -326,4 +521,7 @@ class SharedController:
             eig_real=eig_real,
             adaptation=adaptation,
             K_a_hat=None if self.rls_a is None else self.rls_a.K.copy(),
+            delay_s=self.rls.delay * self.dt,
+            fit=self.rls.fit,
+            sustained_fit=self.rls.sustained_fit,
         )

@@ -1,17 +1,24 @@
-"""The simulated participant: an optimal LQ player with a cost schedule and motor noise.
+"""The simulated participant: an LQ player with a person's delay, lag, remnant and device.
 
-It stands in for a person in pilots, tests and CI. At every moment it plays its feedback Nash
-strategy for its *current* cost against the automation's *current* cost::
+It stands in for a person in pilots, tests and CI. At every moment it wants to play its
+feedback Nash strategy for its *current* cost against the automation's *current* cost, and
+a person's limits stand between that wish and the device::
 
-    u_h = -K_h x(t - delay) + noise,     (K_h, K_a) = Nash(Q_h(t), R_hh; Q_a(t), R_aa = 1)
+    c_k   = -K_h x_{k-d} + n_k                      wanted input: delay d ticks, remnant n
+    v_k   = a v_{k-1} + (1 - a) c_k,  a = e^(-dt/T)  neuromuscular lag T (lag_s)
+    u_h,k = clip(v_k, -u_max, u_max)                 continuous device with end stops, or
+    u_h,k = keyboard_ramp(u_h,k-1, key(v_k))         arrow keys: held while |v_k| > threshold
+    (K_h, K_a) = Nash(Q_h(t), R_hh; Q_a(t), R_aa = 1)
 
 This is the reading that reproduces the paper's gain after the change (both players
 re-equilibrate: ``K_h = [0.72, -0.38, -1.14]`` for ``Q_h,ch`` against the old ``Q_a``; the
 human's plain best response to the old ``K_a`` would give ``[0.66, -0.34, -1.03]``, which the
-paper does not report). The cost follows ``HumanConfig.schedule``; the motor noise is white or
-first-order (``noise_corr_s``) Gaussian from the participant's own seeded stream; an optional
-reaction delay (whole ticks) and saturation complete the model. Deterministic: the same seed
-gives the same inputs.
+paper does not report). The cost follows ``HumanConfig.schedule``; the remnant ``n`` is white
+or first-order (``noise_corr_s``) Gaussian from the participant's own seeded stream. The
+named participant models (``hitl_app/presets/participants``: ``ideal``, ``typical``,
+``keyboard``) set delay, lag, remnant and device with their sources. :attr:`saturated` says
+whether the last input sat at the device's end stop (the sample a live device flags
+``clamped``). Deterministic: the same seed gives the same inputs.
 """
 
 from __future__ import annotations
@@ -21,12 +28,13 @@ from collections import deque
 
 import numpy as np
 
-from hitl_app.config import HumanConfig
+from hitl_app.config import HumanConfig, InputConfig
 from hitl_app.games import NashSolution, solve_nash
+from hitl_app.sim.devices import keyboard_ramp
 
 
 class SimulatedHuman:
-    """An optimal LQ participant.
+    """A simulated participant (module docstring).
 
     Parameters
     ----------
@@ -34,6 +42,9 @@ class SimulatedHuman:
     A, B_h, B_a : the continuous-time game (n x n, n x 1, n x 1)
     dt : float, tick length in s
     seed : int, seed of the motor noise
+    keys : InputConfig, optional
+        The keyboard's full scale and ramp rates, for ``config.device == "keyboard"``
+        (default: ``InputConfig()``'s).
     """
 
     def __init__(
@@ -45,6 +56,7 @@ class SimulatedHuman:
         *,
         dt: float,
         seed: int,
+        keys: InputConfig | None = None,
     ) -> None:
         self.config = config
         self.A = np.asarray(A, float)
@@ -55,6 +67,11 @@ class SimulatedHuman:
         self.delay_ticks = int(round(config.reaction_delay_s / self.dt))
         self._history: deque[np.ndarray] = deque(maxlen=self.delay_ticks + 1)
         self._noise = 0.0
+        self._lag_a = math.exp(-self.dt / config.lag_s) if config.lag_s > 0 else 0.0
+        self._v = 0.0  # the command after the neuromuscular lag
+        self._u = 0.0  # the device's output (the keyboard ramps from it)
+        self.keys = keys if keys is not None else InputConfig()
+        self.saturated = False
         self._alpha = math.exp(-self.dt / config.noise_corr_s) if config.noise_corr_s > 0 else 0.0
         self._Q_h = np.asarray(config.Q_h, float)
         self._Q_a: np.ndarray | None = None
@@ -104,18 +121,38 @@ class SimulatedHuman:
         return True
 
     def act(self, x: np.ndarray) -> float:
-        """u_h for the state x of this tick (seen with the reaction delay)."""
+        """u_h for the state x of this tick (seen with the reaction delay, module docstring)."""
+        cfg = self.config
         self._history.append(np.array(x, float))
         seen = self._history[0]
-        u = -float(self.K[0] @ seen)
-        std = self.config.noise_std
+        c = -float(self.K[0] @ seen)
+        std = cfg.noise_std
         if std > 0:
             e = self.rng.standard_normal()
             if self._alpha > 0:
                 self._noise = self._alpha * self._noise + math.sqrt(1 - self._alpha**2) * std * e
             else:
                 self._noise = std * e
-            u += self._noise
-        if self.config.u_max is not None:
-            u = min(max(u, -self.config.u_max), self.config.u_max)
+            c += self._noise
+        a = self._lag_a
+        self._v = a * self._v + (1.0 - a) * c
+        if cfg.device == "keyboard":
+            v = self._v
+            key = (v > cfg.keyboard_threshold) - (v < -cfg.keyboard_threshold)
+            k = self.keys
+            u = keyboard_ramp(
+                self._u,
+                key,
+                self.dt,
+                full_scale=k.keyboard_step,
+                rise_per_s=k.keyboard_rise_per_s,
+                fall_per_s=k.keyboard_fall_per_s,
+            )
+            self.saturated = abs(u) >= k.keyboard_step
+        else:
+            u = self._v
+            self.saturated = cfg.u_max is not None and abs(u) > cfg.u_max
+            if self.saturated:
+                u = math.copysign(cfg.u_max, u)
+        self._u = u
         return u

@@ -86,7 +86,9 @@ def run_headless(
     plant = VehicleManipulator.from_config(config)
     g = config.game.matrices()
     A, B_h, B_a = g["A"], g["B"][0], g["B"][1]
-    human = SimulatedHuman(config.human, A, B_h, B_a, dt=dt, seed=config.seed)
+    human = SimulatedHuman(
+        config.human, A, B_h, B_a, dt=dt, seed=config.seed, keys=config.input
+    )
     controller = SharedController(config, true_cost=human.cost_at)
     ticks = int(round(config.scenario.duration_s / dt))
     n = A.shape[0]
@@ -118,7 +120,7 @@ def run_headless(
         t = k * dt
         human.respond_to(t, controller.q_a)
         u_h = human.act(x)
-        step = controller.step(k, t, x, u_h, eig=False)
+        step = controller.step(k, t, x, u_h, end_stop=human.saturated, eig=False)
         a = step.adaptation
         if a is not None:
             out.adaptations.append(a)

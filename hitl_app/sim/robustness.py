@@ -1,0 +1,197 @@
+"""The robustness grid: fixed, adaptive and oracle for participants that are not ideal.
+
+A simulated participant is a model of a person, not a person. The adaptation is judged on a
+grid of participant models (``hitl_app/presets/participants``) and single departures from
+the ideal LQ player, each cell run for several seeds::
+
+    share of the oracle = (RMSE_fixed - RMSE_adaptive) / (RMSE_fixed - RMSE_oracle)
+    adaptive / fixed    = RMSE_adaptive / RMSE_fixed   (and the same for J_g incurred)
+
+both over the time after the participant's change of cost. Targets (issue 10): adaptive is
+never worse than fixed by more than 2 % in any cell (RMSE and J_g); it reaches at least half
+of the oracle's improvement for an LQ player with delay up to 0.3 s, saturation or coloured
+remnant; the ideal paper case keeps 90 %. Deterministic: the same seeds, the same table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hitl_app.config import apply_overrides, load_preset, with_participant_model
+from hitl_app.sim.simulate import Run, change_time, run_headless, summarize
+
+__all__ = ["CELLS", "Cell", "CellResult", "format_table", "run_cell", "summarize_cells"]
+
+MODES = ("fixed", "adaptive", "oracle")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One participant of the grid: a named model plus settings on top of it."""
+
+    name: str
+    model: str
+    overrides: tuple[str, ...] = ()
+    lq_player: bool = False  # an LQ player with delay, saturation or coloured remnant
+    description: str = ""
+
+
+CELLS: tuple[Cell, ...] = (
+    Cell("ideal", "ideal", description="the paper's LQ player, white noise"),
+    Cell("delay 0.1 s", "ideal", ("human.reaction_delay_s=0.1",), True, "visuo-motor delay"),
+    Cell("delay 0.2 s", "ideal", ("human.reaction_delay_s=0.2",), True),
+    Cell("delay 0.3 s", "ideal", ("human.reaction_delay_s=0.3",), True),
+    Cell("lag 0.1 s", "ideal", ("human.lag_s=0.1",), True, "neuromuscular lag"),
+    Cell("end stop 1.0", "ideal", ("human.u_max=1.0",), True, "the slider's full deflection"),
+    Cell(
+        "coloured remnant",
+        "ideal",
+        ("human.noise_corr_s=0.2", "human.noise_std=0.02"),
+        True,
+        "first-order remnant, 0.2 s",
+    ),
+    Cell("typical", "typical", description="delay 0.2, lag 0.1, end stop, coloured remnant"),
+    Cell("keyboard", "keyboard", description="the typical person on on/off arrow keys"),
+    Cell(
+        "other change",
+        "typical",
+        ('human.schedule=[{"t_s": 60.0, "Q_h": [5.0, 0.2, 0.2]}]',),
+        description="typical; Q_h,1 falls to 5 instead of 0.5",
+    ),
+    Cell(
+        "short 30 s",
+        "typical",
+        ("scenario.duration_s=30", 'human.schedule=[{"t_s": 10.0, "Q_h": [0.5, 0.2, 0.2]}]'),
+        description="typical; a 30 s trial, the change at 10 s",
+    ),
+)
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """The three modes of one cell and seed: RMSE of d_m and J_g incurred after the change."""
+
+    cell: str
+    seed: int
+    rmse: dict[str, float]
+    J_g: dict[str, float]
+    accepted: int
+    rejected: int
+    reasons: dict[str, int]
+
+    @property
+    def ratio(self) -> float:
+        return self.rmse["adaptive"] / self.rmse["fixed"]
+
+    @property
+    def J_g_ratio(self) -> float:
+        return self.J_g["adaptive"] / self.J_g["fixed"]
+
+    @property
+    def share(self) -> float:
+        """Share of the oracle's improvement over fixed (nan when the oracle gains nothing)."""
+        gain = self.rmse["fixed"] - self.rmse["oracle"]
+        if gain <= 1e-6 * self.rmse["fixed"]:
+            return float("nan")
+        return (self.rmse["fixed"] - self.rmse["adaptive"]) / gain
+
+
+def incurred_after_change(run: Run) -> float:
+    """J_g incurred from the participant's change of cost on (the whole run without one)."""
+    t0 = change_time(run.config) or 0.0
+    m = run.t >= t0
+    g = run.config.game
+    integrand = (run.x[m] ** 2) @ np.asarray(g.Q_g) + g.R_g[0] * run.u_h[m] ** 2
+    integrand = integrand + g.R_g[1] * run.u_a[m] ** 2
+    return float(np.sum(integrand) * run.config.dt)
+
+
+def cell_config(cell: Cell, seed: int, base: str = "paper"):
+    """The session config of one cell and seed."""
+    cfg = with_participant_model(load_preset(base), cell.model)
+    return apply_overrides(cfg, [*cell.overrides, f"seed={seed}"])
+
+
+def run_cell(cell: Cell, seed: int) -> CellResult:
+    """Fixed, adaptive and oracle for one cell and seed (a few seconds of CPU)."""
+    cfg = cell_config(cell, seed)
+    rmse, J_g = {}, {}
+    accepted = rejected = 0
+    reasons: dict[str, int] = {}
+    for mode in MODES:
+        run = run_headless(cfg, mode)
+        s = summarize(run)
+        rmse[mode] = float(s["rmse_after"] if s["rmse_after"] is not None else s["rmse"])
+        J_g[mode] = incurred_after_change(run)
+        if mode == "adaptive":
+            accepted, rejected = s["adaptations_accepted"], s["adaptations_rejected"]
+            reasons = dict(s["rejection_reasons"])
+    return CellResult(cell.name, seed, rmse, J_g, accepted, rejected, reasons)
+
+
+def summarize_cells(results: list[CellResult]) -> list[dict]:
+    """One row per cell: medians over the seeds, the worst seed, and the targets' verdicts."""
+    by_cell: dict[str, list[CellResult]] = {}
+    for r in results:
+        by_cell.setdefault(r.cell, []).append(r)
+    cells = {c.name: c for c in CELLS}
+    rows = []
+    for name, rs in by_cell.items():
+        cell = cells.get(name, Cell(name, "?"))
+        ratio = float(np.median([r.ratio for r in rs]))
+        J_ratio = float(np.median([r.J_g_ratio for r in rs]))
+        shares = [r.share for r in rs if np.isfinite(r.share)]
+        share = float(np.median(shares)) if shares else float("nan")
+        row = {
+            "cell": name,
+            "seeds": len(rs),
+            "rmse_fixed": float(np.median([r.rmse["fixed"] for r in rs])),
+            "rmse_adaptive": float(np.median([r.rmse["adaptive"] for r in rs])),
+            "rmse_oracle": float(np.median([r.rmse["oracle"] for r in rs])),
+            "adaptive_over_fixed": ratio,
+            "adaptive_over_fixed_worst": float(max(r.ratio for r in rs)),
+            "J_g_adaptive_over_fixed": J_ratio,
+            "J_g_adaptive_over_fixed_worst": float(max(r.J_g_ratio for r in rs)),
+            "share_of_oracle": share,
+            "accepted": sum(r.accepted for r in rs),
+            "rejected": sum(r.rejected for r in rs),
+            "reasons": _add(r.reasons for r in rs),
+            "no_harm": ratio <= 1.02 and J_ratio <= 1.02,
+        }
+        if cell.lq_player:
+            row["half_of_oracle"] = bool(np.isfinite(share) and share >= 0.5)
+        if name == "ideal":
+            row["ninety_percent"] = bool(np.isfinite(share) and share >= 0.9)
+        rows.append(row)
+    return rows
+
+
+def _add(dicts) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def format_table(rows: list[dict]) -> str:
+    """The markdown table the README quotes."""
+    lines = [
+        "| participant | RMSE fixed / adaptive / oracle (m) | adaptive / fixed (worst seed)"
+        " | J_g adaptive / fixed (worst) | share of the oracle | accepted / rejected,"
+        " main reasons |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        share = "—" if not np.isfinite(r["share_of_oracle"]) else f"{r['share_of_oracle']:.0%}"
+        reasons = ", ".join(f"{k} {v}" for k, v in list(r["reasons"].items())[:2])
+        lines.append(
+            f"| {r['cell']} | {r['rmse_fixed']:.4f} / {r['rmse_adaptive']:.4f} /"
+            f" {r['rmse_oracle']:.4f} | {r['adaptive_over_fixed']:.3f}"
+            f" ({r['adaptive_over_fixed_worst']:.3f}) | {r['J_g_adaptive_over_fixed']:.3f}"
+            f" ({r['J_g_adaptive_over_fixed_worst']:.3f}) | {share} |"
+            f" {r['accepted']} / {r['rejected']}, {reasons} |"
+        )
+    return "\n".join(lines)
