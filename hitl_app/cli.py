@@ -25,7 +25,15 @@ def _load(args) -> object:
     from hitl_app.config import apply_overrides, load_config, load_preset
 
     cfg = load_config(args.config) if getattr(args, "config", None) else load_preset(args.preset)
-    return apply_overrides(cfg, getattr(args, "set", None) or [])
+    return apply_overrides(_with_model(cfg, args), getattr(args, "set", None) or [])
+
+
+def _with_model(cfg, args):
+    """The simulated participant replaced by ``--participant-model`` where given."""
+    from hitl_app.config import with_participant_model
+
+    name = getattr(args, "participant_model", None)
+    return with_participant_model(cfg, name) if name else cfg
 
 
 # --------------------------------------------------------------------------- design
@@ -107,7 +115,7 @@ def cmd_simulate(args) -> int:
     from hitl_app.report import write_summary_table
     from hitl_app.session.headless import MODES, simulate_modes
 
-    cfg = load_preset(args.scenario) if not args.config else _load(args)
+    cfg = _with_model(load_preset(args.scenario), args) if not args.config else _load(args)
     overrides = list(args.set or [])
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
@@ -257,6 +265,7 @@ def _register_session_commands(sub) -> None:
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, help="seed (default: the preset's)")
     p.add_argument("--modes", help="comma-separated subset of adaptive,fixed,oracle")
+    _add_model_arg(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--json", action="store_true", help="print summary.json")
@@ -265,6 +274,7 @@ def _register_session_commands(sub) -> None:
     p = sub.add_parser("run", help="a headless real-time session with the simulated participant")
     _add_config_args(p)
     p.add_argument("--participant", default="sim", choices=["sim"], help="who steers")
+    _add_model_arg(p)
     p.add_argument("--participant-id", default="SIM01", help="participant id in the log")
     p.add_argument("--study", default="adhoc", help="study id in the log")
     p.add_argument("--session", default="1", help="session id in the log")
@@ -289,6 +299,16 @@ def _register_session_commands(sub) -> None:
 
 
 # --------------------------------------------------------------------------- parser
+def _add_model_arg(p: argparse.ArgumentParser) -> None:
+    from hitl_app.config import participant_model_names
+
+    p.add_argument(
+        "--participant-model",
+        choices=participant_model_names(),
+        help="the simulated participant's model (default: the preset's, ideal)",
+    )
+
+
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper", help="built-in preset (default: paper)")
     p.add_argument("--config", type=Path, help="a TOML or JSON config file instead of a preset")

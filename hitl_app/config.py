@@ -215,6 +215,14 @@ class ControllerConfig(StrictModel):
     min_identifiability: NonNegFloat = Field(
         default=1e-4, description="identifications with a smaller identifiability are rejected"
     )
+    max_identification_residual: PositiveFloat = Field(
+        default=0.05,
+        description=(
+            "identifications whose gain condition leaves a larger relative residual are"
+            " rejected: the estimated gain is the Nash gain of no admissible cost (1;"
+            " consistent gains leave about 1e-12, gains caught mid-change 0.2)"
+        ),
+    )
     max_weight: PositiveFloat = Field(
         default=1e4,
         description=(
@@ -274,8 +282,9 @@ class ControllerConfig(StrictModel):
     fallback_after_s: NonNegFloat = Field(
         default=10.0,
         description=(
-            "the offline design is restored once the fit has stayed below min_fit this long, s"
-            " (a short drop, as right after a change of the participant's cost, only pauses"
+            "the offline design is restored once the participant has not been explained this"
+            " long, s: every adaptation since rejected for its fit or its identification (a"
+            " short spell, as right after a change of the participant's cost, only pauses"
             " the adaptation)"
         ),
     )

@@ -93,7 +93,9 @@ def log_run(
             rec.control,
             device="simulated",
             raw=rec.u_h,
+            flags=("clamped",) if rec.end_stop else (),
             truth=(rec.K_h_true, rec.q_h_true),
+            end_stop=rec.end_stop,
         )
         if progress is not None and rec.k % 50 == 0:
             progress.update(rec.k)

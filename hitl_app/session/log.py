@@ -226,6 +226,9 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "u_h": number("input units", "human input applied"),
             "u_a": number("input units", "automation input applied"),
             "K_a": vector(GAIN_UNITS, "automation gain in force"),
+            "end_stop": boolean(
+                "u_h sat at the device's end stop: left out of the human's estimate"
+            ),
         },
     ),
     "/estimate": channel_schema(
@@ -237,6 +240,14 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "K_a_hat": vector(GAIN_UNITS, "estimated automation gain; absent if not estimated"),
             "P_trace": number("1", "trace of the RLS covariance"),
             "updated": boolean("the sample was used (false: too little excitation)"),
+            "delay": number("s", "the participant's estimated reaction delay"),
+            "lag": number("s", "the participant's estimated neuromuscular lag time constant"),
+            "fit": number(
+                "1", "share of the mean square of u_h the estimate explains (forgetting window)"
+            ),
+            "sustained_fit": number(
+                "1", "the same over the delay selection's longer window (the guard's fit)"
+            ),
         },
     ),
     "/identification": channel_schema(
@@ -262,10 +273,22 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "K_h_pred": vector(GAIN_UNITS, "human gain predicted by the Nash equilibrium"),
             "J_g": number("1", "global cost trace(P_g X0) of the design"),
             "accepted": boolean("the design passed the guard and is applied"),
-            "code": string("accepted, identification_failed, not_identifiable, design_failed,"
-                           " design_not_converged, unstable, gain_step"),
+            "code": string(
+                "accepted, trust_region, fallback, poor_fit, identification_failed,"
+                " not_identifiable, inconsistent_gain, implausible_cost, design_failed,"
+                " design_not_converged,"
+                " unstable, no_improvement, gain_step (hitl_app.sim.controller.ADAPTATION_CODES)"
+            ),
             "reason": string("why the design was accepted or rejected"),
-            "max_eig_real": number("1/s", "max Re eig(A - B_h K_h_hat - B_a K_a,new)"),
+            "max_eig_real": number(
+                "1/s",
+                "decay rate of the sampled loop with the participant's estimated delay and lag,"
+                " worst over the estimate's confidence set (max Re eig for the oracle)",
+            ),
+            "J_g_before": number("1", "predicted J_g with the gain in force (identified cost)"),
+            "J_g_spread": number(
+                "1", "largest change of the predicted improvement over the confidence set"
+            ),
             "compute": number("s", "wall time of identification and design (live sessions)"),
         },
     ),

@@ -6,6 +6,8 @@ The recorder only builds plain dicts and hands them to the writer's queue; it do
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from hitl_app.session.log import SessionLogWriter
@@ -46,6 +48,7 @@ class SessionRecorder:
         flags=(),
         age: float | None = None,
         truth: tuple[np.ndarray, np.ndarray] | None = None,
+        end_stop: bool = False,
     ) -> WorldPose:
         """The per-tick channels: state, references, input, control, estimate, eigenvalues.
 
@@ -69,17 +72,21 @@ class SessionRecorder:
         if age is not None:
             inp["age"] = float(age)
         log("/input/raw", t, inp)
-        log(
-            "/control",
-            t,
-            {"tick": k, "u_h": float(u_h), "u_a": float(step.u_a), "K_a": _vec(step.K_a)},
-        )
+        control = {"tick": k, "u_h": float(u_h), "u_a": float(step.u_a), "K_a": _vec(step.K_a)}
+        if end_stop:
+            control["end_stop"] = True
+        log("/control", t, control)
         est = {
             "tick": k,
             "K_h_hat": _vec(step.K_h_hat),
             "P_trace": step.rls_trace,
             "updated": step.rls_updated,
+            "delay": float(step.delay_s),
+            "lag": float(step.lag_s),
         }
+        for key in ("fit", "sustained_fit"):
+            if math.isfinite(getattr(step, key)):
+                est[key] = float(getattr(step, key))
         if step.K_a_hat is not None:
             est["K_a_hat"] = _vec(step.K_a_hat)
         log("/estimate", t, est)
@@ -112,8 +119,10 @@ class SessionRecorder:
             "accepted": bool(a.accepted),
             "code": a.code,
             "reason": a.reason,
-            "max_eig_real": float(a.max_eig_real),
         }
+        for key in ("max_eig_real", "J_g_before", "J_g_spread"):
+            if math.isfinite(getattr(a, key)):
+                d[key] = float(getattr(a, key))
         if a.design is not None:
             d |= {
                 "Q_a": _vec(a.design.q_a),

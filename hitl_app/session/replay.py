@@ -134,6 +134,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     x = np.array([S[state_idx[k]]["x"] for k in range(n_ticks)], float).reshape(n_ticks, n)
     u_h = np.array([C[control_idx[k]]["u_h"] for k in range(n_ticks)], float)
     u_a = np.array([C[control_idx[k]]["u_a"] for k in range(n_ticks)], float)
+    end_stop = [bool(C[control_idx[k]].get("end_stop", False)) for k in range(n_ticks)]
     K_logged = np.array([E[est_idx[k]]["K_h_hat"] for k in range(n_ticks)], float)
     K_logged = K_logged.reshape(n_ticks, n)
 
@@ -165,12 +166,14 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
         K_a[k] = controller.K_a[0]
         if faithful and controller.mode != "oracle":
             # the estimates the session made, then its adaptations at their logged ticks
-            controller.observe(x[k], float(u_h[k]), float(u_a[k]))
+            controller.observe(x[k], float(u_h[k]), float(u_a[k]), end_stop=end_stop[k])
             if k in starts:
                 result = controller.problem.run(controller.job(k, t))
                 pending.setdefault(starts[k], []).append(result)
         else:
-            step = controller.step(k, t, x[k], float(u_h[k]), adapt=not faithful, eig=False)
+            step = controller.step(
+                k, t, x[k], float(u_h[k]), end_stop=end_stop[k], adapt=not faithful, eig=False
+            )
             if step.adaptation is not None:
                 adaptations.append(step.adaptation)
         K_hat[k] = controller.rls.K[0]

@@ -304,6 +304,7 @@ class LiveSession:
             flags=sample.flags,
             age=sample.age_s,
             truth=truth,
+            end_stop="clamped" in sample.flags,
         )
         wake = self.loop.wake_time
         self.recorder.timing(k, t, loop_k, t_sched, wake, self._last_compute)

@@ -64,18 +64,19 @@ class AdaptationJob:
     lag: float = 0.0  # and lag pole (e^(-dt/T); 0: none)
     fit: float = 1.0  # share of the mean square of u_h the estimate explains (sustained)
     covariance: np.ndarray | None = None  # of each row of K_h_hat (n x n)
-    offline: bool = False  # the design in force is the offline one
-    poor_fit_s: float = 0.0  # how long the fit has been below min_fit
 
 
 ADAPTATION_CODES = {
     "accepted": "the new design is in force",
     "trust_region": "in force, taken max_log_step along the way to the design",
-    "fallback": "the participant is not explained: the offline design is restored",
-    "poor_fit": "the participant is not explained (fit below min_fit); the offline design stays",
+    "fallback": "the participant has not been explained for fallback_after_s: the offline"
+    " design is restored",
+    "poor_fit": "the participant is not explained: the fit is below min_fit",
     "identification_failed": "the inverse LQ game found no admissible cost",
     "not_identifiable": "identifiability below min_identifiability",
     "implausible_cost": "an identified weight above max_weight",
+    "inconsistent_gain": "the estimated gain is the Nash gain of no admissible cost"
+    " (identification residual above max_identification_residual)",
     "design_failed": "the design raised a numerical error",
     "design_not_converged": "the design did not converge",
     "unstable": "the loop with the participant's delay is not stable by the margin, at the"
@@ -83,6 +84,16 @@ ADAPTATION_CODES = {
     "no_improvement": "the predicted improvement of J_g does not exceed its spread",
     "gain_step": "the gain moved by more than max_gain_step",
 }
+# the codes that mean the participant is not explained (by a linear law, or by a cost)
+UNEXPLAINED = frozenset(
+    {
+        "poor_fit",
+        "identification_failed",
+        "not_identifiable",
+        "inconsistent_gain",
+        "implausible_cost",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -117,6 +128,7 @@ class ControlStep:
     adaptation: Adaptation | None
     K_a_hat: np.ndarray | None = None
     delay_s: float = 0.0  # the participant's estimated reaction delay
+    lag_s: float = 0.0  # and neuromuscular lag time constant
     fit: float = float("nan")  # share of the mean square of u_h the estimate explains
     sustained_fit: float = float("nan")  # the same over the delay selection's longer window
 
@@ -136,7 +148,7 @@ class AdaptationProblem:
         self.max_gain_step = c.max_gain_step
         self.max_weight = c.max_weight
         self.min_fit = c.min_fit
-        self.fallback_after_s = c.fallback_after_s
+        self.max_residual = c.max_identification_residual
         self.sigma = c.confidence_sigma
         self.max_log_step = c.max_log_step
         self.gtol = c.design_tolerance
@@ -231,13 +243,7 @@ class AdaptationProblem:
         estimate = None
         known = job.q_h_known is not None
         if not known and not job.fit >= self.min_fit:
-            reason = f"fit {job.fit:.2f} below {self.min_fit:g} for {job.poor_fit_s:.1f} s"
-            if job.offline or job.poor_fit_s < self.fallback_after_s:
-                return rejected("poor_fit", f"{reason}: no adaptation")
-            return Adaptation(
-                job.tick, job.t, job.K_h_hat, None, None, True, f"{reason}: offline design",
-                float("nan"), code="fallback",
-            )
+            return rejected("poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}")
         if not known:
             estimate = identify_cost(self.A, self.B, [job.K_h_hat, job.K_a], 0)
             if not estimate.found:
@@ -249,6 +255,13 @@ class AdaptationProblem:
                     "not_identifiable",
                     f"identifiability {estimate.identifiability:.2g} below"
                     f" {self.min_identifiability:.2g}",
+                    estimate,
+                )
+            if not estimate.residual <= self.max_residual:
+                return rejected(
+                    "inconsistent_gain",
+                    f"the estimated gain is no Nash gain of an admissible cost (residual"
+                    f" {estimate.residual:.2g} above {self.max_residual:g})",
                     estimate,
                 )
             if float(estimate.q.max()) > self.max_weight:
@@ -359,6 +372,7 @@ class SharedController:
     def __init__(self, config: SessionConfig, *, true_cost=None) -> None:
         c = config.controller
         self.mode = c.mode
+        self.fallback_after_s = c.fallback_after_s
         self.problem = AdaptationProblem(config)
         self.dt = config.dt
         self.period_ticks = max(1, int(round(c.adaptation_period_s / self.dt)))
@@ -393,8 +407,7 @@ class SharedController:
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
-        self._poor_since: float | None = None  # time the fit fell below min_fit
-        self._k = 0  # samples observed (the tick of the next one)
+        self._unexplained_since: float | None = None  # see apply()
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -427,8 +440,6 @@ class SharedController:
             lag=self.rls.lag,
             fit=self.rls.sustained_fit,
             covariance=self.rls.covariance(),
-            offline=self.design is self.initial,
-            poor_fit_s=0.0 if self._poor_since is None else t - self._poor_since,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -439,7 +450,15 @@ class SharedController:
         """
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
-        design = self.initial if code == "fallback" else result.design
+        design = result.design
+        if code in UNEXPLAINED:
+            since = self._unexplained_since
+            self._unexplained_since = since = result.t if since is None else since
+            if result.t - since >= self.fallback_after_s and self.design is not self.initial:
+                accepted, code, design = True, "fallback", self.initial
+                reason = f"{reason}, for {result.t - since:.0f} s: the offline design"
+        else:
+            self._unexplained_since = None
         if accepted and code != "fallback":
             eig = self.problem.abscissa(self.rls.K, design.K_a, self.rls.delay, self.rls.lag)
             if not eig <= -self.problem.margin:
@@ -468,11 +487,6 @@ class SharedController:
         end stop (``end_stop``) tells the stop, not the participant's intent: it is left out
         of the human's estimate."""
         updated = self.rls.update(x, u_h, use=not end_stop)
-        if self.rls.sustained_fit >= self.problem.min_fit:
-            self._poor_since = None
-        elif self._poor_since is None:
-            self._poor_since = self._k * self.dt
-        self._k += 1
         if self.rls_a is not None:
             self.rls_a.update(x, u_a)
         return updated
@@ -522,6 +536,7 @@ class SharedController:
             adaptation=adaptation,
             K_a_hat=None if self.rls_a is None else self.rls_a.K.copy(),
             delay_s=self.rls.delay * self.dt,
+            lag_s=-self.dt / math.log(self.rls.lag) if self.rls.lag > 0 else 0.0,
             fit=self.rls.fit,
             sustained_fit=self.rls.sustained_fit,
         )

@@ -120,8 +120,9 @@ class SimulatedHuman:
         self.K = self._nash.K[0]
         return True
 
-    def act(self, x: np.ndarray) -> float:
-        """u_h for the state x of this tick (seen with the reaction delay, module docstring)."""
+    def wanted(self, x: np.ndarray) -> float:
+        """The input the participant wants at this tick, after delay, remnant and lag (``v_k``
+        of the module docstring); call once a tick (it advances the participant's state)."""
         cfg = self.config
         self._history.append(np.array(x, float))
         seen = self._history[0]
@@ -136,13 +137,22 @@ class SimulatedHuman:
             c += self._noise
         a = self._lag_a
         self._v = a * self._v + (1.0 - a) * c
+        return self._v
+
+    def key(self, v: float) -> int:
+        """The arrow key a keyboard participant holds for the wanted input v: -1, 0 or +1."""
+        th = self.config.keyboard_threshold
+        return (v > th) - (v < -th)
+
+    def act(self, x: np.ndarray) -> float:
+        """u_h for the state x of this tick (seen with the reaction delay, module docstring)."""
+        cfg = self.config
+        v = self.wanted(x)
         if cfg.device == "keyboard":
-            v = self._v
-            key = (v > cfg.keyboard_threshold) - (v < -cfg.keyboard_threshold)
             k = self.keys
             u = keyboard_ramp(
                 self._u,
-                key,
+                self.key(v),
                 self.dt,
                 full_scale=k.keyboard_step,
                 rise_per_s=k.keyboard_rise_per_s,
@@ -150,7 +160,7 @@ class SimulatedHuman:
             )
             self.saturated = abs(u) >= k.keyboard_step
         else:
-            u = self._v
+            u = v
             self.saturated = cfg.u_max is not None and abs(u) > cfg.u_max
             if self.saturated:
                 u = math.copysign(cfg.u_max, u)

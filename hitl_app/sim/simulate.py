@@ -37,6 +37,7 @@ class TickRecord:
     control: ControlStep
     K_h_true: np.ndarray
     q_h_true: np.ndarray
+    end_stop: bool = False  # u_h sat at the device's end stop (left out of the estimate)
 
 
 @dataclass
@@ -129,7 +130,21 @@ def run_headless(
         track.disturbance(t, t + dt, out=w)
         s = track.arc_length(t)
         if on_tick is not None:
-            on_tick(TickRecord(k, t, s, x, w.copy(), u_h, step.u_a, step, human.K.copy(), human.q))
+            on_tick(
+                TickRecord(
+                    k,
+                    t,
+                    s,
+                    x,
+                    w.copy(),
+                    u_h,
+                    step.u_a,
+                    step,
+                    human.K.copy(),
+                    human.q,
+                    human.saturated,
+                )
+            )
         out.x[k] = x
         out.u_h[k] = u_h
         out.u_a[k] = step.u_a

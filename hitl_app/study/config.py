@@ -58,6 +58,8 @@ from hitl_app.config import (
     SessionConfig,
     StrictModel,
     load_preset,
+    participant_model,
+    participant_model_names,
     preset_names,
 )
 from hitl_app.errors import ConfigError
@@ -230,13 +232,42 @@ class SimulatedConfig(StrictModel):
     )
     change: ChangeTime = Field(default=ChangeTime(), description="time of the cost change")
     R_hh: PositiveFloat = Field(default=1.0, description="weight of the human's own input, 1")
-    noise_std: NonNegFloat = Field(
-        default=HumanConfig().noise_std, description="std of the motor noise, input units"
+    model: str = Field(
+        default="typical",
+        description=(
+            "participant model (hitl_app/presets/participants: ideal, typical, keyboard): delay,"
+            " lag, remnant and device of every simulated participant; the fields below"
+            " override it"
+        ),
     )
-    noise_corr_s: NonNegFloat = Field(
-        default=0.0, description="correlation time of the motor noise, s (0: white)"
+    noise_std: NonNegFloat | None = Field(
+        default=None, description="std of the motor noise, input units; null: the model's"
     )
-    reaction_delay_s: NonNegFloat = Field(default=0.0, description="reaction delay, s")
+    noise_corr_s: NonNegFloat | None = Field(
+        default=None, description="correlation time of the motor noise, s; null: the model's"
+    )
+    reaction_delay_s: NonNegFloat | None = Field(
+        default=None, description="reaction delay, s; null: the model's"
+    )
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, v: str) -> str:
+        if v not in participant_model_names():
+            known = ", ".join(participant_model_names())
+            raise ValueError(f"unknown participant model {v!r}; known: {known}")
+        return v
+
+    def human(self, Q_h: list[float], schedule: list[CostChange]) -> HumanConfig:
+        """The simulated participant of this population with the cost Q_h and schedule."""
+        own = {
+            k: getattr(self, k)
+            for k in ("noise_std", "noise_corr_s", "reaction_delay_s")
+            if getattr(self, k) is not None
+        }
+        return HumanConfig(
+            **(participant_model(self.model) | own), Q_h=Q_h, R_hh=self.R_hh, schedule=schedule
+        )
 
 
 # --------------------------------------------------------------------------- the study
@@ -386,14 +417,7 @@ def trial_config(
         )
     else:
         before, schedule = list(s.Q_h), []
-    human = HumanConfig(
-        Q_h=before,
-        R_hh=s.R_hh,
-        schedule=schedule,
-        noise_std=s.noise_std,
-        noise_corr_s=s.noise_corr_s,
-        reaction_delay_s=s.reaction_delay_s,
-    )
+    human = s.human(before, schedule)
     return SessionConfig(
         rate_hz=study.rate_hz,
         seed=trial_seed(study.seed, participant_index, trial_index, practice),

@@ -1,0 +1,148 @@
+"""The estimator bank for delayed, lagging, coloured-noisy players and the delayed-loop check.
+
+Tested by their defining equations: the stacked map against a direct simulation, each member
+of the bank against a plain RLS on its own regressor, and recovery of a synthetic player's
+delay and gain where the paper's estimator is biased.
+"""
+
+import numpy as np
+import pytest
+
+from hitl_app.config import load_preset
+from hitl_app.games import (
+    DelayedGainEstimator,
+    RecursiveLeastSquares,
+    closed_loop_eigenvalues,
+    delayed_loop_abscissa,
+    zoh,
+)
+from hitl_app.games.delayed import delayed_closed_loop
+from hitl_app.sim.controller import SharedController
+
+DT = 0.04
+
+
+@pytest.fixture(scope="module")
+def paper_pair():
+    c = SharedController(load_preset("paper"))
+    p = c.problem
+    return p.A, p.B, c.initial.K_h, c.initial.K_a
+
+
+def test_stacked_map_is_the_delayed_lagged_loop(paper_pair):
+    A, B, K_h, K_a = paper_pair
+    Phi, (G_h, G_a) = zoh(A, B, DT)
+    d, a = 5, np.exp(-DT / 0.1)
+    F = delayed_closed_loop(Phi, [G_h, G_a], [K_h, K_a], [d, 0], [a, 0.0])
+    assert F.shape == (3 * (d + 1) + 1,) * 2
+    x0 = np.array([0.5, 1.0, 0.1])
+    hist = [x0.copy()] * (d + 1)
+    x, v = x0.copy(), 0.0
+    z = np.concatenate([x0] * (d + 1) + [np.zeros(1)])
+    for _ in range(40):
+        hist.append(x.copy())
+        v = a * v - (1 - a) * float(K_h[0] @ hist[-1 - d])
+        x = Phi @ x + G_h[:, 0] * v - G_a[:, 0] * float(K_a[0] @ x)
+        z = F @ z
+    assert np.max(np.abs(z[:3] - x)) < 1e-12
+
+
+def test_abscissa_without_delay_is_the_sampled_continuous_loop(paper_pair):
+    A, B, K_h, K_a = paper_pair
+    Phi, G = zoh(A, B, DT)
+    s = delayed_loop_abscissa(Phi, G, [K_h, K_a], [0, 0], DT)
+    direct = np.log(np.max(np.abs(np.linalg.eigvals(Phi - G[0] @ K_h - G[1] @ K_a)))) / DT
+    assert s == pytest.approx(direct, abs=1e-12)
+    cont = closed_loop_eigenvalues(A, B, [K_h, K_a]).real.max()
+    assert s == pytest.approx(cont, abs=0.02)  # measured: -0.618 against -0.608
+
+
+def test_a_delay_the_design_ignores_can_destabilise(paper_pair):
+    A, B, K_h, K_a = paper_pair
+    Phi, G = zoh(A, B, DT)
+    # a stiff participant (10x the gain) is stable without delay and unstable 0.3 s late
+    s0 = delayed_loop_abscissa(Phi, G, [10 * K_h, K_a], [0, 0], DT)
+    s3 = delayed_loop_abscissa(Phi, G, [10 * K_h, K_a], [8, 0], DT)
+    assert s0 < -0.3 and s3 > 0.0
+
+
+def _open_loop_data(n_samples, *, delay, lag_pole, noise_pole, noise_std, seed=1):
+    """A player u = lag(-K x_{k-delay} + AR(1) noise) on an exciting state sequence."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[3.0, -0.7, -1.9]])
+    X = np.zeros((n_samples, 3))
+    for k in range(1, n_samples):  # a slowly varying, exciting state (AR(1) per entry)
+        X[k] = 0.95 * X[k - 1] + 0.3 * rng.standard_normal(3)
+    U = np.zeros(n_samples)
+    n = v = 0.0
+    for k in range(n_samples):
+        n = noise_pole * n + noise_std * rng.standard_normal()
+        c = -float(K[0] @ X[max(k - delay, 0)]) + n
+        v = lag_pole * v + (1 - lag_pole) * c
+        U[k] = v
+    return K, X, U
+
+
+def test_each_member_is_a_plain_rls_on_its_regressor():
+    K, X, U = _open_loop_data(400, delay=3, lag_pole=0.0, noise_pole=0.0, noise_std=0.05)
+    bank = DelayedGainEstimator(3, 1, max_delay=5, forgetting=0.985)
+    plain = {d: RecursiveLeastSquares(3, 1, forgetting=0.985) for d in (0, 3, 5)}
+    for k in range(len(U)):
+        bank.update(X[k], U[k])
+        for d, rls in plain.items():
+            if k >= d + 1:  # a member starts once its delay line (plus one) is full
+                rls.update(X[k - d], U[k])
+    for d, rls in plain.items():
+        assert np.max(np.abs(bank.K_at(d) - rls.K)) < 1e-10
+
+
+@pytest.mark.parametrize(
+    ("delay", "lag_pole", "noise_pole"),
+    [(0, 0.0, 0.0), (5, 0.0, 0.0), (5, np.exp(-DT / 0.1), 0.0), (5, 0.0, np.exp(-DT / 0.2))],
+)
+def test_the_bank_recovers_delay_and_gain(delay, lag_pole, noise_pole):
+    K, X, U = _open_loop_data(
+        3000, delay=delay, lag_pole=lag_pole, noise_pole=noise_pole, noise_std=0.05
+    )
+    bank = DelayedGainEstimator(
+        3,
+        1,
+        max_delay=10,
+        lags=[0.0, np.exp(-DT / 0.05), np.exp(-DT / 0.1)],
+        remnant_poles=[0.0, np.exp(-DT / 0.2)],
+        forgetting=0.995,
+    )
+    paper = RecursiveLeastSquares(3, 1, forgetting=0.995)
+    for k in range(len(U)):
+        bank.update(X[k], U[k])
+        paper.update(X[k], U[k])
+    assert bank.delay == delay
+    assert bank.lag == pytest.approx(lag_pole)
+    err = np.linalg.norm(bank.K - K) / np.linalg.norm(K)
+    assert err < 0.03
+    assert bank.fit > 0.95
+    if delay:  # the paper's estimator, blind to the delay, is far off
+        assert np.linalg.norm(paper.K - K) / np.linalg.norm(K) > 5 * err
+
+
+def test_left_out_samples_change_nothing_but_the_delay_line():
+    K, X, U = _open_loop_data(300, delay=2, lag_pole=0.0, noise_pole=0.0, noise_std=0.05)
+    a = DelayedGainEstimator(3, 1, max_delay=4)
+    b = DelayedGainEstimator(3, 1, max_delay=4)
+    for k in range(len(U)):
+        a.update(X[k], U[k])
+        b.update(X[k], 1e6 if k % 7 == 0 else U[k], use=k % 7 != 0)
+    assert b.left_out == len(range(0, 300, 7))
+    # b saw fewer samples but the same regressors: its estimate is close, never pulled to 1e6
+    assert np.linalg.norm(b.K - K) / np.linalg.norm(K) < 0.05
+
+
+def test_fit_tells_a_relay_from_a_linear_player():
+    K, X, U = _open_loop_data(2000, delay=0, lag_pole=0.0, noise_pole=0.0, noise_std=0.02)
+    relay = np.sign(U) * (np.abs(U) > 0.5)
+    lin, rel = DelayedGainEstimator(3, 1, max_delay=3), DelayedGainEstimator(3, 1, max_delay=3)
+    for k in range(len(U)):
+        lin.update(X[k], U[k])
+        rel.update(X[k], relay[k])
+    assert lin.fit > 0.99 and lin.sustained_fit > 0.99
+    assert rel.sustained_fit < 0.8

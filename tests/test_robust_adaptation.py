@@ -1,0 +1,82 @@
+"""The adaptation with participants that are not ideal LQ players (issue 10).
+
+Headless runs of the paper's 120 s study; every figure is the RMSE of d_m after the
+participant's change of cost. The grid and its table: ``hitl-app bench --only robust``.
+"""
+
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from hitl_app.config import apply_overrides, load_preset, with_participant_model
+from hitl_app.sim.controller import ADAPTATION_CODES
+from hitl_app.sim.robustness import CELLS, run_cell
+from hitl_app.sim.simulate import run_headless, summarize
+
+PINNED = ("delay 0.3 s", "end stop 1.0", "coloured remnant", "typical", "keyboard")
+
+# the paper's estimator and guard: no delay, lag or remnant model, no fit, confidence set,
+# improvement test or trust region
+PAPER_GUARD = [
+    "controller.max_delay_s=0",
+    "controller.lag_candidates_s=[0]",
+    "controller.remnant_corr_candidates_s=[0]",
+    "controller.min_fit=-1e9",
+    "controller.confidence_sigma=0",
+    "controller.max_log_step=null",
+]
+
+
+@pytest.fixture(scope="module")
+def grid():
+    cells = [c for c in CELLS if c.name in PINNED]
+    with ProcessPoolExecutor(2) as ex:
+        return {r.cell: r for r in ex.map(run_cell, cells, [0] * len(cells))}
+
+
+@pytest.mark.parametrize("name", PINNED)
+def test_adaptation_does_no_harm(grid, name):
+    r = grid[name]
+    assert r.ratio <= 1.02, r
+    assert r.J_g_ratio <= 1.02, r
+    assert set(r.reasons) <= set(ADAPTATION_CODES)
+
+
+@pytest.mark.parametrize("name", ["delay 0.3 s", "end stop 1.0", "coloured remnant"])
+def test_adaptation_helps_an_lq_player_with_a_persons_limits(grid, name):
+    # measured (seed 0): 77 %, 84 %, 76 % of the oracle's improvement over fixed
+    assert grid[name].share >= 0.5, grid[name]
+
+
+def test_the_typical_person_is_helped(grid):
+    r = grid["typical"]
+    assert r.accepted >= 5 and r.share >= 0.5, r
+
+
+def test_on_off_keys_are_not_explained_and_left_to_the_offline_design(grid):
+    r = grid["keyboard"]
+    # the relay is no linear law: the fit stays below min_fit and nothing is ever changed,
+    # so the adaptive session is the fixed one, tick for tick
+    assert r.accepted == 0
+    assert r.reasons.get("poor_fit", 0) >= 0.9 * r.rejected
+    assert r.rmse["adaptive"] == r.rmse["fixed"]
+
+
+def test_the_paper_estimator_fails_a_delayed_participant():
+    """The defect the guard answers: without the delay model the adaptation is 3x worse."""
+    cfg = apply_overrides(
+        load_preset("paper"), ["human.reaction_delay_s=0.2", "seed=5", *PAPER_GUARD]
+    )
+    fixed = summarize(run_headless(cfg, "fixed"))["rmse_after"]
+    adaptive = summarize(run_headless(cfg, "adaptive"))["rmse_after"]
+    assert adaptive > 1.5 * fixed  # measured: 3.1x
+
+
+def test_participant_models_are_data_with_their_settings():
+    typical = with_participant_model(load_preset("paper"), "typical").human
+    assert (typical.reaction_delay_s, typical.lag_s, typical.u_max) == (0.2, 0.1, 1.0)
+    assert typical.noise_corr_s > 0 and typical.model == "typical"
+    # the cost and its schedule stay the scenario's
+    assert typical.Q_h == load_preset("paper").human.Q_h
+    assert typical.schedule == load_preset("paper").human.schedule
+    assert with_participant_model(load_preset("paper"), "keyboard").human.device == "keyboard"
