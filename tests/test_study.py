@@ -324,7 +324,9 @@ def test_simulate_then_summary(simulated):
         assert 8.0 <= float(r["change_s"]) <= 10.04
         assert r["jitter_p50_ms"] == ""  # headless: no /timing
         if r["mode"] == "adaptive":
-            assert int(r["adaptations_accepted"]) > 5
+            # one adaptation a second; the typical participant (study simulate's default)
+            # gets only those the guard passes
+            assert int(r["adaptations_accepted"]) + int(r["adaptations_rejected"]) >= 25
         else:
             assert r["adaptations_accepted"] == "0" and r["adaptations_rejected"] == "0"
     # paired trials share their seed (same noise, same change time)

@@ -383,8 +383,15 @@ class DelayedGainEstimator:
         s = u[None, :] + np.einsum("dmn,dn->dm", K, Fd)  # what the gain does not explain
         e2 = np.einsum("dm,dm->d", e, e)
         s2 = np.einsum("dm,dm->d", s, s)
-        self._sel[av] = mu * self._sel[av] + s2
-        self._sel_inn[av] = mu * self._sel_inn[av] + e2
+        # the selection clips each error at (3 sigma)^2 of the member's own mean: a change of
+        # the player's gain, seconds long, must not decide for the next minute
+        if self._w > 0:
+            s2c = np.minimum(s2, 9.0 * self._err[av] / self._w)
+            e2c = np.minimum(e2, 9.0 * self._inn[av] / self._w)
+        else:
+            s2c, e2c = s2, e2
+        self._sel[av] = mu * self._sel[av] + s2c
+        self._sel_inn[av] = mu * self._sel_inn[av] + e2c
         self._inn[av] = lam * self._inn[av] + e2
         self._err[av] = lam * self._err[av] + s2
         self._uu = lam * self._uu + float(u @ u)
