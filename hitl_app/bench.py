@@ -403,6 +403,9 @@ def bench_robust(*, quick: bool = False) -> list[Timing]:
         "controller.min_fit=-1e9",
         "controller.confidence_sigma=0",
         "controller.max_log_step=null",
+        "controller.require_improvement=false",
+        "controller.max_identification_residual=1e9",
+        "controller.fallback_after_s=1e9",
     ]
     cfg = with_participant_model(load_preset("paper"), "typical")
     out = []

@@ -296,6 +296,13 @@ class ControllerConfig(StrictModel):
             " must exceed its spread over them; 0: the point estimate only"
         ),
     )
+    require_improvement: bool = Field(
+        default=True,
+        description=(
+            "adapt only when the predicted improvement of J_g exceeds its spread over the"
+            " confidence set; false: the paper's guard (stability only)"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

@@ -285,7 +285,8 @@ def test_simulate_cli_writes_summary_figures_and_logs(tmp_path):
         assert Path(s["log"]).is_file() and read_session(s["log"]).end["reason"] == "completed"
         assert s["max_eig_real"] < 0
     assert summary["modes"]["fixed"]["adaptations_accepted"] == 0
-    assert summary["modes"]["adaptive"]["adaptations_accepted"] >= 15
+    adaptive = summary["modes"]["adaptive"]  # one a second (in 20 s the guard passes none)
+    assert adaptive["adaptations_accepted"] + adaptive["adaptations_rejected"] == 19
     for png in (
         "trajectories",
         "human_gains",

@@ -1,19 +1,27 @@
-"""The adaptive shared controller: estimate -> identify -> design -> stability guard.
+"""The adaptive shared controller: estimate -> identify -> design -> do-no-harm guard.
 
 Every tick the automation applies ``u_a = -K_a x`` (optionally saturated) and folds the
-sample (x, u_h) into the RLS estimate ``K̂_h`` of the participant's gain (and, with
-``estimate_K_a``, (x, u_a) into ``K̂_a`` as the paper does; by default the automation uses the
-gain it applies, which it knows exactly, so no estimation error enters the identification).
-Every adaptation period (``adaptation_period_s``, the paper's 1 s, down to every tick) it
+sample (x, u_h) into the estimate ``K̂_h`` of the participant's gain: a
+:class:`~hitl_app.games.DelayedGainEstimator`, a bank of RLS estimators over the
+participant's reaction delay, neuromuscular lag and remnant colour, so that a person's
+delay does not bias the gain; samples at the device's end stop are left out (with
+``estimate_K_a``, (x, u_a) also feeds ``K̂_a`` as the paper does; by default the automation
+uses the gain it applies, which it knows exactly). Every adaptation period
+(``adaptation_period_s``, the paper's 1 s, down to every tick) it
 
-1. identifies the participant's cost ``Q̂_h`` from (K̂_h, K_a) (:func:`identify_cost`),
-2. re-designs its own cost ``Q_a`` for the global objective (:func:`design_automation`,
-   warm-started from the design in force),
-3. applies the new gain only if the guard passes: the identification was found with
-   ``identifiability >= min_identifiability``, the design converged, the loop the automation
-   believes in, ``A - B_h K̂_h - B_a K_a,new``, has ``max Re λ <= -stability_margin``, and the
-   gain moved by at most ``max_gain_step``. Otherwise the gain in force stays and the reason is
-   recorded.
+1. checks that a linear law explains the participant (sustained fit >= ``min_fit``),
+2. identifies the participant's cost ``Q̂_h`` from (K̂_h, K_a) (:func:`identify_cost`): found,
+   identifiable, consistent (a Nash gain of an admissible cost) and plausible,
+3. re-designs its own cost ``Q_a`` for the global objective (:func:`design_automation`,
+   warm-started from the design in force), at most ``max_log_step`` away in ln q_a,
+4. applies the new gain only if the sampled loop with the participant's estimated delay and
+   lag decays by ``stability_margin`` at the estimate and at every vertex of its confidence
+   set (``confidence_sigma``), the predicted improvement of J_g exceeds its spread over
+   that set, and the gain moved by at most ``max_gain_step``.
+
+Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`). When the
+participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
+its fit or its identification), the offline design is restored.
 
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
@@ -150,6 +158,7 @@ class AdaptationProblem:
         self.min_fit = c.min_fit
         self.max_residual = c.max_identification_residual
         self.sigma = c.confidence_sigma
+        self.require_improvement = c.require_improvement
         self.max_log_step = c.max_log_step
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
@@ -304,7 +313,7 @@ class AdaptationProblem:
                 eig,
             )
         J_before = spread = float("nan")
-        if not known and job.warm is not None:
+        if not known and job.warm is not None and self.require_improvement:
             J_before = self.predicted_cost(q_h, job.warm.q_a, warm=design.nash)
             gain = J_before - design.J_g
             # the improvement at the confidence set's vertices along each principal direction
