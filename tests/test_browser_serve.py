@@ -311,6 +311,74 @@ def test_malformed_message_closes_only_that_socket(app, browser):
         ctx.close()
 
 
+EVIL_PAGE = """<!doctype html><html><body><script>
+// what a page of another origin tries: open each of serve's sockets, with the token (as if
+// it had leaked) and viser's subprotocol, and say which ones opened
+window.__try = (urls) => Promise.all(urls.map((u) => new Promise((done) => {
+  const ws = new WebSocket(u, [PROTO]);
+  const t = setTimeout(() => done("timeout"), 5000);
+  ws.onopen = () => { clearTimeout(t); ws.close(); done("open"); };
+  ws.onerror = () => { clearTimeout(t); done("refused"); };
+})));
+</script></body></html>"""
+
+
+def test_a_page_of_another_origin_cannot_open_the_console_view_or_side_socket(app, browser):
+    import http.server
+    import threading
+
+    import viser
+
+    page_html = EVIL_PAGE.replace("PROTO", json.dumps(f"viser-v{viser.__version__}")).encode()
+
+    class Evil(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(page_html)))
+            self.end_headers()
+            self.wfile.write(page_html)
+
+        def log_message(self, *args):
+            pass
+
+    evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Evil)
+    threading.Thread(target=evil.serve_forever, daemon=True).start()
+    t = app.tokens
+    cport, vport, sport = (
+        app.console.server.get_port(),
+        app.participant.server.get_port(),
+        app.side.port,
+    )
+    urls = [
+        f"ws://127.0.0.1:{cport}/{t['console']}",
+        f"ws://localhost:{cport}/{t['console']}",
+        f"ws://127.0.0.1:{vport}/{t['participant']}",
+        f"ws://localhost:{sport}/ws",  # with the participant's cookie: same site, other origin
+        f"ws://localhost:{sport}/{t['participant']}/ws",
+    ]
+    refused = {k: g.refused for k, g in app.guards.items()}
+    # the participant's page in the same browser first: its cookie is there to be sent
+    ctx, page, _ = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        own = page.evaluate(
+            """() => new Promise((done) => { const ws = new WebSocket("ws://" + location.host
+                 + "/ws"); ws.onopen = () => { ws.close(); done("open"); };
+                 ws.onerror = () => done("refused"); })"""
+        )
+        bad = ctx.new_page()
+        bad.goto(f"http://127.0.0.1:{evil.server_address[1]}/", timeout=15_000)
+        got = bad.evaluate("(urls) => window.__try(urls)", urls)
+    finally:
+        ctx.close()
+        evil.shutdown()
+    assert own == "open"  # the same socket from the page's own origin opens
+    assert got == ["refused"] * len(urls), dict(zip(urls, got, strict=True))
+    assert all(app.guards[k].refused > refused[k] for k in ("console", "view", "side"))
+    assert "Origin" in app.guards["console"].last_refusal
+
+
 def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_path):
     study_file = tmp_path / "tiny.toml"
     study_file.write_text(TINY_STUDY)

@@ -17,6 +17,7 @@ from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
 from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
+from hitl_app.gui.guard import Guard
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
 from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
@@ -58,29 +59,36 @@ def test_static_files_are_found():
 
 
 # --------------------------------------------------------------------------- presence
-def test_first_browser_is_the_participant_and_reload_gets_the_role_back():
+def test_the_role_goes_with_the_token_not_with_who_came_first():
     changes = []
     p = Presence(lambda away, why: changes.append((away, tuple(why))))
     assert p.away and p.reasons() == ["page closed"]
-    assert p.view_connect(1) == "participant"
-    assert p.view_connect(2) == "watcher"
+    assert p.view_connect(1, claim=False) == "watcher"  # first, but without the token
+    assert p.away
+    assert p.view_connect(2, claim=True) == "participant"
     assert changes == [(False, ())]
-    p.view_disconnect(1)
+    p.view_disconnect(2)
     assert changes[-1] == (True, ("page closed",))
-    p.socket_connect(5)
+    assert p.view_connect(3, claim=False) == "watcher"  # an intruder after the drop: no role
+    assert p.view.participant is None and p.view.watchers == {1, 3}
+    p.socket_connect(5, claim=True)
     p.visibility(5, True)
     assert changes[-1] == (True, ("page closed", "tab hidden"))  # reasons change: reported
     p.visibility(5, False)
-    assert p.view.participant is None and p.view.watchers == {2}  # no takeover by a watcher
-    assert p.view_connect(3) == "participant"
+    assert p.view_connect(4, claim=True) == "participant"  # the participant's reload
     assert not p.away
+    assert p.view_connect(6, claim=True) == "participant"  # a newer tab with the link
+    assert p.view.participant == 6 and 4 in p.view.watchers
+    p.view_disconnect(6)  # the newer tab closes: the older one with the link steers again
+    assert p.view.participant == 4 and p.view.watchers == {1, 3}
+    assert p.socket_connect(8, claim=False) == "watcher" and p.socket.participant == 5
 
 
 def test_hidden_tab_and_lost_controller_page_count_as_away():
     p = Presence(needs_websocket=True)
-    p.view_connect(1)
+    p.view_connect(1, claim=True)
     assert p.reasons() == ["controller page closed"]
-    p.socket_connect(7)
+    p.socket_connect(7, claim=True)
     assert not p.away
     p.visibility(8, True)  # a watcher's tab: ignored
     assert not p.away
@@ -122,23 +130,41 @@ def test_keyboard_is_direction_times_step():
 
 
 # --------------------------------------------------------------------------- side server
-def test_side_server_checks_origin_and_closes_only_the_malformed_socket():
-    got, bad = [], []
+def test_side_server_checks_origin_and_token_and_closes_only_the_malformed_socket():
+    got, bad, roles = [], [], []
+    side: SideServer
 
     async def main():
+        nonlocal side
+        guard = Guard(
+            "side server",
+            bind="127.0.0.1",
+            tokens={"tok": "participant"},
+            port=lambda: side.port,
+            cookie=True,
+            public=SideServer.is_public,
+        )
         side = SideServer(
             viser_port=lambda: 1234,
-            on_connect=lambda cid: "participant",
+            guard=guard,
+            on_connect=lambda cid, role: roles.append(role) or "participant",
             on_disconnect=lambda cid: None,
             on_message=lambda cid, msg, t: got.append((cid, msg)),
             on_malformed=lambda cid, why: bad.append((cid, why)),
+            view_path="/tok/",
         )
         port = await side.start("127.0.0.1", 0)
-        url, origin = f"ws://127.0.0.1:{port}/ws", f"http://127.0.0.1:{port}"
-        with pytest.raises(websockets.exceptions.InvalidStatus):
-            async with websockets.connect(url, origin="http://evil.example"):
-                pass
-        async with websockets.connect(url, origin=origin) as good:
+        origin = f"http://127.0.0.1:{port}"
+        url = f"ws://127.0.0.1:{port}/tok/ws"
+        for u, o in ((url, "http://evil.example"), (f"ws://127.0.0.1:{port}/ws", origin)):
+            with pytest.raises(websockets.exceptions.InvalidStatus) as err:
+                async with websockets.connect(u, origin=o):
+                    pass
+            assert err.value.response.status_code == 403
+        cookie = {"Cookie": f"hitl-{port}=tok"}  # what the page's URL set
+        async with websockets.connect(
+            f"ws://127.0.0.1:{port}/ws", origin=origin, additional_headers=cookie
+        ) as good:
             async with websockets.connect(url, origin=origin) as rogue:
                 await rogue.send("{not json")
                 with pytest.raises(websockets.exceptions.ConnectionClosed) as err:
@@ -147,15 +173,36 @@ def test_side_server_checks_origin_and_closes_only_the_malformed_socket():
             await good.send(json.dumps({"type": "gamepad", "axes": [0.25]}))
             await asyncio.sleep(0.1)
             assert len(side.connections) == 1  # the good socket is still open
-        reader, writer = await asyncio.open_connection("127.0.0.1", port)
-        writer.write(b"GET /config.json HTTP/1.1\r\nHost: x\r\n\r\n")
-        body = (await reader.read()).decode()
-        writer.close()
-        await side.stop()
-        return body
 
-    body = asyncio.run(main())
-    assert '"viser_port": 1234' in body
+        async def get(path: str, host: str, cookie: str = "") -> str:
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            extra = f"Cookie: {cookie}\r\n" if cookie else ""
+            writer.write(f"GET {path} HTTP/1.1\r\nHost: {host}\r\n{extra}\r\n".encode())
+            body = (await reader.read()).decode()
+            writer.close()
+            return body
+
+        here = f"127.0.0.1:{port}"
+        out = {
+            "config": await get("/config.json", here, f"hitl-{port}=tok"),
+            "config_no_token": await get("/config.json", here),
+            "page": await get("/tok/", here),
+            "page_no_token": await get("/", here),
+            "script": await get("/gamepad.js", here),
+            "rebound": await get("/tok/", f"evil.example:{port}"),
+        }
+        await side.stop()
+        return out
+
+    out = asyncio.run(main())
+    assert '"viser_port": 1234' in out["config"] and '"view_path": "/tok/"' in out["config"]
+    assert out["config_no_token"].startswith("HTTP/1.1 403")
+    assert out["page"].startswith("HTTP/1.1 200") and "Set-Cookie: hitl-" in out["page"]
+    assert "HttpOnly; SameSite=Strict" in out["page"]
+    assert out["page_no_token"].startswith("HTTP/1.1 403")
+    assert out["script"].startswith("HTTP/1.1 200")
+    assert out["rebound"].startswith("HTTP/1.1 403") and "evil.example" in out["rebound"]
+    assert roles == ["participant", "participant"]
     assert bad and bad[0][1] == "not valid JSON"
     assert got and got[-1][1]["axes"] == [0.25]
 

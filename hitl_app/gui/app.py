@@ -41,6 +41,7 @@ import contextlib
 import io
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -55,6 +56,7 @@ from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
 from hitl_app.gui.gamepad import SideServer, static_dir
+from hitl_app.gui.guard import Guard, guard_viser, is_local, new_token, role_of_client
 from hitl_app.gui.participant import WAITING, ParticipantView
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
@@ -118,6 +120,10 @@ class ServeApp:
         self.results: list[SessionResult] = []
         self.notes: deque[str] = deque(maxlen=8)
         self.urls: dict[str, str] = {}
+        # the secrets in the printed URLs (hitl_app.gui.guard): the console's, the
+        # participant's (view and wrapper page) and a watcher's (view only)
+        self.tokens = {"console": new_token(), "participant": new_token(), "view": new_token()}
+        self.guards: dict[str, Guard] = {}
         self.ready = threading.Event()
         self.presence = Presence(self._presence_changed)
         self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
@@ -198,6 +204,21 @@ class ServeApp:
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner regardless
             pserver = viser.ViserServer(host=o.host, port=o.port, verbose=False)
             cserver = viser.ViserServer(host=o.console_host, port=o.console_port, verbose=False)
+        tok = self.tokens
+        self.guards["view"] = Guard(
+            "participant view",
+            bind=o.host,
+            tokens={tok["participant"]: "participant", tok["view"]: "watcher"},
+            port=pserver.get_port,
+        )
+        self.guards["console"] = Guard(
+            "console",
+            bind=o.console_host,
+            tokens={tok["console"]: "console"},
+            port=cserver.get_port,
+        )
+        view_roles = guard_viser(pserver, self.guards["view"])
+        guard_viser(cserver, self.guards["console"])
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
@@ -205,7 +226,12 @@ class ServeApp:
             full_scale=self.base.input.full_scale,
         )
         self.participant.set_track(_track_of(self.base))
-        pserver.on_client_connect(lambda c: self.post(lambda: self._view_connect(c)))
+
+        def view_connect(c) -> None:  # viser's thread pool: the role its token gave it
+            role = role_of_client(pserver, view_roles, c.client_id)
+            self.post(lambda: self._view_connect(c, role))
+
+        pserver.on_client_connect(view_connect)
         pserver.on_client_disconnect(lambda c: self.post(lambda: self._view_disconnect(c)))
         d = self.default_settings()
         self.console = ExperimenterConsole(
@@ -224,8 +250,18 @@ class ServeApp:
             },
             rate_hz=self.base.rate_hz,
         )
+        self.guards["side"] = Guard(
+            "side server",
+            bind=o.host,
+            tokens={tok["participant"]: "participant"},
+            port=lambda: self.side.port,
+            cookie=True,
+            public=SideServer.is_public,
+        )
         self.side = SideServer(
             viser_port=pserver.get_port,
+            guard=self.guards["side"],
+            view_path=f"/{tok['participant']}/",
             on_connect=self._socket_connect,
             on_disconnect=self._socket_disconnect,
             on_message=self._socket_message,
@@ -234,9 +270,9 @@ class ServeApp:
         page_port = await self.side.start(o.host, o.page_port)
         shown = "localhost" if o.host in ("127.0.0.1", "localhost") else o.host
         self.urls = {
-            "participant": f"http://{shown}:{page_port}/",
-            "view": f"http://{shown}:{pserver.get_port()}/",
-            "console": f"http://{o.console_host}:{cserver.get_port()}/",
+            "participant": f"http://{shown}:{page_port}/{tok['participant']}/",
+            "view": f"http://{shown}:{pserver.get_port()}/{tok['view']}/",
+            "console": f"http://{o.console_host}:{cserver.get_port()}/{tok['console']}/",
         }
 
     def _study_defaults(self) -> dict:
@@ -673,10 +709,15 @@ class ServeApp:
             self._paused_for_away = True
 
     # ------------------------------------------------------------------ viser clients
-    def _view_connect(self, client) -> None:
-        role = self.presence.view_connect(client.client_id)
+    def _view_connect(self, client, token_role: str | None) -> None:
+        was = self.presence.view.participant
+        role = self.presence.view_connect(client.client_id, claim=token_role == "participant")
         self.ui(self.participant.add_client, client, role)
         self.note(f"participant view: browser {client.client_id} connected as {role}")
+        if role == "participant" and was is not None:
+            self.note(
+                f"participant view: browser {was} only watches now (a newer page with the link)"
+            )
         if (
             role == "participant"
             and self.opts.autostart
@@ -705,8 +746,8 @@ class ServeApp:
             self.post(lambda: self.note(f"slider of watcher browser {cid} ignored"))
 
     # ------------------------------------------------------------------ side server
-    def _socket_connect(self, cid: int) -> str:
-        role = self.presence.socket_connect(cid)
+    def _socket_connect(self, cid: int, token_role: str) -> str:
+        role = self.presence.socket_connect(cid, claim=token_role == "participant")
         self._spawn(self.side.send(cid, {"type": "device", "device": self.device}))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
         self.note(f"wrapper page: socket {cid} connected as {role}")
@@ -912,6 +953,23 @@ def _track_of(cfg: SessionConfig):
     return build_track(cfg.scenario, cfg.seed)
 
 
+def exposure_warnings(opts: ServeOptions) -> list[str]:
+    """One line for each server bound beyond this machine (the tokens guard it there)."""
+    out = []
+    if not is_local(opts.host):
+        out.append(
+            f"the participant's pages listen on {opts.host or '0.0.0.0'}, beyond this machine:"
+            " anyone who has the participant link can steer (keep it to the participant);"
+            " the Gamepad API needs localhost or https there"
+        )
+    if not is_local(opts.console_host):
+        out.append(
+            f"the console listens on {opts.console_host or '0.0.0.0'}, beyond this machine:"
+            " its link (with the token) commands every session; do not share it"
+        )
+    return out
+
+
 def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
     """Run ``hitl-app serve`` in the foreground until Ctrl-C or SIGTERM."""
     import signal
@@ -933,6 +991,8 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
             echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")
+            for w in exposure_warnings(opts):
+                print(f"warning: {w}", file=sys.stderr, flush=True)
             if app.study is not None:
                 folder = app.sessions_dir.resolve() / app.study.id
                 echo(f"study        {app.study.id}: run it from the console's Study tab ({folder})")

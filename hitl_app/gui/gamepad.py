@@ -4,11 +4,15 @@ viser serves no custom routes and runs no ``<script>`` from ``add_html``, and th
 needs a page of our own. So a small :mod:`websockets` server on the session's asyncio loop
 serves ``static/`` over plain HTTP (``process_request``) and one websocket at ``/ws``:
 
-- ``GET /`` is ``static/participant.html``: it holds the viser participant view in an
-  ``<iframe allow="gamepad">`` and loads ``static/gamepad.js``;
-- ``GET /config.json`` tells the page the viser port;
-- ``/ws`` accepts only the server's own origin (``Origin`` must be ``http://`` + the request's
-  ``Host``, with this server's port); anything else is refused with 403.
+- ``GET /<token>/`` is ``static/participant.html``: it holds the viser participant view in an
+  ``<iframe allow="gamepad">`` and loads ``static/gamepad.js``; the response sets the
+  participant's token as a cookie, which the page's later requests carry;
+- ``GET /config.json`` tells the page the viser port and the view's path (with the token);
+- ``/ws`` is the page's websocket.
+
+Every request passes a :class:`~hitl_app.gui.guard.Guard` first (Host one of the bound
+names, a websocket's Origin this server's own, the token in the path or the cookie; only the
+static scripts and ``/healthz`` are public); anything else is refused with 403.
 
 Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 (:func:`parse_message` checks them):
@@ -37,6 +41,7 @@ import json
 import mimetypes
 import re
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -47,6 +52,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from hitl_app.errors import HitlError
+from hitl_app.gui.guard import Guard
 
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
 
@@ -114,8 +120,11 @@ class SideServer:
     ----------
     viser_port : callable () -> int
         Port of the participant's viser server (for ``/config.json``).
-    on_connect : callable (cid) -> str
-        A websocket opened; returns its role (``participant`` or ``watcher``).
+    guard : Guard
+        Who may connect (:mod:`hitl_app.gui.guard`); its tokens' roles reach ``on_connect``.
+    on_connect : callable (cid, token_role) -> str
+        A websocket opened with the token of ``token_role``; returns the connection's role
+        (``participant`` or ``watcher``).
     on_disconnect : callable (cid) -> None
     on_message : callable (cid, message: dict, t_received: float) -> None
         A valid message; ``t_received`` on :func:`time.perf_counter`'s time base.
@@ -123,20 +132,28 @@ class SideServer:
         A malformed message; the socket is closed after this call.
     root : Path, optional
         The static folder (default :func:`static_dir`).
+    view_path : str, optional
+        The participant view's path (its token), for ``/config.json``.
     """
 
     def __init__(
         self,
         *,
         viser_port: Callable[[], int],
-        on_connect: Callable[[int], str],
+        guard: Guard,
+        on_connect: Callable[[int, str], str],
         on_disconnect: Callable[[int], None],
         on_message: Callable[[int, dict, float], None],
         on_malformed: Callable[[int, str], None],
         root: Path | None = None,
+        view_path: str = "/",
     ) -> None:
         self.root = root if root is not None else static_dir()
         self._viser_port = viser_port
+        self.guard = guard
+        self.view_path = view_path
+        # accepted handshakes -> the role of their token
+        self._roles: weakref.WeakKeyDictionary[ServerConnection, str] = weakref.WeakKeyDictionary()
         self.on_connect = on_connect
         self.on_disconnect = on_disconnect
         self.on_message = on_message
@@ -179,14 +196,13 @@ class SideServer:
             self._server = None
 
     # ------------------------------------------------------------------ HTTP
-    def _origin_ok(self, request: Request) -> bool:
-        origin = request.headers.get("Origin")
-        host = request.headers.get("Host")
-        if not origin or not host:
-            return False
-        if origin != f"http://{host}":
-            return False
-        return host.rsplit(":", 1)[-1] == str(self.port)
+    @staticmethod
+    def is_public(path: str) -> bool:
+        """Paths served without the token: the page's scripts and styles, ``/healthz``."""
+        if path == "/healthz":
+            return True
+        m = _STATIC_NAME.match(path)
+        return bool(m) and m.group(1).rsplit(".", 1)[-1] in ("js", "css", "png", "svg", "ico")
 
     @staticmethod
     def _response(status: http.HTTPStatus, body: bytes, ctype: str) -> Response:
@@ -202,16 +218,22 @@ class SideServer:
         return Response(status.value, status.phrase, headers, body)
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
-        path = request.path.split("?", 1)[0]
+        verdict = self.guard.check(request)
+        if not verdict.ok:
+            self.refused += 1
+            return self.guard.refusal(verdict)
+        path = verdict.rest
         if path == "/ws":
-            if not self._origin_ok(request):
-                self.refused += 1
+            if "websocket" not in request.headers.get("Upgrade", "").lower():
                 return self._response(
-                    http.HTTPStatus.FORBIDDEN, b"origin not allowed\n", "text/plain"
+                    http.HTTPStatus.UPGRADE_REQUIRED, b"a websocket\n", "text/plain"
                 )
+            self._roles[connection] = verdict.role
             return None
         if path == "/config.json":
-            body = json.dumps({"viser_port": self._viser_port(), "ws_path": "/ws"}).encode()
+            body = json.dumps(
+                {"viser_port": self._viser_port(), "ws_path": "/ws", "view_path": self.view_path}
+            ).encode()
             return self._response(http.HTTPStatus.OK, body, "application/json")
         if path == "/healthz":
             return self._response(http.HTTPStatus.OK, b"ok\n", "text/plain")
@@ -225,14 +247,18 @@ class SideServer:
         ctype = mimetypes.guess_type(file.name)[0] or "application/octet-stream"
         if ctype.startswith("text/") or ctype.endswith("javascript"):
             ctype += "; charset=utf-8"
-        return self._response(http.HTTPStatus.OK, file.read_bytes(), ctype)
+        response = self._response(http.HTTPStatus.OK, file.read_bytes(), ctype)
+        if verdict.set_cookie:  # the page's later requests (config.json, /ws) carry it
+            name, value = self.guard.cookie_header(verdict.token)
+            response.headers[name] = value
+        return response
 
     # ------------------------------------------------------------------ websocket
     async def _handle(self, conn: ServerConnection) -> None:
         cid = self._next_id
         self._next_id += 1
         self.connections[cid] = conn
-        self.on_connect(cid)
+        self.on_connect(cid, self._roles.pop(conn, ""))
         try:
             async for text in conn:
                 t_rx = time.perf_counter()

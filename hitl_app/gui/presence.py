@@ -2,10 +2,13 @@
 
 Two kinds of connection come from the participant's page: the viser client (the view and the
 slider) and, through the wrapper page, the side server's websocket (gamepad, arrow keys and
-the tab's visibility). For each kind the first connection while the role is vacant is the
-participant's; every other one only watches (its input is ignored). When the participant's
-connection closes the role is vacant again and the next new connection takes it: a reload
-gets the role back, a watcher already connected never takes it over.
+the tab's visibility). The participant's role goes with the participant's token (the link
+serve printed, :mod:`hitl_app.gui.guard`), not with who came first: a connection that bears
+it is the participant's, the newest one if there are several (a reload before the old socket
+closed, a second tab: the older one only watches from then on); every other connection (the
+view-only link) only watches and its input is ignored. When the participant's connection
+closes, the newest other open one with the token takes the role back; if there is none the
+role is vacant until a connection with the token arrives: nobody else takes it.
 
 The participant is *away* when any of these holds (the reasons, in the log):
 
@@ -30,17 +33,27 @@ __all__ = ["Presence"]
 class _Role:
     participant: int | None = None
     watchers: set[int] = field(default_factory=set)
+    claimants: list[int] = field(default_factory=list)  # open, with the token, oldest first
 
-    def connect(self, cid: int) -> str:
-        if self.participant is None:
+    def connect(self, cid: int, *, claim: bool) -> str:
+        """``claim``: the connection bears the participant's token."""
+        if claim:
+            if self.participant is not None:
+                self.watchers.add(self.participant)
             self.participant = cid
+            self.claimants.append(cid)
             return "participant"
         self.watchers.add(cid)
         return "watcher"
 
     def disconnect(self, cid: int) -> str | None:
+        if cid in self.claimants:
+            self.claimants.remove(cid)
         if cid == self.participant:
             self.participant = None
+            if self.claimants:  # the newest other page with the link takes the role back
+                self.participant = self.claimants[-1]
+                self.watchers.discard(self.participant)
             return "participant"
         if cid in self.watchers:
             self.watchers.discard(cid)
@@ -107,9 +120,10 @@ class Presence:
         self.needs_websocket = needs
         self._check()
 
-    def view_connect(self, cid: int) -> str:
-        """A viser client connected; returns its role (``participant`` or ``watcher``)."""
-        role = self.view.connect(cid)
+    def view_connect(self, cid: int, *, claim: bool) -> str:
+        """A viser client connected, with the participant's token (``claim``) or not;
+        returns its role (``participant`` or ``watcher``)."""
+        role = self.view.connect(cid, claim=claim)
         self._check()
         return role
 
@@ -118,8 +132,8 @@ class Presence:
         self._check()
         return role
 
-    def socket_connect(self, cid: int) -> str:
-        role = self.socket.connect(cid)
+    def socket_connect(self, cid: int, *, claim: bool) -> str:
+        role = self.socket.connect(cid, claim=claim)
         if role == "participant":
             self.hidden = False
         self._check()

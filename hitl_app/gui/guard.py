@@ -1,0 +1,288 @@
+"""Who may talk to serve's three servers: the origin, the Host header and a secret token.
+
+viser checks no ``Origin`` and has no credential, so any page open in the same browser (or any
+local process) could drive the console. Every websocket handshake and every HTTP request to
+the console, the participant view and the side server passes :class:`Guard` first:
+
+- ``Host`` must be one of the names serve bound (:func:`allowed_hosts`) with the server's own
+  port: a DNS-rebinding page (``Host: evil.example:8081``) is refused;
+- a websocket's ``Origin`` must be the server's own (``http://`` + that ``Host``): a page of
+  another origin cannot even open the socket;
+- a secret token must come with it, either as the first path segment (``/<token>/``: the
+  viser client opens its websocket at the page's path, so the printed URL carries it into
+  the socket) or, on the side server, as a cookie that the wrapper page's URL sets (the page
+  then fetches ``/config.json`` and opens ``/ws`` with it). Each token names a role:
+  the console's, the participant's, a watcher's (view only).
+
+Refusals are HTTP 403 with a one-line reason and counted; nothing else is read from the
+request. viser has no hook for any of this, so :func:`guard_viser` wraps the
+``process_request`` of the :class:`websockets.asyncio.server.Server` viser runs (found by
+its listening port) and then drops any connection made before the guard was in place;
+if viser's internals ever change so that the server cannot be found, serve refuses to start
+rather than run unguarded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import hmac
+import http
+import ipaddress
+import secrets
+import socket
+import threading
+import weakref
+from collections.abc import Callable
+
+from websockets.asyncio.server import Server, ServerConnection
+from websockets.datastructures import Headers
+from websockets.http11 import Request, Response
+
+from hitl_app.errors import HitlError
+
+__all__ = [
+    "Guard",
+    "Verdict",
+    "allowed_hosts",
+    "guard_viser",
+    "is_local",
+    "new_token",
+]
+
+LOCAL_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
+_WILDCARD = frozenset({"", "0.0.0.0", "::"})
+
+
+def new_token() -> str:
+    """A fresh secret: 32 URL-safe characters (192 bits)."""
+    return secrets.token_urlsafe(24)
+
+
+def is_local(host: str) -> bool:
+    """Whether binding ``host`` keeps a server on this machine (loopback only)."""
+    if host in ("localhost", "127.0.0.1", "::1"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _is_ip_literal(name: str) -> bool:
+    name = name[1:-1] if name.startswith("[") and name.endswith("]") else name
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
+def allowed_hosts(bind: str) -> Callable[[str], bool]:
+    """The test a ``Host`` name (without port, lower case) must pass for a server bound to
+    ``bind``: the loopback names for a loopback bind; the bound name itself; for a wildcard
+    bind (``0.0.0.0``) also this machine's names and any IP literal (DNS rebinding needs a
+    domain name, an address cannot be rebound)."""
+    names = set(LOCAL_NAMES) if is_local(bind) or bind in _WILDCARD else set()
+    b = bind.lower()
+    if b not in _WILDCARD:
+        names.add(f"[{b}]" if ":" in b else b)
+    wildcard = bind in _WILDCARD
+    if wildcard:
+        for n in (socket.gethostname(), socket.getfqdn()):
+            if n:
+                names.update({n.lower(), n.lower() + ".local"})
+
+    def ok(name: str) -> bool:
+        return name in names or (wildcard and _is_ip_literal(name))
+
+    return ok
+
+
+def _split_host(host: str) -> tuple[str, str] | None:
+    """``name:port`` (``[v6]:port``) -> (name, port); None when malformed."""
+    name, sep, port = host.rpartition(":")
+    if not sep or not name or not port.isdigit():
+        return None
+    if name.startswith("[") != name.endswith("]"):
+        return None
+    return name.lower(), port
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """What :meth:`Guard.check` found: a ``role`` (allowed) or a ``reason`` (refused)."""
+
+    role: str | None = None
+    reason: str = ""
+    rest: str = "/"  # the path after the token (what the server itself should see)
+    set_cookie: bool = False  # the token came in the path of a page: give it as a cookie
+    token: str = ""  # the token, when it came in the path
+
+    @property
+    def ok(self) -> bool:
+        return self.role is not None
+
+
+class Guard:
+    """Host, Origin and token check for one server (see the module docstring).
+
+    Parameters
+    ----------
+    name : str
+        The server's name, for refusals ("console", "participant view", "side server").
+    bind : str
+        The address the server was bound to (what Host may name, :func:`allowed_hosts`).
+    tokens : dict of str to str
+        Each token's role.
+    port : callable () -> int
+        The server's port (known once it is bound).
+    cookie : bool, optional
+        Accept the token as a cookie too (the side server: the wrapper page's requests).
+    public : callable (path) -> bool, optional
+        Paths served without a token (static code, a health check); Host is still checked.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        bind: str,
+        tokens: dict[str, str],
+        port: Callable[[], int | None],
+        cookie: bool = False,
+        public: Callable[[str], bool] | None = None,
+    ) -> None:
+        self.name = name
+        self._host_ok = allowed_hosts(bind)
+        self.tokens = dict(tokens)
+        self._port = port
+        self.cookie = cookie
+        self._public = public or (lambda path: False)
+        self.refused = 0
+        self.last_refusal = ""
+        self._lock = threading.Lock()
+
+    @property
+    def cookie_name(self) -> str:
+        return f"hitl-{self._port()}"
+
+    def _role_of(self, token: str) -> str | None:
+        for t, role in self.tokens.items():
+            if hmac.compare_digest(t.encode(), token.encode()):
+                return role
+        return None
+
+    def _cookie_token(self, headers: Headers) -> str:
+        want = self.cookie_name + "="
+        for line in headers.get_all("Cookie"):
+            for part in line.split(";"):
+                part = part.strip()
+                if part.startswith(want):
+                    return part[len(want) :]
+        return ""
+
+    def _refuse(self, reason: str) -> Verdict:
+        with self._lock:
+            self.refused += 1
+            self.last_refusal = reason
+        return Verdict(reason=reason)
+
+    def check(self, request: Request) -> Verdict:
+        """The verdict on one request (HTTP or a websocket upgrade)."""
+        headers = request.headers
+        hosts = headers.get_all("Host")
+        if len(hosts) != 1:
+            return self._refuse("exactly one Host header is needed")
+        split = _split_host(hosts[0])
+        if split is None or split[1] != str(self._port()) or not self._host_ok(split[0]):
+            return self._refuse(f"Host {hosts[0][:80]!r} is not this server")
+        upgrade = "websocket" in headers.get("Upgrade", "").lower()
+        if upgrade:
+            origins = headers.get_all("Origin")
+            if len(origins) != 1 or origins[0].lower() != "http://" + hosts[0].lower():
+                shown = origins[0][:80] if origins else "none"
+                return self._refuse(f"Origin {shown!r} is not this server's")
+        path = request.path.split("?", 1)[0]
+        first, _, rest = path.lstrip("/").partition("/")
+        role = self._role_of(first) if first else None
+        if role is not None:
+            return Verdict(
+                role=role, rest="/" + rest, set_cookie=self.cookie and not upgrade, token=first
+            )
+        if self.cookie:
+            role = self._role_of(c) if (c := self._cookie_token(headers)) else None
+            if role is not None:
+                return Verdict(role=role, rest=path)
+        if not upgrade and self._public(path):
+            return Verdict(role="public", rest=path)
+        return self._refuse("the token is missing or wrong: use the link serve printed")
+
+    def refusal(self, verdict: Verdict) -> Response:
+        body = f"hitl_app {self.name}: refused: {verdict.reason}\n".encode()
+        headers = Headers(
+            [
+                ("Content-Type", "text/plain; charset=utf-8"),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("Connection", "close"),
+            ]
+        )
+        status = http.HTTPStatus.FORBIDDEN
+        return Response(status.value, status.phrase, headers, body)
+
+    def cookie_header(self, token: str) -> tuple[str, str]:
+        """The ``Set-Cookie`` that carries ``token`` for this server's later requests."""
+        return ("Set-Cookie", f"{self.cookie_name}={token}; Path=/; HttpOnly; SameSite=Strict")
+
+
+def _find_websockets_server(port: int) -> Server:
+    found = []
+    for obj in gc.get_objects():
+        if isinstance(obj, Server):
+            try:
+                ports = {s.getsockname()[1] for s in obj.server.sockets}
+            except (AttributeError, OSError, RuntimeError):
+                continue
+            if port in ports:
+                found.append(obj)
+    if len(found) != 1:
+        raise HitlError(
+            f"cannot guard the viser server on port {port} ({len(found)} websockets servers"
+            " found): this viser version is not supported; serve does not run unguarded"
+        )
+    return found[0]
+
+
+def guard_viser(server, guard: Guard) -> weakref.WeakKeyDictionary:
+    """Put ``guard`` in front of a running :class:`viser.ViserServer`.
+
+    Returns a mapping from each accepted websocket connection to its role; look a viser
+    client up with :func:`role_of_client`. Requests with the token in their path reach
+    viser with the path after it (``/<token>/`` serves viser's page).
+    """
+    ws = _find_websockets_server(server.get_port())
+    inner = ws.process_request
+    roles: weakref.WeakKeyDictionary[ServerConnection, str] = weakref.WeakKeyDictionary()
+
+    def process_request(connection: ServerConnection, request: Request):
+        verdict = guard.check(request)
+        if not verdict.ok:
+            return guard.refusal(verdict)
+        roles[connection] = verdict.role
+        if "websocket" in request.headers.get("Upgrade", "").lower():
+            return None
+        if inner is None:
+            return None
+        return inner(connection, dataclasses.replace(request, path=verdict.rest))
+
+    ws.process_request = process_request
+    # a connection accepted before the guard was in place: closed (it reconnects, guarded)
+    server._websock_server.disconnect_all_clients()
+    return roles
+
+
+def role_of_client(server, roles: weakref.WeakKeyDictionary, client_id: int) -> str | None:
+    """The role the guard gave the websocket of viser client ``client_id`` (None: unknown)."""
+    conn = server._websock_server._live_connections.get(client_id)
+    return roles.get(conn) if conn is not None else None

@@ -1,0 +1,164 @@
+"""Only serve's own pages with their token reach the console, the view and the side server.
+
+A real :class:`ServeApp` (in-process, free ports on 127.0.0.1) and raw websocket and HTTP
+clients that send what an attacker's page or script would: a foreign ``Origin``, no token,
+a DNS-rebinding ``Host``. The browser version (a real cross-origin page in Chromium) is in
+``test_browser_serve.py``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+import pytest
+import viser
+import websockets
+from websockets.datastructures import Headers
+from websockets.http11 import Request
+
+from hitl_app.gui.app import ServeApp, ServeOptions, exposure_warnings
+from hitl_app.gui.guard import Guard, allowed_hosts, is_local
+
+PROTO = [f"viser-v{viser.__version__}"]
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    opts = ServeOptions(
+        port=0,
+        console_port=0,
+        page_port=0,
+        sessions_dir=tmp_path_factory.mktemp("sessions"),
+        autostart=False,
+        in_process=True,
+    )
+    a = ServeApp(opts)
+    th = a.run_in_thread()
+    yield a
+    a.stop_threadsafe("tests done")
+    th.join(15)
+
+
+def _servers(app):
+    """(name, port, a token that is valid there, websocket path) of each server."""
+    t = app.tokens
+    return [
+        ("console", app.console.server.get_port(), t["console"], f"/{t['console']}"),
+        ("view", app.participant.server.get_port(), t["participant"], f"/{t['participant']}"),
+        ("side", app.side.port, t["participant"], f"/{t['participant']}/ws"),
+    ]
+
+
+async def _try(url, origin, *, sock=None, headers=None) -> int:
+    """101 if the socket opened (and the server said something or kept quiet), else the
+    HTTP status of the refusal."""
+    try:
+        async with websockets.connect(
+            url, origin=origin, subprotocols=PROTO, sock=sock, additional_headers=headers
+        ) as ws:
+            try:
+                await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                pass
+            return 101
+    except websockets.exceptions.InvalidStatus as err:
+        return err.response.status_code
+
+
+@pytest.mark.parametrize("server", ["console", "view", "side"])
+def test_foreign_origin_missing_token_and_rebinding_are_refused(app, server):
+    name, port, token, path = next(s for s in _servers(app) if s[0] == server)
+    here = f"127.0.0.1:{port}"
+    own = f"http://{here}"
+
+    async def main():
+        out = {
+            "foreign origin": await _try(f"ws://{here}{path}", "http://evil.example"),
+            "no origin": await _try(f"ws://{here}{path}", None),
+            "sibling port origin": await _try(f"ws://{here}{path}", "http://127.0.0.1:1"),
+            "no token": await _try(f"ws://{here}/ws" if name == "side" else f"ws://{here}/", own),
+            "wrong token": await _try(f"ws://{here}{path.replace(token, 'x' * len(token))}", own),
+        }
+        # DNS rebinding: the browser resolved evil.example to 127.0.0.1, so Host and Origin
+        # both say evil.example (and agree with each other)
+        sock = socket.create_connection(("127.0.0.1", port))
+        out["rebinding"] = await _try(
+            f"ws://evil.example:{port}{path}", f"http://evil.example:{port}", sock=sock
+        )
+        out["own page"] = await _try(f"ws://{here}{path}", own)
+        out["localhost name"] = await _try(
+            f"ws://localhost:{port}{path}", f"http://localhost:{port}"
+        )
+        return out
+
+    out = asyncio.run(main())
+    assert out == {
+        "foreign origin": 403,
+        "no origin": 403,
+        "sibling port origin": 403,
+        "no token": 403,
+        "wrong token": 403,
+        "rebinding": 403,
+        "own page": 101,
+        "localhost name": 101,
+    }
+
+
+def test_pages_need_their_token_and_the_token_roles_are_distinct(app):
+    import urllib.error
+    import urllib.request
+
+    def get(url):
+        try:
+            with urllib.request.urlopen(url, timeout=5) as r:
+                return r.status, r.read()
+        except urllib.error.HTTPError as err:
+            return err.code, err.read()
+
+    t = app.tokens
+    cport = app.console.server.get_port()
+    assert get(f"http://127.0.0.1:{cport}/")[0] == 403
+    status, body = get(app.urls["console"])
+    assert status == 200 and b"<html" in body[:200].lower()
+    assert t["console"] in app.urls["console"] and t["participant"] in app.urls["participant"]
+    assert t["view"] in app.urls["view"]
+    assert len({t["console"], t["participant"], t["view"]}) == 3
+    # the participant's token does not open the console
+    status, _ = get(f"http://127.0.0.1:{cport}/{t['participant']}/")
+    assert status == 403
+    assert app.guards["console"].refused >= 1
+
+
+def _request(path, **headers) -> Request:
+    return Request(path, Headers(list(headers.items())))
+
+
+def test_guard_rules():
+    g = Guard("x", bind="127.0.0.1", tokens={"abc": "console"}, port=lambda: 81)
+    up = {"Upgrade": "websocket"}
+    assert g.check(_request("/abc", Host="localhost:81", Origin="http://localhost:81", **up)).ok
+    assert g.check(_request("/abc/", Host="127.0.0.1:81")).rest == "/"
+    refused = [
+        _request("/abc", Host="localhost:82", Origin="http://localhost:82", **up),  # other port
+        _request("/abc", Host="LOCALHOST:81", Origin="http://evil:81", **up),
+        _request("/abc", Host="10.0.0.5:81", Origin="http://10.0.0.5:81", **up),  # not bound
+        _request("/abd", Host="localhost:81", Origin="http://localhost:81", **up),
+        _request("/", Host="localhost:81"),
+        _request("/abc", Host="localhost"),  # no port
+    ]
+    assert [g.check(r).ok for r in refused] == [False] * len(refused)
+    wild = allowed_hosts("0.0.0.0")
+    assert wild("192.168.1.20") and wild("[fe80::1]") and wild("localhost")
+    assert not wild("evil.example")
+    lan = allowed_hosts("192.168.1.20")
+    assert lan("192.168.1.20") and not lan("localhost") and not lan("10.0.0.1")
+    assert is_local("127.0.0.1") and is_local("::1") and not is_local("0.0.0.0")
+
+
+def test_serve_warns_when_it_binds_beyond_localhost():
+    assert exposure_warnings(ServeOptions()) == []
+    lan = exposure_warnings(ServeOptions(host="0.0.0.0"))
+    assert len(lan) == 1 and "participant" in lan[0] and "beyond this machine" in lan[0]
+    both = exposure_warnings(ServeOptions(host="192.168.1.20", console_host="0.0.0.0"))
+    assert len(both) == 2 and "console" in both[1]
