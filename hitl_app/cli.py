@@ -216,7 +216,10 @@ def cmd_replay(args) -> int:
     print(
         f"{args.file}: {summary['ticks']} ticks ({summary['duration_s']:.1f} s)"
         f"{', CRASHED (no end record)' if summary['crashed'] else ''}"
+        f"{', DAMAGED' if summary['damaged'] else ''}"
     )
+    if summary["damaged"]:
+        print(f"  damage: {summary['damage']}; the replay went on after each gap")
     print(
         f"  participant {summary['participant']}, session {summary['session']},"
         f" condition {summary['condition']}"

@@ -7,6 +7,7 @@ import csv
 import hashlib
 import json
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -392,6 +393,37 @@ def test_crashed_session_is_included_and_flagged(simulated, tmp_path):
     assert {"participant": "SIM002", "reason": st["excluded"][0]["reason"]} in st["excluded"]
     assert "crashed" in st["excluded"][0]["reason"]
     assert st["metrics"]["rmse_m"]["n"] == 3
+
+
+def test_status_and_summary_agree_on_a_damaged_trial(simulated, study_file, tmp_path):
+    """A byte flipped in a completed trial's chunk: the trial stays done in the status and
+    in the summary (flagged, the ticks read), and both name the damage."""
+    folder = tmp_path / "teststudy"
+    shutil.copytree(simulated, folder)
+    victim = sorted(folder.glob("*SIM002_02_*.mcap"))[0]
+    blob = bytearray(victim.read_bytes())
+    pos, chunk = 8, []
+    while len(chunk) < 4:  # the 4th chunk record
+        op, n = struct.unpack_from("<BQ", blob, pos)
+        if op == 6:
+            chunk.append((pos, n))
+        pos += 9 + n
+    pos, n = chunk[-1]
+    blob[pos + 9 + n - n // 3] ^= 0x5A
+    victim.write_bytes(bytes(blob))
+    status = _run("study", "status", str(study_file), "--sessions", str(tmp_path))
+    assert status.returncode == 0, status.stderr
+    line = next(x for x in status.stdout.splitlines() if x.strip().startswith("SIM002"))
+    assert "complete" in line and "1 damaged log(s)" in line and "crashed" not in line
+    assert f"damaged: {victim.name}" in status.stdout and "ticks missing" in status.stdout
+    out = _run("study", "summary", str(folder), "--json")
+    assert out.returncode == 0, out.stderr
+    st = json.loads(out.stdout)
+    assert st["damaged_logs"] == [victim.name] and st["crashed_logs"] == []
+    assert not any(e["participant"] == "SIM002" for e in st["excluded"])
+    row = next(r for r in _csv(folder) if r["log"] == victim.name)
+    assert row["damaged"] == "true" and row["crashed"] == "false"
+    assert 0 < int(row["missing_ticks"]) < 40 and row["end_reason"] == "completed"
 
 
 def test_pilots_are_excluded_unless_asked(simulated):

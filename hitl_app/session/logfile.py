@@ -11,7 +11,7 @@ The layout is described in :mod:`hitl_app.session.log`.
 
 from __future__ import annotations
 
-import io
+import contextlib
 import json
 import math
 import struct
@@ -23,9 +23,7 @@ from typing import Any
 
 import numpy as np
 import zstandard
-from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import LogFormatError
@@ -64,6 +62,10 @@ class SessionData:
         The ``hitl_app.session_end`` record (reason, ticks, ...), None if the session crashed.
     truncated
         The file never reached ``finish()``: it was read by a linear scan.
+    damage
+        The parts of the file that could not be read and were skipped (a chunk whose CRC
+        fails, an unreadable record); empty for an intact file. :attr:`missing_ticks` says
+        which ticks they cost.
     """
 
     path: Path
@@ -73,6 +75,23 @@ class SessionData:
     schemas: dict[str, dict[str, Any]] = field(default_factory=dict)
     end: dict[str, str] | None = None
     truncated: bool = False
+    damage: list[Damage] = field(default_factory=list)
+
+    @property
+    def damaged(self) -> bool:
+        """Some of the file could not be read (:attr:`damage`)."""
+        return bool(self.damage)
+
+    @property
+    def missing_ticks(self) -> list[tuple[int, int]]:
+        """Ranges ``(first, last)`` of ticks missing from ``/plant/state``; see
+        :func:`missing_ranges`."""
+        ticks = [m.get("tick") for m in self.messages.get(TICK_TOPIC, [])]
+        return missing_ranges(ticks, self.end)
+
+    def describe_damage(self) -> str:
+        """One line: what was skipped and which ticks it cost ("" for an intact file)."""
+        return describe_damage(self.damage, self.missing_ticks)
 
     @property
     def crashed(self) -> bool:
@@ -110,6 +129,41 @@ class SessionData:
             keys.update(dict.fromkeys(row.get("nonfinite", ())))
         keys.pop("nonfinite", None)
         return {key: _column([row.get(key) for row in rows]) for key in keys}
+
+
+def missing_ranges(ticks: Iterable[Any], end: dict[str, str] | None) -> list[tuple[int, int]]:
+    """Ranges ``(first, last)`` (inclusive) of the tick numbers absent from ``ticks``:
+    between 0 and the last tick read, and up to the end record's ``ticks`` count when the
+    log has one (without it, the ticks after the last one read are a crash's, not missing)."""
+    have = sorted({int(k) for k in ticks if isinstance(k, int) and not isinstance(k, bool)})
+    last = have[-1] if have else -1
+    if end is not None:
+        try:
+            last = max(last, int(end.get("ticks", "")) - 1)
+        except ValueError:
+            pass
+    out, expect = [], 0
+    for k in [*have, last + 1]:
+        if k > expect:
+            out.append((expect, k - 1))
+        expect = max(expect, k + 1)
+    return out
+
+
+def describe_damage(damage: list[Damage], missing: list[tuple[int, int]]) -> str:
+    """One line about the damage and the ticks it cost; "" when there is none."""
+    if not damage:
+        return ""
+    kinds = sorted({d.reason for d in damage})
+    n = sum(b - a + 1 for a, b in missing)
+    ticks = f"; {n} ticks missing: {format_ranges(missing)}" if missing else "; no tick missing"
+    return f"{len(damage)} damaged part(s) skipped ({'; '.join(kinds)}){ticks}"
+
+
+def format_ranges(ranges: list[tuple[int, int]], *, at_most: int = 6) -> str:
+    """``"201-213, 800"``: tick ranges for people (the first ``at_most``)."""
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in ranges[:at_most])
+    return text + (f" and {len(ranges) - at_most} more" if len(ranges) > at_most else "")
 
 
 def _flatten(message: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -152,6 +206,27 @@ def _column(values: list[Any]) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- raw records
+@dataclass(frozen=True)
+class Damage:
+    """A part of a log that could not be read (and was skipped).
+
+    Attributes
+    ----------
+    offset, length
+        Where in the file (bytes).
+    reason
+        What was wrong ("chunk CRC mismatch", "unreadable bytes", ...).
+    log_start_ns, log_end_ns
+        The log times the lost part covered, when known (a chunk's range).
+    """
+
+    offset: int
+    length: int
+    reason: str
+    log_start_ns: int | None = None
+    log_end_ns: int | None = None
+
+
 @dataclass
 class _RawLog:
     header: Header | None = None
@@ -161,123 +236,386 @@ class _RawLog:
     metadata: list[Metadata] = field(default_factory=list)
     attachments: list[Attachment] = field(default_factory=list)
     truncated: bool = False
+    damage: list[Damage] = field(default_factory=list)
 
 
-def _chunk_messages(f: io.BufferedReader, index, wanted: set[int] | None) -> list[Message]:
-    """The messages of one chunk (MCAP spec: Chunk record 0x06, Message record 0x05), parsed
-    with ``struct`` on the decompressed records; about 20x faster than the generic reader,
-    which matters for replay (18,000 messages for 120 s). Other records are skipped."""
-    f.seek(index.chunk_start_offset)
-    blob = f.read(index.chunk_length)
-    if len(blob) != index.chunk_length or blob[0] != 0x06:
-        raise ValueError("not a chunk record")
-    o = 9 + 8 + 8  # opcode, record length, message start and end time
-    uncompressed_size, crc = struct.unpack_from("<QI", blob, o)
-    o += 12
-    (n,) = struct.unpack_from("<I", blob, o)
-    compression = blob[o + 4 : o + 4 + n].decode()
-    o += 4 + n
-    (n,) = struct.unpack_from("<Q", blob, o)
-    records = blob[o + 8 : o + 8 + n]
-    if compression == "zstd":
-        records = zstandard.ZstdDecompressor().decompress(
-            records, max_output_size=uncompressed_size
+class _Bad(ValueError):
+    """A record that does not parse (the message says how)."""
+
+
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_MESSAGE_INDEX, _OP_CHUNK_INDEX, _OP_ATTACHMENT, _OP_ATTACHMENT_INDEX = 7, 8, 9, 10
+_OP_METADATA, _OP_METADATA_INDEX, _OP_DATA_END = 12, 13, 15
+_COMPRESSIONS = (b"", b"zstd", b"lz4")
+
+
+def _str(buf, o: int, end: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, o)
+    if o + 4 + n > end:
+        raise _Bad("string past the end of its record")
+    return bytes(buf[o + 4 : o + 4 + n]).decode(), o + 4 + n
+
+
+def _strmap(buf, o: int, end: int) -> tuple[dict[str, str], int]:
+    (n,) = struct.unpack_from("<I", buf, o)
+    stop = o + 4 + n
+    if stop > end:
+        raise _Bad("map past the end of its record")
+    o += 4
+    out = {}
+    while o < stop:
+        k, o = _str(buf, o, stop)
+        v, o = _str(buf, o, stop)
+        out[k] = v
+    return out, stop
+
+
+def _record(buf, op: int, o: int, end: int):
+    """The record of opcode ``op`` whose body is ``buf[o:end]`` (the kinds a reader needs;
+    None for the others). :class:`_Bad` (or struct.error, UnicodeDecodeError) if it does not
+    parse."""
+    if op == _OP_MESSAGE:
+        channel_id, sequence, log_time, publish_time = struct.unpack_from("<HIQQ", buf, o)
+        return Message(channel_id, log_time, bytes(buf[o + 22 : end]), publish_time, sequence)
+    if op == _OP_SCHEMA:
+        (sid,) = struct.unpack_from("<H", buf, o)
+        name, p = _str(buf, o + 2, end)
+        encoding, p = _str(buf, p, end)
+        (n,) = struct.unpack_from("<I", buf, p)
+        return Schema(id=sid, name=name, encoding=encoding, data=bytes(buf[p + 4 : p + 4 + n]))
+    if op == _OP_CHANNEL:
+        cid, sid = struct.unpack_from("<HH", buf, o)
+        topic, p = _str(buf, o + 4, end)
+        encoding, p = _str(buf, p, end)
+        meta, _ = _strmap(buf, p, end)
+        return Channel(
+            id=cid, schema_id=sid, topic=topic, message_encoding=encoding, metadata=meta
         )
-    elif compression == "lz4":
-        import lz4.frame
+    if op == _OP_METADATA:
+        name, p = _str(buf, o, end)
+        meta, _ = _strmap(buf, p, end)
+        return Metadata(name=name, metadata=meta)
+    if op == _OP_ATTACHMENT:
+        log_time, create_time = struct.unpack_from("<QQ", buf, o)
+        name, p = _str(buf, o + 16, end)
+        media_type, p = _str(buf, p, end)
+        (n,) = struct.unpack_from("<Q", buf, p)
+        if p + 8 + n + 4 != end:
+            raise _Bad("attachment of the wrong length")
+        payload = bytes(buf[p + 8 : p + 8 + n])
+        (crc,) = struct.unpack_from("<I", buf, p + 8 + n)
+        if crc and zlib.crc32(buf[o : p + 8 + n]) != crc:
+            raise _Bad("attachment CRC mismatch")
+        return Attachment(
+            log_time=log_time, create_time=create_time, name=name, media_type=media_type,
+            data=payload,
+        )
+    if op == _OP_HEADER:
+        profile, p = _str(buf, o, end)
+        library, _ = _str(buf, p, end)
+        return Header(profile=profile, library=library)
+    return None
 
-        records = lz4.frame.decompress(records)
-    elif compression != "":
-        raise ValueError(f"unknown chunk compression {compression!r}")
+
+def _chunk_records(data: bytes, o: int, end: int) -> tuple[bytes, int, int]:
+    """A chunk's records, decompressed and CRC-checked; with its log-time range."""
+    start_t, end_t, usize, crc = struct.unpack_from("<QQQI", data, o)
+    compression, p = _str(data, o + 28, end)
+    (n,) = struct.unpack_from("<Q", data, p)
+    if p + 8 + n != end:
+        raise _Bad("chunk of the wrong length")
+    records = data[p + 8 : end]
+    try:
+        if compression == "zstd":
+            records = zstandard.ZstdDecompressor().decompress(records, max_output_size=usize)
+        elif compression == "lz4":
+            import lz4.frame
+
+            records = lz4.frame.decompress(records)
+        elif compression != "":
+            raise _Bad(f"unknown chunk compression {compression!r}")
+    except zstandard.ZstdError as err:
+        raise _Bad(f"chunk does not decompress ({err})") from None
+    if len(records) != usize:
+        raise _Bad("chunk of the wrong decompressed size")
     if crc and zlib.crc32(records) != crc:
-        raise ValueError("chunk CRC mismatch")
-    out = []
-    o, end = 0, len(records)
-    unpack = struct.unpack_from
-    while o < end:
-        op = records[o]
-        (length,) = unpack("<Q", records, o + 1)
-        if op == 0x05:
-            channel_id, sequence, log_time, publish_time = unpack("<HIQQ", records, o + 9)
-            if wanted is None or channel_id in wanted:
-                data = records[o + 31 : o + 9 + length]
-                out.append(Message(channel_id, log_time, data, publish_time, sequence))
-        o += 9 + length
+        raise _Bad("chunk CRC mismatch")
+    return records, start_t, end_t
+
+
+def _chunk_length(data: bytes, pos: int) -> int | None:
+    """A chunk record's length as its own fields add it up (its record length may be the
+    damaged byte); None when they do not."""
+    try:
+        (k,) = struct.unpack_from("<I", data, pos + 9 + 28)
+        if data[pos + 9 + 32 : pos + 9 + 32 + k] not in _COMPRESSIONS:
+            return None
+        (m,) = struct.unpack_from("<Q", data, pos + 9 + 32 + k)
+    except struct.error:
+        return None
+    n = 32 + k + 8 + m
+    return n if pos + 9 + n <= len(data) else None
+
+
+def _repaired(raw: _RawLog, data: bytes, pos: int, length: int) -> int:
+    """The chunk at ``pos``'s length: ``length``, or the one its fields give when ``length``
+    cannot be right and theirs can (the next record starts there); noted in ``raw.damage``."""
+    n = _chunk_length(data, pos)
+    if n is None or n == length:
+        return length
+    end = pos + 9 + n
+    if end == len(data) or _plausible(data, end):
+        raw.damage.append(Damage(pos, 9 + n, "chunk length field wrong (repaired, nothing lost)"))
+        return n
+    return length
+
+
+def _read_chunk(raw: _RawLog, data: bytes, pos: int, length: int, wanted) -> None:
+    """The schemas, channels and messages of the chunk record at ``pos`` into ``raw``, all of
+    them or none (a damaged chunk is noted in ``raw.damage``). Messages are parsed with
+    ``struct`` on the decompressed records, about 20x faster than the generic reader (replay
+    reads 18,000 messages for 120 s); ``wanted(channel_id)`` says which to keep."""
+    o, end = pos + 9, pos + 9 + length
+    t0 = t1 = None
+    try:
+        t0, t1 = struct.unpack_from("<QQ", data, o)
+        records, t0, t1 = _chunk_records(data, o, end)
+        found: list = []
+        q, stop = 0, len(records)
+        unpack = struct.unpack_from
+        while q < stop:
+            if q + 9 > stop:
+                raise _Bad("record past the end of its chunk")
+            op, n = unpack("<BQ", records, q)
+            body, q = q + 9, q + 9 + n
+            if q > stop:
+                raise _Bad("record past the end of its chunk")
+            if op == _OP_MESSAGE:
+                (cid,) = unpack("<H", records, body)
+                if wanted(cid):
+                    found.append(_record(records, op, body, q))
+            elif op in (_OP_SCHEMA, _OP_CHANNEL):
+                found.append(_record(records, op, body, q))
+    except (_Bad, struct.error, UnicodeDecodeError) as err:
+        raw.damage.append(Damage(pos, 9 + length, str(err) or "chunk unreadable", t0, t1))
+        return
+    for rec in found:
+        if isinstance(rec, Message):
+            raw.messages.append(rec)
+        elif isinstance(rec, Schema):
+            raw.schemas.setdefault(rec.id, rec)
+        else:
+            raw.channels.setdefault(rec.id, rec)
+
+
+def _plausible(data: bytes, p: int) -> bool:
+    """Whether a record of a kind that follows chunks starts at ``p`` (after damage, the
+    walk looks for the next one): its structure must add up exactly."""
+    size = len(data)
+    if p + 9 > size:
+        return False
+    op, n = struct.unpack_from("<BQ", data, p)
+    o, end = p + 9, p + 9 + n
+    if end > size:
+        return False
+    try:
+        if op == _OP_CHUNK:
+            (k,) = struct.unpack_from("<I", data, o + 28)
+            if data[o + 32 : o + 32 + k] not in _COMPRESSIONS:
+                return False
+            (m,) = struct.unpack_from("<Q", data, o + 32 + k)
+            return o + 32 + k + 8 + m == end
+        if op == _OP_MESSAGE_INDEX:
+            (m,) = struct.unpack_from("<I", data, o + 2)
+            return n == 6 + m and m % 16 == 0
+        if op == _OP_METADATA:
+            _record(data, op, o, end)
+            _, q = _str(data, o, end)
+            (m,) = struct.unpack_from("<I", data, q)
+            return q + 4 + m == end
+        if op == _OP_DATA_END:
+            return n == 4
+    except (_Bad, struct.error, UnicodeDecodeError):
+        return False
+    return False
+
+
+def _resync(data: bytes, p: int) -> int | None:
+    """The offset of the next plausible record at or after ``p``; None if there is none."""
+    while True:
+        hits = [q for q in (data.find(bytes([op]), p) for op in (6, 7, 12, 15)) if q >= 0]
+        if not hits:
+            return None
+        q = min(hits)
+        if _plausible(data, q):
+            return q
+        p = q + 1
+
+
+def _read_records(raw: _RawLog, data: bytes, wanted) -> None:
+    """Every record in file order, by the records' own boundaries (a crashed file, or one
+    whose summary is unusable). A record that does not parse is skipped and noted; a broken
+    boundary (a length or opcode that cannot be) is skipped to the next plausible record.
+    The walk ends at the data section's end, or at the incomplete record a crash leaves
+    (``raw.truncated``)."""
+    size, pos = len(data), len(MCAP_MAGIC)
+    raw.truncated = True
+    while pos < size:
+        if pos + 9 > size:
+            return
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == _OP_CHUNK:
+            length = _repaired(raw, data, pos, length)
+        end = pos + 9 + length
+        if not 1 <= op <= 0x0F or end > size:
+            nxt = _resync(data, pos + 1)
+            if nxt is None:
+                return  # the incomplete last record of a crash, or damage up to it
+            raw.damage.append(Damage(pos, nxt - pos, "unreadable bytes"))
+            pos = nxt
+            continue
+        if op in (_OP_DATA_END, _OP_FOOTER):  # finished if the file ends as MCAP does
+            raw.truncated = data[-len(MCAP_MAGIC) :] != MCAP_MAGIC or size < pos + 2 * 9
+            return
+        if op == _OP_CHUNK:
+            _read_chunk(raw, data, pos, length, wanted)
+        elif op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_METADATA, _OP_ATTACHMENT):
+            try:
+                rec = _record(data, op, pos + 9, end)
+            except (_Bad, struct.error, UnicodeDecodeError) as err:
+                raw.damage.append(Damage(pos, 9 + length, str(err) or "record unreadable"))
+            else:
+                _keep(raw, rec, wanted)
+        pos = end
+
+
+def _keep(raw: _RawLog, rec, wanted) -> None:
+    if isinstance(rec, Header):
+        raw.header = raw.header or rec
+    elif isinstance(rec, Schema):
+        raw.schemas.setdefault(rec.id, rec)
+    elif isinstance(rec, Channel):
+        raw.channels.setdefault(rec.id, rec)
+    elif isinstance(rec, Message):
+        if wanted(rec.channel_id):
+            raw.messages.append(rec)
+    elif isinstance(rec, Metadata):
+        raw.metadata.append(rec)
+    elif isinstance(rec, Attachment):
+        raw.attachments.append(rec)
+
+
+@dataclass
+class _Summary:
+    chunks: list[tuple[int, int, int, int]]  # offset, length, log start, log end
+    records: list[int]  # offsets of indexed metadata and attachment records
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+
+
+def _read_summary(data: bytes) -> _Summary | None:
+    """The summary section of a finished file, CRC-checked; None when absent or damaged."""
+    size, tail = len(data), len(MCAP_MAGIC) + 9 + 20
+    if size < len(MCAP_MAGIC) + tail or data[-len(MCAP_MAGIC) :] != MCAP_MAGIC:
+        return None
+    footer = size - tail
+    op, n, start, _, crc = struct.unpack_from("<BQQQI", data, footer)
+    if op != _OP_FOOTER or n != 20 or not len(MCAP_MAGIC) <= start < footer:
+        return None
+    if crc and zlib.crc32(data[start : footer + 9 + 16]) != crc:
+        return None
+    out = _Summary([], [], {}, {})
+    pos = start
+    try:
+        while pos < footer:
+            op, length = struct.unpack_from("<BQ", data, pos)
+            o, end = pos + 9, pos + 9 + length
+            if end > footer:
+                return None
+            if op == _OP_CHUNK_INDEX:
+                t0, t1, offset, chunk_length = struct.unpack_from("<QQQQ", data, o)
+                out.chunks.append((offset, chunk_length, t0, t1))
+            elif op in (_OP_METADATA_INDEX, _OP_ATTACHMENT_INDEX):
+                out.records.append(struct.unpack_from("<Q", data, o)[0])
+            elif op == _OP_SCHEMA:
+                rec = _record(data, op, o, end)
+                out.schemas[rec.id] = rec
+            elif op == _OP_CHANNEL:
+                rec = _record(data, op, o, end)
+                out.channels[rec.id] = rec
+            pos = end
+    except (_Bad, struct.error, UnicodeDecodeError):
+        return None
     return out
 
 
-def _read_indexed(f: io.BufferedReader, topics: set[str] | None = None) -> _RawLog | None:
-    """The records of a finished file through its summary; None if it has none.
-
-    With ``topics``, only those topics' messages are kept."""
-    f.seek(-len(MCAP_MAGIC), io.SEEK_END)
-    if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-        return None
-    f.seek(0)
+def _read_indexed(raw: _RawLog, data: bytes, summary: _Summary, wanted) -> None:
+    """A finished file through its summary: each chunk and record at its indexed offset, so
+    a damaged one is skipped and the others are read."""
+    raw.schemas.update(summary.schemas)
+    raw.channels.update(summary.channels)
+    size = len(data)
     try:
-        reader = SeekingReader(f)
-        summary = reader.get_summary()
-        if summary is None:
-            return None
-        raw = _RawLog(
-            header=reader.get_header(),
-            schemas=dict(summary.schemas),
-            channels=dict(summary.channels),
-        )
-        wanted = None
-        if topics is not None:
-            wanted = {cid for cid, ch in raw.channels.items() if ch.topic in topics}
+        op, n = struct.unpack_from("<BQ", data, len(MCAP_MAGIC))
+        if op == _OP_HEADER:
+            raw.header = _record(data, op, len(MCAP_MAGIC) + 9, len(MCAP_MAGIC) + 9 + n)
+    except (_Bad, struct.error, UnicodeDecodeError):
+        raw.damage.append(Damage(len(MCAP_MAGIC), 0, "header record unreadable"))
+    for offset, length, t0, t1 in summary.chunks:
+        ok = offset + 9 <= size and data[offset] == _OP_CHUNK
+        n = struct.unpack_from("<Q", data, offset + 1)[0] if ok else 0
+        if ok and 9 + n != length:
+            n = _repaired(raw, data, offset, n)
+        if not ok or 9 + n != length or offset + length > size:
+            raw.damage.append(Damage(offset, length, "chunk record unreadable", t0, t1))
+            continue
+        _read_chunk(raw, data, offset, n, wanted)
+    for offset in summary.records:
         try:
-            for index in summary.chunk_indexes:
-                raw.messages.extend(_chunk_messages(f, index, wanted))
-        except (ValueError, struct.error, zstandard.ZstdError):
-            f.seek(0)  # anything unexpected: the generic reader, file order
-            raw.messages = [m for _, _, m in SeekingReader(f).iter_messages(log_time_order=False)]
-        raw.messages.sort(key=lambda m: m.log_time)  # stable: ties keep the file order
-        raw.metadata = list(reader.iter_metadata())
-        raw.attachments = list(reader.iter_attachments())
-    except Exception:  # noqa: BLE001 - any damage: read it linearly instead
-        return None
-    return raw
-
-
-def _read_linear(f: io.BufferedReader, size: int) -> _RawLog:
-    """Every complete record up to the first incomplete or damaged one."""
-    f.seek(0)
-    raw = _RawLog(truncated=True)
-    try:
-        for record in StreamReader(f, record_size_limit=size).records:
-            if isinstance(record, Header):
-                raw.header = record
-            elif isinstance(record, Schema):
-                raw.schemas[record.id] = record
-            elif isinstance(record, Channel):
-                raw.channels[record.id] = record
-            elif isinstance(record, Message):
-                raw.messages.append(record)
-            elif isinstance(record, Metadata):
-                raw.metadata.append(record)
-            elif isinstance(record, Attachment):
-                raw.attachments.append(record)
-        raw.truncated = False  # reached the footer: complete but without a usable summary
-    except Exception:  # noqa: BLE001 - the end of what was written before the crash
-        pass
-    raw.messages.sort(key=lambda m: m.log_time)
-    return raw
+            op, n = struct.unpack_from("<BQ", data, offset)
+            if op not in (_OP_METADATA, _OP_ATTACHMENT) or offset + 9 + n > size:
+                raise _Bad("not the indexed record")
+            rec = _record(data, op, offset + 9, offset + 9 + n)
+        except (_Bad, struct.error, UnicodeDecodeError) as err:
+            raw.damage.append(Damage(offset, 0, f"metadata or attachment unreadable ({err})"))
+            continue
+        _keep(raw, rec, wanted)
 
 
 def _read_raw(path: Path, topics: set[str] | None = None) -> _RawLog:
-    """The records of ``path``; :class:`LogFormatError` if it is no hitl_app session log."""
-    with open(path, "rb") as f:
-        size = f.seek(0, io.SEEK_END)
-        if size == 0:
-            raise LogFormatError(f"{path}: empty file, not an MCAP session log")
-        f.seek(0)
-        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
-        raw = _read_indexed(f, topics) if size > 2 * len(MCAP_MAGIC) else None
-        if raw is None:
-            raw = _read_linear(f, size)
+    """The records of ``path``; :class:`LogFormatError` if it is no hitl_app session log.
+
+    With ``topics``, only those topics' messages are kept. A finished file is read through
+    its summary's indexes; a crashed one, or one whose summary is damaged, by its records'
+    boundaries. Either way a damaged chunk (CRC mismatch, undecodable) or record is skipped
+    and noted in ``damage``, and everything else is read.
+    """
+    if path.is_dir():
+        raise LogFormatError(f"{path}: a directory, not a session log")
+    data = path.read_bytes()
+    if not data:
+        raise LogFormatError(f"{path}: empty file, not an MCAP session log")
+    if data[: len(MCAP_MAGIC)] != MCAP_MAGIC:
+        raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
+    raw = _RawLog()
+    keep: dict[int, bool] = {}
+
+    def wanted(cid: int) -> bool:
+        if topics is None:
+            return True
+        if cid not in keep:
+            ch = raw.channels.get(cid)
+            if ch is None:
+                return True  # not known yet (a crashed file): filtered when decoded
+            keep[cid] = ch.topic in topics
+        return keep[cid]
+
+    summary = _read_summary(data)
+    if summary is not None:
+        _read_indexed(raw, data, summary, wanted)
+    else:
+        _read_records(raw, data, wanted)
+    raw.messages.sort(key=lambda m: m.log_time)  # stable: ties keep the file order
     if raw.header is None:
         raise LogFormatError(f"{path}: MCAP file damaged before its header record")
     session = [m for m in raw.metadata if m.name == SESSION_METADATA]
@@ -379,6 +717,8 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
         if wanted is not None and channel is not None and channel.topic not in wanted:
             continue
         if channel is None:
+            if raw.damage:  # its channel record was in a damaged part: the message is lost
+                continue
             raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
         if channel.message_encoding != "json":
             raise LogFormatError(
@@ -396,6 +736,7 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
         schemas=schemas,
         end=dict(ends[-1].metadata) if ends else None,
         truncated=raw.truncated,
+        damage=list(raw.damage),
     )
 
 
@@ -405,8 +746,9 @@ def recover_session(path: str | Path) -> Path:
     The copy, ``NAME.recovered.mcap`` (``NAME.recovered-2.mcap``, ... if taken; never
     overwritten), holds every recoverable message byte for byte, the metadata, the config
     attachment and a ``hitl_app.session_end`` record with ``reason="recovered"`` and
-    ``recovered="true"``. A log that is complete (finished, with an end record) is returned
-    as is.
+    ``recovered="true"``; for a damaged log also ``damage`` (what was skipped) and
+    ``missing_ticks``. A log that is complete (finished, with an end record, undamaged) is
+    returned as is.
 
     Raises
     ------
@@ -416,7 +758,7 @@ def recover_session(path: str | Path) -> Path:
     path = Path(path)
     raw = _read_raw(path)
     ends = [m for m in raw.metadata if m.name == END_METADATA]
-    if ends and not raw.truncated:
+    if ends and not raw.truncated and not raw.damage:
         return path
     stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.name
     target = free_path(path.parent, f"{stem}.recovered", ".mcap")
@@ -451,9 +793,23 @@ def recover_session(path: str | Path) -> Path:
             if record.name == SESSION_METADATA:
                 origin = int(record.metadata.get("log_time_origin_ns", "0") or 0)
         previous = ends[-1].metadata.get("reason", "") if ends else ""
+        extra = {}
+        if raw.damage:
+            tick_ids = [cid for cid, c in raw.channels.items() if c.topic == TICK_TOPIC]
+            seen = []
+            for m in raw.messages:
+                if m.channel_id in tick_ids:
+                    with contextlib.suppress(ValueError, AttributeError):
+                        seen.append(json.loads(m.data).get("tick"))
+            missing = missing_ranges(seen, dict(ends[-1].metadata) if ends else None)
+            extra = {
+                "damage": describe_damage(raw.damage, missing),
+                "missing_ticks": format_ranges(missing, at_most=10**9),
+            }
         writer.add_metadata(
             END_METADATA,
             {
+                **extra,
                 "reason": "recovered" + (f" (ended: {previous})" if previous else " (crashed)"),
                 "recovered": "true",
                 "source": path.name,

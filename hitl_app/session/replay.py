@@ -8,6 +8,12 @@ estimates exactly (``max_abs_diff == 0``). With overrides (``--set
 controller.forgetting=0.99``, another adaptation period, ...) it answers what-if questions on
 the same data: the adaptations then run when due and take effect at the next tick. The states
 stay the logged ones: a replay re-analyses the session, it does not re-simulate the participant.
+
+A damaged log (:attr:`SessionData.damage <hitl_app.session.logfile.SessionData.damage>`)
+lacks the ticks of its damaged chunks: the replay goes on after each gap with the ticks that
+follow (``missing`` names the gaps; an adaptation due in a gap takes effect at the first tick
+after it). The estimator then sees fewer samples than the session did, so the re-run is
+exact up to the first gap and ``max_abs_diff`` covers those ticks only.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ import numpy as np
 
 from hitl_app.config import SessionConfig, apply_overrides, validate_config
 from hitl_app.errors import ConfigError, LogFormatError
-from hitl_app.session.logfile import SessionData, read_session
+from hitl_app.session.logfile import SessionData, missing_ranges, read_session
 from hitl_app.sim.controller import Adaptation, SharedController
 
 #: The channels a replay reads (the others are not decoded).
@@ -45,13 +51,17 @@ class ReplayResult:
     adaptations: list[Adaptation] = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
     timing: dict = field(default_factory=dict)
+    tick: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # the ticks replayed
+    missing: list[tuple[int, int]] = field(default_factory=list)  # gaps (first, last)
+    damage: str = ""  # what the reader skipped (one line), "" for an intact log
 
     @property
     def max_abs_diff(self) -> float:
-        """Largest |re-run - logged| over the estimates of every tick."""
-        if not len(self.K_h_hat):
-            return 0.0
-        return float(np.max(np.abs(self.K_h_hat - self.K_h_hat_logged)))
+        """Largest |re-run - logged| over the estimates of every tick before the first gap
+        (all of them for an intact log)."""
+        rows = self.tick < self.missing[0][0] if self.missing else slice(None)
+        diff = np.abs(self.K_h_hat[rows] - self.K_h_hat_logged[rows])
+        return float(np.max(diff)) if diff.size else 0.0
 
     def summary(self) -> dict:
         cfg = self.config
@@ -70,6 +80,9 @@ class ReplayResult:
             "ticks": self.ticks,
             "duration_s": self.ticks * cfg.dt,
             "crashed": self.crashed,
+            "damaged": bool(self.damage),
+            "damage": self.damage,
+            "missing_ticks": [list(r) for r in self.missing],
             "faithful": self.faithful,
             "max_abs_diff": self.max_abs_diff,
             "rmse": rmse(d_m),
@@ -126,16 +139,23 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     state_idx = _ticks_of(data, "/plant/state")
     control_idx = _ticks_of(data, "/control")
     est_idx = _ticks_of(data, "/estimate")
-    n_ticks = 0
-    while n_ticks in state_idx and n_ticks in control_idx and n_ticks in est_idx:
-        n_ticks += 1
+    ticks = np.array(
+        sorted(k for k in state_idx if k >= 0 and k in control_idx and k in est_idx), int
+    )
+    missing = missing_ranges(ticks.tolist(), data.end) if len(ticks) or data.end else []
+    if not data.damaged:  # an intact log: the ticks up to the first one not whole
+        whole = int(np.argmax(ticks != np.arange(len(ticks)))) if len(ticks) else 0
+        if len(ticks) and ticks[whole] == whole:
+            whole = len(ticks)
+        ticks, missing = ticks[:whole], []
+    n_ticks = len(ticks)
     S, C, E = data.messages["/plant/state"], data.messages["/control"], data.messages["/estimate"]
     n = len(config.game.A)
-    x = np.array([S[state_idx[k]]["x"] for k in range(n_ticks)], float).reshape(n_ticks, n)
-    u_h = np.array([C[control_idx[k]]["u_h"] for k in range(n_ticks)], float)
-    u_a = np.array([C[control_idx[k]]["u_a"] for k in range(n_ticks)], float)
-    end_stop = [bool(C[control_idx[k]].get("end_stop", False)) for k in range(n_ticks)]
-    K_logged = np.array([E[est_idx[k]]["K_h_hat"] for k in range(n_ticks)], float)
+    x = np.array([S[state_idx[k]]["x"] for k in ticks], float).reshape(n_ticks, n)
+    u_h = np.array([C[control_idx[k]]["u_h"] for k in ticks], float)
+    u_a = np.array([C[control_idx[k]]["u_a"] for k in ticks], float)
+    end_stop = [bool(C[control_idx[k]].get("end_stop", False)) for k in ticks]
+    K_logged = np.array([E[est_idx[k]]["K_h_hat"] for k in ticks], float)
     K_logged = K_logged.reshape(n_ticks, n)
 
     true_cost = None
@@ -159,31 +179,32 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     K_a = np.empty((n_ticks, n))
     adaptations: list[Adaptation] = []
     dt = config.dt
-    for k in range(n_ticks):
+    for i, k in enumerate(ticks.tolist()):
         t = k * dt
-        for result in pending.pop(k, []):
-            adaptations.append(controller.apply(result, k))
-        K_a[k] = controller.K_a[0]
+        for due in sorted(d for d in pending if d <= k):  # due now, or in a gap before
+            for result in pending.pop(due):
+                adaptations.append(controller.apply(result, k))
+        K_a[i] = controller.K_a[0]
         if faithful and controller.mode != "oracle":
             # the estimates the session made, then its adaptations at their logged ticks
-            controller.observe(x[k], float(u_h[k]), float(u_a[k]), end_stop=end_stop[k])
+            controller.observe(x[i], float(u_h[i]), float(u_a[i]), end_stop=end_stop[i])
             if k in starts:
                 result = controller.problem.run(controller.job(k, t))
                 pending.setdefault(starts[k], []).append(result)
         else:
             step = controller.step(
-                k, t, x[k], float(u_h[k]), end_stop=end_stop[k], adapt=not faithful, eig=False
+                k, t, x[i], float(u_h[i]), end_stop=end_stop[i], adapt=not faithful, eig=False
             )
             if step.adaptation is not None:
                 adaptations.append(step.adaptation)
-        K_hat[k] = controller.rls.K[0]
+        K_hat[i] = controller.rls.K[0]
     return ReplayResult(
         path=Path(path),
         config=config,
         faithful=faithful,
         ticks=n_ticks,
         crashed=data.crashed,
-        t=np.arange(n_ticks) * dt,
+        t=ticks * dt,
         x=x,
         u_h=u_h,
         u_a=u_a,
@@ -193,4 +214,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
         adaptations=adaptations,
         metadata=dict(data.metadata),
         timing=_timing_summary(data),
+        tick=ticks,
+        missing=missing,
+        damage=data.describe_damage(),
     )

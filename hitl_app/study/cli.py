@@ -128,18 +128,23 @@ def cmd_study_status(args) -> int:
 
     study = _study(args)
     folder = study_folder(study, args.sessions)
-    state = scan_study(study, folder, warn=True)
+    state = scan_study(study, folder, warn=True, check=True)
     print(f"{study.id}: {folder}, {len(state.logs)} logs")
     for pid in state.participants():
         plan = state.plan_of(pid)
         done = state.done_numbers(pid)
         crashed = sum(e.crashed for e in state.entries(pid))
+        damaged = [e for e in state.entries(pid) if e.damage]
         status = "complete" if plan.complete(state) else "in progress"
         print(
             f"  {pid:<10} row {plan.row} {' -> '.join(plan.order):<28}"
             f" {len(done)}/{len(plan.trials)} trials, {status}"
-            f"{f', {crashed} crashed log(s)' if crashed else ''}{', pilot' if plan.pilot else ''}"
+            f"{f', {crashed} crashed log(s)' if crashed else ''}"
+            f"{f', {len(damaged)} damaged log(s)' if damaged else ''}"
+            f"{', pilot' if plan.pilot else ''}"
         )
+        for e in damaged:
+            print(f"    damaged: {e.path.name}: {e.damage}")
     done, busy = state.row_counts()
     print(f"  rows: completed {done}, in progress {busy} (pilots not counted)")
     return 0

@@ -9,8 +9,11 @@ otherwise decompresses the chunks and JSON-decodes only the messages of the requ
 (message records of other channels are skipped by their channel id, never decoded). The
 protocol's folder scan asks for no topic; the summary asks for five.
 
-Anything this reader does not expect (an unknown compression, a damaged chunk) falls back to
-:func:`read_session`, so the result is always the one the reference reader gives.
+Anything this reader does not expect (an unknown compression, a chunk whose CRC fails, a
+walk that does not reach the data section's end of a finished file) falls back to
+:func:`read_session`, so the result is always the one the reference reader gives: a damaged
+chunk is skipped and named in ``damage``, the rest is read. Without topics the chunks are not
+read, so their damage is not seen (``damage`` stays empty); the end record is found either way.
 The layout is described in :mod:`hitl_app.session.log`.
 """
 
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +30,14 @@ from typing import Any
 import zstandard
 
 from hitl_app.errors import LogFormatError
-from hitl_app.session.log import CONFIG_ATTACHMENT, END_METADATA, LAYOUT_NAME, SESSION_METADATA
-from hitl_app.session.logfile import MCAP_MAGIC, read_session
+from hitl_app.session.log import (
+    CONFIG_ATTACHMENT,
+    END_METADATA,
+    LAYOUT_NAME,
+    SESSION_METADATA,
+    TICK_TOPIC,
+)
+from hitl_app.session.logfile import MCAP_MAGIC, Damage, missing_ranges, read_session
 
 _U8_U64 = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
@@ -53,6 +63,9 @@ class LogScan:
         The logged session config (``config.json``), {} if not asked for or lost.
     messages
         Topic -> decoded messages (dicts with ``t`` in s), for the requested topics only.
+    damage
+        The damaged parts skipped (:class:`~hitl_app.session.logfile.Damage`); only seen
+        when topics were read.
     """
 
     path: Path
@@ -60,6 +73,18 @@ class LogScan:
     end: dict[str, str] | None
     config: dict[str, Any] = field(default_factory=dict)
     messages: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    damage: list[Damage] = field(default_factory=list)
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self.damage)
+
+    @property
+    def missing_ticks(self) -> list[tuple[int, int]]:
+        """Ticks missing from ``/plant/state`` when it was read and the log is damaged."""
+        if not self.damage or TICK_TOPIC not in self.messages:
+            return []
+        return missing_ranges((m.get("tick") for m in self.messages[TICK_TOPIC]), self.end)
 
     @property
     def crashed(self) -> bool:
@@ -147,6 +172,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         messages: dict[str, list[bytes]] = {t: [] for t in topics}
         dctx = zstandard.ZstdDecompressor()
         pos = 8
+        clean = False  # the walk reached the data section's end
         while pos + 9 <= size:
             if data is not None:
                 op, length = _U8_U64.unpack_from(data, pos)
@@ -157,8 +183,11 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
             nxt = body + length
             if nxt > size:
                 break  # the incomplete record a crash leaves
+            if not 1 <= op <= OP_DATA_END:
+                raise _Fallback("a record of no kind: damage")
             pos = nxt
             if op == OP_DATA_END:
+                clean = True
                 break
             if op == OP_METADATA or (op == OP_ATTACHMENT and want_config):
                 if data is not None:
@@ -184,7 +213,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                         except ValueError:
                             config = {}
             elif op == OP_CHUNK and data is not None:
-                _, _, usize, _ = _CHUNK.unpack_from(data, body)
+                _, _, usize, crc = _CHUNK.unpack_from(data, body)
                 compression, p = _string(data, body + 28)
                 (n,) = _U64.unpack_from(data, p)
                 raw = memoryview(data)[p + 8 : p + 8 + n]
@@ -194,6 +223,8 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                     records = raw
                 else:
                     raise _Fallback(f"compression {compression!r}")
+                if len(records) != usize or (crc and zlib.crc32(records) != crc):
+                    raise _Fallback("a damaged chunk")
                 _scan_records(records, 0, len(records), topics, channels, wanted, messages)
             elif op == OP_CHANNEL and data is not None:
                 cid, _ = struct.unpack_from("<HH", data, body)
@@ -203,6 +234,8 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                     wanted[cid] = topic
             elif op == OP_MESSAGE and data is not None:
                 _scan_records(data, body - 9, nxt, topics, channels, wanted, messages)
+        if not clean and (topics or _ends_as_mcap(f, size)):
+            raise _Fallback("the records' walk did not reach the end of the data")
     decoded = {t: _decode(raw) for t, raw in messages.items()}
     if meta is None:
         raise LogFormatError(
@@ -212,6 +245,11 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
     if not meta.get("layout", "").startswith(LAYOUT_NAME + "/"):
         raise LogFormatError(f"{path}: unknown log layout {meta.get('layout', '')!r}")
     return LogScan(path, meta, end, config, decoded)
+
+
+def _ends_as_mcap(f, size: int) -> bool:
+    f.seek(max(0, size - len(MCAP_MAGIC)))
+    return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
 
 
 def scan_log(path: str | Path, topics: Iterable[str] = (), *, config: bool = False) -> LogScan:
@@ -246,4 +284,5 @@ def scan_log(path: str | Path, topics: Iterable[str] = (), *, config: bool = Fal
             data.end,
             data.config if config else {},
             {t: data.messages.get(t, []) for t in wanted},
+            list(data.damage),
         )

@@ -39,7 +39,8 @@ from typing import Literal
 
 from hitl_app.config import ScenarioConfig, SessionConfig
 from hitl_app.errors import ConfigError, LogFormatError
-from hitl_app.session.log import sanitize_id
+from hitl_app.session.log import TICK_TOPIC, sanitize_id
+from hitl_app.session.logfile import describe_damage
 from hitl_app.study.config import StudyConfig, trial_config
 from hitl_app.study.logscan import LogScan, scan_log
 
@@ -309,6 +310,7 @@ class LogEntry:
     pilot: bool
     completed: bool
     crashed: bool
+    damage: str = ""  # a damaged log's one line (what was skipped, ticks missing), if checked
 
 
 @dataclass
@@ -406,14 +408,23 @@ def entry_of(scan: LogScan) -> LogEntry:
         m.get("pilot") == "true",
         scan.completed,
         scan.crashed,
+        describe_damage(scan.damage, scan.missing_ticks),
     )
 
 
-def scan_study(study: StudyConfig, folder: str | Path, *, warn: bool = False) -> StudyState:
+def scan_study(
+    study: StudyConfig, folder: str | Path, *, warn: bool = False, check: bool = False
+) -> StudyState:
     """Read the metadata of every ``*.mcap`` in ``folder`` (chunks skipped: fast).
 
     Logs of another study, recovered copies and files that are no session log go to
-    ``foreign`` (with a one-line reason; printed on stderr when ``warn``).
+    ``foreign`` (with a one-line reason; printed on stderr when ``warn``). With ``check``
+    every chunk is read and CRC-checked too, so that damaged logs are named
+    (:attr:`LogEntry.damage`).
+
+    A damaged trial (its log readable, some chunks lost) counts as its end record says: a
+    completed one is done and not run again; ``study summary`` keeps it too, flagged, with
+    its measures over the ticks read.
     """
     folder = Path(folder)
     state = StudyState(study, folder)
@@ -421,7 +432,7 @@ def scan_study(study: StudyConfig, folder: str | Path, *, warn: bool = False) ->
         return state
     for path in sorted(folder.glob("*.mcap")):
         try:
-            scan = scan_log(path)
+            scan = scan_log(path, [TICK_TOPIC] if check else ())
         except (LogFormatError, OSError) as err:
             state.foreign.append((path, str(err)))
             continue

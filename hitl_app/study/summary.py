@@ -78,6 +78,8 @@ COLUMNS = (
     "compute_p99_ms",
     "overruns",
     "crashed",
+    "damaged",
+    "missing_ticks",
     "end_reason",
     "log",
 )
@@ -186,6 +188,8 @@ def trial_row(scan: LogScan) -> dict[str, Any]:
         "compute_p99_ms": comp99,
         "overruns": overruns,
         "crashed": scan.crashed,
+        "damaged": scan.damaged,
+        "missing_ticks": sum(b - a + 1 for a, b in scan.missing_ticks),
         "end_reason": "" if scan.end is None else scan.end.get("reason", ""),
         "log": scan.path.name,
     }
@@ -517,6 +521,7 @@ def summarize_study(
     st["study"] = rows[0]["study"]
     st["logs"] = len(rows)
     st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
+    st["damaged_logs"] = [r["log"] for r in rows if r["damaged"]]
     st["skipped_files"] = skipped
     summary = StudySummary(folder, rows, st, skipped)
     (folder / "trials.csv").write_text(trials_csv(rows))
@@ -532,7 +537,8 @@ def format_stats(st: dict[str, Any]) -> str:
     a, b = st["compare"]
     lines = [
         f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
-        f" {len(st.get('crashed_logs', []))} crashed; {len(st['participants'])} pairs"
+        f" {len(st.get('crashed_logs', []))} crashed, {len(st.get('damaged_logs', []))} damaged;"
+        f" {len(st['participants'])} pairs"
         f" ({a} - {b}), {len(st['excluded'])} excluded"
     ]
     for e in st["excluded"]:
