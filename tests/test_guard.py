@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import time
 
 import pytest
 import viser
@@ -162,3 +163,88 @@ def test_serve_warns_when_it_binds_beyond_localhost():
     assert len(lan) == 1 and "participant" in lan[0] and "beyond this machine" in lan[0]
     both = exposure_warnings(ServeOptions(host="192.168.1.20", console_host="0.0.0.0"))
     assert len(both) == 2 and "console" in both[1]
+
+
+# --------------------------------------------------------------------------- hostile values
+def _gui_update(uuid: str, value) -> bytes:
+    import msgspec
+
+    return msgspec.msgpack.encode(
+        {"type": "GuiUpdateMessage", "uuid": uuid, "updates": {"value": value}}
+    )
+
+
+def _camera() -> bytes:
+    """What a browser sends first (viser counts a client as connected from then on)."""
+    import msgspec
+
+    return msgspec.msgpack.encode(
+        {
+            "type": "ViewerCameraMessage",
+            "wxyz": [1.0, 0.0, 0.0, 0.0],
+            "position": [0.0, 0.0, 5.0],
+            "fov": 1.0,
+            "near": 0.01,
+            "far": 100.0,
+            "image_height": 600,
+            "image_width": 800,
+            "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0],
+        }
+    )
+
+
+@pytest.mark.parametrize("field", ["trial", "trials", "duration"])
+def test_a_huge_number_from_a_browser_locks_nobody_out(app, field):
+    """What typing 100000000000000000000 into "of N" sends (a JS number: a float64)."""
+    from hitl_app.gui.experimenter import MAX_DURATION_S, MAX_TRIALS
+
+    c = app.console
+    handle = getattr(c, field)
+    port = c.server.get_port()
+    url, own = f"ws://127.0.0.1:{port}/{app.tokens['console']}", f"http://127.0.0.1:{port}"
+
+    async def backlog(ws) -> bytes:  # viser's frames: a 16-byte header, then zstd
+        import zstandard
+
+        got = b""
+        while b"ReplayDoneMessage" not in got:
+            frame = await asyncio.wait_for(ws.recv(), 5)
+            got += zstandard.ZstdDecompressor().decompress(frame[16:], max_output_size=1 << 26)
+        return got
+
+    async def main():
+        async with websockets.connect(url, origin=own, subprotocols=PROTO) as ws:
+            await backlog(ws)
+            await ws.send(_camera())
+            await asyncio.sleep(0.3)
+            await ws.send(_gui_update(handle._impl.uuid, 1e20))
+            await asyncio.sleep(0.5)
+        # every console (a new one, and the one that sent it, reloaded) still gets the form
+        async with websockets.connect(url, origin=own, subprotocols=PROTO) as ws:
+            return await backlog(ws)
+
+    assert b"ReplayDoneMessage" in asyncio.run(main())
+    st = c.settings()
+    assert st.trial <= MAX_TRIALS and st.trials <= MAX_TRIALS
+    assert st.duration_s is None or st.duration_s <= MAX_DURATION_S
+    deadline = time.monotonic() + 5
+    top = MAX_DURATION_S if field == "duration" else MAX_TRIALS
+    while handle.value != top and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert handle.value == top  # clamped to the field's maximum, shown to everyone
+    handle.value = 1.0 if field != "duration" else 120.0
+
+
+def test_an_empty_participant_id_is_refused_not_replaced(app):
+    field = app.console.participant
+    before = field.value
+    field.value = "   "
+    try:
+        st = app.console.settings()
+    finally:
+        field.value = before
+    assert st.participant == ""  # not silently "P00"
+    app.call(lambda: app.start(st))
+    time.sleep(0.3)
+    assert app.session is None and not app.busy

@@ -370,6 +370,9 @@ class ServeApp:
         if self.busy:
             self.ui(self.console.set_state, "A session or break is running: abort it first.")
             return
+        if not st.participant:
+            self.ui(self.console.set_state, "Cannot start: the participant id is empty.")
+            return
         try:
             cfg = self._config_for(st)
         except (HitlError, ValueError, OSError) as err:

@@ -44,6 +44,11 @@ from hitl_app.study.config import study_names
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
 
 PLOT_WINDOW_S = 30.0
+# every numeric field has bounds, checked here (a browser can send anything): viser keeps an
+# int field's value as a Python int and cannot serialise one beyond 64 bits, which locked
+# every console out ("Connecting…"); the fields hold floats, clamped when read
+MAX_DURATION_S = 4 * 3600.0
+MAX_TRIALS = 1000
 _COLOURS = ("#4c9be8", "#e8834c", "#5ac86e", "#c85ab4", "#e8d44c", "#8c8c8c")
 
 
@@ -158,6 +163,19 @@ PLOTS: dict[str, tuple[list[str], list[str]]] = {
 }
 
 
+def bounded(value: object, lo: float, hi: float, fallback):
+    """``value`` as a float within ``[lo, hi]``; ``fallback`` when it is no finite number."""
+    if isinstance(value, bool):
+        return fallback
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError):
+        return fallback
+    if not math.isfinite(v):
+        return fallback
+    return min(max(v, lo), hi)
+
+
 class ExperimenterConsole:
     """Widgets of the console and their refresh (see the module docstring).
 
@@ -211,7 +229,11 @@ class ExperimenterConsole:
                 "Condition", ("adaptive", "fixed"), initial_value=defaults.get("mode", "adaptive")
             )
             self.duration = gui.add_number(
-                "Duration (s)", float(defaults.get("duration_s", 120.0)), min=1.0, step=1.0
+                "Duration (s)",
+                bounded(defaults.get("duration_s", 120.0), 1.0, MAX_DURATION_S, 120.0),
+                min=1.0,
+                max=MAX_DURATION_S,
+                step=1.0,
             )
             self.device = gui.add_dropdown(
                 "Input device",
@@ -222,8 +244,8 @@ class ExperimenterConsole:
                 "Who steers", ("person", "simulated (pilot)"), initial_value="person"
             )
             self.block = gui.add_dropdown("Block", ("practice", "trial"), initial_value="trial")
-            self.trial = gui.add_number("Trial n", 1, min=1, step=1)
-            self.trials = gui.add_number("of N", 1, min=1, step=1)
+            self.trial = gui.add_number("Trial n", 1.0, min=1.0, max=float(MAX_TRIALS), step=1.0)
+            self.trials = gui.add_number("of N", 1.0, min=1.0, max=float(MAX_TRIALS), step=1.0)
             self.start_btn = gui.add_button("Start", color="green")
             self.pause_btn = gui.add_button("Pause")
             self.resume_btn = gui.add_button("Resume")
@@ -272,19 +294,18 @@ class ExperimenterConsole:
     # ------------------------------------------------------------------ intents
     def settings(self) -> SessionSettings:
         """The form's values (read on any thread)."""
-        dur = float(self.duration.value)
         return SessionSettings(
-            participant=str(self.participant.value).strip() or "P00",
+            participant=str(self.participant.value).strip(),  # empty: Start refuses it
             study=str(self.study.value).strip() or "adhoc",
             preset=str(self.preset.value),
             scenario=str(self.scenario.value),
             condition=str(self.condition.value),
-            duration_s=dur if math.isfinite(dur) and dur > 0 else None,
+            duration_s=bounded(self.duration.value, 1.0, MAX_DURATION_S, None),
             device=str(self.device.value),
             simulated=str(self.who.value).startswith("simulated"),
             block=str(self.block.value),
-            trial=max(int(self.trial.value), 1),
-            trials=max(int(self.trials.value), 1),
+            trial=int(bounded(self.trial.value, 1, MAX_TRIALS, 1)),
+            trials=int(bounded(self.trials.value, 1, MAX_TRIALS, 1)),
         )
 
     def study_request(self) -> StudyRequest:
@@ -300,6 +321,19 @@ class ExperimenterConsole:
 
     def _wire(self) -> None:
         a, post = self.actions, self.post
+
+        def clamp(handle, lo: float, hi: float, fallback: float, whole: bool):
+            def _(_) -> None:  # show what will be used (the field's bounds, a whole number)
+                v = bounded(handle.value, lo, hi, fallback)
+                v = float(round(v)) if whole else v
+                if v != handle.value:
+                    handle.value = v
+
+            handle.on_update(_)
+
+        clamp(self.duration, 1.0, MAX_DURATION_S, 120.0, False)
+        clamp(self.trial, 1.0, MAX_TRIALS, 1.0, True)
+        clamp(self.trials, 1.0, MAX_TRIALS, 1.0, True)
 
         def start(_) -> None:
             st = self.settings()
