@@ -349,10 +349,50 @@ def build_parser() -> argparse.ArgumentParser:
 EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_register_session_commands]
 
 
+def check_args(args) -> None:
+    """The flags every command shares, checked before anything starts (one line each, exit
+    2): durations, ports, hosts, seeds and the sessions folder."""
+    import math
+    import os
+
+    from hitl_app.config import MAX_DURATION_S
+
+    d = getattr(args, "duration", None)
+    if d is not None and not (math.isfinite(d) and 0 < d <= MAX_DURATION_S):
+        raise HitlError(f"--duration {d:g} is not a duration: use more than 0 s, at most 4 h")
+    seed = getattr(args, "seed", None)
+    if seed is not None and seed < 0:
+        raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    if hasattr(args, "console_host"):  # serve: its three servers
+        from hitl_app.gui.guard import check_address
+
+        for host, port in (
+            ("host", "port"),
+            ("host", "page_port"),
+            ("console_host", "console_port"),
+        ):
+            check_address(
+                getattr(args, host),
+                getattr(args, port),
+                host_flag="--" + host.replace("_", "-"),
+                port_flag="--" + port.replace("_", "-"),
+            )
+    sessions = getattr(args, "sessions", None)
+    if isinstance(sessions, Path):
+        folder = sessions
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        if not folder.is_dir():
+            raise HitlError(f"--sessions {sessions}: {folder} is a file, not a folder")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise HitlError(f"--sessions {sessions}: {folder} is not writable")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_args(args)
         return int(args.func(args) or 0)
     except HitlError as err:
         msg = str(err).strip().replace("\n", "; ")
@@ -360,6 +400,10 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except FileNotFoundError as err:
         print(f"hitl-app {args.command}: error: {err.filename}: no such file", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as err:  # a full disk, a read-only folder, no permission: the one line
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"hitl-app {args.command}: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:
         return 0

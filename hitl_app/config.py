@@ -26,9 +26,19 @@ NonNegFloat = Annotated[float, Field(ge=0)]
 
 
 class StrictModel(BaseModel):
-    """Base of every config model: unknown keys are errors, values are immutable."""
+    """Base of every config model: unknown keys are errors, values are immutable, and no
+    number is NaN or infinite (a run would die at tick 0, leaving a log replay refuses)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+#: Bounds a session can keep: the loop holds 25 Hz with a wide margin (compute p99 about
+#: 5 ms when adapting every tick), 100 Hz is the most asked of it; four hours a run.
+MAX_RATE_HZ = 100.0
+MIN_RATE_HZ = 1.0
+MAX_DURATION_S = 4 * 3600.0
+MAX_LAPS = 100
+MAX_SPEED_MPS = 50.0
 
 
 # --------------------------------------------------------------------------- the game
@@ -337,11 +347,13 @@ class ScenarioConfig(StrictModel):
     reference beside it (a road-side edge to follow)."""
 
     name: str = Field(default="paper", description="scenario name")
-    duration_s: PositiveFloat = Field(default=120.0, description="length of a run, s")
-    laps: Annotated[int, Field(ge=1)] = Field(
+    duration_s: Annotated[float, Field(gt=0, le=MAX_DURATION_S)] = Field(
+        default=120.0, description="length of a run, s (at most 4 h)"
+    )
+    laps: Annotated[int, Field(ge=1, le=MAX_LAPS)] = Field(
         default=2, description="times the track is driven within duration_s"
     )
-    speed_mps: PositiveFloat = Field(
+    speed_mps: Annotated[float, Field(gt=0, le=MAX_SPEED_MPS)] = Field(
         default=0.9,
         description="vehicle speed, m/s; the model's A[1][2] (lateral rate per heading error)",
     )
@@ -432,7 +444,9 @@ class LiveConfig(StrictModel):
 class SessionConfig(StrictModel):
     """Everything a session (simulated or live) needs; dumped into its log."""
 
-    rate_hz: PositiveFloat = Field(default=25.0, description="loop and discretisation rate, Hz")
+    rate_hz: Annotated[float, Field(ge=MIN_RATE_HZ, le=MAX_RATE_HZ)] = Field(
+        default=25.0, description="loop and discretisation rate, Hz (1 to 100: what the loop keeps)"
+    )
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every random draw")
     game: GameConfig = GameConfig()
     human: HumanConfig = HumanConfig()
@@ -496,12 +510,22 @@ def load_preset(name: str) -> SessionConfig:
     return validate_config(_read_toml(text, f"preset {name}"), source=f"preset {name}")
 
 
+def read_text(p: Path) -> str:
+    """A config file's text; :class:`ConfigError` (one line) when it cannot be read as text."""
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p}: not a text file (byte {err.start} is not UTF-8)") from None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot be read: {err.strerror or err}") from None
+
+
 def load_config(path: str | Path) -> SessionConfig:
     """A session config from a TOML or JSON file."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such config file")
-    text = p.read_text()
+    text = read_text(p)
     if p.suffix == ".json":
         try:
             data = json.loads(text)

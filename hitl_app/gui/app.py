@@ -56,7 +56,14 @@ from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
 from hitl_app.gui.gamepad import SideServer, static_dir
-from hitl_app.gui.guard import Guard, guard_viser, is_local, new_token, role_of_client
+from hitl_app.gui.guard import (
+    Guard,
+    check_address,
+    guard_viser,
+    is_local,
+    new_token,
+    role_of_client,
+)
 from hitl_app.gui.participant import WAITING, ParticipantView
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
@@ -107,6 +114,12 @@ class ServeApp:
 
     def __init__(self, opts: ServeOptions) -> None:
         static_dir()  # fail early with a clear message
+        for host, port, flags in (
+            (opts.host, opts.port, ("--host", "--port")),
+            (opts.host, opts.page_port, ("--host", "--page-port")),
+            (opts.console_host, opts.console_port, ("--console-host", "--console-port")),
+        ):  # viser waits forever for a port it cannot bind: refuse at once instead
+            check_address(host, port, host_flag=flags[0], port_flag=flags[1])
         self.opts = opts
         self.base = opts.config if opts.config is not None else load_preset(opts.preset)
         self.study: StudyConfig | None = resolve_study(opts.study)  # --study NAME_OR_PATH

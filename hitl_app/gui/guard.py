@@ -43,6 +43,7 @@ from hitl_app.errors import HitlError
 
 __all__ = [
     "Guard",
+    "check_address",
     "Verdict",
     "allowed_hosts",
     "guard_viser",
@@ -67,6 +68,30 @@ def is_local(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def check_address(host: str, port: int, *, host_flag: str, port_flag: str) -> None:
+    """:class:`HitlError` (one line) unless ``host:port`` can be served: a port in 0..65535
+    (0: any free one) and a host name that resolves to an address of this machine."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise HitlError(f"{port_flag} {port!r} is not a port: use 1 to 65535 (0: any free one)")
+    try:
+        infos = socket.getaddrinfo(
+            host or None, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )
+    except (socket.gaierror, UnicodeError, ValueError) as err:
+        why = err.strerror if isinstance(err, socket.gaierror) and err.strerror else err
+        raise HitlError(f"{host_flag} {host!r} does not resolve: {why}") from None
+    last: OSError | None = None
+    for family, kind, proto, _, addr in infos:
+        try:
+            with socket.socket(family, kind, proto) as probe:
+                probe.bind((addr[0], 0, *addr[2:]))
+            return
+        except OSError as err:
+            last = err
+    reason = last.strerror if last is not None and last.strerror else last
+    raise HitlError(f"{host_flag} {host!r} is not an address of this machine: {reason}")
 
 
 def _is_ip_literal(name: str) -> bool:

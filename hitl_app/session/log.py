@@ -39,6 +39,7 @@ The fields dict and its values are handed over: do not mutate them after the cal
 from __future__ import annotations
 
 import atexit
+import contextlib
 import json
 import math
 import os
@@ -563,8 +564,16 @@ class SessionLogWriter:
             for topic, schema in channels.items():
                 self._register(topic, schema)
             self._sync()
-        except BaseException:
-            self._file.close()
+        except BaseException as err:
+            with contextlib.suppress(OSError):  # a full disk fails this flush too
+                self._file.close()
+            # the session never started: an empty file (a full disk at open) holds nothing,
+            # do not leave it for the folder scans to trip over; a partial one is kept
+            with contextlib.suppress(OSError):
+                if self.path.stat().st_size == 0:
+                    self.path.unlink()
+            if isinstance(err, OSError) and not err.filename:
+                raise OSError(err.errno, err.strerror, str(self.path)) from None
             raise
         self._thread = threading.Thread(target=self._run, name="session-log", daemon=True)
         self._thread.start()
@@ -748,7 +757,10 @@ class SessionLogWriter:
                         self._finish(reason=a, ticks=b)
                     except Exception as err:  # noqa: BLE001 - reported to the caller
                         self._report(err)
-                self._file.close()
+                try:
+                    self._file.close()  # on a full disk this flush fails too
+                except OSError as err:
+                    self._report(err)
                 return
             if broken:
                 continue

@@ -288,9 +288,7 @@ def _record(buf, op: int, o: int, end: int):
         topic, p = _str(buf, o + 4, end)
         encoding, p = _str(buf, p, end)
         meta, _ = _strmap(buf, p, end)
-        return Channel(
-            id=cid, schema_id=sid, topic=topic, message_encoding=encoding, metadata=meta
-        )
+        return Channel(id=cid, schema_id=sid, topic=topic, message_encoding=encoding, metadata=meta)
     if op == _OP_METADATA:
         name, p = _str(buf, o, end)
         meta, _ = _strmap(buf, p, end)
@@ -307,7 +305,10 @@ def _record(buf, op: int, o: int, end: int):
         if crc and zlib.crc32(buf[o : p + 8 + n]) != crc:
             raise _Bad("attachment CRC mismatch")
         return Attachment(
-            log_time=log_time, create_time=create_time, name=name, media_type=media_type,
+            log_time=log_time,
+            create_time=create_time,
+            name=name,
+            media_type=media_type,
             data=payload,
         )
     if op == _OP_HEADER:
@@ -762,6 +763,18 @@ def recover_session(path: str | Path) -> Path:
         return path
     stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.name
     target = free_path(path.parent, f"{stem}.recovered", ".mcap")
+    try:
+        _write_copy(target, path, raw, ends)
+    except OSError as err:  # a full disk: no empty or partial copy is left
+        target.unlink(missing_ok=True)
+        raise OSError(err.errno, err.strerror, str(target)) from None
+    except BaseException:  # an interrupt: the same
+        target.unlink(missing_ok=True)
+        raise
+    return target
+
+
+def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) -> None:
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
         assert raw.header is not None  # checked by _read_raw
@@ -819,4 +832,3 @@ def recover_session(path: str | Path) -> Path:
             },
         )
         writer.finish()
-    return target

@@ -72,6 +72,9 @@ __all__ = [
 TickFn = Callable[[int, float], None]
 """``tick(k, t_sched) -> None``: grid index and scheduled time (s) of the tick."""
 
+#: The loop lets the event loop run at least this often, whatever the rate (s).
+YIELD_EVERY_S = 0.05
+
 
 # --------------------------------------------------------------------------- clocks
 @runtime_checkable
@@ -498,7 +501,13 @@ class FixedRateLoop:
         if max_ticks == 0:
             self.stop_reason = "max_ticks"
             return
+        yielded = t0
         while True:
+            if now_fn() - yielded > YIELD_EVERY_S:
+                # a rate the loop cannot keep (or a final wait that never sleeps on the event
+                # loop) must not starve it: signal handlers and stop() run there
+                await asyncio.sleep(0)
+                yielded = now_fn()
             self._k_next = k
             if self._stop_requested:
                 self.stop_reason = "stopped"

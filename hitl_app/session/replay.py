@@ -10,9 +10,10 @@ the same data: the adaptations then run when due and take effect at the next tic
 stay the logged ones: a replay re-analyses the session, it does not re-simulate the participant.
 
 A damaged log (:attr:`SessionData.damage <hitl_app.session.logfile.SessionData.damage>`)
-lacks the ticks of its damaged chunks: the replay goes on after each gap with the ticks that
-follow (``missing`` names the gaps; an adaptation due in a gap takes effect at the first tick
-after it). The estimator then sees fewer samples than the session did, so the re-run is
+lacks the ticks of its damaged chunks, and a tick whose logged value was dropped as
+non-finite lacks that value: the replay goes on after each gap with the ticks that follow
+(``missing`` names the gaps; an adaptation due in a gap takes effect at the first tick after
+it). The estimator then sees fewer samples than the session did, so the re-run is
 exact up to the first gap and ``max_abs_diff`` covers those ticks only.
 """
 
@@ -98,8 +99,12 @@ class ReplayResult:
         return out
 
 
-def _ticks_of(data: SessionData, topic: str) -> dict[int, int]:
-    return {int(m["tick"]): i for i, m in enumerate(data.messages.get(topic, []))}
+def _ticks_of(msgs: list[dict]) -> dict[int, int]:
+    return {
+        int(m["tick"]): i
+        for i, m in enumerate(msgs)
+        if isinstance(m.get("tick"), int) and not isinstance(m.get("tick"), bool)
+    }
 
 
 def _timing_summary(data: SessionData) -> dict:
@@ -136,21 +141,36 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     config = apply_overrides(config, list(overrides))
     faithful = not overrides
 
-    state_idx = _ticks_of(data, "/plant/state")
-    control_idx = _ticks_of(data, "/control")
-    est_idx = _ticks_of(data, "/estimate")
-    ticks = np.array(
-        sorted(k for k in state_idx if k >= 0 and k in control_idx and k in est_idx), int
-    )
-    missing = missing_ranges(ticks.tolist(), data.end) if len(ticks) or data.end else []
-    if not data.damaged:  # an intact log: the ticks up to the first one not whole
-        whole = int(np.argmax(ticks != np.arange(len(ticks)))) if len(ticks) else 0
-        if len(ticks) and ticks[whole] == whole:
-            whole = len(ticks)
-        ticks, missing = ticks[:whole], []
-    n_ticks = len(ticks)
-    S, C, E = data.messages["/plant/state"], data.messages["/control"], data.messages["/estimate"]
+    S = data.messages.get("/plant/state", [])
+    C = data.messages.get("/control", [])
+    E = data.messages.get("/estimate", [])
+    state_idx = _ticks_of(S)
+    control_idx = _ticks_of(C)
+    est_idx = _ticks_of(E)
     n = len(config.game.A)
+
+    def whole(k: int) -> bool:  # every value a tick needs is there (none dropped as non-finite)
+        x = S[state_idx[k]].get("x")
+        c, e = C[control_idx[k]], E[est_idx[k]]
+        return (
+            isinstance(x, list)
+            and len(x) == n
+            and all(isinstance(c.get(f), int | float) for f in ("u_h", "u_a"))
+            and isinstance(e.get("K_h_hat"), list)
+            and len(e["K_h_hat"]) == n
+        )
+
+    ticks = np.array(
+        sorted(k for k in state_idx if k >= 0 and k in control_idx and k in est_idx and whole(k)),
+        int,
+    )
+    if not len(ticks):
+        raise LogFormatError(
+            f"{path}: no whole tick in the log (it ended or was cut within its first"
+            " chunk, or every tick lacks a value): nothing to replay"
+        )
+    missing = missing_ranges(ticks.tolist(), data.end if data.damaged else None)
+    n_ticks = len(ticks)
     x = np.array([S[state_idx[k]]["x"] for k in ticks], float).reshape(n_ticks, n)
     u_h = np.array([C[control_idx[k]]["u_h"] for k in ticks], float)
     u_a = np.array([C[control_idx[k]]["u_a"] for k in ticks], float)

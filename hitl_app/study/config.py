@@ -61,6 +61,7 @@ from hitl_app.config import (
     participant_model,
     participant_model_names,
     preset_names,
+    read_text,
 )
 from hitl_app.errors import ConfigError
 
@@ -447,7 +448,7 @@ def read_data(path: str | Path) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"{p}: no such file")
-    text = p.read_text()
+    text = read_text(p)
     try:
         data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
