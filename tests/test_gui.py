@@ -124,9 +124,9 @@ def test_keyboard_is_direction_times_step():
     hub = InputHub(InputConfig(device="keyboard", keyboard_step=0.7, u_max=5.0))
     hub.push(-1, "keyboard")
     assert hub.read(1e9).u_h == pytest.approx(-0.7)
-    hub.push(40, "keyboard")
+    hub.push(40, "keyboard")  # beyond the keys' full scale (1): no more than a held key
     s = hub.read(1e9)
-    assert s.u_h == 5.0 and "clamped" in s.flags
+    assert s.u_h == pytest.approx(0.7) and "clamped" in s.flags
 
 
 # --------------------------------------------------------------------------- side server

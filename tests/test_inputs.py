@@ -126,7 +126,7 @@ def test_latest_value_default_clock_stamps_pushes() -> None:
 
 
 def test_latest_value_thread_pushes() -> None:
-    src = LatestValueInput(u_max=10.0)
+    src = LatestValueInput(u_max=10.0, full_scale=10.0)  # device ids 0-3 as values
     n_threads, n_push = 4, 2000
     stop = threading.Event()
     seen: list[InputSample] = []
@@ -215,3 +215,16 @@ def test_bad_settings_raise() -> None:
         LatestValueInput(stale_after_s=0.0)
     with pytest.raises(TypeError):
         PolicyInput(3.0)  # type: ignore[arg-type]
+
+
+def test_a_value_beyond_the_full_scale_gives_no_more_than_the_full_scale() -> None:
+    """A browser can send a gamepad axis of 1e308: no real axis reads more than 1."""
+    src = LatestValueInput(gain=2.0, u_max=5.0, full_scale=1.0)
+    src.push(1e308, "gamepad", 0.0)
+    s = src.read(0.0, X)
+    assert s.u_h == 2.0 and "clamped" in s.flags  # gain x full scale, not u_max
+    src.push(-3.0, "gamepad", 0.0)
+    assert src.read(0.0, X).u_h == -2.0
+    src.push(0.5, "gamepad", 0.0)
+    s = src.read(0.0, X)
+    assert s.u_h == 1.0 and "clamped" not in s.flags

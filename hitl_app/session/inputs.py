@@ -19,7 +19,8 @@ Flags (strings in ``InputSample.flags``):
 ``invalid``    a non-numeric value (str, None, bool, ...) arrived since the last read and
                was dropped
 ``deadzone``   the raw value lay inside the dead zone and gave 0
-``clamped``    the shaped value exceeded ``u_max`` and was clamped to ``[-u_max, u_max]``
+``clamped``    the raw value lay beyond the device's full scale (clamped to it: no real axis
+               gives more), or the shaped value exceeded ``u_max`` (clamped to it)
 ``ended``      a scripted sequence is past its end (value held or zero)
 ``before``     a scripted sequence has not started yet (neutral)
 =============  ===========================================================================
@@ -28,9 +29,10 @@ Shaping of a raw device value :math:`v` (:func:`shape_input`), dead zone :math:`
 full scale :math:`F`, gain :math:`g`:
 
 .. math:: u = \\operatorname{clip}\\Big(g\\,\\operatorname{sign}(v)\\,
-          \\max(|v| - d, 0)\\,\\frac{F}{F - d},\\ -u_{max},\\ u_{max}\\Big)
+          \\max(\\min(|v|, F) - d, 0)\\,\\frac{F}{F - d},\\ -u_{max},\\ u_{max}\\Big)
 
-so the dead zone has no step at its edge and :math:`\\pm F` still maps to :math:`\\pm g F`.
+so the dead zone has no step at its edge, :math:`\\pm F` still maps to :math:`\\pm g F`, and
+nothing beyond the device's full scale (a browser can send ``1e308``) gives more.
 """
 
 from __future__ import annotations
@@ -159,6 +161,9 @@ def shape_input(
         The shaped value and its flags (``deadzone``, ``clamped``).
     """
     a = abs(v)
+    beyond = a > full_scale
+    if beyond:  # no real device reads more than its full scale
+        a = full_scale
     if a <= dead_zone:
         if dead_zone > 0.0:
             return 0.0, frozenset({"deadzone"})
@@ -167,7 +172,7 @@ def shape_input(
     u = gain * math.copysign(mag, v)
     if u_max is not None and abs(u) > u_max:
         return math.copysign(u_max, u), frozenset({"clamped"})
-    return u, _EMPTY
+    return u, frozenset({"clamped"}) if beyond else _EMPTY
 
 
 # --------------------------------------------------------------------------- scripted
