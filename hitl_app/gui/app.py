@@ -279,6 +279,8 @@ class ServeApp:
             on_disconnect=self._socket_disconnect,
             on_message=self._socket_message,
             on_malformed=self._socket_malformed,
+            listens=self.presence.is_participant_socket,
+            on_flood=self._socket_flood,
         )
         page_port = await self.side.start(o.host, o.page_port)
         shown = "localhost" if o.host in ("127.0.0.1", "localhost") else o.host
@@ -799,6 +801,14 @@ class ServeApp:
         elif ("socket", cid) not in self._ignored:
             self._ignored.add(("socket", cid))
             self.note(f"{device} input from watcher socket {cid} ignored")
+
+    def _socket_flood(self, cid: int, dropped: int, received: int) -> None:
+        role = "participant" if self.presence.is_participant_socket(cid) else "watcher"
+        self.note(
+            f"wrapper page: socket {cid} ({role}) sent {received} messages in a second:"
+            f" {dropped} dropped unread (the latest kept)",
+            level="warning",
+        )
 
     def _socket_malformed(self, cid: int, why: str) -> None:
         self.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")

@@ -36,6 +36,7 @@ kind) closes that socket only, with code 1008 and the reason; the server runs on
 
 from __future__ import annotations
 
+import asyncio
 import http
 import json
 import mimetypes
@@ -57,6 +58,13 @@ from hitl_app.gui.guard import Guard
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
 
 MAX_MESSAGE = 4096
+#: Messages a socket may send per second (the page sends about 50: a gamepad poll every
+#: 20 ms, plus keys and visibility); beyond it the latest is kept and the rest dropped.
+RATE_PER_S = 100.0
+BURST = 50
+#: A watcher's socket that sends more than this many messages in a second is closed.
+WATCHER_CLOSE_PER_S = 10 * RATE_PER_S
+YIELD_EVERY = 8
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
 TYPES = ("hello", "gamepad", "keys", "visibility")
@@ -113,6 +121,72 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     return msg
 
 
+class _Inbox:
+    """One socket's messages: a token bucket of :data:`RATE_PER_S`; beyond it, the latest
+    message waits (unparsed) for the next token and older ones are dropped, so a flood costs
+    one parse per token, never a queue. A watcher's messages are counted, not parsed."""
+
+    def __init__(self, side: SideServer, cid: int, conn: ServerConnection) -> None:
+        self.side, self.cid, self.conn = side, cid, conn
+        self.tokens = float(BURST)
+        self.t_fill = time.perf_counter()
+        self.pending: tuple[str | bytes, float] | None = None
+        self.timer: asyncio.TimerHandle | None = None
+        self.window_start = self.t_fill
+        self.received = self.dropped = 0
+        self.open = True
+
+    def _refill(self, now: float) -> None:
+        self.tokens = min(float(BURST), self.tokens + (now - self.t_fill) * RATE_PER_S)
+        self.t_fill = now
+
+    def _account(self, now: float) -> None:
+        if now - self.window_start >= 1.0:
+            if self.dropped:
+                self.side.flood_drops += self.dropped
+                self.side.on_flood(self.cid, self.dropped, self.received)
+            self.window_start, self.received, self.dropped = now, 0, 0
+
+    def receive(self, text: str | bytes, now: float) -> bool:
+        """One message arrived; False when the socket is to be closed."""
+        self._account(now)
+        self.received += 1
+        if not self.side.listens(self.cid):  # a watcher: nothing it says is read
+            self.dropped += 1
+            if self.received > WATCHER_CLOSE_PER_S:
+                self.side._spawn(self.conn.close(1008, "too many messages"))
+                return False
+            return True
+        self._refill(now)
+        if self.tokens >= 1.0 and self.pending is None:
+            self.tokens -= 1.0
+            return self.side._deliver(self.cid, self.conn, text, now)
+        if self.pending is not None:
+            self.dropped += 1  # the one waiting is older: the newest is kept
+        self.pending = (text, now)
+        if self.timer is None:
+            wait = max(0.0, (1.0 - self.tokens) / RATE_PER_S)
+            self.timer = asyncio.get_running_loop().call_later(wait, self._flush)
+        return True
+
+    def _flush(self) -> None:
+        self.timer = None
+        if self.pending is None or not self.open:
+            return
+        now = time.perf_counter()
+        self._refill(now)
+        text, t_rx = self.pending
+        self.pending = None
+        self.tokens = max(0.0, self.tokens - 1.0)
+        self.side._deliver(self.cid, self.conn, text, t_rx)
+
+    def close(self) -> None:
+        self.open = False
+        if self.timer is not None:
+            self.timer.cancel()
+        self._account(float("inf"))
+
+
 class SideServer:
     """HTTP for ``static/`` plus the ``/ws`` websocket, on the running asyncio loop.
 
@@ -134,6 +208,12 @@ class SideServer:
         The static folder (default :func:`static_dir`).
     view_path : str, optional
         The participant view's path (its token), for ``/config.json``.
+    listens : callable (cid) -> bool, optional
+        Whether the messages of socket ``cid`` are read at all (a watcher's are not: they
+        are counted and dropped unparsed).
+    on_flood : callable (cid, dropped, received) -> None, optional
+        Once a second while socket ``cid`` sends more than :data:`RATE_PER_S` messages a
+        second: how many it sent and how many were dropped (the latest is kept).
     """
 
     def __init__(
@@ -147,11 +227,15 @@ class SideServer:
         on_malformed: Callable[[int, str], None],
         root: Path | None = None,
         view_path: str = "/",
+        listens: Callable[[int], bool] = lambda cid: True,
+        on_flood: Callable[[int, int, int], None] = lambda cid, dropped, received: None,
     ) -> None:
         self.root = root if root is not None else static_dir()
         self._viser_port = viser_port
         self.guard = guard
         self.view_path = view_path
+        self.listens = listens
+        self.on_flood = on_flood
         # accepted handshakes -> the role of their token
         self._roles: weakref.WeakKeyDictionary[ServerConnection, str] = weakref.WeakKeyDictionary()
         self.on_connect = on_connect
@@ -162,9 +246,11 @@ class SideServer:
         self.port: int | None = None
         self.host: str | None = None
         self._next_id = 1
+        self._tasks: set[asyncio.Future] = set()
         self.connections: dict[int, ServerConnection] = {}
         self.refused = 0
         self.malformed = 0
+        self.flood_drops = 0
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self, host: str, port: int, *, tries: int = 20) -> int:
@@ -259,22 +345,40 @@ class SideServer:
         self._next_id += 1
         self.connections[cid] = conn
         self.on_connect(cid, self._roles.pop(conn, ""))
+        inbox = _Inbox(self, cid, conn)
+        n = 0
         try:
             async for text in conn:
-                t_rx = time.perf_counter()
-                try:
-                    msg = parse_message(text)
-                except MalformedMessage as err:
-                    self.malformed += 1
-                    self.on_malformed(cid, str(err))
-                    await conn.close(1008, str(err)[:100])
+                n += 1
+                if n % YIELD_EVERY == 0:
+                    # frames already buffered come without a pause: let the other sockets
+                    # (the participant's) and the app's loop have their turn
+                    await asyncio.sleep(0)
+                if not inbox.receive(text, time.perf_counter()):
                     break
-                self.on_message(cid, msg, t_rx)
         except ConnectionClosed:
             pass
         finally:
+            inbox.close()
             self.connections.pop(cid, None)
             self.on_disconnect(cid)
+
+    def _deliver(self, cid: int, conn: ServerConnection, text: str | bytes, t_rx: float) -> bool:
+        """Parse and hand on one message; False (and the socket closing) if malformed."""
+        try:
+            msg = parse_message(text)
+        except MalformedMessage as err:
+            self.malformed += 1
+            self.on_malformed(cid, str(err))
+            self._spawn(conn.close(1008, str(err)[:100]))
+            return False
+        self.on_message(cid, msg, t_rx)
+        return True
+
+    def _spawn(self, coro) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     async def send_all(self, message: dict) -> None:
         """Send a JSON message to every page."""
