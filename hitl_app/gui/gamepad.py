@@ -147,27 +147,24 @@ class _Inbox:
                 self.side.on_flood(self.cid, self.dropped, self.received)
             self.window_start, self.received, self.dropped = now, 0, 0
 
-    def receive(self, text: str | bytes, now: float) -> bool:
-        """One message arrived; False when the socket is to be closed."""
+    def receive(self, text: str | bytes, now: float) -> str | None:
+        """One message arrived; the reason to close the socket, or None."""
         self._account(now)
         self.received += 1
         if not self.side.listens(self.cid):  # a watcher: nothing it says is read
             self.dropped += 1
-            if self.received > WATCHER_CLOSE_PER_S:
-                self.side._spawn(self.conn.close(1008, "too many messages"))
-                return False
-            return True
+            return "too many messages" if self.received > WATCHER_CLOSE_PER_S else None
         self._refill(now)
         if self.tokens >= 1.0 and self.pending is None:
             self.tokens -= 1.0
-            return self.side._deliver(self.cid, self.conn, text, now)
+            return self.side._deliver(self.cid, text, now)
         if self.pending is not None:
             self.dropped += 1  # the one waiting is older: the newest is kept
         self.pending = (text, now)
         if self.timer is None:
             wait = max(0.0, (1.0 - self.tokens) / RATE_PER_S)
             self.timer = asyncio.get_running_loop().call_later(wait, self._flush)
-        return True
+        return None
 
     def _flush(self) -> None:
         self.timer = None
@@ -178,7 +175,9 @@ class _Inbox:
         text, t_rx = self.pending
         self.pending = None
         self.tokens = max(0.0, self.tokens - 1.0)
-        self.side._deliver(self.cid, self.conn, text, t_rx)
+        refusal = self.side._deliver(self.cid, text, t_rx)
+        if refusal is not None:
+            self.side._spawn(self.conn.close(1008, refusal[:100]))
 
     def close(self) -> None:
         self.open = False
@@ -354,7 +353,9 @@ class SideServer:
                     # frames already buffered come without a pause: let the other sockets
                     # (the participant's) and the app's loop have their turn
                     await asyncio.sleep(0)
-                if not inbox.receive(text, time.perf_counter()):
+                refusal = inbox.receive(text, time.perf_counter())
+                if refusal is not None:
+                    await conn.close(1008, refusal[:100])
                     break
         except ConnectionClosed:
             pass
@@ -363,17 +364,16 @@ class SideServer:
             self.connections.pop(cid, None)
             self.on_disconnect(cid)
 
-    def _deliver(self, cid: int, conn: ServerConnection, text: str | bytes, t_rx: float) -> bool:
-        """Parse and hand on one message; False (and the socket closing) if malformed."""
+    def _deliver(self, cid: int, text: str | bytes, t_rx: float) -> str | None:
+        """Parse and hand on one message; the reason to close the socket if malformed."""
         try:
             msg = parse_message(text)
         except MalformedMessage as err:
             self.malformed += 1
             self.on_malformed(cid, str(err))
-            self._spawn(conn.close(1008, str(err)[:100]))
-            return False
+            return str(err)
         self.on_message(cid, msg, t_rx)
-        return True
+        return None
 
     def _spawn(self, coro) -> None:
         task = asyncio.ensure_future(coro)
