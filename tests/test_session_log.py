@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -233,7 +234,14 @@ def test_an_existing_file_is_never_overwritten(tmp_path: Path) -> None:
         tmp_path / "new", study="my study", participant="../../etc/P 1", session=1,
         condition="ä/b",
     )
-    assert odd.parent == tmp_path / "new" and odd.name == "my-study_etc-P-1_1_b.mcap"
+    assert odd.parent == tmp_path / "new"
+    assert re.fullmatch(r"my-study-[0-9a-f]{6}_etc-P-1-[0-9a-f]{6}_1_b-[0-9a-f]{6}\.mcap", odd.name)
+    # ids that differ only in punctuation keep distinct names; a safe id stays as it is
+    stems = {
+        session_log_path(tmp_path, study="s", participant=p, session=1, condition="c").name
+        for p in ("P 01", "P.01", "P-01", "P/01")
+    }
+    assert len(stems) == 4 and "s_P-01_1_c.mcap" in stems
     with pytest.raises(SessionLogError, match="participant"):
         session_log_path(tmp_path, study="s", participant="///", session=1, condition="c")
 

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -334,12 +335,19 @@ _MAX_ID = 64
 def sanitize_id(value: object, *, name: str) -> str:
     """``value`` as a file-name part: runs of characters outside ``[A-Za-z0-9_-]`` become ``-``.
 
-    Raises :class:`SessionLogError` naming ``name`` when nothing usable is left.
+    An id that had to change gets ``-`` and 6 hex digits of a hash of the id as typed, so that
+    ids differing only in punctuation (``P 01``, ``P.01``, ``P-01``) keep distinct names;
+    an id that is already safe stays as it is. Raises :class:`SessionLogError` naming
+    ``name`` when nothing usable is left.
     """
-    text = _UNSAFE.sub("-", str(value)).strip("-")[:_MAX_ID]
+    raw = str(value)
+    text = _UNSAFE.sub("-", raw).strip("-")
     if not text:
         raise SessionLogError(f"{name} {value!r} has no character usable in a file name")
-    return text
+    if text == raw and len(text) <= _MAX_ID:
+        return text
+    digest = hashlib.sha256(raw.encode("utf-8", "surrogatepass")).hexdigest()[:6]
+    return f"{text[: _MAX_ID - 7]}-{digest}"
 
 
 def session_log_path(
