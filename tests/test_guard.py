@@ -9,6 +9,7 @@ a DNS-rebinding ``Host``. The browser version (a real cross-origin page in Chrom
 from __future__ import annotations
 
 import asyncio
+import os
 import socket
 import time
 
@@ -248,3 +249,15 @@ def test_an_empty_participant_id_is_refused_not_replaced(app):
     app.call(lambda: app.start(st))
     time.sleep(0.3)
     assert app.session is None and not app.busy
+
+
+def test_two_serves_on_one_sessions_folder_warn(tmp_path):
+    first = ServeApp(ServeOptions(sessions_dir=tmp_path, port=0, console_port=0, page_port=0))
+    second = ServeApp(ServeOptions(sessions_dir=tmp_path, port=0, console_port=0, page_port=0))
+    assert first.shared_folder is None
+    assert second.shared_folder and "another hitl-app serve" in second.shared_folder
+    assert str(os.getpid()) in second.shared_folder
+    assert any("another hitl-app serve" in n for n in second.notes)
+    first._folder_lock.close()  # the first one ends: the next one is alone
+    third = ServeApp(ServeOptions(sessions_dir=tmp_path, port=0, console_port=0, page_port=0))
+    assert third.shared_folder is None

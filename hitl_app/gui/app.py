@@ -125,6 +125,8 @@ class ServeApp:
         self.study: StudyConfig | None = resolve_study(opts.study)  # --study NAME_OR_PATH
         self.sessions_dir = Path(opts.sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        # another serve on this folder: a warning (printed, and in the console's notes)
+        self.shared_folder, self._folder_lock = _hold_folder(self.sessions_dir)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.host: SessionProcess | None = None if opts.in_process else SessionProcess()
         self.session: Served | None = None
@@ -132,6 +134,8 @@ class ServeApp:
         self.phase = "idle"  # idle, countdown, running, ended, break
         self.results: list[SessionResult] = []
         self.notes: deque[str] = deque(maxlen=8)
+        if self.shared_folder:
+            self.notes.append("warning: " + self.shared_folder)
         self.urls: dict[str, str] = {}
         # the secrets in the printed URLs (hitl_app.gui.guard): the console's, the
         # participant's (view and wrapper page) and a watcher's (view only)
@@ -962,6 +966,36 @@ class ServeApp:
         return asyncio.run_coroutine_threadsafe(wrap(), self.loop).result(timeout)
 
 
+LOCK_NAME = ".hitl-serve.lock"
+
+
+def _hold_folder(folder: Path):
+    """Take ``folder``'s serve lock (an advisory ``flock``, released when the process ends,
+    even by kill -9). Returns (warning or None, the open lock file)."""
+    import fcntl
+    import os
+
+    path = folder / LOCK_NAME
+    f = open(path, "a+")  # noqa: SIM115 - held for the life of the app
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip() or "?"
+        return (
+            f"another hitl-app serve (pid {who}) uses the sessions folder {folder.resolve()}:"
+            " two servers can assign the same participant or condition order; stop one",
+            f,
+        )
+    except OSError:
+        return None, f
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return None, f
+
+
 def _shown(v: object) -> str:
     """A device value from a browser, for the console: a finite number, or "bad"."""
     if isinstance(v, bool) or not isinstance(v, int | float):
@@ -1017,7 +1051,10 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
             echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")
-            for w in exposure_warnings(opts):
+            for w in [
+                *exposure_warnings(opts),
+                *([app.shared_folder] if app.shared_folder else []),
+            ]:
                 print(f"warning: {w}", file=sys.stderr, flush=True)
             if app.study is not None:
                 folder = app.sessions_dir.resolve() / app.study.id
