@@ -299,3 +299,25 @@ def test_console_shows_any_browser_value_without_failing():
     assert [_shown(v) for v in (0.25, -1, 10**400, float("nan"), True, "x", None, [1])] == [
         "+0.25", "-1.00", "bad", "bad", "bad", "bad", "bad", "bad",
     ]  # fmt: skip
+
+
+def test_a_big_study_plans_in_linear_time_and_absurd_sizes_are_refused(tmp_path):
+    import time
+
+    big = TINY_STUDY.replace(
+        "duration_s = 3.0\nlaps = 1", "duration_s = 3.0\nlaps = 1\ntrials = 249"
+    )
+    big = big.replace("[breaks]\n", '[breaks]\nbetween = "trials"\n')
+    assert big != TINY_STUDY
+    path = tmp_path / "big.toml"
+    path.write_text(big)
+    t0 = time.perf_counter()
+    r = StudyRunner.assign(StudyRequest(str(path), simulated=True), tmp_path / "s")
+    text = r.markdown()
+    took = time.perf_counter() - t0
+    assert len(r.plan.trials) == 499 and len(r.plan.steps) > 990
+    assert text.count("\n") > 990 and "Trial 498 of 498" in text
+    assert took < 2.0, took  # it was cubic: minutes for a study this size
+    path.write_text(big.replace("trials = 249", "trials = 250"))
+    with pytest.raises(ConfigError, match="at most 500 per participant"):
+        StudyRunner.assign(StudyRequest(str(path), simulated=True), tmp_path / "s")

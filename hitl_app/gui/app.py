@@ -148,6 +148,7 @@ class ServeApp:
         self.device = "none"  # the running session's input device, as the pages know it
         self._tasks: set[asyncio.Task] = set()
         self._opening = False  # a session is being created (off the loop)
+        self._assigning = False  # a study participant is being assigned (off the loop)
         self._opening_task: asyncio.Task | None = None
         self._grace: asyncio.TimerHandle | None = None
         self._paused_for_away = False
@@ -213,7 +214,7 @@ class ServeApp:
     @property
     def busy(self) -> bool:
         """A session is being created or running, or a study break is."""
-        return self._opening or self.active or self.in_break
+        return self._opening or self._assigning or self.active or self.in_break
 
     # ------------------------------------------------------------------ servers
     async def _start_servers(self) -> None:
@@ -549,15 +550,23 @@ class ServeApp:
             self.ui(self.console.set_study_plan, r.markdown(self.step))
 
     def study_assign(self, req: StudyRequest) -> None:
-        """Open the study, assign or resume the participant and show the plan (on the loop)."""
+        """Open the study, assign or resume the participant and show the plan: the folder's
+        scan and the plan run off the loop (a big study must not stall pages and sockets)."""
         if self.busy:
             self._study_says("A session or break is running: abort it first.")
             return
+        self._assigning = True
+        self._spawn(self._assign(req))
+
+    async def _assign(self, req: StudyRequest) -> None:
         try:
-            runner = StudyRunner.assign(req, self.sessions_dir)
+            runner = await asyncio.to_thread(StudyRunner.assign, req, self.sessions_dir)
+            text = await asyncio.to_thread(runner.markdown, None)
         except (HitlError, ValueError, OSError) as err:
             self._study_says(f"Cannot assign: {err}")
             return
+        finally:
+            self._assigning = False
         self.runner, self.step = runner, None
         plan = runner.plan
         self.ui(self.console.set_study_participant, plan.participant)
@@ -568,7 +577,7 @@ class ServeApp:
             + (f"next: **{runner.label(nxt)}**." if nxt else "nothing left to run.")
         )
         self.note(f"study {runner.study.id}: participant {plan.participant} {what}")
-        self._show_plan()
+        self.ui(self.console.set_study_plan, text)
 
     def study_auto(self, on: bool) -> None:
         """The auto-advance box changed (unchecked: the current step is the last)."""

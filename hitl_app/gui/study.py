@@ -79,6 +79,7 @@ class StudyRunner:
     state: StudyState
     simulated: bool = False
     held: set[int] = field(default_factory=set)  # indices of breaks held (or ended) here
+    _numbers: dict[int, tuple[int, int]] | None = field(default=None, repr=False)
 
     @classmethod
     def assign(cls, req: StudyRequest, sessions_root: str | Path) -> StudyRunner:
@@ -117,11 +118,21 @@ class StudyRunner:
         """What the participant page shows: ``Practice``, ``Trial n of N`` or ``Break``."""
         if step.kind == "break":
             return "Break"
-        same = [s for s in self.plan.steps if s.kind == step.kind]
-        n = next(i for i, s in enumerate(same) if s.index == step.index) + 1
+        n, total = self._numbering()[step.index]
         if step.kind == "practice":
-            return "Practice" if len(same) == 1 else f"Practice {n} of {len(same)}"
-        return f"Trial {n} of {len(same)}"
+            return "Practice" if total == 1 else f"Practice {n} of {total}"
+        return f"Trial {n} of {total}"
+
+    def _numbering(self) -> dict[int, tuple[int, int]]:
+        """Step index -> (n, N) among the steps of its kind (built once: the plan is fixed)."""
+        if self._numbers is None:
+            counts: dict[str, int] = {}
+            seen: dict[int, tuple[str, int]] = {}
+            for s in self.plan.steps:
+                counts[s.kind] = counts.get(s.kind, 0) + 1
+                seen[s.index] = (s.kind, counts[s.kind])
+            self._numbers = {i: (n, counts[kind]) for i, (kind, n) in seen.items()}
+        return self._numbers
 
     def session_args(self, step: Step) -> tuple[SessionConfig, dict]:
         """The step's session config and the ids of its log (:meth:`ParticipantPlan.log_ids`),
@@ -132,23 +143,35 @@ class StudyRunner:
         return cfg, {"sessions_dir": self.folder, **ids}
 
     # ------------------------------------------------------------------ display
-    def status(self, step: Step) -> str:
+    def status(self, step: Step, *, _pending=None, _logs=None) -> str:
         """``done``, ``pending``, ``redo`` (earlier logs, none completed), ``held``, ``passed``."""
         if step.kind == "break":
             if step.index in self.held:
                 return "held"
-            return "pending" if step in self.plan.pending(self.state) else "passed"
-        entries = [e for e in self.state.entries(self.plan.participant) if e.number == step.number]
+            pending = _pending if _pending is not None else self._pending_indices()
+            return "pending" if step.index in pending else "passed"
+        logs = _logs if _logs is not None else self._logs_by_number()
+        entries = logs.get(step.number, [])
         if any(e.completed for e in entries):
             return "done"
         return "redo" if entries else "pending"
+
+    def _pending_indices(self) -> set[int]:
+        return {s.index for s in self.plan.pending(self.state)}
+
+    def _logs_by_number(self) -> dict[int | None, list]:
+        out: dict[int | None, list] = {}
+        for e in self.state.entries(self.plan.participant):
+            out.setdefault(e.number, []).append(e)
+        return out
 
     def markdown(self, current: Step | None = None) -> str:
         """The plan for the console: order, Latin-square row, every step with its status."""
         p, st = self.plan, self.study
         who = "resumed" if p.resumed else "new"
         flags = [f for f, on in (("pilot", p.pilot), ("simulated", self.simulated)) if on]
-        done = sum(1 for s in p.trials if self.status(s) == "done")
+        pending, logs = self._pending_indices(), self._logs_by_number()  # once: linear
+        done = sum(1 for s in p.trials if self.status(s, _pending=pending, _logs=logs) == "done")
         lines = [
             f"**{st.id}** · participant **{p.participant}** ({who}, index {p.index})"
             + (f" · {', '.join(flags)}" if flags else ""),
@@ -160,7 +183,7 @@ class StudyRunner:
             "",
         ]
         for s in p.steps:
-            mark = self.status(s)
+            mark = self.status(s, _pending=pending, _logs=logs)
             if current is not None and s.index == current.index:
                 mark = "**running**"
             elif mark == "done":
@@ -170,14 +193,13 @@ class StudyRunner:
                 what += f" · {s.condition}"
             extra = ""
             if s.kind != "break":
-                logs = [e for e in self.state.entries(p.participant) if e.number == s.number]
-                if logs:
+                if here := logs.get(s.number, []):
                     extra = " · " + ", ".join(
                         f"`{e.path.name}`"
                         + ("" if e.completed else " (crashed)" if e.crashed else " (stopped)")
-                        for e in logs
+                        for e in here
                     )
             lines.append(f"{s.index + 1}. {what} · {s.duration_s:g} s · {mark}{extra}")
-        if not self.pending():
+        if not [i for i in pending if i not in self.held]:
             lines += ["", "**The participant's study is complete.**"]
         return "\n".join(lines)

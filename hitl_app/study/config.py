@@ -46,6 +46,8 @@ import numpy as np
 from pydantic import Field, ValidationError, create_model, field_validator, model_validator
 
 from hitl_app.config import (
+    MAX_RATE_HZ,
+    MIN_RATE_HZ,
     ControllerConfig,
     CostChange,
     GameConfig,
@@ -272,13 +274,20 @@ class SimulatedConfig(StrictModel):
 
 
 # --------------------------------------------------------------------------- the study
+#: A participant's trials at most (practice included): a day's work many times over, and
+#: enough to keep the plan a few thousand steps at most.
+MAX_TRIALS_PER_PARTICIPANT = 500
+
+
 class StudyConfig(StrictModel):
     """A within-participant study of shared-control conditions (see the module docstring)."""
 
     id: str = Field(default="study", pattern=SAFE_ID, description="study id: folder and file names")
     description: str = Field(default="", description="free text for the experimenter")
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every draw, 1")
-    rate_hz: PositiveFloat = Field(default=25.0, description="loop rate of every trial, Hz")
+    rate_hz: Annotated[float, Field(ge=MIN_RATE_HZ, le=MAX_RATE_HZ)] = Field(
+        default=25.0, description="loop rate of every trial, Hz (1 to 100)"
+    )
     conditions: list[Condition] = Field(
         default=[Condition(mode="adaptive"), Condition(mode="fixed")],
         min_length=1,
@@ -309,6 +318,17 @@ class StudyConfig(StrictModel):
     @model_validator(mode="after")
     def _consistent(self) -> StudyConfig:
         names = [c.name for c in self.conditions]
+        per_condition = sum(b.trials for b in self.blocks)
+        practice = self.practice.trials * (
+            len(names) if self.practice.when == "each-condition" else 1
+        )
+        total = len(names) * per_condition + practice
+        if total > MAX_TRIALS_PER_PARTICIPANT:
+            raise ValueError(
+                f"a participant would run {total} trials ({len(names)} conditions x"
+                f" {per_condition} + {practice} practice); at most"
+                f" {MAX_TRIALS_PER_PARTICIPANT} per participant"
+            )
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ValueError(f"condition names must be unique, repeated: {dup}")

@@ -280,14 +280,15 @@ class ParticipantPlan:
         done = state.done_numbers(self.participant)
         tried = state.tried_numbers(self.participant)
         out: list[Step] = []
-        for i, s in enumerate(self.steps):
+        nxt: Step | None = None  # the first trial after the step (one pass from the end)
+        for s in reversed(self.steps):
             if s.is_trial:
                 if s.number not in done:
                     out.append(s)
-            else:
-                nxt = next((t for t in self.steps[i + 1 :] if t.is_trial), None)
-                if nxt is not None and nxt.number not in tried:
-                    out.append(s)
+                nxt = s
+            elif nxt is not None and nxt.number not in tried:
+                out.append(s)
+        out.reverse()
         return out
 
     def complete(self, state: StudyState) -> bool:
