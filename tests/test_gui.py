@@ -317,7 +317,7 @@ def test_a_big_study_plans_in_linear_time_and_absurd_sizes_are_refused(tmp_path)
     took = time.perf_counter() - t0
     assert len(r.plan.trials) == 499 and len(r.plan.steps) > 990
     assert text.count("\n") > 990 and "Trial 498 of 498" in text
-    assert took < 2.0, took  # it was cubic: minutes for a study this size
+    assert took < 0.5, took  # 30 ms here; it was cubic: 1.9 s for this size, 137 s at 6,005
     path.write_text(big.replace("trials = 249", "trials = 250"))
     with pytest.raises(ConfigError, match="at most 500 per participant"):
         StudyRunner.assign(StudyRequest(str(path), simulated=True), tmp_path / "s")
