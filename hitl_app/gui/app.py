@@ -41,6 +41,7 @@ import contextlib
 import io
 import math
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -55,6 +56,14 @@ from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole, SessionSettings
 from hitl_app.gui.gamepad import SideServer, static_dir
+from hitl_app.gui.guard import (
+    Guard,
+    check_address,
+    guard_viser,
+    is_local,
+    new_token,
+    role_of_client,
+)
 from hitl_app.gui.participant import WAITING, ParticipantView
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
@@ -105,11 +114,19 @@ class ServeApp:
 
     def __init__(self, opts: ServeOptions) -> None:
         static_dir()  # fail early with a clear message
+        for host, port, flags in (
+            (opts.host, opts.port, ("--host", "--port")),
+            (opts.host, opts.page_port, ("--host", "--page-port")),
+            (opts.console_host, opts.console_port, ("--console-host", "--console-port")),
+        ):  # viser waits forever for a port it cannot bind: refuse at once instead
+            check_address(host, port, host_flag=flags[0], port_flag=flags[1])
         self.opts = opts
         self.base = opts.config if opts.config is not None else load_preset(opts.preset)
         self.study: StudyConfig | None = resolve_study(opts.study)  # --study NAME_OR_PATH
         self.sessions_dir = Path(opts.sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        # another serve on this folder: a warning (printed, and in the console's notes)
+        self.shared_folder, self._folder_lock = _hold_folder(self.sessions_dir)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.host: SessionProcess | None = None if opts.in_process else SessionProcess()
         self.session: Served | None = None
@@ -117,7 +134,13 @@ class ServeApp:
         self.phase = "idle"  # idle, countdown, running, ended, break
         self.results: list[SessionResult] = []
         self.notes: deque[str] = deque(maxlen=8)
+        if self.shared_folder:
+            self.notes.append("warning: " + self.shared_folder)
         self.urls: dict[str, str] = {}
+        # the secrets in the printed URLs (hitl_app.gui.guard): the console's, the
+        # participant's (view and wrapper page) and a watcher's (view only)
+        self.tokens = {"console": new_token(), "participant": new_token(), "view": new_token()}
+        self.guards: dict[str, Guard] = {}
         self.ready = threading.Event()
         self.presence = Presence(self._presence_changed)
         self.sockets: dict[int, dict] = {}  # side-server connection -> device-test state
@@ -125,6 +148,7 @@ class ServeApp:
         self.device = "none"  # the running session's input device, as the pages know it
         self._tasks: set[asyncio.Task] = set()
         self._opening = False  # a session is being created (off the loop)
+        self._assigning = False  # a study participant is being assigned (off the loop)
         self._opening_task: asyncio.Task | None = None
         self._grace: asyncio.TimerHandle | None = None
         self._paused_for_away = False
@@ -190,7 +214,7 @@ class ServeApp:
     @property
     def busy(self) -> bool:
         """A session is being created or running, or a study break is."""
-        return self._opening or self.active or self.in_break
+        return self._opening or self._assigning or self.active or self.in_break
 
     # ------------------------------------------------------------------ servers
     async def _start_servers(self) -> None:
@@ -198,6 +222,21 @@ class ServeApp:
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner regardless
             pserver = viser.ViserServer(host=o.host, port=o.port, verbose=False)
             cserver = viser.ViserServer(host=o.console_host, port=o.console_port, verbose=False)
+        tok = self.tokens
+        self.guards["view"] = Guard(
+            "participant view",
+            bind=o.host,
+            tokens={tok["participant"]: "participant", tok["view"]: "watcher"},
+            port=pserver.get_port,
+        )
+        self.guards["console"] = Guard(
+            "console",
+            bind=o.console_host,
+            tokens={tok["console"]: "console"},
+            port=cserver.get_port,
+        )
+        view_roles = guard_viser(pserver, self.guards["view"])
+        guard_viser(cserver, self.guards["console"])
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
@@ -205,7 +244,12 @@ class ServeApp:
             full_scale=self.base.input.full_scale,
         )
         self.participant.set_track(_track_of(self.base))
-        pserver.on_client_connect(lambda c: self.post(lambda: self._view_connect(c)))
+
+        def view_connect(c) -> None:  # viser's thread pool: the role its token gave it
+            role = role_of_client(pserver, view_roles, c.client_id)
+            self.post(lambda: self._view_connect(c, role))
+
+        pserver.on_client_connect(view_connect)
         pserver.on_client_disconnect(lambda c: self.post(lambda: self._view_disconnect(c)))
         d = self.default_settings()
         self.console = ExperimenterConsole(
@@ -224,19 +268,31 @@ class ServeApp:
             },
             rate_hz=self.base.rate_hz,
         )
+        self.guards["side"] = Guard(
+            "side server",
+            bind=o.host,
+            tokens={tok["participant"]: "participant"},
+            port=lambda: self.side.port,
+            cookie=True,
+            public=SideServer.is_public,
+        )
         self.side = SideServer(
             viser_port=pserver.get_port,
+            guard=self.guards["side"],
+            view_path=f"/{tok['participant']}/",
             on_connect=self._socket_connect,
             on_disconnect=self._socket_disconnect,
             on_message=self._socket_message,
             on_malformed=self._socket_malformed,
+            listens=self.presence.is_participant_socket,
+            on_flood=self._socket_flood,
         )
         page_port = await self.side.start(o.host, o.page_port)
         shown = "localhost" if o.host in ("127.0.0.1", "localhost") else o.host
         self.urls = {
-            "participant": f"http://{shown}:{page_port}/",
-            "view": f"http://{shown}:{pserver.get_port()}/",
-            "console": f"http://{o.console_host}:{cserver.get_port()}/",
+            "participant": f"http://{shown}:{page_port}/{tok['participant']}/",
+            "view": f"http://{shown}:{pserver.get_port()}/{tok['view']}/",
+            "console": f"http://{o.console_host}:{cserver.get_port()}/{tok['console']}/",
         }
 
     def _study_defaults(self) -> dict:
@@ -333,6 +389,9 @@ class ServeApp:
         """Create the session and start its countdown (console Start; on the loop)."""
         if self.busy:
             self.ui(self.console.set_state, "A session or break is running: abort it first.")
+            return
+        if not st.participant:
+            self.ui(self.console.set_state, "Cannot start: the participant id is empty.")
             return
         try:
             cfg = self._config_for(st)
@@ -491,15 +550,23 @@ class ServeApp:
             self.ui(self.console.set_study_plan, r.markdown(self.step))
 
     def study_assign(self, req: StudyRequest) -> None:
-        """Open the study, assign or resume the participant and show the plan (on the loop)."""
+        """Open the study, assign or resume the participant and show the plan: the folder's
+        scan and the plan run off the loop (a big study must not stall pages and sockets)."""
         if self.busy:
             self._study_says("A session or break is running: abort it first.")
             return
+        self._assigning = True
+        self._spawn(self._assign(req))
+
+    async def _assign(self, req: StudyRequest) -> None:
         try:
-            runner = StudyRunner.assign(req, self.sessions_dir)
+            runner = await asyncio.to_thread(StudyRunner.assign, req, self.sessions_dir)
+            text = await asyncio.to_thread(runner.markdown, None)
         except (HitlError, ValueError, OSError) as err:
             self._study_says(f"Cannot assign: {err}")
             return
+        finally:
+            self._assigning = False
         self.runner, self.step = runner, None
         plan = runner.plan
         self.ui(self.console.set_study_participant, plan.participant)
@@ -510,7 +577,7 @@ class ServeApp:
             + (f"next: **{runner.label(nxt)}**." if nxt else "nothing left to run.")
         )
         self.note(f"study {runner.study.id}: participant {plan.participant} {what}")
-        self._show_plan()
+        self.ui(self.console.set_study_plan, text)
 
     def study_auto(self, on: bool) -> None:
         """The auto-advance box changed (unchecked: the current step is the last)."""
@@ -673,10 +740,15 @@ class ServeApp:
             self._paused_for_away = True
 
     # ------------------------------------------------------------------ viser clients
-    def _view_connect(self, client) -> None:
-        role = self.presence.view_connect(client.client_id)
+    def _view_connect(self, client, token_role: str | None) -> None:
+        was = self.presence.view.participant
+        role = self.presence.view_connect(client.client_id, claim=token_role == "participant")
         self.ui(self.participant.add_client, client, role)
         self.note(f"participant view: browser {client.client_id} connected as {role}")
+        if role == "participant" and was is not None:
+            self.note(
+                f"participant view: browser {was} only watches now (a newer page with the link)"
+            )
         if (
             role == "participant"
             and self.opts.autostart
@@ -705,8 +777,8 @@ class ServeApp:
             self.post(lambda: self.note(f"slider of watcher browser {cid} ignored"))
 
     # ------------------------------------------------------------------ side server
-    def _socket_connect(self, cid: int) -> str:
-        role = self.presence.socket_connect(cid)
+    def _socket_connect(self, cid: int, token_role: str) -> str:
+        role = self.presence.socket_connect(cid, claim=token_role == "participant")
         self._spawn(self.side.send(cid, {"type": "device", "device": self.device}))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
         self.note(f"wrapper page: socket {cid} connected as {role}")
@@ -742,6 +814,14 @@ class ServeApp:
         elif ("socket", cid) not in self._ignored:
             self._ignored.add(("socket", cid))
             self.note(f"{device} input from watcher socket {cid} ignored")
+
+    def _socket_flood(self, cid: int, dropped: int, received: int) -> None:
+        role = "participant" if self.presence.is_participant_socket(cid) else "watcher"
+        self.note(
+            f"wrapper page: socket {cid} ({role}) sent {received} messages in a second:"
+            f" {dropped} dropped unread (the latest kept)",
+            level="warning",
+        )
 
     def _socket_malformed(self, cid: int, why: str) -> None:
         self.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")
@@ -895,6 +975,36 @@ class ServeApp:
         return asyncio.run_coroutine_threadsafe(wrap(), self.loop).result(timeout)
 
 
+LOCK_NAME = ".hitl-serve.lock"
+
+
+def _hold_folder(folder: Path):
+    """Take ``folder``'s serve lock (an advisory ``flock``, released when the process ends,
+    even by kill -9). Returns (warning or None, the open lock file)."""
+    import fcntl
+    import os
+
+    path = folder / LOCK_NAME
+    f = open(path, "a+")  # noqa: SIM115 - held for the life of the app
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip() or "?"
+        return (
+            f"another hitl-app serve (pid {who}) uses the sessions folder {folder.resolve()}:"
+            " two servers can assign the same participant or condition order; stop one",
+            f,
+        )
+    except OSError:
+        return None, f
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return None, f
+
+
 def _shown(v: object) -> str:
     """A device value from a browser, for the console: a finite number, or "bad"."""
     if isinstance(v, bool) or not isinstance(v, int | float):
@@ -910,6 +1020,23 @@ def _track_of(cfg: SessionConfig):
     from hitl_app.sim.track import build_track
 
     return build_track(cfg.scenario, cfg.seed)
+
+
+def exposure_warnings(opts: ServeOptions) -> list[str]:
+    """One line for each server bound beyond this machine (the tokens guard it there)."""
+    out = []
+    if not is_local(opts.host):
+        out.append(
+            f"the participant's pages listen on {opts.host or '0.0.0.0'}, beyond this machine:"
+            " anyone who has the participant link can steer (keep it to the participant);"
+            " the Gamepad API needs localhost or https there"
+        )
+    if not is_local(opts.console_host):
+        out.append(
+            f"the console listens on {opts.console_host or '0.0.0.0'}, beyond this machine:"
+            " its link (with the token) commands every session; do not share it"
+        )
+    return out
 
 
 def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
@@ -933,6 +1060,11 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
             echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")
+            for w in [
+                *exposure_warnings(opts),
+                *([app.shared_folder] if app.shared_folder else []),
+            ]:
+                print(f"warning: {w}", file=sys.stderr, flush=True)
             if app.study is not None:
                 folder = app.sessions_dir.resolve() / app.study.id
                 echo(f"study        {app.study.id}: run it from the console's Study tab ({folder})")

@@ -4,11 +4,15 @@ viser serves no custom routes and runs no ``<script>`` from ``add_html``, and th
 needs a page of our own. So a small :mod:`websockets` server on the session's asyncio loop
 serves ``static/`` over plain HTTP (``process_request``) and one websocket at ``/ws``:
 
-- ``GET /`` is ``static/participant.html``: it holds the viser participant view in an
-  ``<iframe allow="gamepad">`` and loads ``static/gamepad.js``;
-- ``GET /config.json`` tells the page the viser port;
-- ``/ws`` accepts only the server's own origin (``Origin`` must be ``http://`` + the request's
-  ``Host``, with this server's port); anything else is refused with 403.
+- ``GET /<token>/`` is ``static/participant.html``: it holds the viser participant view in an
+  ``<iframe allow="gamepad">`` and loads ``static/gamepad.js``; the response sets the
+  participant's token as a cookie, which the page's later requests carry;
+- ``GET /config.json`` tells the page the viser port and the view's path (with the token);
+- ``/ws`` is the page's websocket.
+
+Every request passes a :class:`~hitl_app.gui.guard.Guard` first (Host one of the bound
+names, a websocket's Origin this server's own, the token in the path or the cookie; only the
+static scripts and ``/healthz`` are public); anything else is refused with 403.
 
 Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 (:func:`parse_message` checks them):
@@ -32,11 +36,13 @@ kind) closes that socket only, with code 1008 and the reason; the server runs on
 
 from __future__ import annotations
 
+import asyncio
 import http
 import json
 import mimetypes
 import re
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -47,10 +53,18 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from hitl_app.errors import HitlError
+from hitl_app.gui.guard import Guard
 
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
 
 MAX_MESSAGE = 4096
+#: Messages a socket may send per second (the page sends about 50: a gamepad poll every
+#: 20 ms, plus keys and visibility); beyond it the latest is kept and the rest dropped.
+RATE_PER_S = 100.0
+BURST = 50
+#: A watcher's socket that sends more than this many messages in a second is closed.
+WATCHER_CLOSE_PER_S = 10 * RATE_PER_S
+YIELD_EVERY = 8
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
 TYPES = ("hello", "gamepad", "keys", "visibility")
@@ -107,6 +121,71 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     return msg
 
 
+class _Inbox:
+    """One socket's messages: a token bucket of :data:`RATE_PER_S`; beyond it, the latest
+    message waits (unparsed) for the next token and older ones are dropped, so a flood costs
+    one parse per token, never a queue. A watcher's messages are counted, not parsed."""
+
+    def __init__(self, side: SideServer, cid: int, conn: ServerConnection) -> None:
+        self.side, self.cid, self.conn = side, cid, conn
+        self.tokens = float(BURST)
+        self.t_fill = time.perf_counter()
+        self.pending: tuple[str | bytes, float] | None = None
+        self.timer: asyncio.TimerHandle | None = None
+        self.window_start = self.t_fill
+        self.received = self.dropped = 0
+        self.open = True
+
+    def _refill(self, now: float) -> None:
+        self.tokens = min(float(BURST), self.tokens + (now - self.t_fill) * RATE_PER_S)
+        self.t_fill = now
+
+    def _account(self, now: float) -> None:
+        if now - self.window_start >= 1.0:
+            if self.dropped:
+                self.side.flood_drops += self.dropped
+                self.side.on_flood(self.cid, self.dropped, self.received)
+            self.window_start, self.received, self.dropped = now, 0, 0
+
+    def receive(self, text: str | bytes, now: float) -> str | None:
+        """One message arrived; the reason to close the socket, or None."""
+        self._account(now)
+        self.received += 1
+        if not self.side.listens(self.cid):  # a watcher: nothing it says is read
+            self.dropped += 1
+            return "too many messages" if self.received > WATCHER_CLOSE_PER_S else None
+        self._refill(now)
+        if self.tokens >= 1.0 and self.pending is None:
+            self.tokens -= 1.0
+            return self.side._deliver(self.cid, text, now)
+        if self.pending is not None:
+            self.dropped += 1  # the one waiting is older: the newest is kept
+        self.pending = (text, now)
+        if self.timer is None:
+            wait = max(0.0, (1.0 - self.tokens) / RATE_PER_S)
+            self.timer = asyncio.get_running_loop().call_later(wait, self._flush)
+        return None
+
+    def _flush(self) -> None:
+        self.timer = None
+        if self.pending is None or not self.open:
+            return
+        now = time.perf_counter()
+        self._refill(now)
+        text, t_rx = self.pending
+        self.pending = None
+        self.tokens = max(0.0, self.tokens - 1.0)
+        refusal = self.side._deliver(self.cid, text, t_rx)
+        if refusal is not None:
+            self.side._spawn(self.conn.close(1008, refusal[:100]))
+
+    def close(self) -> None:
+        self.open = False
+        if self.timer is not None:
+            self.timer.cancel()
+        self._account(float("inf"))
+
+
 class SideServer:
     """HTTP for ``static/`` plus the ``/ws`` websocket, on the running asyncio loop.
 
@@ -114,8 +193,11 @@ class SideServer:
     ----------
     viser_port : callable () -> int
         Port of the participant's viser server (for ``/config.json``).
-    on_connect : callable (cid) -> str
-        A websocket opened; returns its role (``participant`` or ``watcher``).
+    guard : Guard
+        Who may connect (:mod:`hitl_app.gui.guard`); its tokens' roles reach ``on_connect``.
+    on_connect : callable (cid, token_role) -> str
+        A websocket opened with the token of ``token_role``; returns the connection's role
+        (``participant`` or ``watcher``).
     on_disconnect : callable (cid) -> None
     on_message : callable (cid, message: dict, t_received: float) -> None
         A valid message; ``t_received`` on :func:`time.perf_counter`'s time base.
@@ -123,20 +205,38 @@ class SideServer:
         A malformed message; the socket is closed after this call.
     root : Path, optional
         The static folder (default :func:`static_dir`).
+    view_path : str, optional
+        The participant view's path (its token), for ``/config.json``.
+    listens : callable (cid) -> bool, optional
+        Whether the messages of socket ``cid`` are read at all (a watcher's are not: they
+        are counted and dropped unparsed).
+    on_flood : callable (cid, dropped, received) -> None, optional
+        Once a second while socket ``cid`` sends more than :data:`RATE_PER_S` messages a
+        second: how many it sent and how many were dropped (the latest is kept).
     """
 
     def __init__(
         self,
         *,
         viser_port: Callable[[], int],
-        on_connect: Callable[[int], str],
+        guard: Guard,
+        on_connect: Callable[[int, str], str],
         on_disconnect: Callable[[int], None],
         on_message: Callable[[int, dict, float], None],
         on_malformed: Callable[[int, str], None],
         root: Path | None = None,
+        view_path: str = "/",
+        listens: Callable[[int], bool] = lambda cid: True,
+        on_flood: Callable[[int, int, int], None] = lambda cid, dropped, received: None,
     ) -> None:
         self.root = root if root is not None else static_dir()
         self._viser_port = viser_port
+        self.guard = guard
+        self.view_path = view_path
+        self.listens = listens
+        self.on_flood = on_flood
+        # accepted handshakes -> the role of their token
+        self._roles: weakref.WeakKeyDictionary[ServerConnection, str] = weakref.WeakKeyDictionary()
         self.on_connect = on_connect
         self.on_disconnect = on_disconnect
         self.on_message = on_message
@@ -145,9 +245,11 @@ class SideServer:
         self.port: int | None = None
         self.host: str | None = None
         self._next_id = 1
+        self._tasks: set[asyncio.Future] = set()
         self.connections: dict[int, ServerConnection] = {}
         self.refused = 0
         self.malformed = 0
+        self.flood_drops = 0
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self, host: str, port: int, *, tries: int = 20) -> int:
@@ -179,14 +281,13 @@ class SideServer:
             self._server = None
 
     # ------------------------------------------------------------------ HTTP
-    def _origin_ok(self, request: Request) -> bool:
-        origin = request.headers.get("Origin")
-        host = request.headers.get("Host")
-        if not origin or not host:
-            return False
-        if origin != f"http://{host}":
-            return False
-        return host.rsplit(":", 1)[-1] == str(self.port)
+    @staticmethod
+    def is_public(path: str) -> bool:
+        """Paths served without the token: the page's scripts and styles, ``/healthz``."""
+        if path == "/healthz":
+            return True
+        m = _STATIC_NAME.match(path)
+        return bool(m) and m.group(1).rsplit(".", 1)[-1] in ("js", "css", "png", "svg", "ico")
 
     @staticmethod
     def _response(status: http.HTTPStatus, body: bytes, ctype: str) -> Response:
@@ -202,16 +303,22 @@ class SideServer:
         return Response(status.value, status.phrase, headers, body)
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
-        path = request.path.split("?", 1)[0]
+        verdict = self.guard.check(request)
+        if not verdict.ok:
+            self.refused += 1
+            return self.guard.refusal(verdict)
+        path = verdict.rest
         if path == "/ws":
-            if not self._origin_ok(request):
-                self.refused += 1
+            if "websocket" not in request.headers.get("Upgrade", "").lower():
                 return self._response(
-                    http.HTTPStatus.FORBIDDEN, b"origin not allowed\n", "text/plain"
+                    http.HTTPStatus.UPGRADE_REQUIRED, b"a websocket\n", "text/plain"
                 )
+            self._roles[connection] = verdict.role
             return None
         if path == "/config.json":
-            body = json.dumps({"viser_port": self._viser_port(), "ws_path": "/ws"}).encode()
+            body = json.dumps(
+                {"viser_port": self._viser_port(), "ws_path": "/ws", "view_path": self.view_path}
+            ).encode()
             return self._response(http.HTTPStatus.OK, body, "application/json")
         if path == "/healthz":
             return self._response(http.HTTPStatus.OK, b"ok\n", "text/plain")
@@ -225,30 +332,53 @@ class SideServer:
         ctype = mimetypes.guess_type(file.name)[0] or "application/octet-stream"
         if ctype.startswith("text/") or ctype.endswith("javascript"):
             ctype += "; charset=utf-8"
-        return self._response(http.HTTPStatus.OK, file.read_bytes(), ctype)
+        response = self._response(http.HTTPStatus.OK, file.read_bytes(), ctype)
+        if verdict.set_cookie:  # the page's later requests (config.json, /ws) carry it
+            name, value = self.guard.cookie_header(verdict.token)
+            response.headers[name] = value
+        return response
 
     # ------------------------------------------------------------------ websocket
     async def _handle(self, conn: ServerConnection) -> None:
         cid = self._next_id
         self._next_id += 1
         self.connections[cid] = conn
-        self.on_connect(cid)
+        self.on_connect(cid, self._roles.pop(conn, ""))
+        inbox = _Inbox(self, cid, conn)
+        n = 0
         try:
             async for text in conn:
-                t_rx = time.perf_counter()
-                try:
-                    msg = parse_message(text)
-                except MalformedMessage as err:
-                    self.malformed += 1
-                    self.on_malformed(cid, str(err))
-                    await conn.close(1008, str(err)[:100])
+                n += 1
+                if n % YIELD_EVERY == 0:
+                    # frames already buffered come without a pause: let the other sockets
+                    # (the participant's) and the app's loop have their turn
+                    await asyncio.sleep(0)
+                refusal = inbox.receive(text, time.perf_counter())
+                if refusal is not None:
+                    await conn.close(1008, refusal[:100])
                     break
-                self.on_message(cid, msg, t_rx)
         except ConnectionClosed:
             pass
         finally:
+            inbox.close()
             self.connections.pop(cid, None)
             self.on_disconnect(cid)
+
+    def _deliver(self, cid: int, text: str | bytes, t_rx: float) -> str | None:
+        """Parse and hand on one message; the reason to close the socket if malformed."""
+        try:
+            msg = parse_message(text)
+        except MalformedMessage as err:
+            self.malformed += 1
+            self.on_malformed(cid, str(err))
+            return str(err)
+        self.on_message(cid, msg, t_rx)
+        return None
+
+    def _spawn(self, coro) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     async def send_all(self, message: dict) -> None:
         """Send a JSON message to every page."""

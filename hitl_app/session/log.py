@@ -39,6 +39,8 @@ The fields dict and its values are handed over: do not mutate them after the cal
 from __future__ import annotations
 
 import atexit
+import contextlib
+import hashlib
 import json
 import math
 import os
@@ -333,12 +335,19 @@ _MAX_ID = 64
 def sanitize_id(value: object, *, name: str) -> str:
     """``value`` as a file-name part: runs of characters outside ``[A-Za-z0-9_-]`` become ``-``.
 
-    Raises :class:`SessionLogError` naming ``name`` when nothing usable is left.
+    An id that had to change gets ``-`` and 6 hex digits of a hash of the id as typed, so that
+    ids differing only in punctuation (``P 01``, ``P.01``, ``P-01``) keep distinct names;
+    an id that is already safe stays as it is. Raises :class:`SessionLogError` naming
+    ``name`` when nothing usable is left.
     """
-    text = _UNSAFE.sub("-", str(value)).strip("-")[:_MAX_ID]
+    raw = str(value)
+    text = _UNSAFE.sub("-", raw).strip("-")
     if not text:
         raise SessionLogError(f"{name} {value!r} has no character usable in a file name")
-    return text
+    if text == raw and len(text) <= _MAX_ID:
+        return text
+    digest = hashlib.sha256(raw.encode("utf-8", "surrogatepass")).hexdigest()[:6]
+    return f"{text[: _MAX_ID - 7]}-{digest}"
 
 
 def session_log_path(
@@ -563,8 +572,16 @@ class SessionLogWriter:
             for topic, schema in channels.items():
                 self._register(topic, schema)
             self._sync()
-        except BaseException:
-            self._file.close()
+        except BaseException as err:
+            with contextlib.suppress(OSError):  # a full disk fails this flush too
+                self._file.close()
+            # the session never started: an empty file (a full disk at open) holds nothing,
+            # do not leave it for the folder scans to trip over; a partial one is kept
+            with contextlib.suppress(OSError):
+                if self.path.stat().st_size == 0:
+                    self.path.unlink()
+            if isinstance(err, OSError) and not err.filename:
+                raise OSError(err.errno, err.strerror, str(self.path)) from None
             raise
         self._thread = threading.Thread(target=self._run, name="session-log", daemon=True)
         self._thread.start()
@@ -748,7 +765,10 @@ class SessionLogWriter:
                         self._finish(reason=a, ticks=b)
                     except Exception as err:  # noqa: BLE001 - reported to the caller
                         self._report(err)
-                self._file.close()
+                try:
+                    self._file.close()  # on a full disk this flush fails too
+                except OSError as err:
+                    self._report(err)
                 return
             if broken:
                 continue
