@@ -158,7 +158,7 @@ def test_participant_page_renders_and_slider_drives_u_h(app, browser):
         page.mouse.down()
         page.mouse.move(track["x"] + track["width"] - 2, y, steps=4)
         page.mouse.up()
-        wait_for(lambda: app.session.snapshot.u_h > 0.9, what="u_h from the slider")
+        wait_for(lambda: app.session.snapshot.u_h < -0.9, what="u_h from the slider")
         time.sleep(0.3)
         path = finish(app)
     finally:
@@ -166,8 +166,9 @@ def test_participant_page_renders_and_slider_drives_u_h(app, browser):
     raw = read_session(path).arrays("/input/raw")
     assert set(raw["device"]) == {"slider"}
     assert raw["u_h"][0] == 0.0
-    assert raw["u_h"].max() == pytest.approx(1.0)  # full right = full scale x gain 1
-    assert np.sum(raw["u_h"] > 0.99) >= 5
+    # full right = full scale x gain 1, and right is u_h < 0 (the tip goes right)
+    assert raw["u_h"].min() == pytest.approx(-1.0)
+    assert np.sum(raw["u_h"] < -0.99) >= 5
 
 
 def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
@@ -175,10 +176,10 @@ def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
     try:
         wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
         start(app, device="gamepad")
-        wait_for(lambda: abs(app.session.snapshot.u_h - 0.6) < 1e-12, what="u_h from the pad")
+        wait_for(lambda: abs(app.session.snapshot.u_h + 0.6) < 1e-12, what="u_h from the pad")
         time.sleep(1.0)
         page.evaluate("window.__axis = -0.3")
-        wait_for(lambda: abs(app.session.snapshot.u_h + 0.3) < 1e-12, what="the new axis value")
+        wait_for(lambda: abs(app.session.snapshot.u_h - 0.3) < 1e-12, what="the new axis value")
         time.sleep(0.5)
         path = finish(app)
     finally:
@@ -186,7 +187,7 @@ def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
     raw = read_session(path).arrays("/input/raw")
     assert set(raw["device"]) == {"gamepad"}
     u = raw["u_h"]
-    assert np.sum(np.abs(u - 0.6) < 1e-12) >= 20 and np.sum(np.abs(u + 0.3) < 1e-12) >= 8
+    assert np.sum(np.abs(u + 0.6) < 1e-12) >= 20 and np.sum(np.abs(u - 0.3) < 1e-12) >= 8
     lat = app.session.latency_ms()
     assert len(lat) > 10 and np.median(lat) < 40.0  # within one tick
 
@@ -203,11 +204,12 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
         page.mouse.click(400, 200)  # the participant clicks on the scene again
         assert page.evaluate("document.activeElement.id") == "bar"
         page.keyboard.down("ArrowRight")
-        wait_for(lambda: app.session.snapshot.u_h == 0.5, what="u_h from the right arrow")
+        k = app.base.input.keyboard_step  # right: u_h = -k (the tip goes right)
+        wait_for(lambda: app.session.snapshot.u_h == -k, what="u_h from the right arrow")
         time.sleep(0.3)
         page.keyboard.up("ArrowRight")
         page.keyboard.down("ArrowLeft")
-        wait_for(lambda: app.session.snapshot.u_h == -0.5, what="u_h from the left arrow")
+        wait_for(lambda: app.session.snapshot.u_h == k, what="u_h from the left arrow")
         time.sleep(0.3)
         page.keyboard.up("ArrowLeft")
         wait_for(lambda: app.session.snapshot.u_h == 0.0, what="u_h back to neutral")
@@ -218,7 +220,7 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
     raw = read_session(path).arrays("/input/raw")
     assert set(raw["device"]) == {"keyboard"}
     u = raw["u_h"]
-    assert np.sum(u == 0.5) >= 5 and np.sum(u == -0.5) >= 5  # keyboard_step, held
+    assert np.sum(u == k) >= 5 and np.sum(u == -k) >= 5  # keyboard_step, held
     assert u[-1] == 0.0
 
 

@@ -99,7 +99,8 @@ def test_hub_takes_the_active_device_only_and_is_neutral_while_away():
     assert not hub.push(0.9, "slider")
     assert hub.push(0.55, "gamepad", 9.99)
     s = hub.read(10.0)
-    assert s.device == "gamepad" and s.u_h == pytest.approx(2.0 * (0.55 - 0.1) / 0.9)
+    # right on the stick is u_h < 0 (U_H_PER_RIGHT: the tip moves right on the screen)
+    assert s.device == "gamepad" and s.u_h == pytest.approx(-2.0 * (0.55 - 0.1) / 0.9)
     assert list(hub.latency_s) == [pytest.approx(0.01)]
     hub.read(10.04)  # same value: no second latency sample
     assert len(hub.latency_s) == 1
@@ -115,10 +116,10 @@ def test_hub_takes_the_active_device_only_and_is_neutral_while_away():
 def test_keyboard_is_direction_times_step():
     hub = InputHub(InputConfig(device="keyboard", keyboard_step=0.7, u_max=5.0))
     hub.push(-1, "keyboard")
-    assert hub.read(1e9).u_h == pytest.approx(-0.7)
+    assert hub.read(1e9).u_h == pytest.approx(0.7)  # left: u_h > 0, the tip goes left
     hub.push(40, "keyboard")
     s = hub.read(1e9)
-    assert s.u_h == 5.0 and "clamped" in s.flags
+    assert s.u_h == -5.0 and "clamped" in s.flags
 
 
 # --------------------------------------------------------------------------- side server

@@ -21,7 +21,7 @@ import pytest
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
-from hitl_app.session.hub import InputHub
+from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.logfile import read_session
 from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
 from hitl_app.session.replay import replay_session
@@ -83,8 +83,9 @@ def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
     live = [v for v, f in zip(raw["u_h"], raw["flags"], strict=True) if "away" not in f]
     seen = [v for i, v in enumerate(live) if i == 0 or v != live[i - 1]]
     it = iter(values[:30])
-    assert all(any(abs(v - p) < 1e-12 for p in it) for v in seen[1:])  # a subsequence
-    assert len(seen) >= 15 and abs(raw["u_h"][-1] - values[29]) < 1e-12
+    r = U_H_PER_RIGHT  # the slider's right is u_h < 0
+    assert all(any(abs(v - r * p) < 1e-12 for p in it) for v in seen[1:])  # a subsequence
+    assert len(seen) >= 15 and abs(raw["u_h"][-1] - r * values[29]) < 1e-12
     flags = [set(f) for f in raw["flags"]]
     assert any("nonfinite" in f for f in flags) and any("invalid" in f for f in flags)
     away = np.array(["away" in f for f in flags])
@@ -236,7 +237,7 @@ def test_a_value_that_arrived_before_the_tick_is_in_that_tick():
     server.send(("push", 7, 0.4, "slider", 0.0))
     server.send(("push", 6, -0.9, "slider", 0.0))  # an older session's: ignored
     server.send(("away", 7, False))
-    assert source.read(0.01, None).u_h == 0.4
+    assert source.read(0.01, None).u_h == U_H_PER_RIGHT * 0.4
     server.send(("push", 7, 0.25, "slider", 0.02))
     server.send(("away", 7, True))
     sample = source.read(0.03, None)
@@ -348,7 +349,7 @@ def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
     assert result.reason == "stopped by the test"
     assert s.input_status.invalid == 2 and s.input_status.nonfinite == 1
     raw = read_session(s.path).arrays("/input/raw")
-    assert raw["u_h"][-1] == 0.5
+    assert raw["u_h"][-1] == U_H_PER_RIGHT * 0.5
 
 
 def test_commands_are_never_dropped_even_when_input_is(host, tmp_path):

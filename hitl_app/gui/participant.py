@@ -227,6 +227,15 @@ class ParticipantView:
             self.aim(client, (lx, ly), (c, s))
 
     @staticmethod
+    def follow_pose(client, pose) -> None:
+        """One client's camera for a :class:`~hitl_app.sim.plant.WorldPose`, as :meth:`follow`
+        sets it (the sign test projects the drawn tip through it)."""
+        theta = float(pose.road_heading)
+        c, s = math.cos(theta), math.sin(theta)
+        vx, vy = pose.vehicle
+        ParticipantView.aim(client, (vx + LOOK_AHEAD_M * c, vy + LOOK_AHEAD_M * s), (c, s))
+
+    @staticmethod
     def aim(client, centre: tuple[float, float], up: tuple[float, float]) -> None:
         """One client's camera: above ``centre`` looking down, screen-up along ``up``."""
         cam = client.camera

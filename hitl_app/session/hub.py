@@ -11,6 +11,16 @@ value; the others are only kept for the console's device test. While the partici
 The hub also measures the input latency: for each accepted value, the time from its arrival
 at the server (``t_received``) to the tick that first reads it.
 
+Sign convention (one place, :data:`U_H_PER_RIGHT`). A device's "right" (the slider pushed
+right, the → key, the stick pushed right) moves the tip to the RIGHT on the participant's
+screen. The model measures lateral offsets along the road's left normal (``d_m > 0``: the tip
+left of its reference, :mod:`hitl_app.sim.plant`) and ``u_h > 0`` increases ``d_m``; the
+participant's view looks down with the road's heading up the screen
+(:mod:`hitl_app.gui.participant`), so the left normal is screen-left. Hence a device reading
+``v`` (right positive, shaped as below) reaches the plant as ``u_h = U_H_PER_RIGHT * v`` with
+``U_H_PER_RIGHT = -1``. The log keeps both: ``raw`` in device units (right positive) and
+``u_h`` in the model's. The simulated participant works in ``u_h`` and never meets this.
+
 Shaping per device (see :func:`hitl_app.session.inputs.shape_input`):
 
 ============  ===========================================================================
@@ -33,9 +43,12 @@ import numpy as np
 from hitl_app.config import InputConfig
 from hitl_app.session.inputs import InputSample, LatestValueInput
 
-__all__ = ["DEVICES", "GAMEPAD_STALE_S", "InputHub"]
+__all__ = ["DEVICES", "GAMEPAD_STALE_S", "U_H_PER_RIGHT", "InputHub"]
 
 DEVICES = ("slider", "gamepad", "keyboard")
+#: u_h per unit of a device's "right": the one sign between a person's device and the model
+#: (module docstring). Right on the device is right on the screen.
+U_H_PER_RIGHT = -1.0
 GAMEPAD_STALE_S = 0.25  # a streaming gamepad that stops sending reads as neutral after this
 
 
@@ -107,6 +120,10 @@ class InputHub:
     def read(self, t: float, x: np.ndarray | None = None) -> InputSample:
         """The active device's shaped latest value at loop time ``t`` (s); neutral if away."""
         sample = self.mailbox.read(t, x)
+        if sample.u_h != 0.0:  # device units, right positive -> the model's u_h
+            sample = InputSample(
+                U_H_PER_RIGHT * sample.u_h, sample.device, sample.raw, sample.flags, sample.age_s
+            )
         rx = self._last_rx
         self.last_latency_s = None
         if rx is not None and rx != self._seen_rx:
@@ -129,6 +146,7 @@ class InputHub:
         """Settings for the session log: device, shaping, staleness."""
         d = self.mailbox.describe()
         d["kind"] = "person"
+        d["u_h_per_right"] = U_H_PER_RIGHT
         if self.device == "keyboard":
             d["keyboard_step"] = self.cfg.keyboard_step
         if self.device == "gamepad":

@@ -30,6 +30,16 @@ w[0]   dr_m/dt  m/s     rate of change of the reference offset r_m(s(t))
 w[1]   v kappa  rad/s   rate of turn of the road tangent, d theta(s(t)) / dt
 =====  =======  ======  ==========================================================
 
+Sign convention, screen and devices
+-----------------------------------
+The participant's view looks straight down with the road's heading up the screen, so the
+road's left normal, along which ``d_m``, ``d_v`` and ``r_m`` are measured, points to the
+screen's LEFT: ``d_m > 0`` is drawn left of the reference and ``u_h > 0`` moves the tip left.
+A person's device is mapped the other way round, once, in :mod:`hitl_app.session.hub`
+(``U_H_PER_RIGHT = -1``): the slider pushed right, the → key or the stick pushed right give
+``u_h < 0`` and move the tip to the RIGHT on the screen. The model, the simulated participant
+and the paper's maths work in ``u_h`` as defined here and never see the device's sign.
+
 Derivation
 ----------
 Let the vehicle drive at constant speed ``v`` (= ``A[1][2]`` = 0.9 m/s) along the road, its

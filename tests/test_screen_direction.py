@@ -1,0 +1,95 @@
+"""A device's "right" moves the tip to the right on the participant's screen.
+
+End to end without a browser: the real input hub turns a device reading into u_h, the real
+plant moves the tip, :func:`~hitl_app.sim.plant.world_pose` places it in the world, and the
+participant view's own camera (:meth:`ParticipantView.aim`, as it follows the road) says
+where that is on the screen. The browser test (``test_browser_robot.py``) checks the same on
+the drawn pixels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import pytest
+
+from hitl_app.config import InputConfig, load_preset
+from hitl_app.gui.participant import ParticipantView
+from hitl_app.session.hub import InputHub
+from hitl_app.sim.plant import VehicleManipulator, world_pose
+from hitl_app.sim.track import build_track
+
+
+class _Camera:
+    up_direction = position = look_at = None
+
+
+class _Client:
+    """What :meth:`ParticipantView.aim` touches of a viser client."""
+
+    def __init__(self) -> None:
+        self.camera = _Camera()
+
+    def atomic(self):
+        return contextlib.nullcontext()
+
+
+def _screen_x(point, cam: _Camera) -> float:
+    """The point's horizontal screen coordinate (m at the ground, right positive) seen by a
+    camera at ``position`` looking at ``look_at`` with ``up_direction`` (three.js: the
+    screen's right is forward x up)."""
+    pos, at, up = (
+        np.asarray(v, dtype=float) for v in (cam.position, cam.look_at, cam.up_direction)
+    )
+    fwd = (at - pos) / np.linalg.norm(at - pos)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    return float(np.dot(np.array([point[0], point[1], 0.0]) - pos, right))
+
+
+def _tip_on_screen_after(device: str, reading: float, seconds: float = 1.0) -> tuple[float, float]:
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    plant = VehicleManipulator(cfg.game, dt=cfg.dt)
+    x = plant.reset()
+    t = [0.0]
+    hub = InputHub(InputConfig(device=device), clock=lambda: t[0])
+    client = _Client()
+    n = int(round(seconds / cfg.dt))
+    screen = []
+    for k in range(n + 1):
+        t[0] = k * cfg.dt
+        s = track.speed * t[0]
+        pose = world_pose(track, s, x)
+        # the camera the participant's page has at this tick (it follows the road)
+        ParticipantView.follow_pose(client, pose)
+        screen.append(_screen_x(pose.tip, client.camera) - _screen_x(pose.reference, client.camera))
+        hub.push(reading, device, t[0])
+        u_h = hub.read(t[0], x).u_h
+        x = plant.step(u_h, 0.0, np.zeros(2))
+    return screen[0], screen[-1]
+
+
+@pytest.mark.parametrize(
+    "device, right",
+    [("slider", 1.0), ("gamepad", 0.8), ("keyboard", 1)],
+)
+def test_right_on_the_device_moves_the_tip_right_on_the_screen(device, right):
+    x0, x1 = _tip_on_screen_after(device, right)
+    assert x0 == pytest.approx(0.0, abs=1e-9)
+    assert x1 > 0.2, f"{device}: right moved the tip {x1:+.3f} m on the screen"
+    x0, x1 = _tip_on_screen_after(device, -right)
+    assert x1 < -0.2, f"{device}: left moved the tip {x1:+.3f} m on the screen"
+
+
+def test_positive_d_m_is_drawn_left_of_the_reference():
+    # the model's side of the convention (the plant's docstring): d_m > 0 is screen-left
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    client = _Client()
+    for s in (0.0, 17.0, 40.0):
+        pose = world_pose(track, s, np.array([0.5, 0.0, 0.0]))
+        ParticipantView.follow_pose(client, pose)
+        cam = client.camera
+        assert _screen_x(pose.tip, cam) - _screen_x(pose.reference, cam) == pytest.approx(-0.5)
