@@ -221,6 +221,9 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
     assert set(raw["device"]) == {"keyboard"}
     u = raw["u_h"]
     assert np.sum(u == k) >= 5 and np.sum(u == -k) >= 5  # keyboard_step, held
+    ramp = (np.abs(u) > 0) & (np.abs(u) < k)
+    assert ramp.sum() >= 10  # it ramps (keyboard_rise_per_s, keyboard_fall_per_s), no jumps
+    assert np.max(np.abs(np.diff(u))) <= app.base.input.keyboard_fall_per_s * app.base.dt + 1e-9
     assert u[-1] == 0.0
 
 

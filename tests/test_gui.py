@@ -113,13 +113,45 @@ def test_hub_takes_the_active_device_only_and_is_neutral_while_away():
     assert "nonfinite" in s.flags and s.u_h != 0.0  # the last good value stays in hand
 
 
-def test_keyboard_is_direction_times_step():
-    hub = InputHub(InputConfig(device="keyboard", keyboard_step=0.7, u_max=5.0))
-    hub.push(-1, "keyboard")
-    assert hub.read(1e9).u_h == pytest.approx(0.7)  # left: u_h > 0, the tip goes left
-    hub.push(40, "keyboard")
-    s = hub.read(1e9)
+def test_keyboard_ramps_with_the_shared_rule_and_right_is_u_h_negative():
+    from hitl_app.sim.devices import keyboard_ramp
+
+    cfg = InputConfig(
+        device="keyboard", keyboard_step=1.0, keyboard_rise_per_s=2.0, keyboard_fall_per_s=4.0
+    )
+    dt = 0.04
+    hub = InputHub(cfg, dt=dt, clock=lambda: 0.0)
+    got, want, u = [], [], 0.0
+    for k in range(40):  # right held 0.8 s (repeated as the page does), released, left tapped
+        d = 1 if k < 20 else 0 if k < 30 else -1
+        if k % 2 == 0 or k in (20, 30):
+            hub.push(d, "keyboard", k * dt)
+        got.append(hub.read(k * dt).u_h)
+        u = keyboard_ramp(u, d, dt, full_scale=1.0, rise_per_s=2.0, fall_per_s=4.0)
+        want.append(-u)  # right on the keyboard is u_h < 0
+    assert got == pytest.approx(want, abs=1e-12)
+    assert got[0] == pytest.approx(-0.08)  # a tap is a small input, not a jump
+    assert got[12] == pytest.approx(-1.0) and got[19] == -1.0  # full scale after 0.5 s
+    assert got[26] == 0.0 and min(got[20:30]) >= -1.0  # back to 0 within 0.25 s, no overshoot
+    assert got[39] > 0.0  # left: the tip goes left
+    assert hub.describe()["keyboard_rise_per_s"] == 2.0
+
+
+def test_keyboard_is_clamped_and_a_silent_key_is_released():
+    now = [0.0]
+    cfg = InputConfig(device="keyboard", keyboard_step=7.0, keyboard_rise_per_s=100.0, u_max=5.0)
+    hub = InputHub(cfg, dt=0.04, clock=lambda: now[0])
+    hub.push(40, "keyboard", 0.0)  # any positive reading is "right"
+    s = hub.read(0.04)
+    assert s.u_h == -4.0 and "clamped" not in s.flags
+    s = hub.read(0.08)
     assert s.u_h == -5.0 and "clamped" in s.flags
+    # no repeat for longer than KEYBOARD_STALE_S (a lost keyup): the key counts as released
+    s = hub.read(0.7)
+    assert "stale" in s.flags and "neutral" not in s.flags  # ramping down, not yet 0
+    for k in range(60):  # from 7 at 4 per s
+        s = hub.read(0.74 + 0.04 * k)
+    assert s.u_h == 0.0 and "neutral" in s.flags
 
 
 # --------------------------------------------------------------------------- side server

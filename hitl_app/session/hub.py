@@ -25,13 +25,23 @@ Shaping per device (see :func:`hitl_app.session.inputs.shape_input`):
 
 ============  ===========================================================================
 slider        dead zone, gain, ``u_max`` and full scale from ``InputConfig``; held value
-gamepad       the same, axis 0; stale after ``stale_after_s`` (0.25 s when unset)
-keyboard      raw -1, 0 or +1 (left, none, right) times ``keyboard_step``, clamped to u_max
+gamepad       the same, axis 0 (the left stick's horizontal axis in the browser's standard
+              mapping; any other pad's first axis); stale after ``stale_after_s`` (0.25 s
+              when unset)
+keyboard      the held direction -1, 0 or +1 (left, none, right; the page repeats a held key
+              every 100 ms, stale after ``stale_after_s``, 0.5 s when unset) RAMPS each tick
+              (:func:`hitl_app.sim.devices.keyboard_ramp`) towards ``keyboard_step`` at
+              ``keyboard_rise_per_s`` and back to 0 at ``keyboard_fall_per_s``; clamped to
+              ``u_max``
 ============  ===========================================================================
+
+The gamepad's response is linear outside the dead zone (:func:`~hitl_app.session.inputs.
+shape_input`): ``u = gain sign(v) (|v| - d) F / (F - d)``, no step at the dead zone's edge.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -42,6 +52,7 @@ import numpy as np
 
 from hitl_app.config import InputConfig
 from hitl_app.session.inputs import InputSample, LatestValueInput
+from hitl_app.sim.devices import key_direction, keyboard_ramp
 
 __all__ = ["DEVICES", "GAMEPAD_STALE_S", "U_H_PER_RIGHT", "InputHub"]
 
@@ -50,14 +61,14 @@ DEVICES = ("slider", "gamepad", "keyboard")
 #: (module docstring). Right on the device is right on the screen.
 U_H_PER_RIGHT = -1.0
 GAMEPAD_STALE_S = 0.25  # a streaming gamepad that stops sending reads as neutral after this
+KEYBOARD_STALE_S = 0.5  # a held key is repeated every 0.1 s: silence this long is a release
 
 
 def make_mailbox(cfg: InputConfig, clock: Callable[[], float]) -> LatestValueInput:
     """The :class:`LatestValueInput` of the active device, shaped as the module table says."""
-    if cfg.device == "keyboard":
-        return LatestValueInput(
-            gain=cfg.keyboard_step, u_max=cfg.u_max, device="keyboard", clock=clock
-        )
+    if cfg.device == "keyboard":  # the held direction; InputHub.read ramps it
+        stale_kb = cfg.stale_after_s if cfg.stale_after_s is not None else KEYBOARD_STALE_S
+        return LatestValueInput(stale_after_s=stale_kb, device="keyboard", clock=clock)
     stale = cfg.stale_after_s
     if cfg.device == "gamepad" and stale is None:
         stale = GAMEPAD_STALE_S
@@ -81,9 +92,18 @@ class InputHub:
         The session's input settings; ``cfg.device`` is the active device.
     clock : callable () -> float, optional
         Time base of ``t_received``; the loop clock's (:func:`time.perf_counter`).
+    dt : float, optional
+        The session's tick, s: the keyboard ramps by one ``dt`` a read. None: by the time
+        between reads (at most 0.1 s).
     """
 
-    def __init__(self, cfg: InputConfig, *, clock: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        cfg: InputConfig,
+        *,
+        clock: Callable[[], float] = time.perf_counter,
+        dt: float | None = None,
+    ) -> None:
         if cfg.device not in DEVICES:
             raise ValueError(f"device must be one of {DEVICES} for a person, got {cfg.device!r}")
         self.cfg = cfg
@@ -98,6 +118,9 @@ class InputHub:
         self.last_latency_s: float | None = None  # set by a read that took in a new value
         self.last_sample: InputSample | None = None
         self.latest_by_device: dict[str, tuple[object, float]] = {}
+        self.dt = dt
+        self._kb_u = 0.0  # the keyboard ramp's output, device units (right positive)
+        self._t_read: float | None = None
 
     # ------------------------------------------------------------------ producers
     def push(self, value: object, device: str, t_received: float | None = None) -> bool:
@@ -120,6 +143,8 @@ class InputHub:
     def read(self, t: float, x: np.ndarray | None = None) -> InputSample:
         """The active device's shaped latest value at loop time ``t`` (s); neutral if away."""
         sample = self.mailbox.read(t, x)
+        if self.device == "keyboard":
+            sample = self._ramp(t, sample)
         if sample.u_h != 0.0:  # device units, right positive -> the model's u_h
             sample = InputSample(
                 U_H_PER_RIGHT * sample.u_h, sample.device, sample.raw, sample.flags, sample.age_s
@@ -131,11 +156,35 @@ class InputHub:
             self.last_latency_s = max(t - rx, 0.0)
             self.latency_s.append(self.last_latency_s)
         if self.away:
+            self._kb_u = 0.0
             sample = InputSample(
                 0.0, sample.device, sample.raw, sample.flags | {"away", "neutral"}, sample.age_s
             )
         self.last_sample = sample
         return sample
+
+    def _ramp(self, t: float, sample: InputSample) -> InputSample:
+        """The keyboard's tick: ramp towards the held direction, clamp to ``u_max``."""
+        if self.dt is not None:
+            dt = self.dt
+        else:
+            dt = 0.0 if self._t_read is None else min(max(t - self._t_read, 0.0), 0.1)
+        self._t_read = t
+        c = self.cfg
+        direction = 0 if "neutral" in sample.flags else key_direction(sample.u_h)
+        self._kb_u = u = keyboard_ramp(
+            self._kb_u,
+            direction,
+            dt,
+            full_scale=c.keyboard_step,
+            rise_per_s=c.keyboard_rise_per_s,
+            fall_per_s=c.keyboard_fall_per_s,
+        )
+        flags = sample.flags - {"neutral"} if u != 0.0 else sample.flags  # still ramping down
+        if abs(u) > c.u_max:
+            u = math.copysign(c.u_max, u)
+            flags = flags | {"clamped"}
+        return InputSample(u, sample.device, sample.raw, flags, sample.age_s)
 
     # ------------------------------------------------------------------ reporting
     def latency_ms(self) -> np.ndarray:
@@ -149,6 +198,10 @@ class InputHub:
         d["u_h_per_right"] = U_H_PER_RIGHT
         if self.device == "keyboard":
             d["keyboard_step"] = self.cfg.keyboard_step
+            d["keyboard_rise_per_s"] = self.cfg.keyboard_rise_per_s
+            d["keyboard_fall_per_s"] = self.cfg.keyboard_fall_per_s
+            d["u_max"] = self.cfg.u_max
+            d["ramp_dt"] = self.dt
         if self.device == "gamepad":
             d["axis"] = 0
         return d

@@ -87,7 +87,7 @@ def build_session(
     """The LiveSession of a served session: a person's input through an
     :class:`~hitl_app.session.hub.InputHub` (``person``) or the simulated participant; the
     input's settings go into the log's metadata. ``kwargs``: LiveSession's but ``source``."""
-    hub = InputHub(config.input) if person else None
+    hub = InputHub(config.input, dt=config.dt) if person else None
     meta = dict(kwargs.pop("extra_metadata", None) or {})
     meta["input"] = json.dumps(hub.describe() if hub is not None else {"kind": "simulated"})
     session = LiveSession(
