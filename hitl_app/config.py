@@ -383,6 +383,13 @@ class InputConfig(StrictModel):
             " (right for a slider, which sends only while dragged; about 0.2 s for a gamepad)"
         ),
     )
+    slider_spring: bool = Field(
+        default=True,
+        description=(
+            "the participant page's slider springs back to 0 when released (as the paper's"
+            " joystick); false: it keeps its value"
+        ),
+    )
     keyboard_step: PositiveFloat = Field(
         default=1.0,
         description=(

@@ -1,39 +1,58 @@
-// hitl_app wrapper page: gamepad, arrow keys and visibility to the side server's websocket.
-// Protocol (JSON text): hello, gamepad {axes, buttons, id}, keys {value}, visibility {hidden};
-// from the server: device {device}, the session's input device. With "keyboard" a shield
-// covers the view: a click on the scene keeps the focus (and the arrow keys) on this page.
-// The socket reconnects by itself (0.5 s, doubling to 5 s). The server reads axis 0.
+// hitl_app participant page: the steering controls, the screens and the readout around the
+// scene (hitl_app/gui/gamepad.py has the protocol). The scene is viser's canvas in a frame
+// that takes no clicks and no focus: every key and pointer event is this page's.
+// To the server: hello, gamepad {axes, buttons, id}, keys {value}, slider {value},
+// ready {}, visibility {hidden}. From it: device {device}, page {...}, dev {d_m, off_road}.
+// "Right" is positive for every device; the server maps it to the model (session/hub.py).
+// The socket reconnects by itself (0.5 s, doubling to 5 s).
 (function () {
   "use strict";
-  const POLL_MS = 20; // 50 Hz: at least one fresh value per 40 ms tick
-  const KEY_REPEAT_MS = 100;
+  const POLL_MS = 20; // 50 Hz: at least one fresh gamepad value per 40 ms tick
+  const KEY_REPEAT_MS = 100; // a held key is repeated (the server releases a silent one)
+  const SLIDER_MIN_MS = 20; // slider values at most every 20 ms while dragged
   let ws = null;
   let retryMs = 500;
+  let device = "none";
+  let state = { slider: { full_scale: 1, spring: true } };
   const keys = { left: false, right: false };
   const el = (id) => document.getElementById(id);
-
-  function show(id, text, cls) {
-    const node = el(id);
-    if (node) { node.textContent = text; node.className = cls || ""; }
-  }
 
   function send(obj) {
     if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
   }
 
+  // ------------------------------------------------------------------ the scene's frame
+  fetch("/config.json", { cache: "no-store" })
+    .then((r) => r.json())
+    .then((cfg) => {
+      // localhost and 127.0.0.1 are different sites: the browser renders the scene in a
+      // process of its own, so its WebGL never delays this page's gamepad polling.
+      const swap = { "localhost": "127.0.0.1", "127.0.0.1": "localhost" };
+      const host = swap[location.hostname] || location.hostname;
+      const port = location.port ? ":" + location.port : "";
+      const wsProto = location.protocol === "https:" ? "wss://" : "ws://";
+      // ?dpr=x on this page renders the scene at a fixed pixel ratio (slow machines, tests)
+      const dpr = Number(new URLSearchParams(location.search).get("dpr"));
+      el("view").src = location.protocol + "//" + host + port + "/view?websocket=" +
+        wsProto + host + ":" + Number(cfg.viser_port) +
+        (dpr > 0 && dpr <= 4 ? "&fixedDpr=" + dpr : "");
+    })
+    .catch(() => { el("link").textContent = "cannot reach the server"; });
+
+  // ------------------------------------------------------------------ socket
   function connect() {
     const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws";
     const sock = new WebSocket(url);
     ws = sock;
     sock.onopen = () => {
       retryMs = 500;
-      show("link", "connected", "ok");
+      el("link").textContent = "connected";
       send({ type: "hello", page: "participant" });
       send({ type: "visibility", hidden: document.hidden });
     };
     sock.onclose = () => {
       if (ws === sock) ws = null;
-      show("link", "reconnecting…", "warn");
+      el("link").textContent = "reconnecting…";
       setTimeout(connect, retryMs);
       retryMs = Math.min(retryMs * 2, 5000);
     };
@@ -41,29 +60,158 @@
     sock.onmessage = (ev) => {
       let msg = null;
       try { msg = JSON.parse(ev.data); } catch (e) { return; }
-      if (msg && msg.type === "device") keyboardMode(msg.device === "keyboard");
+      if (!msg || typeof msg !== "object") return;
+      if (msg.type === "device") setDevice(String(msg.device));
+      else if (msg.type === "page") showPage(msg);
+      else if (msg.type === "dev") showDeviation(msg);
     };
   }
 
-  function keyboardMode(on) {
-    let shield = el("shield");
-    if (on && !shield) {
-      shield = document.createElement("div");
-      shield.id = "shield";
-      shield.title = "steer with the arrow keys";
-      shield.addEventListener("mousedown", (ev) => { ev.preventDefault(); el("bar").focus(); });
-      document.body.appendChild(shield);
-    } else if (!on && shield) {
-      shield.remove();
-    }
-    if (on) {
-      if (document.activeElement !== el("bar")) el("bar").focus();
-      show("keys", "arrow keys: ready", "ok");
+  // ------------------------------------------------------------------ what is shown
+  function setDevice(d) {
+    device = d;
+    const steer = el("steer"), hint = el("hint");
+    steer.style.display = d === "slider" ? "block" : "none";
+    hint.style.display = d === "slider" ? "none" : "block";
+    if (d === "keyboard") {
+      hint.innerHTML = 'Steer with the arrow keys: <span class="key" id="k-left">&larr;</span>' +
+        ' left &nbsp; right <span class="key" id="k-right">&rarr;</span>';
+      showKeys();
+    } else if (d === "gamepad") {
+      hint.textContent = "Steer with the gamepad's left stick: push it left or right.";
+      pollPad();
+    } else if (d === "simulated") {
+      hint.textContent = "A simulated participant steers this session.";
     } else {
-      show("keys", "arrow keys: click this bar first", "");
+      hint.textContent = "";
+    }
+    setSlider(0, false);
+  }
+
+  function showPage(msg) {
+    if (msg.slider && typeof msg.slider === "object") state.slider = msg.slider;
+    if (typeof msg.device === "string" && msg.device !== device) setDevice(msg.device);
+    el("label").textContent = typeof msg.label === "string" ? msg.label : "";
+    el("label").style.display = msg.label ? "inline-block" : "none";
+    const s = msg.screen;
+    const screen = el("screen");
+    if (!s) { screen.style.display = "none"; return; }
+    screen.style.display = "flex";
+    screen.className = s.over ? "over" : "";
+    el("s-title").textContent = s.title || "";
+    el("s-big").textContent = s.big || "";
+    el("s-big").style.display = s.big ? "block" : "none";
+    el("s-text").textContent = s.text || "";
+    el("s-text").className = s.left ? "" : "center";
+    const b = el("s-button");
+    b.style.display = s.button ? "inline-block" : "none";
+    b.textContent = s.button || "";
+    if (s.button) b.focus();
+  }
+
+  function showDeviation(msg) {
+    const d = msg.d_m;
+    const node = el("dev");
+    if (typeof d !== "number" || !Number.isFinite(d)) {
+      node.textContent = "Tip to target: –";
+    } else {
+      const a = Math.abs(d);
+      const cls = a < 0.1 ? "ok" : a < 0.3 ? "warn" : "bad";
+      // d_m > 0 is the tip left of its target on this screen (sim/plant.py)
+      const side = a < 0.005 ? "" : d > 0 ? " left of it" : " right of it";
+      node.className = cls;
+      node.innerHTML = "Tip to target: <b>" + a.toFixed(2) + " m</b>" + side;
+    }
+    el("offroad").style.display = msg.off_road ? "block" : "none";
+  }
+
+  el("s-button").addEventListener("click", () => {
+    send({ type: "ready" });
+    el("s-button").style.display = "none";
+  });
+
+  // ------------------------------------------------------------------ slider
+  const steer = el("steer"), thumb = el("thumb");
+  let dragging = false, sliderValue = 0, lastSent = 0, pendingSend = null;
+
+  function setSlider(v, emit) {
+    const fs = Number(state.slider.full_scale) || 1;
+    sliderValue = Math.max(-fs, Math.min(fs, v));
+    thumb.style.left = (50 + 50 * sliderValue / fs) + "%";
+    steer.setAttribute("aria-valuenow", sliderValue.toFixed(3));
+    if (emit) sendSlider();
+  }
+
+  function sendSlider() {
+    const now = performance.now();
+    if (now - lastSent >= SLIDER_MIN_MS) {
+      lastSent = now;
+      send({ type: "slider", value: sliderValue });
+    } else if (pendingSend === null) {
+      pendingSend = setTimeout(() => { pendingSend = null; sendSlider(); },
+                               SLIDER_MIN_MS - (now - lastSent));
     }
   }
 
+  function sliderAt(ev) {
+    const r = steer.getBoundingClientRect();
+    const fs = Number(state.slider.full_scale) || 1;
+    const half = Math.max(r.width / 2 - 24, 1); // the thumb's centre reaches the ends
+    setSlider(fs * (ev.clientX - (r.left + r.width / 2)) / half, true);
+  }
+
+  steer.addEventListener("pointerdown", (ev) => {
+    if (device !== "slider") return;
+    dragging = true;
+    steer.setPointerCapture(ev.pointerId);
+    sliderAt(ev);
+    ev.preventDefault();
+  });
+  steer.addEventListener("pointermove", (ev) => { if (dragging) sliderAt(ev); });
+  function release() {
+    if (!dragging) return;
+    dragging = false;
+    if (state.slider.spring !== false) setSlider(0, true); // springs back, as a joystick
+  }
+  steer.addEventListener("pointerup", release);
+  steer.addEventListener("pointercancel", release);
+  steer.addEventListener("lostpointercapture", release);
+
+  // ------------------------------------------------------------------ keyboard
+  function keyValue() { return (keys.right ? 1 : 0) - (keys.left ? 1 : 0); }
+  function showKeys() {
+    const l = el("k-left"), r = el("k-right");
+    if (l) l.className = "key" + (keys.left ? " on" : "");
+    if (r) r.className = "key" + (keys.right ? " on" : "");
+  }
+
+  function onKey(ev, down) {
+    if ((ev.key === "Enter" || ev.key === " ") && down && el("s-button").style.display !== "none"
+        && el("screen").style.display !== "none") {
+      ev.preventDefault();
+      el("s-button").click();
+      return;
+    }
+    if (ev.key !== "ArrowLeft" && ev.key !== "ArrowRight") return;
+    ev.preventDefault();
+    if (ev.key === "ArrowLeft") keys.left = down; else keys.right = down;
+    send({ type: "keys", value: keyValue() });
+    showKeys();
+  }
+
+  window.addEventListener("keydown", (ev) => onKey(ev, true));
+  window.addEventListener("keyup", (ev) => onKey(ev, false));
+  window.addEventListener("blur", () => {
+    if (keys.left || keys.right) {
+      keys.left = keys.right = false;
+      send({ type: "keys", value: 0 });
+      showKeys();
+    }
+  });
+  setInterval(() => { if (keys.left || keys.right) send({ type: "keys", value: keyValue() }); },
+              KEY_REPEAT_MS);
+
+  // ------------------------------------------------------------------ gamepad
   function finite(v) { return typeof v === "number" && Number.isFinite(v) ? v : null; }
 
   function firstPad() {
@@ -73,11 +221,15 @@
     return null;
   }
 
-  function poll() {
+  function pollPad() {
     let pad = null;
     try { pad = firstPad(); } catch (e) { pad = null; }
-    if (!pad) { show("pad", "no gamepad", "warn"); return; }
-    show("pad", "gamepad: " + String(pad.id).slice(0, 40), "ok");
+    if (device === "gamepad") {
+      el("hint").textContent = pad
+        ? "Steer with the gamepad's left stick: push it left or right."
+        : "No gamepad found: connect it and press one of its buttons.";
+    }
+    if (!pad) return;
     send({
       type: "gamepad",
       id: String(pad.id).slice(0, 64),
@@ -87,25 +239,8 @@
     });
   }
 
-  function keyValue() { return (keys.right ? 1 : 0) - (keys.left ? 1 : 0); }
-
-  function onKey(ev, down) {
-    if (ev.key !== "ArrowLeft" && ev.key !== "ArrowRight") return;
-    ev.preventDefault();
-    if (ev.key === "ArrowLeft") keys.left = down; else keys.right = down;
-    send({ type: "keys", value: keyValue() });
-    show("keys", "arrow keys: " + ["left", "none", "right"][keyValue() + 1], "ok");
-  }
-
-  window.addEventListener("keydown", (ev) => onKey(ev, true));
-  window.addEventListener("keyup", (ev) => onKey(ev, false));
-  window.addEventListener("blur", () => {
-    if (keys.left || keys.right) { keys.left = keys.right = false; send({ type: "keys", value: 0 }); }
-  });
   document.addEventListener("visibilitychange", () =>
     send({ type: "visibility", hidden: document.hidden }));
-  setInterval(poll, POLL_MS);
-  setInterval(() => { if (keys.left || keys.right) send({ type: "keys", value: keyValue() }); },
-              KEY_REPEAT_MS);
+  setInterval(pollPad, POLL_MS);
   connect();
 })();

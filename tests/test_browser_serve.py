@@ -64,6 +64,7 @@ def app(tmp_path_factory):
         sessions_dir=tmp_path_factory.mktemp("sessions"),
         autostart=False,
         duration_s=30.0,
+        instructions=False,  # test_browser_robot.py reads them
     )
     a = ServeApp(opts)
     th = a.run_in_thread()
@@ -141,25 +142,37 @@ def open_participant(browser, app, *, init_script=None):
     return ctx, page, frame
 
 
+def _mouse(cdp, kind: str, x: float, y: float, buttons: int) -> None:
+    """A real mouse event (DevTools protocol), without Playwright's drag bookkeeping, which
+    waits on every frame's renderer, the busy software-rendered scene's too."""
+    cdp.send(
+        "Input.dispatchMouseEvent",
+        {"type": kind, "x": x, "y": y, "button": "left", "buttons": buttons, "clickCount": 1},
+    )
+
+
 def test_participant_page_renders_and_slider_drives_u_h(app, browser):
     ctx, page, frame = open_participant(browser, app)
     try:
-        # geometry first, while the scene is still (a busy software renderer answers slowly)
-        thumb = frame.locator(".mantine-Slider-thumb").first
-        thumb.wait_for(timeout=15_000)
-        box = thumb.bounding_box()
-        track = frame.locator(".mantine-Slider-root").first.bounding_box()
         start(app, device="slider")
+        page.locator("#steer").wait_for(state="visible", timeout=10_000)
+        box = page.locator("#steer").bounding_box()
+        thumb = page.locator("#thumb").bounding_box()
+        assert box["width"] >= 0.9 * 800 and thumb["width"] >= 24 and thumb["height"] >= 24
         time.sleep(1.0)
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "participant.png"))
-        y = box["y"] + box["height"] / 2
-        page.mouse.move(box["x"] + box["width"] / 2, y)
-        page.mouse.down()
-        page.mouse.move(track["x"] + track["width"] - 2, y, steps=4)
-        page.mouse.up()
-        wait_for(lambda: app.session.snapshot.u_h < -0.9, what="u_h from the slider")
+        cdp = ctx.new_cdp_session(page)
+        y, x0 = box["y"] + box["height"] / 2, box["x"] + box["width"] / 2
+        _mouse(cdp, "mouseMoved", x0, y, 0)
+        _mouse(cdp, "mousePressed", x0, y, 1)
+        for f in (0.7, 0.9, 1.0):
+            _mouse(cdp, "mouseMoved", box["x"] + f * box["width"], y, 1)
+        wait_for(lambda: app.session.snapshot.u_h < -0.99, what="u_h from the slider")
         time.sleep(0.3)
+        _mouse(cdp, "mouseReleased", box["x"] + box["width"], y, 0)
+        wait_for(lambda: app.session.snapshot.u_h == 0.0, what="the slider springing back")
+        time.sleep(0.2)
         path = finish(app)
     finally:
         ctx.close()
@@ -169,6 +182,7 @@ def test_participant_page_renders_and_slider_drives_u_h(app, browser):
     # full right = full scale x gain 1, and right is u_h < 0 (the tip goes right)
     assert raw["u_h"].min() == pytest.approx(-1.0)
     assert np.sum(raw["u_h"] < -0.99) >= 5
+    assert raw["u_h"][-1] == 0.0 and raw["raw"][-1] == 0.0  # released: back to 0
 
 
 def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
@@ -196,13 +210,12 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
     ctx, page, frame = open_participant(browser, app)
     try:
         wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
-        page.mouse.click(400, 200)  # a click on the scene: the focus goes into the view's frame
-        assert page.evaluate("document.activeElement.id") == "view"
+        page.mouse.click(400, 200)  # a click on the scene: the frame takes no clicks
+        assert page.evaluate("document.activeElement.id") != "view"
         start(app, device="keyboard")
-        page.locator("#shield").wait_for(state="attached", timeout=5_000)
-        assert page.evaluate("document.activeElement.id") == "bar"  # the keys are ours again
+        page.locator("#k-right").wait_for(state="visible", timeout=5_000)  # the page says so
         page.mouse.click(400, 200)  # the participant clicks on the scene again
-        assert page.evaluate("document.activeElement.id") == "bar"
+        assert page.evaluate("document.activeElement.id") != "view"
         page.keyboard.down("ArrowRight")
         k = app.base.input.keyboard_step  # right: u_h = -k (the tip goes right)
         wait_for(lambda: app.session.snapshot.u_h == -k, what="u_h from the right arrow")
@@ -214,7 +227,6 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
         page.keyboard.up("ArrowLeft")
         wait_for(lambda: app.session.snapshot.u_h == 0.0, what="u_h back to neutral")
         path = finish(app)
-        page.locator("#shield").wait_for(state="detached", timeout=5_000)  # the view is free
     finally:
         ctx.close()
     raw = read_session(path).arrays("/input/raw")
@@ -409,7 +421,9 @@ def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser
         url = re.search(r"participant\s+(http://\S+)", line)
         assert url, line + serve.stderr.read() if serve.poll() is not None else line
         ctx = browser.new_context(viewport={"width": 800, "height": 520})
-        ctx.new_page().goto(url.group(1), timeout=15_000)
+        page = ctx.new_page()
+        page.goto(url.group(1), timeout=15_000)
+        page.locator("#s-button").click(timeout=20_000)  # Start, under the instructions
         wait_for(lambda: list(tmp_path.glob("*.mcap")), what="the session's log")
         path = next(tmp_path.glob("*.mcap"))
         time.sleep(1.5)  # a few ticks in

@@ -93,3 +93,38 @@ def test_positive_d_m_is_drawn_left_of_the_reference():
         ParticipantView.follow_pose(client, pose)
         cam = client.camera
         assert _screen_x(pose.tip, cam) - _screen_x(pose.reference, cam) == pytest.approx(-0.5)
+
+
+def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
+    import viser
+
+    from hitl_app.session.runtime import Snapshot
+
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    sent: list[dict] = []
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = ParticipantView(server, is_participant=lambda cid: True, on_page=sent.append)
+        assert view.page_state()["screen"]["title"] == "Please wait"  # nothing runs yet
+        view.set_track(track, 300.0)  # longer than the track's 120 s: the road goes on
+        start = world_pose(track, 0.0, np.zeros(3))
+        # before the first tick the tip is drawn where it is (on its target), not at the car
+        assert np.allclose(view.tip.position[:2], start.tip, atol=1e-6)
+        assert np.allclose(view.ref_marker.position[:2], start.reference, atol=1e-6)
+        assert not np.allclose(start.tip, start.vehicle)
+        assert view._ref_s[-1] >= track.speed * 300.0
+        view.show_screen("instructions", "", "Track the ring.")
+        msg = sent[-1]
+        assert msg["type"] == "page" and msg["screen"]["text"] == "Track the ring."
+        assert msg["screen"]["button"] == "Start"
+        view.set_device("keyboard")
+        assert sent[-1]["device"] == "keyboard" and sent[-1]["slider"]["spring"] is True
+        view.show_screen(None)
+        assert sent[-1]["screen"] is None
+        for k in range(4):
+            view.update(Snapshot(k=k, x=(0.2, 2.0, 0.0), off_road=True, tip=start.tip))
+        dev = [m for m in sent if m["type"] == "dev"]
+        assert dev and dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True}
+    finally:
+        server.stop()

@@ -93,6 +93,8 @@ class ServeOptions:
     autostart: bool = True
     simulated: bool = False
     in_process: bool = False  # run sessions in this process (baseline, debugging)
+    # the instructions screen before the first practice (a study) or the first session
+    instructions: bool = True
 
 
 class ServeApp:
@@ -130,7 +132,8 @@ class ServeApp:
         self._paused_for_away = False
         self._stop_reason: str | None = None
         self._stopped = asyncio.Event()
-        self._autostarted = False
+        self._instructed = not opts.instructions  # the participant has read them
+        self._on_ready: Callable[[], None] | None = None  # what the Start button does
         self._ignored: set[tuple[str, int]] = set()
         self._ui: queue.SimpleQueue = queue.SimpleQueue()
         self.runner: StudyRunner | None = None  # the assigned participant's plan
@@ -201,8 +204,9 @@ class ServeApp:
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
-            on_slider=self._on_slider,
+            on_page=self._page_send,
             full_scale=self.base.input.full_scale,
+            slider_spring=self.base.input.slider_spring,
         )
         self.participant.set_track(_track_of(self.base))
         pserver.on_client_connect(lambda c: self.post(lambda: self._view_connect(c)))
@@ -330,9 +334,17 @@ class ServeApp:
         return cfg
 
     def start(self, st: SessionSettings) -> None:
-        """Create the session and start its countdown (console Start; on the loop)."""
+        """Create the session and start its countdown (console Start; on the loop). A
+        person's first session waits for the instructions to be read (Start on the page)."""
         if self.busy:
             self.ui(self.console.set_state, "A session or break is running: abort it first.")
+            return
+        if not st.simulated and self._instruct(lambda: self.start(st), None):
+            self.ui(
+                self.console.set_state,
+                "Instructions on the participant's page: waiting"
+                " for the participant to press Start.",
+            )
             return
         try:
             cfg = self._config_for(st)
@@ -404,21 +416,42 @@ class ServeApp:
         return s if s is not None and s.person else None
 
     def _announce_device(self, device: str) -> None:
-        """Tell the wrapper pages the session's device (keyboard: they shield the view)."""
+        """Tell the wrapper pages the session's device (their controls show it)."""
         self.device = device
         self._spawn(self.side.send_all({"type": "device", "device": device}))
+        self.ui(self.participant.set_device, device)
+
+    def _instruct(self, then: Callable[[], None], text: str | None) -> bool:
+        """Show the instructions first, unless read: True if ``then`` waits for the page's
+        Start (it runs once, on the loop, when the participant presses it)."""
+        if self._instructed:
+            return False
+
+        def go() -> None:
+            self._instructed = True
+            self._on_ready = None
+            self.ui(self.participant.show_screen, "waiting")
+            then()
+
+        self._on_ready = go
+        self.ui(self.participant.show_screen, "instructions", "", text)
+        return True
+
+    def _page_send(self, msg: dict) -> None:
+        """The participant view's message to the wrapper pages (any thread)."""
+        if self.loop is not None:
+            self.post(lambda: self._spawn(self.side.send_all(msg)))
 
     def _launch(self, session: Served, st: SessionSettings) -> None:
         self._announce_device(st.device if session.person else "simulated")
         self.session, self.settings = session, st
         self._paused_for_away = False
-        self.presence.set_needs_websocket(session.person and st.device in ("gamepad", "keyboard"))
+        self.presence.set_needs_websocket(session.person)  # every device is on the page
         if session.person:
             session.set_away(self.presence.away)
         self.console.history.clear()
-        self.ui(self.participant.set_track, session.track)
+        self.ui(self.participant.set_track, session.track, session.duration_s)
         self.ui(self.participant.set_label, st.label)
-        self.ui(self.participant.reset_slider)
         self._session_task = asyncio.create_task(self._run_session(session, st))
 
     def pause(self) -> None:
@@ -450,7 +483,7 @@ class ServeApp:
         for i in range(n, 0, -1):
             if session.reason != "completed":
                 break
-            self.ui(self.participant.show_screen, "countdown", f"{st.label} starts in {i}")
+            self.ui(self.participant.show_screen, "countdown", str(i), f"{st.label} starts in")
             await asyncio.sleep(1.0)
         self.phase = "running"
         self.ui(self.participant.show_screen, None)
@@ -501,6 +534,8 @@ class ServeApp:
             self._study_says(f"Cannot assign: {err}")
             return
         self.runner, self.step = runner, None
+        self._instructed = not self.opts.instructions  # a new participant reads them first
+        self._on_ready = None
         plan = runner.plan
         self.ui(self.console.set_study_participant, plan.participant)
         nxt = runner.next_step()
@@ -541,6 +576,17 @@ class ServeApp:
             self._show_plan()
             return
         label = r.label(step)
+        first_practice = next((x for x in r.plan.steps if x.kind == "practice"), None)
+        if (
+            not r.simulated
+            and step is first_practice
+            and self._instruct(lambda: self.study_next(auto=auto), r.study.instructions)
+        ):
+            self._study_says(
+                f"Instructions on the participant's page before **{label}**:"
+                " waiting for the participant to press Start."
+            )
+            return
         if step.kind == "break":
             self.step = step
             self._break_cut = False
@@ -677,16 +723,13 @@ class ServeApp:
         role = self.presence.view_connect(client.client_id)
         self.ui(self.participant.add_client, client, role)
         self.note(f"participant view: browser {client.client_id} connected as {role}")
-        if (
-            role == "participant"
-            and self.opts.autostart
-            and self.study is None  # a study's sessions start from the console
-            and not self._autostarted
-            and not self.active
-            and self.session is None
-        ):
-            self._autostarted = True
-            self.start(self.default_settings())
+        if role != "participant" or self.busy or self._on_ready is not None:
+            return
+        if self.opts.autostart and self.study is None:  # a study's start from the console
+            self.start(self.default_settings())  # every later connection: the next one
+        elif self.phase != "break":
+            self.ui(self.participant.show_screen, "waiting")
+            self.ui(self.participant.set_label, WAITING)
 
     def _view_disconnect(self, client) -> None:
         role = self.presence.view_disconnect(client.client_id)
@@ -694,20 +737,11 @@ class ServeApp:
         if role is not None:
             self.note(f"participant view: browser {client.client_id} ({role}) disconnected")
 
-    def _on_slider(self, value: float, cid: int) -> None:
-        """viser's thread pool: the participant's slider pushes, watchers are ignored."""
-        s = self._person()
-        if self.presence.is_participant_view(cid):
-            if s is not None:
-                s.push(value, "slider")
-        elif ("view", cid) not in self._ignored:
-            self._ignored.add(("view", cid))
-            self.post(lambda: self.note(f"slider of watcher browser {cid} ignored"))
-
     # ------------------------------------------------------------------ side server
     def _socket_connect(self, cid: int) -> str:
         role = self.presence.socket_connect(cid)
         self._spawn(self.side.send(cid, {"type": "device", "device": self.device}))
+        self._spawn(self.side.send(cid, self.participant.page_state()))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
         self.note(f"wrapper page: socket {cid} connected as {role}")
         return role
@@ -728,10 +762,18 @@ class ServeApp:
         if kind == "hello":
             info["page"] = str(msg.get("page", ""))[:32]
             return
+        if kind == "ready":
+            if self.presence.is_participant_socket(cid) and self._on_ready is not None:
+                self.note("the participant read the instructions and pressed Start")
+                self._on_ready()
+            return
         if kind == "gamepad":
             axes = msg.get("axes", [])
             info.update(pad=str(msg.get("id", ""))[:40], axes=axes, buttons=msg.get("buttons"))
             value, device = (axes[0] if axes else None), "gamepad"
+        elif kind == "slider":
+            value, device = msg.get("value"), "slider"
+            info["slider"] = value
         else:  # keys
             value, device = msg.get("value"), "keyboard"
             info["keys"] = value

@@ -16,14 +16,21 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 ==============  ===========================================================================
 ``hello``       ``{"type": "hello", "page": str}``, on (re)connect
 ``gamepad``     ``{"type": "gamepad", "axes": [number...], "buttons": [number...], "id": str}``
-``keys``        ``{"type": "keys", "value": -1 | 0 | 1}`` (arrow keys left / none / right)
+``keys``        ``{"type": "keys", "value": -1 | 0 | 1}`` (arrow keys left / none / right,
+                repeated every 0.1 s while held)
+``slider``      ``{"type": "slider", "value": number}`` (the page's slider, right positive,
+                device units ``[-full_scale, full_scale]``)
+``ready``       ``{"type": "ready"}`` (the participant pressed Start on the instructions)
 ``visibility``  ``{"type": "visibility", "hidden": bool}`` (the page's visibilitychange)
 ==============  ===========================================================================
 
-From the server, one message: ``{"type": "device", "device": str}``, the session's input
-device, on connect and whenever a session starts or ends. With ``"keyboard"`` the page lays a
-shield over the view, so that a click on the scene cannot move the focus (and the arrow
-keys) into the view's frame, whose key events this page cannot see.
+From the server: ``{"type": "device", "device": str}``, the session's input device, on
+connect and whenever a session starts or ends; ``{"type": "page", ...}``, what the page
+shows (:meth:`hitl_app.gui.participant.ParticipantView.page_state`: label, screen, device,
+slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, the readout.
+``GET /view`` is the scene's frame: viser's client without its panel (:mod:`hitl_app.gui.
+viewer`); the page holds it with ``pointer-events: none``, so the keys and the pointer stay
+with the page.
 
 A value that is not a finite number is not malformed: it goes to the input, which drops and
 flags it. A malformed message (not JSON, not an object, an unknown type, a field of the wrong
@@ -47,13 +54,14 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from hitl_app.errors import HitlError
+from hitl_app.gui.viewer import viewer_html
 
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
 
 MAX_MESSAGE = 4096
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
-TYPES = ("hello", "gamepad", "keys", "visibility")
+TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility")
 
 
 class MalformedMessage(ValueError):
@@ -98,9 +106,9 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
         _numbers(msg, "buttons")
         if not isinstance(msg.get("id", ""), str):
             raise MalformedMessage("'id' must be a string")
-    elif kind == "keys":
+    elif kind in ("keys", "slider"):
         if "value" not in msg:
-            raise MalformedMessage("'keys' needs a 'value'")
+            raise MalformedMessage(f"{kind!r} needs a 'value'")
     elif kind == "visibility":
         if not isinstance(msg.get("hidden"), bool):
             raise MalformedMessage("'visibility' needs a boolean 'hidden'")
@@ -215,6 +223,10 @@ class SideServer:
             return self._response(http.HTTPStatus.OK, body, "application/json")
         if path == "/healthz":
             return self._response(http.HTTPStatus.OK, b"ok\n", "text/plain")
+        if path == "/view":  # viser's client without its developer interface (gui/viewer.py)
+            css = (self.root / "view.css").read_text(encoding="utf-8")
+            body = viewer_html(css)
+            return self._response(http.HTTPStatus.OK, body, "text/html; charset=utf-8")
         name = "participant.html" if path in ("/", "/index.html") else None
         if name is None:
             m = _STATIC_NAME.match(path)

@@ -1,23 +1,32 @@
-"""The participant's view: a viser server showing the track from above, and the steering slider.
+"""The participant's view: a viser server showing the track from above, and the page around it.
 
-What the participant sees and nothing else:
+The participant's page is the side server's wrapper page (``static/participant.html``): the
+scene is viser's canvas alone in a frame (:mod:`hitl_app.gui.viewer`: no developer panel,
+settings or scene tree, nothing clickable), and the page draws the rest from the messages
+this class builds (:meth:`ParticipantView.page_state`, sent by the app): the block label,
+the deviation readout, an off-road banner, a legend, the steering control of the session's
+device (a slider across the bottom that springs back to 0 on release, or the keys, or the
+stick) and one screen at a time: instructions, countdown, pause, break, end, waiting.
 
-- the track to scale, top-down, scrolling with the vehicle: road edges and the dashed centre
-  line (one line-segments primitive each), the vehicle (a box), the manipulator arm (a line
-  from the vehicle to its tip), the tip (a sphere coloured by the deviation), the
-  manipulator's reference (a ring marker) and a preview of its next :data:`PREVIEW_S` seconds;
-- the deviation ``d_m`` as a number in metres, coloured green / amber / red (below
-  :data:`DEV_OK_M`, below :data:`DEV_WARN_M`, beyond);
-- the block label ("Practice", "Trial n of N", "Break", or a request to wait), and notices
-  over the view for the countdown, pause, break (with the time left), the end of a trial and
-  of the study (viser modals);
-- the steering slider, for the participant's browser only (watchers get a note instead).
+The scene, bright and high contrast for a projector:
+
+- the road to scale, top-down: a grey surface with white edges and a dashed centre line;
+- the vehicle (a dark box, red while it is off the road), the manipulator arm (a line from
+  the vehicle to its tip), the tip (a blue disc ringed in black), the tip's target (an orange
+  ring) and the target's next :data:`PREVIEW_S` seconds (an orange line);
+- the ground is the page's own background (``static/view.css``).
 
 The camera is set from the server per client: straight down from :data:`CAMERA_HEIGHT_M`
-with a narrow field of view, screen-up along the road's heading, looking a little ahead of the
-vehicle; orbit distance is pinned so the participant cannot zoom, and any orbiting is undone
-by the next camera update. All scene updates of one frame go in one ``server.atomic()`` block:
-:meth:`ParticipantView.update` makes 6 node updates plus 3 camera messages per follow.
+with a narrow field of view, screen-up along the ROAD's heading, centred a little ahead on
+the road's centre line: it follows the road, not the vehicle, so a vehicle that leaves the
+road is seen leaving it. The road's left normal is screen-left: ``d_m > 0`` is drawn left of
+the target (the sign convention, :mod:`hitl_app.sim.plant`). Orbit distance is pinned and
+any orbiting is undone by the next camera update. All scene updates of one frame go in one
+``server.atomic()`` block: :meth:`ParticipantView.update` makes 7 node updates plus 3 camera
+messages per follow.
+
+The direct viser URL (``view only``) still shows viser's panel with the label, the readout
+and the screens as modals, for an experimenter watching.
 
 Nothing here computes the controller: it draws :class:`~hitl_app.session.runtime.Snapshot`
 and the :class:`~hitl_app.sim.track.Track`'s polylines.
@@ -33,39 +42,59 @@ import numpy as np
 import viser
 
 from hitl_app.session.runtime import Snapshot
+from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track
 
-__all__ = ["ParticipantView"]
+__all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView"]
 
 PREVIEW_S = 3.0  # seconds of the reference ahead shown brightly
 CAMERA_HEIGHT_M = 30.0
-CAMERA_FOV = math.radians(22.0)  # vertical: about 11.7 m of road across the view height
-LOOK_AHEAD_M = 2.5  # the view centre lies this far ahead of the vehicle
+CAMERA_FOV = math.radians(16.0)  # vertical: about 8.4 m of road across the view height
+LOOK_AHEAD_M = 2.0  # the view centre lies this far ahead on the road's centre line
 DEV_OK_M = 0.1
 DEV_WARN_M = 0.3
-_Z_ROAD, _Z_REF, _Z_CAR = 0.0, 0.02, 0.05
+DEV_EVERY = 2  # the page's readout every this many frames (12.5 Hz at 25 Hz)
+_Z_ROAD, _Z_LINE, _Z_REF, _Z_CAR = 0.0, 0.01, 0.03, 0.06
 
-_COL_EDGE = (225, 225, 225)
-_COL_CENTRE = (200, 170, 60)
-_COL_REF = (230, 120, 40)
-_COL_PREVIEW = (255, 160, 60)
-_COL_CAR = (70, 130, 220)
-_COL_ARM = (200, 200, 210)
-_DEV_COLOURS = ((90, 200, 110), (235, 180, 60), (235, 80, 70))
-_DEV_HEX = ("#5ac86e", "#ebb43c", "#eb5046")
+_COL_ROAD = (62, 68, 76)  # lit from above it shows as a mid grey
+_COL_EDGE = (255, 255, 255)
+_COL_CENTRE = (250, 250, 250)
+_COL_REF = (240, 90, 0)
+_COL_CAR = (43, 43, 43)
+_COL_CAR_OFF = (200, 16, 46)
+_COL_ARM = (30, 30, 30)
+_COL_TIP = (23, 70, 209)
+_NO_SHADOW = {"cast_shadow": False, "receive_shadow": False}
+_DEV_HEX = ("#0a6b1f", "#8a5a00", "#b3001b")
 
 WAITING = "Please wait: the experimenter starts the next trial."
+INSTRUCTIONS = (
+    "You steer the tip of a robot arm on a vehicle that drives along a road.\n\n"
+    "Keep your tip (the blue dot) on its target (the orange ring). The orange line shows"
+    " where the target goes next. The vehicle is steered by an automation that works with"
+    " you; the arm moves with it.\n\n"
+    "Steering: push your control to the right and the tip moves right; to the left, left."
+    " Let go and the tip stops moving.\n\n"
+    "The number at the top is how far your tip is from the target. Each trial starts after"
+    " a short countdown."
+)
+# kind -> (title, text, button); the app adds the details (time left, the block's name)
 SCREENS = {
-    "countdown": ("Get ready", ""),
-    "paused": ("Paused", "The session is paused."),
+    "instructions": ("How the task works", INSTRUCTIONS, "Start"),
+    "countdown": ("Get ready", "", None),
+    "paused": ("Paused", "The session is paused.", None),
     "away": (
         "Paused",
         "The session paused while this page was hidden or closed. It goes on when you are back.",
+        None,
     ),
-    "break": ("Break", "Take a short break. The next trial starts after it."),
-    "end": ("Thank you", "This trial is over."),
-    "done": ("Thank you", "The study is over. Thank you for taking part."),
+    "break": ("Break", "Take a short break. The next trial starts after it.", None),
+    "end": ("Thank you", "This trial is over. Please wait for the experimenter.", None),
+    "done": ("Thank you", "The study is over. Thank you for taking part.", None),
+    "waiting": ("Please wait", "The experimenter starts the next part soon.", None),
 }
+COUNTDOWN_HINT = "Get ready: keep the blue dot on the orange ring."
+_OVER = ("countdown", "paused", "away")  # screens that let the scene show through
 
 
 def _segments(points: np.ndarray, z: float, *, every: int = 1, dash: bool = False) -> np.ndarray:
@@ -80,6 +109,40 @@ def _segments(points: np.ndarray, z: float, *, every: int = 1, dash: bool = Fals
     return out
 
 
+def _ring(radius: float, n: int = 28) -> np.ndarray:
+    """A circle around the origin as line segments (n, 2, 3)."""
+    a = np.linspace(0.0, 2.0 * math.pi, n + 1)
+    pts = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    return _segments(pts, 0.0)
+
+
+def _strip(left: np.ndarray, right: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """The road surface between two edges (N, 2) as a triangle mesh (vertices, faces)."""
+    n = left.shape[0]
+    v = np.empty((2 * n, 3), dtype=np.float32)
+    v[0::2, :2], v[1::2, :2], v[:, 2] = left, right, z
+    i = np.arange(n - 1, dtype=np.uint32) * 2
+    faces = np.concatenate(
+        [np.stack([i, i + 1, i + 2], axis=1), np.stack([i + 1, i + 3, i + 2], axis=1)]
+    )
+    return v, faces
+
+
+def _lead_in(track: Track, samples, metres: float = 12.0):
+    """Left edge, right edge and centre line with a straight road of ``metres`` before the
+    start (the view shows the road behind the vehicle from the first tick)."""
+    cx, cy, theta = track.frame(0.0)
+    t = np.array([math.cos(theta), math.sin(theta)])
+    n = np.array([-t[1], t[0]])
+    back = -np.linspace(metres, 0.25, int(metres / 0.25))[:, None] * t + np.array([cx, cy])
+    half = 0.5 * track.road_width
+    return (
+        np.concatenate([back + half * n, samples.left_edge]),
+        np.concatenate([back - half * n, samples.right_edge]),
+        np.concatenate([back, samples.centre]),
+    )
+
+
 def _yaw_wxyz(theta: float) -> tuple[float, float, float, float]:
     return (math.cos(0.5 * theta), 0.0, 0.0, math.sin(0.5 * theta))
 
@@ -91,18 +154,22 @@ def deviation_level(d_m: float) -> int:
 
 
 class ParticipantView:
-    """The participant's viser server and what it draws.
+    """The participant's viser server, what it draws, and the wrapper page's state.
 
     Parameters
     ----------
     server : viser.ViserServer
         A server of its own (the console has another).
     is_participant : callable (client_id) -> bool
-        Whether a viser client is the participant's (its slider counts).
-    on_slider : callable (value: float, client_id: int) -> None
-        The participant's slider moved (called from viser's thread pool; records intent).
+        Whether a viser client is the participant's.
+    on_page : callable (message: dict) -> None, optional
+        Sends a message to the wrapper pages (any thread: the app hands it to its loop):
+        ``{"type": "page", ...}`` when what the page shows changes, ``{"type": "dev", ...}``
+        with the readout every :data:`DEV_EVERY` frames.
     full_scale : float, optional
-        Slider range ``[-full_scale, full_scale]`` in device units.
+        The slider's range ``[-full_scale, full_scale]`` in device units.
+    slider_spring : bool, optional
+        Whether the page's slider springs back to 0 when released.
     """
 
     def __init__(
@@ -110,20 +177,19 @@ class ParticipantView:
         server: viser.ViserServer,
         *,
         is_participant: Callable[[int], bool],
-        on_slider: Callable[[float, int], None],
+        on_page: Callable[[dict], None] | None = None,
         full_scale: float = 1.0,
+        slider_spring: bool = True,
     ) -> None:
         self.server = server
         self.is_participant = is_participant
-        self.on_slider = on_slider
-        self.full_scale = float(full_scale)
+        self.on_page = on_page or (lambda msg: None)
         self._lock = threading.Lock()
         self._client_gui: dict[int, list] = {}
-        self._sliders: dict[int, object] = {}
         server.gui.configure_theme(
-            show_share_button=False, show_logo=False, dark_mode=True, control_width="medium"
+            show_share_button=False, show_logo=False, dark_mode=False, control_width="medium"
         )
-        server.gui.set_panel_label("Steering")
+        server.gui.set_panel_label("Participant view (experimenter)")
         server.scene.set_up_direction("+z")
         server.scene.world_axes.visible = False
         self.label = server.gui.add_markdown(f"**{WAITING}**")
@@ -132,12 +198,20 @@ class ParticipantView:
         self._modal_md = None
         self._screen: tuple[str, str] | None = None
         self.track: Track | None = None
+        self._length: float | None = None
         self._static: list = []
         self._ref_s = np.zeros(0)
         self._ref_xy = np.zeros((0, 2))
-        self._dev_level = -1
+        self._off = False
         self._last_dev_text = ""
         self._frame = 0
+        self.state: dict = {
+            "type": "page",
+            "label": WAITING,
+            "screen": self._screen_msg("waiting", ""),
+            "device": "none",
+            "slider": {"full_scale": float(full_scale), "spring": bool(slider_spring)},
+        }
         self._build_dynamic()
 
     # ------------------------------------------------------------------ the scene
@@ -145,55 +219,75 @@ class ParticipantView:
         sc = self.server.scene
         one = np.zeros((1, 2, 3), dtype=np.float32)
         self.car = sc.add_box(
-            "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR)
+            "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR),
+            **_NO_SHADOW,
+        )  # fmt: skip
+        self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
+        self.ref_marker = sc.add_line_segments(
+            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
         )
-        self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.08)
         self.tip = sc.add_icosphere(
-            "/tip", radius=0.18, color=_DEV_COLOURS[0], position=(0, 0, _Z_CAR + 0.05)
+            "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
         )
-        self.ref_marker = sc.add_icosphere(
-            "/reference", radius=0.26, color=_COL_REF, opacity=0.55, position=(0, 0, _Z_REF)
+        self.tip_ring = sc.add_line_segments(
+            "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
         )
-        self.preview = sc.add_line_segments("/preview", one, _COL_PREVIEW, thickness=0.12)
+        self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
 
-    def set_track(self, track: Track) -> None:
-        """Draw a track (once per session): edges, centre line, faint reference."""
-        if self.track is track:
-            return
-        for h in self._static:
-            h.remove()
-        samples = track.sample(ds=0.25)
-        sc = self.server.scene
-        edges = np.concatenate(
-            [_segments(samples.left_edge, _Z_ROAD), _segments(samples.right_edge, _Z_ROAD)]
-        )
-        with self.server.atomic():
-            self._static = [
-                sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.08),
-                sc.add_line_segments(
-                    "/road/centre",
-                    _segments(samples.centre, _Z_ROAD, every=2, dash=True),
-                    _COL_CENTRE,
-                    thickness=0.05,
-                ),
-                sc.add_line_segments(
-                    "/road/reference",
-                    _segments(samples.reference, _Z_REF),
-                    (120, 80, 50),
-                    thickness=0.05,
-                ),
-            ]
-        self._ref_s = samples.s
-        self._ref_xy = samples.reference
-        self.track = track
+    def set_track(self, track: Track, duration_s: float | None = None) -> None:
+        """Draw a track (once per session) for ``duration_s`` of driving (default the
+        track's own; a longer session drives on, lap after lap), and the start pose."""
+        length = track.total_length if duration_s is None else track.speed * duration_s
+        length = max(length, track.total_length)
+        if self.track is not track or self._length != length:
+            for h in self._static:
+                h.remove()
+            samples = track.sample(ds=0.25, length=length + 2 * CAMERA_HEIGHT_M * 0.3)
+            sc = self.server.scene
+            left, right, centre = _lead_in(track, samples)
+            verts, faces = _strip(left, right, _Z_ROAD)
+            edges = np.concatenate([_segments(left, _Z_LINE), _segments(right, _Z_LINE)])
+            with self.server.atomic():
+                self._static = [
+                    sc.add_mesh_simple(
+                        "/road/surface", verts, faces, color=_COL_ROAD, side="double",
+                        **_NO_SHADOW,
+                    ),
+                    sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.12),
+                    sc.add_line_segments(
+                        "/road/centre",
+                        _segments(centre, _Z_LINE, every=3, dash=True),
+                        _COL_CENTRE,
+                        thickness=0.07,
+                    ),
+                ]  # fmt: skip
+            self._ref_s = samples.s
+            self._ref_xy = samples.reference
+            self.track = track
+            self._length = length
+        self.show_start(track)
 
-    def update(self, snap: Snapshot, *, follow_camera: bool = True) -> None:
+    def show_start(self, track: Track, x0: np.ndarray | None = None) -> None:
+        """Everything where it is before the first tick (``x0``, zero by default: the tip on
+        its target, the vehicle on the centre line)."""
+        pose = world_pose(track, 0.0, np.zeros(3) if x0 is None else np.asarray(x0, float))
+        snap = Snapshot(
+            x=tuple(np.zeros(3) if x0 is None else x0),
+            vehicle=tuple(pose.vehicle),
+            heading=float(pose.vehicle_heading),
+            tip=tuple(pose.tip),
+            reference=tuple(pose.reference),
+            centre=tuple(pose.centre),
+            road_heading=float(pose.road_heading),
+        )
+        self.update(snap, readout=False)
+
+    def update(self, snap: Snapshot, *, follow_camera: bool = True, readout: bool = True) -> None:
         """Move everything to the snapshot's tick: one atomic block (call on one thread)."""
         vx, vy = snap.vehicle
         tx, ty = snap.tip
         rx, ry = snap.reference
         d_m = snap.x[0] if snap.x else 0.0
-        level = deviation_level(d_m)
         i0 = int(np.searchsorted(self._ref_s, snap.s))
         speed = self.track.speed if self.track is not None else 1.0
         i1 = int(np.searchsorted(self._ref_s, snap.s + PREVIEW_S * speed))
@@ -205,26 +299,28 @@ class ParticipantView:
                 [[[vx, vy, _Z_CAR + 0.04], [tx, ty, _Z_CAR + 0.04]]], dtype=np.float32
             )
             self.tip.position = (tx, ty, _Z_CAR + 0.05)
+            self.tip_ring.position = (tx, ty, _Z_CAR + 0.2)
             self.ref_marker.position = (rx, ry, _Z_REF)
             if len(pts) >= 2:
-                self.preview.points = _segments(pts, _Z_REF + 0.01)
-            if level != self._dev_level:
-                self._dev_level = level
-                self.tip.color = _DEV_COLOURS[level]
+                self.preview.points = _segments(pts, _Z_REF - 0.01)
+            if snap.off_road != self._off:
+                self._off = snap.off_road
+                self.car.color = _COL_CAR_OFF if snap.off_road else _COL_CAR
         if follow_camera:
             self.follow(snap)
         self._frame += 1
-        if self._frame % 5 == 0:
+        if readout and self._frame % DEV_EVERY == 0:
+            self.on_page({"type": "dev", "d_m": float(d_m), "off_road": bool(snap.off_road)})
+        if readout and self._frame % 5 == 0:
             self.set_deviation(d_m)
 
     def follow(self, snap: Snapshot, *, clients: list | None = None) -> None:
-        """Point every client's camera straight down at the vehicle, road heading up."""
-        theta = snap.heading - (snap.x[2] if snap.x else 0.0)  # road heading
+        """Point every client's camera straight down at the road ahead, road heading up."""
+        theta = snap.road_heading
         c, s = math.cos(theta), math.sin(theta)
-        vx, vy = snap.vehicle
-        lx, ly = vx + LOOK_AHEAD_M * c, vy + LOOK_AHEAD_M * s
+        cx, cy = snap.centre
         for client in clients if clients is not None else self.server.get_clients().values():
-            self.aim(client, (lx, ly), (c, s))
+            self.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
 
     @staticmethod
     def follow_pose(client, pose) -> None:
@@ -232,8 +328,8 @@ class ParticipantView:
         sets it (the sign test projects the drawn tip through it)."""
         theta = float(pose.road_heading)
         c, s = math.cos(theta), math.sin(theta)
-        vx, vy = pose.vehicle
-        ParticipantView.aim(client, (vx + LOOK_AHEAD_M * c, vy + LOOK_AHEAD_M * s), (c, s))
+        cx, cy = pose.centre
+        ParticipantView.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
 
     @staticmethod
     def aim(client, centre: tuple[float, float], up: tuple[float, float]) -> None:
@@ -243,6 +339,38 @@ class ParticipantView:
             cam.up_direction = (up[0], up[1], 0.0)
             cam.position = (centre[0] - 1e-3 * up[0], centre[1] - 1e-3 * up[1], CAMERA_HEIGHT_M)
             cam.look_at = (centre[0], centre[1], 0.0)
+
+    # ------------------------------------------------------------------ the wrapper page
+    def page_state(self) -> dict:
+        """What the wrapper page shows now (a new page gets it on connect)."""
+        with self._lock:
+            return dict(self.state)
+
+    def _page(self, **changes) -> None:
+        with self._lock:
+            self.state.update(changes)
+            msg = dict(self.state)
+        self.on_page(msg)
+
+    def set_device(self, device: str) -> None:
+        """The session's input device, as the page's controls show it."""
+        self._page(device=device)
+
+    @staticmethod
+    def _screen_msg(kind: str, detail: str, text: str | None = None) -> dict:
+        title, default, button = SCREENS[kind]
+        body = default if text is None else text
+        if kind == "countdown":  # "Trial 1 of 2 starts in" / 3 / get ready
+            return {"title": body or title, "big": detail, "text": COUNTDOWN_HINT, "over": True}
+        if kind == "break":
+            return {"title": title, "big": detail, "text": body}
+        return {
+            "title": title,
+            "text": detail or body,
+            "button": button,
+            "left": kind == "instructions",
+            "over": kind in _OVER,
+        }
 
     # ------------------------------------------------------------------ the GUI
     @staticmethod
@@ -259,6 +387,8 @@ class ParticipantView:
         )
 
     def set_deviation(self, d_m: float | None) -> None:
+        if d_m is None:
+            self.on_page({"type": "dev", "d_m": None, "off_road": False})
         text = self._dev_html(d_m)
         if text != self._last_dev_text:
             self._last_dev_text = text
@@ -266,18 +396,25 @@ class ParticipantView:
 
     def set_label(self, text: str) -> None:
         self.label.content = f"**{text}**"
+        self._page(label=text)
 
-    def show_screen(self, kind: str | None, detail: str = "") -> None:
-        """Show one notice (``SCREENS`` key) over the view, or none (``None``)."""
+    def show_screen(self, kind: str | None, detail: str = "", text: str | None = None) -> None:
+        """Show one screen (``SCREENS`` key) on the page and over the viser view, or none
+        (``None``). ``detail``: the countdown's number or the break's time left (large), or
+        a text instead of the default; ``text``: the body (the study's instructions)."""
         if kind is None:
             if self._modal is not None:
                 self._modal.close()
             self._modal = self._modal_md = self._screen = None
+            if self.state["screen"] is not None:
+                self._page(screen=None)
             return
-        title, text = SCREENS[kind]
+        msg = self._screen_msg(kind, detail, text)
+        if msg != self.state["screen"]:
+            self._page(screen=msg)
+        title = msg["title"]
         # the countdown and the break's time left in large type above the text
-        big = kind in ("countdown", "break") and detail
-        body = f"## {detail}\n\n{text}" if big else (detail or text)
+        body = f"## {msg['big']}\n\n{msg['text']}" if msg.get("big") else msg["text"]
         if self._screen is not None and self._screen[0] == title and self._modal_md is not None:
             if self._screen[1] != body:
                 self._modal_md.content = body
@@ -292,7 +429,7 @@ class ParticipantView:
 
     # ------------------------------------------------------------------ clients
     def add_client(self, client, role: str) -> None:
-        """Per-browser controls: the slider for the participant, a note for watchers."""
+        """Per-browser setup: the camera; a note for watchers of the direct viser view."""
         cam = client.camera
         try:
             cam.fov = CAMERA_FOV
@@ -301,31 +438,13 @@ class ParticipantView:
             cam.min_orbit_distance = CAMERA_HEIGHT_M
         except (AttributeError, ValueError):  # older viser: follow() still pins the view
             pass
-        centre = (0.0, 0.0)
         if self.track is not None:
-            centre = (LOOK_AHEAD_M, 0.0)
-        self.aim(client, centre, (1.0, 0.0))
-        handles: list = []
-        if role == "participant":
-            fs = self.full_scale
-            slider = client.gui.add_slider(
-                "Steer",
-                min=-fs,
-                max=fs,
-                step=fs / 100.0,
-                initial_value=0.0,
-                marks=((-fs, "left"), (0.0, "0"), (fs, "right")),
-            )
-            cid = client.client_id
-
-            @slider.on_update
-            def _(event) -> None:  # viser's thread pool: record intent only
-                self.on_slider(float(slider.value), cid)
-
-            handles.append(slider)
-            with self._lock:
-                self._sliders[cid] = slider
+            pose = world_pose(self.track, 0.0, np.zeros(3))
+            self.follow_pose(client, pose)
         else:
+            self.aim(client, (LOOK_AHEAD_M, 0.0), (1.0, 0.0))
+        handles: list = []
+        if role != "participant":
             handles.append(
                 client.gui.add_markdown(
                     "_You are watching: another browser is the participant's;"
@@ -338,11 +457,3 @@ class ParticipantView:
     def remove_client(self, client_id: int) -> None:
         with self._lock:
             self._client_gui.pop(client_id, None)
-            self._sliders.pop(client_id, None)
-
-    def reset_slider(self) -> None:
-        """Centre the participant's slider (between trials)."""
-        with self._lock:
-            sliders = list(self._sliders.values())
-        for s in sliders:
-            s.value = 0.0

@@ -80,6 +80,9 @@ class Snapshot:
     heading: float = 0.0
     tip: tuple = (0.0, 0.0)
     reference: tuple = (0.0, 0.0)
+    centre: tuple = (0.0, 0.0)  # the road's centre point at s (the participant's camera)
+    road_heading: float = 0.0  # the road tangent's angle at s, rad
+    off_road: bool = False  # the vehicle's centre is beyond a road edge (|d_v| > width / 2)
     jitter_ms: float = 0.0
     compute_ms: float = 0.0
     state: str = "created"  # created, running, paused, ended
@@ -188,6 +191,7 @@ class LiveSession:
         self._last_compute = 0.0
         self._had_input = False
         self._input_lost = False
+        self._off_road = False
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -308,6 +312,7 @@ class LiveSession:
         )
         wake = self.loop.wake_time
         self.recorder.timing(k, t, loop_k, t_sched, wake, self._last_compute)
+        off_road = self._watch_road(t, x)
         self.x = self.plant.step(u_h, step.u_a, w)
         self.k = k + 1
         self.snapshot = Snapshot(
@@ -328,6 +333,9 @@ class LiveSession:
             heading=float(pose.vehicle_heading),
             tip=tuple(pose.tip),
             reference=tuple(pose.reference),
+            centre=tuple(pose.centre),
+            road_heading=float(pose.road_heading),
+            off_road=off_road,
             jitter_ms=(wake - t_sched) * 1e3,
             compute_ms=self._last_compute * 1e3,
             state=self.snapshot.state,
@@ -380,6 +388,25 @@ class LiveSession:
                 pass
 
         return restore
+
+    def _watch_road(self, t: float, x: np.ndarray) -> bool:
+        """Whether the vehicle is off the road (its centre beyond an edge, ``|d_v| > w / 2``);
+        the log gets an event when it leaves the road and when it is back."""
+        half = 0.5 * self.track.road_width
+        off = abs(float(x[1])) > half
+        if off != self._off_road:
+            self._off_road = off
+            if off:
+                side = "left" if x[1] > 0 else "right"
+                self.recorder.event(
+                    t,
+                    f"off road: the vehicle left the road on the {side}"
+                    f" (d_v = {float(x[1]):+.2f} m, road half-width {half:g} m)",
+                    level="warning",
+                )
+            else:
+                self.recorder.event(t, "back on the road")
+        return off
 
     def _watch_input(self, t: float, sample: InputSample) -> None:
         """Log the moments the participant's input is lost (stale, gone) and comes back."""

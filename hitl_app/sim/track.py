@@ -489,22 +489,26 @@ class Track:
         return out
 
     # ------------------------------------------------------------------ drawing
-    def sample(self, *, ds: float = 0.25) -> TrackSamples:
-        """Polylines of the whole run ``[0, total_length]`` at spacing at most ``ds`` [m],
+    def sample(self, *, ds: float = 0.25, length: float | None = None) -> TrackSamples:
+        """Polylines of the whole run ``[0, total_length]`` (or ``[0, length]``: a session
+        longer than the scenario drives on, lap after lap) at spacing at most ``ds`` [m],
         with every sudden reference change drawn as an exact step."""
         if not ds > 0:
             raise ShapeError(f"ds must be positive, got {ds!r}")
-        n = max(2, math.ceil(self.total_length / ds) + 1)
-        s = np.linspace(0.0, self.total_length, n)
+        total = self.total_length if length is None else float(length)
+        if not total > 0:
+            raise ShapeError(f"length must be positive, got {length!r}")
+        n = max(2, math.ceil(total / ds) + 1)
+        s = np.linspace(0.0, total, n)
         steps = [e.s0 for e in self.events if e.transition == 0.0]
         if self.events and abs(self._ev_cum[-1] - self.initial_offset) > 0.0:
             steps.append(0.0)  # the step back to the initial offset at each lap start
         extra = np.array(
             [
                 k * self.lap_length + x
-                for k in range(self.laps)
+                for k in range(math.ceil(total / self.lap_length))
                 for x in steps
-                if 0.0 < k * self.lap_length + x < self.total_length
+                if 0.0 < k * self.lap_length + x < total
             ]
         )
         left = np.nextafter(extra, -np.inf)

@@ -276,6 +276,14 @@ class StudyConfig(StrictModel):
 
     id: str = Field(default="study", pattern=SAFE_ID, description="study id: folder and file names")
     description: str = Field(default="", description="free text for the experimenter")
+    instructions: str | None = Field(
+        default=None,
+        max_length=4000,
+        description=(
+            "what the participant reads before the first practice (plain text, blank lines"
+            " between paragraphs); null: the app's default text (gui/participant.py)"
+        ),
+    )
     seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every draw, 1")
     rate_hz: PositiveFloat = Field(default=25.0, description="loop rate of every trial, Hz")
     conditions: list[Condition] = Field(
