@@ -11,6 +11,11 @@ a second page on the console with the live plots open; the session logs as usual
 - the tick's compute time;
 - the input latency: from a gamepad message arriving at the server to the tick that reads it
   (target: within one tick, 40 ms at 25 Hz).
+
+Then, in one more run (the session in its own process, as ``serve`` runs it), the latency a
+participant sees (:func:`bench_input_to_screen`): from a key press or a change of the
+gamepad's axis in the wrapper page to the frame in which the drawn tip shows the first state
+that took the input in (target: p95 <= 100 ms).
 """
 
 from __future__ import annotations
@@ -92,6 +97,165 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
     for own_process, niceness, label in RUNS:
         out += _bench_gui_once(quick=quick, niceness=niceness, in_process=not own_process,
                                label=label)  # fmt: skip
+    out += bench_input_to_screen(quick=quick)
+    return out
+
+
+# In the scene's frame: every animation frame, the tip's pose as viser will draw it in that
+# frame (viser's own test hook, window.__viserMutable), recorded when it changes, with the
+# time on the shared wall clock (timeOrigin + now: the wrapper page's clock too).
+FRAME_RECORDER = """() => {
+  if (window.__hitlRec) return true;
+  const rec = []; window.__hitlRec = rec;
+  let lx = NaN, ly = NaN;
+  const tick = () => {
+    const m = window.__viserMutable;
+    const d = m && m.nodePoseData && m.nodePoseData['/tip'];
+    if (d && d.position && (d.position[0] !== lx || d.position[1] !== ly)) {
+      lx = d.position[0]; ly = d.position[1];
+      rec.push([performance.timeOrigin + performance.now(), lx, ly]);
+    }
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+  return !!window.__viserMutable;
+}"""
+INPUT_STAMPS = """
+window.__axis = 0;
+window.__hitlInputs = [];
+navigator.getGamepads = () => [{id: "bench pad", index: 0, connected: true,
+  axes: [window.__axis, 0, 0, 0], buttons: []}];
+window.addEventListener("keydown", (e) => {
+  if (!e.repeat) window.__hitlInputs.push(performance.timeOrigin + e.timeStamp);
+}, true);
+"""
+
+
+def input_to_screen_ms(
+    inputs_ms: np.ndarray, u_h: np.ndarray, tip: np.ndarray, frames: np.ndarray
+) -> np.ndarray:
+    """Latency of each input to the frame that first draws its effect, ms.
+
+    Parameters
+    ----------
+    inputs_ms : ndarray, shape (n,)
+        Wall-clock times of the inputs (ms), each from rest (u_h = 0 before it).
+    u_h : ndarray, shape (K,)
+        The session's u_h per tick (its log).
+    tip : ndarray, shape (K, 2)
+        The tip's world position per tick, as drawn for that tick's snapshot (its log).
+    frames : ndarray, shape (F, 3)
+        The scene frame's records: wall time (ms), tip x, tip y.
+
+    The i-th input is the i-th tick ``k`` whose u_h leaves 0; the first state that took it in
+    is tick ``k + 1``'s; the latency is the time of the first frame drawing tick ``k + 1``
+    or a later one, minus the input's time.
+    """
+    moving = u_h != 0.0
+    onsets = np.flatnonzero(moving[1:] & ~moving[:-1]) + 1
+    if len(onsets) != len(inputs_ms):
+        raise HitlError(
+            f"bench gui: {len(inputs_ms)} inputs but {len(onsets)} onsets of u_h in the log"
+        )
+    # which tick each frame draws: the tick whose tip it shows (viser sends float32: within
+    # 1 mm; ticks are 36 mm apart along the road)
+    drawn = np.full(len(frames), -1)
+    for i, (_, x, y) in enumerate(frames):
+        d = np.hypot(tip[:, 0] - x, tip[:, 1] - y)
+        k = int(np.argmin(d))
+        if d[k] < 1e-3:
+            drawn[i] = k
+    out = []
+    for t_in, k in zip(inputs_ms, onsets, strict=True):
+        hit = np.flatnonzero((drawn >= k + 1) & (frames[:, 0] >= t_in))
+        if len(hit) == 0:
+            raise HitlError(f"bench gui: tick {k + 1} was never drawn")
+        out.append(frames[hit[0], 0] - t_in)
+    return np.array(out)
+
+
+def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
+    """Key press / gamepad change -> the drawn tip, p50 and p95, for both devices."""
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        raise HitlError("bench gui needs playwright (pip install playwright)") from None
+    from hitl_app.gui.app import ServeApp, ServeOptions
+    from hitl_app.gui.experimenter import SessionSettings
+    from hitl_app.session.logfile import read_session
+
+    presses = 10 if quick else 25
+    cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
+    rng = np.random.default_rng(0)
+    out: list[Timing] = []
+    with TemporaryDirectory(prefix="hitl-bench-latency-") as tmp:
+        app = ServeApp(
+            ServeOptions(
+                config=cfg, port=0, console_port=0, page_port=0, sessions_dir=Path(tmp),
+                autostart=False, instructions=False,
+            )
+        )  # fmt: skip
+        th = app.run_in_thread(timeout=60.0)
+        try:
+            with sync_playwright() as pw:
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                ctx = browser.new_context(viewport={"width": 800, "height": 520})
+                ctx.add_init_script(INPUT_STAMPS)
+                page = ctx.new_page()
+                page.goto(app.urls["participant"], timeout=20_000)
+                page.frame_locator("#view").locator("canvas").first.wait_for(timeout=30_000)
+                _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
+                page.screenshot()  # the scene's first frames (shader set-up) are slow
+                frame = next(f for f in page.frames if "/view" in f.url)
+                for device in ("gamepad", "keyboard"):
+                    st = SessionSettings(
+                        participant="BENCH", study="bench", preset="paper", scenario="paper",
+                        condition="fixed", duration_s=presses * 1.8 + 10.0, device=device,
+                        simulated=False, block="trial", trial=1, trials=1,
+                    )  # fmt: skip
+                    app.call(lambda st=st: app.start(st))
+                    _wait(lambda: app.active and app.session.snapshot.state == "running", 30,
+                          "start")  # fmt: skip
+                    page.evaluate("window.__hitlInputs.length = 0")
+                    frame.evaluate("() => { if (window.__hitlRec) window.__hitlRec.length = 0; }")
+                    if not frame.evaluate(FRAME_RECORDER):
+                        raise HitlError("bench gui: viser's test hook is missing in the frame")
+                    time.sleep(1.5)
+                    for _ in range(presses):
+                        if device == "gamepad":
+                            page.evaluate(
+                                "window.__axis = 0.8;"
+                                "window.__hitlInputs.push(performance.timeOrigin"
+                                " + performance.now())"
+                            )
+                        else:
+                            page.keyboard.down("ArrowRight")
+                        time.sleep(0.5)
+                        if device == "gamepad":
+                            page.evaluate("window.__axis = 0")
+                        else:
+                            page.keyboard.up("ArrowRight")
+                        time.sleep(1.0 + 0.2 * rng.random())  # u_h back to 0 (key ramp)
+                    inputs = np.array(page.evaluate("window.__hitlInputs"), dtype=float)
+                    frames = np.array(frame.evaluate("window.__hitlRec"), dtype=float)
+                    session = app.session
+                    app.call(app.abort)
+                    _wait(lambda: not app.active, 20, "the end")
+                    data = read_session(session.path, topics=["/input/raw", "/track/reference"])
+                    u_h = np.asarray(data.arrays("/input/raw")["u_h"], dtype=float)
+                    tip = np.asarray(data.arrays("/track/reference")["tip"], dtype=float)
+                    lat = input_to_screen_ms(inputs, u_h, tip, frames)
+                    p95 = float(np.percentile(lat, 95))
+                    t = _timing(
+                        f"gui {device} -> drawn tip (p95 {p95:.0f} ms, max {lat.max():.0f} ms)",
+                        lat,
+                    )
+                    t.target, t.met = "p95 <= 100 ms", p95 <= 100.0
+                    out.append(t)
+                browser.close()
+        finally:
+            app.stop_threadsafe("bench done")
+            th.join(20)
     return out
 
 

@@ -56,7 +56,7 @@ DEV_WARN_M = 0.3
 DEV_EVERY = 2  # the page's readout every this many frames (12.5 Hz at 25 Hz)
 _Z_ROAD, _Z_LINE, _Z_REF, _Z_CAR = 0.0, 0.01, 0.03, 0.06
 
-_COL_ROAD = (62, 68, 76)  # lit from above it shows as a mid grey
+_COL_ROAD = (150, 156, 164)  # lit from above it shows as a mid grey
 _COL_EDGE = (255, 255, 255)
 _COL_CENTRE = (250, 250, 250)
 _COL_REF = (240, 90, 0)
@@ -192,6 +192,10 @@ class ParticipantView:
         server.gui.set_panel_label("Participant view (experimenter)")
         server.scene.set_up_direction("+z")
         server.scene.world_axes.visible = False
+        # a flat top-down view needs no shadows and no image-based lighting; without them
+        # a software renderer (no GPU) draws several times more frames a second
+        server.scene.configure_default_lights(True, cast_shadow=False)
+        server.scene.configure_environment_map(None)
         self.label = server.gui.add_markdown(f"**{WAITING}**")
         self.deviation = server.gui.add_html(self._dev_html(None))
         self._modal = None
@@ -253,7 +257,7 @@ class ParticipantView:
                         "/road/surface", verts, faces, color=_COL_ROAD, side="double",
                         **_NO_SHADOW,
                     ),
-                    sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.12),
+                    sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.16),
                     sc.add_line_segments(
                         "/road/centre",
                         _segments(centre, _Z_LINE, every=3, dash=True),
