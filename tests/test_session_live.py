@@ -328,3 +328,28 @@ def test_headless_logs_replay_exactly_in_every_mode(tmp_path, mode):
     assert np.array_equal(replay.K_a, run.K_a)  # the gain each tick's u_a was computed with
     assert np.array_equal(replay.K_a, read_session(path).arrays("/control")["K_a"])
     assert sum(a.accepted for a in replay.adaptations) == sum(a.accepted for a in run.adaptations)
+
+
+def test_leaving_the_road_is_an_event_and_in_the_snapshot(tmp_path):
+    # no participant and the automation fixed: the vehicle's slow mode swings it off the road
+    # (the issue's +-2.5 m on a road 1.75 m half-wide); a steady push does it sooner
+    from hitl_app.session.inputs import ScriptedInput
+
+    cfg = apply_overrides(load_preset("paper"), ['controller.mode="fixed"'])
+    flags = []
+    session = LiveSession(
+        cfg,
+        source=ScriptedInput([1.0], dt=cfg.dt),
+        sessions_dir=tmp_path,
+        duration_s=20.0,
+        clock=FakeClock(),
+        on_tick=lambda snap: flags.append((snap.off_road, snap.x[1])),
+    )
+    result = asyncio.run(session.run())
+    data = read_session(result.path)
+    events = [m["message"] for m in data.messages["/events"]]
+    off = [e for e in events if e.startswith("off road")]
+    assert off, events
+    d_v = np.asarray(data.arrays("/plant/state")["x"])[:, 1]
+    assert np.max(np.abs(d_v)) > 1.75
+    assert all(o == (abs(v) > 1.75) for o, v in flags)
