@@ -343,7 +343,7 @@ class ServeApp:
             self.ui(
                 self.console.set_state,
                 "Instructions on the participant's page: waiting"
-                " for the participant to press Start.",
+                " for the participant to press Start (Start again skips them).",
             )
             return
         try:
@@ -425,6 +425,10 @@ class ServeApp:
         """Show the instructions first, unless read: True if ``then`` waits for the page's
         Start (it runs once, on the loop, when the participant presses it)."""
         if self._instructed:
+            return False
+        if self._on_ready is not None:  # asked again while shown: the experimenter skips them
+            self._instructed, self._on_ready = True, None
+            self.note("instructions skipped by the experimenter")
             return False
 
         def go() -> None:
@@ -584,7 +588,7 @@ class ServeApp:
         ):
             self._study_says(
                 f"Instructions on the participant's page before **{label}**:"
-                " waiting for the participant to press Start."
+                " waiting for the participant to press Start (again: skip them)."
             )
             return
         if step.kind == "break":
