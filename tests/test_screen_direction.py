@@ -128,3 +128,26 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
         assert dev and dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True}
     finally:
         server.stop()
+
+
+def test_input_to_screen_latency_is_input_to_the_first_frame_drawing_its_effect():
+    from hitl_app.errors import HitlError
+    from hitl_app.gui.bench import REST_TICKS, input_to_screen_ms
+
+    n = 80
+    u_h = np.zeros(n)
+    u_h[30:40] = -1.0  # input 1 taken in at tick 30
+    u_h[44:46] = 0.0  # (inside the rest: nothing)
+    u_h[60:70] = -1.0  # input 2 at tick 60, with a dropout that starts no new input
+    u_h[63] = 0.0
+    tip = np.stack([0.036 * np.arange(n), np.full(n, 1.5)], axis=1)
+    # frames: tick k drawn at 1000 + 40 k + 90 ms (float32 positions), some ticks skipped
+    ks = [k for k in range(n) if k % 3 != 1]
+    frames = np.array([[1000 + 40 * k + 90, np.float32(tip[k, 0]), tip[k, 1]] for k in ks])
+    inputs = np.array([1000 + 40 * 30 - 25.0, 1000 + 40 * 60 - 10.0])
+    lat = input_to_screen_ms(inputs, u_h, tip, frames)
+    # ticks 31 and 61 are never drawn: 32 and 62 are the first frames with the effect
+    assert lat == pytest.approx([40 * 32 + 90 - (40 * 30 - 25), 40 * 62 + 90 - (40 * 60 - 10)])
+    assert REST_TICKS <= 20
+    with pytest.raises(HitlError, match="2 inputs but 1 onsets"):
+        input_to_screen_ms(inputs, np.where(np.arange(n) < 50, u_h, 0.0), tip, frames)

@@ -131,6 +131,9 @@ window.addEventListener("keydown", (e) => {
 """
 
 
+REST_TICKS = 15  # 0.6 s at 25 Hz: the bench rests 1.0-1.2 s between inputs
+
+
 def input_to_screen_ms(
     inputs_ms: np.ndarray, u_h: np.ndarray, tip: np.ndarray, frames: np.ndarray
 ) -> np.ndarray:
@@ -147,12 +150,18 @@ def input_to_screen_ms(
     frames : ndarray, shape (F, 3)
         The scene frame's records: wall time (ms), tip x, tip y.
 
-    The i-th input is the i-th tick ``k`` whose u_h leaves 0; the first state that took it in
+    The i-th input is the i-th tick ``k`` whose u_h leaves 0 after a rest of at least
+    :data:`REST_TICKS`; the first state that took it in
     is tick ``k + 1``'s; the latency is the time of the first frame drawing tick ``k + 1``
     or a later one, minus the input's time.
     """
     moving = u_h != 0.0
     onsets = np.flatnonzero(moving[1:] & ~moving[:-1]) + 1
+    # an input's onset follows a rest of at least REST_TICKS; a press that drops out for a
+    # few ticks (a stalled page: the pad reads neutral after 0.25 s) starts no new one
+    onsets = np.array(
+        [k for k in onsets if k >= REST_TICKS and not moving[k - REST_TICKS : k].any()], dtype=int
+    )
     if len(onsets) != len(inputs_ms):
         raise HitlError(
             f"bench gui: {len(inputs_ms)} inputs but {len(onsets)} onsets of u_h in the log"
