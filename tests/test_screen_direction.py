@@ -120,6 +120,8 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
         assert msg["screen"]["button"] == "Start"
         view.set_device("keyboard")
         assert sent[-1]["device"] == "keyboard" and sent[-1]["slider"]["spring"] is True
+        view.set_slider(2.0, False)  # input.slider_spring = false: the slider stays put
+        assert sent[-1]["slider"] == {"full_scale": 2.0, "spring": False}
         view.show_screen(None)
         assert sent[-1]["screen"] is None
         for k in range(4):

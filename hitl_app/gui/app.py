@@ -455,6 +455,8 @@ class ServeApp:
             session.set_away(self.presence.away)
         self.console.history.clear()
         self.ui(self.participant.set_track, session.track, session.duration_s)
+        inp = session.config.input
+        self.ui(self.participant.set_slider, inp.full_scale, inp.slider_spring)
         self.ui(self.participant.set_label, st.label)
         self._session_task = asyncio.create_task(self._run_session(session, st))
 

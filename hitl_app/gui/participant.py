@@ -360,6 +360,11 @@ class ParticipantView:
         """The session's input device, as the page's controls show it."""
         self._page(device=device)
 
+    def set_slider(self, full_scale: float, spring: bool) -> None:
+        """The session's slider: its range ``[-full_scale, full_scale]`` and whether it
+        springs back to 0 on release (``InputConfig.full_scale``, ``slider_spring``)."""
+        self._page(slider={"full_scale": float(full_scale), "spring": bool(spring)})
+
     @staticmethod
     def _screen_msg(kind: str, detail: str, text: str | None = None) -> dict:
         title, default, button = SCREENS[kind]
