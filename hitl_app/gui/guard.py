@@ -166,6 +166,10 @@ class Guard:
         Accept the token as a cookie too (the side server: the wrapper page's requests).
     public : callable (path) -> bool, optional
         Paths served without a token (static code, a health check); Host is still checked.
+    page_ports : callable () -> list of int, optional
+        Other ports of this host whose pages may open this server's websocket (the side
+        server's ``/view`` frame opens the participant view's): their origin, with a name
+        that Host may name, counts as this server's own.
     """
 
     def __init__(
@@ -177,8 +181,10 @@ class Guard:
         port: Callable[[], int | None],
         cookie: bool = False,
         public: Callable[[str], bool] | None = None,
+        page_ports: Callable[[], list[int]] | None = None,
     ) -> None:
         self.name = name
+        self._page_ports = page_ports or (lambda: [])
         self._host_ok = allowed_hosts(bind)
         self.tokens = dict(tokens)
         self._port = port
@@ -225,7 +231,7 @@ class Guard:
         upgrade = "websocket" in headers.get("Upgrade", "").lower()
         if upgrade:
             origins = headers.get_all("Origin")
-            if len(origins) != 1 or origins[0].lower() != "http://" + hosts[0].lower():
+            if len(origins) != 1 or not self._origin_ok(origins[0], hosts[0]):
                 shown = origins[0][:80] if origins else "none"
                 return self._refuse(f"Origin {shown!r} is not this server's")
         path = request.path.split("?", 1)[0]
@@ -242,6 +248,17 @@ class Guard:
         if not upgrade and self._public(path):
             return Verdict(role="public", rest=path)
         return self._refuse("the token is missing or wrong: use the link serve printed")
+
+    def _origin_ok(self, origin: str, host: str) -> bool:
+        """The server's own origin, or a page port's of this host (``page_ports``)."""
+        origin = origin.lower()
+        if origin == "http://" + host.lower():
+            return True
+        if not origin.startswith("http://"):
+            return False
+        split = _split_host(origin[len("http://") :])
+        ports = {str(p) for p in self._page_ports() if p}
+        return split is not None and split[1] in ports and self._host_ok(split[0])
 
     def refusal(self, verdict: Verdict) -> Response:
         body = f"hitl_app {self.name}: refused: {verdict.reason}\n".encode()

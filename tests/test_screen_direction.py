@@ -1,0 +1,155 @@
+"""A device's "right" moves the tip to the right on the participant's screen.
+
+End to end without a browser: the real input hub turns a device reading into u_h, the real
+plant moves the tip, :func:`~hitl_app.sim.plant.world_pose` places it in the world, and the
+participant view's own camera (:meth:`ParticipantView.aim`, as it follows the road) says
+where that is on the screen. The browser test (``test_browser_robot.py``) checks the same on
+the drawn pixels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import pytest
+
+from hitl_app.config import InputConfig, load_preset
+from hitl_app.gui.participant import ParticipantView
+from hitl_app.session.hub import InputHub
+from hitl_app.sim.plant import VehicleManipulator, world_pose
+from hitl_app.sim.track import build_track
+
+
+class _Camera:
+    up_direction = position = look_at = None
+
+
+class _Client:
+    """What :meth:`ParticipantView.aim` touches of a viser client."""
+
+    def __init__(self) -> None:
+        self.camera = _Camera()
+
+    def atomic(self):
+        return contextlib.nullcontext()
+
+
+def _screen_x(point, cam: _Camera) -> float:
+    """The point's horizontal screen coordinate (m at the ground, right positive) seen by a
+    camera at ``position`` looking at ``look_at`` with ``up_direction`` (three.js: the
+    screen's right is forward x up)."""
+    pos, at, up = (
+        np.asarray(v, dtype=float) for v in (cam.position, cam.look_at, cam.up_direction)
+    )
+    fwd = (at - pos) / np.linalg.norm(at - pos)
+    right = np.cross(fwd, up)
+    right /= np.linalg.norm(right)
+    return float(np.dot(np.array([point[0], point[1], 0.0]) - pos, right))
+
+
+def _tip_on_screen_after(device: str, reading: float, seconds: float = 1.0) -> tuple[float, float]:
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    plant = VehicleManipulator(cfg.game, dt=cfg.dt)
+    x = plant.reset()
+    t = [0.0]
+    hub = InputHub(InputConfig(device=device), clock=lambda: t[0])
+    client = _Client()
+    n = int(round(seconds / cfg.dt))
+    screen = []
+    for k in range(n + 1):
+        t[0] = k * cfg.dt
+        s = track.speed * t[0]
+        pose = world_pose(track, s, x)
+        # the camera the participant's page has at this tick (it follows the road)
+        ParticipantView.follow_pose(client, pose)
+        screen.append(_screen_x(pose.tip, client.camera) - _screen_x(pose.reference, client.camera))
+        hub.push(reading, device, t[0])
+        u_h = hub.read(t[0], x).u_h
+        x = plant.step(u_h, 0.0, np.zeros(2))
+    return screen[0], screen[-1]
+
+
+@pytest.mark.parametrize(
+    "device, right",
+    [("slider", 1.0), ("gamepad", 0.8), ("keyboard", 1)],
+)
+def test_right_on_the_device_moves_the_tip_right_on_the_screen(device, right):
+    x0, x1 = _tip_on_screen_after(device, right)
+    assert x0 == pytest.approx(0.0, abs=1e-9)
+    assert x1 > 0.2, f"{device}: right moved the tip {x1:+.3f} m on the screen"
+    x0, x1 = _tip_on_screen_after(device, -right)
+    assert x1 < -0.2, f"{device}: left moved the tip {x1:+.3f} m on the screen"
+
+
+def test_positive_d_m_is_drawn_left_of_the_reference():
+    # the model's side of the convention (the plant's docstring): d_m > 0 is screen-left
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    client = _Client()
+    for s in (0.0, 17.0, 40.0):
+        pose = world_pose(track, s, np.array([0.5, 0.0, 0.0]))
+        ParticipantView.follow_pose(client, pose)
+        cam = client.camera
+        assert _screen_x(pose.tip, cam) - _screen_x(pose.reference, cam) == pytest.approx(-0.5)
+
+
+def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
+    import viser
+
+    from hitl_app.session.runtime import Snapshot
+
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    sent: list[dict] = []
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = ParticipantView(server, is_participant=lambda cid: True, on_page=sent.append)
+        assert view.page_state()["screen"]["title"] == "Please wait"  # nothing runs yet
+        view.set_track(track, 300.0)  # longer than the track's 120 s: the road goes on
+        start = world_pose(track, 0.0, np.zeros(3))
+        # before the first tick the tip is drawn where it is (on its target), not at the car
+        assert np.allclose(view.tip.position[:2], start.tip, atol=1e-6)
+        assert np.allclose(view.ref_marker.position[:2], start.reference, atol=1e-6)
+        assert not np.allclose(start.tip, start.vehicle)
+        assert view._ref_s[-1] >= track.speed * 300.0
+        view.show_screen("instructions", "", "Track the ring.")
+        msg = sent[-1]
+        assert msg["type"] == "page" and msg["screen"]["text"] == "Track the ring."
+        assert msg["screen"]["button"] == "Start"
+        view.set_device("keyboard")
+        assert sent[-1]["device"] == "keyboard" and sent[-1]["slider"]["spring"] is True
+        view.set_slider(2.0, False)  # input.slider_spring = false: the slider stays put
+        assert sent[-1]["slider"] == {"full_scale": 2.0, "spring": False}
+        view.show_screen(None)
+        assert sent[-1]["screen"] is None
+        for k in range(4):
+            view.update(Snapshot(k=k, x=(0.2, 2.0, 0.0), off_road=True, tip=start.tip))
+        dev = [m for m in sent if m["type"] == "dev"]
+        assert dev and dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True}
+    finally:
+        server.stop()
+
+
+def test_input_to_screen_latency_is_input_to_the_first_frame_drawing_its_effect():
+    from hitl_app.errors import HitlError
+    from hitl_app.gui.bench import REST_TICKS, input_to_screen_ms
+
+    n = 80
+    u_h = np.zeros(n)
+    u_h[30:40] = -1.0  # input 1 taken in at tick 30
+    u_h[44:46] = 0.0  # (inside the rest: nothing)
+    u_h[60:70] = -1.0  # input 2 at tick 60, with a dropout that starts no new input
+    u_h[63] = 0.0
+    tip = np.stack([0.036 * np.arange(n), np.full(n, 1.5)], axis=1)
+    # frames: tick k drawn at 1000 + 40 k + 90 ms (float32 positions), some ticks skipped
+    ks = [k for k in range(n) if k % 3 != 1]
+    frames = np.array([[1000 + 40 * k + 90, np.float32(tip[k, 0]), tip[k, 1]] for k in ks])
+    inputs = np.array([1000 + 40 * 30 - 25.0, 1000 + 40 * 60 - 10.0])
+    lat = input_to_screen_ms(inputs, u_h, tip, frames)
+    # ticks 31 and 61 are never drawn: 32 and 62 are the first frames with the effect
+    assert lat == pytest.approx([40 * 32 + 90 - (40 * 30 - 25), 40 * 62 + 90 - (40 * 60 - 10)])
+    assert REST_TICKS <= 20
+    with pytest.raises(HitlError, match="2 inputs but 1 onsets"):
+        input_to_screen_ms(inputs, np.where(np.arange(n) < 50, u_h, 0.0), tip, frames)
