@@ -165,8 +165,10 @@ def test_keyboard_is_clamped_and_a_silent_key_is_released():
 def test_a_key_held_at_full_scale_is_at_the_keyboards_end_stop():
     # the estimator leaves end-stop samples out: a key held at full scale says only "more"
     hub = InputHub(InputConfig(device="keyboard", keyboard_step=1.0), dt=0.04, clock=lambda: 0.0)
-    hub.push(1, "keyboard", 0.0)
-    flags = [hub.read(0.04 * k).flags for k in range(1, 20)]
+    flags = []
+    for k in range(1, 20):  # held (the page repeats it)
+        hub.push(1, "keyboard", 0.04 * k)
+        flags.append(hub.read(0.04 * k).flags)
     assert "clamped" not in flags[0] and "clamped" in flags[-1]
 
 
