@@ -6,6 +6,7 @@ participant's change of cost. The grid and its table: ``hitl-app bench --only ro
 
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
@@ -83,3 +84,39 @@ def test_participant_models_are_data_with_their_settings():
     assert typical.Q_h == load_preset("paper").human.Q_h
     assert typical.schedule == load_preset("paper").human.schedule
     assert with_participant_model(load_preset("paper"), "keyboard").human.device == "keyboard"
+
+
+def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
+    """The typical person on the arrow keys, through the live keyboard input (the hub's ramp,
+    sign and end-stop flag), in a real-time session on a fake clock: as headless, the guard
+    never explains the participant and never changes the gain; the log replays exactly."""
+    import asyncio
+
+    from hitl_app.session.logfile import read_session
+    from hitl_app.session.loop import FakeClock
+    from hitl_app.session.replay import replay_session
+    from hitl_app.session.runtime import LiveSession
+
+    cfg = apply_overrides(
+        with_participant_model(load_preset("paper"), "keyboard"),
+        ["input.device=\"keyboard\"", 'human.schedule=[{"t_s": 20.0, "Q_h": [0.5, 0.2, 0.2]}]'],
+    )
+    session = LiveSession(
+        cfg, source="sim", sessions_dir=tmp_path, study="t", participant="K01", session=1,
+        duration_s=40.0, clock=FakeClock(),
+    )  # fmt: skip
+    result = asyncio.run(session.run())
+    assert result.reason == "completed" and result.ticks == 1000
+    assert result.adaptations_accepted == 0 and result.adaptations_rejected == 39
+    data = read_session(result.path)
+    inp = data.arrays("/input/raw")
+    assert set(data.messages["/input/raw"][0]) >= {"device", "u_h"}
+    assert {m["device"] for m in data.messages["/input/raw"]} == {"keyboard"}
+    u = inp["u_h"]
+    # the keyboard ramps: no step larger than the faster rate allows, and it reaches full scale
+    assert np.max(np.abs(np.diff(u))) <= cfg.input.keyboard_fall_per_s * cfg.dt + 1e-12
+    assert np.max(np.abs(u)) == pytest.approx(cfg.input.keyboard_step)
+    codes = {m["code"] for m in data.messages["/design"]}
+    assert codes <= {"poor_fit", "no_improvement", "inconsistent_gain"}
+    assert sum(m.get("end_stop", False) for m in data.messages["/control"]) > 10
+    assert replay_session(result.path).max_abs_diff == 0.0

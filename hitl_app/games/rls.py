@@ -481,5 +481,8 @@ class DelayedGainEstimator:
         return float(self._inn[self.member]) / self._w if self._w > 0 else float("inf")
 
     def covariance(self) -> np.ndarray:
-        """``σ^2 P`` (n x n): the covariance of each row of :attr:`K`."""
+        """``σ^2 P`` (n x n): the covariance of each row of :attr:`K` (infinite entries
+        before any sample was used)."""
+        if self._w <= 0:
+            return np.full((self.n, self.n), np.inf)
         return self.residual_variance * self._P[self.member]

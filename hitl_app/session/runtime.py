@@ -59,6 +59,33 @@ class SimulatedParticipant:
         return InputSample(u_h=u, device=self.device, raw=u, flags=flags)
 
 
+class SimulatedKeyboardParticipant(SimulatedParticipant):
+    """A simulated keyboard participant (``human.device = "keyboard"``) pressing the arrow
+    keys of the live session's keyboard input: the held key goes into an
+    :class:`~hitl_app.session.hub.InputHub`, which ramps, signs and flags it exactly as it
+    does a person's keys from the page."""
+
+    device = "keyboard"
+
+    def __init__(self, human, controller, session_time, config: SessionConfig) -> None:
+        from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
+
+        super().__init__(human, controller, session_time)
+        self.hub = InputHub(
+            config.input.model_copy(update={"device": "keyboard"}),
+            clock=session_time,
+            dt=config.dt,
+        )
+        self._right = 1.0 if U_H_PER_RIGHT > 0 else -1.0  # the key for u_h > 0
+
+    def read(self, t: float, x: np.ndarray | None) -> InputSample:
+        now = self.session_time()
+        self.human.respond_to(now, self.controller.q_a)
+        key = self.human.key(self.human.wanted(x))  # in u_h's direction
+        self.hub.push(self._right * key, "keyboard", now)
+        return self.hub.read(now, x)
+
+
 @dataclass
 class Snapshot:
     """The latest tick, for display: plain values, replaced whole each tick."""
@@ -152,11 +179,14 @@ class LiveSession:
         self.controller = SharedController(
             config, true_cost=self.human.cost_at if self.human is not None else None
         )
-        self.source: InputSource = (
-            SimulatedParticipant(self.human, self.controller, lambda: self.k * self.dt)
-            if source == "sim"
-            else source
-        )
+        self.source: InputSource = source
+        if source == "sim":
+            now = lambda: self.k * self.dt  # noqa: E731 - session time, not clock time
+            self.source = (
+                SimulatedKeyboardParticipant(self.human, self.controller, now, config)
+                if config.human.device == "keyboard"
+                else SimulatedParticipant(self.human, self.controller, now)
+            )
         self.duration_s = float(duration_s or config.scenario.duration_s)
         self.total_ticks = int(round(self.duration_s / self.dt))
         condition = condition or config.controller.mode

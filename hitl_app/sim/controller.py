@@ -227,6 +227,8 @@ class AdaptationProblem:
         """K_h_hat + sigma * sqrt(l_i) v_i for the eigenpairs of the estimate's covariance."""
         if job.covariance is None or self.sigma <= 0:
             return []
+        if not np.isfinite(job.covariance).all():
+            raise FloatingPointError("the estimate has no covariance yet")
         lam, V = np.linalg.eigh(0.5 * (job.covariance + job.covariance.T))
         lam = np.maximum(lam, 0.0)
         return [
