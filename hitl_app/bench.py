@@ -385,66 +385,73 @@ def robustness_results(seeds: list[int], *, jobs: int = 2) -> list:
         return list(ex.map(run_cell, *zip(*work, strict=True)))
 
 
-def bench_robust(*, quick: bool = False) -> list[Timing]:
-    """One adaptation with the robust estimator and guard against the paper's (plain RLS,
-    identify, design, stability at the point estimate), p99 <= 20 ms; then the robustness
-    grid (hitl_app.sim.robustness), adaptive / fixed and the share of the oracle per cell."""
-    from hitl_app.config import apply_overrides, with_participant_model
+PAPER_GUARD = [
+    "controller.max_delay_s=0",
+    "controller.lag_candidates_s=[0]",
+    "controller.remnant_corr_candidates_s=[0]",
+    "controller.min_fit=-1e9",
+    "controller.confidence_sigma=0",
+    "controller.max_log_step=null",
+    "controller.require_improvement=false",
+    "controller.max_identification_residual=1e9",
+    "controller.fallback_after_s=1e9",
+]
+
+
+def adaptation_times_ms(cfg, duration_s: float) -> np.ndarray:
+    """Wall time of every adaptation of a headless run of ``cfg``, each timed on its own."""
     from hitl_app.sim.controller import SharedController
     from hitl_app.sim.human import SimulatedHuman
     from hitl_app.sim.plant import VehicleManipulator
-    from hitl_app.sim.robustness import format_table, summarize_cells
     from hitl_app.sim.track import build_track
 
-    plain = [
-        "controller.max_delay_s=0",
-        "controller.lag_candidates_s=[0]",
-        "controller.remnant_corr_candidates_s=[0]",
-        "controller.min_fit=-1e9",
-        "controller.confidence_sigma=0",
-        "controller.max_log_step=null",
-        "controller.require_improvement=false",
-        "controller.max_identification_residual=1e9",
-        "controller.fallback_after_s=1e9",
-    ]
+    g = cfg.game.matrices()
+    ctl = SharedController(cfg)
+    human = SimulatedHuman(
+        cfg.human, g["A"], g["B"][0], g["B"][1], dt=cfg.dt, seed=cfg.seed, keys=cfg.input
+    )
+    plant, track = VehicleManipulator.from_config(cfg), build_track(cfg.scenario, cfg.seed)
+    x, w = plant.reset(seed=cfg.seed), np.zeros(2)
+    times = []
+    for k in range(int(round(duration_s / cfg.dt))):
+        t = k * cfg.dt
+        human.respond_to(t, ctl.q_a)
+        u = human.act(x)
+        step = ctl.step(k, t, x, u, end_stop=human.saturated, adapt=False, eig=False)
+        if ctl.due(k):
+            job = ctl.job(k, t)
+            t0 = time.perf_counter()
+            result = ctl.problem.run(job)
+            times.append((time.perf_counter() - t0) * 1e3)
+            ctl.apply(result, k + 1)
+        track.disturbance(t, t + cfg.dt, out=w)
+        x = plant.step(u, step.u_a, w)
+    return np.array(times)
+
+
+def bench_robust(*, quick: bool = False) -> list[Timing]:
+    """One adaptation with the robust estimator and guard against the paper's (plain RLS,
+    identify, design, stability at the point estimate), p99 <= 20 ms, both on the typical
+    participant; then the robustness grid (hitl_app.sim.robustness), adaptive / fixed and
+    the share of the oracle per cell (3 seeds; --quick: 1)."""
+    from hitl_app.config import apply_overrides, with_participant_model
+    from hitl_app.sim.robustness import format_table, summarize_cells
+
     cfg = with_participant_model(load_preset("paper"), "typical")
-    out = []
-    timings = {}
-    for label, c in (("robust", cfg), ("paper's", apply_overrides(cfg, plain))):
-        # the headless run of the typical participant, each adaptation timed on its own
-        jobs = []
-        g = c.game.matrices()
-        ctl = SharedController(c)
-        human = SimulatedHuman(
-            c.human, g["A"], g["B"][0], g["B"][1], dt=c.dt, seed=c.seed, keys=c.input
-        )
-        plant, track = VehicleManipulator.from_config(c), build_track(c.scenario, c.seed)
-        x, w = plant.reset(seed=c.seed), np.zeros(2)
-        ticks = int(round((30 if quick else 120) / c.dt))
-        for k in range(ticks):
-            t = k * c.dt
-            human.respond_to(t, ctl.q_a)
-            u = human.act(x)
-            step = ctl.step(k, t, x, u, end_stop=human.saturated, adapt=False, eig=False)
-            if ctl.due(k):
-                job = ctl.job(k, t)
-                t0 = time.perf_counter()
-                result = ctl.problem.run(job)
-                jobs.append((time.perf_counter() - t0) * 1e3)
-                ctl.apply(result, k + 1)
-            track.disturbance(t, t + c.dt, out=w)
-            x = plant.step(u, step.u_a, w)
-        timings[label] = np.array(jobs)
-    base = _timing("one adaptation, paper's guard (typical)", timings["paper's"])
-    out.append(base)
-    out.append(
+    duration = 30.0 if quick else 120.0
+    base = _timing(
+        "one adaptation, paper's guard (typical)",
+        adaptation_times_ms(apply_overrides(cfg, PAPER_GUARD), duration),
+    )
+    out = [
+        base,
         _timing(
             "one adaptation, robust guard (typical)",
-            timings["robust"],
+            adaptation_times_ms(cfg, duration),
             target_p99_ms=20.0,
             baseline=base,
-        )
-    )
+        ),
+    ]
     rows = summarize_cells(robustness_results([0] if quick else [0, 1, 2]))
     for r in rows:
         out.append(

@@ -9,6 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
+from hitl_app.bench import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.sim.controller import ADAPTATION_CODES
 from hitl_app.sim.robustness import CELLS, run_cell
@@ -16,19 +17,6 @@ from hitl_app.sim.simulate import run_headless, summarize
 
 PINNED = ("delay 0.3 s", "end stop 1.0", "coloured remnant", "typical", "keyboard")
 
-# the paper's estimator and guard: no delay, lag or remnant model, no fit, confidence set,
-# improvement test or trust region
-PAPER_GUARD = [
-    "controller.max_delay_s=0",
-    "controller.lag_candidates_s=[0]",
-    "controller.remnant_corr_candidates_s=[0]",
-    "controller.min_fit=-1e9",
-    "controller.confidence_sigma=0",
-    "controller.max_log_step=null",
-    "controller.require_improvement=false",
-    "controller.max_identification_residual=1e9",
-    "controller.fallback_after_s=1e9",
-]
 
 
 @pytest.fixture(scope="module")

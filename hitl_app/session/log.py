@@ -289,7 +289,9 @@ CHANNELS: dict[str, dict[str, Any]] = {
             ),
             "J_g_before": number("1", "predicted J_g with the gain in force (identified cost)"),
             "J_g_spread": number(
-                "1", "largest change of the predicted improvement over the confidence set"
+                "1",
+                "largest change of the predicted improvement over the confidence set (computed"
+                " until it reaches the improvement)",
             ),
             "compute": number("s", "wall time of identification and design (live sessions)"),
         },

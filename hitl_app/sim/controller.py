@@ -321,8 +321,9 @@ class AdaptationProblem:
             # the improvement at the confidence set's vertices along each principal direction
             # (one side computed, the other extrapolated: gain -+ (g_i - gain)); it must be
             # positive at all of them, i.e. the gain exceed its largest change
+            # (evaluated only until the spread reaches the gain: the verdict is then known)
             spread = 0.0
-            for K in points[::2]:
+            for K in points[::2] if gain > 0 else ():
                 e = identify_cost(self.A, self.B, [K, job.K_a], 0)
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
@@ -331,6 +332,8 @@ class AdaptationProblem:
                     self.predicted_cost(e.q, design.q_a, warm=design.nash)
                 )
                 spread = max(spread, abs(g_i - gain))
+                if spread >= gain:
+                    break
             if not gain > spread:
                 return rejected(
                     "no_improvement",
