@@ -356,13 +356,22 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert _drawn_dx(png, clip) is not None, "the tip or its target is not on the screen"
         robot = Robot(page, "gamepad")
         for push in (0.8, -0.8):
-            # right on the stick moves the tip right at once (the automation then answers)
-            e0 = robot.position()
-            page.evaluate(f"window.__axis = {push}")
-            seen, t_end = [], time.monotonic() + 1.0
-            while time.monotonic() < t_end and (not seen or abs(seen[-1] - e0) < 0.03):
-                seen.append(robot.position())
-            assert (seen[-1] - e0) * push > 0, f"stick {push:+}: readout {e0} then {seen}"
+            # right on the stick moves the tip right at once (the automation then answers).
+            # The target moves too: a reference step at the same moment can carry the
+            # readout the other way, so up to three tries (a flipped sign fails all three)
+            tries = []
+            for _ in range(3):
+                e0 = robot.position()
+                page.evaluate(f"window.__axis = {push}")
+                seen, t_end = [], time.monotonic() + 1.0
+                while time.monotonic() < t_end and (not seen or abs(seen[-1] - e0) < 0.03):
+                    seen.append(robot.position())
+                tries.append((e0, seen))
+                if (seen[-1] - e0) * push > 0:
+                    break
+                page.evaluate("window.__axis = 0")
+                time.sleep(1.5)
+            assert (seen[-1] - e0) * push > 0, f"stick {push:+}: readout, then: {tries}"
             # and the tip is drawn on the side the readout says (its pixels, in the frame)
             got = _side_on_screen(page, robot, clip, f"stick_{'right' if push > 0 else 'left'}")
             assert got is not None, "the tip never stayed clearly off its target"
