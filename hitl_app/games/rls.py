@@ -326,6 +326,8 @@ class DelayedGainEstimator:
         self._F = np.zeros((L, D + 2, self.n))  # filtered delay lines, newest first
         self._rho = np.broadcast_to(self.remnant_poles[None, :, None], self._shape).reshape(-1)
         self._delays = np.broadcast_to(np.arange(D + 1)[None, None, :], self._shape).reshape(-1)
+        lag_of = np.broadcast_to(np.arange(L)[:, None, None], self._shape).reshape(-1)
+        self._row = lag_of * (D + 2) + self._delays  # member -> row of F.reshape(-1, n)
         self._filled = 0
         self._u_prev: np.ndarray | None = None  # the last sample's u, if it was used
         self._sel = np.zeros(M)  # S
@@ -373,8 +375,11 @@ class DelayedGainEstimator:
             av &= rho == 0.0
         if not av.any():
             return False
-        Fd = np.broadcast_to(F[:, None, :D1], (L, C, D1, self.n)).reshape(-1, self.n)[av]
-        Fd1 = np.broadcast_to(F[:, None, 1:], (L, C, D1, self.n)).reshape(-1, self.n)[av]
+        if av.all():
+            av = slice(None)  # the steady state
+        rows = self._row[av]
+        Ff = F.reshape(-1, self.n)
+        Fd, Fd1 = Ff[rows], Ff[rows + 1]
         r = rho[av]
         Phi = Fd - r[:, None] * Fd1
         y = u[None, :] - (r[:, None] * u_prev[None, :] if u_prev is not None else 0.0)
@@ -408,9 +413,13 @@ class DelayedGainEstimator:
             over = tr > self.max_trace
             if over.any():
                 P_new[over] *= (self.max_trace / tr[over])[:, None, None]
-            idx = np.flatnonzero(av)[ok]
-            self._K[idx], self._P[idx] = K_new[ok], P_new[ok]
-            self.updates[idx] += 1
+            if isinstance(av, slice) and ok.all():
+                self._K, self._P = K_new, P_new
+                self.updates += 1
+            else:
+                idx = np.arange(len(self._K))[av][ok]
+                self._K[idx], self._P[idx] = K_new[ok], P_new[ok]
+                self.updates[idx] += 1
         started = (self.updates > 0).reshape(self._shape)
         if started.any():
             # the first of equal errors: no lag, white remnant, least delay
