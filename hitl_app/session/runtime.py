@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from hitl_app.config import SessionConfig
+from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.session.loop import Clock, FixedRateLoop, MonotonicClock
@@ -68,8 +69,6 @@ class SimulatedKeyboardParticipant(SimulatedParticipant):
     device = "keyboard"
 
     def __init__(self, human, controller, session_time, config: SessionConfig) -> None:
-        from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
-
         super().__init__(human, controller, session_time)
         self.hub = InputHub(
             config.input.model_copy(update={"device": "keyboard"}),

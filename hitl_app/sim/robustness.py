@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
-from hitl_app.sim.simulate import Run, change_time, run_headless, summarize
+from hitl_app.sim.simulate import change_time, incurred_global_cost, run_headless, summarize
 
 __all__ = ["CELLS", "Cell", "CellResult", "format_table", "run_cell", "summarize_cells"]
 
@@ -98,16 +98,6 @@ class CellResult:
         return (self.rmse["fixed"] - self.rmse["adaptive"]) / gain
 
 
-def incurred_after_change(run: Run) -> float:
-    """J_g incurred from the participant's change of cost on (the whole run without one)."""
-    t0 = change_time(run.config) or 0.0
-    m = run.t >= t0
-    g = run.config.game
-    integrand = (run.x[m] ** 2) @ np.asarray(g.Q_g) + g.R_g[0] * run.u_h[m] ** 2
-    integrand = integrand + g.R_g[1] * run.u_a[m] ** 2
-    return float(np.sum(integrand) * run.config.dt)
-
-
 def cell_config(cell: Cell, seed: int, base: str = "paper"):
     """The session config of one cell and seed."""
     cfg = with_participant_model(load_preset(base), cell.model)
@@ -124,7 +114,7 @@ def run_cell(cell: Cell, seed: int) -> CellResult:
         run = run_headless(cfg, mode)
         s = summarize(run)
         rmse[mode] = float(s["rmse_after"] if s["rmse_after"] is not None else s["rmse"])
-        J_g[mode] = incurred_after_change(run)
+        J_g[mode] = incurred_global_cost(run, since=change_time(cfg) or 0.0)
         if mode == "adaptive":
             accepted, rejected = s["adaptations_accepted"], s["adaptations_rejected"]
             reasons = dict(s["rejection_reasons"])

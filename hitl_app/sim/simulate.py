@@ -182,12 +182,13 @@ def settle_time(run: Run, t0: float, *, tol: float = 0.10) -> float | None:
     return float(run.t[last_bad + 1] - t0)
 
 
-def incurred_global_cost(run: Run) -> float:
-    """J_g actually incurred: ∫ x'Q_g x + R_g,h u_h^2 + R_g,a u_a^2 dt (as trace(P_g X0),
-    without the paper's factor 1/2)."""
+def incurred_global_cost(run: Run, *, since: float = 0.0) -> float:
+    """J_g actually incurred from ``since`` (s) on: ∫ x'Q_g x + R_g,h u_h^2 + R_g,a u_a^2 dt
+    (as trace(P_g X0), without the paper's factor 1/2)."""
     cfg = run.config.game
+    m = run.t >= since
     q = np.asarray(cfg.Q_g)
-    integrand = (run.x**2) @ q + cfg.R_g[0] * run.u_h**2 + cfg.R_g[1] * run.u_a**2
+    integrand = (run.x[m] ** 2) @ q + cfg.R_g[0] * run.u_h[m] ** 2 + cfg.R_g[1] * run.u_a[m] ** 2
     return float(np.sum(integrand) * run.config.dt)
 
 
