@@ -313,7 +313,7 @@ class DelayedGainEstimator:
             raise ShapeError(f"remnant_margin must be in (0, 1], got {remnant_margin}")
         self.remnant_margin = float(remnant_margin)
         L, C = len(lags), len(poles)
-        self._shape = (L, C, D + 1)  # member index: (lag, remnant pole, delay)
+        self._shape = (L, D + 1, C)  # member index: (lag, delay, remnant pole)
         M = L * C * (D + 1)
         self.forgetting = float(forgetting)
         self.selection_forgetting = float(selection_forgetting)
@@ -323,22 +323,31 @@ class DelayedGainEstimator:
         p0 = min(float(initial_covariance), self.max_trace / self.n)
         self._K = np.repeat(K[None], M, axis=0)  # (M, m, n)
         self._P = np.repeat((p0 * np.eye(self.n))[None], M, axis=0)  # (M, n, n)
-        self._F = np.zeros((L, D + 2, self.n))  # filtered delay lines, newest first
-        self._rho = np.broadcast_to(self.remnant_poles[None, :, None], self._shape).reshape(-1)
-        self._delays = np.broadcast_to(np.arange(D + 1)[None, None, :], self._shape).reshape(-1)
+        self._F = np.zeros((L, 2 * (D + 2), self.n))  # filtered delay lines (a ring, twice)
+        self._head = 0
+        self._Z = np.empty((M, 2, self.n))  # the steady state's [φ, f] per member
+        self._lag_keep = self.lags[:, None].copy()
+        self._lag_take = (1.0 - self.lags)[:, None]
+        self._rho = np.broadcast_to(self.remnant_poles[None, None, :], self._shape).reshape(-1)
+        self._rho_col = self._rho[:, None].copy()
+        # the innovation a coloured remnant must beat, relative to the white one's
+        self._remnant_margins = np.where(self.remnant_poles > 0, self.remnant_margin, 1.0)
+        self._all_started = False
+        self._delays = np.broadcast_to(np.arange(D + 1)[None, :, None], self._shape).reshape(-1)
         lag_of = np.broadcast_to(np.arange(L)[:, None, None], self._shape).reshape(-1)
-        self._row = lag_of * (D + 2) + self._delays  # member -> row of F.reshape(-1, n)
+        self._row = lag_of * 2 * (D + 2) + self._delays  # member -> row of F.reshape(-1, n)
         self._filled = 0
         self._u_prev: np.ndarray | None = None  # the last sample's u, if it was used
-        self._sel = np.zeros(M)  # S
-        self._sel_inn = np.zeros(M)  # Σ μ^(k-l) |e_l|^2
-        self._err = np.zeros(M)  # Σ λ^(k-l) |u_l + K f_{l-d}|^2
-        self._inn = np.zeros(M)  # Σ λ^(k-l) |e_l|^2
+        self._long = np.zeros((M, 2))  # [Σ μ^(k-l) |e_l|^2, S]
+        self._short = np.zeros((M, 2))  # [Σ λ^(k-l) |e_l|^2, Σ λ^(k-l) |u_l + K f_{l-d}|^2]
+        self._es_sign = np.array([-1.0, 1.0])  # e = -y - K φ, s = u + K f
         self._uu = 0.0  # Σ λ^(k-l) |u_l|^2
         self._uu_sel = 0.0  # Σ μ^(k-l) |u_l|^2
         self._w = 0.0  # Σ λ^(k-l)
         self.updates = np.zeros(M, int)
         self.member = 0
+        self._where = (0, 0, 0)  # the member in force as (lag, delay, remnant pole) indices
+        self._trace_bound = p0 * self.n  # >= the largest trace(P) of the bank
         self.used = 0
         self.left_out = 0
 
@@ -351,94 +360,118 @@ class DelayedGainEstimator:
             raise ShapeError(
                 f"x must have {self.n} and u {self.m} entries, got {x.shape}, {u.shape}"
             )
-        if not np.isfinite(x).all():
+        if not math.isfinite(float(x.sum())):
             self.left_out += 1  # a non-finite state never enters the delay lines
             self._u_prev = None
             return False
-        F = self._F
-        newest = self.lags[:, None] * F[:, 0] + (1.0 - self.lags)[:, None] * x[None, :]
-        F[:, 1:] = F[:, :-1]
-        F[:, 0] = newest
+        # the delay lines are a ring: slot h holds the newest filtered state, h + 1 the one
+        # before, and so on; each lag's line is stored twice so that any window is contiguous
+        D2 = self.max_delay + 2
+        h = self._head = (self._head - 1) % D2
+        newest = self._lag_keep * self._F[:, h + 1] + self._lag_take * x
+        self._F[:, h] = newest
+        self._F[:, h + D2] = newest
         self._filled += 1
         u_prev, self._u_prev = self._u_prev, None
-        if not use or not np.isfinite(u).all():
+        if not use or not math.isfinite(float(u.sum())):
             self.left_out += 1
             return False
         self._u_prev = u
         self.used += 1
         lam, mu = self.forgetting, self.selection_forgetting
-        L, C, D1 = self._shape
-        rho = self._rho
         # members whose delay line is full, and whose prewhitening has its previous sample
-        av = self._delays + 2 <= self._filled
-        if u_prev is None:
-            av &= rho == 0.0
-        if not av.any():
-            return False
-        if av.all():
-            av = slice(None)  # the steady state
-        rows = self._row[av]
-        Ff = F.reshape(-1, self.n)
-        Fd, Fd1 = Ff[rows], Ff[rows + 1]
-        r = rho[av]
-        Phi = Fd - r[:, None] * Fd1
-        y = u[None, :] - (r[:, None] * u_prev[None, :] if u_prev is not None else 0.0)
-        K, P = self._K[av], self._P[av]
-        e = -y - np.einsum("dmn,dn->dm", K, Phi)  # innovation (a priori)
-        s = u[None, :] + np.einsum("dmn,dn->dm", K, Fd)  # what the gain does not explain
-        e2 = np.einsum("dm,dm->d", e, e)
-        s2 = np.einsum("dm,dm->d", s, s)
+        if self._filled >= D2 and u_prev is not None:
+            av = None  # the steady state: every member, whole arrays
+            rows, r, K, P = self._row + h, self._rho_col, self._K, self._P
+        else:
+            av = self._delays + 2 <= self._filled
+            if u_prev is None:
+                av &= self._rho == 0.0
+            if not av.any():
+                return False
+            rows, r, K, P = self._row[av] + h, self._rho_col[av], self._K[av], self._P[av]
+        Ff = self._F.reshape(-1, self.n)
+        Fd = Ff.take(rows, axis=0)
+        Z = self._Z if av is None else np.empty((len(Fd), 2, self.n))
+        Z[:, 1] = Fd
+        Phi = Z[:, 0]
+        np.subtract(Fd, r * Ff.take(rows + 1, axis=0), out=Phi)
+        # [e, s]: the innovation (a priori) and what the gain does not explain, (members, m, 2)
+        es = np.matmul(K, Z.transpose(0, 2, 1))
+        es *= self._es_sign
+        es[:, :, 0] -= u if u_prev is None else u - r * u_prev
+        es[:, :, 1] += u
+        es2 = np.einsum("dmj,dmj->dj", es, es)  # [|e|^2, |s|^2]
+        long = self._long if av is None else self._long[av]  # [Σ μ |e|^2, S]
+        short = self._short if av is None else self._short[av]  # [Σ λ |e|^2, Σ λ |s|^2]
         # the selection clips each error at (3 sigma)^2 of the member's own mean: a change of
         # the player's gain, seconds long, must not decide for the next minute
-        if self._w > 0:
-            s2c = np.minimum(s2, 9.0 * self._err[av] / self._w)
-            e2c = np.minimum(e2, 9.0 * self._inn[av] / self._w)
+        long = mu * long + (np.minimum(es2, 9.0 * short / self._w) if self._w > 0 else es2)
+        short = lam * short + es2
+        if av is None:
+            self._long, self._short = long, short
         else:
-            s2c, e2c = s2, e2
-        self._sel[av] = mu * self._sel[av] + s2c
-        self._sel_inn[av] = mu * self._sel_inn[av] + e2c
-        self._inn[av] = lam * self._inn[av] + e2
-        self._err[av] = lam * self._err[av] + s2
-        self._uu = lam * self._uu + float(u @ u)
-        self._uu_sel = mu * self._uu_sel + float(u @ u)
+            self._long[av], self._short[av] = long, short
+        uu = float(u @ u)
+        self._uu = lam * self._uu + uu
+        self._uu_sel = mu * self._uu_sel + uu
         self._w = lam * self._w + 1.0
+        Phi3 = Phi[:, :, None]  # (members, n, 1)
+        Px = np.matmul(P, Phi3)
+        denom = lam + np.matmul(Phi3.transpose(0, 2, 1), Px)  # (members, 1, 1)
         ok = np.einsum("dn,dn->d", Phi, Phi) >= self.min_excitation
-        if ok.any():
-            Px = np.einsum("dij,dj->di", P, Phi)
-            denom = lam + np.einsum("dn,dn->d", Phi, Px)
-            g = Px / denom[:, None]
-            K_new = K + e[:, :, None] * g[:, None, :]
-            P_new = (P - Px[:, :, None] * Px[:, None, :] / denom[:, None, None]) / lam
-            tr = np.einsum("dii->d", P_new)
-            over = tr > self.max_trace
-            if over.any():
-                P_new[over] *= (self.max_trace / tr[over])[:, None, None]
-            if isinstance(av, slice) and ok.all():
+        all_ok = bool(ok.all())
+        if all_ok or ok.any():
+            PxT = Px.transpose(0, 2, 1)
+            K_new = K + es[:, :, :1] * (PxT / denom)
+            P_new = (P - Px * PxT / denom) / lam
+            # a trace grows by at most 1/λ a sample: compute it only when the bound is near
+            self._trace_bound /= lam
+            if self._trace_bound > self.max_trace:
+                tr = np.einsum("dii->d", P_new)
+                over = tr > self.max_trace
+                if over.any():
+                    P_new[over] *= (self.max_trace / tr[over])[:, None, None]
+                self._trace_bound = max(float(tr.max()), float(np.einsum("dii->d", self._P).max()))
+            if av is None and all_ok:
                 self._K, self._P = K_new, P_new
                 self.updates += 1
             else:
-                idx = np.arange(len(self._K))[av][ok]
+                idx = (np.arange(len(self._K)) if av is None else np.flatnonzero(av))[ok]
                 self._K[idx], self._P[idx] = K_new[ok], P_new[ok]
                 self.updates[idx] += 1
-        started = (self.updates > 0).reshape(self._shape)
-        if started.any():
-            # the first of equal errors: no lag, white remnant, least delay
-            S = np.where(started, self._sel.reshape(self._shape), np.inf).min(axis=1)
-            lag, delay = np.unravel_index(int(np.argmin(S)), S.shape)
-            inn = np.where(
-                started[lag, :, delay], self._sel_inn.reshape(self._shape)[lag, :, delay], np.inf
-            )
-            inn = inn / np.where(self.remnant_poles > 0, self.remnant_margin, 1.0)
-            self.member = int(np.ravel_multi_index((lag, int(np.argmin(inn)), delay), self._shape))
+        self._select()
         return bool(self.updates[self.member])
 
+    def _select(self) -> None:
+        """Pick the member in force (the two steps of the class docstring)."""
+        L, D1, C = self._shape
+        S = self._long[:, 1]
+        inn = self._long[:, 0]
+        if not self._all_started:
+            started = self.updates > 0
+            if not started.any():
+                return
+            if started.all():
+                self._all_started = True
+            else:
+                S = np.where(started, S, np.inf)
+                inn = np.where(started, inn, np.inf)
+        # the member with the least S has the least S of its (lag, delay) over the remnant
+        # poles; of equal ones the first: no lag, least delay
+        lag, delay = divmod(int(np.argmin(S)) // C, D1)
+        first = (lag * D1 + delay) * C
+        remnant = int(np.argmin(inn[first : first + C] / self._remnant_margins))
+        self._where = (lag, delay, remnant)
+        self.member = first + remnant
+
     def _index(self) -> tuple[int, int, int]:
-        return np.unravel_index(self.member, self._shape)
+        return self._where
 
     @property
     def delay(self) -> int:
         """The reaction delay in force, ticks."""
-        return int(self._index()[2])
+        return int(self._index()[1])
 
     @property
     def lag(self) -> float:
@@ -448,7 +481,7 @@ class DelayedGainEstimator:
     @property
     def remnant_pole(self) -> float:
         """The remnant pole in force (``e^(-dt/T)``; 0: white)."""
-        return float(self.remnant_poles[self._index()[1]])
+        return float(self.remnant_poles[self._index()[2]])
 
     @property
     def K(self) -> np.ndarray:
@@ -458,7 +491,7 @@ class DelayedGainEstimator:
     def K_at(self, delay: int, lag_index: int = 0, remnant_index: int = 0) -> np.ndarray:
         """The estimate of the member for ``delay`` ticks, ``lags[lag_index]`` and
         ``remnant_poles[remnant_index]`` (m x n)."""
-        return self._K[np.ravel_multi_index((lag_index, remnant_index, delay), self._shape)].copy()
+        return self._K[np.ravel_multi_index((lag_index, delay, remnant_index), self._shape)].copy()
 
     @property
     def P(self) -> np.ndarray:
@@ -474,7 +507,7 @@ class DelayedGainEstimator:
         """Share of the weighted mean square of u the gain in force explains (<= 1)."""
         if self._uu <= 0.0:
             return 0.0
-        return 1.0 - float(self._err[self.member]) / self._uu
+        return 1.0 - float(self._short[self.member, 1]) / self._uu
 
     @property
     def sustained_fit(self) -> float:
@@ -482,12 +515,12 @@ class DelayedGainEstimator:
         player's gain lowers :attr:`fit` for a few seconds, this one far less."""
         if self._uu_sel <= 0.0:
             return 0.0
-        return 1.0 - float(self._sel[self.member]) / self._uu_sel
+        return 1.0 - float(self._long[self.member, 1]) / self._uu_sel
 
     @property
     def residual_variance(self) -> float:
         """σ^2: the weighted mean squared innovation of the member in force."""
-        return float(self._inn[self.member]) / self._w if self._w > 0 else float("inf")
+        return float(self._short[self.member, 0]) / self._w if self._w > 0 else float("inf")
 
     def covariance(self) -> np.ndarray:
         """``σ^2 P`` (n x n): the covariance of each row of :attr:`K` (infinite entries
