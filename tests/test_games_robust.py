@@ -146,3 +146,21 @@ def test_fit_tells_a_relay_from_a_linear_player():
         rel.update(X[k], relay[k])
     assert lin.fit > 0.99 and lin.sustained_fit > 0.99
     assert rel.sustained_fit < 0.8
+
+
+def test_equilibrium_cost_is_solve_nash_then_global_cost():
+    from hitl_app.config import load_preset
+    from hitl_app.games import EquilibriumCost, global_cost, solve_nash
+
+    g = load_preset("paper").game.matrices()
+    cost = EquilibriumCost(g["A"], g["B"], g["Q_g"], g["R_g"], X0=g["X0"])
+    for q_h, q_a in (([50.0, 0.2, 0.2], [0.1, 5.0, 90.0]), ([0.5, 0.2, 0.2], [38.9, 0.69, 1.29])):
+        nash = solve_nash(g["A"], g["B"], [np.diag(q_h), np.diag(q_a)], [np.eye(1), np.eye(1)])
+        J = global_cost(g["A"], g["B"], nash.K, g["Q_g"], g["R_g"], X0=g["X0"])
+        J_fast, sol = cost(q_h, q_a)
+        assert J_fast == pytest.approx(J, rel=1e-10)
+        assert np.max(np.abs(np.concatenate(sol.K) - np.concatenate(nash.K))) < 1e-8
+        # warm from another equilibrium: the same answer
+        assert cost(q_h, q_a, warm=sol)[0] == pytest.approx(J, rel=1e-10)
+    with pytest.raises(ValueError, match="player 1 must be 3 finite values"):
+        cost([1.0, 1.0, 1.0], [1.0, float("nan"), 1.0])

@@ -5,14 +5,20 @@
   :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late.
 - :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays.
 - :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
-- :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective.
+- :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective;
+  :class:`EquilibriumCost`: J_g of the equilibrium of given weights, validated once.
 
 Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` weighs player
 j's input in player i's cost.
 """
 
 from hitl_app.games.delayed import delayed_loop_abscissa, zoh
-from hitl_app.games.design import AutomationDesign, design_automation, global_cost
+from hitl_app.games.design import (
+    AutomationDesign,
+    EquilibriumCost,
+    design_automation,
+    global_cost,
+)
 from hitl_app.games.inverse import CostEstimate, identify_cost, nash_condition_matrix
 from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
 from hitl_app.games.nash import (
@@ -34,6 +40,7 @@ __all__ = [
     "closed_loop_eigenvalues",
     "delayed_loop_abscissa",
     "design_automation",
+    "EquilibriumCost",
     "global_cost",
     "identify_cost",
     "lqr_gain",

@@ -320,3 +320,64 @@ def design_automation(
         status=status,
         hess_inv=H,
     )
+
+
+class EquilibriumCost:
+    """J_g of the Nash equilibrium of diagonal state weights, the game validated once.
+
+    ``cost(q_h, q_a)`` is ``global_cost(A, B, solve_nash(A, B, [diag q_h, diag q_a],
+    [R_hh, I]).K, Q_g, R_g, X0=X0)`` without checking the arrays again on every call: the
+    guard of an adaptation evaluates it several times (the cost before the change, and the
+    improvement at the vertices of the estimate's confidence set).
+
+    Parameters
+    ----------
+    A, B, Q_g, R_g, X0
+        As :func:`design_automation` (``B = [B_h, B_a]``, ``R_aa = I``).
+    R_hh : (m_h, m_h) positive definite, optional
+        The human's input weight; the identity by default.
+    """
+
+    def __init__(self, A, B, Q_g, R_g, *, X0=None, R_hh=None) -> None:
+        Bs = as_sequence(B, "B")
+        if len(Bs) != 2:
+            raise ShapeError(f"B must be [B_h, B_a], got {len(Bs)} entries")
+        A_ = as_matrix(A, "A", (None, None))
+        n = A_.shape[0]
+        m_h = as_matrix(Bs[0], "B[0]", (n, None)).shape[1]
+        m_a = as_matrix(Bs[1], "B[1]", (n, None)).shape[1]
+        R_hh = np.eye(m_h) if R_hh is None else R_hh
+        R = [[R_hh, np.zeros((m_a, m_a))], [np.zeros((m_h, m_h)), np.eye(m_a)]]
+        A_, Bs, Qs, R = check_game(A_, Bs, [np.eye(n), np.eye(n)], R)
+        self.Q_g, _, self.X0, self.Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
+        self._game = _Game(A_, Bs, Qs, R)
+        self._game.Q = list(self._game.Q)
+        self.n = n
+
+    def __call__(self, q_h, q_a, *, warm: NashSolution | None = None) -> tuple[float, NashSolution]:
+        """(J_g, the equilibrium) for diag(q_h), diag(q_a); ``warm`` starts Newton.
+
+        Raises
+        ------
+        NashError
+            No stabilising equilibrium was found.
+        ShapeError
+            q_h or q_a is not n nonnegative finite weights.
+        """
+        g = self._weighted(q_h, q_a)
+        K_warm = None if warm is None else np.concatenate(warm.K)
+        sol = _solve(g, K_warm, tol=1e-10, max_newton=30, max_sweeps=300, psd_tol=1e-9)
+        J, _, _ = _global_terms(
+            sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0
+        )
+        return J, sol
+
+    def _weighted(self, q_h, q_a) -> _Game:
+        g = self._game
+        for i, q in enumerate((q_h, q_a)):
+            q = np.asarray(q, float)
+            if q.shape != (self.n,) or not (np.isfinite(q).all() and (q >= 0).all()):
+                raise ShapeError(f"the weights of player {i} must be {self.n} finite values >= 0")
+            g.Qs[i] = np.diag(q)
+            g.Q[i] = g.Qs[i]
+        return g

@@ -47,13 +47,12 @@ from hitl_app.games import (
     AutomationDesign,
     CostEstimate,
     DelayedGainEstimator,
+    EquilibriumCost,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
     delayed_loop_abscissa,
     design_automation,
-    global_cost,
     identify_cost,
-    solve_nash,
     zoh,
 )
 
@@ -151,6 +150,7 @@ class AdaptationProblem:
         c = config.controller
         self.dt = config.dt
         self.Phi, self.Gamma = zoh(self.A, self.B, self.dt)
+        self.equilibrium_cost = EquilibriumCost(self.A, self.B, self.Q_g, self.R_g, X0=self.X0)
         self.margin = c.stability_margin
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
@@ -193,10 +193,7 @@ class AdaptationProblem:
 
     def predicted_cost(self, q_h: np.ndarray, q_a: np.ndarray, warm=None) -> float:
         """J_g of the equilibrium the participant of cost diag(q_h) reaches with diag(q_a)."""
-        nash = solve_nash(
-            self.A, self.B, [np.diag(q_h), np.diag(q_a)], [np.eye(1), np.eye(1)], K0=warm
-        )
-        return global_cost(self.A, self.B, nash.K, self.Q_g, self.R_g, X0=self.X0)
+        return self.equilibrium_cost(q_h, q_a, warm=warm)[0]
 
     def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
         """The design, or the point ``max_log_step`` along the way to it (trust region)."""
@@ -208,10 +205,7 @@ class AdaptationProblem:
         if float(np.max(np.abs(step))) <= self.max_log_step:
             return design, False
         q_a = np.exp(z_old + np.clip(step, -self.max_log_step, self.max_log_step))
-        nash = solve_nash(
-            self.A, self.B, [np.diag(q_h), np.diag(q_a)], [np.eye(1), np.eye(1)], K0=warm.nash
-        )
-        J = global_cost(self.A, self.B, nash.K, self.Q_g, self.R_g, X0=self.X0)
+        J, nash = self.equilibrium_cost(q_h, q_a, warm=warm.nash)
         bounded = replace(
             design,
             Q_a=np.diag(q_a),
@@ -249,6 +243,18 @@ class AdaptationProblem:
             return self._run(job, rejected)
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
+
+    def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
+        extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
+        return rejected(
+            "unstable",
+            f"stability guard (delay {job.delay_ticks * self.dt:.2f} s, {where}):"
+            f" decay rate {eig:.3g} > -{self.margin:g}",
+            estimate,
+            design,
+            eig,
+            **extra,
+        )
 
     def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
@@ -296,27 +302,19 @@ class AdaptationProblem:
                 design,
             )
         design, bounded = self._bounded(design, q_h, job.warm) if not known else (design, False)
+        # the guard's checks, cheapest first: stability at the estimate, the improvement, then
+        # stability over the confidence set (six more loops)
         if known:
             eig = float(self.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
             points = []
         else:
             eig = self.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
             points = self._vertices(job)
-            for K in points:
-                eig = max(eig, self.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
-            where = "over the confidence set" if points else "at the estimate"
-            return rejected(
-                "unstable",
-                f"stability guard (delay {job.delay_ticks * self.dt:.2f} s, {where}):"
-                f" decay rate {eig:.3g} > -{self.margin:g}",
-                estimate,
-                design,
-                eig,
-            )
+            return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = float("nan")
         if not known and job.warm is not None and self.require_improvement:
-            J_before = self.predicted_cost(q_h, job.warm.q_a, warm=design.nash)
+            J_before, nash_before = self.equilibrium_cost(q_h, job.warm.q_a, warm=job.warm.nash)
             gain = J_before - design.J_g
             # the improvement at the confidence set's vertices along each principal direction
             # (one side computed, the other extrapolated: gain -+ (g_i - gain)); it must be
@@ -328,7 +326,7 @@ class AdaptationProblem:
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
                     break
-                g_i = self.predicted_cost(e.q, job.warm.q_a, warm=design.nash) - (
+                g_i = self.predicted_cost(e.q, job.warm.q_a, warm=nash_before) - (
                     self.predicted_cost(e.q, design.q_a, warm=design.nash)
                 )
                 spread = max(spread, abs(g_i - gain))
@@ -344,6 +342,12 @@ class AdaptationProblem:
                     J_g_before=J_before,
                     J_g_spread=spread,
                 )
+        for K in points:
+            eig = max(eig, self.abscissa(K, design.K_a, job.delay_ticks, job.lag))
+        if not eig <= -self.margin:
+            return self._unstable(
+                rejected, job, eig, "over the confidence set", estimate, design, J_before, spread
+            )
         step = float(np.linalg.norm(design.K_a - job.K_a))
         if self.max_gain_step is not None and step > self.max_gain_step:
             return rejected(
