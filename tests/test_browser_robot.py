@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hitl_app.bench.gui import CHROMIUM_ARGS
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.gui.app import ServeApp, ServeOptions
-from hitl_app.gui.bench import CHROMIUM_ARGS
 from hitl_app.gui.experimenter import SessionSettings
 from hitl_app.session.logfile import read_session
 

@@ -9,7 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
-from hitl_app.bench import PAPER_GUARD
+from hitl_app.bench.robust import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.sim.controller import ADAPTATION_CODES
 from hitl_app.sim.robustness import CELLS, run_cell

@@ -133,8 +133,8 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
 
 
 def test_input_to_screen_latency_is_input_to_the_first_frame_drawing_its_effect():
+    from hitl_app.bench.gui import REST_TICKS, input_to_screen_ms
     from hitl_app.errors import HitlError
-    from hitl_app.gui.bench import REST_TICKS, input_to_screen_ms
 
     n = 80
     u_h = np.zeros(n)

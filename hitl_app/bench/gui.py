@@ -26,7 +26,7 @@ from tempfile import TemporaryDirectory
 
 import numpy as np
 
-from hitl_app.bench import Timing, _timing
+from hitl_app.bench.timing import Timing, summarize
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
 
@@ -255,7 +255,7 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
                     tip = np.asarray(data.arrays("/track/reference")["tip"], dtype=float)
                     lat = input_to_screen_ms(inputs, u_h, tip, frames)
                     p95 = float(np.percentile(lat, 95))
-                    t = _timing(
+                    t = summarize(
                         f"gui {device} -> drawn tip (p95 {p95:.0f} ms, max {lat.max():.0f} ms)",
                         lat,
                     )
@@ -340,7 +340,7 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
     compute = timing["compute"][1:] * 1e3  # a tick logs the one before's compute
     over = int(result.timing["overruns"])
     ticks = int(result.timing["ticks"])
-    t_jitter = _timing(
+    t_jitter = summarize(
         f"gui jitter, {label} ({over} overruns/{ticks} ticks, max {jitter.max():.2f} ms)",
         jitter,
         target_ms=1.0,
@@ -349,8 +349,8 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
     t_jitter.met = bool(t_jitter.met) and over == 0  # the target: no overruns either
     return [
         t_jitter,
-        _timing(f"gui tick compute, {label}", compute, target_ms=5.0, target_p99_ms=20.0),
-        _timing(
+        summarize(f"gui tick compute, {label}", compute, target_ms=5.0, target_p99_ms=20.0),
+        summarize(
             f"gui gamepad arrival -> tick, {label}",
             latency if len(latency) else np.array([np.nan]),
             target_ms=1e3 * cfg.dt,

@@ -1,0 +1,49 @@
+"""``hitl-app bench``: the speed of every operation that has a target, beside its baseline.
+
+One module per group, the shared timing and its report in :mod:`hitl_app.bench.timing`:
+
+- ``games`` (:mod:`~hitl_app.bench.games`): Nash solve cold and warm against best-response
+  iteration with scipy's CARE; identify_cost; design_automation cold and warm against
+  Nelder-Mead over diag(Q_a) with a Nash solve inside; one RLS update.
+- ``sim`` (:mod:`~hitl_app.bench.sim`): headless runs per mode.
+- ``replay``, ``session``, ``memory`` (:mod:`~hitl_app.bench.session`): replay, the real-time
+  loop, memory over an hour.
+- ``gui`` (:mod:`~hitl_app.bench.gui`): the loop with a browser connected.
+- ``robust`` (:mod:`~hitl_app.bench.robust`): one adaptation with the robust estimator and
+  guard beside the paper's, and the robustness grid of participant models
+  (``hitl_app.sim.robustness``).
+
+The package sits just below ``cli.py``: its ``gui`` group drives the whole app.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from hitl_app.bench.games import bench_games
+from hitl_app.bench.gui import bench_gui
+from hitl_app.bench.robust import bench_robust
+from hitl_app.bench.session import bench_memory, bench_replay, bench_session
+from hitl_app.bench.sim import bench_sim
+from hitl_app.bench.timing import Timing, as_json, format_report
+
+__all__ = ["GROUPS", "Timing", "as_json", "format_report", "run_benchmarks"]
+
+GROUPS: dict[str, Callable[..., list[Timing]]] = {
+    "games": bench_games,
+    "sim": bench_sim,
+    "replay": bench_replay,
+    "session": bench_session,
+    "memory": bench_memory,
+    "gui": bench_gui,
+    "robust": bench_robust,
+}
+
+
+def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:
+    """Run the named groups (all by default); returns {group: [Timing, ...]}."""
+    names = list(GROUPS) if not groups else groups
+    unknown = [g for g in names if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"unknown benchmark group(s) {unknown}; known: {', '.join(GROUPS)}")
+    return {name: GROUPS[name](quick=quick) for name in names}
