@@ -43,6 +43,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from hitl_app.sim import metrics
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track, build_track
 
@@ -75,7 +76,7 @@ FIGURE_NAMES: tuple[str, ...] = (
 
 DPI = 110
 MAX_POINTS = 3000
-ERROR_BAND = 0.10  # the relative error band of K̂_h (settle criterion)
+ERROR_BAND = metrics.SETTLE_TOL  # the relative error band of K̂_h (settle criterion)
 
 # the paper's convention: non-adaptive solid, adaptive dashed; the oracle thin and dotted-ish
 _STYLE: dict[str, dict[str, Any]] = {
@@ -169,29 +170,6 @@ def _legend_right(ax: Axes, **kwargs: Any) -> None:
     ax.legend(
         loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize="small", **kwargs
     )
-
-
-def _relative_error(run: Run) -> np.ndarray:
-    """``|K̂_h - K_h| / |K_h|`` per tick, shape (T,)."""
-    num = np.linalg.norm(run.K_h_hat - run.K_h_true, axis=1)
-    den = np.linalg.norm(run.K_h_true, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return num / den
-
-
-def _settle_time(run: Run, t0: float, tol: float = ERROR_BAND) -> float | None:
-    """Seconds after ``t0`` until the relative error stays within ``tol`` to the end (the
-    definition of :func:`hitl_app.sim.simulate.settle_time`)."""
-    err = _relative_error(run)
-    idx = np.flatnonzero(run.t >= t0)
-    if len(idx) == 0:
-        return None
-    bad = idx[~(err[idx] <= tol)]
-    if len(bad) == 0:
-        return 0.0
-    if bad[-1] == idx[-1]:
-        return None
-    return float(run.t[bad[-1] + 1] - t0)
 
 
 # --------------------------------------------------------------------------- figures
@@ -410,7 +388,8 @@ def plot_human_gains(runs: Mapping[str, Run], *, max_points: int = MAX_POINTS) -
     ax_k.grid(True, alpha=0.3)
     _legend_right(ax_k)
 
-    err = _relative_error(r)[sl]
+    err_all = metrics.relative_gain_error(r.K_h_hat, r.K_h_true)
+    err = err_all[sl]
     floor = 1e-4
     ax_e.semilogy(
         t, np.clip(err, floor, None), color="black", linewidth=1.2, label="|K̂_h − K_h| / |K_h|"
@@ -419,7 +398,7 @@ def plot_human_gains(runs: Mapping[str, Run], *, max_points: int = MAX_POINTS) -
     ax_e.axhline(ERROR_BAND, color="tab:green", linestyle="--", linewidth=1.0)
     _mark_change(ax_e, t_ch)
     if t_ch is not None:
-        settle = _settle_time(r, t_ch)
+        settle = metrics.settle_time(r.t, err_all, t_ch, tol=ERROR_BAND)
         if settle is not None:
             ax_e.axvline(
                 t_ch + settle,

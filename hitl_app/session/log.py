@@ -322,7 +322,11 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "scheduled": number("s", "absolute deadline the tick was scheduled for"),
             "wake": number("s", "time the loop actually woke"),
             "jitter": number("s", "wake - scheduled"),
-            "compute": number("s", "time spent computing the previous tick"),
+            "compute": number(
+                "s",
+                "time spent computing the previous tick; a tick overruns (ends after its next"
+                " deadline) when its jitter plus its compute exceed the period",
+            ),
         },
     ),
     EVENTS_TOPIC: FOXGLOVE_LOG_SCHEMA,

@@ -22,8 +22,10 @@ Rules, in the order the loop applies them before each deadline :math:`t_k`:
 3. Otherwise the loop sleeps until :math:`t_k` with the injected :class:`Clock`.
 
 A tick is an **overrun** when its compute ends after its next deadline
-(``t_end > t_k + T``); this includes a wake-up more than one period late (also counted in
-``late_wakes``), which can happen when the sleep itself was stalled.
+(``t_end > t_k + T``, i.e. jitter + compute > T); this includes a wake-up more than one
+period late (a **late wake**, also counted in ``late_wakes``), which can happen when the
+sleep itself was stalled. A **missed** deadline is one that got no tick (rule 1). These are
+the terms of :mod:`hitl_app.sim.metrics`, which counts overruns from a session's log.
 
 **Pause.** While paused the loop does *not* call ``tick``; it keeps sleeping from grid
 deadline to grid deadline (so stop and resume are honoured within one period) and counts

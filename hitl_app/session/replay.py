@@ -27,6 +27,7 @@ import numpy as np
 from hitl_app.config import SessionConfig, apply_overrides, validate_config
 from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.session.logfile import SessionData, missing_ranges, read_session
+from hitl_app.sim import metrics
 from hitl_app.sim.controller import Adaptation, SharedController
 
 #: The channels a replay reads (the others are not decoded).
@@ -69,10 +70,7 @@ class ReplayResult:
         t_change = cfg.human.schedule[0].t_s if cfg.human.schedule else None
         sim = self.metadata.get("participant_kind") == "simulated"
         d_m = self.x[:, 0]
-
-        def rmse(v):
-            return float(np.sqrt(np.mean(v**2))) if len(v) else None
-
+        rmse = metrics.rmse
         out = {
             "path": str(self.path),
             "participant": self.metadata.get("participant"),
@@ -107,20 +105,24 @@ def _ticks_of(msgs: list[dict]) -> dict[int, int]:
     }
 
 
+def _numbers(msgs: list[dict], key: str) -> np.ndarray:
+    """``msgs[i][key]`` as floats, NaN where it is missing or not a number."""
+    out = np.full(len(msgs), np.nan)
+    for i, m in enumerate(msgs):
+        v = m.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            out[i] = v
+    return out
+
+
 def _timing_summary(data: SessionData) -> dict:
+    """:func:`hitl_app.sim.metrics.timing_summary` of the log's ``/timing`` records."""
     msgs = data.messages.get("/timing", [])
     if not msgs:
         return {}
-    jitter = np.array([m.get("jitter", np.nan) for m in msgs], float) * 1e3
-    compute = np.array([m.get("compute", np.nan) for m in msgs], float) * 1e3
+    tick, jitter, compute = (_numbers(msgs, key) for key in ("tick", "jitter", "compute"))
     period = 1.0 / float(data.config.get("rate_hz", 25.0))
-    return {
-        "jitter_p50_ms": float(np.nanmedian(jitter)),
-        "jitter_p99_ms": float(np.nanpercentile(jitter, 99)),
-        "compute_p50_ms": float(np.nanmedian(compute)),
-        "compute_p99_ms": float(np.nanpercentile(compute, 99)),
-        "overruns": int(np.sum(compute > period * 1e3)),
-    }
+    return metrics.timing_summary(tick, jitter, compute, period)
 
 
 def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> ReplayResult:

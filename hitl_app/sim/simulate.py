@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hitl_app.config import SessionConfig
+from hitl_app.sim import metrics
 from hitl_app.sim.controller import Adaptation, ControlStep, SharedController
 from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator
@@ -166,34 +167,22 @@ def change_time(config: SessionConfig) -> float | None:
     return config.human.schedule[0].t_s if config.human.schedule else None
 
 
-def settle_time(run: Run, t0: float, *, tol: float = 0.10) -> float | None:
-    """Seconds after t0 until |K̂_h - K_h| / |K_h| stays within ``tol`` to the end."""
-    err = np.linalg.norm(run.K_h_hat - run.K_h_true, axis=1) / np.linalg.norm(run.K_h_true, axis=1)
-    after = run.t >= t0
-    idx = np.flatnonzero(after)
-    if len(idx) == 0:
-        return None
-    bad = idx[err[idx] > tol]
-    if len(bad) == 0:
-        return 0.0
-    last_bad = bad[-1]
-    if last_bad == idx[-1]:
-        return None
-    return float(run.t[last_bad + 1] - t0)
+def settle_time(run: Run, t0: float, *, tol: float = metrics.SETTLE_TOL) -> float | None:
+    """Seconds after t0 until |K̂_h - K_h| / |K_h| stays within ``tol`` to the end
+    (:func:`hitl_app.sim.metrics.settle_time` over the run's arrays)."""
+    return metrics.settle_time(
+        run.t, metrics.relative_gain_error(run.K_h_hat, run.K_h_true), t0, tol=tol
+    )
 
 
 def incurred_global_cost(run: Run, *, since: float = 0.0) -> float:
-    """J_g actually incurred from ``since`` (s) on: ∫ x'Q_g x + R_g,h u_h^2 + R_g,a u_a^2 dt
-    (as trace(P_g X0), without the paper's factor 1/2)."""
+    """J_g actually incurred from ``since`` (s) on
+    (:func:`hitl_app.sim.metrics.incurred_global_cost` over the run's arrays)."""
     cfg = run.config.game
     m = run.t >= since
-    q = np.asarray(cfg.Q_g)
-    integrand = (run.x[m] ** 2) @ q + cfg.R_g[0] * run.u_h[m] ** 2 + cfg.R_g[1] * run.u_a[m] ** 2
-    return float(np.sum(integrand) * run.config.dt)
-
-
-def _rmse(v: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean(v**2))) if len(v) else None
+    return metrics.incurred_global_cost(
+        run.x[m], run.u_h[m], run.u_a[m], Q_g=cfg.Q_g, R_g=cfg.R_g, dt=run.config.dt
+    )
 
 
 def summarize(run: Run) -> dict:
@@ -206,13 +195,11 @@ def summarize(run: Run) -> dict:
     for a in run.adaptations:
         if not a.accepted:
             reasons[a.code] = reasons.get(a.code, 0) + 1
-    final_err = float(
-        np.linalg.norm(run.K_h_hat[-1] - run.K_h_true[-1]) / np.linalg.norm(run.K_h_true[-1])
-    )
+    final_err = float(metrics.relative_gain_error(run.K_h_hat[-1:], run.K_h_true[-1:])[0])
     return {
-        "rmse": _rmse(d_m),
-        "rmse_before": _rmse(before),
-        "rmse_after": _rmse(after),
+        "rmse": metrics.rmse(d_m),
+        "rmse_before": metrics.rmse(before),
+        "rmse_after": metrics.rmse(after),
         "J_g": incurred_global_cost(run),
         "adaptations_accepted": sum(a.accepted for a in run.adaptations),
         "adaptations_rejected": sum(not a.accepted for a in run.adaptations),

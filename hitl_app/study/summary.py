@@ -15,14 +15,17 @@ rewritten on every call; the logs are only read.
 Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
 
 - ``rmse_m``: RMSE of the manipulator deviation ``d_m = x[0]`` over the trial, m;
-- ``J_g``: the global objective incurred, ``sum_k (x_k' Q_g x_k + R_g,h u_h,k^2 +
-  R_g,a u_a,k^2) dt`` from ``/plant/state`` and ``/control`` with the logged ``Q_g, R_g``;
+- ``J_g``: the global objective incurred from ``/plant/state`` and ``/control`` with the
+  logged ``Q_g, R_g``;
 - ``adaptations_accepted``, ``adaptations_rejected``: ``/design`` verdicts;
-- ``settle_s``: for simulated participants, the time after the first change of the true
-  ``Q_h`` (``/sim/human``) until ``|K_h_hat - K_h| / |K_h|`` (``/estimate``) stays within 10 %
-  to the end of the trial; empty when there is no change, no truth, or it never settles;
-- ``jitter_p50_ms``, ``jitter_p99_ms``, ``compute_p99_ms``, ``overruns``: ``/timing`` (live
-  sessions), empty otherwise.
+- ``settle_s``: for simulated participants, the settle time of ``K_h_hat`` (``/estimate``)
+  after the first change of the true ``Q_h`` (``/sim/human``), 10 % band; empty when there
+  is no change, no truth, or it never settles;
+- ``jitter_p50_ms``, ``jitter_p99_ms``, ``compute_p99_ms``, ``overruns`` (ticks that ended
+  after their next deadline): ``/timing`` (live sessions), empty otherwise.
+
+Each figure is defined once, in :mod:`hitl_app.sim.metrics`; :data:`TRIAL_COLUMNS` says
+how each column is read.
 """
 
 from __future__ import annotations
@@ -34,8 +37,10 @@ import math
 import os
 import sys
 from collections import Counter
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -43,46 +48,16 @@ import numpy as np
 
 from hitl_app.errors import HitlError, LogFormatError
 from hitl_app.session.headless import Progress
+from hitl_app.sim.metrics import (
+    incurred_global_cost,
+    relative_gain_error,
+    rmse,
+    settle_time,
+    timing_summary,
+)
 from hitl_app.study.logscan import LogScan, scan_log
 
 TOPICS = ("/plant/state", "/control", "/design", "/estimate", "/sim/human", "/timing")
-SETTLE_TOL = 0.10
-
-#: Columns of ``trials.csv`` (units: m, s, ms; flags true/false; empty: not applicable).
-COLUMNS = (
-    "study",
-    "participant",
-    "participant_index",
-    "condition",
-    "mode",
-    "order",
-    "order_row",
-    "order_position",
-    "trial",
-    "trial_index",
-    "block",
-    "repetition",
-    "practice",
-    "pilot",
-    "scenario",
-    "seed",
-    "duration_s",
-    "rmse_m",
-    "J_g",
-    "adaptations_accepted",
-    "adaptations_rejected",
-    "change_s",
-    "settle_s",
-    "jitter_p50_ms",
-    "jitter_p99_ms",
-    "compute_p99_ms",
-    "overruns",
-    "crashed",
-    "damaged",
-    "missing_ticks",
-    "end_reason",
-    "log",
-)
 
 METRICS = {"rmse_m": "RMSE of d_m [m]", "J_g": "J_g incurred [1]"}
 
@@ -92,107 +67,141 @@ class StudySummaryError(HitlError, ValueError):
 
 
 # --------------------------------------------------------------------------- one trial
-def _settle(t: np.ndarray, K_hat: np.ndarray, K: np.ndarray, t0: float) -> float | None:
-    err = np.linalg.norm(K_hat - K, axis=1) / np.linalg.norm(K, axis=1)
-    idx = np.flatnonzero(t >= t0)
-    if len(idx) == 0:
-        return None
-    bad = idx[~(err[idx] <= SETTLE_TOL)]
-    if len(bad) == 0:
-        return 0.0
-    if bad[-1] == idx[-1]:
-        return None
-    return float(t[bad[-1] + 1] - t0)
-
-
 def _by_tick(msgs: list[dict[str, Any]], key: str) -> dict[int, Any]:
     return {int(m["tick"]): m[key] for m in msgs if "tick" in m and key in m}
 
 
+def _numbers(msgs: list[dict[str, Any]], key: str) -> np.ndarray:
+    """``msgs[i][key]`` as floats, NaN where it is missing or not a number."""
+    out = np.full(len(msgs), np.nan)
+    for i, m in enumerate(msgs):
+        v = m.get(key)
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            out[i] = v
+    return out
+
+
+class _Trial:
+    """One scanned trial log as the columns read it: its ids, config and the arrays of the
+    ticks that have a state and both inputs."""
+
+    def __init__(self, scan: LogScan) -> None:
+        self.scan, self.meta, self.cfg, self.msgs = scan, scan.metadata, scan.config, scan.messages
+        self.dt = 1.0 / float(self.cfg.get("rate_hz", 25.0))
+        self.game = self.cfg.get("game", {})
+        self.q_g = np.asarray(self.game.get("Q_g", [35.0, 1.0, 3.0]), float)
+        self.r_g = np.asarray(self.game.get("R_g", [1.0, 1.0]), float)
+        x_by = _by_tick(self.msgs["/plant/state"], "x")
+        uh_by = _by_tick(self.msgs["/control"], "u_h")
+        ua_by = _by_tick(self.msgs["/control"], "u_a")
+        ticks = sorted(k for k in x_by if k in uh_by and k in ua_by)
+        n = len(self.game.get("A", [])) or len(self.q_g)
+        self.ticks = len(ticks)
+        self.x = np.array([x_by[k] for k in ticks], float).reshape(len(ticks), n)
+        self.u_h = np.array([uh_by[k] for k in ticks], float)
+        self.u_a = np.array([ua_by[k] for k in ticks], float)
+        self.accepted = sum(1 for d in self.msgs["/design"] if d.get("accepted") is True)
+
+    @cached_property
+    def change_and_settle(self) -> tuple[float | None, float | None]:
+        """The first change of the simulated participant's true Q_h (s) and the settle time
+        of the estimate after it (:func:`hitl_app.sim.metrics.settle_time`)."""
+        human = self.msgs["/sim/human"]
+        truth_K, truth_Q = _by_tick(human, "K_h"), _by_tick(human, "Q_h")
+        est = _by_tick(self.msgs["/estimate"], "K_h_hat")
+        if not truth_Q:
+            return None, None
+        ks = sorted(truth_Q)
+        k_change = next((k for k in ks if truth_Q[k] != truth_Q[ks[0]]), None)
+        if k_change is None:
+            return None, None
+        change = k_change * self.dt
+        common = [k for k in ks if k in est and k in truth_K]
+        if not common:
+            return change, None
+        err = relative_gain_error(
+            np.array([est[k] for k in common], float), np.array([truth_K[k] for k in common], float)
+        )
+        return change, settle_time(np.array(common, float) * self.dt, err, change)
+
+    @cached_property
+    def timing(self) -> dict[str, Any]:
+        """:func:`hitl_app.sim.metrics.timing_summary` of ``/timing``; {} without it."""
+        msgs = self.msgs["/timing"]
+        if not msgs:
+            return {}
+        tick, jitter, compute = (_numbers(msgs, key) for key in ("tick", "jitter", "compute"))
+        return timing_summary(tick, jitter, compute, self.dt)
+
+    def J_g(self) -> float | None:
+        if not self.ticks or self.x.shape[1] != len(self.q_g):
+            return None
+        return incurred_global_cost(
+            self.x, self.u_h, self.u_a, Q_g=self.q_g, R_g=self.r_g, dt=self.dt
+        )
+
+
+def _meta(key: str, default: str = "") -> Callable[[_Trial], Any]:
+    return lambda tr: tr.meta.get(key, default)
+
+
+def _flag(key: str) -> Callable[[_Trial], bool]:
+    return lambda tr: tr.meta.get(key) == "true"
+
+
+def _integer(key: str) -> Callable[[_Trial], int]:
+    return lambda tr: int(tr.meta.get(key, "0") or 0)
+
+
+def _timed(key: str) -> Callable[[_Trial], Any]:
+    return lambda tr: tr.timing.get(key)
+
+
+#: Each column of ``trials.csv`` and how a trial gives it (units: m, s, ms; flags
+#: true/false; None, an empty cell: not applicable).
+TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
+    "study": _meta("study"),
+    "participant": _meta("participant"),
+    "participant_index": _integer("participant_index"),
+    "condition": _meta("condition"),
+    "mode": lambda tr: tr.meta.get("mode", tr.cfg.get("controller", {}).get("mode", "")),
+    "order": _meta("condition_order"),
+    "order_row": _meta("order_row"),
+    "order_position": _meta("order_position"),
+    "trial": _integer("trial_number"),
+    "trial_index": _meta("trial_index"),
+    "block": _meta("block"),
+    "repetition": _meta("repetition"),
+    "practice": _flag("practice"),
+    "pilot": _flag("pilot"),
+    "scenario": lambda tr: tr.cfg.get("scenario", {}).get("name", ""),
+    "seed": _meta("seed"),
+    "duration_s": lambda tr: tr.ticks * tr.dt,
+    "rmse_m": lambda tr: rmse(tr.x[:, 0]),
+    "J_g": _Trial.J_g,
+    "adaptations_accepted": lambda tr: tr.accepted,
+    "adaptations_rejected": lambda tr: len(tr.msgs["/design"]) - tr.accepted,
+    "change_s": lambda tr: tr.change_and_settle[0],
+    "settle_s": lambda tr: tr.change_and_settle[1],
+    "jitter_p50_ms": _timed("jitter_p50_ms"),
+    "jitter_p99_ms": _timed("jitter_p99_ms"),
+    "compute_p99_ms": _timed("compute_p99_ms"),
+    "overruns": _timed("overruns"),
+    "crashed": lambda tr: tr.scan.crashed,
+    "damaged": lambda tr: tr.scan.damaged,
+    "missing_ticks": lambda tr: sum(b - a + 1 for a, b in tr.scan.missing_ticks),
+    "end_reason": lambda tr: "" if tr.scan.end is None else tr.scan.end.get("reason", ""),
+    "log": lambda tr: tr.scan.path.name,
+}
+
+#: Columns of ``trials.csv``, in order.
+COLUMNS = tuple(TRIAL_COLUMNS)
+
+
 def trial_row(scan: LogScan) -> dict[str, Any]:
     """One ``trials.csv`` row (:data:`COLUMNS`) from a log scanned with :data:`TOPICS`."""
-    m, cfg, msgs = scan.metadata, scan.config, scan.messages
-    rate = float(cfg.get("rate_hz", 25.0))
-    dt = 1.0 / rate
-    game = cfg.get("game", {})
-    q_g = np.asarray(game.get("Q_g", [35.0, 1.0, 3.0]), float)
-    r_g = np.asarray(game.get("R_g", [1.0, 1.0]), float)
-    x_by = _by_tick(msgs["/plant/state"], "x")
-    uh_by = _by_tick(msgs["/control"], "u_h")
-    ua_by = _by_tick(msgs["/control"], "u_a")
-    ticks = sorted(k for k in x_by if k in uh_by and k in ua_by)
-    n = len(game.get("A", [])) or len(q_g)
-    x = np.array([x_by[k] for k in ticks], float).reshape(len(ticks), n)
-    u_h = np.array([uh_by[k] for k in ticks], float)
-    u_a = np.array([ua_by[k] for k in ticks], float)
-    rmse = float(np.sqrt(np.mean(x[:, 0] ** 2))) if len(ticks) else None
-    J_g = (
-        float(np.sum((x**2) @ q_g + r_g[0] * u_h**2 + r_g[1] * u_a**2) * dt)
-        if len(ticks) and x.shape[1] == len(q_g)
-        else None
-    )
-    design = msgs["/design"]
-    accepted = sum(1 for d in design if d.get("accepted") is True)
-    change = settle = None
-    truth_K, truth_Q = _by_tick(msgs["/sim/human"], "K_h"), _by_tick(msgs["/sim/human"], "Q_h")
-    est = _by_tick(msgs["/estimate"], "K_h_hat")
-    if truth_Q:
-        ks = sorted(truth_Q)
-        q0 = truth_Q[ks[0]]
-        k_change = next((k for k in ks if truth_Q[k] != q0), None)
-        if k_change is not None:
-            change = k_change * dt
-            common = [k for k in ks if k in est and k in truth_K]
-            if common:
-                settle = _settle(
-                    np.array(common, float) * dt,
-                    np.array([est[k] for k in common], float),
-                    np.array([truth_K[k] for k in common], float),
-                    change,
-                )
-    timing = msgs["/timing"]
-    jit50 = jit99 = comp99 = overruns = None
-    if timing:
-        jitter = np.array([t.get("jitter", math.nan) for t in timing], float) * 1e3
-        compute = np.array([t.get("compute", math.nan) for t in timing], float) * 1e3
-        jit50 = float(np.nanmedian(jitter))
-        jit99 = float(np.nanpercentile(jitter, 99))
-        comp99 = float(np.nanpercentile(compute, 99))
-        overruns = int(np.sum(compute > dt * 1e3))
-    return {
-        "study": m.get("study", ""),
-        "participant": m.get("participant", ""),
-        "participant_index": int(m.get("participant_index", "0") or 0),
-        "condition": m.get("condition", ""),
-        "mode": m.get("mode", cfg.get("controller", {}).get("mode", "")),
-        "order": m.get("condition_order", ""),
-        "order_row": m.get("order_row", ""),
-        "order_position": m.get("order_position", ""),
-        "trial": int(m.get("trial_number", "0") or 0),
-        "trial_index": m.get("trial_index", ""),
-        "block": m.get("block", ""),
-        "repetition": m.get("repetition", ""),
-        "practice": m.get("practice") == "true",
-        "pilot": m.get("pilot") == "true",
-        "scenario": cfg.get("scenario", {}).get("name", ""),
-        "seed": m.get("seed", ""),
-        "duration_s": len(ticks) * dt,
-        "rmse_m": rmse,
-        "J_g": J_g,
-        "adaptations_accepted": accepted,
-        "adaptations_rejected": len(design) - accepted,
-        "change_s": change,
-        "settle_s": settle,
-        "jitter_p50_ms": jit50,
-        "jitter_p99_ms": jit99,
-        "compute_p99_ms": comp99,
-        "overruns": overruns,
-        "crashed": scan.crashed,
-        "damaged": scan.damaged,
-        "missing_ticks": sum(b - a + 1 for a, b in scan.missing_ticks),
-        "end_reason": "" if scan.end is None else scan.end.get("reason", ""),
-        "log": scan.path.name,
-    }
+    trial = _Trial(scan)
+    return {column: value(trial) for column, value in TRIAL_COLUMNS.items()}
 
 
 def read_trial(path: Path) -> tuple[dict[str, Any] | None, str | None]:
