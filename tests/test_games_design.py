@@ -187,3 +187,31 @@ def test_the_direct_osqp_call_matches_osqps_public_api():
         # KKT: the gradient is >= 0 and complementary to x
         g = H @ np.maximum(x1, 0) + f
         assert np.all(g >= -1e-6) and np.all(np.abs(g * np.maximum(x1, 0)) < 1e-6)
+
+
+def test_the_bfgs_update_meets_the_secant_equation_and_skips_bad_curvature():
+    from hitl_app.games.design import _bfgs_update
+
+    rng = np.random.default_rng(3)
+    H = np.eye(3) * 0.7
+    s, y = rng.normal(size=3), rng.normal(size=3)
+    if s @ y <= 0:
+        y = -y
+    H_new = _bfgs_update(H, s, y)
+    np.testing.assert_allclose(H_new @ y, s, rtol=1e-12, atol=1e-12)  # H+ y = s
+    np.testing.assert_allclose(H_new, H_new.T, atol=1e-14)
+    assert np.all(np.linalg.eigvalsh(H_new) > 0)
+    assert _bfgs_update(H, s, -y) is H  # s'y < 0: no update
+
+
+def test_the_descent_direction_descends_and_is_clipped_per_weight():
+    from hitl_app.games.design import _STEP_MAX, _descent_direction
+
+    grad = np.array([4.0, -1.0, 0.5])
+    p, H = _descent_direction(np.eye(3) * 10.0, grad)
+    assert grad @ p < 0 and np.max(np.abs(p)) == pytest.approx(_STEP_MAX)
+    np.testing.assert_allclose(p, -grad * _STEP_MAX / 4.0)
+    # an ascent curvature is reset to a scaled identity
+    p, H = _descent_direction(-np.eye(3), grad)
+    np.testing.assert_allclose(H, np.eye(3) / np.linalg.norm(grad))
+    assert grad @ p < 0

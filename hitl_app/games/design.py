@@ -23,6 +23,7 @@ human's cost costs a few Nash solves.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -185,6 +186,115 @@ class _Objective:
 
 
 _Z_MIN, _Z_MAX = np.log(1e-8), np.log(1e8)  # the search keeps every weight in [1e-8, 1e8]
+_STEP_MAX = 2.0  # at most a factor e^2 per iteration in any weight
+
+
+class _Point(NamedTuple):
+    """An evaluated point of the search: z = log diag(Q_a), J_g there, dJ_g/dz, the
+    equilibrium."""
+
+    z: np.ndarray
+    J: float
+    grad: np.ndarray
+    sol: NashSolution
+
+
+class _Search(NamedTuple):
+    """Where the BFGS iteration stopped, and why."""
+
+    point: _Point
+    hess_inv: np.ndarray
+    iterations: int
+    converged: bool
+    status: str
+
+
+def _design_game(A, B, Q_h, R_hh, Q_g, R_g, X0, R_cross):
+    """The checked game (the automation's Q at diag(Q_g), floored at 1e-3), the global
+    terms and the cold start's Q_a."""
+    Bs = as_sequence(B, "B")
+    if len(Bs) != 2:
+        raise ShapeError(f"B must be [B_h, B_a], got {len(Bs)} entries")
+    A_ = as_matrix(A, "A", (None, None))
+    n = A_.shape[0]
+    m_h = as_matrix(Bs[0], "B[0]", (n, None)).shape[1]
+    m_a = as_matrix(Bs[1], "B[1]", (n, None)).shape[1]
+    if R_cross is None:
+        R = [[R_hh, np.zeros((m_a, m_a))], [np.zeros((m_h, m_h)), np.eye(m_a)]]
+    else:
+        R = [[R_hh, R_cross[0][1]], [R_cross[1][0], np.eye(m_a)]]
+    Q_start = np.diag(np.maximum(np.diag(as_matrix(Q_g, "Q_g", (n, n))), 1e-3))
+    A_, Bs, Qs, R = check_game(A_, Bs, [Q_h, Q_start], R)
+    Q_g, _, X0, Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
+    game = _Game(A_, Bs, Qs, R)
+    game.Q = list(game.Q)
+    return game, Q_g, Rg_big, X0, Q_start
+
+
+def _first_point(f: _Objective, z: np.ndarray, Q_start: np.ndarray, *, warm: bool) -> _Point:
+    """The search's first point at ``z``; a warm start that has no equilibrium falls back to
+    the cold start. Raises NashError when that has none either."""
+    J, grad, sol = f(z)
+    if grad is None and warm:  # the old design does not fit: start cold
+        f.K_warm, f._dK_dz = None, None
+        z = np.log(np.diag(Q_start))
+        J, grad, sol = f(z)
+    if grad is None:
+        raise NashError("design_automation: no stabilising equilibrium at the starting point")
+    return _Point(z, J, grad, sol)
+
+
+def _descent_direction(H: np.ndarray, grad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``p = -H grad``, with H reset to a scaled identity if p does not descend, and p
+    clipped to :data:`_STEP_MAX` per weight; returns (p, H)."""
+    p = -H @ grad
+    if grad @ p >= 0:  # not a descent direction: reset the curvature
+        H = np.eye(len(grad)) / max(float(np.linalg.norm(grad)), 1e-12)
+        p = -H @ grad
+    norm_p = float(np.max(np.abs(p)))
+    if norm_p > _STEP_MAX:
+        p *= _STEP_MAX / norm_p
+    return p, H
+
+
+def _line_search(f: _Objective, x: _Point, p: np.ndarray) -> _Point | None:
+    """Backtracking from step 1 by halves to the first point with an equilibrium and the
+    Armijo decrease ``J_new <= J + 1e-4 t grad'p``; None below a step of 1e-8."""
+    t = 1.0
+    while t > 1e-8:
+        z_new = np.clip(x.z + t * p, _Z_MIN, _Z_MAX)
+        J_new, grad_new, sol_new = f(z_new)
+        if grad_new is not None and J_new <= x.J + 1e-4 * t * float(x.grad @ p):
+            return _Point(z_new, J_new, grad_new, sol_new)
+        t *= 0.5
+    return None
+
+
+def _bfgs_update(H: np.ndarray, s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The BFGS update of the inverse Hessian for the step s and gradient change y,
+    ``H+ = V H V' + rho s s'``, ``V = I - rho s y'``, ``rho = 1 / s'y``; H unchanged when
+    the curvature s'y is not positive."""
+    sy = float(s @ y)
+    if sy > 1e-12 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+        rho = 1.0 / sy
+        V = np.eye(len(s)) - rho * np.outer(s, y)
+        H = V @ H @ V.T + rho * np.outer(s, s)
+    return H
+
+
+def _bfgs(f: _Objective, x: _Point, H: np.ndarray, *, gtol: float, max_iter: int) -> _Search:
+    """BFGS over z from ``x`` until every ``|dJ_g/dz_k| <= gtol J_g``, the line search fails,
+    or ``max_iter`` iterations."""
+    for it in range(1, max_iter + 1):
+        if np.max(np.abs(x.grad)) <= gtol * max(x.J, 1e-300):
+            return _Search(x, H, it - 1, True, "converged")
+        p, H = _descent_direction(H, x.grad)
+        new = _line_search(f, x, p)
+        if new is None:
+            return _Search(x, H, it, False, "line search failed")
+        H = _bfgs_update(H, new.z - x.z, new.grad - x.grad)
+        x = new
+    return _Search(x, H, max_iter, False, "iteration limit")
 
 
 def design_automation(
@@ -234,23 +344,7 @@ def design_automation(
     NashError
         When not even the starting point has a stabilising equilibrium.
     """
-    Bs = as_sequence(B, "B")
-    if len(Bs) != 2:
-        raise ShapeError(f"B must be [B_h, B_a], got {len(Bs)} entries")
-    A_ = as_matrix(A, "A", (None, None))
-    n = A_.shape[0]
-    m_h = as_matrix(Bs[0], "B[0]", (n, None)).shape[1]
-    m_a = as_matrix(Bs[1], "B[1]", (n, None)).shape[1]
-    if R_cross is None:
-        R = [[R_hh, np.zeros((m_a, m_a))], [np.zeros((m_h, m_h)), np.eye(m_a)]]
-    else:
-        R = [[R_hh, R_cross[0][1]], [R_cross[1][0], np.eye(m_a)]]
-    Q_start = np.diag(np.maximum(np.diag(as_matrix(Q_g, "Q_g", (n, n))), 1e-3))
-    A_, Bs, Qs, R = check_game(A_, Bs, [Q_h, Q_start], R)
-    Q_g, _, X0, Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
-    game = _Game(A_, Bs, Qs, R)
-    game.Q = list(game.Q)
-
+    game, Q_g, Rg_big, X0, Q_start = _design_game(A, B, Q_h, R_hh, Q_g, R_g, X0, R_cross)
     if warm_start is not None:
         z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
         K_warm = np.concatenate(warm_start.nash.K)
@@ -260,63 +354,24 @@ def design_automation(
         K_warm = None
         H = None
     f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=min(1e-9, gtol * 1e-3))
-    J, grad, sol = f(z)
-    if grad is None and warm_start is not None:  # the old design does not fit: start cold
-        f.K_warm, f._dK_dz = None, None
-        z = np.log(np.diag(Q_start))
-        J, grad, sol = f(z)
-    if grad is None:
-        raise NashError("design_automation: no stabilising equilibrium at the starting point")
+    x = _first_point(f, z, Q_start, warm=warm_start is not None)
     if H is None:
-        H = np.eye(n) / max(float(np.linalg.norm(grad)), 1e-12) * 0.5
-    converged = False
-    status = "iteration limit"
-    it = 0
-    for it in range(1, max_iter + 1):
-        if np.max(np.abs(grad)) <= gtol * max(J, 1e-300):
-            converged, status = True, "converged"
-            it -= 1
-            break
-        p = -H @ grad
-        if grad @ p >= 0:  # not a descent direction: reset the curvature
-            H = np.eye(n) / max(float(np.linalg.norm(grad)), 1e-12)
-            p = -H @ grad
-        step_max = 2.0  # at most a factor e^2 per iteration in any weight
-        norm_p = float(np.max(np.abs(p)))
-        if norm_p > step_max:
-            p *= step_max / norm_p
-        t = 1.0
-        while t > 1e-8:
-            z_new = np.clip(z + t * p, _Z_MIN, _Z_MAX)
-            J_new, grad_new, sol_new = f(z_new)
-            if grad_new is not None and J_new <= J + 1e-4 * t * float(grad @ p):
-                break
-            t *= 0.5
-        else:
-            status = "line search failed"
-            break
-        s_, y_ = z_new - z, grad_new - grad
-        sy = float(s_ @ y_)
-        if sy > 1e-12 * float(np.linalg.norm(s_) * np.linalg.norm(y_)):
-            rho = 1.0 / sy
-            V = np.eye(n) - rho * np.outer(s_, y_)
-            H = V @ H @ V.T + rho * np.outer(s_, s_)
-        z, J, grad, sol = z_new, J_new, grad_new, sol_new
-    else:
-        it = max_iter
+        H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
+    found = _bfgs(f, x, H, gtol=gtol, max_iter=max_iter)
     # the last accepted equilibrium is sol at z; report the design at z
-    q = np.exp(z)
+    z, J, grad, sol = found.point
+    m_a = sol.K[1].shape[0]
     return AutomationDesign(
-        Q_a=np.diag(q),
+        Q_a=np.diag(np.exp(z)),
         R_aa=np.eye(m_a),
         K_a=sol.K[1].copy(),
         K_h=sol.K[0].copy(),
         J_g=float(J),
-        iterations=it,
+        iterations=found.iterations,
         evaluations=f.evaluations,
-        converged=converged,
+        converged=found.converged,
         gradient=grad.copy(),
         nash=sol,
-        status=status,
-        hess_inv=H,
+        status=found.status,
+        hess_inv=found.hess_inv,
     )
