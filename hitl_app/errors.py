@@ -33,3 +33,15 @@ class ConfigError(HitlError, ValueError):
 
 class LogFormatError(HitlError, ValueError):
     """A file is not a hitl_app session log (foreign, truncated beyond use, or newer layout)."""
+
+
+class SessionLogError(HitlError, RuntimeError):
+    """The session log writer was misused or its thread failed (the message says why)."""
+
+
+class StudySummaryError(HitlError, ValueError):
+    """A study folder holds nothing to summarise (the message says why)."""
+
+
+class MalformedMessage(HitlError, ValueError):
+    """A websocket message that does not follow the protocol (the message says how)."""

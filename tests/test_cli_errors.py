@@ -95,6 +95,8 @@ CASES = [
     (["recover", "{dir}"], "a directory, not a session log"),
     (["replay", "{cut}"], "nothing to replay"),
     (["run", "--sessions", "{file}"], "is a file, not a folder"),
+    (["study", "summary", "{file}"], "a-file: a file, not a folder"),  # StudySummaryError
+    (["bench", "--only", "nope"], "unknown benchmark group(s) ['nope']"),
     (["serve", "--sessions", "{file}"], "is a file, not a folder"),
     (["simulate", "--sessions", "{file}", "--modes", "fixed"], "is a file, not a folder"),
     (

@@ -59,7 +59,7 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from hitl_app.errors import HitlError
+from hitl_app.errors import HitlError, MalformedMessage
 from hitl_app.gui.guard import Guard
 from hitl_app.gui.viewer import viewer_html
 
@@ -76,10 +76,6 @@ YIELD_EVERY = 8
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
 TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility")
-
-
-class MalformedMessage(ValueError):
-    """A websocket message that does not follow the protocol (the message says how)."""
 
 
 def static_dir() -> Path:

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from hitl_app.config import InputConfig
+from hitl_app.errors import ConfigError
 from hitl_app.session.inputs import InputSample, LatestValueInput
 from hitl_app.sim.devices import key_direction, keyboard_ramp
 
@@ -105,7 +106,9 @@ class InputHub:
         dt: float | None = None,
     ) -> None:
         if cfg.device not in DEVICES:
-            raise ValueError(f"device must be one of {DEVICES} for a person, got {cfg.device!r}")
+            raise ConfigError(
+                f"input.device must be one of {DEVICES} for a person, got {cfg.device!r}"
+            )
         self.cfg = cfg
         self.device = cfg.device
         self.mailbox = make_mailbox(cfg, clock)

@@ -58,7 +58,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from hitl_app.errors import HitlError
+from hitl_app.errors import SessionLogError
 
 LAYOUT_NAME = "hitl_app.session"
 LAYOUT_NUMBER = 1
@@ -70,10 +70,6 @@ PROFILE = "hitl_app"
 RESERVED_FIELDS = ("t", "nonfinite")
 TICK_TOPIC = "/plant/state"
 EVENTS_TOPIC = "/events"
-
-
-class SessionLogError(HitlError, RuntimeError):
-    """The session log writer was misused or its thread failed (the message says why)."""
 
 
 # --------------------------------------------------------------------------- schema helpers
@@ -541,7 +537,6 @@ class SessionLogWriter:
         self._error: BaseException | None = None
         self._error_lock = threading.Lock()
         self._closed = False
-        self._end: dict[str, str] | None = None
         self._t_end_s = 0.0
 
         self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - owned by the thread
@@ -693,11 +688,6 @@ class SessionLogWriter:
         if self._error is not None:
             self._raise_error()
 
-    @property
-    def end_record(self) -> dict[str, str] | None:
-        """The ``hitl_app.session_end`` record written at close, or None before."""
-        return self._end
-
     def __enter__(self) -> SessionLogWriter:
         return self
 
@@ -808,7 +798,7 @@ class SessionLogWriter:
 
     def _finish(self, *, reason: str, ticks: int | None) -> None:
         messages = sum(self._counts.values())
-        self._end = {
+        end = {
             "reason": reason,
             "ticks": str(self._counts.get(TICK_TOPIC, 0) if ticks is None else ticks),
             "messages": str(messages),
@@ -816,7 +806,7 @@ class SessionLogWriter:
             "end_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
         }
         self._writer.flush()
-        self._writer.add_metadata(END_METADATA, self._end)
+        self._writer.add_metadata(END_METADATA, end)
         self._writer.finish()
         self._file.flush()
         if self._fsync:

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from hitl_app.errors import HitlError, LogFormatError
+from hitl_app.errors import LogFormatError, StudySummaryError
 from hitl_app.session.headless import Progress
 from hitl_app.sim.metrics import (
     incurred_global_cost,
@@ -60,10 +60,6 @@ from hitl_app.study.logscan import LogScan, scan_log
 TOPICS = ("/plant/state", "/control", "/design", "/estimate", "/sim/human", "/timing")
 
 METRICS = {"rmse_m": "RMSE of d_m [m]", "J_g": "J_g incurred [1]"}
-
-
-class StudySummaryError(HitlError, ValueError):
-    """The folder holds nothing to summarise (the message says why)."""
 
 
 # --------------------------------------------------------------------------- one trial
@@ -228,7 +224,8 @@ def read_trials(
     files were skipped. Reads in ``jobs`` processes (default: all cores) when there are many."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise StudySummaryError(f"{folder}: no such folder")
+        what = "a file, not a folder" if folder.exists() else "no such folder"
+        raise StudySummaryError(f"{folder}: {what}")
     paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix == ".mcap")
     jobs = max(1, int(jobs or os.cpu_count() or 1))
     bar = Progress(len(paths), "summary") if progress else None
