@@ -10,11 +10,23 @@ A session log is an MCAP file with JSON messages (``message_encoding="json"``), 
   any message, so that a crashed file still has it;
 - messages: one channel per topic of :data:`CHANNELS` (plus
   :meth:`SessionLogWriter.add_channel`); every message has ``t``;
+- metadata ``hitl_app.session_start`` (live sessions): ``start_time`` (ISO) and
+  ``log_time_origin_ns`` of the first tick, ``waited_s`` since the open (the countdown); written
+  at the first tick;
 - metadata ``hitl_app.session_end``: reason, ticks, messages, ``t_end_s``, end time; at close.
 
-Times. A message's payload has the session time ``t`` in seconds (the loop clock). Its MCAP
-``log_time`` is ``log_time_origin_ns + round(t * 1e9)`` with the wall-clock origin recorded
-in the metadata, so that Foxglove shows wall time while offline analysis uses ``t``.
+Times. A message's payload has the session time ``t`` in seconds (ticks times ``dt``: pauses
+do not count). Its MCAP ``log_time`` is wall time, so that Foxglove's timeline is the wall
+clock while offline analysis uses ``t``: ``log_time = offset + round(t * 1e9)``, where the
+offset is the wall time of session time 0. It starts as the open time (headless runs keep it:
+their log time is the open time plus ``t``). A live session moves it with
+:meth:`SessionLogWriter.set_clock`: at its first tick, so that the countdown between the open
+and the first tick is not in ``t`` and log time is the tick's scheduled wall time
+(``hitl_app.session_start`` records it), and after a pause or skipped deadlines, so that log
+time stays on the wall clock (the tick's scheduled time) while ``t`` does not jump. The
+``hitl_app.session`` record's ``start_time`` and ``log_time_origin_ns`` are the open time;
+:func:`hitl_app.session.logfile.read_session` reports the first tick's under those names
+(the open's as ``open_time`` and ``open_time_ns``).
 
 Non-finite values. JSON has no NaN or Infinity, Python's ``json`` writes them anyway by
 default, and Foxglove rejects both the literals and ``"type": ["number", "null"]``. So a field
@@ -64,6 +76,7 @@ LAYOUT_NAME = "hitl_app.session"
 LAYOUT_NUMBER = 1
 LAYOUT_VERSION = f"{LAYOUT_NAME}/{LAYOUT_NUMBER}"
 SESSION_METADATA = "hitl_app.session"
+START_METADATA = "hitl_app.session_start"
 END_METADATA = "hitl_app.session_end"
 CONFIG_ATTACHMENT = "config.json"
 PROFILE = "hitl_app"
@@ -464,8 +477,14 @@ def _config_bytes(config: Any) -> bytes:
     return text.encode()
 
 
+def _iso(ns: int) -> str:
+    """Wall time ``ns`` (since the epoch) as ISO 8601 in UTC, to the millisecond."""
+    return datetime.fromtimestamp(ns / 1e9, UTC).isoformat(timespec="milliseconds")
+
+
 # --------------------------------------------------------------------------- the writer
 _ADD_CHANNEL = object()
+_METADATA = object()
 _CLOSE = object()
 
 
@@ -530,10 +549,12 @@ class SessionLogWriter:
         self._flush_period_s = float(flush_period_s)
         self._fsync = fsync
         self._origin_ns = time.time_ns()
+        self._offset_ns = self._origin_ns  # wall time of session time 0 (see set_clock)
+        self._started = False
         self._topics: set[str] = set()
         self._channel_ids: dict[str, int] = {}
         self._counts: dict[str, int] = {}
-        self._queue: queue.SimpleQueue[tuple[Any, Any, Any]] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[Any, Any, Any, Any]] = queue.SimpleQueue()
         self._error: BaseException | None = None
         self._error_lock = threading.Lock()
         self._closed = False
@@ -556,9 +577,7 @@ class SessionLogWriter:
                 "session": str(session),
                 "condition": str(condition),
                 "seed": "" if seed is None else str(seed),
-                "start_time": datetime.fromtimestamp(self._origin_ns / 1e9, UTC).isoformat(
-                    timespec="milliseconds"
-                ),
+                "start_time": _iso(self._origin_ns),
                 "log_time_origin_ns": str(self._origin_ns),
                 **versions,
                 **{str(k): str(v) for k, v in (extra_metadata or {}).items()},
@@ -640,22 +659,68 @@ class SessionLogWriter:
             )
         if not math.isfinite(t_s):
             raise SessionLogError(f"{topic}: t_s must be finite, got {t_s}")
-        self._queue.put((topic, t_s, fields))
+        self._queue.put((topic, t_s, fields, self._offset_ns))
 
     def log_event(
         self, t_s: float, message: str, *, level: str = "info", name: str = "hitl_app"
     ) -> None:
-        """Log a ``foxglove.Log`` message on ``/events`` (level: debug, info, warning, ...)."""
+        """Log a ``foxglove.Log`` message on ``/events`` (level: debug, info, warning, ...).
+
+        Its ``timestamp`` is its log time; ``file`` and ``line``, required by the schema, are
+        ``""`` and ``0`` (an event of the session, not of a source line)."""
         if level not in LOG_LEVELS:
             raise SessionLogError(f"level must be one of {list(LOG_LEVELS)}, got {level!r}")
-        stamp = self._log_time_ns(t_s) if math.isfinite(t_s) else self._origin_ns
+        offset = self._offset_ns
+        stamp = max(0, offset + round(t_s * 1e9)) if math.isfinite(t_s) else offset
         fields = {
             "timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
             "level": LOG_LEVELS[level],
             "message": str(message),
             "name": str(name),
+            "file": "",
+            "line": 0,
         }
         self.log(EVENTS_TOPIC, t_s, fields)
+
+    def set_clock(self, t_s: float, wall_ns: int | None = None, *, start: bool = False) -> None:
+        """From now on, session time ``t_s`` is at wall time ``wall_ns`` (ns since the epoch;
+        now by default): messages logged after the call get
+        ``log_time = wall_ns + round((t - t_s) * 1e9)``.
+
+        With ``start`` (a live session's first tick), the first such call also writes the
+        ``hitl_app.session_start`` record: the start time, the log-time origin (the wall time
+        of ``t = 0``) and the time waited since the open. Other calls (events before the
+        first tick, after a pause or skipped deadlines) keep log time on the wall clock.
+        Cheap; call it from the thread that logs the tick.
+        """
+        if not math.isfinite(t_s):
+            raise SessionLogError(f"set_clock: t_s must be finite, got {t_s}")
+        wall = time.time_ns() if wall_ns is None else int(wall_ns)
+        self._offset_ns = wall - round(t_s * 1e9)
+        if start and not self._started:
+            self._started = True
+            origin = self._offset_ns
+            self._put_metadata(
+                START_METADATA,
+                {
+                    "start_time": _iso(origin),
+                    "log_time_origin_ns": str(origin),
+                    "waited_s": f"{(origin - self._origin_ns) / 1e9:.6f}",
+                },
+            )
+
+    @property
+    def log_time_offset_ns(self) -> int:
+        """The wall time of session time 0 in force (ns since the epoch): the open time until
+        :meth:`set_clock` moves it."""
+        return self._offset_ns
+
+    def _put_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        if self._error is not None:
+            self._raise_error()
+        if self._closed:
+            raise SessionLogError(f"metadata {name!r} after close()")
+        self._queue.put((_METADATA, name, {str(k): str(v) for k, v in values.items()}, None))
 
     def add_channel(self, topic: str, schema: Mapping[str, Any]) -> None:
         """Register one more channel; ``schema`` is a jsonschema with ``title`` and ``properties``.
@@ -673,7 +738,7 @@ class SessionLogWriter:
         ):
             raise SessionLogError(f"schema of {topic!r} needs a 'title' and 'properties'")
         self._topics.add(topic)
-        self._queue.put((_ADD_CHANNEL, topic, schema))
+        self._queue.put((_ADD_CHANNEL, topic, schema, None))
 
     def close(self, reason: str = "completed", *, ticks: int | None = None) -> None:
         """Write the end record (reason, ticks, end time), finish the file and stop the thread.
@@ -684,7 +749,7 @@ class SessionLogWriter:
         if not self._closed:
             self._closed = True
             atexit.unregister(self._close_at_exit)
-            self._queue.put((_CLOSE, str(reason), ticks))
+            self._queue.put((_CLOSE, str(reason), ticks, None))
             self._thread.join()
         if self._error is not None:
             self._raise_error()
@@ -724,9 +789,6 @@ class SessionLogWriter:
             pass
 
     # ----------------------------------------------------------------- thread side
-    def _log_time_ns(self, t_s: float) -> int:
-        return max(0, self._origin_ns + round(t_s * 1e9))
-
     def _register(self, topic: str, schema: Mapping[str, Any]) -> None:
         schema_id = self._writer.register_schema(
             name=str(schema["title"]),
@@ -758,7 +820,7 @@ class SessionLogWriter:
         broken = False  # after an I/O error nothing more is written
         while True:
             try:
-                topic, a, b = get(timeout=period)
+                topic, a, b, offset = get(timeout=period)
             except queue.Empty:
                 topic = None
             if topic is _CLOSE:
@@ -777,13 +839,15 @@ class SessionLogWriter:
             try:
                 if topic is _ADD_CHANNEL:
                     self._register(a, b)
+                elif topic is _METADATA:
+                    self._writer.add_metadata(a, b)
                 elif topic is not None:
                     try:
                         data = encode_message(a, b)
                     except (TypeError, ValueError) as err:
                         self._report(SessionLogError(f"{topic} at t={a}: {err}; message dropped"))
                         continue
-                    log_time = self._log_time_ns(a)
+                    log_time = max(0, offset + round(a * 1e9))
                     self._writer.add_message(
                         self._channel_ids[topic], log_time, data, log_time, self._counts[topic]
                     )

@@ -34,6 +34,7 @@ from hitl_app.session.log import (
     LAYOUT_NUMBER,
     LAYOUT_VERSION,
     SESSION_METADATA,
+    START_METADATA,
     TICK_TOPIC,
     free_path,
 )
@@ -50,7 +51,10 @@ class SessionData:
     path
         The file read.
     metadata
-        The ``hitl_app.session`` record (strings: study, participant, seed, layout, ...).
+        The ``hitl_app.session`` record (strings: study, participant, seed, layout, ...). For
+        a live session that reached its first tick, ``start_time`` and ``log_time_origin_ns``
+        are the first tick's (from ``hitl_app.session_start``, with ``waited_s``, the
+        countdown) and the open's are kept as ``open_time`` and ``open_time_ns``.
     config
         The session config from the ``config.json`` attachment (empty if it was lost).
     messages
@@ -691,6 +695,11 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
     path = Path(path)
     raw = _read_raw(path, None if topics is None else set(topics))
     metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
+    starts = [m for m in raw.metadata if m.name == START_METADATA]
+    if starts:
+        metadata["open_time"] = metadata.get("start_time", "")
+        metadata["open_time_ns"] = metadata.get("log_time_origin_ns", "")
+        metadata.update(starts[0].metadata)
     ends = [m for m in raw.metadata if m.name == END_METADATA]
     config: dict[str, Any] = {}
     for attachment in raw.attachments:
@@ -774,6 +783,18 @@ def recover_session(path: str | Path) -> Path:
     return target
 
 
+def _last_session_time(messages: list[Message]) -> float:
+    """The largest session time ``t`` of the last messages (log time is wall time: a pause
+    or the countdown is in it, not in ``t``); 0 without messages."""
+    t_end = 0.0
+    for m in messages[-64:]:
+        with contextlib.suppress(ValueError, AttributeError, TypeError):
+            t = json.loads(m.data).get("t")
+            if isinstance(t, int | float) and math.isfinite(t):
+                t_end = max(t_end, float(t))
+    return t_end
+
+
 def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) -> None:
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
@@ -795,16 +816,10 @@ def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) ->
             for old, c in raw.channels.items()
         }
         ticks = 0
-        t_end = 0
         for m in raw.messages:
             channel_id = channel_ids[m.channel_id]
             writer.add_message(channel_id, m.log_time, m.data, m.publish_time, m.sequence)
             ticks += raw.channels[m.channel_id].topic == TICK_TOPIC
-            t_end = max(t_end, m.log_time)
-        origin = 0
-        for record in raw.metadata:
-            if record.name == SESSION_METADATA:
-                origin = int(record.metadata.get("log_time_origin_ns", "0") or 0)
         previous = ends[-1].metadata.get("reason", "") if ends else ""
         extra = {}
         if raw.damage:
@@ -828,7 +843,7 @@ def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) ->
                 "source": path.name,
                 "ticks": str(ticks),
                 "messages": str(len(raw.messages)),
-                "t_end_s": repr((t_end - origin) / 1e9 if raw.messages else 0.0),
+                "t_end_s": repr(_last_session_time(raw.messages)),
             },
         )
         writer.finish()

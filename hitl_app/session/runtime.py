@@ -207,6 +207,10 @@ class LiveSession:
             self._tick, rate_hz=config.rate_hz, clock=clock or MonotonicClock()
         )
         self.clock = self.loop.clock
+        # wall time of a clock reading: the open's wall time plus the clock's time since; log
+        # time is wall time (a FakeClock gives a virtual wall clock, deterministic in tests)
+        self._wall_ref = (time.time_ns(), self.clock.now())
+        self._grid_next: int | None = None  # the loop deadline a tick without a gap has
         self._worker: concurrent.futures.ThreadPoolExecutor | None = None
         self._pending: concurrent.futures.Future | None = None
         self._inline_ms = 0.0  # running estimate of an adaptation's cost
@@ -233,6 +237,18 @@ class LiveSession:
         self.track.disturbance(0.0, self.dt)
 
     # ------------------------------------------------------------------ control
+    def _wall_ns(self, clock_t: float) -> int:
+        """The wall time (ns since the epoch) of the clock reading ``clock_t``."""
+        wall0, clock0 = self._wall_ref
+        return wall0 + round((clock_t - clock0) * 1e9)
+
+    def _sync_clock_while_idle(self) -> None:
+        """While no tick runs (before the first, paused, ended), session time stands still and
+        the wall clock does not: an event logged now is at the wall time now. (While ticks
+        run, each tick's deadline sets the log time.)"""
+        if self.snapshot.state != "running" or self._grid_next is None:
+            self.writer.set_clock(self.k * self.dt, self._wall_ns(self.clock.now()))
+
     def pause(self, why: str = "paused by the experimenter") -> None:
         """Stop the plant and the log until :meth:`resume` (not once a stop is asked)."""
         if self.snapshot.state == "running" and self.reason == "completed":
@@ -242,6 +258,7 @@ class LiveSession:
 
     def resume(self, why: str = "resumed") -> None:
         if self.snapshot.state == "paused" and self.reason == "completed":
+            self._sync_clock_while_idle()
             self.loop.resume()
             self.snapshot.state = "running"
             self.recorder.event(self.k * self.dt, f"resume: {why}")
@@ -263,11 +280,13 @@ class LiveSession:
             if self.reason == "completed":  # an earlier stop's reason stands
                 self.reason = reason
         self.snapshot.state = "ended"
+        self._sync_clock_while_idle()
         self.recorder.event(0.0, f"end: {self.reason}")
         self.writer.close(reason=self.reason, ticks=0)
 
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
+        self._sync_clock_while_idle()
         self.recorder.event(self.k * self.dt, message, level=level)
 
     # ------------------------------------------------------------------ the tick
@@ -292,6 +311,11 @@ class LiveSession:
         c0 = time.perf_counter()
         k, dt, x = self.k, self.dt, self.x
         t = k * dt
+        if loop_k != self._grid_next:
+            # the first tick (the countdown before it is not session time), or the first after
+            # a pause or skipped deadlines: this tick's log time is its deadline's wall time
+            self.writer.set_clock(t, self._wall_ns(t_sched), start=self._grid_next is None)
+        self._grid_next = loop_k + 1
         if self._pending is not None and self._pending.done():
             result, compute_s = self._pending.result()
             self._pending = None
@@ -468,6 +492,7 @@ class LiveSession:
         self.snapshot.state = "running"
         restore = None
         try:
+            self._sync_clock_while_idle()  # the first tick sets it to its deadline
             self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
             restore = self._ask_realtime_priority()
             timing = await self.loop.run(max_ticks=None)
@@ -483,6 +508,7 @@ class LiveSession:
                 self._worker.shutdown(wait=False, cancel_futures=True)
             if self.reason == "completed" and self.k < self.total_ticks:
                 self.reason = "stopped"
+            self._sync_clock_while_idle()  # the end is now (also after a pause)
             self.recorder.event(self.k * self.dt, f"end: {self.reason}")
             self.writer.close(reason=self.reason, ticks=self.k)
         ms = np.array(self._adapt_ms) if self._adapt_ms else np.zeros(0)
