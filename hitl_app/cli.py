@@ -216,8 +216,14 @@ def cmd_replay(args) -> int:
     print(
         f"{args.file}: {summary['ticks']} ticks ({summary['duration_s']:.1f} s)"
         f"{', CRASHED (no end record)' if summary['crashed'] else ''}"
-        f"{', DAMAGED' if summary['damaged'] else ''}"
+        f"{', DAMAGED' if summary['damaged'] else ''}; ended: {summary['end_reason']}"
     )
+    if summary["ticks_logged"] != summary["ticks"]:
+        partial = summary["partial_ticks"]
+        print(
+            f"  {summary['ticks_logged']} ticks logged, {summary['ticks']} whole ones replayed"
+            + (f"; partial (a value lost): {partial[:10]}" if partial else "")
+        )
     if summary["damaged"]:
         print(f"  damage: {summary['damage']}; the replay went on after each gap")
     print(

@@ -18,7 +18,9 @@ Panels, top to bottom:
   device.
 - **Live plots** (uPlot, refreshed a few times a second, not every tick): d_m, u_h, u_a;
   K_h_hat against K_a; Q_h_hat; closed-loop eigenvalue real parts; loop jitter and compute.
-- **Recorded sessions**: the log files in the sessions folder, newest first, with paths.
+- **Recorded sessions**: the log files in the sessions folder, newest first: participant,
+  condition, duration and end reason of each (:func:`~hitl_app.study.logscan.describe_log`),
+  with paths.
 
 Buttons only post intents to the app on its asyncio loop (``post``); the console computes
 nothing of the controller, it plots :class:`~hitl_app.session.runtime.Snapshot` values.
@@ -40,6 +42,7 @@ from hitl_app.config import preset_names
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest
 from hitl_app.session.runtime import Snapshot
 from hitl_app.study.config import study_names
+from hitl_app.study.logscan import describe_log
 
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
 
@@ -397,7 +400,8 @@ class ExperimenterConsole:
                 self.plots[title].data = data
 
     def refresh_sessions(self) -> None:
-        """List the session logs (ad hoc and in study folders), newest first, with paths."""
+        """List the session logs (ad hoc and in study folders), newest first: participant,
+        condition, duration and how it ended, with paths."""
         d = self.sessions_dir
         found = [*d.glob("*.mcap"), *d.glob("*/*.mcap")]
         files = sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
@@ -408,7 +412,16 @@ class ExperimenterConsole:
         for p in files[:40]:
             st = p.stat()
             when = time.strftime("%Y-%m-%d %H:%M", time.localtime(st.st_mtime))
-            rows.append(f"- `{p.resolve()}` ({st.st_size / 1024:.0f} KiB, {when})")
+            info = describe_log(p)
+            if "error" in info:
+                what = f"not a readable session log ({info['error'].rsplit(': ', 1)[-1]})"
+            else:
+                dur = info["duration_s"]
+                what = (
+                    f"**{info['participant']}**, {info['condition']},"
+                    f" {'?' if dur is None else f'{dur:.1f} s'}, {info['end_reason']}"
+                )
+            rows.append(f"- {what}: `{p.resolve()}` ({st.st_size / 1024:.0f} KiB, {when})")
         if len(files) > 40:
             rows.append(f"- ... and {len(files) - 40} older")
         self.sessions.content = "\n".join(rows)

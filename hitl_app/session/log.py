@@ -38,10 +38,12 @@ plots a gap, and :meth:`hitl_app.session.logfile.SessionData.arrays` gives NaN t
 
 Crash safety. The mcap writer buffers a whole chunk (1 MiB, about 40 s here) before it writes
 anything; the thread therefore calls ``writer.flush()`` (mcap >= 1.5, which closes the chunk)
-and ``os.fsync`` every ``flush_period_s`` of log time or of wall time, whichever comes first.
-A ``kill -9`` loses the messages of the open chunk and those still queued: at most about
-``flush_period_s`` plus the queue lag. :func:`hitl_app.session.logfile.read_session` reads such
-a file and :func:`hitl_app.session.logfile.recover_session` writes an indexed copy.
+and ``os.fsync`` every ``flush_period_s`` of log time or of wall time, whichever comes first,
+between two ticks: before the first message with a later ``t`` (or when the queue stays empty
+for a period), so that a chunk holds whole ticks. A ``kill -9`` loses the messages of the open
+chunk and those still queued, whole ticks: at most about ``flush_period_s`` plus the queue
+lag. :func:`hitl_app.session.logfile.read_session` reads such a file and
+:func:`hitl_app.session.logfile.recover_session` writes an indexed copy.
 
 Cost on the loop. :meth:`SessionLogWriter.log` checks the topic and puts a tuple on a queue
 (about a microsecond); serialisation, compression, writing and fsync happen on the thread.
@@ -847,6 +849,20 @@ class SessionLogWriter:
                     except (TypeError, ValueError) as err:
                         self._report(SessionLogError(f"{topic} at t={a}: {err}; message dropped"))
                         continue
+                    now = time.monotonic()
+                    if (
+                        dirty
+                        and a > self._t_end_s
+                        and (now - last_wall >= period or self._t_end_s - last_t >= period)
+                    ):
+                        # flush before the first message of a new tick, never inside one: a
+                        # chunk holds whole ticks, so a crash loses whole ticks (flushing after
+                        # a tick's /plant/state left a recovered log with one more state than
+                        # controls and estimates: 273 ticks by the end record, 272 replayed)
+                        self._sync()
+                        dirty = False
+                        last_wall = now
+                        last_t = self._t_end_s
                     log_time = max(0, offset + round(a * 1e9))
                     self._writer.add_message(
                         self._channel_ids[topic], log_time, data, log_time, self._counts[topic]
@@ -856,11 +872,11 @@ class SessionLogWriter:
                     dirty = True
                     if last_t == -math.inf:
                         last_t = a
-                now = time.monotonic()
-                if dirty and (now - last_wall >= period or self._t_end_s - last_t >= period):
+                elif dirty and time.monotonic() - last_wall >= period:
+                    # the queue stayed empty for a period (paused, or the end): flush
                     self._sync()
                     dirty = False
-                    last_wall = now
+                    last_wall = time.monotonic()
                     last_t = self._t_end_s
             except Exception as err:  # noqa: BLE001 - reported to the caller
                 broken = True

@@ -135,6 +135,44 @@ class SessionData:
         return {key: _column([row.get(key) for row in rows]) for key in keys}
 
 
+#: How a log ended (:func:`end_kind`): the closed vocabulary of ``ended`` in replay, the
+#: summary and the console.
+END_KINDS = ("completed", "aborted", "stopped", "error", "not started", "crashed", "recovered")
+
+
+def end_kind(end: dict[str, str] | None) -> str:
+    """How a session ended, from its ``hitl_app.session_end`` record (:data:`END_KINDS`).
+
+    ``crashed``: no end record (the process died: kill, power loss); ``recovered``: a copy
+    written by :func:`recover_session`; ``completed``: it ran its whole duration;
+    ``aborted``: by the experimenter; ``stopped``: cut short otherwise (Ctrl-C or SIGTERM,
+    the server stopping, the interpreter exiting); ``error``: an exception ended it;
+    ``not started``: the log was opened but no tick ran.
+    """
+    if end is None:
+        return "crashed"
+    if end.get("recovered") == "true":
+        return "recovered"
+    reason = end.get("reason", "")
+    for prefix, kind in (
+        ("completed", "completed"),
+        ("aborted", "aborted"),
+        ("error", "error"),
+        ("exception", "error"),
+        ("not started", "not started"),
+        ("recovered", "recovered"),
+    ):
+        if reason.startswith(prefix):
+            return kind
+    return "stopped"
+
+
+def end_reason(end: dict[str, str] | None) -> str:
+    """The end record's reason as written (``"stopped by SIGINT"``, ``"recovered
+    (crashed)"``, ...), ``"crashed"`` when there is none."""
+    return "crashed" if end is None else end.get("reason", "") or end_kind(end)
+
+
 def missing_ranges(ticks: Iterable[Any], end: dict[str, str] | None) -> list[tuple[int, int]]:
     """Ranges ``(first, last)`` (inclusive) of the tick numbers absent from ``ticks``:
     between 0 and the last tick read, and up to the end record's ``ticks`` count when the
@@ -670,6 +708,17 @@ def _decode_topic(path: Path, topic: str, msgs: list[Message], origin: int) -> l
     return payloads
 
 
+def with_start(metadata: dict[str, str], start: dict[str, str]) -> dict[str, str]:
+    """The ``hitl_app.session`` record with the ``hitl_app.session_start`` one folded in: the
+    first tick's ``start_time`` and ``log_time_origin_ns`` (and ``waited_s``), the open's as
+    ``open_time`` and ``open_time_ns``."""
+    out = dict(metadata)
+    out["open_time"] = metadata.get("start_time", "")
+    out["open_time_ns"] = metadata.get("log_time_origin_ns", "")
+    out.update(start)
+    return out
+
+
 def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionData:
     """Read a session log, finished or crashed.
 
@@ -697,9 +746,7 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
     metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
     starts = [m for m in raw.metadata if m.name == START_METADATA]
     if starts:
-        metadata["open_time"] = metadata.get("start_time", "")
-        metadata["open_time_ns"] = metadata.get("log_time_origin_ns", "")
-        metadata.update(starts[0].metadata)
+        metadata = with_start(metadata, starts[0].metadata)
     ends = [m for m in raw.metadata if m.name == END_METADATA]
     config: dict[str, Any] = {}
     for attachment in raw.attachments:

@@ -26,7 +26,13 @@ import numpy as np
 
 from hitl_app.config import SessionConfig, apply_overrides, validate_config
 from hitl_app.errors import ConfigError, LogFormatError
-from hitl_app.session.logfile import SessionData, missing_ranges, read_session
+from hitl_app.session.logfile import (
+    SessionData,
+    end_kind,
+    end_reason,
+    missing_ranges,
+    read_session,
+)
 from hitl_app.sim.controller import Adaptation, SharedController
 
 #: The channels a replay reads (the others are not decoded).
@@ -55,6 +61,9 @@ class ReplayResult:
     tick: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # the ticks replayed
     missing: list[tuple[int, int]] = field(default_factory=list)  # gaps (first, last)
     damage: str = ""  # what the reader skipped (one line), "" for an intact log
+    end: dict | None = None  # the log's end record (None: crashed)
+    ticks_logged: int = 0  # the end record's tick count, else the /plant/state messages read
+    partial_ticks: list[int] = field(default_factory=list)  # logged, but a value is missing
 
     @property
     def max_abs_diff(self) -> float:
@@ -79,8 +88,13 @@ class ReplayResult:
             "session": self.metadata.get("session"),
             "condition": self.metadata.get("condition"),
             "ticks": self.ticks,
+            "ticks_logged": self.ticks_logged,
+            "partial_ticks": self.partial_ticks,
             "duration_s": self.ticks * cfg.dt,
+            "ended": end_kind(self.end),
+            "end_reason": end_reason(self.end),
             "crashed": self.crashed,
+            "recovered": end_kind(self.end) == "recovered",
             "damaged": bool(self.damage),
             "damage": self.damage,
             "missing_ticks": [list(r) for r in self.missing],
@@ -170,6 +184,14 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
             " chunk, or every tick lacks a value): nothing to replay"
         )
     missing = missing_ranges(ticks.tolist(), data.end if data.damaged else None)
+    whole_set = set(ticks.tolist())
+    partial = sorted(k for k in state_idx if k >= 0 and k not in whole_set)
+    ticks_logged = len(S)
+    if data.end is not None:
+        try:
+            ticks_logged = int(data.end.get("ticks", ""))
+        except ValueError:
+            pass
     n_ticks = len(ticks)
     x = np.array([S[state_idx[k]]["x"] for k in ticks], float).reshape(n_ticks, n)
     u_h = np.array([C[control_idx[k]]["u_h"] for k in ticks], float)
@@ -237,4 +259,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
         tick=ticks,
         missing=missing,
         damage=data.describe_damage(),
+        end=None if data.end is None else dict(data.end),
+        ticks_logged=ticks_logged,
+        partial_ticks=partial,
     )

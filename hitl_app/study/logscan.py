@@ -35,9 +35,18 @@ from hitl_app.session.log import (
     END_METADATA,
     LAYOUT_NAME,
     SESSION_METADATA,
+    START_METADATA,
     TICK_TOPIC,
 )
-from hitl_app.session.logfile import MCAP_MAGIC, Damage, missing_ranges, read_session
+from hitl_app.session.logfile import (
+    MCAP_MAGIC,
+    Damage,
+    end_kind,
+    end_reason,
+    missing_ranges,
+    read_session,
+    with_start,
+)
 
 _U8_U64 = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
@@ -165,6 +174,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         if head != MCAP_MAGIC:
             raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
         meta: dict[str, str] | None = None
+        start: dict[str, str] | None = None
         end: dict[str, str] | None = None
         config: dict[str, Any] = {}
         channels: dict[int, str] = {}
@@ -200,6 +210,8 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                     values, _ = _map(rec, p)
                     if name == SESSION_METADATA and meta is None:
                         meta = values
+                    elif name == START_METADATA and start is None:
+                        start = values
                     elif name == END_METADATA:
                         end = values
                 else:
@@ -244,6 +256,8 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         )
     if not meta.get("layout", "").startswith(LAYOUT_NAME + "/"):
         raise LogFormatError(f"{path}: unknown log layout {meta.get('layout', '')!r}")
+    if start is not None:
+        meta = with_start(meta, start)
     return LogScan(path, meta, end, config, decoded)
 
 
@@ -286,3 +300,40 @@ def scan_log(path: str | Path, topics: Iterable[str] = (), *, config: bool = Fal
             {t: data.messages.get(t, []) for t in wanted},
             list(data.damage),
         )
+
+
+def describe_log(path: str | Path) -> dict[str, Any]:
+    """One line's worth about a session log, for lists (the console's recorded sessions):
+    ``participant``, ``condition``, ``study``, ``duration_s`` (ticks times ``dt``),
+    ``ended`` (:func:`~hitl_app.session.logfile.end_kind`) and ``end_reason``; ``error`` (one
+    line) instead for a file that is no readable session log. Reads the metadata, the end
+    record and the config; the ticks only of a crashed log (it has no end record)."""
+    path = Path(path)
+    try:
+        scan = scan_log(path, config=True)
+        if scan.end is None:
+            scan = scan_log(path, (TICK_TOPIC,), config=True)
+    except (LogFormatError, OSError) as err:
+        return {"path": str(path), "error": str(err)}
+    rate = scan.config.get("rate_hz", 25.0)
+    dt = 1.0 / float(rate) if isinstance(rate, int | float) and rate > 0 else 0.04
+    ticks: int | None = None
+    if scan.end is not None:
+        try:
+            ticks = int(scan.end.get("ticks", ""))
+        except ValueError:
+            ticks = None
+    else:
+        ticks = len(scan.messages.get(TICK_TOPIC, []))
+    m = scan.metadata
+    return {
+        "path": str(path),
+        "study": m.get("study", ""),
+        "participant": m.get("participant", ""),
+        "session": m.get("session", ""),
+        "condition": m.get("condition", ""),
+        "ticks": ticks,
+        "duration_s": None if ticks is None else ticks * dt,
+        "ended": end_kind(scan.end),
+        "end_reason": end_reason(scan.end),
+    }

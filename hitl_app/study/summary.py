@@ -10,7 +10,11 @@ participants left out and why, and the ``n`` a paired t-test needs for 80 % powe
 0.05 if ``d_z`` were the true effect (:func:`n_for_power`). A participant's value in a
 condition is the mean over their measured (not practice) trials that completed; pilot
 participants are left out unless asked for. The three files are derived data and are
-rewritten on every call; the logs are only read.
+rewritten on every call; the logs are only read. ``stats.json`` also has ``conditions``: per
+condition, its measured trials, the completed ones, their participants and metric means. A
+study in progress (measured trials of fewer than two conditions, or none yet of a condition
+named in ``compare``) gets that table, ``trials.csv`` and a ``note`` saying why the comparison
+(and ``comparison.png``) is skipped (:func:`why_no_comparison`).
 
 Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
 
@@ -345,6 +349,70 @@ def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
     return out
 
 
+def condition_table(
+    rows: list[dict[str, Any]], *, metrics: tuple[str, ...] = tuple(METRICS)
+) -> dict[str, dict[str, Any]]:
+    """What the folder holds per condition (in order of appearance): measured (non-practice)
+    trials, how many completed, their participants, and each metric's mean over the
+    completed ones (None without one). Pilots count here; the comparison leaves them out."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        if r["practice"]:
+            continue
+        c = out.setdefault(r["condition"], {"trials": 0, "completed": 0, "participants": []})
+        c["trials"] += 1
+        if not r["crashed"] and r["end_reason"] == "completed":
+            c["completed"] += 1
+            c.setdefault("_ok", []).append(r)
+        if r["participant"] not in c["participants"]:
+            c["participants"].append(r["participant"])
+    for c in out.values():
+        ok = c.pop("_ok", [])
+        c["mean"] = {
+            m: _f(float(np.mean(v))) if (v := [t[m] for t in ok if t[m] is not None]) else None
+            for m in metrics
+        }
+    return out
+
+
+def study_conditions(rows: list[dict[str, Any]]) -> list[str]:
+    """The study's conditions as its logs name them (each trial logs its participant's
+    ``condition_order``), in the order first met."""
+    names: dict[str, None] = {}
+    for r in rows:
+        names.update(dict.fromkeys(c for c in str(r.get("order", "")).split(",") if c))
+        names.update(dict.fromkeys([r["condition"]]))
+    return list(names)
+
+
+def why_no_comparison(
+    rows: list[dict[str, Any]], compare: tuple[str, str] | None = None
+) -> str | None:
+    """Why the conditions cannot be compared yet (a study in progress), None if they can.
+
+    Raises :class:`StudySummaryError` for a ``compare`` name the study does not have."""
+    measured = list(dict.fromkeys(r["condition"] for r in rows if not r["practice"]))
+    known = study_conditions(rows)
+    if compare is not None:
+        unknown = [c for c in compare if c not in known]
+        if unknown:
+            raise StudySummaryError(f"no condition {unknown} in the study; it has {known}")
+        missing = [c for c in compare if c not in measured]
+        if missing:
+            return (
+                f"no measured trial of {', '.join(missing)} yet: the comparison"
+                f" {compare[0]} - {compare[1]} is skipped"
+            )
+        return None
+    if len(measured) < 2:
+        have = f"only {measured[0]} has" if measured else "no condition has"
+        return (
+            f"study in progress: {have} measured trials so far (the study's conditions:"
+            f" {', '.join(known)}); the comparison needs two and is skipped"
+        )
+    return None
+
+
 def default_pair(rows: list[dict[str, Any]]) -> tuple[str, str]:
     """The conditions compared by default: ``adaptive`` and ``fixed`` (by name, else by
     mode: the first adaptive-mode and the first fixed-mode condition)."""
@@ -512,12 +580,27 @@ def summarize_study(
             print(f"warning: skipped {why}", file=sys.stderr)
     if not rows:
         raise StudySummaryError(f"{folder}: no session log of a study trial")
-    names = {r["condition"] for r in rows}
-    if compare is not None:
-        unknown = [c for c in compare if c not in names]
-        if unknown:
-            raise StudySummaryError(f"no condition {unknown} in {folder}; found {sorted(names)}")
-    st = paired_stats(rows, compare=compare, include_pilots=include_pilots)
+    note = why_no_comparison(rows, compare)
+    if note is None:
+        measured = [r for r in rows if not r["practice"]]
+        st = paired_stats(
+            rows, compare=compare or default_pair(measured), include_pilots=include_pilots
+        )
+        if len(st["participants"]) < 2:
+            st["note"] = (
+                f"{len(st['participants'])} participant(s) with completed trials of both"
+                " conditions so far: the paired tests need two"
+            )
+    else:  # a study in progress: what is there, no comparison
+        st = {
+            "compare": None,
+            "note": note,
+            "include_pilots": include_pilots,
+            "participants": [],
+            "excluded": [],
+            "metrics": {},
+        }
+    st["conditions"] = condition_table(rows)
     st["study"] = rows[0]["study"]
     st["logs"] = len(rows)
     st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
@@ -527,13 +610,29 @@ def summarize_study(
     (folder / "trials.csv").write_text(trials_csv(rows))
     (folder / "stats.json").write_text(json.dumps(st, indent=2, allow_nan=False))
     summary.files = [folder / "trials.csv", folder / "stats.json"]
-    if figure:
+    if figure and st["compare"] is not None:
         summary.files.append(comparison_figure(st, folder / "comparison.png"))
     return summary
 
 
 def format_stats(st: dict[str, Any]) -> str:
     """The statistics as a few lines of text."""
+    if st["compare"] is None:
+        lines = [
+            f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
+            f" {len(st.get('crashed_logs', []))} crashed, {len(st.get('damaged_logs', []))}"
+            " damaged"
+        ]
+        for name, c in st.get("conditions", {}).items():
+            means = ", ".join(
+                f"{METRICS.get(m, m)} {v:.4g}" for m, v in c["mean"].items() if v is not None
+            )
+            lines.append(
+                f"  {name}: {c['trials']} measured trial(s), {c['completed']} completed,"
+                f" {len(c['participants'])} participant(s)" + (f"; mean {means}" if means else "")
+            )
+        lines.append(f"note: {st['note']}")
+        return "\n".join(lines)
     a, b = st["compare"]
     lines = [
         f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
@@ -562,4 +661,6 @@ def format_stats(st: dict[str, Any]) -> str:
                 f"    power: n = {r['n_for_80pct_power']} participants for 80 % power at"
                 f" alpha 0.05 (two-sided paired t-test, d_z = {r['cohens_dz']:.3g})"
             )
+    if st.get("note"):
+        lines.append(f"note: {st['note']}")
     return "\n".join(lines)
