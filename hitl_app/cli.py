@@ -266,6 +266,24 @@ def cmd_recover(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from hitl_app.session.export import export_sessions
+
+    topics = [t for arg in args.topics or [] for t in arg.split(",") if t]
+    result = export_sessions(
+        args.source,
+        fmt=args.format,
+        topics=topics or None,
+        out=args.out,
+        warn=lambda why: print(f"warning: skipped {why}", file=sys.stderr),
+    )
+    print(
+        f"{result.out}: {result.sessions} session(s), {len(result.files)} files,"
+        f" {result.rows} rows in {result.seconds:.2f} s"
+    )
+    return 0
+
+
 def _register_session_commands(sub) -> None:
     p = sub.add_parser("simulate", help="the paper's study headless: adaptive, fixed, oracle")
     p.add_argument("--scenario", default="paper", help="scenario preset (default: paper)")
@@ -305,6 +323,15 @@ def _register_session_commands(sub) -> None:
     p = sub.add_parser("recover", help="write a valid, indexed copy of a crashed log beside it")
     p.add_argument("file", type=Path)
     p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("export", help="session logs as tidy tables, one per channel: Parquet, CSV")
+    p.add_argument("source", type=Path, metavar="FILE_OR_DIR", help="a log or a folder of logs")
+    p.add_argument("--format", choices=["parquet", "csv"], default="parquet")
+    p.add_argument(
+        "--topics", nargs="+", metavar="TOPIC", help="channels to export, e.g. /control (all)"
+    )
+    p.add_argument("--out", type=Path, help="output folder (default: export-FORMAT beside)")
+    p.set_defaults(func=cmd_export)
 
 
 # --------------------------------------------------------------------------- parser

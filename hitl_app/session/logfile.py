@@ -719,6 +719,86 @@ def with_start(metadata: dict[str, str], start: dict[str, str]) -> dict[str, str
     return out
 
 
+@dataclass
+class SessionPayloads:
+    """A session log read but not JSON-decoded: what :func:`read_session` decodes, and the
+    input of :mod:`hitl_app.session.export` (which parses the payloads in Arrow).
+
+    Attributes as :class:`SessionData`, except ``messages``: topic -> the topic's MCAP
+    messages in log-time order (``log_time`` in ns, ``data`` the JSON payload bytes), for the
+    channels of the file (empty lists for channels without messages). ``topics``: every
+    channel's topic, in the file's order.
+    """
+
+    path: Path
+    metadata: dict[str, str]
+    config: dict[str, Any]
+    messages: dict[str, list[Message]]
+    schemas: dict[str, dict[str, Any]] = field(default_factory=dict)
+    end: dict[str, str] | None = None
+    truncated: bool = False
+    damage: list[Damage] = field(default_factory=list)
+
+
+def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionPayloads:
+    """Read a session log, finished or crashed, without decoding the messages.
+
+    ``topics``: keep only these topics' messages (the others are listed, empty). Raises
+    :class:`LogFormatError` as :func:`read_session` does (but a payload that is not JSON is
+    found only when it is decoded).
+    """
+    path = Path(path)
+    raw = _read_raw(path, None if topics is None else set(topics))
+    metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
+    starts = [m for m in raw.metadata if m.name == START_METADATA]
+    if starts:
+        metadata = with_start(metadata, starts[0].metadata)
+    ends = [m for m in raw.metadata if m.name == END_METADATA]
+    config: dict[str, Any] = {}
+    for attachment in raw.attachments:
+        if attachment.name == CONFIG_ATTACHMENT:
+            try:
+                config = json.loads(attachment.data)
+            except ValueError as err:
+                raise LogFormatError(f"{path}: {CONFIG_ATTACHMENT} is not JSON: {err}") from None
+            break
+    schemas: dict[str, dict[str, Any]] = {}
+    per_topic: dict[str, list[Message]] = {}
+    for channel in raw.channels.values():
+        per_topic[channel.topic] = []
+        schema = raw.schemas.get(channel.schema_id)
+        if schema is not None and schema.encoding == "jsonschema":
+            try:
+                schemas[channel.topic] = json.loads(schema.data)
+            except ValueError:
+                raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
+    wanted = None if topics is None else set(topics)
+    for message in raw.messages:
+        channel = raw.channels.get(message.channel_id)
+        if wanted is not None and channel is not None and channel.topic not in wanted:
+            continue
+        if channel is None:
+            if raw.damage:  # its channel record was in a damaged part: the message is lost
+                continue
+            raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
+        if channel.message_encoding != "json":
+            raise LogFormatError(
+                f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r},"
+                " expected 'json'"
+            )
+        per_topic[channel.topic].append(message)
+    return SessionPayloads(
+        path=path,
+        metadata=metadata,
+        config=config,
+        messages=per_topic,
+        schemas=schemas,
+        end=dict(ends[-1].metadata) if ends else None,
+        truncated=raw.truncated,
+        damage=list(raw.damage),
+    )
+
+
 def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionData:
     """Read a session log, finished or crashed.
 
@@ -741,59 +821,21 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
         The file is empty or not MCAP, has no ``hitl_app.session`` metadata, has a newer or
         unknown layout, or holds a message that is not valid JSON.
     """
-    path = Path(path)
-    raw = _read_raw(path, None if topics is None else set(topics))
-    metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
-    starts = [m for m in raw.metadata if m.name == START_METADATA]
-    if starts:
-        metadata = with_start(metadata, starts[0].metadata)
-    ends = [m for m in raw.metadata if m.name == END_METADATA]
-    config: dict[str, Any] = {}
-    for attachment in raw.attachments:
-        if attachment.name == CONFIG_ATTACHMENT:
-            try:
-                config = json.loads(attachment.data)
-            except ValueError as err:
-                raise LogFormatError(f"{path}: {CONFIG_ATTACHMENT} is not JSON: {err}") from None
-            break
-    origin = int(metadata.get("log_time_origin_ns", "0") or 0)
-    schemas: dict[str, dict[str, Any]] = {}
-    messages: dict[str, list[dict[str, Any]]] = {}
-    for channel in raw.channels.values():
-        messages[channel.topic] = []
-        schema = raw.schemas.get(channel.schema_id)
-        if schema is not None and schema.encoding == "jsonschema":
-            try:
-                schemas[channel.topic] = json.loads(schema.data)
-            except ValueError:
-                raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
-    wanted = None if topics is None else set(topics)
-    per_topic: dict[str, list[Message]] = {}
-    for message in raw.messages:
-        channel = raw.channels.get(message.channel_id)
-        if wanted is not None and channel is not None and channel.topic not in wanted:
-            continue
-        if channel is None:
-            if raw.damage:  # its channel record was in a damaged part: the message is lost
-                continue
-            raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
-        if channel.message_encoding != "json":
-            raise LogFormatError(
-                f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r},"
-                " expected 'json'"
-            )
-        per_topic.setdefault(channel.topic, []).append(message)
-    for topic, msgs in per_topic.items():
-        messages[topic] = _decode_topic(path, topic, msgs, origin)
+    raw = read_payloads(path, topics=topics)
+    origin = int(raw.metadata.get("log_time_origin_ns", "0") or 0)
+    messages = {
+        topic: _decode_topic(raw.path, topic, msgs, origin) if msgs else []
+        for topic, msgs in raw.messages.items()
+    }
     return SessionData(
-        path=path,
-        metadata=metadata,
-        config=config,
+        path=raw.path,
+        metadata=raw.metadata,
+        config=raw.config,
         messages=messages,
-        schemas=schemas,
-        end=dict(ends[-1].metadata) if ends else None,
+        schemas=raw.schemas,
+        end=raw.end,
         truncated=raw.truncated,
-        damage=list(raw.damage),
+        damage=raw.damage,
     )
 
 
