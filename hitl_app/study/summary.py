@@ -9,7 +9,12 @@ deviation), a paired t-test and a Wilcoxon signed-rank test (``scipy.stats``), `
 participants left out and why, and the ``n`` a paired t-test needs for 80 % power at alpha
 0.05 if ``d_z`` were the true effect (:func:`n_for_power`). A participant's value in a
 condition is the mean over their measured (not practice) trials that completed; pilot
-participants are left out unless asked for. The three files are derived data and are
+participants are left out unless asked for. When the participants have unequal numbers of
+trials, ``notes`` says so; when they were simulated, each metric's ``power_note`` says that the
+power estimate describes the simulated participant model. Beside the paired tests, each metric
+gets a linear mixed model on every trial, ``metric ~ condition + period + (1 | participant)``
+(``mixed_model``: the condition effect with its 95 % CI and p, the period effect (learning),
+the convergence; :mod:`hitl_app.study.mixed`). The three files are derived data and are
 rewritten on every call; the logs are only read. ``stats.json`` also has ``conditions``: per
 condition, its measured trials, the completed ones, their participants and metric means. A
 study in progress (measured trials of fewer than two conditions, or none yet of a condition
@@ -68,6 +73,7 @@ COLUMNS = (
     "repetition",
     "practice",
     "pilot",
+    "simulated",
     "scenario",
     "seed",
     "duration_s",
@@ -209,7 +215,9 @@ def read_trial(path: Path) -> tuple[dict[str, Any] | None, str | None]:
         return None, f"{path}: a session log without study protocol metadata"
     if scan.end is not None and scan.end.get("recovered") == "true":
         return None, f"{path}: a recovered copy (its original is read)"
-    return trial_row(scan), None
+    row = trial_row(scan)
+    row["simulated"] = scan.metadata.get("participant_kind") == "simulated"
+    return row, None
 
 
 def _read_chunk(paths: list[Path]) -> list[tuple[dict[str, Any] | None, str | None]]:
@@ -450,6 +458,8 @@ def paired_stats(
         per.setdefault(r["participant"], {}).setdefault(r["condition"], []).append(r)
     excluded: list[dict[str, str]] = []
     pairs: list[tuple[str, dict[str, float], dict[str, float]]] = []
+    counts: dict[str, dict[str, int]] = {}  # participant -> condition -> trials averaged
+    simulated: set[str] = set()
     for pid in sorted(per, key=lambda p: (per[p][next(iter(per[p]))][0]["participant_index"], p)):
         if pid in pilots and not include_pilots:
             excluded.append({"participant": pid, "reason": "pilot"})
@@ -473,6 +483,12 @@ def paired_stats(
             excluded.append({"participant": pid, "reason": why})
             continue
         pairs.append((pid, values[a], values[b]))
+        counts[pid] = {
+            c: sum(1 for t in per[pid][c] if not t["crashed"] and t["end_reason"] == "completed")
+            for c in (a, b)
+        }
+        if any(t.get("simulated") for c in (a, b) for t in per[pid][c]):
+            simulated.add(pid)
     out: dict[str, Any] = {
         "compare": [a, b],
         "difference": f"{a} - {b}",
@@ -480,14 +496,35 @@ def paired_stats(
         "include_pilots": include_pilots,
         "participants": [p for p, _, _ in pairs],
         "excluded": excluded,
+        "trials_per_participant": counts,
+        "simulated_participants": len(simulated),
+        "notes": [],
         "metrics": {},
     }
+    sizes = {n for c in counts.values() for n in c.values()}
+    if len(sizes) > 1:
+        spread = ", ".join(
+            f"{c}: {min(v[c] for v in counts.values())}-{max(v[c] for v in counts.values())}"
+            for c in (a, b)
+        )
+        out["notes"].append(
+            f"trials per participant are unequal ({spread}): the paired tests weight each"
+            " participant's mean equally, however many trials it averages; the mixed model"
+            " takes every trial"
+        )
+    power_note = None
+    if simulated:
+        power_note = (
+            f"the participants were simulated ({len(simulated)} of {len(pairs)}): d_z and the n"
+            " for 80 % power describe the simulated participant model, not people"
+        )
     for m in metrics:
         va = np.array([x[m] for _, x, _ in pairs], float)
         vb = np.array([y[m] for _, _, y in pairs], float)
         keep = np.isfinite(va) & np.isfinite(vb)
         res = paired_test(va[keep], vb[keep])
         res["label"] = METRICS.get(m, m)
+        res["power_note"] = power_note
         res["values"] = {
             p: [float(x[m]), float(y[m])] for (p, x, y), k in zip(pairs, keep, strict=True) if k
         }
@@ -523,6 +560,10 @@ def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
             title += f"; {a} - {b} = {res['mean_difference']:.3g} [{lo:.3g}, {hi:.3g}]"
         if res["t_test_p"] is not None:
             title += f"\npaired t p = {res['t_test_p']:.3g}, d_z = {res['cohens_dz']:.2f}"
+        mm = res.get("mixed_model") or {}
+        if mm.get("fitted") and mm["condition"]["p"] is not None:
+            c = mm["condition"]
+            title += f"\nmixed model: {c['effect']:.3g}, p = {c['p']:.3g}"
         ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Conditions paired by participant", fontsize=10)
@@ -586,6 +627,12 @@ def summarize_study(
         st = paired_stats(
             rows, compare=compare or default_pair(measured), include_pilots=include_pilots
         )
+        from hitl_app.study.mixed import mixed_model
+
+        for m, res in st["metrics"].items():
+            res["mixed_model"] = mixed_model(
+                rows, m, compare=tuple(st["compare"]), include_pilots=include_pilots
+            )
         if len(st["participants"]) < 2:
             st["note"] = (
                 f"{len(st['participants'])} participant(s) with completed trials of both"
@@ -656,11 +703,33 @@ def format_stats(st: dict[str, Any]) -> str:
         if r["wilcoxon_p"] is not None:
             text += f"; Wilcoxon W = {r['wilcoxon_W']:.3g}, p = {r['wilcoxon_p']:.3g}"
         lines.append(text)
+        mm = r.get("mixed_model")
+        if mm and mm.get("fitted"):
+            c, per = mm["condition"], mm["period"]
+            text = (
+                f"    mixed model ({mm['n_trials']} trials, {mm['n_participants']} participants):"
+                f" condition {c['difference']} = {c['effect']:.4g}"
+                f" (95 % CI [{c['ci95'][0]:.4g}, {c['ci95'][1]:.4g}], p = {c['p']:.3g})"
+            )
+            if per is not None:
+                text += (
+                    f"; period {per['effect']:+.4g} per block"
+                    f" ([{per['ci95'][0]:.4g}, {per['ci95'][1]:.4g}], p = {per['p']:.3g})"
+                )
+            text += "; converged" if mm["converged"] else "; NOT converged"
+            lines.append(text)
+            lines.extend(f"      note: {n}" for n in mm["notes"])
+        elif mm:
+            lines.append(f"    mixed model: not fitted ({'; '.join(mm['notes'])})")
         if r["n_for_80pct_power"] is not None:
             lines.append(
                 f"    power: n = {r['n_for_80pct_power']} participants for 80 % power at"
                 f" alpha 0.05 (two-sided paired t-test, d_z = {r['cohens_dz']:.3g})"
             )
+            if r.get("power_note"):
+                lines.append(f"      ({r['power_note']})")
+    for n in st.get("notes", []):
+        lines.append(f"note: {n}")
     if st.get("note"):
         lines.append(f"note: {st['note']}")
     return "\n".join(lines)
