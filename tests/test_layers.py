@@ -91,7 +91,8 @@ GRAPH = {name: _imports(name, path) for name, path in MODULES.items()}
 
 def _layer(name: str) -> int | None:
     parts = name.split(".")
-    return -1 if len(parts) == 1 else LAYERS.get(parts[1])
+    # the package itself is a facade for notebooks (``hitl_app.read_session``), above all
+    return LAYERS["cli"] if len(parts) == 1 else LAYERS.get(parts[1])
 
 
 def test_the_import_reader_sees_every_form(tmp_path: Path) -> None:

@@ -12,6 +12,7 @@ One module per group, the shared timing and its report in :mod:`hitl_app.bench.t
 - ``robust`` (:mod:`~hitl_app.bench.robust`): one adaptation with the robust estimator and
   guard beside the paper's, and the robustness grid of participant models
   (``hitl_app.sim.robustness``).
+- ``export`` (:mod:`~hitl_app.bench.export`): a 120 s live log to Parquet and CSV.
 
 The package sits just below ``cli.py``: its ``gui`` group drives the whole app.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from hitl_app.bench.export import bench_export
 from hitl_app.bench.games import bench_games
 from hitl_app.bench.gui import bench_gui
 from hitl_app.bench.robust import bench_robust
@@ -37,6 +39,7 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "memory": bench_memory,
     "gui": bench_gui,
     "robust": bench_robust,
+    "export": bench_export,
 }
 
 

@@ -34,6 +34,7 @@ from hitl_app.session.log import (
     LAYOUT_NUMBER,
     LAYOUT_VERSION,
     SESSION_METADATA,
+    START_METADATA,
     TICK_TOPIC,
     free_path,
 )
@@ -50,7 +51,10 @@ class SessionData:
     path
         The file read.
     metadata
-        The ``hitl_app.session`` record (strings: study, participant, seed, layout, ...).
+        The ``hitl_app.session`` record (strings: study, participant, seed, layout, ...). For
+        a live session that reached its first tick, ``start_time`` and ``log_time_origin_ns``
+        are the first tick's (from ``hitl_app.session_start``, with ``waited_s``, the
+        countdown) and the open's are kept as ``open_time`` and ``open_time_ns``.
     config
         The session config from the ``config.json`` attachment (empty if it was lost).
     messages
@@ -129,6 +133,44 @@ class SessionData:
             keys.update(dict.fromkeys(row.get("nonfinite", ())))
         keys.pop("nonfinite", None)
         return {key: _column([row.get(key) for row in rows]) for key in keys}
+
+
+#: How a log ended (:func:`end_kind`): the closed vocabulary of ``ended`` in replay, the
+#: summary and the console.
+END_KINDS = ("completed", "aborted", "stopped", "error", "not started", "crashed", "recovered")
+
+
+def end_kind(end: dict[str, str] | None) -> str:
+    """How a session ended, from its ``hitl_app.session_end`` record (:data:`END_KINDS`).
+
+    ``crashed``: no end record (the process died: kill, power loss); ``recovered``: a copy
+    written by :func:`recover_session`; ``completed``: it ran its whole duration;
+    ``aborted``: by the experimenter; ``stopped``: cut short otherwise (Ctrl-C or SIGTERM,
+    the server stopping, the interpreter exiting); ``error``: an exception ended it;
+    ``not started``: the log was opened but no tick ran.
+    """
+    if end is None:
+        return "crashed"
+    if end.get("recovered") == "true":
+        return "recovered"
+    reason = end.get("reason", "")
+    for prefix, kind in (
+        ("completed", "completed"),
+        ("aborted", "aborted"),
+        ("error", "error"),
+        ("exception", "error"),
+        ("not started", "not started"),
+        ("recovered", "recovered"),
+    ):
+        if reason.startswith(prefix):
+            return kind
+    return "stopped"
+
+
+def end_reason(end: dict[str, str] | None) -> str:
+    """The end record's reason as written (``"stopped by SIGINT"``, ``"recovered
+    (crashed)"``, ...), ``"crashed"`` when there is none."""
+    return "crashed" if end is None else end.get("reason", "") or end_kind(end)
 
 
 def missing_ranges(ticks: Iterable[Any], end: dict[str, str] | None) -> list[tuple[int, int]]:
@@ -666,6 +708,97 @@ def _decode_topic(path: Path, topic: str, msgs: list[Message], origin: int) -> l
     return payloads
 
 
+def with_start(metadata: dict[str, str], start: dict[str, str]) -> dict[str, str]:
+    """The ``hitl_app.session`` record with the ``hitl_app.session_start`` one folded in: the
+    first tick's ``start_time`` and ``log_time_origin_ns`` (and ``waited_s``), the open's as
+    ``open_time`` and ``open_time_ns``."""
+    out = dict(metadata)
+    out["open_time"] = metadata.get("start_time", "")
+    out["open_time_ns"] = metadata.get("log_time_origin_ns", "")
+    out.update(start)
+    return out
+
+
+@dataclass
+class SessionPayloads:
+    """A session log read but not JSON-decoded: what :func:`read_session` decodes, and the
+    input of :mod:`hitl_app.session.export` (which parses the payloads in Arrow).
+
+    Attributes as :class:`SessionData`, except ``messages``: topic -> the topic's MCAP
+    messages in log-time order (``log_time`` in ns, ``data`` the JSON payload bytes), for the
+    channels of the file (empty lists for channels without messages). ``topics``: every
+    channel's topic, in the file's order.
+    """
+
+    path: Path
+    metadata: dict[str, str]
+    config: dict[str, Any]
+    messages: dict[str, list[Message]]
+    schemas: dict[str, dict[str, Any]] = field(default_factory=dict)
+    end: dict[str, str] | None = None
+    truncated: bool = False
+    damage: list[Damage] = field(default_factory=list)
+
+
+def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionPayloads:
+    """Read a session log, finished or crashed, without decoding the messages.
+
+    ``topics``: keep only these topics' messages (the others are listed, empty). Raises
+    :class:`LogFormatError` as :func:`read_session` does (but a payload that is not JSON is
+    found only when it is decoded).
+    """
+    path = Path(path)
+    raw = _read_raw(path, None if topics is None else set(topics))
+    metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
+    starts = [m for m in raw.metadata if m.name == START_METADATA]
+    if starts:
+        metadata = with_start(metadata, starts[0].metadata)
+    ends = [m for m in raw.metadata if m.name == END_METADATA]
+    config: dict[str, Any] = {}
+    for attachment in raw.attachments:
+        if attachment.name == CONFIG_ATTACHMENT:
+            try:
+                config = json.loads(attachment.data)
+            except ValueError as err:
+                raise LogFormatError(f"{path}: {CONFIG_ATTACHMENT} is not JSON: {err}") from None
+            break
+    schemas: dict[str, dict[str, Any]] = {}
+    per_topic: dict[str, list[Message]] = {}
+    for channel in raw.channels.values():
+        per_topic[channel.topic] = []
+        schema = raw.schemas.get(channel.schema_id)
+        if schema is not None and schema.encoding == "jsonschema":
+            try:
+                schemas[channel.topic] = json.loads(schema.data)
+            except ValueError:
+                raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
+    wanted = None if topics is None else set(topics)
+    for message in raw.messages:
+        channel = raw.channels.get(message.channel_id)
+        if wanted is not None and channel is not None and channel.topic not in wanted:
+            continue
+        if channel is None:
+            if raw.damage:  # its channel record was in a damaged part: the message is lost
+                continue
+            raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
+        if channel.message_encoding != "json":
+            raise LogFormatError(
+                f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r},"
+                " expected 'json'"
+            )
+        per_topic[channel.topic].append(message)
+    return SessionPayloads(
+        path=path,
+        metadata=metadata,
+        config=config,
+        messages=per_topic,
+        schemas=schemas,
+        end=dict(ends[-1].metadata) if ends else None,
+        truncated=raw.truncated,
+        damage=list(raw.damage),
+    )
+
+
 def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> SessionData:
     """Read a session log, finished or crashed.
 
@@ -688,56 +821,21 @@ def read_session(path: str | Path, *, topics: Iterable[str] | None = None) -> Se
         The file is empty or not MCAP, has no ``hitl_app.session`` metadata, has a newer or
         unknown layout, or holds a message that is not valid JSON.
     """
-    path = Path(path)
-    raw = _read_raw(path, None if topics is None else set(topics))
-    metadata = dict(next(m for m in raw.metadata if m.name == SESSION_METADATA).metadata)
-    ends = [m for m in raw.metadata if m.name == END_METADATA]
-    config: dict[str, Any] = {}
-    for attachment in raw.attachments:
-        if attachment.name == CONFIG_ATTACHMENT:
-            try:
-                config = json.loads(attachment.data)
-            except ValueError as err:
-                raise LogFormatError(f"{path}: {CONFIG_ATTACHMENT} is not JSON: {err}") from None
-            break
-    origin = int(metadata.get("log_time_origin_ns", "0") or 0)
-    schemas: dict[str, dict[str, Any]] = {}
-    messages: dict[str, list[dict[str, Any]]] = {}
-    for channel in raw.channels.values():
-        messages[channel.topic] = []
-        schema = raw.schemas.get(channel.schema_id)
-        if schema is not None and schema.encoding == "jsonschema":
-            try:
-                schemas[channel.topic] = json.loads(schema.data)
-            except ValueError:
-                raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
-    wanted = None if topics is None else set(topics)
-    per_topic: dict[str, list[Message]] = {}
-    for message in raw.messages:
-        channel = raw.channels.get(message.channel_id)
-        if wanted is not None and channel is not None and channel.topic not in wanted:
-            continue
-        if channel is None:
-            if raw.damage:  # its channel record was in a damaged part: the message is lost
-                continue
-            raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
-        if channel.message_encoding != "json":
-            raise LogFormatError(
-                f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r},"
-                " expected 'json'"
-            )
-        per_topic.setdefault(channel.topic, []).append(message)
-    for topic, msgs in per_topic.items():
-        messages[topic] = _decode_topic(path, topic, msgs, origin)
+    raw = read_payloads(path, topics=topics)
+    origin = int(raw.metadata.get("log_time_origin_ns", "0") or 0)
+    messages = {
+        topic: _decode_topic(raw.path, topic, msgs, origin) if msgs else []
+        for topic, msgs in raw.messages.items()
+    }
     return SessionData(
-        path=path,
-        metadata=metadata,
-        config=config,
+        path=raw.path,
+        metadata=raw.metadata,
+        config=raw.config,
         messages=messages,
-        schemas=schemas,
-        end=dict(ends[-1].metadata) if ends else None,
+        schemas=raw.schemas,
+        end=raw.end,
         truncated=raw.truncated,
-        damage=list(raw.damage),
+        damage=raw.damage,
     )
 
 
@@ -774,6 +872,18 @@ def recover_session(path: str | Path) -> Path:
     return target
 
 
+def _last_session_time(messages: list[Message]) -> float:
+    """The largest session time ``t`` of the last messages (log time is wall time: a pause
+    or the countdown is in it, not in ``t``); 0 without messages."""
+    t_end = 0.0
+    for m in messages[-64:]:
+        with contextlib.suppress(ValueError, AttributeError, TypeError):
+            t = json.loads(m.data).get("t")
+            if isinstance(t, int | float) and math.isfinite(t):
+                t_end = max(t_end, float(t))
+    return t_end
+
+
 def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) -> None:
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
@@ -795,16 +905,10 @@ def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) ->
             for old, c in raw.channels.items()
         }
         ticks = 0
-        t_end = 0
         for m in raw.messages:
             channel_id = channel_ids[m.channel_id]
             writer.add_message(channel_id, m.log_time, m.data, m.publish_time, m.sequence)
             ticks += raw.channels[m.channel_id].topic == TICK_TOPIC
-            t_end = max(t_end, m.log_time)
-        origin = 0
-        for record in raw.metadata:
-            if record.name == SESSION_METADATA:
-                origin = int(record.metadata.get("log_time_origin_ns", "0") or 0)
         previous = ends[-1].metadata.get("reason", "") if ends else ""
         extra = {}
         if raw.damage:
@@ -828,7 +932,7 @@ def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) ->
                 "source": path.name,
                 "ticks": str(ticks),
                 "messages": str(len(raw.messages)),
-                "t_end_s": repr((t_end - origin) / 1e9 if raw.messages else 0.0),
+                "t_end_s": repr(_last_session_time(raw.messages)),
             },
         )
         writer.finish()

@@ -9,8 +9,17 @@ deviation), a paired t-test and a Wilcoxon signed-rank test (``scipy.stats``), `
 participants left out and why, and the ``n`` a paired t-test needs for 80 % power at alpha
 0.05 if ``d_z`` were the true effect (:func:`n_for_power`). A participant's value in a
 condition is the mean over their measured (not practice) trials that completed; pilot
-participants are left out unless asked for. The three files are derived data and are
-rewritten on every call; the logs are only read.
+participants are left out unless asked for. When the participants have unequal numbers of
+trials, ``notes`` says so; when they were simulated, each metric's ``power_note`` says that the
+power estimate describes the simulated participant model. Beside the paired tests, each metric
+gets a linear mixed model on every trial, ``metric ~ condition + period + (1 | participant)``
+(``mixed_model``: the condition effect with its 95 % CI and p, the period effect (learning),
+the convergence; :mod:`hitl_app.study.mixed`). The three files are derived data and are
+rewritten on every call; the logs are only read. ``stats.json`` also has ``conditions``: per
+condition, its measured trials, the completed ones, their participants and metric means. A
+study in progress (measured trials of fewer than two conditions, or none yet of a condition
+named in ``compare``) gets that table, ``trials.csv`` and a ``note`` saying why the comparison
+(and ``comparison.png``) is skipped (:func:`why_no_comparison`).
 
 Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
 
@@ -170,6 +179,7 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
     "repetition": _meta("repetition"),
     "practice": _flag("practice"),
     "pilot": _flag("pilot"),
+    "simulated": lambda tr: tr.scan.metadata.get("participant_kind") == "simulated",
     "scenario": lambda tr: tr.cfg.get("scenario", {}).get("name", ""),
     "seed": _meta("seed"),
     "duration_s": lambda tr: tr.ticks * tr.dt,
@@ -351,6 +361,70 @@ def paired_test(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
     return out
 
 
+def condition_table(
+    rows: list[dict[str, Any]], *, metrics: tuple[str, ...] = tuple(METRICS)
+) -> dict[str, dict[str, Any]]:
+    """What the folder holds per condition (in order of appearance): measured (non-practice)
+    trials, how many completed, their participants, and each metric's mean over the
+    completed ones (None without one). Pilots count here; the comparison leaves them out."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in rows:
+        if r["practice"]:
+            continue
+        c = out.setdefault(r["condition"], {"trials": 0, "completed": 0, "participants": []})
+        c["trials"] += 1
+        if not r["crashed"] and r["end_reason"] == "completed":
+            c["completed"] += 1
+            c.setdefault("_ok", []).append(r)
+        if r["participant"] not in c["participants"]:
+            c["participants"].append(r["participant"])
+    for c in out.values():
+        ok = c.pop("_ok", [])
+        c["mean"] = {
+            m: _f(float(np.mean(v))) if (v := [t[m] for t in ok if t[m] is not None]) else None
+            for m in metrics
+        }
+    return out
+
+
+def study_conditions(rows: list[dict[str, Any]]) -> list[str]:
+    """The study's conditions as its logs name them (each trial logs its participant's
+    ``condition_order``), in the order first met."""
+    names: dict[str, None] = {}
+    for r in rows:
+        names.update(dict.fromkeys(c for c in str(r.get("order", "")).split(",") if c))
+        names.update(dict.fromkeys([r["condition"]]))
+    return list(names)
+
+
+def why_no_comparison(
+    rows: list[dict[str, Any]], compare: tuple[str, str] | None = None
+) -> str | None:
+    """Why the conditions cannot be compared yet (a study in progress), None if they can.
+
+    Raises :class:`StudySummaryError` for a ``compare`` name the study does not have."""
+    measured = list(dict.fromkeys(r["condition"] for r in rows if not r["practice"]))
+    known = study_conditions(rows)
+    if compare is not None:
+        unknown = [c for c in compare if c not in known]
+        if unknown:
+            raise StudySummaryError(f"no condition {unknown} in the study; it has {known}")
+        missing = [c for c in compare if c not in measured]
+        if missing:
+            return (
+                f"no measured trial of {', '.join(missing)} yet: the comparison"
+                f" {compare[0]} - {compare[1]} is skipped"
+            )
+        return None
+    if len(measured) < 2:
+        have = f"only {measured[0]} has" if measured else "no condition has"
+        return (
+            f"study in progress: {have} measured trials so far (the study's conditions:"
+            f" {', '.join(known)}); the comparison needs two and is skipped"
+        )
+    return None
+
+
 def default_pair(rows: list[dict[str, Any]]) -> tuple[str, str]:
     """The conditions compared by default: ``adaptive`` and ``fixed`` (by name, else by
     mode: the first adaptive-mode and the first fixed-mode condition)."""
@@ -388,6 +462,8 @@ def paired_stats(
         per.setdefault(r["participant"], {}).setdefault(r["condition"], []).append(r)
     excluded: list[dict[str, str]] = []
     pairs: list[tuple[str, dict[str, float], dict[str, float]]] = []
+    counts: dict[str, dict[str, int]] = {}  # participant -> condition -> trials averaged
+    simulated: set[str] = set()
     for pid in sorted(per, key=lambda p: (per[p][next(iter(per[p]))][0]["participant_index"], p)):
         if pid in pilots and not include_pilots:
             excluded.append({"participant": pid, "reason": "pilot"})
@@ -411,6 +487,12 @@ def paired_stats(
             excluded.append({"participant": pid, "reason": why})
             continue
         pairs.append((pid, values[a], values[b]))
+        counts[pid] = {
+            c: sum(1 for t in per[pid][c] if not t["crashed"] and t["end_reason"] == "completed")
+            for c in (a, b)
+        }
+        if any(t.get("simulated") for c in (a, b) for t in per[pid][c]):
+            simulated.add(pid)
     out: dict[str, Any] = {
         "compare": [a, b],
         "difference": f"{a} - {b}",
@@ -418,14 +500,35 @@ def paired_stats(
         "include_pilots": include_pilots,
         "participants": [p for p, _, _ in pairs],
         "excluded": excluded,
+        "trials_per_participant": counts,
+        "simulated_participants": len(simulated),
+        "notes": [],
         "metrics": {},
     }
+    sizes = {n for c in counts.values() for n in c.values()}
+    if len(sizes) > 1:
+        spread = ", ".join(
+            f"{c}: {min(v[c] for v in counts.values())}-{max(v[c] for v in counts.values())}"
+            for c in (a, b)
+        )
+        out["notes"].append(
+            f"trials per participant are unequal ({spread}): the paired tests weight each"
+            " participant's mean equally, however many trials it averages; the mixed model"
+            " takes every trial"
+        )
+    power_note = None
+    if simulated:
+        power_note = (
+            f"the participants were simulated ({len(simulated)} of {len(pairs)}): d_z and the n"
+            " for 80 % power describe the simulated participant model, not people"
+        )
     for m in metrics:
         va = np.array([x[m] for _, x, _ in pairs], float)
         vb = np.array([y[m] for _, _, y in pairs], float)
         keep = np.isfinite(va) & np.isfinite(vb)
         res = paired_test(va[keep], vb[keep])
         res["label"] = METRICS.get(m, m)
+        res["power_note"] = power_note
         res["values"] = {
             p: [float(x[m]), float(y[m])] for (p, x, y), k in zip(pairs, keep, strict=True) if k
         }
@@ -461,6 +564,10 @@ def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
             title += f"; {a} - {b} = {res['mean_difference']:.3g} [{lo:.3g}, {hi:.3g}]"
         if res["t_test_p"] is not None:
             title += f"\npaired t p = {res['t_test_p']:.3g}, d_z = {res['cohens_dz']:.2f}"
+        mm = res.get("mixed_model") or {}
+        if mm.get("fitted") and mm["condition"]["p"] is not None:
+            c = mm["condition"]
+            title += f"\nmixed model: {c['effect']:.3g}, p = {c['p']:.3g}"
         ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Conditions paired by participant", fontsize=10)
@@ -518,12 +625,33 @@ def summarize_study(
             print(f"warning: skipped {why}", file=sys.stderr)
     if not rows:
         raise StudySummaryError(f"{folder}: no session log of a study trial")
-    names = {r["condition"] for r in rows}
-    if compare is not None:
-        unknown = [c for c in compare if c not in names]
-        if unknown:
-            raise StudySummaryError(f"no condition {unknown} in {folder}; found {sorted(names)}")
-    st = paired_stats(rows, compare=compare, include_pilots=include_pilots)
+    note = why_no_comparison(rows, compare)
+    if note is None:
+        measured = [r for r in rows if not r["practice"]]
+        st = paired_stats(
+            rows, compare=compare or default_pair(measured), include_pilots=include_pilots
+        )
+        from hitl_app.study.mixed import mixed_model
+
+        for m, res in st["metrics"].items():
+            res["mixed_model"] = mixed_model(
+                rows, m, compare=tuple(st["compare"]), include_pilots=include_pilots
+            )
+        if len(st["participants"]) < 2:
+            st["note"] = (
+                f"{len(st['participants'])} participant(s) with completed trials of both"
+                " conditions so far: the paired tests need two"
+            )
+    else:  # a study in progress: what is there, no comparison
+        st = {
+            "compare": None,
+            "note": note,
+            "include_pilots": include_pilots,
+            "participants": [],
+            "excluded": [],
+            "metrics": {},
+        }
+    st["conditions"] = condition_table(rows)
     st["study"] = rows[0]["study"]
     st["logs"] = len(rows)
     st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
@@ -533,13 +661,29 @@ def summarize_study(
     (folder / "trials.csv").write_text(trials_csv(rows))
     (folder / "stats.json").write_text(json.dumps(st, indent=2, allow_nan=False))
     summary.files = [folder / "trials.csv", folder / "stats.json"]
-    if figure:
+    if figure and st["compare"] is not None:
         summary.files.append(comparison_figure(st, folder / "comparison.png"))
     return summary
 
 
 def format_stats(st: dict[str, Any]) -> str:
     """The statistics as a few lines of text."""
+    if st["compare"] is None:
+        lines = [
+            f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
+            f" {len(st.get('crashed_logs', []))} crashed, {len(st.get('damaged_logs', []))}"
+            " damaged"
+        ]
+        for name, c in st.get("conditions", {}).items():
+            means = ", ".join(
+                f"{METRICS.get(m, m)} {v:.4g}" for m, v in c["mean"].items() if v is not None
+            )
+            lines.append(
+                f"  {name}: {c['trials']} measured trial(s), {c['completed']} completed,"
+                f" {len(c['participants'])} participant(s)" + (f"; mean {means}" if means else "")
+            )
+        lines.append(f"note: {st['note']}")
+        return "\n".join(lines)
     a, b = st["compare"]
     lines = [
         f"{st.get('study', '')}: {st.get('logs', 0)} trial logs,"
@@ -563,9 +707,33 @@ def format_stats(st: dict[str, Any]) -> str:
         if r["wilcoxon_p"] is not None:
             text += f"; Wilcoxon W = {r['wilcoxon_W']:.3g}, p = {r['wilcoxon_p']:.3g}"
         lines.append(text)
+        mm = r.get("mixed_model")
+        if mm and mm.get("fitted"):
+            c, per = mm["condition"], mm["period"]
+            text = (
+                f"    mixed model ({mm['n_trials']} trials, {mm['n_participants']} participants):"
+                f" condition {c['difference']} = {c['effect']:.4g}"
+                f" (95 % CI [{c['ci95'][0]:.4g}, {c['ci95'][1]:.4g}], p = {c['p']:.3g})"
+            )
+            if per is not None:
+                text += (
+                    f"; period {per['effect']:+.4g} per block"
+                    f" ([{per['ci95'][0]:.4g}, {per['ci95'][1]:.4g}], p = {per['p']:.3g})"
+                )
+            text += "; converged" if mm["converged"] else "; NOT converged"
+            lines.append(text)
+            lines.extend(f"      note: {n}" for n in mm["notes"])
+        elif mm:
+            lines.append(f"    mixed model: not fitted ({'; '.join(mm['notes'])})")
         if r["n_for_80pct_power"] is not None:
             lines.append(
                 f"    power: n = {r['n_for_80pct_power']} participants for 80 % power at"
                 f" alpha 0.05 (two-sided paired t-test, d_z = {r['cohens_dz']:.3g})"
             )
+            if r.get("power_note"):
+                lines.append(f"      ({r['power_note']})")
+    for n in st.get("notes", []):
+        lines.append(f"note: {n}")
+    if st.get("note"):
+        lines.append(f"note: {st['note']}")
     return "\n".join(lines)
