@@ -414,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
 
 # --------------------------------------------------------------------------- serve (hitl_app.gui)
 def cmd_serve(args) -> int:
-    from hitl_app.gui.app import ServeOptions, serve
+    from hitl_app.serve.app import ServeOptions, serve
 
     cfg = _load(args) if (args.config or args.set) else None
     opts = ServeOptions(

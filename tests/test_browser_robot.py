@@ -26,10 +26,10 @@ import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.bench import CHROMIUM_ARGS
-from hitl_app.gui.experimenter import SessionSettings
+from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.logfile import read_session
+from hitl_app.study.runner import SessionSettings
 
 CHROMIUM = Path("/usr/bin/chromium")
 SCREENS = Path(__file__).parent / "artifacts" / "screens"
@@ -135,8 +135,10 @@ def settings(device: str, duration: float) -> SessionSettings:
 def start(app, page, device: str, duration: float, *, shots: dict | None = None) -> None:
     """Start a session as the experimenter does; press Start on the instructions if shown."""
     app.call(lambda: app.start(settings(device, duration)))
-    wait_for(lambda: app._on_ready is not None or app.busy, what="the session or instructions")
-    if app._on_ready is not None:
+    wait_for(
+        lambda: app.conductor.on_ready is not None or app.busy, what="the session or instructions"
+    )
+    if app.conductor.on_ready is not None:
         button = page.locator("#s-button")
         button.wait_for(state="visible", timeout=10_000)
         if shots is not None:
@@ -144,7 +146,7 @@ def start(app, page, device: str, duration: float, *, shots: dict | None = None)
             assert "target" in page.locator("#s-text").inner_text()  # what to track
         button.click()
     if shots is not None:
-        wait_for(lambda: app.phase == "countdown", what="the countdown")
+        wait_for(lambda: app.conductor.state.phase == "countdown", what="the countdown")
         page.locator("#s-big").wait_for(state="visible", timeout=10_000)
         shots["countdown"] = page.screenshot(path=str(SCREENS / "countdown.png"))
     wait_for(

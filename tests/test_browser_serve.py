@@ -21,12 +21,11 @@ import pytest
 from study_fixtures import TINY_STUDY
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.bench import CHROMIUM_ARGS
-from hitl_app.gui.experimenter import SessionSettings
-from hitl_app.gui.study import FILE_CHOICE
+from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.logfile import read_session
 from hitl_app.study.logscan import scan_log
+from hitl_app.study.runner import FILE_CHOICE, SessionSettings
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = CHROMIUM_ARGS  # the launch flags that work here (REFERENCE.md), shared with the bench
@@ -97,8 +96,8 @@ def wait_for(cond, timeout=15.0, what="condition"):
     if _APP:
         a = _APP[0]
         snap = a.session.snapshot if a.session is not None else None
-        state = f"; phase {a.phase}, snapshot {snap}, presence {a.presence.describe()}"
-        state += f", notes {list(a.notes)}"
+        state = f"; phase {a.conductor.state.phase}, snapshot {snap}, presence {a.presence.describe()}"
+        state += f", notes {list(a.conductor.state.notes)}"
     raise AssertionError(f"timed out after {timeout} s waiting for {what}{state}")
 
 
@@ -322,7 +321,7 @@ def test_malformed_message_closes_only_that_socket(app, browser):
         assert code == 1008
         time.sleep(0.2)
         assert app.presence.socket.participant == first  # the page's own socket lives on
-        assert any("malformed message: not valid JSON" in n for n in app.notes)
+        assert any("malformed message: not valid JSON" in n for n in app.conductor.state.notes)
         assert page.evaluate("fetch('/healthz').then(r => r.status)") == 200
     finally:
         ctx.close()
@@ -416,35 +415,37 @@ def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_pa
         page.goto(app.urls["console"], timeout=15_000)
         page.get_by_role("tab", name="Study").click(timeout=30_000)
         page.get_by_role("button", name="Assign / resume", exact=True).click()
-        wait_for(lambda: app.runner is not None, what="the assignment")
-        plan = app.runner.plan
+        wait_for(lambda: app.steps.runner is not None, what="the assignment")
+        plan = app.steps.runner.plan
         assert plan.participant == "P001" and plan.pilot and not plan.resumed
         page.get_by_text("Condition order").first.wait_for(timeout=5_000)
         page.get_by_role("button", name="Start next step", exact=True).click()
         # the practice runs and completes, then the first trial starts by itself
         wait_for(lambda: app.participant.label.content == "**Practice**", what="the practice")
         wait_for(
-            lambda: app.step is not None and app.step.number == 2 and app.active
+            lambda: app.steps.step is not None and app.steps.step.number == 2 and app.active
             and app.session.snapshot.k >= 10,
             what="the first trial",
         )  # fmt: skip
         assert app.participant.label.content == "**Trial 1 of 2**"
         page.get_by_role("button", name="Abort step", exact=True).click()
-        wait_for(lambda: not app.busy and app.step is None, what="the abort")
+        wait_for(lambda: not app.busy and app.steps.step is None, what="the abort")
         time.sleep(1.5)  # no auto-advance after an abort
         assert not app.busy
         before = {p.name: p.read_bytes() for p in folder.glob("*.mcap")}
         assert len(before) == 2
         # resume: the same participant id (filled in by the console) redoes the aborted trial
         page.get_by_role("button", name="Assign / resume", exact=True).click()
-        wait_for(lambda: app.runner.plan is not plan, what="the resume")
-        assert app.runner.plan.resumed and app.runner.plan.order == plan.order
+        wait_for(lambda: app.steps.runner.plan is not plan, what="the resume")
+        assert app.steps.runner.plan.resumed and app.steps.runner.plan.order == plan.order
         page.get_by_role("button", name="Start next step", exact=True).click()
-        wait_for(lambda: app.phase == "break", what="the break", timeout=20)
+        wait_for(lambda: app.conductor.state.phase == "break", what="the break", timeout=20)
         wait_for(lambda: (app.participant._screen or ("",))[0] == "Break", what="the break screen")
         assert app.participant.label.content == "**Break**"
         wait_for(
-            lambda: app.runner.next_step() is None and not app.busy, what="the end", timeout=30
+            lambda: app.steps.runner.next_step() is None and not app.busy,
+            what="the end",
+            timeout=30,
         )
         page.get_by_text("The participant's study is complete").first.wait_for(timeout=5_000)
         page.screenshot(path=str(ARTIFACTS / "console_study.png"))

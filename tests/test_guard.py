@@ -19,8 +19,8 @@ import websockets
 from websockets.datastructures import Headers
 from websockets.http11 import Request
 
-from hitl_app.gui.app import ServeApp, ServeOptions, exposure_warnings
 from hitl_app.gui.guard import Guard, allowed_hosts, is_local
+from hitl_app.serve.app import ServeApp, ServeOptions, exposure_warnings
 
 PROTO = [f"viser-v{viser.__version__}"]
 
@@ -257,7 +257,7 @@ def test_two_serves_on_one_sessions_folder_warn(tmp_path):
     assert first.shared_folder is None
     assert second.shared_folder and "another hitl-app serve" in second.shared_folder
     assert str(os.getpid()) in second.shared_folder
-    assert any("another hitl-app serve" in n for n in second.notes)
+    assert any("another hitl-app serve" in n for n in second.conductor.state.notes)
     first._folder_lock.close()  # the first one ends: the next one is alone
     third = ServeApp(ServeOptions(sessions_dir=tmp_path, port=0, console_port=0, page_port=0))
     assert third.shared_folder is None

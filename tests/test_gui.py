@@ -15,14 +15,14 @@ from study_fixtures import TINY_STUDY
 
 from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
-from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
 from hitl_app.gui.guard import Guard
 from hitl_app.gui.presence import Presence
-from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
+from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.study.logscan import scan_log
+from hitl_app.study.runner import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
 from hitl_app.study.simulate import run_step
 
 
@@ -337,7 +337,7 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
 
 
 def test_console_shows_any_browser_value_without_failing():
-    from hitl_app.gui.app import _shown
+    from hitl_app.serve.display import shown as _shown
 
     assert [_shown(v) for v in (0.25, -1, 10**400, float("nan"), True, "x", None, [1])] == [
         "+0.25", "-1.00", "bad", "bad", "bad", "bad", "bad", "bad",

@@ -1,6 +1,6 @@
 """``hitl-app bench --only gui``: the live loop with everything on, measured.
 
-A :class:`~hitl_app.gui.app.ServeApp` runs in the bench's process (free ports on 127.0.0.1)
+A :class:`~hitl_app.serve.app.ServeApp` runs in the bench's process (free ports on 127.0.0.1)
 with a headless Chromium on the participant's wrapper page, whose fake gamepad (an init
 script in place of ``navigator.getGamepads``) streams a changing axis over the websocket, and
 a second page on the console with the live plots open; the session logs as usual. Over 60 s
@@ -189,9 +189,9 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
         from playwright.sync_api import sync_playwright
     except ImportError:
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
-    from hitl_app.gui.app import ServeApp, ServeOptions
-    from hitl_app.gui.experimenter import SessionSettings
+    from hitl_app.serve.app import ServeApp, ServeOptions
     from hitl_app.session.logfile import read_session
+    from hitl_app.study.runner import SessionSettings
 
     presses = 10 if quick else 25
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
@@ -275,9 +275,9 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
     if not Path(CHROMIUM).exists():
         raise HitlError(f"bench gui needs {CHROMIUM} (apt-get install chromium)")
-    from hitl_app.gui.app import ServeApp, ServeOptions
-    from hitl_app.gui.experimenter import SessionSettings
+    from hitl_app.serve.app import ServeApp, ServeOptions
     from hitl_app.session.logfile import read_session
+    from hitl_app.study.runner import SessionSettings
 
     duration = 20.0 if quick else 60.0
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])

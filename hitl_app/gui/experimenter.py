@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -37,9 +36,9 @@ import numpy as np
 import viser
 
 from hitl_app.config import preset_names
-from hitl_app.gui.study import FILE_CHOICE, StudyRequest
 from hitl_app.session.runtime import Snapshot
 from hitl_app.study.config import study_names
+from hitl_app.study.runner import FILE_CHOICE, SessionSettings, StudyRequest
 
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
 
@@ -50,31 +49,6 @@ PLOT_WINDOW_S = 30.0
 MAX_DURATION_S = 4 * 3600.0
 MAX_TRIALS = 1000
 _COLOURS = ("#4c9be8", "#e8834c", "#5ac86e", "#c85ab4", "#e8d44c", "#8c8c8c")
-
-
-@dataclass(frozen=True)
-class SessionSettings:
-    """What the experimenter chose for the next session."""
-
-    participant: str
-    study: str
-    preset: str
-    scenario: str
-    condition: str
-    duration_s: float | None
-    device: str
-    simulated: bool
-    block: str  # "practice" or "trial"
-    trial: int
-    trials: int
-
-    @property
-    def label(self) -> str:
-        return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
-
-    @property
-    def session_id(self) -> str:
-        return "practice" if self.block == "practice" else f"trial{self.trial}"
 
 
 class ConsoleActions(Protocol):

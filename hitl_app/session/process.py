@@ -62,7 +62,14 @@ from hitl_app.session.hub import InputHub
 from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
 from hitl_app.sim.track import build_track
 
-__all__ = ["InputStatus", "LocalSession", "RemoteSession", "SessionProcess", "build_session"]
+__all__ = [
+    "InProcessHost",
+    "InputStatus",
+    "LocalSession",
+    "RemoteSession",
+    "SessionProcess",
+    "build_session",
+]
 
 GONE = "stopped: the server process is gone"
 _SNAPSHOT_BYTES = 1 << 16
@@ -208,6 +215,14 @@ class LocalSession(_Served):
         finally:
             self.snapshot = dataclasses.replace(self.live.snapshot)
             self._new_snapshot.set()
+
+
+class InProcessHost:
+    """Opens :class:`LocalSession` s, as :meth:`SessionProcess.open` opens remote ones
+    (``serve --in-process``: the benchmark's baseline, debugging)."""
+
+    def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> LocalSession:
+        return LocalSession(config, person=person, **kwargs)
 
 
 class RemoteSession(_Served):

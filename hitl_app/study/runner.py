@@ -1,4 +1,4 @@
-"""The console's study runner: one participant's plan, step by step (no viser, no event loop).
+"""The study runner: one participant's plan, step by step (no viser, no event loop).
 
 The console's Study tab collects intent (the study, the participant id, pilot, simulated
 participant, auto-advance). The app asks a :class:`StudyRunner` for the next pending step and
@@ -33,7 +33,14 @@ from hitl_app.study.protocol import (
     study_folder,
 )
 
-__all__ = ["FILE_CHOICE", "StudyRequest", "StudyRunner", "format_left", "resolve_study"]
+__all__ = [
+    "FILE_CHOICE",
+    "SessionSettings",
+    "StudyRequest",
+    "StudyRunner",
+    "format_left",
+    "resolve_study",
+]
 
 FILE_CHOICE = "(study file below)"
 
@@ -57,6 +64,32 @@ def format_left(seconds: float) -> str:
     """``m:ss`` of the time left, rounded up."""
     s = max(0, math.ceil(seconds - 1e-9))
     return f"{s // 60}:{s % 60:02d}"
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """What the experimenter chose for the next ad-hoc session (the console's Session tab),
+    or what a study step's session is shown as."""
+
+    participant: str
+    study: str
+    preset: str
+    scenario: str
+    condition: str
+    duration_s: float | None
+    device: str
+    simulated: bool
+    block: str  # "practice" or "trial"
+    trial: int
+    trials: int
+
+    @property
+    def label(self) -> str:
+        return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
+
+    @property
+    def session_id(self) -> str:
+        return "practice" if self.block == "practice" else f"trial{self.trial}"
 
 
 @dataclass(frozen=True)

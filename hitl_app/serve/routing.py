@@ -1,0 +1,139 @@
+"""Where the participant's pages' messages go: through the presence gate to the session.
+
+:class:`Router` takes the viser view's connects and disconnects and the side server's
+socket events (gamepad, keys, slider, visibility, the instructions' Start), on the app's
+loop. Input from the participant's socket goes straight to the session (stamped with its
+arrival); a watcher's is ignored (one note). It keeps each socket's last values for the
+console's device test, and tells the pages the running session's device.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Coroutine
+from typing import Any
+
+from hitl_app.serve.conductor import Conductor
+from hitl_app.serve.state import ServeState
+
+__all__ = ["Router"]
+
+
+class Router:
+    """The pages' events to the conductor and the session (every method on the loop but
+    :meth:`page_send`).
+
+    Parameters
+    ----------
+    conductor : Conductor
+    presence : hitl_app.gui.presence.Presence
+    ui : callable (fn, *args)
+        Queue a viser call for the display thread.
+    post : callable (fn)
+        Run ``fn`` on the loop, from any thread.
+    spawn : callable (coroutine)
+        Run a coroutine as a task on the loop.
+    """
+
+    def __init__(
+        self,
+        conductor: Conductor,
+        presence,
+        *,
+        ui: Callable[..., None],
+        post: Callable[[Callable[[], None]], None],
+        spawn: Callable[[Coroutine], None],
+    ) -> None:
+        self.c, self.presence = conductor, presence
+        self.ui, self.post, self.spawn = ui, post, spawn
+        self.sockets: dict[int, dict[str, Any]] = {}  # connection -> device-test state
+        self._ignored: set[tuple[str, int]] = set()
+        self.side = None  # the SideServer and the ParticipantView, once they are up
+        self.participant = None
+        conductor.watchers.append(self._changed)
+
+    def _changed(self, old: ServeState, new: ServeState) -> None:
+        if new.device != old.device and self.side is not None:
+            self.spawn(self.side.send_all({"type": "device", "device": new.device}))
+
+    def page_send(self, msg: dict) -> None:
+        """The participant view's message to the wrapper pages (any thread)."""
+        if self.side is not None:
+            self.post(lambda: self.spawn(self.side.send_all(msg)))
+
+    # ------------------------------------------------------------------ viser clients
+    def view_connect(self, client, token_role: str | None) -> None:
+        was = self.presence.view.participant
+        role = self.presence.view_connect(client.client_id, claim=token_role == "participant")
+        self.ui(self.participant.add_client, client, role)
+        self.c.note(f"participant view: browser {client.client_id} connected as {role}")
+        if role == "participant" and was is not None:
+            self.c.note(
+                f"participant view: browser {was} only watches now (a newer page with the link)"
+            )
+        if role == "participant":
+            self.c.participant_connected()
+
+    def view_disconnect(self, client) -> None:
+        role = self.presence.view_disconnect(client.client_id)
+        self.ui(self.participant.remove_client, client.client_id)
+        if role is not None:
+            self.c.note(f"participant view: browser {client.client_id} ({role}) disconnected")
+
+    # ------------------------------------------------------------------ side server
+    def socket_connect(self, cid: int, token_role: str) -> str:
+        role = self.presence.socket_connect(cid, claim=token_role == "participant")
+        self.spawn(self.side.send(cid, {"type": "device", "device": self.c.state.device}))
+        self.spawn(self.side.send(cid, self.participant.page_state()))
+        self.sockets[cid] = {"role": role, "t": time.perf_counter()}
+        self.c.note(f"wrapper page: socket {cid} connected as {role}")
+        return role
+
+    def socket_disconnect(self, cid: int) -> None:
+        info = self.sockets.pop(cid, {})
+        self.presence.socket_disconnect(cid)
+        self.c.note(f"wrapper page: socket {cid} ({info.get('role', '?')}) disconnected")
+
+    def socket_message(self, cid: int, msg: dict, t_rx: float) -> None:
+        info = self.sockets.setdefault(cid, {"role": "?"})
+        kind = msg["type"]
+        info["t"] = t_rx
+        if kind == "visibility":
+            self.presence.visibility(cid, msg["hidden"])
+            info["hidden"] = msg["hidden"]
+            return
+        if kind == "hello":
+            info["page"] = str(msg.get("page", ""))[:32]
+            return
+        if kind == "ready":
+            if self.presence.is_participant_socket(cid):
+                self.c.page_ready()
+            return
+        if kind == "gamepad":
+            axes = msg.get("axes", [])
+            info.update(pad=str(msg.get("id", ""))[:40], axes=axes, buttons=msg.get("buttons"))
+            value, device = (axes[0] if axes else None), "gamepad"
+        elif kind == "slider":
+            value, device = msg.get("value"), "slider"
+            info["slider"] = value
+        else:  # keys
+            value, device = msg.get("value"), "keyboard"
+            info["keys"] = value
+        if self.presence.is_participant_socket(cid):
+            s = self.c.session
+            if s is not None and s.person:
+                s.push(value, device, t_rx)
+        elif ("socket", cid) not in self._ignored:
+            self._ignored.add(("socket", cid))
+            self.c.note(f"{device} input from watcher socket {cid} ignored")
+
+    def socket_flood(self, cid: int, dropped: int, received: int) -> None:
+        role = "participant" if self.presence.is_participant_socket(cid) else "watcher"
+        self.c.note(
+            f"wrapper page: socket {cid} ({role}) sent {received} messages in a second:"
+            f" {dropped} dropped unread (the latest kept)",
+            level="warning",
+        )
+
+    def socket_malformed(self, cid: int, why: str) -> None:
+        self.c.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")

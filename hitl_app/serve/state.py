@@ -1,0 +1,74 @@
+"""What ``hitl-app serve`` shows: one frozen :class:`ServeState`, replaced whole on each change.
+
+The conductor (:mod:`hitl_app.serve.conductor`) and the study steps decide; they write a new
+state with :func:`dataclasses.replace`. The display thread (:mod:`hitl_app.serve.display`)
+reads the latest one, compares it with the one it drew last and draws what changed, as the
+session loop publishes its :class:`~hitl_app.session.runtime.Snapshot`. Nothing here imports
+viser or the widgets.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Any
+
+from hitl_app.study.runner import SessionSettings
+
+__all__ = ["Phase", "Said", "Screen", "ServeState", "WAITING_SCREEN"]
+
+
+class Phase(enum.StrEnum):
+    """Where the participant is in the day: nothing running, a trial's countdown, a trial, its
+    end screen, or a break (the console's Break screen or a study break)."""
+
+    IDLE = "idle"
+    COUNTDOWN = "countdown"
+    RUNNING = "running"
+    ENDED = "ended"
+    BREAK = "break"
+
+
+# a participant screen: (kind, detail, text) as ParticipantView.show_screen takes them; None
+# shows the scene (no screen over it)
+Screen = tuple[str, str, str | None]
+WAITING_SCREEN: Screen = ("waiting", "", None)
+
+
+@dataclass(frozen=True)
+class Said:
+    """A line for the console. ``n`` counts the lines said, so that the same words said twice
+    are two changes (the live status overwrites the line meanwhile)."""
+
+    text: str
+    n: int
+
+
+@dataclass(frozen=True)
+class ServeState:
+    """Everything the pages and the console show that the conductor decides.
+
+    ``label`` None is the participant view's waiting text. ``session`` is the session whose
+    snapshots are drawn (a new one: the history is cleared and its track drawn); ``ended``
+    counts the sessions ended (the recorded-sessions list is read again). ``away_paused``:
+    the running session was paused because the participant is away (its screen says so).
+    """
+
+    phase: Phase = Phase.IDLE
+    screen: Screen | None = None
+    label: str | None = None
+    device: str = "none"
+    away_paused: bool = False
+    session: Any = None
+    settings: SessionSettings | None = None
+    ended: int = 0
+    console: Said | None = None
+    study: Said | None = None
+    plan: str | None = None
+    study_participant: str | None = None
+    notes: tuple[str, ...] = ()
+
+    @property
+    def active(self) -> bool:
+        """A session is counting down or running."""
+        return self.phase in (Phase.COUNTDOWN, Phase.RUNNING)
