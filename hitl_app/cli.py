@@ -261,13 +261,16 @@ def cmd_recover(args) -> int:
 
 
 def _register_session_commands(sub) -> None:
-    p = sub.add_parser("simulate", help="the paper's study headless: adaptive, fixed, oracle")
+    from hitl_app.config import CONTROLLER_MODES
+
+    modes = ", ".join(CONTROLLER_MODES)
+    p = sub.add_parser("simulate", help=f"the paper's study headless: {modes}")
     p.add_argument("--scenario", default="paper", help="scenario preset (default: paper)")
     p.add_argument("--config", type=Path, help="a config file instead of a preset")
     p.add_argument("--out", type=Path, help="output folder (default: a new one under sessions/)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, help="seed (default: the preset's)")
-    p.add_argument("--modes", help="comma-separated subset of adaptive,fixed,oracle")
+    p.add_argument("--modes", help=f"comma-separated subset of {','.join(CONTROLLER_MODES)}")
     _add_model_arg(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -439,6 +442,8 @@ def cmd_serve(args) -> int:
 
 
 def _register_serve(sub) -> None:
+    from hitl_app.config import PERSON_DEVICES, PERSON_MODES
+
     p = sub.add_parser("serve", help="the study: participant view, experimenter console, gamepad")
     _add_config_args(p)
     p.add_argument("--host", default="127.0.0.1", help="address of the participant's pages")
@@ -460,8 +465,8 @@ def _register_serve(sub) -> None:
             " SESSIONS/<study id>/); anything else: the study id of ad-hoc sessions' logs"
         ),
     )
-    p.add_argument("--condition", choices=["adaptive", "fixed"], help="controller mode")
-    p.add_argument("--device", choices=["slider", "gamepad", "keyboard"], help="input device")
+    p.add_argument("--condition", choices=PERSON_MODES, help="controller mode")
+    p.add_argument("--device", choices=PERSON_DEVICES, help="input device")
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument(
         "--manual", action="store_true", help="start sessions from the console only (no autostart)"

@@ -14,7 +14,7 @@ import json
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -23,6 +23,22 @@ from hitl_app.errors import ConfigError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
+
+# --------------------------------------------------------------------------- the vocabularies
+#: How the automation's gain is found (``controller.mode``, a study condition's ``mode``).
+ControllerMode = Literal["adaptive", "fixed", "oracle"]
+CONTROLLER_MODES: tuple[str, ...] = get_args(ControllerMode)
+#: Modes that design with the participant's true cost: only a simulated participant has one.
+NEEDS_TRUE_COST: frozenset[str] = frozenset({"oracle"})
+#: The modes a person can be served in (``serve --condition``, the console's dropdown).
+PERSON_MODES: tuple[str, ...] = tuple(m for m in CONTROLLER_MODES if m not in NEEDS_TRUE_COST)
+
+#: Where the participant's input comes from (``input.device``).
+InputDevice = Literal["slider", "gamepad", "keyboard", "simulated"]
+INPUT_DEVICES: tuple[str, ...] = get_args(InputDevice)
+SIMULATED_DEVICE = "simulated"  # the simulated participant, no person
+#: The devices a person steers with (``serve --device``, the console, the input hub).
+PERSON_DEVICES: tuple[str, ...] = tuple(d for d in INPUT_DEVICES if d != SIMULATED_DEVICE)
 
 
 class StrictModel(BaseModel):
@@ -178,7 +194,7 @@ class HumanConfig(StrictModel):
 class ControllerConfig(StrictModel):
     """The adaptive shared controller: estimate -> identify -> design -> stability guard."""
 
-    mode: Literal["adaptive", "fixed", "oracle"] = Field(
+    mode: ControllerMode = Field(
         default="adaptive",
         description=(
             "adaptive: estimate and re-design online; fixed: the offline design for the"
@@ -384,7 +400,7 @@ class ScenarioConfig(StrictModel):
 class InputConfig(StrictModel):
     """How a device's reading becomes u_h: dead zone, scaling, clamping, staleness."""
 
-    device: Literal["slider", "gamepad", "keyboard", "simulated"] = Field(
+    device: InputDevice = Field(
         default="slider", description="the participant's input device"
     )
     dead_zone: NonNegFloat = Field(

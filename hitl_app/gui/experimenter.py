@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 import viser
 
-from hitl_app.config import preset_names
+from hitl_app.config import PERSON_DEVICES, PERSON_MODES, preset_names
 from hitl_app.session.runtime import Snapshot
 from hitl_app.study.config import study_names
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings, StudyRequest
@@ -200,7 +200,7 @@ class ExperimenterConsole:
             self.preset = gui.add_dropdown("Preset", names, initial_value=preset)
             self.scenario = gui.add_dropdown("Scenario", names, initial_value=preset)
             self.condition = gui.add_dropdown(
-                "Condition", ("adaptive", "fixed"), initial_value=defaults.get("mode", "adaptive")
+                "Condition", PERSON_MODES, initial_value=defaults.get("mode", "adaptive")
             )
             self.duration = gui.add_number(
                 "Duration (s)",
@@ -211,7 +211,7 @@ class ExperimenterConsole:
             )
             self.device = gui.add_dropdown(
                 "Input device",
-                ("slider", "gamepad", "keyboard"),
+                PERSON_DEVICES,
                 initial_value=defaults.get("device", "slider"),
             )
             self.who = gui.add_dropdown(

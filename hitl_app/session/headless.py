@@ -13,13 +13,13 @@ import sys
 import time
 from pathlib import Path
 
-from hitl_app.config import SessionConfig
+from hitl_app.config import CONTROLLER_MODES, SessionConfig
 from hitl_app.session.log import SessionLogWriter, free_path
 from hitl_app.session.recorder import SessionRecorder
 from hitl_app.sim.simulate import TickRecord, run_headless, summarize
 from hitl_app.sim.track import build_track
 
-MODES = ("adaptive", "fixed", "oracle")
+MODES = CONTROLLER_MODES
 
 
 class Progress:

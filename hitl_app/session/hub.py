@@ -50,13 +50,13 @@ from typing import Any
 
 import numpy as np
 
-from hitl_app.config import InputConfig
+from hitl_app.config import PERSON_DEVICES, InputConfig
 from hitl_app.session.inputs import InputSample, LatestValueInput
 from hitl_app.sim.devices import key_direction, keyboard_ramp
 
 __all__ = ["DEVICES", "GAMEPAD_STALE_S", "U_H_PER_RIGHT", "InputHub"]
 
-DEVICES = ("slider", "gamepad", "keyboard")
+DEVICES = PERSON_DEVICES
 #: u_h per unit of a device's "right": the one sign between a person's device and the model
 #: (module docstring). Right on the device is right on the screen.
 U_H_PER_RIGHT = -1.0

@@ -19,12 +19,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hitl_app.config import apply_overrides, load_preset, with_participant_model
+from hitl_app.config import (
+    CONTROLLER_MODES,
+    apply_overrides,
+    load_preset,
+    with_participant_model,
+)
 from hitl_app.sim.simulate import change_time, incurred_global_cost, run_headless, summarize
 
 __all__ = ["CELLS", "Cell", "CellResult", "format_table", "run_cell", "summarize_cells"]
 
-MODES = ("fixed", "adaptive", "oracle")
+MODES = CONTROLLER_MODES
 
 
 @dataclass(frozen=True)

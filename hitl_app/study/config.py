@@ -49,6 +49,7 @@ from hitl_app.config import (
     MAX_RATE_HZ,
     MIN_RATE_HZ,
     ControllerConfig,
+    ControllerMode,
     CostChange,
     GameConfig,
     HumanConfig,
@@ -94,7 +95,7 @@ class Condition(_ConditionBase):  # type: ignore[misc, valid-type]
         pattern=r"^$|" + SAFE_ID,
         description="condition name, part of the log file names ([A-Za-z0-9_-]); default: mode",
     )
-    mode: Literal["adaptive", "fixed", "oracle"] = Field(
+    mode: ControllerMode = Field(
         default="adaptive", description=ControllerConfig.model_fields["mode"].description
     )
 
