@@ -143,6 +143,7 @@ def cmd_simulate(args) -> int:
 
 # --------------------------------------------------------------------------- run
 def cmd_run(args) -> int:
+    from hitl_app.session.log import SessionIds
     from hitl_app.session.runtime import LiveSession, run_live
 
     cfg = _load(args)
@@ -155,10 +156,7 @@ def cmd_run(args) -> int:
         cfg,
         source="sim",
         sessions_dir=args.sessions,
-        study=args.study,
-        participant=args.participant_id,
-        session=args.session,
-        condition=args.condition,
+        ids=SessionIds(args.study, args.participant_id, args.session, args.condition),
         duration_s=args.duration,
         on_tick=(lambda snap: print(f"tick {snap.k}", flush=True)) if args.heartbeat else None,
     )

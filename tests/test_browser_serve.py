@@ -96,7 +96,8 @@ def wait_for(cond, timeout=15.0, what="condition"):
     if _APP:
         a = _APP[0]
         snap = a.session.snapshot if a.session is not None else None
-        state = f"; phase {a.conductor.state.phase}, snapshot {snap}, presence {a.presence.describe()}"
+        state = f"; phase {a.conductor.state.phase}, snapshot {snap}"
+        state += f", presence {a.presence.describe()}"
         state += f", notes {list(a.conductor.state.notes)}"
     raise AssertionError(f"timed out after {timeout} s waiting for {what}{state}")
 

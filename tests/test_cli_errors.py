@@ -132,7 +132,7 @@ def test_one_line_and_exit_2(files, outcomes, args, words):
 def test_a_log_whose_non_finite_u_h_was_dropped_replays(tmp_path, files):
     """The writer drops a non-finite field and names it in ``nonfinite``: replay goes on
     around that tick (it names it missing) instead of a KeyError."""
-    from hitl_app.session.log import SessionLogWriter
+    from hitl_app.session.log import SessionIds, SessionLogWriter
     from hitl_app.session.logfile import read_session
     from hitl_app.session.replay import replay_session
 
@@ -141,10 +141,7 @@ def test_a_log_whose_non_finite_u_h_was_dropped_replays(tmp_path, files):
     path = tmp_path / "dropped.mcap"
     with SessionLogWriter(
         path,
-        study=meta["study"],
-        participant=meta["participant"],
-        session=meta["session"],
-        condition=meta["condition"],
+        ids=SessionIds(meta["study"], meta["participant"], meta["session"], meta["condition"]),
         config=src.config,
         seed=int(meta["seed"]),
         fsync=False,

@@ -284,7 +284,7 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     practice, first, brk, second = plan.steps
     cfg, args = r.session_args(practice)
     meta = args["extra_metadata"]
-    assert args["sessions_dir"] == root / "tiny" and args["session"] == "01"
+    assert args["sessions_dir"] == root / "tiny" and args["ids"].session == "01"
     assert meta["condition_order"] == ",".join(plan.order) and meta["order_row"] == "0"
     assert meta["practice"] == "true" and meta["pilot"] == "true" and meta["label"] == "Practice"
     assert cfg.scenario.duration_s == 2.0 and cfg.live.countdown_s == 0
@@ -293,7 +293,13 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     # the practice completes; the first trial is aborted by the experimenter
     run_step(plan, practice, r.folder)
     cfg, args = r.session_args(first)
-    with SessionLogWriter.create(config=cfg, fsync=False, **args) as w:
+    with SessionLogWriter.create(
+        args["sessions_dir"],
+        args["ids"],
+        config=cfg,
+        extra_metadata=args["extra_metadata"],
+        fsync=False,
+    ) as w:
         w.log("/plant/state", 0.0, {"tick": 0, "x": [0.0, 0.0, 0.0], "s": 0.0})
         aborted = w.path
         w.close(reason="aborted by the experimenter")

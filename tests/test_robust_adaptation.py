@@ -11,6 +11,7 @@ import pytest
 
 from hitl_app.bench import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
+from hitl_app.session.log import SessionIds
 from hitl_app.sim.controller import ADAPTATION_CODES
 from hitl_app.sim.robustness import CELLS, run_cell
 from hitl_app.sim.simulate import run_headless, summarize
@@ -90,7 +91,7 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
         ["input.device=\"keyboard\"", 'human.schedule=[{"t_s": 20.0, "Q_h": [0.5, 0.2, 0.2]}]'],
     )
     session = LiveSession(
-        cfg, source="sim", sessions_dir=tmp_path, study="t", participant="K01", session=1,
+        cfg, source="sim", sessions_dir=tmp_path, ids=SessionIds("t", "K01", 1),
         duration_s=40.0, clock=FakeClock(),
     )  # fmt: skip
     result = asyncio.run(session.run())

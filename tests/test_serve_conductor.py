@@ -68,10 +68,7 @@ class FakeSession:
         self._fail: Exception | None = None
         self.log = SessionLogWriter.create(
             kwargs["sessions_dir"],
-            study=kwargs["study"],
-            participant=kwargs["participant"],
-            session=kwargs["session"],
-            condition=kwargs["condition"],
+            kwargs["ids"],
             config=config,
             extra_metadata=kwargs.get("extra_metadata"),
             fsync=False,
@@ -116,7 +113,7 @@ class FakeSession:
         self._ended.set()
 
     async def run(self) -> SessionResult:
-        self.calls.append(("run", self.kwargs["session"]))
+        self.calls.append(("run", self.kwargs["ids"].session))
         if self._reason == "completed":
             self._state("running")
             self._ended = asyncio.Event()
@@ -136,7 +133,8 @@ class FakeHost:
     def open(self, config, *, person: bool, **kwargs) -> FakeSession:
         s = FakeSession(self, config, person, kwargs)
         self.opened.append(s)
-        self.calls.append(("open", kwargs["participant"], kwargs["session"], person))
+        ids = kwargs["ids"]
+        self.calls.append(("open", ids.participant, ids.session, person))
         return s
 
 
@@ -302,7 +300,7 @@ def test_an_abort_mid_study_is_redone_on_resume(tmp_path):
         assert "resumed" in c.state.study.text and "Trial 1 of 2" in c.state.study.text
         steps.next()
         redo = await running(c, 3, host)
-        assert redo.kwargs["session"] == host.opened[1].kwargs["session"] == "02"
+        assert redo.kwargs["ids"].session == host.opened[1].kwargs["ids"].session == "02"
         assert redo.path != host.opened[1].path  # a new file: the aborted log is kept
         opens = [h[1:3] for h in host.calls if h[0] == "open"]
         assert opens == [("P001", "01"), ("P001", "02"), ("P001", "02")]
@@ -318,7 +316,7 @@ def test_auto_advance_goes_on_only_after_a_completed_step(tmp_path):
         steps.next(auto=True)
         (await running(c, 1, host)).finish()
         second = await running(c, 2, host)  # the next step started by itself
-        assert second.kwargs["session"] == "02"
+        assert second.kwargs["ids"].session == "02"
         steps.abort()
         await idle(c)
         await asyncio.sleep(0.05)

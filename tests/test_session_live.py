@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.session.inputs import LatestValueInput
+from hitl_app.session.log import SessionIds
 from hitl_app.session.logfile import read_session, recover_session
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.replay import replay_session
@@ -36,8 +37,7 @@ def run_session(cfg, tmp_path, *, source="sim", clock=None, duration=12.0, **kw)
         cfg,
         source=source,
         sessions_dir=tmp_path,
-        participant="P07",
-        session=2,
+        ids=SessionIds(participant="P07", session=2),
         duration_s=duration,
         clock=clock or FakeClock(),
         **kw,

@@ -23,6 +23,7 @@ from hitl_app.session.log import (
     CONFIG_ATTACHMENT,
     EVENTS_TOPIC,
     LAYOUT_VERSION,
+    SessionIds,
     SessionLogError,
     SessionLogWriter,
     channel_schema,
@@ -66,7 +67,9 @@ def tick_messages(k: int, rng: np.random.Generator) -> dict[str, dict]:
 
 
 def writer(path: Path, **kwargs) -> SessionLogWriter:
-    return SessionLogWriter(path, **IDS, config=CONFIG, seed=7, fsync=False, **kwargs)
+    return SessionLogWriter(
+        path, ids=SessionIds(**IDS), config=CONFIG, seed=7, fsync=False, **kwargs
+    )
 
 
 # --------------------------------------------------------------------------- round trip
@@ -213,17 +216,18 @@ def test_every_schema_field_has_one_type_and_a_unit() -> None:
 
 # --------------------------------------------------------------------------- file names
 def test_an_existing_file_is_never_overwritten(tmp_path: Path) -> None:
-    first = session_log_path(tmp_path, **IDS)
+    first = session_log_path(tmp_path, SessionIds(**IDS))
     assert first.name == "pilot_P01_3_adaptive.mcap"
     first.write_bytes(b"precious data")
     with pytest.raises(FileExistsError):
         writer(first)
     assert first.read_bytes() == b"precious data"
 
-    second = session_log_path(tmp_path, **IDS)
+    second = session_log_path(tmp_path, SessionIds(**IDS))
     assert second.name == "pilot_P01_3_adaptive-2.mcap"
     logs = [
-        SessionLogWriter.create(tmp_path, **IDS, config=CONFIG, fsync=False) for _ in range(2)
+        SessionLogWriter.create(tmp_path, SessionIds(**IDS), config=CONFIG, fsync=False)
+        for _ in range(2)
     ]
     for log in logs:
         log.close()
@@ -231,19 +235,19 @@ def test_an_existing_file_is_never_overwritten(tmp_path: Path) -> None:
     assert first.read_bytes() == b"precious data"
 
     odd = session_log_path(
-        tmp_path / "new", study="my study", participant="../../etc/P 1", session=1,
-        condition="ä/b",
+        tmp_path / "new",
+        SessionIds(study="my study", participant="../../etc/P 1", session=1, condition="ä/b"),
     )
     assert odd.parent == tmp_path / "new"
     assert re.fullmatch(r"my-study-[0-9a-f]{6}_etc-P-1-[0-9a-f]{6}_1_b-[0-9a-f]{6}\.mcap", odd.name)
     # ids that differ only in punctuation keep distinct names; a safe id stays as it is
     stems = {
-        session_log_path(tmp_path, study="s", participant=p, session=1, condition="c").name
+        session_log_path(tmp_path, SessionIds("s", p, 1, "c")).name
         for p in ("P 01", "P.01", "P-01", "P/01")
     }
     assert len(stems) == 4 and "s_P-01_1_c.mcap" in stems
     with pytest.raises(SessionLogError, match="participant"):
-        session_log_path(tmp_path, study="s", participant="///", session=1, condition="c")
+        session_log_path(tmp_path, SessionIds("s", "///", 1, "c"))
 
 
 # --------------------------------------------------------------------------- crash safety
@@ -251,10 +255,10 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from hitl_app.session.log import SessionLogWriter
+    from hitl_app.session.log import SessionIds, SessionLogWriter
 
-    log = SessionLogWriter(sys.argv[1], study="pilot", participant="P01", session=3,
-                           condition="adaptive", config=sys.argv[2], seed=7)
+    ids = SessionIds(study="pilot", participant="P01", session=3, condition="adaptive")
+    log = SessionLogWriter(sys.argv[1], ids=ids, config=sys.argv[2], seed=7)
     rng = np.random.default_rng(1)
     start = time.monotonic()
     k = 0

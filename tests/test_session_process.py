@@ -22,6 +22,7 @@ import pytest
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
+from hitl_app.session.log import SessionIds
 from hitl_app.session.logfile import read_session
 from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
 from hitl_app.session.replay import replay_session
@@ -29,6 +30,11 @@ from hitl_app.session.replay import replay_session
 
 def person_cfg(device="slider"):
     return apply_overrides(load_preset("paper"), [f'input.device="{device}"'])
+
+
+def who(participant: str) -> SessionIds:
+    """The ids of a test session: its participant id."""
+    return SessionIds(participant=participant)
 
 
 @pytest.fixture
@@ -48,7 +54,7 @@ def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
         return LocalSession(person_cfg(), person=True, **kw)
 
     async def main():
-        s = open_session(sessions_dir=tmp_path, participant="C01")
+        s = open_session(sessions_dir=tmp_path, ids=who("C01"))
         assert s.path.parent == tmp_path and s.path.exists()
         run = asyncio.create_task(s.run())
         values = [0.1 * (i % 7) - 0.3 for i in range(30)] + [float("nan"), "oops"]
@@ -104,8 +110,8 @@ def test_sessions_follow_one_another_and_a_bad_folder_is_one_line(host, tmp_path
 
     async def two():
         out = []
-        for who in ("C02", "C03"):
-            s = host.open(cfg, person=False, sessions_dir=tmp_path, participant=who,
+        for pid in ("C02", "C03"):
+            s = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who(pid),
                           duration_s=1.0)  # fmt: skip
             out.append(await s.run())
         return out
@@ -116,17 +122,17 @@ def test_sessions_follow_one_another_and_a_bad_folder_is_one_line(host, tmp_path
     )  # fmt: skip
     assert first.path != second.path
     # a session opened and never run still gets its log finished, with the reason
-    unrun = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0x")
-    host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0y")
+    unrun = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C0x"))
+    host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C0y"))
     end = read_session(unrun.path).end
     assert end["reason"] == "not started: the server opened another session"
     assert end["ticks"] == "0"
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
     with pytest.raises(HitlError) as err:
-        host.open(cfg, person=False, sessions_dir=blocker / "sub", participant="C04")
+        host.open(cfg, person=False, sessions_dir=blocker / "sub", ids=who("C04"))
     assert "\n" not in str(err.value) and "a-file" in str(err.value)
-    last = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0z")
+    last = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C0z"))
     host.close()  # the server quits before running it: its log is finished all the same
     assert read_session(last.path).end["reason"] == "stopped"
 
@@ -135,7 +141,7 @@ def test_sigterm_to_the_child_ends_the_session_cleanly_and_the_next_open_restart
     cfg = load_preset("paper")
 
     async def main():
-        s = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C05")
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C05"))
         run = asyncio.create_task(s.run())
         while s.snapshot.k < 10:
             await asyncio.sleep(0.02)
@@ -151,7 +157,7 @@ def test_sigterm_to_the_child_ends_the_session_cleanly_and_the_next_open_restart
             break
         time.sleep(0.05)
     assert not host.alive()
-    s2 = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C06", duration_s=0.4)
+    s2 = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C06"), duration_s=0.4)
     assert host.pid != old
     assert asyncio.run(s2.run()).ticks == 10
 
@@ -160,13 +166,15 @@ SERVER = textwrap.dedent(
     """
     import asyncio, sys
     from hitl_app.config import load_preset
+    from hitl_app.session.log import SessionIds
     from hitl_app.session.process import SessionProcess
+    who = lambda pid: SessionIds(participant=pid)  # noqa: E731
 
     host = SessionProcess()
 
     async def main():
         s = host.open(load_preset("paper"), person=False, sessions_dir=sys.argv[1],
-                      participant="C07")
+                      ids=who("C07"))
         run = asyncio.create_task(s.run())
         while s.snapshot.k < 25:
             await asyncio.sleep(0.02)
@@ -205,7 +213,8 @@ def test_a_killed_server_still_gets_its_session_log_finished(tmp_path):
 
 def test_a_killed_session_process_fails_the_run_in_one_line_and_the_log_recovers(host, tmp_path):
     async def main():
-        s = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, participant="C08")
+        cfg = load_preset("paper")
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C08"))
         run = asyncio.create_task(s.run())
         while s.snapshot.k < 50:  # two seconds in: the log has flushed at least once
             await asyncio.sleep(0.02)
@@ -218,7 +227,7 @@ def test_a_killed_session_process_fails_the_run_in_one_line_and_the_log_recovers
     assert why == "error: the session process died (exit code -9)"
     data = read_session(s.path)  # no end record, but readable: at most a second is lost
     assert data.crashed and len(data.arrays("/timing")["tick"]) >= 50 - 25
-    s2 = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, participant="C09",
+    s2 = host.open(load_preset("paper"), person=False, sessions_dir=tmp_path, ids=who("C09"),
                    duration_s=0.4)  # fmt: skip
     assert asyncio.run(s2.run()).reason == "completed"  # a fresh child took over
 
@@ -250,16 +259,16 @@ def test_stop_before_run_close_while_running_and_one_session_at_a_time(host, tmp
     cfg = load_preset("paper")
 
     async def main():
-        early = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C10")
+        early = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C10"))
         early.stop("aborted in the countdown")
         assert early.reason == "aborted in the countdown"  # at once, before the child says so
         r = await early.run()
-        s = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C11")
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C11"))
         run = asyncio.create_task(s.run())
         while s.snapshot.k < 10:
             await asyncio.sleep(0.02)
         with pytest.raises(HitlError, match="a session is running"):
-            host.open(cfg, person=False, sessions_dir=tmp_path, participant="C12")
+            host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C12"))
         await asyncio.to_thread(host.close)  # the server quits mid-session
         return r, s, await run
 
@@ -274,7 +283,7 @@ def test_a_cancelled_run_stops_the_session_in_the_child(host, tmp_path):
     cfg = load_preset("paper")
 
     async def main():
-        s = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C13")
+        s = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C13"))
         with pytest.raises(TimeoutError):
             await asyncio.wait_for(s.run(), 0.5)
         return s
@@ -287,12 +296,12 @@ def test_a_cancelled_run_stops_the_session_in_the_child(host, tmp_path):
         time.sleep(0.05)
     assert end["reason"] == "stopped: the server cancelled the session"
     assert int(end["ticks"]) < 25
-    s2 = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C14", duration_s=0.4)
+    s2 = host.open(cfg, person=False, sessions_dir=tmp_path, ids=who("C14"), duration_s=0.4)
     assert asyncio.run(s2.run()).ticks == 10  # the host still works, on a new event loop
 
 
 def test_a_hung_child_never_blocks_the_server(host, tmp_path):
-    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C15")
+    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, ids=who("C15"))
     os.kill(host.pid, signal.SIGSTOP)  # it stops reading its commands
     try:
         t0 = time.monotonic()
@@ -311,7 +320,7 @@ def test_a_hung_child_never_blocks_the_server(host, tmp_path):
 def test_a_pause_at_once_after_run_and_a_resume_after_stop_are_as_in_process(host, tmp_path):
     # the app pauses right after run() when the participant is away at the start
     async def main():
-        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C16")
+        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, ids=who("C16"))
         run = asyncio.create_task(s.run())
         await asyncio.sleep(0)
         s.pause("participant away: page closed")
@@ -334,7 +343,7 @@ def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
         deep = [deep]
 
     async def main():
-        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C17")
+        s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, ids=who("C17"))
         run = asyncio.create_task(s.run())
         s.push(deep, "slider")
         s.push(10**400, "slider")  # an int too big for a float
@@ -353,7 +362,7 @@ def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
 
 
 def test_commands_are_never_dropped_even_when_input_is(host, tmp_path):
-    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, participant="C18")
+    s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, ids=who("C18"))
 
     async def main():
         run = asyncio.create_task(s.run())

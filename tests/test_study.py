@@ -217,7 +217,8 @@ def test_latin_squares():
 
 def _write_log(folder: Path, plan, step, *, complete: bool = True) -> Path:
     cfg = plan.session_config(step, simulated=True)
-    with SessionLogWriter.create(folder, config=cfg, fsync=False, **plan.log_ids(step)) as w:
+    ids, meta = plan.log_ids(step), plan.metadata(step)
+    with SessionLogWriter.create(folder, ids, config=cfg, fsync=False, extra_metadata=meta) as w:
         for k in range(3):
             w.log("/plant/state", k * 0.04, {"tick": k, "x": [0.1, 0.0, 0.0], "s": 0.0})
         path = w.path

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.serve.state import WAITING_SCREEN, Phase, Said, ServeState
+from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings
 
@@ -57,7 +58,16 @@ class Session(Protocol):
 class SessionHost(Protocol):
     """Creates sessions (blocking: the conductor calls it off the loop)."""
 
-    def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> Session: ...
+    def open(
+        self,
+        config: SessionConfig,
+        *,
+        person: bool,
+        ids: SessionIds,
+        sessions_dir: str | Path,
+        duration_s: float | None = None,
+        extra_metadata: dict | None = None,
+    ) -> Session: ...
 
 
 class PresenceLike(Protocol):
@@ -243,10 +253,7 @@ class Conductor:
             lambda err: self.update(console=self.said(f"Cannot start: {err}")),
             cfg,
             person=not st.simulated,
-            study=st.study,
-            participant=st.participant,
-            session=st.session_id,
-            condition=st.condition,
+            ids=SessionIds(st.study, st.participant, st.session_id, st.condition),
             sessions_dir=self.sessions_dir,
             duration_s=st.duration_s,
             extra_metadata=meta,

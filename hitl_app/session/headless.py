@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from hitl_app.config import CONTROLLER_MODES, SessionConfig
-from hitl_app.session.log import SessionLogWriter, free_path
+from hitl_app.session.log import SessionIds, SessionLogWriter, free_path
 from hitl_app.session.recorder import SessionRecorder
 from hitl_app.sim.simulate import TickRecord, run_headless, summarize
 from hitl_app.sim.track import build_track
@@ -67,10 +67,7 @@ def log_run(
     meta = {"participant_kind": "simulated", "headless": "true"} | (extra_metadata or {})
     writer = SessionLogWriter.create(
         sessions_dir,
-        study=study,
-        participant=participant,
-        session=session,
-        condition=condition or mode,
+        SessionIds(study, participant, session, condition or mode),
         config=cfg,
         seed=cfg.seed,
         extra_metadata={k: str(v) for k, v in meta.items()},

@@ -50,6 +50,7 @@ import re
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -352,9 +353,27 @@ def sanitize_id(value: object, *, name: str) -> str:
     return f"{text[: _MAX_ID - 7]}-{digest}"
 
 
-def session_log_path(
-    sessions_dir: str | Path, *, study: str, participant: str, session: str | int, condition: str
-) -> Path:
+@dataclass(frozen=True)
+class SessionIds:
+    """The ids that name one session's log: its file name and its ``hitl_app.session``
+    metadata. ``condition`` None: the session's controller mode (:meth:`with_condition`)."""
+
+    study: str = "adhoc"
+    participant: str = "P00"
+    session: str | int = 1
+    condition: str | None = None
+
+    def with_condition(self, default: str) -> SessionIds:
+        """These ids, with ``default`` as the condition if none is set."""
+        if self.condition:
+            return self
+        return SessionIds(self.study, self.participant, self.session, default)
+
+
+ADHOC_IDS = SessionIds()  # a session that names nothing: adhoc_P00_1_<its mode>
+
+
+def session_log_path(sessions_dir: str | Path, ids: SessionIds) -> Path:
     """The first free log path ``STUDY_PARTICIPANT_SESSION_CONDITION[-N].mcap``.
 
     Ids are sanitised with :func:`sanitize_id`. A name that exists gets the suffix ``-2``,
@@ -364,10 +383,10 @@ def session_log_path(
     stem = "_".join(
         sanitize_id(v, name=n)
         for n, v in (
-            ("study", study),
-            ("participant", participant),
-            ("session", session),
-            ("condition", condition),
+            ("study", ids.study),
+            ("participant", ids.participant),
+            ("session", ids.session),
+            ("condition", ids.condition or ""),
         )
     )
     return free_path(Path(sessions_dir), stem, ".mcap")
@@ -482,8 +501,9 @@ class SessionLogWriter:
     path
         The file to create; it must not exist (opened with mode ``"xb"``). Use
         :meth:`create` to build a safe, free name inside a sessions directory.
-    study, participant, session, condition
-        Ids written to the ``hitl_app.session`` metadata.
+    ids
+        The study, participant, session and condition written to the ``hitl_app.session``
+        metadata.
     config
         The full session config (pydantic model, JSON string or mapping), attached as
         ``config.json`` at open.
@@ -502,8 +522,8 @@ class SessionLogWriter:
 
     Examples
     --------
-    >>> with SessionLogWriter.create("sessions", study="s", participant="P01", session=1,
-    ...                              condition="adaptive", config={}) as log:  # doctest: +SKIP
+    >>> ids = SessionIds(study="s", participant="P01", session=1, condition="adaptive")
+    >>> with SessionLogWriter.create("sessions", ids, config={}) as log:  # doctest: +SKIP
     ...     log.log("/control", 0.04, {"u_h": 0.1, "u_a": -0.2})
     """
 
@@ -511,10 +531,7 @@ class SessionLogWriter:
         self,
         path: str | Path,
         *,
-        study: str,
-        participant: str,
-        session: str | int,
-        condition: str,
+        ids: SessionIds,
         config: Any,
         seed: int | None = None,
         channels: Mapping[str, Mapping[str, Any]] = CHANNELS,
@@ -551,10 +568,10 @@ class SessionLogWriter:
             )
             meta = {
                 "layout": LAYOUT_VERSION,
-                "study": str(study),
-                "participant": str(participant),
-                "session": str(session),
-                "condition": str(condition),
+                "study": str(ids.study),
+                "participant": str(ids.participant),
+                "session": str(ids.session),
+                "condition": str(ids.condition or ""),
                 "seed": "" if seed is None else str(seed),
                 "start_time": datetime.fromtimestamp(self._origin_ns / 1e9, UTC).isoformat(
                     timespec="milliseconds"
@@ -595,16 +612,7 @@ class SessionLogWriter:
         return self._thread.native_id
 
     @classmethod
-    def create(
-        cls,
-        sessions_dir: str | Path,
-        *,
-        study: str,
-        participant: str,
-        session: str | int,
-        condition: str,
-        **kwargs: Any,
-    ) -> SessionLogWriter:
+    def create(cls, sessions_dir: str | Path, ids: SessionIds, **kwargs: Any) -> SessionLogWriter:
         """A writer on a new file in ``sessions_dir`` named by :func:`session_log_path`.
 
         The directory is created if needed. If another process takes the name between the
@@ -613,11 +621,10 @@ class SessionLogWriter:
         """
         directory = Path(sessions_dir)
         directory.mkdir(parents=True, exist_ok=True)
-        ids = {"study": study, "participant": participant, "session": session}
         for _ in range(1000):
-            path = session_log_path(directory, condition=condition, **ids)
+            path = session_log_path(directory, ids)
             try:
-                return cls(path, condition=condition, **ids, **kwargs)
+                return cls(path, ids=ids, **kwargs)
             except FileExistsError:
                 continue
         raise SessionLogError(f"no free log name in {directory} for {path.name}")

@@ -59,6 +59,7 @@ import numpy as np
 from hitl_app.config import SessionConfig
 from hitl_app.errors import HitlError
 from hitl_app.session.hub import InputHub
+from hitl_app.session.log import ADHOC_IDS, SessionIds
 from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
 from hitl_app.sim.track import build_track
 
@@ -89,16 +90,29 @@ class InputStatus(NamedTuple):
 
 
 def build_session(
-    config: SessionConfig, *, person: bool, **kwargs: Any
+    config: SessionConfig,
+    *,
+    person: bool,
+    sessions_dir: str | Path,
+    ids: SessionIds = ADHOC_IDS,
+    duration_s: float | None = None,
+    extra_metadata: dict | None = None,
 ) -> tuple[LiveSession, InputHub | None]:
     """The LiveSession of a served session: a person's input through an
     :class:`~hitl_app.session.hub.InputHub` (``person``) or the simulated participant; the
-    input's settings go into the log's metadata. ``kwargs``: LiveSession's but ``source``."""
+    input's settings go into the log's metadata. The rest as :class:`LiveSession` takes it."""
     hub = InputHub(config.input, dt=config.dt) if person else None
-    meta = dict(kwargs.pop("extra_metadata", None) or {})
-    meta["input"] = json.dumps(hub.describe() if hub is not None else {"kind": "simulated"})
+    meta = dict(extra_metadata or {})
+    meta["input"] = json.dumps(
+        hub.describe() if hub is not None else {"kind": "simulated"}
+    )
     session = LiveSession(
-        config, source=hub if hub is not None else "sim", extra_metadata=meta, **kwargs
+        config,
+        source=hub if hub is not None else "sim",
+        sessions_dir=sessions_dir,
+        ids=ids,
+        duration_s=duration_s,
+        extra_metadata=meta,
     )
     return session, hub
 
@@ -109,7 +123,11 @@ def _input_status(hub: InputHub | None) -> tuple[InputStatus, float | None] | No
     if hub is None or hub.last_sample is None:
         return None
     smp = hub.last_sample
-    raw = smp.raw if isinstance(smp.raw, int | float) or smp.raw is None else repr(smp.raw)[:20]
+    raw = (
+        smp.raw
+        if isinstance(smp.raw, int | float) or smp.raw is None
+        else repr(smp.raw)[:20]
+    )
     c = hub.mailbox.counts()
     status = InputStatus(
         smp.device, raw, smp.u_h, smp.age_s, tuple(sorted(smp.flags)),
@@ -157,9 +175,25 @@ class _Served:
 class LocalSession(_Served):
     """A served session in this process (see the module docstring)."""
 
-    def __init__(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        config: SessionConfig,
+        *,
+        person: bool,
+        sessions_dir: str | Path,
+        ids: SessionIds = ADHOC_IDS,
+        duration_s: float | None = None,
+        extra_metadata: dict | None = None,
+    ) -> None:
         super().__init__()
-        self.live, self.hub = build_session(config, person=person, **kwargs)
+        self.live, self.hub = build_session(
+            config,
+            person=person,
+            ids=ids,
+            sessions_dir=sessions_dir,
+            duration_s=duration_s,
+            extra_metadata=extra_metadata,
+        )
         self.config, self.person = config, person
         self.path, self.track, self.duration_s = (
             self.live.path,
@@ -189,11 +223,15 @@ class LocalSession(_Served):
 
     def pause(self, why: str) -> None:
         self.live.pause(why)
-        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
+        self.snapshot = dataclasses.replace(
+            self.snapshot, state=self.live.snapshot.state
+        )
 
     def resume(self, why: str) -> None:
         self.live.resume(why)
-        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
+        self.snapshot = dataclasses.replace(
+            self.snapshot, state=self.live.snapshot.state
+        )
 
     def stop(self, reason: str) -> None:
         self.live.stop(reason)
@@ -203,7 +241,11 @@ class LocalSession(_Served):
 
     def latency_ms(self, last: int | None = None) -> np.ndarray:
         """Input arrival-to-tick latencies so far (or the ``last`` ones), ms."""
-        return _recent(self.hub.latency_s, last) * 1e3 if self.hub is not None else np.zeros(0)
+        return (
+            _recent(self.hub.latency_s, last) * 1e3
+            if self.hub is not None
+            else np.zeros(0)
+        )
 
     @property
     def dropped_inputs(self) -> int:
@@ -221,8 +263,9 @@ class InProcessHost:
     """Opens :class:`LocalSession` s, as :meth:`SessionProcess.open` opens remote ones
     (``serve --in-process``: the benchmark's baseline, debugging)."""
 
-    def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> LocalSession:
-        return LocalSession(config, person=person, **kwargs)
+    def open(self, config: SessionConfig, **kwargs: Any) -> LocalSession:
+        """A :class:`LocalSession` (the arguments as :meth:`SessionProcess.open` takes them)."""
+        return LocalSession(config, **kwargs)
 
 
 class RemoteSession(_Served):
@@ -240,7 +283,9 @@ class RemoteSession(_Served):
         self.config, self.person = config, person
         self.path = Path(info["path"])
         self.duration_s = float(info["duration_s"])
-        self.track = build_track(config.scenario, config.seed)  # deterministic: the child's
+        self.track = build_track(
+            config.scenario, config.seed
+        )  # deterministic: the child's
         self.reason = "completed"
         self._state = "created"
         self._latency: deque[float] = deque(maxlen=100_000)
@@ -261,7 +306,9 @@ class RemoteSession(_Served):
         a plain number goes on as a short placeholder the child counts as invalid, so no
         browser message can be too deep or too big to send."""
         t = time.perf_counter() if t_received is None else float(t_received)
-        self._link.send(("push", self.serial, _plain_value(value), str(device)[:32], t), push=True)
+        self._link.send(
+            ("push", self.serial, _plain_value(value), str(device)[:32], t), push=True
+        )
 
     def set_away(self, away: bool) -> None:
         self._link.send(("away", self.serial, bool(away)))
@@ -382,7 +429,9 @@ class _Link:
     input, the app's loop) ever blocks on a child that stopped reading; when the outbox is
     full, messages are dropped and counted."""
 
-    def __init__(self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket) -> None:
+    def __init__(
+        self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket
+    ) -> None:
         self.proc, self.conn, self.snaps = proc, conn, snaps
         self.replies: queue.Queue = queue.Queue()  # ready, opened, open_failed, died
         self.outbox: queue.Queue = queue.Queue()
@@ -390,7 +439,9 @@ class _Link:
         self.closed = False
         self.dropped = 0
         self.current: RemoteSession | None = None
-        self.writer = threading.Thread(target=self._write, name="hitl-commands", daemon=True)
+        self.writer = threading.Thread(
+            target=self._write, name="hitl-commands", daemon=True
+        )
         self.writer.start()
         for target, name in (
             (self._read_results, "hitl-results"),
@@ -411,7 +462,9 @@ class _Link:
         """Close the channels (the threads end with them)."""
         self.closed = True
         self.outbox.put(None)
-        self.writer.join(1.0)  # a writer stuck on a hung child is unblocked by the close
+        self.writer.join(
+            1.0
+        )  # a writer stuck on a hung child is unblocked by the close
         for c in (self.conn, self.snaps):
             try:
                 c.close()
@@ -427,7 +480,9 @@ class _Link:
                 continue
             try:
                 self.conn.send_bytes(data)
-            except Exception:  # the child is gone (_read_results reports it), or we closed
+            except (
+                Exception
+            ):  # the child is gone (_read_results reports it), or we closed
                 return
 
     def _read_results(self) -> None:
@@ -482,7 +537,9 @@ class SessionProcess:
     that died is started again by the next :meth:`open`. :meth:`close` ends it.
     """
 
-    def __init__(self, *, start_timeout_s: float = 60.0, open_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self, *, start_timeout_s: float = 60.0, open_timeout_s: float = 10.0
+    ) -> None:
         self.start_timeout_s = start_timeout_s
         self.open_timeout_s = open_timeout_s
         self._link: _Link | None = None
@@ -510,7 +567,9 @@ class SessionProcess:
         child_snaps.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         fds = (child_conn.fileno(), child_snaps.fileno())
         env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # import what we import
+        env["PYTHONPATH"] = os.pathsep.join(
+            p for p in sys.path if p
+        )  # import what we import
         try:
             proc = subprocess.Popen(
                 [sys.executable, "-c", f"{_CHILD_ENTRY}({fds[0]}, {fds[1]})"],
@@ -549,12 +608,29 @@ class SessionProcess:
             )
         link.ready = True
 
-    def open(self, config: SessionConfig, *, person: bool, **kwargs: Any) -> RemoteSession:
+    def open(
+        self,
+        config: SessionConfig,
+        *,
+        person: bool,
+        sessions_dir: str | Path,
+        ids: SessionIds = ADHOC_IDS,
+        duration_s: float | None = None,
+        extra_metadata: dict | None = None,
+    ) -> RemoteSession:
         """Create a session in the child (log file and all); HitlError with the child's
-        one-line reason if it cannot. ``kwargs``: LiveSession's but ``source`` and ``clock``."""
+        one-line reason if it cannot. The arguments as :func:`build_session` takes them."""
+        kwargs = {
+            "ids": ids,
+            "sessions_dir": sessions_dir,
+            "duration_s": duration_s,
+            "extra_metadata": extra_metadata,
+        }
         cur = self._link.current if self._link is not None else None
         if cur is not None and cur.running and cur.reason != "completed":
-            cur._over.wait(self.open_timeout_s)  # stopped, finishing its log: wait for it
+            cur._over.wait(
+                self.open_timeout_s
+            )  # stopped, finishing its log: wait for it
         if cur is not None and cur.running:
             raise HitlError("a session is running in the session process")
         self.wait_ready()
@@ -608,7 +684,9 @@ _CHILD_ENTRY = "from hitl_app.session.process import child_main; child_main"
 
 def child_main(conn_fd: int, snaps_fd: int) -> None:
     """The session process: serve the server's commands until it quits or is gone."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops the session with a reason
+    signal.signal(
+        signal.SIGINT, signal.SIG_IGN
+    )  # the server stops the session with a reason
     conn = Connection(conn_fd)
     snaps = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM, fileno=snaps_fd)
     asyncio.run(_Child(conn, snaps).main())
@@ -683,7 +761,9 @@ class _Child:
             self.task = self.loop.create_task(self._run(s, serial))
         elif s.snapshot.state == "ended":
             return  # a command that crossed the end: nothing left to do
-        elif kind in ("pause", "resume") and s.snapshot.state == "created" and self.task:
+        elif (
+            kind in ("pause", "resume") and s.snapshot.state == "created" and self.task
+        ):
             self.loop.call_soon(self._command, msg)  # after the run's first step
         elif kind == "pause":
             s.pause(msg[2])
@@ -696,9 +776,13 @@ class _Child:
         elif kind == "event":
             s.event(msg[2], level=msg[3])
 
-    def _open(self, serial: int, config: SessionConfig, person: bool, kwargs: dict) -> None:
+    def _open(
+        self, serial: int, config: SessionConfig, person: bool, kwargs: dict
+    ) -> None:
         if self.task is not None and not self.task.done():
-            self._reply(("open_failed", serial, "a session is running in the session process"))
+            self._reply(
+                ("open_failed", serial, "a session is running in the session process")
+            )
             return
         if self.session is not None and self.task is None:  # opened, never run
             self.session.abandon("not started: the server opened another session")
@@ -706,7 +790,9 @@ class _Child:
             self.session = self.hub = None
         try:
             session, hub = build_session(config, person=person, **kwargs)
-        except Exception as err:  # a bad config or an unwritable folder: say it in one line
+        except (
+            Exception
+        ) as err:  # a bad config or an unwritable folder: say it in one line
             self._reply(("open_failed", serial, _one_line(err)))
             return
         self.session, self.hub, self.serial, self.task = session, hub, serial, None
@@ -714,7 +800,11 @@ class _Child:
             session.source = _DrainingInput(hub, self)
         session.on_tick = self._publish
         self._reply(
-            ("opened", serial, {"path": str(session.path), "duration_s": session.duration_s})
+            (
+                "opened",
+                serial,
+                {"path": str(session.path), "duration_s": session.duration_s},
+            )
         )
 
     def _quit(self, reason: str) -> None:
@@ -725,7 +815,9 @@ class _Child:
             s = self.session
             if s is not None and self.task is not None and not self.task.done():
                 s.stop(reason)
-            elif s is not None and self.task is None:  # opened, never run: finish its log
+            elif (
+                s is not None and self.task is None
+            ):  # opened, never run: finish its log
                 s.abandon(reason)
                 self._reply(("failed", self.serial, s.reason))
                 self.session = self.hub = None
@@ -737,7 +829,9 @@ class _Child:
         try:
             result = await s.run()
         except Exception as err:
-            self._reply(("failed", serial, _one_line(s.reason or f"error: {_one_line(err)}")))
+            self._reply(
+                ("failed", serial, _one_line(s.reason or f"error: {_one_line(err)}"))
+            )
         else:
             fields = _result_fields(result)
             hub = self.hub if serial == self.serial else None
@@ -748,7 +842,9 @@ class _Child:
     def _publish(self, snap: Snapshot) -> None:
         """Send the tick's snapshot; never waits (a full queue drops it)."""
         try:
-            self.snaps.send(pickle.dumps((self.serial, snap, _input_status(self.hub)), 5))
+            self.snaps.send(
+                pickle.dumps((self.serial, snap, _input_status(self.hub)), 5)
+            )
         except BlockingIOError:
             self.dropped += 1
         except OSError:

@@ -31,7 +31,7 @@ import numpy as np
 from hitl_app.config import SessionConfig
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
-from hitl_app.session.log import SessionLogWriter
+from hitl_app.session.log import ADHOC_IDS, SessionIds, SessionLogWriter
 from hitl_app.session.loop import Clock, FixedRateLoop, MonotonicClock
 from hitl_app.session.recorder import SessionRecorder
 from hitl_app.sim.controller import Adaptation, SharedController
@@ -136,7 +136,8 @@ class LiveSession:
     source : InputSource or ``"sim"``
         The participant's input; ``"sim"`` plugs in the simulated participant.
     sessions_dir : directory of the session logs
-    study, participant, session, condition : ids, in the file name and the metadata
+    ids : SessionIds
+        In the file name and the metadata; no condition: the controller mode.
     duration_s : float, optional; the scenario's duration by default
     clock : Clock, optional (a :class:`~hitl_app.session.loop.FakeClock` in tests)
     extra_metadata : more key-values for the log's metadata record
@@ -149,10 +150,7 @@ class LiveSession:
         *,
         source: InputSource | str,
         sessions_dir: str | Path,
-        study: str = "adhoc",
-        participant: str = "P00",
-        session: str | int = 1,
-        condition: str | None = None,
+        ids: SessionIds = ADHOC_IDS,
         duration_s: float | None = None,
         clock: Clock | None = None,
         extra_metadata: dict | None = None,
@@ -188,15 +186,12 @@ class LiveSession:
             )
         self.duration_s = float(duration_s or config.scenario.duration_s)
         self.total_ticks = int(round(self.duration_s / self.dt))
-        condition = condition or config.controller.mode
+        self.ids = ids.with_condition(config.controller.mode)
         meta = {"participant_kind": "simulated" if source == "sim" else "person"}
         meta |= {k: str(v) for k, v in (extra_metadata or {}).items()}
         self.writer = SessionLogWriter.create(
             sessions_dir,
-            study=study,
-            participant=participant,
-            session=session,
-            condition=condition,
+            self.ids,
             config=config,
             seed=config.seed,
             extra_metadata=meta,

@@ -15,7 +15,9 @@ Use::
             ...                                        # show a countdown of step.duration_s
         else:
             cfg = plan.session_config(step, simulated=False)
-            writer = SessionLogWriter.create(folder, config=cfg, **plan.log_ids(step))
+            writer = SessionLogWriter.create(
+                folder, plan.log_ids(step), config=cfg, extra_metadata=plan.metadata(step)
+            )
 
 Counterbalancing. The condition orders are the rows of a Latin square (:func:`latin_square`:
 cyclic, or Williams' design, balanced for first-order carry-over). A new participant gets the
@@ -39,7 +41,7 @@ from typing import Literal
 
 from hitl_app.config import ScenarioConfig, SessionConfig
 from hitl_app.errors import ConfigError, LogFormatError
-from hitl_app.session.log import TICK_TOPIC, sanitize_id
+from hitl_app.session.log import TICK_TOPIC, SessionIds, sanitize_id
 from hitl_app.session.logfile import describe_damage
 from hitl_app.study.config import StudyConfig, trial_config
 from hitl_app.study.logscan import LogScan, scan_log
@@ -250,15 +252,9 @@ class ParticipantPlan:
             "mode": self.study.condition(step.condition or "").mode,
         }
 
-    def log_ids(self, step: Step) -> dict:
-        """Keyword arguments of :meth:`SessionLogWriter.create` for the step (no config)."""
-        return {
-            "study": self.study.id,
-            "participant": self.participant,
-            "session": step.session,
-            "condition": step.condition,
-            "extra_metadata": self.metadata(step),
-        }
+    def log_ids(self, step: Step) -> SessionIds:
+        """The ids of the step's log (its metadata: :meth:`metadata`)."""
+        return SessionIds(self.study.id, self.participant, step.session, step.condition)
 
     def session_config(self, step: Step, *, simulated: bool = False) -> SessionConfig:
         """The step's session config (:func:`hitl_app.study.config.trial_config`)."""

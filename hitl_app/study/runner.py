@@ -168,12 +168,16 @@ class StudyRunner:
         return self._numbers
 
     def session_args(self, step: Step) -> tuple[SessionConfig, dict]:
-        """The step's session config and the ids of its log (:meth:`ParticipantPlan.log_ids`),
-        plus ``sessions_dir``: the keyword arguments of the LiveSession but ``source``."""
+        """The step's session config, and where and how its log is named: ``sessions_dir``,
+        ``ids`` (:meth:`ParticipantPlan.log_ids`) and ``extra_metadata``, as a session
+        host's ``open`` takes them."""
         cfg = self.plan.session_config(step, simulated=self.simulated)
-        ids = dict(self.plan.log_ids(step))
-        ids["extra_metadata"] = dict(ids["extra_metadata"], label=self.label(step))
-        return cfg, {"sessions_dir": self.folder, **ids}
+        meta = dict(self.plan.metadata(step), label=self.label(step))
+        return cfg, {
+            "sessions_dir": self.folder,
+            "ids": self.plan.log_ids(step),
+            "extra_metadata": meta,
+        }
 
     # ------------------------------------------------------------------ display
     def status(self, step: Step, *, _pending=None, _logs=None) -> str:

@@ -73,11 +73,11 @@ def run_step(plan: ParticipantPlan, step: Step, folder: Path) -> Path:
         cfg,
         cfg.controller.mode,
         folder,
-        study=ids["study"],
-        participant=ids["participant"],
-        session=ids["session"],
-        condition=ids["condition"],
-        extra_metadata=ids["extra_metadata"],
+        study=ids.study,
+        participant=ids.participant,
+        session=ids.session,
+        condition=ids.condition,
+        extra_metadata=plan.metadata(step),
     )
     return Path(path)
 
