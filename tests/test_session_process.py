@@ -26,6 +26,7 @@ from hitl_app.session.log import SessionIds
 from hitl_app.session.logfile import read_session
 from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
 from hitl_app.session.replay import replay_session
+from hitl_app.session.wire import Away, Push
 
 
 def person_cfg(device="slider"):
@@ -243,12 +244,12 @@ def test_a_value_that_arrived_before_the_tick_is_in_that_tick():
     child.hub, child.serial = InputHub(person_cfg().input), 7
     source = _DrainingInput(child.hub, child)
     assert source.read(0.0, None).u_h == 0.0  # nothing yet
-    server.send(("push", 7, 0.4, "slider", 0.0))
-    server.send(("push", 6, -0.9, "slider", 0.0))  # an older session's: ignored
-    server.send(("away", 7, False))
+    server.send(Push(7, 0.4, "slider", 0.0))
+    server.send(Push(6, -0.9, "slider", 0.0))  # an older session's: ignored
+    server.send(Away(7, False))
     assert source.read(0.01, None).u_h == U_H_PER_RIGHT * 0.4
-    server.send(("push", 7, 0.25, "slider", 0.02))
-    server.send(("away", 7, True))
+    server.send(Push(7, 0.25, "slider", 0.02))
+    server.send(Away(7, True))
     sample = source.read(0.03, None)
     assert sample.u_h == 0.0 and "away" in sample.flags and sample.raw == 0.25
     for c in (server, child_end, a, b):

@@ -22,6 +22,8 @@ writes its log. The server holds a :class:`RemoteSession` with what it needs:
 - **results** (child to server, the stream socket): the session's path once it is created,
   and at the end its :class:`~hitl_app.session.runtime.SessionResult` (or the error).
 
+Every message is a named tuple of :mod:`hitl_app.session.wire`.
+
 A participant's data does not depend on the server: the child runs in a session of its own
 (a terminal's Ctrl-C or hang-up reaches only the server, which stops the session with the
 reason), stops the session cleanly on SIGTERM, and when the server dies (its end of the
@@ -52,7 +54,7 @@ import traceback
 from collections import deque
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +63,27 @@ from hitl_app.errors import HitlError
 from hitl_app.session.hub import InputHub
 from hitl_app.session.log import ADHOC_IDS, SessionIds
 from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
+from hitl_app.session.wire import (
+    Away,
+    Command,
+    Died,
+    Ended,
+    Event,
+    Failed,
+    InputStatus,
+    Open,
+    Opened,
+    OpenFailed,
+    Pause,
+    Push,
+    Quit,
+    Ready,
+    Reply,
+    Resume,
+    Run,
+    Stop,
+    Tick,
+)
 from hitl_app.sim.track import build_track
 
 __all__ = [
@@ -74,19 +97,6 @@ __all__ = [
 
 GONE = "stopped: the server process is gone"
 _SNAPSHOT_BYTES = 1 << 16
-
-
-class InputStatus(NamedTuple):
-    """The participant's input at the latest tick, for the console."""
-
-    device: str
-    raw: object  # a number, or a short repr of what the browser sent
-    u_h: float
-    age_s: float | None
-    flags: tuple
-    accepted: int
-    invalid: int
-    nonfinite: int
 
 
 def build_session(
@@ -103,9 +113,7 @@ def build_session(
     input's settings go into the log's metadata. The rest as :class:`LiveSession` takes it."""
     hub = InputHub(config.input, dt=config.dt) if person else None
     meta = dict(extra_metadata or {})
-    meta["input"] = json.dumps(
-        hub.describe() if hub is not None else {"kind": "simulated"}
-    )
+    meta["input"] = json.dumps(hub.describe() if hub is not None else {"kind": "simulated"})
     session = LiveSession(
         config,
         source=hub if hub is not None else "sim",
@@ -123,11 +131,7 @@ def _input_status(hub: InputHub | None) -> tuple[InputStatus, float | None] | No
     if hub is None or hub.last_sample is None:
         return None
     smp = hub.last_sample
-    raw = (
-        smp.raw
-        if isinstance(smp.raw, int | float) or smp.raw is None
-        else repr(smp.raw)[:20]
-    )
+    raw = smp.raw if isinstance(smp.raw, int | float) or smp.raw is None else repr(smp.raw)[:20]
     c = hub.mailbox.counts()
     status = InputStatus(
         smp.device, raw, smp.u_h, smp.age_s, tuple(sorted(smp.flags)),
@@ -223,15 +227,11 @@ class LocalSession(_Served):
 
     def pause(self, why: str) -> None:
         self.live.pause(why)
-        self.snapshot = dataclasses.replace(
-            self.snapshot, state=self.live.snapshot.state
-        )
+        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
 
     def resume(self, why: str) -> None:
         self.live.resume(why)
-        self.snapshot = dataclasses.replace(
-            self.snapshot, state=self.live.snapshot.state
-        )
+        self.snapshot = dataclasses.replace(self.snapshot, state=self.live.snapshot.state)
 
     def stop(self, reason: str) -> None:
         self.live.stop(reason)
@@ -241,11 +241,7 @@ class LocalSession(_Served):
 
     def latency_ms(self, last: int | None = None) -> np.ndarray:
         """Input arrival-to-tick latencies so far (or the ``last`` ones), ms."""
-        return (
-            _recent(self.hub.latency_s, last) * 1e3
-            if self.hub is not None
-            else np.zeros(0)
-        )
+        return _recent(self.hub.latency_s, last) * 1e3 if self.hub is not None else np.zeros(0)
 
     @property
     def dropped_inputs(self) -> int:
@@ -276,20 +272,17 @@ class RemoteSession(_Served):
     snapshots: a pause is seen at once, never undone by a tick's snapshot still on its way,
     and never lost with a dropped datagram."""
 
-    def __init__(self, link: _Link, serial: int, config: SessionConfig, person: bool,
-                 info: dict) -> None:  # fmt: skip
+    def __init__(self, link: _Link, config: SessionConfig, person: bool, info: Opened) -> None:
         super().__init__()
-        self._link, self.serial = link, serial
+        self._link, self.serial = link, info.serial
         self.config, self.person = config, person
-        self.path = Path(info["path"])
-        self.duration_s = float(info["duration_s"])
-        self.track = build_track(
-            config.scenario, config.seed
-        )  # deterministic: the child's
+        self.path = Path(info.path)
+        self.duration_s = float(info.duration_s)
+        self.track = build_track(config.scenario, config.seed)  # deterministic: the child's
         self.reason = "completed"
         self._state = "created"
         self._latency: deque[float] = deque(maxlen=100_000)
-        self._outcome: tuple | None = None
+        self._outcome: Ended | Failed | None = None
         self._done: asyncio.Future | None = None
         self._aloop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
@@ -306,12 +299,10 @@ class RemoteSession(_Served):
         a plain number goes on as a short placeholder the child counts as invalid, so no
         browser message can be too deep or too big to send."""
         t = time.perf_counter() if t_received is None else float(t_received)
-        self._link.send(
-            ("push", self.serial, _plain_value(value), str(device)[:32], t), push=True
-        )
+        self._link.send(Push(self.serial, _plain_value(value), str(device)[:32], t), push=True)
 
     def set_away(self, away: bool) -> None:
-        self._link.send(("away", self.serial, bool(away)))
+        self._link.send(Away(self.serial, bool(away)))
 
     def _set_state(self, state: str) -> None:
         with self._lock:
@@ -323,17 +314,17 @@ class RemoteSession(_Served):
         """As LiveSession.pause: only while running, and not once a stop is asked."""
         if self._state == "running" and self.reason == "completed":
             self._set_state("paused")
-            self._link.send(("pause", self.serial, why))
+            self._link.send(Pause(self.serial, why))
 
     def resume(self, why: str) -> None:
         if self._state == "paused" and self.reason == "completed":
             self._set_state("running")
-            self._link.send(("resume", self.serial, why))
+            self._link.send(Resume(self.serial, why))
 
     def stop(self, reason: str) -> None:
         if self.reason == "completed":
             self.reason = reason
-        self._link.send(("stop", self.serial, reason))
+        self._link.send(Stop(self.serial, reason))
 
     @property
     def dropped_inputs(self) -> int:
@@ -341,7 +332,7 @@ class RemoteSession(_Served):
         return self._link.dropped
 
     def event(self, message: str, *, level: str = "info") -> None:
-        self._link.send(("event", self.serial, message, level))
+        self._link.send(Event(self.serial, message, level))
 
     def latency_ms(self, last: int | None = None) -> np.ndarray:
         """Input arrival-to-tick latencies so far (all once the session ended; or the
@@ -356,26 +347,26 @@ class RemoteSession(_Served):
             self._done = self._aloop.create_future()
             outcome = self._outcome
         if outcome is None:
-            self._link.send(("run", self.serial))
+            self._link.send(Run(self.serial))
             self._set_state("running")  # as LiveSession.run does before its first tick
         else:
             self._done.set_result(outcome)
         try:
-            kind, payload = await self._done
+            outcome = await self._done
         except asyncio.CancelledError:
             self.stop("stopped: the server cancelled the session")
             raise
         self._set_state("ended")
-        if kind == "ended":
-            fields = dict(payload)
+        if isinstance(outcome, Ended):
+            fields = dict(outcome.fields)
             lat = fields.pop("input_latency_s")
             self._latency = deque(lat, maxlen=max(len(lat), 1))
             fields["path"] = Path(fields["path"])
             result = SessionResult(**fields)
             self.reason = result.reason
             return result
-        self.reason = payload
-        raise HitlError(payload)
+        self.reason = outcome.reason
+        raise HitlError(outcome.reason)
 
     # -------------------------------------------------------------- from the child
     def _on_snapshot(self, snap: Snapshot, status: tuple | None) -> None:
@@ -389,17 +380,17 @@ class RemoteSession(_Served):
                 self._latency.append(latency)
         self._new_snapshot.set()
 
-    def _finished(self, kind: str, payload) -> None:
-        """The child's last word on this session (its thread): ended, failed or died."""
+    def _finished(self, outcome: Ended | Failed) -> None:
+        """The child's last word on this session (its thread): ended or failed (or died)."""
         with self._lock:
             if self._outcome is not None:
                 return
-            self._outcome = (kind, payload)
+            self._outcome = outcome
             done, aloop = self._done, self._aloop
         self._over.set()
         if done is not None and aloop is not None:
             try:
-                aloop.call_soon_threadsafe(_settle, done, (kind, payload))
+                aloop.call_soon_threadsafe(_settle, done, outcome)
             except RuntimeError:  # that event loop is closed: nobody waits any more
                 pass
 
@@ -429,19 +420,15 @@ class _Link:
     input, the app's loop) ever blocks on a child that stopped reading; when the outbox is
     full, messages are dropped and counted."""
 
-    def __init__(
-        self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket
-    ) -> None:
+    def __init__(self, proc: subprocess.Popen, conn: Connection, snaps: socket.socket) -> None:
         self.proc, self.conn, self.snaps = proc, conn, snaps
-        self.replies: queue.Queue = queue.Queue()  # ready, opened, open_failed, died
+        self.replies: queue.Queue[Reply] = queue.Queue()  # Ready, Opened, OpenFailed, Died
         self.outbox: queue.Queue = queue.Queue()
         self.ready = False
         self.closed = False
         self.dropped = 0
         self.current: RemoteSession | None = None
-        self.writer = threading.Thread(
-            target=self._write, name="hitl-commands", daemon=True
-        )
+        self.writer = threading.Thread(target=self._write, name="hitl-commands", daemon=True)
         self.writer.start()
         for target, name in (
             (self._read_results, "hitl-results"),
@@ -449,7 +436,7 @@ class _Link:
         ):
             threading.Thread(target=target, name=name, daemon=True).start()
 
-    def send(self, msg: tuple, *, push: bool = False) -> None:
+    def send(self, msg: Command, *, push: bool = False) -> None:
         """Queue a message for the child. Input values are dropped (and counted) while
         ``_OUTBOX`` messages wait: the child only needs the latest, and one that leaves
         that many unread is hung. Commands are never dropped."""
@@ -462,9 +449,7 @@ class _Link:
         """Close the channels (the threads end with them)."""
         self.closed = True
         self.outbox.put(None)
-        self.writer.join(
-            1.0
-        )  # a writer stuck on a hung child is unblocked by the close
+        self.writer.join(1.0)  # a writer stuck on a hung child is unblocked by the close
         for c in (self.conn, self.snaps):
             try:
                 c.close()
@@ -480,9 +465,7 @@ class _Link:
                 continue
             try:
                 self.conn.send_bytes(data)
-            except (
-                Exception
-            ):  # the child is gone (_read_results reports it), or we closed
+            except Exception:  # the child is gone (_read_results reports it), or we closed
                 return
 
     def _read_results(self) -> None:
@@ -494,11 +477,10 @@ class _Link:
             except Exception:  # a message we cannot unpickle: skip it, keep reading
                 traceback.print_exc()
                 continue
-            kind = msg[0]
-            if kind in ("ended", "failed"):
+            if isinstance(msg, Ended | Failed):
                 cur = self.current
-                if cur is not None and cur.serial == msg[1]:
-                    cur._finished(kind, msg[2])
+                if cur is not None and cur.serial == msg.serial:
+                    cur._finished(msg)
             else:
                 self.replies.put(msg)
         try:
@@ -507,8 +489,8 @@ class _Link:
             code = None
         cur = self.current
         if cur is not None:
-            cur._finished("died", f"error: the session process died (exit code {code})")
-        self.replies.put(("died", code))
+            cur._finished(Failed(cur.serial, f"error: the session process died (exit code {code})"))
+        self.replies.put(Died(code))
 
     def _read_snapshots(self) -> None:
         snaps = self.snaps
@@ -521,12 +503,12 @@ class _Link:
             except OSError:
                 return
             try:
-                serial, snap, status = pickle.loads(data)
+                tick = pickle.loads(data)
             except Exception:  # empty, truncated or foreign: the next one will do
                 continue
             cur = self.current
-            if cur is not None and cur.serial == serial:
-                cur._on_snapshot(snap, status)
+            if isinstance(tick, Tick) and cur is not None and cur.serial == tick.serial:
+                cur._on_snapshot(tick.snapshot, tick.status)
 
 
 class SessionProcess:
@@ -537,9 +519,7 @@ class SessionProcess:
     that died is started again by the next :meth:`open`. :meth:`close` ends it.
     """
 
-    def __init__(
-        self, *, start_timeout_s: float = 60.0, open_timeout_s: float = 10.0
-    ) -> None:
+    def __init__(self, *, start_timeout_s: float = 60.0, open_timeout_s: float = 10.0) -> None:
         self.start_timeout_s = start_timeout_s
         self.open_timeout_s = open_timeout_s
         self._link: _Link | None = None
@@ -567,9 +547,7 @@ class SessionProcess:
         child_snaps.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         fds = (child_conn.fileno(), child_snaps.fileno())
         env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            p for p in sys.path if p
-        )  # import what we import
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)  # import what we import
         try:
             proc = subprocess.Popen(
                 [sys.executable, "-c", f"{_CHILD_ENTRY}({fds[0]}, {fds[1]})"],
@@ -595,13 +573,13 @@ class SessionProcess:
         if link.ready:
             return
         try:
-            kind, *rest = link.replies.get(timeout=self.start_timeout_s)
+            reply = link.replies.get(timeout=self.start_timeout_s)
         except queue.Empty:
             raise HitlError(
                 f"the session process did not start within {self.start_timeout_s:g} s"
             ) from None
-        if kind != "ready":
-            code = rest[-1] if rest else None
+        if not isinstance(reply, Ready):
+            code = reply.code if isinstance(reply, Died) else None
             raise HitlError(
                 f"the session process exited (code {code}) before it was ready:"
                 " its error is on stderr"
@@ -620,24 +598,16 @@ class SessionProcess:
     ) -> RemoteSession:
         """Create a session in the child (log file and all); HitlError with the child's
         one-line reason if it cannot. The arguments as :func:`build_session` takes them."""
-        kwargs = {
-            "ids": ids,
-            "sessions_dir": sessions_dir,
-            "duration_s": duration_s,
-            "extra_metadata": extra_metadata,
-        }
         cur = self._link.current if self._link is not None else None
         if cur is not None and cur.running and cur.reason != "completed":
-            cur._over.wait(
-                self.open_timeout_s
-            )  # stopped, finishing its log: wait for it
+            cur._over.wait(self.open_timeout_s)  # stopped, finishing its log: wait for it
         if cur is not None and cur.running:
             raise HitlError("a session is running in the session process")
         self.wait_ready()
         link = self._link
         self._serial += 1
         serial = self._serial
-        link.send(("open", serial, config, person, kwargs))
+        link.send(Open(serial, config, person, ids, sessions_dir, duration_s, extra_metadata))
         while True:
             try:
                 reply = link.replies.get(timeout=self.open_timeout_s)
@@ -645,16 +615,15 @@ class SessionProcess:
                 raise HitlError(
                     f"the session process did not answer within {self.open_timeout_s:g} s"
                 ) from None
-            if reply[0] == "died":
+            if isinstance(reply, Died):
                 raise HitlError(
-                    f"the session process died (exit code {reply[1]}) creating the session"
+                    f"the session process died (exit code {reply.code}) creating the session"
                 )
-            if reply[1] == serial:
+            if isinstance(reply, Opened | OpenFailed) and reply.serial == serial:
                 break
-        kind, _, payload = reply
-        if kind != "opened":
-            raise HitlError(payload)
-        link.current = RemoteSession(link, serial, config, person, payload)
+        if isinstance(reply, OpenFailed):
+            raise HitlError(reply.why)
+        link.current = RemoteSession(link, config, person, reply)
         return link.current
 
     def close(self, timeout: float = 10.0, *, grace_s: float = 5.0) -> None:
@@ -664,7 +633,7 @@ class SessionProcess:
         if link is None:
             return
         self._link = None
-        link.send(("quit",))
+        link.send(Quit())
         proc = link.proc
         try:
             proc.wait(timeout)
@@ -684,9 +653,7 @@ _CHILD_ENTRY = "from hitl_app.session.process import child_main; child_main"
 
 def child_main(conn_fd: int, snaps_fd: int) -> None:
     """The session process: serve the server's commands until it quits or is gone."""
-    signal.signal(
-        signal.SIGINT, signal.SIG_IGN
-    )  # the server stops the session with a reason
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the server stops the session with a reason
     conn = Connection(conn_fd)
     snaps = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM, fileno=snaps_fd)
     asyncio.run(_Child(conn, snaps).main())
@@ -709,7 +676,7 @@ class _Child:
         self.done = asyncio.Event()
         self.loop.add_reader(self.conn.fileno(), self._drain)
         self.loop.add_signal_handler(signal.SIGTERM, self._quit, "stopped by SIGTERM")
-        self._reply(("ready", 0, os.getpid()))
+        self._reply(Ready(os.getpid()))
         await self.done.wait()
         if self.task is not None:
             await asyncio.wait([self.task])
@@ -723,13 +690,12 @@ class _Child:
         try:
             while self.conn.poll(0):
                 msg = self.conn.recv()
-                kind = msg[0]
-                if kind in ("push", "away"):
-                    if msg[1] == self.serial and self.hub is not None:
-                        if kind == "push":
-                            self.hub.push(msg[2], msg[3], msg[4])
+                if isinstance(msg, Push | Away):
+                    if msg.serial == self.serial and self.hub is not None:
+                        if isinstance(msg, Push):
+                            self.hub.push(msg.value, msg.device, msg.t)
                         else:
-                            self.hub.set_away(msg[2])
+                            self.hub.set_away(msg.away)
                 elif in_tick:
                     self.loop.call_soon(self._command, msg)
                 else:
@@ -739,73 +705,65 @@ class _Child:
             self.loop.remove_reader(self.conn.fileno())
             self._quit(GONE)
 
-    def _command(self, msg: tuple) -> None:
+    def _command(self, msg: Command) -> None:
         try:
             self._apply(msg)
         except Exception:  # a bug must not leave the session or its log unattended
             traceback.print_exc()
 
-    def _apply(self, msg: tuple) -> None:
-        kind = msg[0]
-        if kind == "quit":
-            self._quit("stopped")
+    def _apply(self, msg: Command) -> None:
+        if isinstance(msg, Quit):
+            self._quit(msg.reason)
             return
-        serial = msg[1]
-        if kind == "open":
-            self._open(serial, *msg[2:])
+        if isinstance(msg, Open):
+            self._open(msg)
             return
         s = self.session
-        if s is None or serial != self.serial:
+        if s is None or msg.serial != self.serial:
             return  # a command for a session that is over
-        if kind == "run" and self.task is None:
-            self.task = self.loop.create_task(self._run(s, serial))
+        if isinstance(msg, Run):
+            if self.task is None:
+                self.task = self.loop.create_task(self._run(s, msg.serial))
         elif s.snapshot.state == "ended":
             return  # a command that crossed the end: nothing left to do
-        elif (
-            kind in ("pause", "resume") and s.snapshot.state == "created" and self.task
-        ):
+        elif isinstance(msg, Pause | Resume) and s.snapshot.state == "created" and self.task:
             self.loop.call_soon(self._command, msg)  # after the run's first step
-        elif kind == "pause":
-            s.pause(msg[2])
+        elif isinstance(msg, Pause):
+            s.pause(msg.why)
             self._publish(s.snapshot)
-        elif kind == "resume":
-            s.resume(msg[2])
+        elif isinstance(msg, Resume):
+            s.resume(msg.why)
             self._publish(s.snapshot)
-        elif kind == "stop":
-            s.stop(msg[2])
-        elif kind == "event":
-            s.event(msg[2], level=msg[3])
+        elif isinstance(msg, Stop):
+            s.stop(msg.reason)
+        elif isinstance(msg, Event):
+            s.event(msg.message, level=msg.level)
 
-    def _open(
-        self, serial: int, config: SessionConfig, person: bool, kwargs: dict
-    ) -> None:
+    def _open(self, msg: Open) -> None:
         if self.task is not None and not self.task.done():
-            self._reply(
-                ("open_failed", serial, "a session is running in the session process")
-            )
+            self._reply(OpenFailed(msg.serial, "a session is running in the session process"))
             return
         if self.session is not None and self.task is None:  # opened, never run
             self.session.abandon("not started: the server opened another session")
-            self._reply(("failed", self.serial, self.session.reason))
+            self._reply(Failed(self.serial, self.session.reason))
             self.session = self.hub = None
         try:
-            session, hub = build_session(config, person=person, **kwargs)
-        except (
-            Exception
-        ) as err:  # a bad config or an unwritable folder: say it in one line
-            self._reply(("open_failed", serial, _one_line(err)))
+            session, hub = build_session(
+                msg.config,
+                person=msg.person,
+                ids=msg.ids,
+                sessions_dir=msg.sessions_dir,
+                duration_s=msg.duration_s,
+                extra_metadata=msg.extra_metadata,
+            )
+        except Exception as err:  # a bad config or an unwritable folder: say it in one line
+            self._reply(OpenFailed(msg.serial, _one_line(err)))
             return
-        self.session, self.hub, self.serial, self.task = session, hub, serial, None
+        self.session, self.hub, self.serial, self.task = session, hub, msg.serial, None
         if hub is not None:
             session.source = _DrainingInput(hub, self)
         session.on_tick = self._publish
-        self._reply(
-            (
-                "opened",
-                serial,
-                {"path": str(session.path), "duration_s": session.duration_s},
-            )
-        )
+        self._reply(Opened(msg.serial, str(session.path), session.duration_s))
 
     def _quit(self, reason: str) -> None:
         if self.quitting:
@@ -815,11 +773,9 @@ class _Child:
             s = self.session
             if s is not None and self.task is not None and not self.task.done():
                 s.stop(reason)
-            elif (
-                s is not None and self.task is None
-            ):  # opened, never run: finish its log
+            elif s is not None and self.task is None:  # opened, never run: finish its log
                 s.abandon(reason)
-                self._reply(("failed", self.serial, s.reason))
+                self._reply(Failed(self.serial, s.reason))
                 self.session = self.hub = None
         finally:
             self.done.set()
@@ -829,28 +785,24 @@ class _Child:
         try:
             result = await s.run()
         except Exception as err:
-            self._reply(
-                ("failed", serial, _one_line(s.reason or f"error: {_one_line(err)}"))
-            )
+            self._reply(Failed(serial, _one_line(s.reason or f"error: {_one_line(err)}")))
         else:
             fields = _result_fields(result)
             hub = self.hub if serial == self.serial else None
             fields["input_latency_s"] = list(hub.latency_s) if hub is not None else []
-            self._reply(("ended", serial, fields))
+            self._reply(Ended(serial, fields))
         self._publish(s.snapshot)
 
     def _publish(self, snap: Snapshot) -> None:
         """Send the tick's snapshot; never waits (a full queue drops it)."""
         try:
-            self.snaps.send(
-                pickle.dumps((self.serial, snap, _input_status(self.hub)), 5)
-            )
+            self.snaps.send(pickle.dumps(Tick(self.serial, snap, _input_status(self.hub)), 5))
         except BlockingIOError:
             self.dropped += 1
         except OSError:
             pass
 
-    def _reply(self, msg: tuple) -> None:
+    def _reply(self, msg: Reply) -> None:
         if self.gone:
             return
         try:
