@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from hitl_app.errors import HitlError
@@ -146,12 +145,7 @@ def cmd_run(args) -> int:
     from hitl_app.session.log import SessionIds
     from hitl_app.session.runtime import LiveSession, run_live
 
-    cfg = _load(args)
-    if args.participant != "sim":
-        raise HitlError(
-            "hitl-app run drives the simulated participant (--participant sim);"
-            " people steer through hitl-app serve"
-        )
+    cfg = _load(args)  # --participant has the one choice "sim": people steer through serve
     session = LiveSession(
         cfg,
         source="sim",
@@ -258,6 +252,54 @@ def cmd_recover(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- serve
+def cmd_serve(args) -> int:
+    from hitl_app.serve.app import ServeOptions, serve
+
+    cfg = _load(args) if (args.config or args.set) else None
+    opts = ServeOptions(
+        preset=args.preset,
+        config=cfg,
+        host=args.host,
+        port=args.port,
+        console_host=args.console_host,
+        console_port=args.console_port,
+        page_port=args.page_port,
+        sessions_dir=args.sessions,
+        participant=args.participant_id,
+        study=args.study,
+        mode=args.condition,
+        device=args.device,
+        duration_s=args.duration,
+        autostart=not args.manual,
+        simulated=args.pilot,
+        in_process=args.in_process,
+    )
+    return serve(opts, echo=lambda s: print(s, flush=True))
+
+
+# --------------------------------------------------------------------------- the parser
+def _add_model_arg(p: argparse.ArgumentParser) -> None:
+    from hitl_app.config import participant_model_names
+
+    p.add_argument(
+        "--participant-model",
+        choices=participant_model_names(),
+        help="the simulated participant's model (default: the preset's, ideal)",
+    )
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="paper", help="built-in preset (default: paper)")
+    p.add_argument("--config", type=Path, help="a TOML or JSON config file instead of a preset")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a setting, e.g. controller.forgetting=0.99 (repeatable)",
+    )
+
+
 def _register_session_commands(sub) -> None:
     from hitl_app.config import CONTROLLER_MODES
 
@@ -302,143 +344,6 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_recover)
 
 
-# --------------------------------------------------------------------------- parser
-def _add_model_arg(p: argparse.ArgumentParser) -> None:
-    from hitl_app.config import participant_model_names
-
-    p.add_argument(
-        "--participant-model",
-        choices=participant_model_names(),
-        help="the simulated participant's model (default: the preset's, ideal)",
-    )
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help="built-in preset (default: paper)")
-    p.add_argument("--config", type=Path, help="a TOML or JSON config file instead of a preset")
-    p.add_argument(
-        "--set",
-        action="append",
-        metavar="KEY=VALUE",
-        help="override a setting, e.g. controller.forgetting=0.99 (repeatable)",
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="hitl-app",
-        description="Human-in-the-loop studies of adaptive shared control (LQ differential games)",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("design", help="print the offline design of the automation")
-    _add_config_args(p)
-    p.add_argument("--json", action="store_true", help="print JSON")
-    p.set_defaults(func=cmd_design)
-
-    p = sub.add_parser("bench", help="benchmarks with baselines side by side")
-    p.add_argument("--only", help="comma-separated groups (default: all)")
-    p.add_argument("--quick", action="store_true", help="fewer repeats")
-    p.add_argument("--json", action="store_true", help="print JSON")
-    p.set_defaults(func=cmd_bench)
-
-    for register in EXTRA_COMMANDS:
-        register(sub)
-    return parser
-
-
-EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_register_session_commands]
-
-
-def check_args(args) -> None:
-    """The flags every command shares, checked before anything starts (one line each, exit
-    2): durations, ports, hosts, seeds and the sessions folder."""
-    import math
-    import os
-
-    from hitl_app.config import MAX_DURATION_S
-
-    d = getattr(args, "duration", None)
-    if d is not None and not (math.isfinite(d) and 0 < d <= MAX_DURATION_S):
-        raise HitlError(f"--duration {d:g} is not a duration: use more than 0 s, at most 4 h")
-    seed = getattr(args, "seed", None)
-    if seed is not None and seed < 0:
-        raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
-    if hasattr(args, "console_host"):  # serve: its three servers
-        from hitl_app.gui.guard import check_address
-
-        for host, port in (
-            ("host", "port"),
-            ("host", "page_port"),
-            ("console_host", "console_port"),
-        ):
-            check_address(
-                getattr(args, host),
-                getattr(args, port),
-                host_flag="--" + host.replace("_", "-"),
-                port_flag="--" + port.replace("_", "-"),
-            )
-    sessions = getattr(args, "sessions", None)
-    if isinstance(sessions, Path):
-        folder = sessions
-        while not folder.exists() and folder != folder.parent:
-            folder = folder.parent
-        if not folder.is_dir():
-            raise HitlError(f"--sessions {sessions}: {folder} is a file, not a folder")
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise HitlError(f"--sessions {sessions}: {folder} is not writable")
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_args(args)
-        return int(args.func(args) or 0)
-    except HitlError as err:
-        msg = str(err).strip().replace("\n", "; ")
-        print(f"hitl-app {args.command}: error: {msg}", file=sys.stderr)
-        return EXIT_USAGE
-    except FileNotFoundError as err:
-        print(f"hitl-app {args.command}: error: {err.filename}: no such file", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as err:  # a full disk, a read-only folder, no permission: the one line
-        where = f"{err.filename}: " if err.filename else ""
-        print(f"hitl-app {args.command}: error: {where}{err.strerror or err}", file=sys.stderr)
-        return EXIT_USAGE
-    except BrokenPipeError:
-        return 0
-    except KeyboardInterrupt:
-        print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
-        return 130
-
-
-# --------------------------------------------------------------------------- serve (hitl_app.gui)
-def cmd_serve(args) -> int:
-    from hitl_app.serve.app import ServeOptions, serve
-
-    cfg = _load(args) if (args.config or args.set) else None
-    opts = ServeOptions(
-        preset=args.preset,
-        config=cfg,
-        host=args.host,
-        port=args.port,
-        console_host=args.console_host,
-        console_port=args.console_port,
-        page_port=args.page_port,
-        sessions_dir=args.sessions,
-        participant=args.participant_id,
-        study=args.study,
-        mode=args.condition,
-        device=args.device,
-        duration_s=args.duration,
-        autostart=not args.manual,
-        simulated=args.pilot,
-        in_process=args.in_process,
-    )
-    return serve(opts, echo=lambda s: print(s, flush=True))
-
-
 def _register_serve(sub) -> None:
     from hitl_app.config import PERSON_DEVICES, PERSON_MODES
 
@@ -481,14 +386,94 @@ def _register_serve(sub) -> None:
     p.set_defaults(func=cmd_serve)
 
 
-EXTRA_COMMANDS.append(_register_serve)
-
-
-# --------------------------------------------------------------------------- study, config
 def _register_study(sub) -> None:
     from hitl_app.study.cli import register_study_commands
 
     register_study_commands(sub)
 
 
-EXTRA_COMMANDS.append(_register_study)
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hitl-app",
+        description="Human-in-the-loop studies of adaptive shared control (LQ differential games)",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("design", help="print the offline design of the automation")
+    _add_config_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_design)
+
+    p = sub.add_parser("bench", help="benchmarks with baselines side by side")
+    p.add_argument("--only", help="comma-separated groups (default: all)")
+    p.add_argument("--quick", action="store_true", help="fewer repeats")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_bench)
+
+    for register in (_register_session_commands, _register_serve, _register_study):
+        register(sub)
+    return parser
+
+
+def check_args(args) -> None:
+    """The flags every command shares, checked before anything starts (one line each, exit
+    2): durations, ports, hosts, seeds and the sessions folder."""
+    import math
+    import os
+
+    from hitl_app.config import MAX_DURATION_S
+
+    d = getattr(args, "duration", None)
+    if d is not None and not (math.isfinite(d) and 0 < d <= MAX_DURATION_S):
+        raise HitlError(f"--duration {d:g} is not a duration: use more than 0 s, at most 4 h")
+    seed = getattr(args, "seed", None)
+    if seed is not None and seed < 0:
+        raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    if hasattr(args, "console_host"):  # serve: its three servers
+        from hitl_app.gui.guard import check_address
+
+        for host, port in (
+            ("host", "port"),
+            ("host", "page_port"),
+            ("console_host", "console_port"),
+        ):
+            check_address(
+                getattr(args, host),
+                getattr(args, port),
+                host_flag="--" + host.replace("_", "-"),
+                port_flag="--" + port.replace("_", "-"),
+            )
+    sessions = getattr(args, "sessions", None)
+    if isinstance(sessions, Path):
+        folder = sessions
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        if not folder.is_dir():
+            raise HitlError(f"--sessions {sessions}: {folder} is a file, not a folder")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise HitlError(f"--sessions {sessions}: {folder} is not writable")
+
+
+# --------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        check_args(args)
+        return int(args.func(args) or 0)
+    except HitlError as err:
+        msg = str(err).strip().replace("\n", "; ")
+        print(f"hitl-app {args.command}: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except FileNotFoundError as err:
+        print(f"hitl-app {args.command}: error: {err.filename}: no such file", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as err:  # a full disk, a read-only folder, no permission: the one line
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"hitl-app {args.command}: error: {where}{err.strerror or err}", file=sys.stderr)
+        return EXIT_USAGE
+    except BrokenPipeError:
+        return 0
+    except KeyboardInterrupt:
+        print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,4 +1,4 @@
-"""The ``study`` and ``config`` subcommands (registered through ``hitl_app.cli.EXTRA_COMMANDS``).
+"""The ``study`` and ``config`` subcommands (registered by ``hitl_app.cli.build_parser``).
 
 - ``hitl-app config check FILE``: validate a session config or a study file (detected from
   its keys); every error on its own line with its field path, exit 2; one OK line, exit 0.
