@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from hitl_app.errors import HitlError
@@ -143,22 +142,15 @@ def cmd_simulate(args) -> int:
 
 # --------------------------------------------------------------------------- run
 def cmd_run(args) -> int:
+    from hitl_app.session.log import SessionIds
     from hitl_app.session.runtime import LiveSession, run_live
 
-    cfg = _load(args)
-    if args.participant != "sim":
-        raise HitlError(
-            "hitl-app run drives the simulated participant (--participant sim);"
-            " people steer through hitl-app serve"
-        )
+    cfg = _load(args)  # --participant has the one choice "sim": people steer through serve
     session = LiveSession(
         cfg,
         source="sim",
         sessions_dir=args.sessions,
-        study=args.study,
-        participant=args.participant_id,
-        session=args.session,
-        condition=args.condition,
+        ids=SessionIds(args.study, args.participant_id, args.session, args.condition),
         duration_s=args.duration,
         on_tick=(lambda snap: print(f"tick {snap.k}", flush=True)) if args.heartbeat else None,
     )
@@ -284,14 +276,65 @@ def cmd_export(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- serve
+def cmd_serve(args) -> int:
+    from hitl_app.serve.app import ServeOptions, serve
+
+    cfg = _load(args) if (args.config or args.set) else None
+    opts = ServeOptions(
+        preset=args.preset,
+        config=cfg,
+        host=args.host,
+        port=args.port,
+        console_host=args.console_host,
+        console_port=args.console_port,
+        page_port=args.page_port,
+        sessions_dir=args.sessions,
+        participant=args.participant_id,
+        study=args.study,
+        mode=args.condition,
+        device=args.device,
+        duration_s=args.duration,
+        autostart=not args.manual,
+        simulated=args.pilot,
+        in_process=args.in_process,
+    )
+    return serve(opts, echo=lambda s: print(s, flush=True))
+
+
+# --------------------------------------------------------------------------- the parser
+def _add_model_arg(p: argparse.ArgumentParser) -> None:
+    from hitl_app.config import participant_model_names
+
+    p.add_argument(
+        "--participant-model",
+        choices=participant_model_names(),
+        help="the simulated participant's model (default: the preset's, ideal)",
+    )
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="paper", help="built-in preset (default: paper)")
+    p.add_argument("--config", type=Path, help="a TOML or JSON config file instead of a preset")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a setting, e.g. controller.forgetting=0.99 (repeatable)",
+    )
+
+
 def _register_session_commands(sub) -> None:
-    p = sub.add_parser("simulate", help="the paper's study headless: adaptive, fixed, oracle")
+    from hitl_app.config import CONTROLLER_MODES
+
+    modes = ", ".join(CONTROLLER_MODES)
+    p = sub.add_parser("simulate", help=f"the paper's study headless: {modes}")
     p.add_argument("--scenario", default="paper", help="scenario preset (default: paper)")
     p.add_argument("--config", type=Path, help="a config file instead of a preset")
     p.add_argument("--out", type=Path, help="output folder (default: a new one under sessions/)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, help="seed (default: the preset's)")
-    p.add_argument("--modes", help="comma-separated subset of adaptive,fixed,oracle")
+    p.add_argument("--modes", help=f"comma-separated subset of {','.join(CONTROLLER_MODES)}")
     _add_model_arg(p)
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a setting")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -334,26 +377,52 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_export)
 
 
-# --------------------------------------------------------------------------- parser
-def _add_model_arg(p: argparse.ArgumentParser) -> None:
-    from hitl_app.config import participant_model_names
+def _register_serve(sub) -> None:
+    from hitl_app.config import PERSON_DEVICES, PERSON_MODES
 
+    p = sub.add_parser("serve", help="the study: participant view, experimenter console, gamepad")
+    _add_config_args(p)
+    p.add_argument("--host", default="127.0.0.1", help="address of the participant's pages")
+    p.add_argument("--port", type=int, default=8080, help="participant view (viser) port")
+    p.add_argument("--page-port", type=int, default=8090, help="wrapper page + gamepad port")
     p.add_argument(
-        "--participant-model",
-        choices=participant_model_names(),
-        help="the simulated participant's model (default: the preset's, ideal)",
+        "--console-host", default="127.0.0.1", help="console address (default: localhost only)"
     )
-
-
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="paper", help="built-in preset (default: paper)")
-    p.add_argument("--config", type=Path, help="a TOML or JSON config file instead of a preset")
+    p.add_argument("--console-port", type=int, default=8081, help="experimenter console port")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
+    p.add_argument("--participant-id", default="P01", help="participant id of the first session")
     p.add_argument(
-        "--set",
-        action="append",
-        metavar="KEY=VALUE",
-        help="override a setting, e.g. controller.forgetting=0.99 (repeatable)",
+        "--study",
+        default="adhoc",
+        metavar="ID_OR_STUDY",
+        help=(
+            "a built-in study (paper-study, quick-study) or a study TOML file: preselected in"
+            " the console's Study tab, which runs it (nothing autostarts; logs in"
+            " SESSIONS/<study id>/); anything else: the study id of ad-hoc sessions' logs"
+        ),
     )
+    p.add_argument("--condition", choices=PERSON_MODES, help="controller mode")
+    p.add_argument("--device", choices=PERSON_DEVICES, help="input device")
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    p.add_argument(
+        "--manual", action="store_true", help="start sessions from the console only (no autostart)"
+    )
+    p.add_argument("--pilot", action="store_true", help="autostart with the simulated participant")
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help=(
+            "run sessions in the server's process, not in a process of their own (debugging;"
+            " ticks are late more often while a browser is connected)"
+        ),
+    )
+    p.set_defaults(func=cmd_serve)
+
+
+def _register_study(sub) -> None:
+    from hitl_app.study.cli import register_study_commands
+
+    register_study_commands(sub)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -374,12 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)
 
-    for register in EXTRA_COMMANDS:
+    for register in (_register_session_commands, _register_serve, _register_study):
         register(sub)
     return parser
-
-
-EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_register_session_commands]
 
 
 def check_args(args) -> None:
@@ -421,6 +487,7 @@ def check_args(args) -> None:
             raise HitlError(f"--sessions {sessions}: {folder} is not writable")
 
 
+# --------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -443,82 +510,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130
-
-
-# --------------------------------------------------------------------------- serve (hitl_app.gui)
-def cmd_serve(args) -> int:
-    from hitl_app.gui.app import ServeOptions, serve
-
-    cfg = _load(args) if (args.config or args.set) else None
-    opts = ServeOptions(
-        preset=args.preset,
-        config=cfg,
-        host=args.host,
-        port=args.port,
-        console_host=args.console_host,
-        console_port=args.console_port,
-        page_port=args.page_port,
-        sessions_dir=args.sessions,
-        participant=args.participant_id,
-        study=args.study,
-        mode=args.condition,
-        device=args.device,
-        duration_s=args.duration,
-        autostart=not args.manual,
-        simulated=args.pilot,
-        in_process=args.in_process,
-    )
-    return serve(opts, echo=lambda s: print(s, flush=True))
-
-
-def _register_serve(sub) -> None:
-    p = sub.add_parser("serve", help="the study: participant view, experimenter console, gamepad")
-    _add_config_args(p)
-    p.add_argument("--host", default="127.0.0.1", help="address of the participant's pages")
-    p.add_argument("--port", type=int, default=8080, help="participant view (viser) port")
-    p.add_argument("--page-port", type=int, default=8090, help="wrapper page + gamepad port")
-    p.add_argument(
-        "--console-host", default="127.0.0.1", help="console address (default: localhost only)"
-    )
-    p.add_argument("--console-port", type=int, default=8081, help="experimenter console port")
-    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="log folder")
-    p.add_argument("--participant-id", default="P01", help="participant id of the first session")
-    p.add_argument(
-        "--study",
-        default="adhoc",
-        metavar="ID_OR_STUDY",
-        help=(
-            "a built-in study (paper-study, quick-study) or a study TOML file: preselected in"
-            " the console's Study tab, which runs it (nothing autostarts; logs in"
-            " SESSIONS/<study id>/); anything else: the study id of ad-hoc sessions' logs"
-        ),
-    )
-    p.add_argument("--condition", choices=["adaptive", "fixed"], help="controller mode")
-    p.add_argument("--device", choices=["slider", "gamepad", "keyboard"], help="input device")
-    p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
-    p.add_argument(
-        "--manual", action="store_true", help="start sessions from the console only (no autostart)"
-    )
-    p.add_argument("--pilot", action="store_true", help="autostart with the simulated participant")
-    p.add_argument(
-        "--in-process",
-        action="store_true",
-        help=(
-            "run sessions in the server's process, not in a process of their own (debugging;"
-            " ticks are late more often while a browser is connected)"
-        ),
-    )
-    p.set_defaults(func=cmd_serve)
-
-
-EXTRA_COMMANDS.append(_register_serve)
-
-
-# --------------------------------------------------------------------------- study, config
-def _register_study(sub) -> None:
-    from hitl_app.study.cli import register_study_commands
-
-    register_study_commands(sub)
-
-
-EXTRA_COMMANDS.append(_register_study)

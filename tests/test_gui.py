@@ -15,14 +15,14 @@ from study_fixtures import TINY_STUDY
 
 from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
-from hitl_app.gui.app import ServeApp, ServeOptions
 from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
 from hitl_app.gui.guard import Guard
 from hitl_app.gui.presence import Presence
-from hitl_app.gui.study import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
+from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
 from hitl_app.session.log import SessionLogWriter
 from hitl_app.study.logscan import scan_log
+from hitl_app.study.runner import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
 from hitl_app.study.simulate import run_step
 
 
@@ -284,7 +284,7 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     practice, first, brk, second = plan.steps
     cfg, args = r.session_args(practice)
     meta = args["extra_metadata"]
-    assert args["sessions_dir"] == root / "tiny" and args["session"] == "01"
+    assert args["sessions_dir"] == root / "tiny" and args["ids"].session == "01"
     assert meta["condition_order"] == ",".join(plan.order) and meta["order_row"] == "0"
     assert meta["practice"] == "true" and meta["pilot"] == "true" and meta["label"] == "Practice"
     assert cfg.scenario.duration_s == 2.0 and cfg.live.countdown_s == 0
@@ -293,7 +293,13 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     # the practice completes; the first trial is aborted by the experimenter
     run_step(plan, practice, r.folder)
     cfg, args = r.session_args(first)
-    with SessionLogWriter.create(config=cfg, fsync=False, **args) as w:
+    with SessionLogWriter.create(
+        args["sessions_dir"],
+        args["ids"],
+        config=cfg,
+        extra_metadata=args["extra_metadata"],
+        fsync=False,
+    ) as w:
         w.log("/plant/state", 0.0, {"tick": 0, "x": [0.0, 0.0, 0.0], "s": 0.0})
         aborted = w.path
         w.close(reason="aborted by the experimenter")
@@ -337,7 +343,7 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
 
 
 def test_console_shows_any_browser_value_without_failing():
-    from hitl_app.gui.app import _shown
+    from hitl_app.serve.display import shown as _shown
 
     assert [_shown(v) for v in (0.25, -1, 10**400, float("nan"), True, "x", None, [1])] == [
         "+0.25", "-1.00", "bad", "bad", "bad", "bad", "bad", "bad",
