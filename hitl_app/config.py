@@ -452,6 +452,20 @@ class LiveConfig(StrictModel):
             " ask. It keeps a browser or the GUI threads on the same CPUs from delaying ticks"
         ),
     )
+    blas_threads: Annotated[int, Field(ge=1, le=256)] | None = Field(
+        default=1,
+        description=(
+            "BLAS/LAPACK threads in the session's process (threadpoolctl); null: the library's"
+            " default (a thread per core, which waits for busy cores: 100x slower under load)"
+        ),
+    )
+    cpu_split: bool = Field(
+        default=False,
+        description=(
+            "with two or more CPUs, run the loop's thread on the last one and the session's"
+            " other threads (log writer, adaptation worker) on the others; no privilege needed"
+        ),
+    )
 
 
 # --------------------------------------------------------------------------- a session

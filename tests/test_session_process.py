@@ -115,6 +115,9 @@ def test_sessions_follow_one_another_and_a_bad_folder_is_one_line(host, tmp_path
         "completed", 25, "completed", 25,
     )  # fmt: skip
     assert first.path != second.path
+    # the child's BLAS pools at one thread (threadpoolctl's count, read there after the limit)
+    events = [m["message"] for m in read_session(second.path).messages["/events"]]
+    assert any(e.startswith("BLAS: 1 thread (openblas") for e in events), events
     # a session opened and never run still gets its log finished, with the reason
     unrun = host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0x")
     host.open(cfg, person=False, sessions_dir=tmp_path, participant="C0y")

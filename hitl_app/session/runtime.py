@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from hitl_app.config import SessionConfig
+from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.log import SessionLogWriter
@@ -221,6 +222,9 @@ class LiveSession:
         self._had_input = False
         self._input_lost = False
         self._off_road = False
+        # before the warm-up's first solves; a process-wide limit (threadpoolctl)
+        self._blas = limit_blas_threads(config.live.blas_threads)
+        self._other_cpus: set[int] = set()
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -314,7 +318,7 @@ class LiveSession:
             elif self._pending is None:
                 if self._worker is None:
                     self._worker = concurrent.futures.ThreadPoolExecutor(
-                        1, "hitl-adapt", initializer=_normal_priority
+                        1, "hitl-adapt", initializer=_normal_priority, initargs=(self._other_cpus,)
                     )
                 self._pending = self._worker.submit(self._run_timed, job)
             else:
@@ -418,6 +422,29 @@ class LiveSession:
 
         return restore
 
+    def _split_cpus(self):
+        """With ``live.cpu_split`` and two or more CPUs: this thread (the loop's) on the last
+        CPU, the log writer (and later the adaptation worker) on the others; returns the undo.
+        No privilege is needed; a fake clock (tests) is left alone."""
+        if not self.config.live.cpu_split or not isinstance(self.clock, MonotonicClock):
+            return None
+        if not hasattr(os, "sched_getaffinity"):
+            return None
+        before = set(os.sched_getaffinity(0))
+        loop_cpu, others = split_cpus(before)
+        if loop_cpu is None or not pin_thread({loop_cpu}):
+            return None
+        self._other_cpus |= others
+        writer = self.writer.thread_id
+        if writer is not None:
+            pin_thread(others, writer)
+        self.recorder.event(
+            0.0,
+            f"CPU split: the loop on CPU {loop_cpu}, the writer and adaptation worker on"
+            f" {','.join(map(str, sorted(others)))}",
+        )
+        return lambda: pin_thread(before)
+
     def _watch_road(self, t: float, x: np.ndarray) -> bool:
         """Whether the vehicle is off the road (its centre beyond an edge, ``|d_v| > w / 2``);
         the log gets an event when it leaves the road and when it is back."""
@@ -466,9 +493,11 @@ class LiveSession:
         old_interval = sys.getswitchinterval()
         sys.setswitchinterval(0.0002)  # another thread may hold the GIL for at most 0.2 ms
         self.snapshot.state = "running"
-        restore = None
+        restore = unpin = None
         try:
             self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
+            self.recorder.event(0.0, self._blas)
+            unpin = self._split_cpus()
             restore = self._ask_realtime_priority()
             timing = await self.loop.run(max_ticks=None)
         except BaseException as err:
@@ -478,6 +507,8 @@ class LiveSession:
             sys.setswitchinterval(old_interval)
             if restore is not None:
                 restore()
+            if unpin is not None:
+                unpin()
             self.snapshot.state = "ended"
             if self._worker is not None:
                 self._worker.shutdown(wait=False, cancel_futures=True)
@@ -501,8 +532,11 @@ class LiveSession:
         )
 
 
-def _normal_priority() -> None:
-    """A worker thread created by the real-time loop thread does not inherit its priority."""
+def _normal_priority(cpus: set[int] = frozenset()) -> None:
+    """A worker thread created by the real-time loop thread does not inherit its priority,
+    nor its CPU (``cpus``: the others of the split, empty when there is none)."""
+    if cpus:
+        pin_thread(set(cpus))
     if hasattr(os, "sched_setscheduler"):
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -157,7 +157,16 @@ def cmd_study_simulate(args) -> int:
     if args.participants < 1:
         raise ConfigError(f"--participants must be >= 1, got {args.participants}")
     study = _study(args)
-    result = simulate_study(study, args.participants, sessions_root=args.sessions, jobs=args.jobs)
+    if not 0 <= args.nice <= 19:
+        raise ConfigError(f"--nice must be 0 to 19, got {args.nice}")
+    result = simulate_study(
+        study,
+        args.participants,
+        sessions_root=args.sessions,
+        jobs=args.jobs,
+        nice=args.nice,
+        spare_loop_cpu=args.spare_loop_cpu,
+    )
     print(result.folder)
     print(
         f"{args.participants} simulated participants, {len(result.logs)} trial logs in"
@@ -238,6 +247,14 @@ def register_study_commands(sub) -> None:
     q.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
     q.add_argument("--seed", type=int, help="study seed (default: the study's)")
     q.add_argument("--no-summary", action="store_true", help="only write the logs")
+    q.add_argument(
+        "--nice", type=int, default=10, help="niceness of the worker processes (default 10)"
+    )
+    q.add_argument(
+        "--spare-loop-cpu",
+        action="store_true",
+        help="keep the workers off the CPU a live session's loop runs on (the last one)",
+    )
     q.set_defaults(func=cmd_study_simulate)
 
     q = ssub.add_parser("summary", help="trials.csv, stats.json, comparison.png of a study folder")

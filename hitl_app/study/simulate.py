@@ -7,16 +7,22 @@ plan does not depend on timing), then runs every practice and trial step as one 
 same session log a live trial would, with the protocol's metadata. Every trial's seed depends
 only on the study seed, the participant index and the trial index, so the logs' content (and
 the summary's numbers) are the same whatever the number of jobs.
+
+The workers are background work: at ``nice`` 10 by default, BLAS limited to one thread, and
+with ``spare_loop_cpu`` off the CPU a live session's loop runs on
+(:mod:`hitl_app.session.cpu`), so a study simulated beside a live session does not make its
+ticks late.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hitl_app.session.cpu import background_pool, stop_pool
 from hitl_app.session.headless import Progress, log_run
 from hitl_app.study.config import StudyConfig
 from hitl_app.study.protocol import (
@@ -89,6 +95,8 @@ def simulate_study(
     sessions_root: str | Path = "sessions",
     jobs: int | None = None,
     progress: bool = True,
+    nice: int = 10,
+    spare_loop_cpu: bool = False,
 ) -> SimulationResult:
     """Run ``participants`` simulated participants through ``study`` in parallel.
 
@@ -104,6 +112,12 @@ def simulate_study(
         Worker processes; default ``os.cpu_count()``; 1 runs in this process.
     progress
         A progress bar on stderr (only when it is a terminal).
+    nice
+        Niceness added to each worker process (0 to 19; a higher value yields more; any user
+        may raise it). Not applied with ``jobs=1``, which runs in this process.
+    spare_loop_cpu
+        Keep the workers off the CPU a live session's loop uses (the last one) when there
+        are two or more.
     """
     folder = study_folder(study, sessions_root)
     folder.mkdir(parents=True, exist_ok=True)
@@ -119,12 +133,17 @@ def simulate_study(
             if bar:
                 bar.update(i + 1)
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        pool = background_pool(jobs, nice=nice, spare_loop_cpu=spare_loop_cpu)
+        try:
             futures = [pool.submit(run_step, plan, step, folder) for plan, step in tasks]
             for i, fut in enumerate(as_completed(futures)):
                 result.logs.append(fut.result())
                 if bar:
                     bar.update(i + 1)
+        except BaseException:  # Ctrl-C or a failed step: the workers end now
+            stop_pool(pool)
+            raise
+        pool.shutdown()
     if bar:
         bar.close()
     result.wall_s = time.perf_counter() - t0
