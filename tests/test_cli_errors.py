@@ -249,3 +249,52 @@ def test_run_at_the_highest_rate_stops_on_a_signal_within_a_second(tmp_path, sig
 
     (log,) = tmp_path.glob("*.mcap")
     assert read_session(log).end["reason"] == f"stopped by {sig.name}"
+
+
+READ_ONLY_CASES = [
+    (["run", "--sessions", "{ro}", "--duration", "1"], "{ro} is not writable"),
+    (["serve", "--sessions", "{ro}", "--duration", "1"], "{ro} is not writable"),
+    (["simulate", "--sessions", "{ro}", "--modes", "fixed"], "{ro} is not writable"),
+    (
+        ["study", "simulate", "quick-study", "--participants", "1", "--sessions", "{ro}"],
+        "{ro} is not writable",
+    ),
+    (["recover", "{ro}/crashed.mcap"], "crashed.recovered.mcap: Permission denied"),
+]
+
+
+def _as_normal_user() -> list[str]:
+    """Root writes into a read-only folder all the same: as root, run as uid nobody
+    (CAP_DAC_READ_SEARCH kept to read the interpreter and the repository, not to write)."""
+    if os.geteuid() != 0:
+        return []
+    return ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups",
+            "--inh-caps=+dac_read_search", "--ambient-caps=+dac_read_search"]  # fmt: skip
+
+
+def test_a_read_only_sessions_folder_is_one_line_and_exit_2(tmp_path, files):
+    from concurrent.futures import ThreadPoolExecutor
+
+    ro = tmp_path / "sessions"
+    ro.mkdir()
+    blob = files["log"].read_bytes()
+    (ro / "crashed.mcap").write_bytes(blob[: int(len(blob) * 0.7)])  # no end: recoverable
+    ro.chmod(0o555)
+    wrap = _as_normal_user()
+
+    def one(args):
+        argv = [a.format(ro=ro) for a in args]
+        return subprocess.run([*wrap, sys.executable, "-m", "hitl_app", *argv],
+                              capture_output=True, text=True, timeout=60, cwd=REPO)  # fmt: skip
+
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            outs = list(pool.map(one, [a for a, _ in READ_ONLY_CASES]))
+    finally:
+        ro.chmod(0o755)
+    for (args, words), out in zip(READ_ONLY_CASES, outs, strict=True):
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2, (args, out.returncode, out.stderr[-800:])
+        assert len(lines) == 1 and "Traceback" not in out.stderr, (args, out.stderr[-800:])
+        assert words.format(ro=ro) in lines[0] and lines[0].startswith("hitl-app "), lines[0]
+    assert sorted(p.name for p in ro.iterdir()) == ["crashed.mcap"]  # nothing written

@@ -9,6 +9,7 @@ a DNS-rebinding ``Host``. The browser version (a real cross-origin page in Chrom
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import os
 import socket
 import time
@@ -261,3 +262,86 @@ def test_two_serves_on_one_sessions_folder_warn(tmp_path):
     first._folder_lock.close()  # the first one ends: the next one is alone
     third = ServeApp(ServeOptions(sessions_dir=tmp_path, port=0, console_port=0, page_port=0))
     assert third.shared_folder is None
+
+
+def test_a_flooding_viser_socket_is_rate_limited_then_closed(app):
+    """Messages beyond the rate are dropped before viser parses them; a socket sending more
+    than VISER_CLOSE_PER_S in a second is closed; the flood is a note (a session event)."""
+    from hitl_app.gui.guard import VISER_BURST, VISER_RATE_PER_S
+
+    c = app.console
+    handled: dict[int, int] = {}
+
+    def attach(client):
+        handled.setdefault(client.client_id, 0)
+
+        def count(_cam):
+            handled[client.client_id] += 1
+
+        client.camera.on_update(count)
+
+    c.server.on_client_connect(attach)
+    port = c.server.get_port()
+    url, own = f"ws://127.0.0.1:{port}/{app.tokens['console']}", f"http://127.0.0.1:{port}"
+    msg = _camera()
+
+    async def main():
+        async with websockets.connect(url, origin=own, subprotocols=PROTO) as ws:
+            await ws.send(msg)  # connected from the first camera message on
+            await asyncio.sleep(0.4)
+            before = sum(handled.values())
+            t0 = time.perf_counter()
+            for _ in range(600):  # a burst well beyond the bucket, in a fraction of a second
+                await ws.send(msg)
+            burst_s = time.perf_counter() - t0
+            await asyncio.sleep(0.6)
+            got = sum(handled.values()) - before
+            closed = None
+            try:  # then more than VISER_CLOSE_PER_S in a second: the server closes it
+                end = time.monotonic() + 3.0
+                while time.monotonic() < end:
+                    await ws.send(msg)
+            except websockets.exceptions.ConnectionClosed as err:
+                closed = err.rcvd.code if err.rcvd else None
+            return got, burst_s, closed
+
+    got, burst_s, closed = asyncio.run(main())
+    assert got <= VISER_BURST + VISER_RATE_PER_S * (burst_s + 0.1) + 5, (got, burst_s)
+    assert got >= VISER_BURST // 2  # the bucket's burst did get through
+    assert closed == 1008
+    assert any("viser socket (console) sent" in n and "dropped unread" in n for n in app.notes)
+
+
+def test_console_text_fields_refuse_a_value_too_long(app):
+    """An id or a path longer than its bound is not taken: one line says which and why."""
+    from hitl_app.gui.fields import MAX_ID_CHARS, MAX_PATH_CHARS
+    from hitl_app.gui.study import StudyRequest, StudyRunner
+
+    c = app.console
+    port = c.server.get_port()
+    url, own = f"ws://127.0.0.1:{port}/{app.tokens['console']}", f"http://127.0.0.1:{port}"
+    before_id, before_file = c.participant.value, c.study_file.value
+
+    async def main():
+        async with websockets.connect(url, origin=own, subprotocols=PROTO) as ws:
+            await ws.send(_camera())
+            await asyncio.sleep(0.3)
+            await ws.send(_gui_update(c.participant._impl.uuid, "P" * 5000))
+            await ws.send(_gui_update(c.study_file._impl.uuid, "/x" * MAX_PATH_CHARS))
+            await asyncio.sleep(0.6)
+
+    asyncio.run(main())
+    assert c.participant.value == before_id and c.study_file.value == before_file
+    said = f"Participant id: at most {MAX_ID_CHARS} characters, got 5,000: not taken."
+    assert c.state.content == said
+    assert c.study_state.content.startswith(f"Study file: at most {MAX_PATH_CHARS} characters")
+    # the same bounds where the values are used (a value read before the field's check)
+    st = c.settings()
+    long = dataclasses.replace(st, participant="P" * (MAX_ID_CHARS + 1))
+    assert long.too_long() == f"Participant id: at most {MAX_ID_CHARS} characters, got 65"
+    app.call(lambda: app.start(long))
+    time.sleep(0.3)
+    assert app.session is None and c.state.content.startswith("Cannot start: Participant id")
+    with pytest.raises(Exception, match="Participant id: at most 64 characters") as err:
+        StudyRunner.assign(StudyRequest("quick-study", "Q" * 70), app.sessions_dir)
+    assert "\n" not in str(err.value)

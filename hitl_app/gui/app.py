@@ -240,8 +240,8 @@ class ServeApp:
             tokens={tok["console"]: "console"},
             port=cserver.get_port,
         )
-        view_roles = guard_viser(pserver, self.guards["view"])
-        guard_viser(cserver, self.guards["console"])
+        view_roles = guard_viser(pserver, self.guards["view"], on_flood=self._viser_flood)
+        guard_viser(cserver, self.guards["console"], on_flood=self._viser_flood)
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
@@ -399,6 +399,9 @@ class ServeApp:
             return
         if not st.participant:
             self.ui(self.console.set_state, "Cannot start: the participant id is empty.")
+            return
+        if (why := st.too_long()) is not None:
+            self.ui(self.console.set_state, f"Cannot start: {why}.")
             return
         if not st.simulated and self._instruct(lambda: self.start(st), None):
             self.ui(
@@ -870,6 +873,13 @@ class ServeApp:
         self.note(
             f"wrapper page: socket {cid} ({role}) sent {received} messages in a second:"
             f" {dropped} dropped unread (the latest kept)",
+            level="warning",
+        )
+
+    def _viser_flood(self, role: str, dropped: int, received: int) -> None:
+        self.note(
+            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped"
+            " unread",
             level="warning",
         )
 

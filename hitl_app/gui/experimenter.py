@@ -37,6 +37,7 @@ import numpy as np
 import viser
 
 from hitl_app.config import preset_names
+from hitl_app.gui.fields import MAX_ID_CHARS, MAX_PATH_CHARS, too_long
 from hitl_app.gui.study import FILE_CHOICE, StudyRequest
 from hitl_app.session.runtime import Snapshot
 from hitl_app.study.config import study_names
@@ -67,6 +68,12 @@ class SessionSettings:
     block: str  # "practice" or "trial"
     trial: int
     trials: int
+
+    def too_long(self) -> str | None:
+        """Why the ids cannot be used (a field longer than its bound), or None."""
+        return too_long(self.participant, name="Participant id", limit=MAX_ID_CHARS) or (
+            too_long(self.study, name="Study", limit=MAX_ID_CHARS)
+        )
 
     @property
     def label(self) -> str:
@@ -331,6 +338,26 @@ class ExperimenterConsole:
 
             handle.on_update(_)
 
+        def bound_text(handle, name: str, limit: int, say: Callable[[str], None]) -> None:
+            last = [str(handle.value)]
+
+            def _(_) -> None:  # a value too long is not taken: the last one is put back
+                why = too_long(handle.value, name=name, limit=limit)
+                if why is None:
+                    last[0] = str(handle.value)
+                    return
+                handle.value = last[0]
+                say(f"{why}: not taken.")
+
+            handle.on_update(_)
+
+        for handle, name, limit, say in (
+            (self.participant, "Participant id", MAX_ID_CHARS, self.set_state),
+            (self.study, "Study", MAX_ID_CHARS, self.set_state),
+            (self.study_file, "Study file", MAX_PATH_CHARS, self.set_study_state),
+            (self.study_participant, "Participant id", MAX_ID_CHARS, self.set_study_state),
+        ):
+            bound_text(handle, name, limit, say)
         clamp(self.duration, 1.0, MAX_DURATION_S, 120.0, False)
         clamp(self.trial, 1.0, MAX_TRIALS, 1.0, True)
         clamp(self.trials, 1.0, MAX_TRIALS, 1.0, True)

@@ -32,6 +32,7 @@ import ipaddress
 import secrets
 import socket
 import threading
+import time
 import weakref
 from collections.abc import Callable
 
@@ -43,6 +44,7 @@ from hitl_app.errors import HitlError
 
 __all__ = [
     "Guard",
+    "RecvLimit",
     "check_address",
     "Verdict",
     "allowed_hosts",
@@ -296,12 +298,69 @@ def _find_websockets_server(port: int) -> Server:
     return found[0]
 
 
-def guard_viser(server, guard: Guard) -> weakref.WeakKeyDictionary:
+#: Messages a viser client may send per second: a browser sends camera updates at its frame
+#: rate (<= 60/s while dragging) and a GUI update per change; beyond this they are dropped
+#: unread (viser's own messages carry no "latest value" to keep, and only a flooding socket
+#: loses any). A socket that sends more than :data:`VISER_CLOSE_PER_S` in a second is closed.
+VISER_RATE_PER_S = 200.0
+VISER_BURST = 100
+VISER_CLOSE_PER_S = 2000
+
+
+class RecvLimit:
+    """A token bucket in front of one viser connection's ``recv``: a message beyond
+    :data:`VISER_RATE_PER_S` (after a burst of :data:`VISER_BURST`) is dropped before viser
+    deserialises it, so a flood costs a counter, not a parse and a handler on viser's loop.
+    ``on_flood(role, dropped, received)`` is called once a second while it drops."""
+
+    def __init__(self, conn: ServerConnection, role: str,
+                 on_flood: Callable[[str, int, int], None] | None = None) -> None:  # fmt: skip
+        self.conn, self.role, self.on_flood = conn, role, on_flood
+        self.inner = conn.recv
+        self.tokens = float(VISER_BURST)
+        self.t_fill = self.window_start = time.perf_counter()
+        self.received = self.dropped = 0
+        self.delivered = self.dropped_total = 0
+        self.closed_for_flood = False
+
+    def _account(self, now: float) -> None:
+        if now - self.window_start >= 1.0:
+            if self.dropped and self.on_flood is not None:
+                try:
+                    self.on_flood(self.role, self.dropped, self.received)
+                except Exception:  # a report must not end the socket
+                    pass
+            self.window_start, self.received, self.dropped = now, 0, 0
+
+    async def __call__(self, *args, **kwargs):
+        while True:
+            raw = await self.inner(*args, **kwargs)
+            now = time.perf_counter()
+            self._account(now)
+            self.received += 1
+            self.tokens = min(float(VISER_BURST),
+                              self.tokens + (now - self.t_fill) * VISER_RATE_PER_S)  # fmt: skip
+            self.t_fill = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                self.delivered += 1
+                return raw
+            self.dropped += 1
+            self.dropped_total += 1
+            if self.received > VISER_CLOSE_PER_S and not self.closed_for_flood:
+                self.closed_for_flood = True
+                await self.conn.close(1008, "too many messages")  # the next recv raises
+
+
+def guard_viser(
+    server, guard: Guard, *, on_flood: Callable[[str, int, int], None] | None = None
+) -> weakref.WeakKeyDictionary:
     """Put ``guard`` in front of a running :class:`viser.ViserServer`.
 
     Returns a mapping from each accepted websocket connection to its role; look a viser
     client up with :func:`role_of_client`. Requests with the token in their path reach
-    viser with the path after it (``/<token>/`` serves viser's page).
+    viser with the path after it (``/<token>/`` serves viser's page). Each accepted
+    websocket reads through a :class:`RecvLimit` (``on_flood`` reports its drops).
     """
     ws = _find_websockets_server(server.get_port())
     inner = ws.process_request
@@ -313,6 +372,7 @@ def guard_viser(server, guard: Guard) -> weakref.WeakKeyDictionary:
             return guard.refusal(verdict)
         roles[connection] = verdict.role
         if "websocket" in request.headers.get("Upgrade", "").lower():
+            connection.recv = RecvLimit(connection, verdict.role, on_flood)
             return None
         if inner is None:
             return None

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from hitl_app.config import SessionConfig
 from hitl_app.errors import ConfigError
+from hitl_app.gui.fields import MAX_ID_CHARS, MAX_PATH_CHARS, too_long
 from hitl_app.study.config import StudyConfig, load_study, study_names
 from hitl_app.study.protocol import (
     ParticipantPlan,
@@ -84,6 +85,11 @@ class StudyRunner:
     @classmethod
     def assign(cls, req: StudyRequest, sessions_root: str | Path) -> StudyRunner:
         """Open the study, scan its folder and assign (or resume) the participant."""
+        why = too_long(req.study, name="Study file", limit=MAX_PATH_CHARS) or too_long(
+            req.participant, name="Participant id", limit=MAX_ID_CHARS
+        )
+        if why is not None:
+            raise ConfigError(why)
         study = load_study(req.study.strip())
         folder = study_folder(study, sessions_root)
         state = scan_study(study, folder)
