@@ -9,6 +9,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import websockets
 from study_fixtures import TINY_STUDY
@@ -364,3 +365,23 @@ def test_a_big_study_plans_in_linear_time_and_absurd_sizes_are_refused(tmp_path)
     path.write_text(big.replace("trials = 249", "trials = 250"))
     with pytest.raises(ConfigError, match="at most 500 per participant"):
         StudyRunner.assign(StudyRequest(str(path), simulated=True), tmp_path / "s")
+
+
+def test_road_lines_are_bands_of_their_width():
+    """The road's lines are thin meshes (gui.participant._band): quads of the line's width
+    centred on the polyline, every other one for a dashed line."""
+    from hitl_app.gui.participant import _band
+
+    pts = np.stack([np.linspace(0.0, 10.0, 41), np.zeros(41)], axis=1)  # along +x
+    v, f = _band(pts, 0.16, 0.01)
+    assert v.shape == (40 * 4, 3) and f.shape == (40 * 2, 3)
+    assert np.allclose(np.abs(v[:, 1]), 0.08) and np.allclose(v[:, 2], 0.01)
+    assert v[:, 0].min() == 0.0 and v[:, 0].max() == 10.0 and f.max() == len(v) - 1
+    dashed, _ = _band(pts, 0.07, 0.0, every=3, dash=True)
+    assert len(dashed) == 4 * len(range(0, 13, 2))  # 14 points, 13 pieces, every other one
+    # a bend: the band stays the line's width across the polyline's direction
+    a = np.linspace(0, np.pi / 2, 50)
+    arc = np.stack([5 * np.cos(a), 5 * np.sin(a)], axis=1)
+    va, _ = _band(arc, 0.2, 0.0)
+    r = np.hypot(va[:, 0], va[:, 1])
+    assert np.allclose(np.sort(np.unique(np.round(r, 3)))[[0, -1]], [4.9, 5.1], atol=2e-3)

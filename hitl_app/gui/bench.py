@@ -131,6 +131,95 @@ window.addEventListener("keydown", (e) => {
 """
 
 
+#: The participant's scene, drawn three ways for the input-to-screen latency: viser's line
+#: segments (before), thin meshes (now), and meshes at half the pixel ratio (?dpr=0.5, the
+#: wrapper page's option for machines without a GPU).
+SCENE_VARIANTS = (
+    ("lines (before)", False, ""),
+    ("meshes", True, ""),
+    ("meshes, ?dpr=0.5", True, "?dpr=0.5"),
+)
+RAF_RECORDER = """() => {
+  const r = []; window.__hitlRaf = r;
+  const f = (t) => { r.push(t); requestAnimationFrame(f); };
+  requestAnimationFrame(f);
+  return true;
+}"""
+
+
+def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) -> list[Timing]:
+    """One scene variant: a fresh page, the gamepad and then the keyboard."""
+    from hitl_app.gui import participant as pview
+    from hitl_app.gui.experimenter import SessionSettings
+    from hitl_app.session.logfile import read_session
+
+    pview.ROAD_LINES_AS_MESHES = meshes
+    try:
+        app.participant._build_dynamic()  # between sessions; the same node names: replaced
+        app.participant.track = None  # the road is drawn again at the next start
+        out: list[Timing] = []
+        page = ctx.new_page()
+        page.goto(app.urls["participant"] + query, timeout=20_000)
+        page.frame_locator("#view").locator("canvas").first.wait_for(timeout=30_000)
+        _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
+        page.screenshot()  # the scene's first frames (shader set-up) are slow
+        frame = next(f for f in page.frames if "/view" in f.url)
+        for device in ("gamepad", "keyboard"):
+            st = SessionSettings(
+                participant="BENCH", study="bench", preset="paper", scenario="paper",
+                condition="fixed", duration_s=presses * 1.8 + 10.0, device=device,
+                simulated=False, block="trial", trial=1, trials=1,
+            )  # fmt: skip
+            app.call(lambda st=st: app.start(st))
+            _wait(lambda: app.active and app.session.snapshot.state == "running", 30,
+                  "start")  # fmt: skip
+            page.evaluate("window.__hitlInputs.length = 0")
+            frame.evaluate("() => { if (window.__hitlRec) window.__hitlRec.length = 0; }")
+            if not frame.evaluate(FRAME_RECORDER):
+                raise HitlError("bench gui: viser's test hook is missing in the frame")
+            frame.evaluate(RAF_RECORDER)
+            time.sleep(1.5)
+            for _ in range(presses):
+                if device == "gamepad":
+                    page.evaluate(
+                        "window.__axis = 0.8;"
+                        "window.__hitlInputs.push(performance.timeOrigin"
+                        " + performance.now())"
+                    )
+                else:
+                    page.keyboard.down("ArrowRight")
+                time.sleep(0.5)
+                if device == "gamepad":
+                    page.evaluate("window.__axis = 0")
+                else:
+                    page.keyboard.up("ArrowRight")
+                time.sleep(1.0 + 0.2 * rng.random())  # u_h back to 0 (key ramp)
+            inputs = np.array(page.evaluate("window.__hitlInputs"), dtype=float)
+            frames = np.array(frame.evaluate("window.__hitlRec"), dtype=float)
+            raf = np.diff(np.array(frame.evaluate("window.__hitlRaf"), dtype=float))
+            session = app.session
+            app.call(app.abort)
+            _wait(lambda: not app.active, 20, "the end")
+            data = read_session(session.path, topics=["/input/raw", "/track/reference"])
+            u_h = np.asarray(data.arrays("/input/raw")["u_h"], dtype=float)
+            tip = np.asarray(data.arrays("/track/reference")["tip"], dtype=float)
+            lat = input_to_screen_ms(inputs, u_h, tip, frames)
+            p95 = float(np.percentile(lat, 95))
+            t = _timing(
+                f"gui {label}: {device} -> drawn tip (p95 {p95:.0f} ms, max {lat.max():.0f} ms)",
+                lat,
+            )
+            t.target, t.met = "p95 <= 100 ms", p95 <= 100.0
+            out.append(t)
+            fps = 1e3 / float(np.median(raf)) if len(raf) else 0.0
+            out.append(_timing(f"gui {label}: {device} run, frame interval ({fps:.1f} fps)", raf))
+        page.close()
+        _wait(lambda: app.presence.socket.participant is None, 15, "the page to close")
+    finally:
+        pview.ROAD_LINES_AS_MESHES = True
+    return out
+
+
 REST_TICKS = 15  # 0.6 s at 25 Hz: the bench rests 1.0-1.2 s between inputs
 
 
@@ -190,8 +279,6 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
     except ImportError:
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
     from hitl_app.gui.app import ServeApp, ServeOptions
-    from hitl_app.gui.experimenter import SessionSettings
-    from hitl_app.session.logfile import read_session
 
     presses = 10 if quick else 25
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
@@ -210,57 +297,10 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 ctx = browser.new_context(viewport={"width": 800, "height": 520})
                 ctx.add_init_script(INPUT_STAMPS)
-                page = ctx.new_page()
-                page.goto(app.urls["participant"], timeout=20_000)
-                page.frame_locator("#view").locator("canvas").first.wait_for(timeout=30_000)
-                _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
-                page.screenshot()  # the scene's first frames (shader set-up) are slow
-                frame = next(f for f in page.frames if "/view" in f.url)
-                for device in ("gamepad", "keyboard"):
-                    st = SessionSettings(
-                        participant="BENCH", study="bench", preset="paper", scenario="paper",
-                        condition="fixed", duration_s=presses * 1.8 + 10.0, device=device,
-                        simulated=False, block="trial", trial=1, trials=1,
-                    )  # fmt: skip
-                    app.call(lambda st=st: app.start(st))
-                    _wait(lambda: app.active and app.session.snapshot.state == "running", 30,
-                          "start")  # fmt: skip
-                    page.evaluate("window.__hitlInputs.length = 0")
-                    frame.evaluate("() => { if (window.__hitlRec) window.__hitlRec.length = 0; }")
-                    if not frame.evaluate(FRAME_RECORDER):
-                        raise HitlError("bench gui: viser's test hook is missing in the frame")
-                    time.sleep(1.5)
-                    for _ in range(presses):
-                        if device == "gamepad":
-                            page.evaluate(
-                                "window.__axis = 0.8;"
-                                "window.__hitlInputs.push(performance.timeOrigin"
-                                " + performance.now())"
-                            )
-                        else:
-                            page.keyboard.down("ArrowRight")
-                        time.sleep(0.5)
-                        if device == "gamepad":
-                            page.evaluate("window.__axis = 0")
-                        else:
-                            page.keyboard.up("ArrowRight")
-                        time.sleep(1.0 + 0.2 * rng.random())  # u_h back to 0 (key ramp)
-                    inputs = np.array(page.evaluate("window.__hitlInputs"), dtype=float)
-                    frames = np.array(frame.evaluate("window.__hitlRec"), dtype=float)
-                    session = app.session
-                    app.call(app.abort)
-                    _wait(lambda: not app.active, 20, "the end")
-                    data = read_session(session.path, topics=["/input/raw", "/track/reference"])
-                    u_h = np.asarray(data.arrays("/input/raw")["u_h"], dtype=float)
-                    tip = np.asarray(data.arrays("/track/reference")["tip"], dtype=float)
-                    lat = input_to_screen_ms(inputs, u_h, tip, frames)
-                    p95 = float(np.percentile(lat, 95))
-                    t = _timing(
-                        f"gui {device} -> drawn tip (p95 {p95:.0f} ms, max {lat.max():.0f} ms)",
-                        lat,
+                for vlabel, meshes, query in SCENE_VARIANTS:
+                    out += _input_to_screen_variant(
+                        app, ctx, presses, rng, label=vlabel, meshes=meshes, query=query
                     )
-                    t.target, t.met = "p95 <= 100 ms", p95 <= 100.0
-                    out.append(t)
                 browser.close()
         finally:
             app.stop_threadsafe("bench done")

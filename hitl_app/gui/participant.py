@@ -47,6 +47,10 @@ from hitl_app.sim.track import Track
 
 __all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView"]
 
+#: The road's edges and centre line, and the reference and tip rings, as thin triangle
+#: meshes (False: viser's line segments, about half the frame rate in software WebGL;
+#: ``hitl-app bench --only gui`` measures both).
+ROAD_LINES_AS_MESHES = True
 PREVIEW_S = 3.0  # seconds of the reference ahead shown brightly
 CAMERA_HEIGHT_M = 30.0
 CAMERA_FOV = math.radians(16.0)  # vertical: about 8.4 m of road across the view height
@@ -107,6 +111,29 @@ def _segments(points: np.ndarray, z: float, *, every: int = 1, dash: bool = Fals
     out[..., :2] = seg
     out[..., 2] = z
     return out
+
+
+def _band(points: np.ndarray, width: float, z: float, *, every: int = 1, dash: bool = False):
+    """A polyline (N, 2) drawn ``width`` wide as a triangle mesh at height ``z`` (vertices,
+    faces); ``dash`` keeps every other piece. The road's lines as meshes, not viser's line
+    segments: a world-unit line is drawn twice (a core and an antialiasing fringe) with a
+    per-fragment distance test, and a software renderer spends most of a frame on them."""
+    p = np.asarray(points, dtype=np.float64)[::every]
+    d = np.gradient(p, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    n = np.stack([-d[:, 1], d[:, 0]], axis=1) * (0.5 * width)
+    a, b = p[:-1], p[1:]
+    na, nb = n[:-1], n[1:]
+    keep = np.arange(len(a))
+    if dash:
+        keep = keep[::2]
+    quads = np.stack([a - na, a + na, b + nb, b - nb], axis=1)[keep]  # (M, 4, 2)
+    v = np.empty((len(quads) * 4, 3), dtype=np.float32)
+    v[:, :2] = quads.reshape(-1, 2)
+    v[:, 2] = z
+    i = np.arange(len(quads), dtype=np.uint32)[:, None] * 4
+    faces = np.concatenate([i + [0, 1, 2], i + [0, 2, 3]]).astype(np.uint32)
+    return v, faces
 
 
 def _ring(radius: float, n: int = 28) -> np.ndarray:
@@ -227,15 +254,32 @@ class ParticipantView:
             **_NO_SHADOW,
         )  # fmt: skip
         self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
-        self.ref_marker = sc.add_line_segments(
-            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
-        )
+        ring = _ring(0.3)[:, 0, :2]  # the circle's points: drawn as a closed band
+        if ROAD_LINES_AS_MESHES:
+            rv, rf = _band(np.concatenate([ring, ring[:2]]), 0.09, 0.0)
+            self.ref_marker = sc.add_mesh_simple(
+                "/reference", rv, rf, color=_COL_REF, side="double", position=(0, 0, _Z_REF),
+                **_NO_SHADOW,
+            )  # fmt: skip
+        else:
+            self.ref_marker = sc.add_line_segments(
+                "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
+            )
         self.tip = sc.add_icosphere(
             "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
         )
-        self.tip_ring = sc.add_line_segments(
-            "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
-        )
+        if ROAD_LINES_AS_MESHES:
+            tr = _ring(0.19)[:, 0, :2]
+            tv, tf = _band(np.concatenate([tr, tr[:2]]), 0.05, 0.0)
+            self.tip_ring = sc.add_mesh_simple(
+                "/tip_ring", tv, tf, color=(0, 0, 0), side="double",
+                position=(0, 0, _Z_CAR + 0.2), **_NO_SHADOW,
+            )  # fmt: skip
+        else:
+            self.tip_ring = sc.add_line_segments(
+                "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05,
+                position=(0, 0, _Z_CAR + 0.2),
+            )  # fmt: skip
         self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
 
     def set_track(self, track: Track, duration_s: float | None = None) -> None:
@@ -250,26 +294,42 @@ class ParticipantView:
             sc = self.server.scene
             left, right, centre = _lead_in(track, samples)
             verts, faces = _strip(left, right, _Z_ROAD)
-            edges = np.concatenate([_segments(left, _Z_LINE), _segments(right, _Z_LINE)])
             with self.server.atomic():
                 self._static = [
                     sc.add_mesh_simple(
                         "/road/surface", verts, faces, color=_COL_ROAD, side="double",
                         **_NO_SHADOW,
                     ),
-                    sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.16),
-                    sc.add_line_segments(
-                        "/road/centre",
-                        _segments(centre, _Z_LINE, every=3, dash=True),
-                        _COL_CENTRE,
-                        thickness=0.07,
-                    ),
+                    *self._road_lines(left, right, centre),
                 ]  # fmt: skip
             self._ref_s = samples.s
             self._ref_xy = samples.reference
             self.track = track
             self._length = length
         self.show_start(track)
+
+    def _road_lines(self, left, right, centre) -> list:
+        sc = self.server.scene
+        if not ROAD_LINES_AS_MESHES:  # viser's line segments (the bench's baseline)
+            edges = np.concatenate([_segments(left, _Z_LINE), _segments(right, _Z_LINE)])
+            return [
+                sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.16),
+                sc.add_line_segments(
+                    "/road/centre", _segments(centre, _Z_LINE, every=3, dash=True),
+                    _COL_CENTRE, thickness=0.07,
+                ),
+            ]  # fmt: skip
+        lv, lf = _band(left, 0.16, _Z_LINE)
+        rv, rf = _band(right, 0.16, _Z_LINE)
+        cv, cf = _band(centre, 0.07, _Z_LINE, every=3, dash=True)
+        edges_v = np.concatenate([lv, rv])
+        edges_f = np.concatenate([lf, rf + len(lv)])
+        return [
+            sc.add_mesh_simple("/road/edges", edges_v, edges_f, color=_COL_EDGE, side="double",
+                               **_NO_SHADOW),
+            sc.add_mesh_simple("/road/centre", cv, cf, color=_COL_CENTRE, side="double",
+                               **_NO_SHADOW),
+        ]  # fmt: skip
 
     def show_start(self, track: Track, x0: np.ndarray | None = None) -> None:
         """Everything where it is before the first tick (``x0``, zero by default: the tip on
