@@ -115,3 +115,41 @@ def _tiny_study():
     from hitl_app.study.config import load_study
 
     return load_study("quick-study")
+
+
+def test_workers_out_of_the_parents_session_end_with_it(tmp_path):
+    """A niced worker is in a session of its own (no Ctrl-C, no killpg reaches it): when
+    its parent dies, even by SIGKILL, it ends within a second or so."""
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import os\n"
+        "from hitl_app.session.cpu import background_pool, worker_state\n"
+        "if __name__ == '__main__':\n"
+        "    pool = background_pool(2, nice=1)\n"
+        "    [f.result() for f in [pool.submit(worker_state) for _ in range(4)]]\n"
+        "    print(*[p.pid for p in pool._processes.values()], flush=True)\n"
+        "    os.kill(os.getpid(), 9)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=60, env=env)  # fmt: skip
+    pids = [int(p) for p in out.stdout.split()]
+    assert len(pids) == 2, out.stderr[-500:]
+    deadline = time.monotonic() + 5.0
+    alive = pids
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.1)
+        alive = [p for p in pids if os.path.exists(f"/proc/{p}") and _not_zombie(p)]
+    assert not alive, f"workers {alive} outlived their parent"
+
+
+def _not_zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

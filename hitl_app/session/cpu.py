@@ -107,9 +107,8 @@ def background_worker(
     at ``nice`` (:func:`own_autogroup`) and ``os.nice(nice)`` (a normal user may always
     lower its own priority), BLAS limited to ``blas_threads`` (None: left), and with
     ``spare_loop_cpu`` the loop's CPU (:func:`split_cpus`) left out of its affinity."""
-    if nice and own_autogroup(int(nice)):
-        _exit_with_parent()  # out of the parent's session: Ctrl-C and killpg miss it
     if nice:
+        own_autogroup(int(nice))
         try:
             os.nice(int(nice))
         except OSError:
@@ -131,6 +130,10 @@ def own_autogroup(nice: int) -> bool:
     session still take their session's full share from the loop in another. A worker in a
     session of its own, whose autogroup is at nice 10, yields to the loop's session. Any
     user may raise an autogroup's nice value of a process of theirs (sched(7))."""
+    import errno
+    import random
+    import time
+
     path = "/proc/self/autogroup"
     if not os.path.exists(path):
         return False
@@ -138,12 +141,19 @@ def own_autogroup(nice: int) -> bool:
         os.setsid()  # a new session is a new autogroup; not the caller's (its shell's)
     except OSError:  # a session or group leader already: leave the caller's group alone
         return False
-    try:
-        with open(path, "w") as f:
-            f.write(str(int(nice)))
-    except OSError:
-        return False
-    return True
+    _exit_with_parent()  # out of the parent's session: Ctrl-C and killpg miss it
+    # the kernel takes one autogroup nice change every 100 ms from a user without
+    # CAP_SYS_ADMIN (EAGAIN otherwise): workers starting together take turns
+    deadline = time.monotonic() + 3.0
+    while True:
+        try:
+            with open(path, "w") as f:
+                f.write(str(int(nice)))
+            return True
+        except OSError as err:
+            if err.errno != errno.EAGAIN or time.monotonic() > deadline:
+                return False
+            time.sleep(0.1 + 0.05 * random.random())
 
 
 def autogroup_nice() -> int | None:
