@@ -47,9 +47,8 @@ from hitl_app.sim.track import Track
 
 __all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView"]
 
-#: The road's edges and centre line, and the reference and tip rings, as thin triangle
-#: meshes (False: viser's line segments, about half the frame rate in software WebGL;
-#: ``hitl-app bench --only gui`` measures both).
+#: The road's edges and centre line as thin triangle meshes (False: viser's line segments,
+#: about half the frame rate in software WebGL; ``hitl-app bench --only gui`` measures both).
 ROAD_LINES_AS_MESHES = True
 PREVIEW_S = 3.0  # seconds of the reference ahead shown brightly
 CAMERA_HEIGHT_M = 30.0
@@ -254,32 +253,17 @@ class ParticipantView:
             **_NO_SHADOW,
         )  # fmt: skip
         self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
-        ring = _ring(0.3)[:, 0, :2]  # the circle's points: drawn as a closed band
-        if ROAD_LINES_AS_MESHES:
-            rv, rf = _band(np.concatenate([ring, ring[:2]]), 0.09, 0.0)
-            self.ref_marker = sc.add_mesh_simple(
-                "/reference", rv, rf, color=_COL_REF, side="double", position=(0, 0, _Z_REF),
-                **_NO_SHADOW,
-            )  # fmt: skip
-        else:
-            self.ref_marker = sc.add_line_segments(
-                "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
-            )
+        # the rings stay line segments (unlit: the colour the robot test reads is the
+        # colour given; 28 segments each, a small part of a frame)
+        self.ref_marker = sc.add_line_segments(
+            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
+        )
         self.tip = sc.add_icosphere(
             "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
         )
-        if ROAD_LINES_AS_MESHES:
-            tr = _ring(0.19)[:, 0, :2]
-            tv, tf = _band(np.concatenate([tr, tr[:2]]), 0.05, 0.0)
-            self.tip_ring = sc.add_mesh_simple(
-                "/tip_ring", tv, tf, color=(0, 0, 0), side="double",
-                position=(0, 0, _Z_CAR + 0.2), **_NO_SHADOW,
-            )  # fmt: skip
-        else:
-            self.tip_ring = sc.add_line_segments(
-                "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05,
-                position=(0, 0, _Z_CAR + 0.2),
-            )  # fmt: skip
+        self.tip_ring = sc.add_line_segments(
+            "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
+        )
         self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
 
     def set_track(self, track: Track, duration_s: float | None = None) -> None:
