@@ -13,6 +13,7 @@ One module per group, the shared timing and its report in :mod:`hitl_app.bench.t
   guard beside the paper's, and the robustness grid of participant models
   (``hitl_app.sim.robustness``).
 - ``export`` (:mod:`~hitl_app.bench.export`): a 120 s live log to Parquet and CSV.
+- ``rt`` (:mod:`~hitl_app.bench.rt`): the loop beside a load, as a normal user.
 
 The package sits just below ``cli.py``: its ``gui`` group drives the whole app.
 """
@@ -25,6 +26,7 @@ from hitl_app.bench.export import bench_export
 from hitl_app.bench.games import bench_games
 from hitl_app.bench.gui import bench_gui
 from hitl_app.bench.robust import bench_robust
+from hitl_app.bench.rt import bench_rt
 from hitl_app.bench.session import bench_memory, bench_replay, bench_session
 from hitl_app.bench.sim import bench_sim
 from hitl_app.bench.timing import Timing, as_json, format_report
@@ -40,6 +42,7 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "gui": bench_gui,
     "robust": bench_robust,
     "export": bench_export,
+    "rt": bench_rt,
 }
 
 

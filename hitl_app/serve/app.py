@@ -230,8 +230,8 @@ class ServeApp:
             tokens={tok["console"]: "console"},
             port=cserver.get_port,
         )
-        view_roles = guard_viser(pserver, self.guards["view"])
-        guard_viser(cserver, self.guards["console"])
+        view_roles = guard_viser(pserver, self.guards["view"], on_flood=self.router.viser_flood)
+        guard_viser(cserver, self.guards["console"], on_flood=self.router.viser_flood)
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,

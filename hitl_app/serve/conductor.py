@@ -227,6 +227,9 @@ class Conductor:
         if not st.participant:
             self.update(console=self.said("Cannot start: the participant id is empty."))
             return
+        if (why := st.too_long()) is not None:
+            self.update(console=self.said(f"Cannot start: {why}."))
+            return
         if not st.simulated and self.instruct(lambda: self.start(st), None):
             self.update(
                 console=self.said(

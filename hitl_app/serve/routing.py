@@ -135,5 +135,12 @@ class Router:
             level="warning",
         )
 
+    def viser_flood(self, role: str, dropped: int, received: int) -> None:
+        self.c.note(
+            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped"
+            " unread",
+            level="warning",
+        )
+
     def socket_malformed(self, cid: int, why: str) -> None:
         self.c.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")

@@ -24,6 +24,7 @@ from pathlib import Path
 from hitl_app.config import SessionConfig
 from hitl_app.errors import ConfigError
 from hitl_app.study.config import StudyConfig, load_study, study_names
+from hitl_app.study.fields import MAX_ID_CHARS, MAX_PATH_CHARS, too_long
 from hitl_app.study.protocol import (
     ParticipantPlan,
     Step,
@@ -83,6 +84,12 @@ class SessionSettings:
     trial: int
     trials: int
 
+    def too_long(self) -> str | None:
+        """Why the ids cannot be used (a field longer than its bound), or None."""
+        return too_long(self.participant, name="Participant id", limit=MAX_ID_CHARS) or (
+            too_long(self.study, name="Study", limit=MAX_ID_CHARS)
+        )
+
     @property
     def label(self) -> str:
         return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
@@ -117,6 +124,11 @@ class StudyRunner:
     @classmethod
     def assign(cls, req: StudyRequest, sessions_root: str | Path) -> StudyRunner:
         """Open the study, scan its folder and assign (or resume) the participant."""
+        why = too_long(req.study, name="Study file", limit=MAX_PATH_CHARS) or too_long(
+            req.participant, name="Participant id", limit=MAX_ID_CHARS
+        )
+        if why is not None:
+            raise ConfigError(why)
         study = load_study(req.study.strip())
         folder = study_folder(study, sessions_root)
         state = scan_study(study, folder)
