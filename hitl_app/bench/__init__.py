@@ -47,9 +47,16 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
 
 
 def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:
-    """Run the named groups (all by default); returns {group: [Timing, ...]}."""
+    """Run the named groups (all by default); returns {group: [Timing, ...]}.
+
+    BLAS runs on one thread, as in the live session's process and the simulation workers
+    (``live.blas_threads``, :mod:`hitl_app.session.cpu`): for this package's small matrices
+    more threads only add their hand-offs, and on a loaded machine their waits."""
+    from hitl_app.session.cpu import limit_blas_threads
+
     names = list(GROUPS) if not groups else groups
     unknown = [g for g in names if g not in GROUPS]
     if unknown:
         raise ValueError(f"unknown benchmark group(s) {unknown}; known: {', '.join(GROUPS)}")
+    limit_blas_threads(1)
     return {name: GROUPS[name](quick=quick) for name in names}
