@@ -208,6 +208,8 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from hitl_app.session.replay import replay_session
 
+    if Path(args.file).is_dir():  # a whole folder (a study): the batch replay
+        return _replay_folder(args)
     result = replay_session(args.file, args.set or [])
     summary = result.summary()
     if args.json:
@@ -252,6 +254,26 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def _replay_folder(args) -> int:
+    from hitl_app.sweep.batch import as_json, format_sessions, replay_folder
+
+    _check_workers(args)
+    result = replay_folder(
+        args.file,
+        args.set or [],
+        out=args.out,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        echo=None if args.json else (lambda s: print(s, file=sys.stderr)),
+    )
+    if args.json:
+        print(as_json(result))
+        return 0
+    print(format_sessions(result.table))
+    print(f"{result.plan.spec.logs}: {result.table.num_rows} logs -> {result.out}/results.csv")
+    return 0
+
+
 def cmd_recover(args) -> int:
     from hitl_app.session.logfile import recover_session
 
@@ -291,14 +313,60 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="re-run estimation, identification and design from a log")
-    p.add_argument("file", type=Path)
+    p.add_argument("file", type=Path, help="a session log, or a folder: every log in it")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if override")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_engine_args(p, out_help="a folder: where its table goes (default: DIR-replay)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("recover", help="write a valid, indexed copy of a crashed log beside it")
     p.add_argument("file", type=Path)
     p.set_defaults(func=cmd_recover)
+
+
+# --------------------------------------------------------------------------- sweep
+def _check_workers(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise HitlError(f"--workers {args.workers}: use 1 or more")
+
+
+def cmd_sweep(args) -> int:
+    from hitl_app.sweep import load_sweep, run_sweep
+
+    _check_workers(args)
+    spec, base_dir = load_sweep(args.sweep)
+    result = run_sweep(
+        spec,
+        args.out or Path("sweeps") / spec.name,
+        base_dir=base_dir,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        figures=not args.no_figures,
+        source=str(args.sweep),
+        echo=lambda s: print(s, file=sys.stderr),
+    )
+    print(
+        f"{result.ran} task(s) run, {result.skipped} already done"
+        + (f" ({result.workers} workers, {result.wall_s:.1f} s)" if result.ran else "")
+    )
+    print("written: " + ", ".join(str(p) for p in result.files))
+    return 0
+
+
+def _add_engine_args(p: argparse.ArgumentParser, *, out_help: str) -> None:
+    p.add_argument("--out", type=Path, help=out_help)
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786); default: here"
+    )
+    p.add_argument("--workers", type=int, help="local worker processes (default: the cores)")
+
+
+def _register_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="a parameter sweep on Dask: simulate or replay, resumable")
+    p.add_argument("sweep", help="a sweep file (TOML/JSON) or a built-in sweep (jg-choice)")
+    _add_engine_args(p, out_help="its folder (default: sweeps/<name>; rerun to resume)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.set_defaults(func=cmd_sweep)
 
 
 # --------------------------------------------------------------------------- parser
@@ -346,7 +414,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_register_session_commands]
+EXTRA_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _register_session_commands,
+    _register_sweep,
+]
 
 
 def check_args(args) -> None:

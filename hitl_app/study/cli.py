@@ -1,7 +1,8 @@
 """The ``study`` and ``config`` subcommands (registered through ``hitl_app.cli.EXTRA_COMMANDS``).
 
-- ``hitl-app config check FILE``: validate a session config or a study file (detected from
-  its keys); every error on its own line with its field path, exit 2; one OK line, exit 0.
+- ``hitl-app config check FILE``: validate a session config, a study or a sweep file
+  (detected from its keys; a sweep's every cell is built); every error on its own line
+  with its field path, exit 2; one OK line, exit 0.
 - ``hitl-app config schema [--study]``: the JSON Schema of SessionConfig (or StudyConfig).
 - ``hitl-app study list``: the built-in studies.
 - ``hitl-app study plan STUDY [--participant ID] [--pilot]``: the next (or a resumed)
@@ -32,7 +33,9 @@ def cmd_config_check(args) -> int:
     path = Path(args.file)
     try:
         data = read_data(path)
-        if is_study_data(data):
+        if _is_sweep(data):
+            print(_check_sweep(data, path))
+        elif is_study_data(data):
             study = validate_study(data, source=str(path))
             steps = len(build_steps(study, [c.name for c in study.conditions]))
             print(
@@ -50,6 +53,22 @@ def cmd_config_check(args) -> int:
             print(line, file=sys.stderr)
         return EXIT_USAGE
     return 0
+
+
+def _is_sweep(data) -> bool:
+    from hitl_app.sweep.spec import is_sweep_data
+
+    return is_sweep_data(data)
+
+
+def _check_sweep(data, path: Path) -> str:
+    """A sweep file: validated, and every cell's config built (the OK line)."""
+    from hitl_app.sweep.spec import describe, plan_sweep, validate_sweep
+
+    spec = validate_sweep(data, source=str(path))
+    return (
+        f"{path}: OK ({describe(spec, plan_sweep(spec, path.resolve().parent, source=str(path)))})"
+    )
 
 
 def cmd_config_schema(args) -> int:
