@@ -302,3 +302,59 @@ def test_batch_replay_of_a_folder(logs, tmp_path):
             )
             assert w["logged_accepted"][i] == t["logged_accepted"][i]
     assert r2.ran == 4
+
+
+# --------------------------------------------------------------------------- studies
+def test_a_study_base_draws_participants_and_runs_its_conditions(tmp_path):
+    from study_fixtures import TINY_STUDY
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY_STUDY)
+    spec = validate_sweep(
+        {
+            "name": "s",
+            "base": {"study": "tiny.toml"},
+            "axes": [{"key": "controller.forgetting", "values": [0.98, 0.99]}],
+            "replicates": {"n": 3},
+        }
+    )
+    plan = plan_sweep(spec, tmp_path)
+    assert len(plan.tasks) == 6 and plan.replicates[2] == "participant 2"
+    t0 = plan.tasks[0]
+    assert [m for m, _ in t0.configs] == ["adaptive", "fixed"]
+    (_, a), (_, b) = t0.configs
+    assert a.seed == b.seed and a.human == b.human  # the conditions are paired
+    assert (
+        a.controller.forgetting == 0.98
+        and plan.tasks[3].configs[0][1].controller.forgetting == 0.99
+    )
+    q = [t.configs[0][1].human.Q_h[0] for t in plan.tasks[:3]]
+    assert len(set(q)) == 3  # three participants drawn from the population
+
+
+def test_study_simulate_on_a_scheduler_matches_the_pool(tmp_path):
+    import tomllib
+
+    from distributed import LocalCluster
+    from study_fixtures import TINY_STUDY
+
+    from hitl_app.study.config import validate_study
+    from hitl_app.study.simulate import simulate_study
+    from hitl_app.study.summary import summarize_study
+
+    study = validate_study(tomllib.loads(TINY_STUDY))
+    a = simulate_study(study, 1, sessions_root=tmp_path / "a", jobs=1, progress=False)
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=False, dashboard_address="127.0.0.1:0"
+    ) as cluster:
+        b = simulate_study(
+            study,
+            1,
+            sessions_root=tmp_path / "b",
+            progress=False,
+            scheduler=cluster.scheduler_address,
+        )
+    assert b.jobs == 2 and len(b.logs) == len(a.logs) >= 2
+    for r in (a, b):
+        summarize_study(r.folder, jobs=1, progress=False, figure=False, warn=False)
+    assert (a.folder / "trials.csv").read_text() == (b.folder / "trials.csv").read_text()

@@ -176,7 +176,13 @@ def cmd_study_simulate(args) -> int:
     if args.participants < 1:
         raise ConfigError(f"--participants must be >= 1, got {args.participants}")
     study = _study(args)
-    result = simulate_study(study, args.participants, sessions_root=args.sessions, jobs=args.jobs)
+    result = simulate_study(
+        study,
+        args.participants,
+        sessions_root=args.sessions,
+        jobs=args.jobs,
+        scheduler=args.scheduler,
+    )
     print(result.folder)
     print(
         f"{args.participants} simulated participants, {len(result.logs)} trial logs in"
@@ -256,6 +262,11 @@ def register_study_commands(sub) -> None:
     q.add_argument("--participants", type=int, required=True, help="number of participants")
     q.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
     q.add_argument("--seed", type=int, help="study seed (default: the study's)")
+    q.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on a Dask cluster (tcp://host:8786; the folder must be shared); default: here",
+    )
     q.add_argument("--no-summary", action="store_true", help="only write the logs")
     q.set_defaults(func=cmd_study_simulate)
 

@@ -89,6 +89,7 @@ def simulate_study(
     sessions_root: str | Path = "sessions",
     jobs: int | None = None,
     progress: bool = True,
+    scheduler: str | None = None,
 ) -> SimulationResult:
     """Run ``participants`` simulated participants through ``study`` in parallel.
 
@@ -104,6 +105,11 @@ def simulate_study(
         Worker processes; default ``os.cpu_count()``; 1 runs in this process.
     progress
         A progress bar on stderr (only when it is a terminal).
+    scheduler
+        A Dask scheduler's address (``tcp://host:8786``): the steps run on that cluster's
+        workers, which write the logs, so the study folder must be on a filesystem they
+        share. On one machine the process pool is kept (``jobs``): it is simpler and starts
+        faster than a cluster.
     """
     folder = study_folder(study, sessions_root)
     folder.mkdir(parents=True, exist_ok=True)
@@ -113,7 +119,21 @@ def simulate_study(
     result = SimulationResult(folder, plans, jobs=jobs)
     bar = Progress(len(tasks), "simulate") if progress else None
     t0 = time.perf_counter()
-    if jobs == 1:
+    if scheduler:
+        from distributed import as_completed as dask_completed
+
+        from hitl_app.sweep.runner import dask_client
+
+        with dask_client(scheduler) as client:
+            result.jobs = len(client.nthreads())
+            futures = [
+                client.submit(run_step, plan, step, folder, pure=False) for plan, step in tasks
+            ]
+            for i, fut in enumerate(dask_completed(futures)):
+                result.logs.append(fut.result())
+                if bar:
+                    bar.update(i + 1)
+    elif jobs == 1:
         for i, (plan, step) in enumerate(tasks):
             result.logs.append(run_step(plan, step, folder))
             if bar:

@@ -112,7 +112,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None, *, pro
             n_workers=n,
             threads_per_worker=1,
             processes=processes,
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",  # its HTTP server always starts: a free port
             silence_logs=logging.ERROR,
             **({"env": one, "host": "127.0.0.1"} if processes else {}),
         ) as cluster,
