@@ -11,6 +11,8 @@ run, so the ratio between them is meaningful on a shared, noisy machine. Groups:
   loop, memory over an hour, and the loop with a browser connected.
 - ``robust``: one adaptation with the robust estimator and guard beside the paper's, and the
   robustness grid of participant models (``hitl_app.sim.robustness``).
+- ``sweep``: the Dask sweep engine on 1 and 2 workers, its overhead per cell, and the batch
+  replay of a folder (``hitl_app.sweep``).
 """
 
 from __future__ import annotations
@@ -53,8 +55,7 @@ class Timing:
         met = {True: "ok", False: "MISSED", None: ""}[self.met]
         name = self.name if self.unit == "ms" else f"{self.name} [{self.unit}]"
         return (
-            f"{name:<44} {self.p50_ms:10.3f} {self.p99_ms:10.3f} {ratio}  "
-            f"{self.target:<22} {met}"
+            f"{name:<44} {self.p50_ms:10.3f} {self.p99_ms:10.3f} {ratio}  {self.target:<22} {met}"
         )
 
 
@@ -485,6 +486,168 @@ def bench_gui(*, quick: bool = False) -> list[Timing]:
     return run(quick=quick)
 
 
+def bench_sweep(*, quick: bool = False) -> list[Timing]:
+    """The sweep engine (hitl_app.sweep, Dask): a 40-cell sweep of short cells on 1 and on 2
+    local workers (target: 2 workers >= 1.8x faster, the same bytes), the engine's overhead
+    per cell against one 120 s paper cell (three modes; target < 5 %), and a batch replay of
+    a folder of logs on 1 and 2 workers (target >= 1.8x). Wall times exclude the cluster's
+    start, reported apart. --quick: 5 s cells, 10 logs of 10 s (else 10 s cells, 100 logs
+    of 20 s)."""
+    if quick:
+        return sweep_timings(cell_s=5.0, n_logs=10, log_s=10.0)
+    return sweep_timings(cell_s=10.0, n_logs=100, log_s=20.0)
+
+
+def sweep_timings(
+    *, cell_s: float, n_logs: int, log_s: float, forgetting: int = 8, margins: int = 5
+) -> list[Timing]:
+    """:func:`bench_sweep` with its sizes: ``forgetting x margins`` cells of ``cell_s``
+    seconds, ``n_logs`` logs of ``log_s`` seconds."""
+    import os
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+    from pathlib import Path
+
+    from hitl_app.config import apply_overrides
+    from hitl_app.sweep import run_sweep, validate_sweep
+    from hitl_app.sweep.batch import replay_folder
+    from hitl_app.sweep.spec import SimTask
+    from hitl_app.sweep.tasks import run_task
+
+    short = [
+        f"scenario.duration_s={cell_s:g}",
+        f'human.schedule=[{{"t_s": {cell_s / 2:g}, "Q_h": [0.5, 0.2, 0.2]}}]',
+    ]
+    spec = validate_sweep(
+        {
+            "name": "bench",
+            "base": {"preset": "paper", "set": short},
+            "axes": [
+                {
+                    "key": "controller.forgetting",
+                    "values": [0.97 + 0.004 * i for i in range(forgetting)],
+                },
+                {
+                    "key": "controller.stability_margin",
+                    "values": [0.02, 0.05, 0.1, 0.15, 0.2][:margins],
+                },
+            ],
+        }
+    )
+    out: list[Timing] = []
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (1, 2):
+            r = run_sweep(spec, Path(tmp) / f"w{n}", workers=n, progress=False, figures=False)
+            runs[n] = (r, (Path(tmp) / f"w{n}" / "results.parquet").read_bytes())
+        r1, r2 = runs[1][0], runs[2][0]
+        cells = len(r1.plan.tasks)
+        for n, r in ((1, r1), (2, r2)):
+            out.append(
+                _single(f"sweep {cells} cells ({cell_s:g} s), {n} worker(s)", r.wall_s * 1e3)
+            )
+            out.append(_single(f"sweep: cluster start, {n} worker(s)", r.startup_s * 1e3))
+        speedup = r1.wall_s / r2.wall_s
+        out.append(
+            _single(
+                "sweep: 2 workers over 1", speedup, unit="x", target=">= 1.8", met=speedup >= 1.8
+            )
+        )
+        same = runs[1][1] == runs[2][1]
+        out.append(
+            _single(
+                "sweep: table 1 vs 2 workers identical",
+                float(same),
+                unit="1",
+                target="1",
+                met=same,
+            )
+        )
+        # the engine's own time per cell: the 1-worker wall time not spent inside the tasks
+        over_s = (r1.wall_s - r1.task_s) / cells
+        paper = load_preset("paper")
+        task = SimTask(
+            0,
+            "seed 0",
+            tuple(
+                (
+                    m,
+                    paper.model_copy(
+                        update={"controller": (paper.controller.model_copy(update={"mode": m}))}
+                    ),
+                )
+                for m in ("adaptive", "fixed", "oracle")
+            ),
+        )
+        t0 = time.perf_counter()
+        run_task(task)
+        paper_s = time.perf_counter() - t0
+        out.append(_single("sweep: engine overhead per cell", over_s * 1e3))
+        out.append(_single("one 120 s paper cell (3 modes), inline", paper_s * 1e3))
+        pct = 100 * over_s / paper_s
+        out.append(
+            _single("sweep: overhead / 120 s paper cell", pct, unit="%", target="< 5", met=pct < 5)
+        )
+
+        # a folder of session logs (made in 2 processes), replayed on 1 and 2 workers
+        logs = Path(tmp) / "logs"
+        cfg = apply_overrides(
+            paper,
+            [
+                f"scenario.duration_s={log_s:g}",
+                f'human.schedule=[{{"t_s": {log_s / 2:g}, "Q_h": [0.5, 0.2, 0.2]}}]',
+            ],
+        )
+        with ProcessPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
+            list(
+                ex.map(
+                    _bench_log,
+                    [cfg.model_copy(update={"seed": i}) for i in range(n_logs)],
+                    [logs] * n_logs,
+                    range(n_logs),
+                )
+            )
+        reps = {}
+        for n in (1, 2):
+            r = replay_folder(logs, out=Path(tmp) / f"replay{n}", workers=n, progress=False)
+            reps[n] = (r, (Path(tmp) / f"replay{n}" / "results.parquet").read_bytes())
+        for n in (1, 2):
+            out.append(
+                _single(
+                    f"replay a folder of {n_logs} logs ({log_s:g} s), {n} worker(s)",
+                    reps[n][0].wall_s * 1e3,
+                )
+            )
+        speedup = reps[1][0].wall_s / reps[2][0].wall_s
+        out.append(
+            _single(
+                "batch replay: 2 workers over 1",
+                speedup,
+                unit="x",
+                target=">= 1.8",
+                met=speedup >= 1.8,
+            )
+        )
+        same = reps[1][1] == reps[2][1]
+        out.append(
+            _single(
+                "batch replay: table 1 vs 2 workers identical",
+                float(same),
+                unit="1",
+                target="1",
+                met=same,
+            )
+        )
+    out.append(_single("load average (1 min) at the end", os.getloadavg()[0], unit="1"))
+    return out
+
+
+def _bench_log(cfg, folder, i: int) -> None:
+    from hitl_app.session.headless import log_run
+
+    log_run(cfg, "adaptive", folder, study="bench", participant=f"P{i:03d}")
+
+
 GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "games": bench_games,
     "sim": bench_sim,
@@ -493,6 +656,7 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "memory": bench_memory,
     "gui": bench_gui,
     "robust": bench_robust,
+    "sweep": bench_sweep,
 }
 
 
