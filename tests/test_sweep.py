@@ -97,6 +97,10 @@ def test_table_rows_settings_and_metrics(tiny):
     assert all(v > 0 for v in t["J_g_after"])
     assert (out / "fig-controller.forgetting.png").stat().st_size > 5000
     assert (out / "fig-game.x0.png").stat().st_size > 5000
+    md = (out / "summary.md").read_text().splitlines()
+    assert len(md) == 2 + 4 and md[2].startswith("| 0.98 | paper x0 | ")
+    a, f, o = (t["rmse_after"][j] for j in range(3))
+    assert f"| {f:.4f} / {a:.4f} / {o:.4f} |" in md[2]
     timing = (out / "timing.csv").read_text().splitlines()
     assert len(timing) == 5 and "task_s" in timing[0]
 

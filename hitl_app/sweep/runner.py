@@ -191,6 +191,12 @@ def run_sweep(
     result.table = table
     result.files = write_table(table, out)
     result.files.append(write_timing(plan, store, out))
+    if spec.run == "simulate":
+        from hitl_app.sweep.summary import format_cells
+
+        md = out / "summary.md"
+        md.write_text(format_cells(table, spec) + "\n")
+        result.files.append(md)
     if figures and spec.axes:
         from hitl_app.sweep.figures import write_figures
 

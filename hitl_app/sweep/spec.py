@@ -436,8 +436,10 @@ class SweepPlan:
 
 
 def _say(spec: SweepSpec, cell: Cell, source: str) -> str:
+    if not spec.axes:
+        return source
     what = ", ".join(f"{a.key}={lab}" for a, lab in zip(spec.axes, cell.labels, strict=True))
-    return f"{source}: cell {cell.index} ({what or 'no axes'})"
+    return f"{source}: cell {cell.index} ({what})"
 
 
 def _apply(cfg: SessionConfig, overrides: list[str], where: str) -> SessionConfig:

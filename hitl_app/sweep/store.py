@@ -7,6 +7,7 @@ Layout of ``OUT/``::
     results.parquet       one row per cell x replicate x mode (the cell's settings as
     results.csv           columns), sorted by cell, replicate, mode: no wall time in it
     timing.csv            wall times per task (differ run to run, so kept apart)
+    summary.md            a simulate sweep's cells, means over the replicates (markdown)
     fig-<axis>.png        the metrics against each axis
 
 A part is written to a temporary name and linked to its final name, which fails if that name
