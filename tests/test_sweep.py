@@ -362,3 +362,18 @@ def test_study_simulate_on_a_scheduler_matches_the_pool(tmp_path):
     for r in (a, b):
         summarize_study(r.folder, jobs=1, progress=False, figure=False, warn=False)
     assert (a.folder / "trials.csv").read_text() == (b.folder / "trials.csv").read_text()
+
+
+def test_the_progress_line_shows_the_eta():
+    import io
+
+    from hitl_app.sweep.runner import ProgressLine
+
+    bar = ProgressLine(40, "jg", stream=io.StringIO())
+    bar.t0 = 100.0
+    assert bar.text(10, now=130.0) == "jg 10/40 [#####               ]  25%  0:30 elapsed, ETA 1:30"
+    assert bar.text(0, now=100.0).endswith("ETA ?")
+    assert bar.text(40, now=4100.0).endswith("100%  1:06:40 elapsed, ETA 0:00")
+    assert not bar.enabled  # not a terminal: nothing written
+    bar.update(3)
+    assert bar.stream.getvalue() == ""

@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hitl_app.errors import ConfigError
 from hitl_app.session.headless import Progress, log_run
 from hitl_app.study.config import StudyConfig
 from hitl_app.study.protocol import (
@@ -120,11 +121,14 @@ def simulate_study(
     bar = Progress(len(tasks), "simulate") if progress else None
     t0 = time.perf_counter()
     if scheduler:
+        from distributed import Client
         from distributed import as_completed as dask_completed
 
-        from hitl_app.sweep.runner import dask_client
-
-        with dask_client(scheduler) as client:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as err:
+            raise ConfigError(f"--scheduler {scheduler}: cannot connect: {err}") from None
+        with client:
             result.jobs = len(client.nthreads())
             futures = [
                 client.submit(run_step, plan, step, folder, pure=False) for plan, step in tasks
