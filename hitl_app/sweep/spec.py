@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -454,6 +455,9 @@ def plan_sweep(spec: SweepSpec, base_dir: Path | str = ".", *, source: str = "sw
     """Every task of the sweep, each cell's config built and validated (:class:`ConfigError`
     naming the cell and the setting otherwise); writes nothing."""
     base_dir = Path(base_dir)
+    n_cells = math.prod(len(axis_values(spec, i)) for i in range(len(spec.axes)))
+    if n_cells > MAX_TASKS:  # before the product is built
+        raise ConfigError(f"{source}: {n_cells} cells; at most {MAX_TASKS}")
     cells = cells_of(spec)
     plan = SweepPlan(spec, cells)
     if spec.run == "replay":
@@ -487,7 +491,7 @@ def plan_sweep(spec: SweepSpec, base_dir: Path | str = ".", *, source: str = "sw
     seeds = spec.replicates.seeds or list(range(spec.replicates.n or 1))
     plan.replicates = [f"seed {s}" for s in seeds]
     modes = tuple(spec.modes or MODES)
-    if len(spec.axes) and len(seeds) * len(cells) > MAX_TASKS:
+    if len(seeds) * len(cells) > MAX_TASKS:  # before building every config
         raise ConfigError(f"{source}: {len(seeds) * len(cells)} tasks; at most {MAX_TASKS}")
     for cell in cells:
         model = _cell_model(spec, cell)
