@@ -547,6 +547,8 @@ def sweep_timings(
                 _single(f"sweep {cells} cells ({cell_s:g} s), {n} worker(s)", r.wall_s * 1e3)
             )
             out.append(_single(f"sweep: cluster start, {n} worker(s)", r.startup_s * 1e3))
+            # the tasks' own time, summed: it grows with 2 workers when the cores are not free
+            out.append(_single(f"sweep: tasks' own time, {n} worker(s)", r.task_s * 1e3))
         speedup = r1.wall_s / r2.wall_s
         out.append(
             _single(
@@ -618,6 +620,9 @@ def sweep_timings(
                     reps[n][0].wall_s * 1e3,
                 )
             )
+            out.append(
+                _single(f"batch replay: tasks' own time, {n} worker(s)", reps[n][0].task_s * 1e3)
+            )
         speedup = reps[1][0].wall_s / reps[2][0].wall_s
         out.append(
             _single(
@@ -639,6 +644,7 @@ def sweep_timings(
             )
         )
     out.append(_single("load average (1 min) at the end", os.getloadavg()[0], unit="1"))
+    out.append(_single("load average (15 min) at the end", os.getloadavg()[2], unit="1"))
     return out
 
 
