@@ -200,6 +200,8 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from hitl_app.session.replay import replay_session
 
+    if Path(args.file).is_dir():  # a whole folder (a study): the batch replay
+        return _replay_folder(args)
     result = replay_session(args.file, args.set or [])
     summary = result.summary()
     if args.json:
@@ -247,6 +249,26 @@ def cmd_replay(args) -> int:
             f"  loop: jitter p50 {tm['jitter_p50_ms']:.3f} ms, p99 {tm['jitter_p99_ms']:.3f} ms,"
             f" overruns {tm['overruns']}"
         )
+    return 0
+
+
+def _replay_folder(args) -> int:
+    from hitl_app.sweep.batch import as_json, format_sessions, replay_folder
+
+    _check_workers(args)
+    result = replay_folder(
+        args.file,
+        args.set or [],
+        out=args.out,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        echo=None if args.json else (lambda s: print(s, file=sys.stderr)),
+    )
+    if args.json:
+        print(as_json(result))
+        return 0
+    print(format_sessions(result.table))
+    print(f"{result.plan.spec.logs}: {result.table.num_rows} logs -> {result.out}/results.csv")
     return 0
 
 
@@ -300,6 +322,110 @@ def cmd_serve(args) -> int:
         in_process=args.in_process,
     )
     return serve(opts, echo=lambda s: print(s, flush=True))
+
+
+# --------------------------------------------------------------------------- sweep
+def _check_workers(args) -> None:
+    if args.workers is not None and args.workers < 1:
+        raise HitlError(f"--workers {args.workers}: use 1 or more")
+
+
+def cmd_sweep(args) -> int:
+    from hitl_app.sweep import load_sweep, run_sweep
+
+    _check_workers(args)
+    spec, base_dir = load_sweep(args.sweep)
+    result = run_sweep(
+        spec,
+        args.out or Path("sweeps") / spec.name,
+        base_dir=base_dir,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        figures=not args.no_figures,
+        source=str(args.sweep),
+        echo=lambda s: print(s, file=sys.stderr),
+    )
+    print(
+        f"{result.ran} task(s) run, {result.skipped} already done"
+        + (f" ({result.workers} workers, {result.wall_s:.1f} s)" if result.ran else "")
+    )
+    print("written: " + ", ".join(str(p) for p in result.files))
+    return 0
+
+
+def _add_engine_args(p: argparse.ArgumentParser, *, out_help: str) -> None:
+    p.add_argument("--out", type=Path, help=out_help)
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786); default: here"
+    )
+    p.add_argument("--workers", type=int, help="local worker processes (default: the cores)")
+
+
+def _register_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="a parameter sweep on Dask: simulate or replay, resumable")
+    p.add_argument("sweep", help="a sweep file (TOML/JSON) or a built-in sweep (jg-choice)")
+    _add_engine_args(p, out_help="its folder (default: sweeps/<name>; rerun to resume)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.set_defaults(func=cmd_sweep)
+
+
+# --------------------------------------------------------------------------- config check, schema
+def cmd_config_check(args) -> int:
+    """A session config, a study or a sweep file (told apart by their keys; a sweep's every
+    cell is built): every error on its own line with its field path, exit 2; one OK line."""
+    from hitl_app.config import validate_config
+    from hitl_app.errors import ConfigError
+    from hitl_app.study.config import is_study_data, read_data, validate_study
+    from hitl_app.study.protocol import build_steps
+
+    path = Path(args.file)
+    try:
+        data = read_data(path)
+        if _is_sweep(data):
+            print(_check_sweep(data, path))
+        elif is_study_data(data):
+            study = validate_study(data, source=str(path))
+            steps = len(build_steps(study, [c.name for c in study.conditions]))
+            print(
+                f"{path}: OK (study {study.id}: {len(study.conditions)} conditions,"
+                f" {len(study.blocks)} block(s), {steps} steps per participant)"
+            )
+        else:
+            cfg = validate_config(data, source=str(path))
+            print(
+                f"{path}: OK (session config: scenario {cfg.scenario.name},"
+                f" {cfg.scenario.duration_s:g} s, mode {cfg.controller.mode})"
+            )
+    except ConfigError as err:
+        for line in str(err).splitlines():
+            print(line, file=sys.stderr)
+        return 2
+    return 0
+
+
+def _is_sweep(data) -> bool:
+    from hitl_app.sweep.spec import is_sweep_data
+
+    return is_sweep_data(data)
+
+
+def _check_sweep(data, path: Path) -> str:
+    """A sweep file: validated, and every cell's config built (the OK line)."""
+    from hitl_app.sweep.spec import describe, plan_sweep, validate_sweep
+
+    spec = validate_sweep(data, source=str(path))
+    return (
+        f"{path}: OK ({describe(spec, plan_sweep(spec, path.resolve().parent, source=str(path)))})"
+    )
+
+
+def cmd_config_schema(args) -> int:
+    from hitl_app.config import SessionConfig
+    from hitl_app.study.config import StudyConfig
+
+    model = StudyConfig if args.study else SessionConfig
+    print(json.dumps(model.model_json_schema(), indent=2))
+    return 0
 
 
 # --------------------------------------------------------------------------- the parser
@@ -358,9 +484,10 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="re-run estimation, identification and design from a log")
-    p.add_argument("file", type=Path)
+    p.add_argument("file", type=Path, help="a session log, or a folder: every log in it")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if override")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_engine_args(p, out_help="a folder: where its table goes (default: DIR-replay)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("recover", help="write a valid, indexed copy of a crashed log beside it")
@@ -419,6 +546,17 @@ def _register_serve(sub) -> None:
     p.set_defaults(func=cmd_serve)
 
 
+def _register_config(sub) -> None:
+    p = sub.add_parser("config", help="check a config, study or sweep file; print JSON schemas")
+    csub = p.add_subparsers(dest="config_command", required=True)
+    q = csub.add_parser("check", help="validate a session config, a study or a sweep file")
+    q.add_argument("file", type=Path)
+    q.set_defaults(func=cmd_config_check)
+    q = csub.add_parser("schema", help="print the JSON Schema of a session config")
+    q.add_argument("--study", action="store_true", help="the schema of a study file instead")
+    q.set_defaults(func=cmd_config_schema)
+
+
 def _register_study(sub) -> None:
     from hitl_app.study.cli import register_study_commands
 
@@ -443,7 +581,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)
 
-    for register in (_register_session_commands, _register_serve, _register_study):
+    for register in (
+        _register_session_commands,
+        _register_sweep,
+        _register_serve,
+        _register_config,
+        _register_study,
+    ):
         register(sub)
     return parser
 

@@ -35,6 +35,7 @@ LAYERS = {
     "report": 4,
     "session": 5,
     "study": 6,
+    "sweep": 6.5,  # parameter sweeps over simulate / replay on Dask; beside gui, below cli
     "gui": 7,
     "serve": 8,
     "bench": 9,

@@ -14,6 +14,8 @@ One module per group, the shared timing and its report in :mod:`hitl_app.bench.t
   (``hitl_app.sim.robustness``).
 - ``export`` (:mod:`~hitl_app.bench.export`): a 120 s live log to Parquet and CSV.
 - ``rt`` (:mod:`~hitl_app.bench.rt`): the loop beside a load, as a normal user.
+- ``sweep`` (:mod:`~hitl_app.bench.sweep`): the Dask engine on 1 and 2 workers, its overhead
+  per cell, and the batch replay of a folder.
 
 The package sits just below ``cli.py``: its ``gui`` group drives the whole app.
 """
@@ -29,6 +31,7 @@ from hitl_app.bench.robust import bench_robust
 from hitl_app.bench.rt import bench_rt
 from hitl_app.bench.session import bench_memory, bench_replay, bench_session
 from hitl_app.bench.sim import bench_sim
+from hitl_app.bench.sweep import bench_sweep
 from hitl_app.bench.timing import Timing, as_json, format_report
 
 __all__ = ["GROUPS", "Timing", "as_json", "format_report", "run_benchmarks"]
@@ -43,6 +46,7 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
     "robust": bench_robust,
     "export": bench_export,
     "rt": bench_rt,
+    "sweep": bench_sweep,
 }
 
 

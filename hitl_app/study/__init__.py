@@ -8,7 +8,7 @@ breaks, resume), simulated participants in parallel and the cross-session analys
 - :mod:`hitl_app.study.logscan`: fast reading of only the channels a summary needs;
 - :mod:`hitl_app.study.summary`: ``trials.csv``, ``stats.json``, ``comparison.png``;
 - :mod:`hitl_app.study.simulate`: many simulated participants on all cores;
-- :mod:`hitl_app.study.cli`: the ``study`` and ``config`` subcommands.
+- :mod:`hitl_app.study.cli`: the ``study`` subcommands.
 """
 
 from hitl_app.study.config import StudyConfig, load_study, study_names, trial_config

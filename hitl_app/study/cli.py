@@ -1,8 +1,5 @@
-"""The ``study`` and ``config`` subcommands (registered by ``hitl_app.cli.build_parser``).
+"""The ``study`` subcommands (registered by ``hitl_app.cli.build_parser``).
 
-- ``hitl-app config check FILE``: validate a session config or a study file (detected from
-  its keys); every error on its own line with its field path, exit 2; one OK line, exit 0.
-- ``hitl-app config schema [--study]``: the JSON Schema of SessionConfig (or StudyConfig).
 - ``hitl-app study list``: the built-in studies.
 - ``hitl-app study plan STUDY [--participant ID] [--pilot]``: the next (or a resumed)
   participant's order and steps; writes nothing.
@@ -21,44 +18,6 @@ from pathlib import Path
 from hitl_app.errors import ConfigError
 
 EXIT_USAGE = 2
-
-
-# --------------------------------------------------------------------------- config
-def cmd_config_check(args) -> int:
-    from hitl_app.config import validate_config
-    from hitl_app.study.config import is_study_data, read_data, validate_study
-    from hitl_app.study.protocol import build_steps
-
-    path = Path(args.file)
-    try:
-        data = read_data(path)
-        if is_study_data(data):
-            study = validate_study(data, source=str(path))
-            steps = len(build_steps(study, [c.name for c in study.conditions]))
-            print(
-                f"{path}: OK (study {study.id}: {len(study.conditions)} conditions,"
-                f" {len(study.blocks)} block(s), {steps} steps per participant)"
-            )
-        else:
-            cfg = validate_config(data, source=str(path))
-            print(
-                f"{path}: OK (session config: scenario {cfg.scenario.name},"
-                f" {cfg.scenario.duration_s:g} s, mode {cfg.controller.mode})"
-            )
-    except ConfigError as err:
-        for line in str(err).splitlines():
-            print(line, file=sys.stderr)
-        return EXIT_USAGE
-    return 0
-
-
-def cmd_config_schema(args) -> int:
-    from hitl_app.config import SessionConfig
-    from hitl_app.study.config import StudyConfig
-
-    model = StudyConfig if args.study else SessionConfig
-    print(json.dumps(model.model_json_schema(), indent=2))
-    return 0
 
 
 # --------------------------------------------------------------------------- study
@@ -166,6 +125,7 @@ def cmd_study_simulate(args) -> int:
         jobs=args.jobs,
         nice=args.nice,
         spare_loop_cpu=args.spare_loop_cpu,
+        scheduler=args.scheduler,
     )
     print(result.folder)
     print(
@@ -205,16 +165,7 @@ def cmd_study_summary(args) -> int:
 
 
 def register_study_commands(sub) -> None:
-    """Add the ``config`` and ``study`` subcommands to the ``hitl-app`` parser."""
-    p = sub.add_parser("config", help="check a config or study file; print JSON schemas")
-    csub = p.add_subparsers(dest="config_command", required=True)
-    q = csub.add_parser("check", help="validate a session config or a study file")
-    q.add_argument("file", type=Path)
-    q.set_defaults(func=cmd_config_check)
-    q = csub.add_parser("schema", help="print the JSON Schema of a session config")
-    q.add_argument("--study", action="store_true", help="the schema of a study file instead")
-    q.set_defaults(func=cmd_config_schema)
-
+    """Add the ``study`` subcommands to the ``hitl-app`` parser."""
     p = sub.add_parser("study", help="run, simulate and analyse studies")
     ssub = p.add_subparsers(dest="study_command", required=True)
 
@@ -246,6 +197,11 @@ def register_study_commands(sub) -> None:
     q.add_argument("--participants", type=int, required=True, help="number of participants")
     q.add_argument("--jobs", type=int, help="worker processes (default: all cores)")
     q.add_argument("--seed", type=int, help="study seed (default: the study's)")
+    q.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on a Dask cluster (tcp://host:8786; the folder must be shared); default: here",
+    )
     q.add_argument("--no-summary", action="store_true", help="only write the logs")
     q.add_argument(
         "--nice", type=int, default=10, help="niceness of the worker processes (default 10)"

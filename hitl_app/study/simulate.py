@@ -22,6 +22,7 @@ from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hitl_app.errors import ConfigError
 from hitl_app.session.cpu import background_pool, stop_pool
 from hitl_app.session.headless import Progress, log_run
 from hitl_app.study.config import StudyConfig
@@ -97,6 +98,7 @@ def simulate_study(
     progress: bool = True,
     nice: int = 10,
     spare_loop_cpu: bool = False,
+    scheduler: str | None = None,
 ) -> SimulationResult:
     """Run ``participants`` simulated participants through ``study`` in parallel.
 
@@ -118,6 +120,11 @@ def simulate_study(
     spare_loop_cpu
         Keep the workers off the CPU a live session's loop uses (the last one) when there
         are two or more.
+    scheduler
+        A Dask scheduler's address (``tcp://host:8786``): the steps run on that cluster's
+        workers, which write the logs, so the study folder must be on a filesystem they
+        share. On one machine the process pool is kept (``jobs``): it is simpler and starts
+        faster than a cluster.
     """
     folder = study_folder(study, sessions_root)
     folder.mkdir(parents=True, exist_ok=True)
@@ -127,7 +134,24 @@ def simulate_study(
     result = SimulationResult(folder, plans, jobs=jobs)
     bar = Progress(len(tasks), "simulate") if progress else None
     t0 = time.perf_counter()
-    if jobs == 1:
+    if scheduler:
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as err:
+            raise ConfigError(f"--scheduler {scheduler}: cannot connect: {err}") from None
+        with client:
+            result.jobs = len(client.nthreads())
+            futures = [
+                client.submit(run_step, plan, step, folder, pure=False) for plan, step in tasks
+            ]
+            for i, fut in enumerate(dask_completed(futures)):
+                result.logs.append(fut.result())
+                if bar:
+                    bar.update(i + 1)
+    elif jobs == 1:
         for i, (plan, step) in enumerate(tasks):
             result.logs.append(run_step(plan, step, folder))
             if bar:
