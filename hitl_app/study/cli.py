@@ -82,6 +82,9 @@ def cmd_study_list(args) -> int:
 def _describe_step(step) -> str:
     if step.kind == "break":
         return f"  {step.index:>2}  break     {step.duration_s:g} s"
+    if step.kind == "questionnaire":
+        where = "at the end" if step.after == "end" else f"after #{step.session} {step.condition}"
+        return f"  {step.index:>2}  questionnaire  {step.questionnaire.name} ({where})"
     where = f"block {step.block}, repetition {step.repetition}" if step.block else "practice"
     return (
         f"  {step.index:>2}  {step.kind:<8}  #{step.session} {step.condition:<14}"
@@ -133,12 +136,16 @@ def cmd_study_status(args) -> int:
     for pid in state.participants():
         plan = state.plan_of(pid)
         done = state.done_numbers(pid)
+        asks = [s for s in plan.steps if s.kind == "questionnaire"]
+        answered = state.answered_steps(pid)
         crashed = sum(e.crashed for e in state.entries(pid))
         damaged = [e for e in state.entries(pid) if e.damage]
         status = "complete" if plan.complete(state) else "in progress"
         print(
             f"  {pid:<10} row {plan.row} {' -> '.join(plan.order):<28}"
-            f" {len(done)}/{len(plan.trials)} trials, {status}"
+            f" {len(done)}/{len(plan.trials)} trials"
+            + (f", {len(answered)}/{len(asks)} questionnaires" if asks else "")
+            + f", {status}"
             f"{f', {crashed} crashed log(s)' if crashed else ''}"
             f"{f', {len(damaged)} damaged log(s)' if damaged else ''}"
             f"{', pilot' if plan.pilot else ''}"

@@ -28,6 +28,9 @@ Example (``[[...]]`` is a TOML array of tables)::
     [breaks]
     duration_s = 60
     between = "conditions"
+    [[questionnaires]]      # built-in: nasa-tlx, trust-jian (study/questionnaire.py)
+    preset = "nasa-tlx"
+    after = "condition"     # trial | condition | end
     [simulated]
     Q_h = [50, 0.2, 0.2]
     Q_h_spread = [0.3, 0, 0]
@@ -67,6 +70,7 @@ from hitl_app.config import (
     read_text,
 )
 from hitl_app.errors import ConfigError
+from hitl_app.study.questionnaire import QuestionnaireUse
 
 SAFE_ID = r"^[A-Za-z0-9_-]{1,64}$"
 STUDY_PRESET_DIR = "studies"
@@ -323,6 +327,14 @@ class StudyConfig(StrictModel):
     input: InputConfig = InputConfig()
     live: LiveConfig = LiveConfig()
     simulated: SimulatedConfig = SimulatedConfig()
+    questionnaires: list[QuestionnaireUse] = Field(
+        default=[],
+        max_length=20,
+        description=(
+            "questionnaires and where they come (after each trial, after each condition, at"
+            ' the end): [[questionnaires]] preset = "nasa-tlx", after = "condition"'
+        ),
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> StudyConfig:
@@ -345,6 +357,10 @@ class StudyConfig(StrictModel):
             raise ValueError(
                 f"practice.condition {self.practice.condition!r} is no condition: {names}"
             )
+        placed = [(u.questionnaire.name, u.after) for u in self.questionnaires]
+        twice = sorted({f"{n} after {a}" for n, a in placed if placed.count((n, a)) > 1})
+        if twice:
+            raise ValueError(f"questionnaires placed twice at the same point: {twice}")
         n = self.game.n
         s = self.simulated
         for key in ("Q_h", "Q_h_spread", "Q_h_after", "Q_h_after_spread"):

@@ -30,6 +30,11 @@ folder alone says who is where: :func:`scan_study` rebuilds the state from the f
 Resume. A trial is done when a log of it ended with ``reason="completed"``; a crashed or
 stopped one is redone under a new file name. :meth:`ParticipantPlan.pending` gives the steps
 left, keeping a break only when the trial after it was never started.
+
+Questionnaires. A study's ``[[questionnaires]]`` become steps of their own, after each
+measured trial, after a condition's last trial, or once at the end (before the break that
+follows). A questionnaire step is done when its answers file (:mod:`hitl_app.study.answers`)
+ended ``completed``; one left half answered is asked again, into a new file.
 """
 
 from __future__ import annotations
@@ -43,10 +48,12 @@ from hitl_app.config import ScenarioConfig, SessionConfig
 from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.session.log import TICK_TOPIC, SessionIds, sanitize_id
 from hitl_app.session.logfile import describe_damage
+from hitl_app.study.answers import AnswerEntry, scan_answers
 from hitl_app.study.config import StudyConfig, trial_config
 from hitl_app.study.logscan import LogScan, scan_log
+from hitl_app.study.questionnaire import Questionnaire
 
-StepKind = Literal["practice", "trial", "break"]
+StepKind = Literal["practice", "trial", "break", "questionnaire"]
 
 
 # --------------------------------------------------------------------------- orders
@@ -88,12 +95,12 @@ class Step:
     index
         0-based position in the sequence (breaks included).
     kind
-        ``practice``, ``trial`` or ``break``.
+        ``practice``, ``trial``, ``break`` or ``questionnaire``.
     duration_s
         Length of the trial or break, s.
     number
         1-based number among the practice and trial steps (0 for a break): the log's
-        ``session`` id, ``NN``.
+        ``session`` id, ``NN``; a questionnaire's is the number of the trial it follows.
     condition
         The condition's name (None for a break).
     order_position
@@ -104,6 +111,8 @@ class Step:
         0-based index of the trial within its condition, or of the practice trial (seeds).
     scenario
         The trial's scenario (None for a break).
+    questionnaire, after
+        A questionnaire step's definition and place (``trial``, ``condition``, ``end``).
     """
 
     index: int
@@ -117,6 +126,8 @@ class Step:
     repetition: int | None = None
     trial_index: int | None = None
     scenario: ScenarioConfig | None = field(default=None, repr=False, compare=False)
+    questionnaire: Questionnaire | None = field(default=None, repr=False, compare=False)
+    after: str | None = None
 
     @property
     def session(self) -> str:
@@ -126,7 +137,13 @@ class Step:
     @property
     def is_trial(self) -> bool:
         """A practice or a measured trial (something that is logged)."""
-        return self.kind != "break"
+        return self.kind in ("practice", "trial")
+
+    @property
+    def answers_stem(self) -> str:
+        """A questionnaire step's answers file: ``NN_<after>-<name>`` (:mod:`.answers`)."""
+        assert self.questionnaire is not None
+        return f"{self.session}_{self.after}-{self.questionnaire.name}"
 
 
 def build_steps(study: StudyConfig, order: list[str]) -> list[Step]:
@@ -134,6 +151,31 @@ def build_steps(study: StudyConfig, order: list[str]) -> list[Step]:
     steps: list[Step] = []
     counter = {"number": 0}
     p, b = study.practice, study.breaks
+    uses = [(u.after, u.questionnaire) for u in study.questionnaires]
+
+    def ask(after: str, like: Step | None) -> None:
+        for where, q in uses:
+            if where != after:
+                continue
+            if like is None:
+                steps.append(Step(len(steps), "questionnaire", 0.0, counter["number"]))
+            else:
+                steps.append(
+                    Step(
+                        len(steps),
+                        "questionnaire",
+                        0.0,
+                        like.number,
+                        like.condition,
+                        like.order_position,
+                        like.block,
+                        like.block_index,
+                        like.repetition,
+                        like.trial_index,
+                    )
+                )
+            object.__setattr__(steps[-1], "questionnaire", q)
+            object.__setattr__(steps[-1], "after", after)
 
     def brk() -> None:
         if b.duration_s > 0 and steps and steps[-1].kind != "break":
@@ -190,6 +232,10 @@ def build_steps(study: StudyConfig, order: list[str]) -> list[Step]:
                     )
                 )
                 ti += 1
+                ask("trial", steps[-1])
+        last = next(s for s in reversed(steps) if s.kind == "trial")
+        ask("condition", last)
+    ask("end", None)
     return steps
 
 
@@ -232,10 +278,30 @@ class ParticipantPlan:
         """The logged steps (practice and trials)."""
         return [s for s in self.steps if s.is_trial]
 
+    def answer_ids(self, step: Step) -> dict[str, object]:
+        """The ids in a questionnaire step's answers file (its ``start`` record)."""
+        if step.kind != "questionnaire":
+            raise ConfigError(f"step {step.index} is no questionnaire")
+        return {
+            "study": self.study.id,
+            "participant": self.participant,
+            "participant_index": self.index,
+            "pilot": self.pilot,
+            "step_index": step.index,
+            "after": step.after,
+            "condition": step.condition,
+            "order_position": step.order_position,
+            "condition_order": ",".join(self.order),
+            "block": step.block,
+            "trial_number": step.number,
+            "trial_index": step.trial_index,
+            "mode": self.study.condition(step.condition).mode if step.condition else None,
+        }
+
     def metadata(self, step: Step) -> dict[str, str]:
         """String metadata for the step's log (``extra_metadata`` of the writer)."""
         if not step.is_trial:
-            raise ConfigError(f"step {step.index} is a break: nothing is logged")
+            raise ConfigError(f"step {step.index} is a {step.kind}: it has no session log")
         return {
             "participant_index": str(self.index),
             "condition_order": ",".join(self.order),
@@ -271,14 +337,19 @@ class ParticipantPlan:
         )
 
     def pending(self, state: StudyState) -> list[Step]:
-        """The steps still to run: trials without a completed log, and the breaks before
-        trials never started (a trial that crashed is redone without its break)."""
+        """The steps still to run: trials without a completed log, questionnaires without
+        completed answers, and the breaks before trials never started (a trial that crashed
+        is redone without its break)."""
         done = state.done_numbers(self.participant)
         tried = state.tried_numbers(self.participant)
+        answered = state.answered_steps(self.participant)
         out: list[Step] = []
         nxt: Step | None = None  # the first trial after the step (one pass from the end)
         for s in reversed(self.steps):
-            if s.is_trial:
+            if s.kind == "questionnaire":
+                if s.index not in answered:
+                    out.append(s)
+            elif s.is_trial:
                 if s.number not in done:
                     out.append(s)
                 nxt = s
@@ -288,9 +359,13 @@ class ParticipantPlan:
         return out
 
     def complete(self, state: StudyState) -> bool:
-        """Every practice and trial step has a completed log."""
+        """Every practice and trial step has a completed log, every questionnaire step its
+        completed answers."""
         done = state.done_numbers(self.participant)
-        return all(s.number in done for s in self.trials)
+        answered = state.answered_steps(self.participant)
+        return all(s.number in done for s in self.trials) and all(
+            s.index in answered for s in self.steps if s.kind == "questionnaire"
+        )
 
 
 # --------------------------------------------------------------------------- the folder
@@ -318,6 +393,7 @@ class StudyState:
     folder: Path
     logs: list[LogEntry] = field(default_factory=list)
     foreign: list[tuple[Path, str]] = field(default_factory=list)
+    answers: list[AnswerEntry] = field(default_factory=list)
 
     def participants(self) -> list[str]:
         """Participant ids seen, by participant index."""
@@ -333,6 +409,18 @@ class StudyState:
     def done_numbers(self, participant: str) -> set[int]:
         """Trial numbers with a completed log."""
         return {e.number for e in self.entries(participant) if e.completed and e.number}
+
+    def answered_steps(self, participant: str) -> set[int]:
+        """Indices of questionnaire steps with completed answers."""
+        return {
+            e.step_index
+            for e in self.answers
+            if e.participant == participant and e.completed and e.step_index is not None
+        }
+
+    def answer_entries(self, participant: str) -> list[AnswerEntry]:
+        """The answers files of one participant (completed or not)."""
+        return [e for e in self.answers if e.participant == participant]
 
     def tried_numbers(self, participant: str) -> set[int]:
         """Trial numbers with any log (completed, stopped or crashed)."""
@@ -444,6 +532,8 @@ def scan_study(
             state.foreign.append((path, f"{path}: no study protocol metadata"))
             continue
         state.logs.append(entry)
+    state.answers, foreign = scan_answers(folder, study.id)
+    state.foreign += foreign
     if warn:
         for _, reason in state.foreign:
             print(f"warning: skipped {reason}", file=sys.stderr)

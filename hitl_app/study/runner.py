@@ -151,6 +151,9 @@ class StudyRunner:
         """What the participant page shows: ``Practice``, ``Trial n of N`` or ``Break``."""
         if step.kind == "break":
             return "Break"
+        if step.kind == "questionnaire":
+            assert step.questionnaire is not None
+            return step.questionnaire.title
         n, total = self._numbering()[step.index]
         if step.kind == "practice":
             return "Practice" if total == 1 else f"Practice {n} of {total}"
@@ -187,6 +190,14 @@ class StudyRunner:
                 return "held"
             pending = _pending if _pending is not None else self._pending_indices()
             return "pending" if step.index in pending else "passed"
+        if step.kind == "questionnaire":
+            files = [
+                e for e in self.state.answer_entries(self.plan.participant)
+                if e.step_index == step.index
+            ]  # fmt: skip
+            if any(e.completed for e in files):
+                return "done"
+            return "redo" if files else "pending"
         logs = _logs if _logs is not None else self._logs_by_number()
         entries = logs.get(step.number, [])
         if any(e.completed for e in entries):
@@ -226,6 +237,13 @@ class StudyRunner:
             elif mark == "done":
                 mark = "done ✓"
             what = self.label(s)
+            if s.kind == "questionnaire":
+                where = f"after {s.condition}" if s.after == "condition" else f"after #{s.session}"
+                lines.append(
+                    f"{s.index + 1}. {what} · {where if s.after != 'end' else 'at the end'}"
+                    f" · {mark}"
+                )
+                continue
             if s.kind != "break":
                 what += f" · {s.condition}"
             extra = ""

@@ -1,0 +1,224 @@
+"""Questionnaires as study steps: definitions, checks, scores, the answers file, resume."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+
+from hitl_app.errors import ConfigError
+from hitl_app.study.answers import AnswerLog, FormRun, read_answers
+from hitl_app.study.config import validate_study
+from hitl_app.study.protocol import assign_participant, build_steps, scan_study
+from hitl_app.study.questionnaire import (
+    Questionnaire,
+    check_answer,
+    load_questionnaire,
+    questionnaire_names,
+    score_answers,
+)
+
+STUDY = """
+id = "qs"
+conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
+[[blocks]]
+trials = 2
+duration_s = 3
+[practice]
+trials = 1
+[breaks]
+duration_s = 5
+[[questionnaires]]
+preset = "nasa-tlx"
+after = "trial"
+[[questionnaires]]
+preset = "trust-jian"
+after = "condition"
+[[questionnaires]]
+after = "end"
+[questionnaires.define]
+name = "ease"
+title = "One more thing"
+score = "none"
+items = [{ id = "pick", type = "choice", text = "Easier?", options = ["first", "second"] },
+         { id = "why", type = "text", text = "Why?" }]
+"""
+
+
+def study():
+    return validate_study(tomllib.loads(STUDY))
+
+
+def test_presets_are_the_published_scales():
+    assert questionnaire_names() == ["nasa-tlx", "trust-jian"]
+    tlx = load_questionnaire("nasa-tlx")
+    assert [i.id for i in tlx.items] == [
+        "mental", "physical", "temporal", "performance", "effort", "frustration",
+    ]  # fmt: skip
+    assert all((i.min, i.max, i.step) == (0, 100, 5) for i in tlx.items)
+    assert tlx.item("performance").low_label == "Perfect"
+    assert tlx.item("performance").high_label == "Failure"
+    # raw TLX: the unweighted mean of the six subscales
+    ans = dict(zip([i.id for i in tlx.items], [10, 20, 30, 40, 50, 90], strict=True))
+    assert score_answers(tlx, ans) == pytest.approx(40.0)
+    jian = load_questionnaire("trust-jian")
+    assert len(jian.items) == 12 and all(i.points == 7 for i in jian.items)
+    assert [i.reverse for i in jian.items] == [True] * 5 + [False] * 7
+    # full trust: distrust items at 1, trust items at 7 -> 7; the reverse -> 1
+    assert score_answers(jian, {i.id: 1 if i.reverse else 7 for i in jian.items}) == 7.0
+    assert score_answers(jian, {i.id: 7 if i.reverse else 1 for i in jian.items}) == 1.0
+    assert jian.metric == "q_trust_jian" and tlx.metric == "q_nasa_tlx"
+
+
+def test_answers_are_checked_per_type():
+    tlx = load_questionnaire("nasa-tlx")
+    s = tlx.item("mental")
+    assert check_answer(s, 42) == (40.0, None)  # on the grid of 5
+    assert check_answer(s, 101)[1] == "mental: expected 0 to 100, got 101"
+    assert check_answer(s, None)[1] == "mental: an answer is required"
+    assert check_answer(s, True)[1] is not None and check_answer(s, "50")[1] is not None
+    lik = load_questionnaire("trust-jian").item("trust")
+    assert check_answer(lik, 7) == (7, None)
+    assert check_answer(lik, 8)[1] == "trust: expected a whole number 1 to 7, got 8"
+    assert check_answer(lik, 3.5)[1] is not None
+    q = study().questionnaires[2].questionnaire
+    assert check_answer(q.item("pick"), "second") == ("second", None)
+    assert check_answer(q.item("pick"), "third")[1] == "pick: 'third' is none of the options"
+    assert check_answer(q.item("why"), "") == (None, None)  # free text is optional by default
+    assert check_answer(q.item("why"), "x" * 501)[1] is not None
+
+
+def test_bad_definitions_name_their_field(tmp_path, capsys):
+    from hitl_app.cli import main
+
+    bad = STUDY.replace('options = ["first", "second"]', 'options = ["first"]').replace(
+        'preset = "trust-jian"', 'preset = "trust-nobody"'
+    )
+    bad += '\n[[questionnaires]]\nafter = "block"\npreset = "nasa-tlx"\n'
+    p = tmp_path / "bad.toml"
+    p.write_text(bad)
+    assert main(["config", "check", str(p)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert any(
+        "questionnaires.1.preset: Value error, unknown questionnaire preset" in e for e in err
+    )
+    assert any("questionnaires.2.define.items.0.choice.options: List should have at least 2" in e
+               for e in err)  # fmt: skip
+    assert any("questionnaires.3.after: Input should be 'trial', 'condition' or 'end'" in e
+               for e in err)  # fmt: skip
+    with pytest.raises(ValueError, match="labels must have 2 entries"):
+        Questionnaire.model_validate(
+            {
+                "name": "x",
+                "title": "X",
+                "items": [
+                    {
+                        "id": "a",
+                        "type": "likert",
+                        "text": "?",
+                        "points": 5,
+                        "labels": ["a", "b", "c"],
+                    }
+                ],
+            }  # fmt: skip
+        )
+    good = tmp_path / "good.toml"
+    good.write_text(STUDY)
+    assert main(["config", "check", str(good)]) == 0
+
+
+def test_steps_place_the_questionnaires():
+    st = study()
+    steps = build_steps(st, ["adaptive", "fixed"])
+    kinds = [(s.kind, s.after, s.condition, s.number) for s in steps]
+    assert kinds == [
+        ("practice", None, "adaptive", 1),
+        ("trial", None, "adaptive", 2),
+        ("questionnaire", "trial", "adaptive", 2),
+        ("trial", None, "adaptive", 3),
+        ("questionnaire", "trial", "adaptive", 3),
+        ("questionnaire", "condition", "adaptive", 3),
+        ("break", None, None, 0),
+        ("trial", None, "fixed", 4),
+        ("questionnaire", "trial", "fixed", 4),
+        ("trial", None, "fixed", 5),
+        ("questionnaire", "trial", "fixed", 5),
+        ("questionnaire", "condition", "fixed", 5),
+        ("questionnaire", "end", None, 5),
+    ]
+    assert steps[5].questionnaire.name == "trust-jian"
+    assert steps[5].answers_stem == "03_condition-trust-jian"
+
+
+def _answer_all(form: FormRun, value) -> None:
+    while not form.done:
+        assert form.give(form.item.id, value(form.item)), form.error
+
+
+def test_answers_file_resume_and_never_overwritten(tmp_path):
+    st = study()
+    plan = assign_participant(st, tmp_path, "P1")
+    step = plan.steps[2]
+    q = step.questionnaire
+    log = AnswerLog.create(tmp_path, stem=step.answers_stem, ids=plan.answer_ids(step),
+                           questionnaire=q)  # fmt: skip
+    form = FormRun(q, log, step.index)
+    assert not form.give("physical", 50)  # not the item shown
+    assert not form.give("mental", None) and form.error == "mental: an answer is required"
+    assert form.give("mental", 70)
+    form.abort("aborted by the experimenter")  # half answered: asked again
+    # no trial logs yet, so the folder has no participant; the answers are kept all the same
+    state = scan_study(st, tmp_path)
+    assert state.answered_steps("P1") == set()
+    assert len(state.answer_entries("P1")) == 1
+    log2 = AnswerLog.create(tmp_path, stem=step.answers_stem, ids=plan.answer_ids(step),
+                            questionnaire=q)  # fmt: skip
+    assert log2.path.name == "qs_P1_02_trial-nasa-tlx-2.answers.jsonl"
+    form = FormRun(q, log2, step.index)
+    _answer_all(form, lambda item: 35)
+    state = scan_study(st, tmp_path)
+    assert state.answered_steps("P1") == {2}
+    assert step not in plan.pending(state) and plan.steps[4] in plan.pending(state)
+    e = read_answers(log2.path)
+    assert e.completed and e.score == 35.0 and e.end["metric"] == "q_nasa_tlx"
+    assert e.start["participant"] == "P1" and e.start["condition"] == "adaptive"
+    assert e.start["trial_number"] == 2 and e.start["step_index"] == 2
+    assert [a["item"] for a in e.answers] == [i.id for i in q.items]
+    assert all(a["t_answered_s"] >= a["t_shown_s"] for a in e.answers)
+    first = read_answers(log.path)  # the aborted file is still there, as written
+    assert first.end["reason"] == "aborted by the experimenter"
+    assert [a["value"] for a in first.answers] == [70.0]
+    lines = [json.loads(x) for x in log.path.read_text().splitlines()]
+    assert [x["record"] for x in lines] == ["start", "answer", "end"]
+    with pytest.raises(FileExistsError):  # exclusive create: never over an existing file
+        open(log.path, "x")
+
+
+def test_a_torn_answers_file_is_not_done(tmp_path):
+    st = study()
+    plan = assign_participant(st, tmp_path, "P1")
+    step = plan.steps[2]
+    log = AnswerLog.create(tmp_path, stem=step.answers_stem, ids=plan.answer_ids(step),
+                           questionnaire=step.questionnaire)  # fmt: skip
+    form = FormRun(step.questionnaire, log, step.index)
+    form.give("mental", 10)
+    log._fh.close()  # a crash: no end record, and a torn last line
+    with open(log.path, "a") as fh:
+        fh.write('{"record": "end", "reas')
+    state = scan_study(st, tmp_path)
+    assert state.answered_steps("P1") == set() and len(state.answer_entries("P1")) == 1
+    (tmp_path / "junk.answers.jsonl").write_text("nothing\n")
+    assert any("no start record" in why for _, why in scan_study(st, tmp_path).foreign)
+
+
+def test_ids_are_made_safe_for_the_file_name(tmp_path):
+    q = load_questionnaire("nasa-tlx")
+    log = AnswerLog.create(tmp_path, stem="01_trial-x", ids={"study": "s", "participant": "../x"},
+                           questionnaire=q)  # fmt: skip
+    log.end("aborted")
+    assert log.path.parent == tmp_path
+    assert log.path.name.startswith("s_x-") and log.path.name.endswith("_01_trial-x.answers.jsonl")
+    assert read_answers(log.path).start["participant"] == "../x"
+    with pytest.raises(ConfigError, match="unknown questionnaire 'nope'; known: nasa-tlx"):
+        load_questionnaire("nope")
