@@ -26,6 +26,8 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
                 device units ``[-full_scale, full_scale]``)
 ``ready``       ``{"type": "ready"}`` (the participant pressed Start on the instructions)
 ``visibility``  ``{"type": "visibility", "hidden": bool}`` (the page's visibilitychange)
+``answer``      ``{"type": "answer", "step": int, "item": str, "value": ...}`` (a
+                questionnaire item answered; the value is checked against the item)
 ==============  ===========================================================================
 
 From the server: ``{"type": "device", "device": str}``, the session's input device, on
@@ -75,7 +77,7 @@ WATCHER_CLOSE_PER_S = 10 * RATE_PER_S
 YIELD_EVERY = 8
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
-TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility")
+TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility", "answer")
 
 
 def static_dir() -> Path:
@@ -119,6 +121,11 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     elif kind in ("keys", "slider"):
         if "value" not in msg:
             raise MalformedMessage(f"{kind!r} needs a 'value'")
+    elif kind == "answer":
+        if not isinstance(msg.get("step"), int) or not isinstance(msg.get("item"), str):
+            raise MalformedMessage("'answer' needs an integer 'step' and a string 'item'")
+        if isinstance(msg.get("value"), dict | list):
+            raise MalformedMessage("an answer's 'value' must be a number, a string or null")
     elif kind == "visibility":
         if not isinstance(msg.get("hidden"), bool):
             raise MalformedMessage("'visibility' needs a boolean 'hidden'")

@@ -178,6 +178,8 @@ class Conductor:
         # what the study steps add: their own busy (an assignment, a break) and their step's end
         self.busy_elsewhere: Callable[[], bool] = lambda: False
         self.step_ended: Callable[[bool, str], None] = lambda completed, what: None
+        # a questionnaire step takes the page's answers: on_answer(step, item id, value)
+        self.on_answer: Callable[[int, str, Any], None] | None = None
         self.instructed = not instructions  # the participant has read them
         self.on_ready: Callable[[], None] | None = None  # what the page's Start does
         self.stop_reason: str | None = None
@@ -379,6 +381,12 @@ class Conductor:
         self.on_ready = go
         self.update(screen=("instructions", "", text))
         return True
+
+    def page_answer(self, step: object, item: object, value: Any) -> None:
+        """The participant answered a questionnaire item (ignored when none is shown)."""
+        if self.on_answer is None or not isinstance(step, int) or not isinstance(item, str):
+            return
+        self.on_answer(step, item, value)
 
     def page_ready(self) -> None:
         """The participant pressed Start on the instructions."""

@@ -1,7 +1,8 @@
 """Where the participant's pages' messages go: through the presence gate to the session.
 
 :class:`Router` takes the viser view's connects and disconnects and the side server's
-socket events (gamepad, keys, slider, visibility, the instructions' Start), on the app's
+socket events (gamepad, keys, slider, visibility, the instructions' Start, questionnaire
+answers), on the app's
 loop. Input from the participant's socket goes straight to the session (stamped with its
 arrival); a watcher's is ignored (one note). It keeps each socket's last values for the
 console's device test, and tells the pages the running session's device.
@@ -108,6 +109,13 @@ class Router:
         if kind == "ready":
             if self.presence.is_participant_socket(cid):
                 self.c.page_ready()
+            return
+        if kind == "answer":
+            if self.presence.is_participant_socket(cid):
+                self.c.page_answer(msg.get("step"), msg.get("item"), msg.get("value"))
+            elif ("answer", cid) not in self._ignored:
+                self._ignored.add(("answer", cid))
+                self.c.note(f"questionnaire answer from watcher socket {cid} ignored")
             return
         if kind == "gamepad":
             axes = msg.get("axes", [])

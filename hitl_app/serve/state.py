@@ -15,18 +15,19 @@ from typing import Any
 
 from hitl_app.study.runner import SessionSettings
 
-__all__ = ["Phase", "Said", "Screen", "ServeState", "WAITING_SCREEN"]
+__all__ = ["FormView", "Phase", "Said", "Screen", "ServeState", "WAITING_SCREEN"]
 
 
 class Phase(enum.StrEnum):
     """Where the participant is in the day: nothing running, a trial's countdown, a trial, its
-    end screen, or a break (the console's Break screen or a study break)."""
+    end screen, a break (the console's Break screen or a study break), or a questionnaire."""
 
     IDLE = "idle"
     COUNTDOWN = "countdown"
     RUNNING = "running"
     ENDED = "ended"
     BREAK = "break"
+    QUESTIONNAIRE = "questionnaire"
 
 
 # a participant screen: (kind, detail, text) as ParticipantView.show_screen takes them; None
@@ -42,6 +43,23 @@ class Said:
 
     text: str
     n: int
+
+
+@dataclass(frozen=True)
+class FormView:
+    """The questionnaire item the participant page shows (screen kind ``questionnaire``).
+
+    ``item`` is the item's definition as plain data (its ``type`` says how it is drawn);
+    ``n`` of ``count`` its place; ``intro`` shows above the first item; ``error`` why the
+    last answer was refused (empty: none)."""
+
+    step: int
+    title: str
+    n: int
+    count: int
+    item: dict
+    intro: str = ""
+    error: str = ""
 
 
 @dataclass(frozen=True)
@@ -66,6 +84,7 @@ class ServeState:
     study: Said | None = None
     plan: str | None = None
     study_participant: str | None = None
+    form: FormView | None = None
     notes: tuple[str, ...] = ()
 
     @property

@@ -7,6 +7,13 @@ a trial's session, and counts a break down on the participant page itself. With
 auto-advance on, the next step starts a second after one *completes*; an aborted trial (its
 log ends "aborted by the experimenter", so resume redoes it) or a break ended early stops
 the advance. No viser, no threads: it runs on the app's loop and writes the conductor's state.
+
+A questionnaire step shows its items on the participant page one at a time
+(:class:`~hitl_app.serve.state.FormView`, phase ``questionnaire``); each answer the page
+sends is checked, written to the step's answers file at once
+(:class:`~hitl_app.study.answers.FormRun`; a refused one stays on the item with the reason)
+and the next item shown; after the last the step is done. Abort ends the file "aborted by
+the experimenter" and the step is asked again, into a new file, on resume.
 """
 
 from __future__ import annotations
@@ -17,7 +24,8 @@ import math
 from hitl_app.config import SessionConfig
 from hitl_app.errors import HitlError
 from hitl_app.serve.conductor import Conductor, Session
-from hitl_app.serve.state import Phase
+from hitl_app.serve.state import WAITING_SCREEN, FormView, Phase
+from hitl_app.study.answers import AnswerLog, FormRun
 from hitl_app.study.protocol import Step
 from hitl_app.study.runner import SessionSettings, StudyRequest, StudyRunner, format_left
 
@@ -45,12 +53,19 @@ class StudySteps:
         self._break_task: asyncio.Task | None = None
         self._break_cut = False
         self._advance: asyncio.TimerHandle | None = None
-        conductor.busy_elsewhere = lambda: self._assigning or self.in_break
+        self.form: FormRun | None = None  # the questionnaire being answered
+        conductor.busy_elsewhere = lambda: self._assigning or self.in_break or self.asking
         conductor.step_ended = self._step_ended
+        conductor.on_answer = self.answer
 
     @property
     def in_break(self) -> bool:
         return self._break_task is not None and not self._break_task.done()
+
+    @property
+    def asking(self) -> bool:
+        """A questionnaire is on the participant's page."""
+        return self.form is not None
 
     def _says(self, text: str) -> None:
         self.c.update(study=self.c.said(text))
@@ -136,6 +151,9 @@ class StudySteps:
             self._break_task = asyncio.create_task(self._run_break(step))
             self._show_plan()
             return
+        if step.kind == "questionnaire":
+            self._ask(r, step)
+            return
 
         def fail(err: Exception) -> None:
             self.auto = False
@@ -175,6 +193,73 @@ class StudySteps:
         self.c.launch(session, st)
         self._show_plan()
 
+    # ------------------------------------------------------------------ questionnaires
+    def _ask(self, r: StudyRunner, step: Step) -> None:
+        q = step.questionnaire
+        assert q is not None
+        try:
+            log = AnswerLog.create(
+                r.folder, stem=step.answers_stem, ids=r.plan.answer_ids(step), questionnaire=q
+            )
+        except (HitlError, ValueError, OSError) as err:
+            self.auto = False
+            self._says(f"Cannot start the questionnaire {q.name}: {err}")
+            return
+        self.step, self.form = step, FormRun(q, log, step.index)
+        self.c.note(f"questionnaire {q.name}: answers to {log.path.name}", log=False)
+        self._says(f"**{q.title}** on the participant's page · answers `{log.path.name}`")
+        self._show_form()
+        self._show_plan()
+
+    def _show_form(self) -> None:
+        f = self.form
+        assert f is not None and f.item is not None
+        q = f.questionnaire
+        view = FormView(
+            step=f.step_index,
+            title=q.title,
+            n=f.index + 1,
+            count=len(q.items),
+            item=f.item.model_dump(mode="json"),
+            intro=q.intro if f.index == 0 else "",
+            error=f.error,
+        )
+        self.c.update(
+            phase=Phase.QUESTIONNAIRE, screen=("questionnaire", "", None), form=view, label=None
+        )
+
+    def answer(self, step: int, item: str, value: object) -> None:
+        """The page's answer to the item shown (another step's, or none shown: ignored)."""
+        f = self.form
+        if f is None or step != f.step_index:
+            return
+        try:
+            taken = f.give(item, value)
+        except OSError as err:  # the disk: the experimenter must know, the page stays
+            self._says(f"Cannot write the answers: {err}")
+            return
+        if not taken:
+            self._show_form()  # the reason under the item
+            return
+        if not f.done:
+            self._show_form()
+            return
+        self.form = None
+        q = f.questionnaire
+        self.c.update(phase=Phase.IDLE, screen=WAITING_SCREEN, form=None)
+        self.c.note(f"questionnaire {q.name} answered")
+        self._step_ended(True, f"{q.title}: answered")
+
+    def _stop_form(self, reason: str) -> None:
+        f, self.form = self.form, None
+        if f is None:
+            return
+        try:
+            f.abort(reason)
+        except OSError as err:
+            self.c.note(f"questionnaire: cannot end the answers file: {err}", level="warning")
+        self.c.update(phase=Phase.IDLE, screen=WAITING_SCREEN, form=None)
+
     # ------------------------------------------------------------------ abort, breaks
     def abort(self) -> None:
         """End the running step: a trial's log ends "aborted by the experimenter" (it is redone
@@ -184,6 +269,10 @@ class StudySteps:
             self._break_cut = True
             assert self._break_task is not None
             self._break_task.cancel()
+        elif self.asking:
+            self._stop_form("aborted by the experimenter")
+            self.c.note("questionnaire aborted by the experimenter")
+            self._step_ended(False, "Questionnaire aborted")
         elif self.step is not None and self.c.active:
             self.c.abort()
         else:
@@ -198,6 +287,7 @@ class StudySteps:
         if self.in_break:
             assert self._break_task is not None
             self._break_task.cancel()
+        self._stop_form("the server stopped")
 
     async def _run_break(self, step: Step) -> None:
         assert self.runner is not None
