@@ -105,6 +105,11 @@
     el("s-big").style.display = s.big ? "block" : "none";
     el("s-text").textContent = s.text || "";
     el("s-text").className = s.left ? "" : "center";
+    // a questionnaire item (static/questionnaire.js draws it and sends the answer)
+    if (window.hitlForm) {
+      if (s.form) { window.hitlForm.show(s.form, send); return; }
+      window.hitlForm.hide();
+    }
     const b = el("s-button");
     b.style.display = s.button ? "inline-block" : "none";
     b.textContent = s.button || "";

@@ -436,6 +436,19 @@ class ParticipantView:
         self._modal = modal
         self._screen = (title, body)
 
+    def show_form(self, msg: dict, markdown: str) -> None:
+        """A questionnaire item full screen on the page (``msg``:
+        :func:`hitl_app.gui.questionnaire.form_screen`), read only as a modal on the direct
+        viser view (``markdown``)."""
+        if msg != self.state["screen"]:
+            self._page(screen=msg)
+        if self._modal is not None:
+            self._modal.close()
+        with self.server.gui.add_modal(msg["title"]) as modal:
+            self._modal_md = self.server.gui.add_markdown(markdown)
+        self._modal = modal
+        self._screen = (msg["title"], markdown)
+
     # ------------------------------------------------------------------ clients
     def add_client(self, client, role: str) -> None:
         """Per-browser setup: the camera; a note for watchers of the direct viser view."""

@@ -10,6 +10,7 @@ second and the status twice. The status texts are pure functions of what they sh
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import queue
 import threading
@@ -19,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 
 from hitl_app.gui.participant import WAITING
+from hitl_app.gui.questionnaire import form_markdown, form_screen
 from hitl_app.serve.state import Phase, Screen, ServeState
 
 __all__ = ["Display", "device_test_text", "presence_text", "session_text", "shown"]
@@ -144,6 +146,7 @@ class Display:
         self._thread: threading.Thread | None = None
         self._drawn = ServeState()  # what the pages show (the widgets' first state)
         self._screen: Screen | None = None
+        self._form = None  # the questionnaire item drawn
         self._last_k = -1
 
     def call(self, fn: Callable[..., object], *args: object) -> None:
@@ -220,8 +223,13 @@ class Display:
             c.set_study_participant(new.study_participant)
         s = new.session
         screen = screen_of(new, s.snapshot.state if s is not None else None)
-        if screen != self._screen:
-            self._screen = screen
+        if screen is not None and screen[0] == "questionnaire":
+            if new.form is not None and (screen != self._screen or new.form != self._form):
+                self._screen, self._form = screen, new.form
+                msg = form_screen(**dataclasses.asdict(new.form))
+                p.show_form(msg, form_markdown(msg))
+        elif screen != self._screen:
+            self._screen, self._form = screen, None
             p.show_screen(*(screen or (None,)))
 
     def _draw_snapshot(self, state: ServeState) -> bool:
