@@ -206,7 +206,7 @@ def test_summary_of_a_study_in_progress_reports_what_is_there(tmp_path, capsys):
     assert st["conditions"][first.condition]["mean"]["rmse_m"] == pytest.approx(0.2)
     assert (folder / "trials.csv").read_text().count("\n") == 2  # header and the trial
     assert not (folder / "comparison.png").exists()
-    assert [p.name for p in summary.files] == ["trials.csv", "stats.json"]
+    assert [p.name for p in summary.files] == ["trials.csv", "participants.csv", "stats.json"]
     # the CLI: exit 0, the note, what is there
     assert main(["study", "summary", str(folder), "--jobs", "1"]) == 0
     out = capsys.readouterr().out

@@ -222,3 +222,92 @@ def test_ids_are_made_safe_for_the_file_name(tmp_path):
     assert read_answers(log.path).start["participant"] == "../x"
     with pytest.raises(ConfigError, match="unknown questionnaire 'nope'; known: nasa-tlx"):
         load_questionnaire("nope")
+
+
+# --------------------------------------------------------------------------- summary
+SUMMARY_STUDY = """
+id = "qsum"
+conditions = [{ name = "adaptive", mode = "adaptive" }, { name = "fixed", mode = "fixed" }]
+[[blocks]]
+trials = 2
+duration_s = 1
+[practice]
+trials = 0
+[breaks]
+duration_s = 0
+[[questionnaires]]
+preset = "nasa-tlx"
+after = "trial"
+[[questionnaires]]
+preset = "trust-jian"
+after = "condition"
+[[questionnaires]]
+preset = "trust-jian"
+after = "end"
+"""
+
+
+def _log(folder, plan, step, d_m):
+    from hitl_app.session.log import SessionLogWriter
+
+    cfg = plan.session_config(step, simulated=True)
+    with SessionLogWriter.create(
+        folder, plan.log_ids(step), config=cfg, fsync=False, extra_metadata=plan.metadata(step)
+    ) as w:
+        for k in range(10):
+            w.log("/plant/state", k * 0.04, {"tick": k, "x": [d_m, 0.0, 0.0], "s": 0.0})
+            w.log("/control", k * 0.04, {"tick": k, "u_h": 0.0, "u_a": 0.0, "K_a": [0, 0, 0]})
+
+
+def _answer(folder, plan, step, value) -> None:
+    log = AnswerLog.create(folder, stem=step.answers_stem, ids=plan.answer_ids(step),
+                           questionnaire=step.questionnaire)  # fmt: skip
+    _answer_all(FormRun(step.questionnaire, log, step.index), lambda item: value(item))
+
+
+def test_scores_are_metrics_in_the_summary(tmp_path):
+    import csv
+
+    from hitl_app.study.summary import summarize_study
+
+    st = validate_study(tomllib.loads(SUMMARY_STUDY))
+    folder = tmp_path / "qsum"
+    folder.mkdir()
+    # TLX 40 + 5 p + 5 j (participant p, trial j) in adaptive, 15 more in fixed; trust:
+    # full (7) after adaptive, every item at 7 (distrust reversed: 4.5) after fixed
+    for p in range(4):
+        plan = assign_participant(st, folder, f"P{p}", state=scan_study(st, folder))
+        for step in plan.steps:
+            cond_extra = 15 if step.condition == "fixed" else 0
+            if step.kind == "trial":
+                _log(folder, plan, step, 0.1 + 0.01 * p)
+            elif step.after == "trial":
+                v = 40 + 5 * p + 5 * (step.trial_index or 0) + cond_extra
+                _answer(folder, plan, step, lambda item, v=v: v)
+            elif step.after == "condition":
+                full = step.condition == "adaptive"
+                trust = lambda item, full=full: (1 if item.reverse else 7) if full else 7  # noqa: E731
+                _answer(folder, plan, step, trust)
+            else:
+                _answer(folder, plan, step, lambda item, p=p: 1 + p)
+    summary = summarize_study(folder, progress=False, jobs=1, figure=False)
+    rows = list(csv.DictReader(open(folder / "trials.csv")))
+    assert len(rows) == 16 and "q_nasa_tlx" in rows[0] and "q_trust_jian" in rows[0]
+    r0 = [r for r in rows if r["participant"] == "P0" and r["condition"] == "adaptive"]
+    assert [float(r["q_nasa_tlx"]) for r in r0] == [40.0, 45.0]
+    assert [r["q_trust_jian"] for r in r0] == ["", "7.0"]  # on the condition's last trial
+    m = summary.stats["metrics"]
+    tlx = m["q_nasa_tlx"]
+    assert tlx["n"] == 4 and tlx["mean_difference"] == pytest.approx(-15.0)
+    assert tlx["label"].startswith("raw NASA-TLX")
+    assert m["q_trust_jian"]["mean_difference"] == pytest.approx(7.0 - 4.5)
+    mm = tlx["mixed_model"]
+    assert mm["fitted"] and mm["condition"]["effect"] == pytest.approx(-15.0, abs=1e-6)
+    assert summary.stats["conditions"]["fixed"]["mean"]["q_nasa_tlx"] == pytest.approx(65.0)
+    assert summary.stats["questionnaires"]["end_of_study"]["P3"]["q_trust_jian"] == pytest.approx(
+        (5 * (8 - 4) + 7 * 4) / 12
+    )
+    parts = list(csv.DictReader(open(folder / "participants.csv")))
+    assert len(parts) == 8
+    p1 = next(r for r in parts if r["participant"] == "P1" and r["condition"] == "fixed")
+    assert float(p1["q_nasa_tlx"]) == pytest.approx(40 + 5 + 2.5 + 15) and p1["trials"] == "2"

@@ -35,6 +35,15 @@ Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
 
 Each figure is defined once, in :mod:`hitl_app.sim.metrics`; :data:`TRIAL_COLUMNS` says
 how each column is read.
+
+Questionnaire scores (:mod:`hitl_app.study.answers`, the completed answers files of the
+folder) are metrics like ``rmse_m``: a column ``q_<name>`` each (:func:`attach_scores`). A
+score asked after each trial goes on that trial's row; one asked after a condition on the
+row of the condition's last trial (so a participant's value in a condition is that score);
+one asked at the end belongs to no condition and is only in ``participants.csv``. They get
+the paired tests, the mixed model, the figure and the per-condition means like RMSE.
+``participants.csv`` has one row per participant and condition: the trials averaged and the
+mean of every metric, and the end-of-study scores.
 """
 
 from __future__ import annotations
@@ -64,6 +73,7 @@ from hitl_app.sim.metrics import (
     settle_time,
     timing_summary,
 )
+from hitl_app.study.answers import scan_answers
 from hitl_app.study.logscan import LogScan, scan_log
 
 TOPICS = ("/plant/state", "/control", "/design", "/estimate", "/sim/human", "/timing")
@@ -280,13 +290,76 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def trials_csv(rows: list[dict[str, Any]]) -> str:
-    """The CSV text of the rows (header :data:`COLUMNS`)."""
+def trials_csv(rows: list[dict[str, Any]], extra: tuple[str, ...] = ()) -> str:
+    """The CSV text of the rows (header :data:`COLUMNS`, then ``extra``: the scores)."""
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
-    w.writerow(COLUMNS)
+    w.writerow((*COLUMNS, *extra))
     for r in rows:
-        w.writerow([_cell(r.get(c)) for c in COLUMNS])
+        w.writerow([_cell(r.get(c)) for c in (*COLUMNS, *extra)])
+    return out.getvalue()
+
+
+# --------------------------------------------------------------------------- questionnaires
+def attach_scores(
+    folder: Path, rows: list[dict[str, Any]]
+) -> tuple[dict[str, str], dict[str, dict[str, float]], list[str]]:
+    """Put each completed questionnaire's score on its trial's row (see the module).
+
+    Returns the score columns with their labels, the end-of-study scores
+    (participant -> metric -> score) and notes (answers without a trial row)."""
+    if not rows:
+        return {}, {}, []
+    study = rows[0]["study"]
+    entries, _ = scan_answers(folder, study)
+    labels: dict[str, str] = {}
+    at_end: dict[str, dict[str, float]] = {}
+    notes: list[str] = []
+    by_trial: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        by_trial.setdefault((r["participant"], r["trial"]), []).append(r)
+    for e in entries:
+        if not e.completed or not isinstance(e.score, int | float):
+            continue
+        metric = str(e.end.get("metric", ""))
+        d = e.start.get("definition", {})
+        labels[metric] = str(d.get("score_label") or d.get("title") or metric)
+        if e.start.get("after") == "end":
+            at_end.setdefault(e.participant, {})[metric] = float(e.score)
+            continue
+        trial = by_trial.get((e.participant, e.start.get("trial_number")), [])
+        done = [r for r in trial if not r["crashed"] and r["end_reason"] == "completed"]
+        if not done:
+            notes.append(f"{e.path.name}: no completed trial {e.start.get('trial_number')} of"
+                         f" {e.participant}: its score is left out")  # fmt: skip
+            continue
+        done[-1][metric] = float(e.score)
+    for r in rows:
+        for m in labels:
+            r.setdefault(m, None)
+    return dict(sorted(labels.items())), at_end, notes
+
+
+def participants_csv(
+    rows: list[dict[str, Any]], metrics: tuple[str, ...], at_end: dict[str, dict[str, float]]
+) -> str:
+    """One row per participant and condition: measured trials completed, the mean of each
+    metric over them, and the participant's end-of-study scores."""
+    end_cols = tuple(sorted({m for v in at_end.values() for m in v}))
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(("participant", "pilot", "condition", "trials", *metrics, *end_cols))
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        if not r["practice"] and not r["crashed"] and r["end_reason"] == "completed":
+            groups.setdefault((r["participant"], r["condition"]), []).append(r)
+    for (pid, cond), ts in groups.items():
+        means = []
+        for m in metrics:
+            v = [t[m] for t in ts if t.get(m) is not None]
+            means.append(_cell(float(np.mean(v))) if v else "")
+        ends = [_cell(at_end.get(pid, {}).get(m)) for m in end_cols]
+        w.writerow((pid, _cell(ts[0]["pilot"]), cond, len(ts), *means, *ends))
     return out.getvalue()
 
 
@@ -625,12 +698,19 @@ def summarize_study(
             print(f"warning: skipped {why}", file=sys.stderr)
     if not rows:
         raise StudySummaryError(f"{folder}: no session log of a study trial")
+    scores, at_end, score_notes = attach_scores(folder, rows)
+    metrics = (*METRICS, *scores)
     note = why_no_comparison(rows, compare)
     if note is None:
         measured = [r for r in rows if not r["practice"]]
         st = paired_stats(
-            rows, compare=compare or default_pair(measured), include_pilots=include_pilots
+            rows,
+            compare=compare or default_pair(measured),
+            include_pilots=include_pilots,
+            metrics=metrics,
         )
+        for m in scores:
+            st["metrics"][m]["label"] = scores[m]
         from hitl_app.study.mixed import mixed_model
 
         for m, res in st["metrics"].items():
@@ -651,16 +731,22 @@ def summarize_study(
             "excluded": [],
             "metrics": {},
         }
-    st["conditions"] = condition_table(rows)
+    st["conditions"] = condition_table(rows, metrics=metrics)
+    st["questionnaires"] = {
+        "scores": scores,
+        "end_of_study": at_end,
+        "notes": score_notes,
+    }
     st["study"] = rows[0]["study"]
     st["logs"] = len(rows)
     st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
     st["damaged_logs"] = [r["log"] for r in rows if r["damaged"]]
     st["skipped_files"] = skipped
     summary = StudySummary(folder, rows, st, skipped)
-    (folder / "trials.csv").write_text(trials_csv(rows))
+    (folder / "trials.csv").write_text(trials_csv(rows, tuple(scores)))
+    (folder / "participants.csv").write_text(participants_csv(rows, metrics, at_end))
     (folder / "stats.json").write_text(json.dumps(st, indent=2, allow_nan=False))
-    summary.files = [folder / "trials.csv", folder / "stats.json"]
+    summary.files = [folder / "trials.csv", folder / "participants.csv", folder / "stats.json"]
     if figure and st["compare"] is not None:
         summary.files.append(comparison_figure(st, folder / "comparison.png"))
     return summary
