@@ -184,7 +184,9 @@ STUDY = {
 
 def _trial_log(folder: Path, plan, step, d_m: float) -> Path:
     cfg = plan.session_config(step, simulated=True)
-    with SessionLogWriter.create(folder, config=cfg, fsync=False, **plan.log_ids(step)) as w:
+    with SessionLogWriter.create(
+        folder, plan.log_ids(step), config=cfg, fsync=False, extra_metadata=plan.metadata(step)
+    ) as w:
         for k in range(25):
             w.log("/plant/state", k * 0.04, {"tick": k, "x": [d_m, 0.0, 0.0], "s": 0.0})
             w.log("/control", k * 0.04, {"tick": k, "u_h": 0.0, "u_a": 0.0, "K_a": [0, 0, 0]})
