@@ -83,7 +83,10 @@ def _describe_step(step) -> str:
     if step.kind == "break":
         return f"  {step.index:>2}  break     {step.duration_s:g} s"
     if step.kind == "questionnaire":
-        where = "at the end" if step.after == "end" else f"after #{step.session} {step.condition}"
+        where = {
+            "end": "at the end",
+            "condition": f"after condition {step.condition}",
+        }.get(step.after, f"after #{step.session} {step.condition}")
         return f"  {step.index:>2}  questionnaire  {step.questionnaire.name} ({where})"
     where = f"block {step.block}, repetition {step.repetition}" if step.block else "practice"
     return (
