@@ -400,7 +400,9 @@ class ScenarioConfig(StrictModel):
 class InputConfig(StrictModel):
     """How a device's reading becomes u_h: dead zone, scaling, clamping, staleness."""
 
-    device: InputDevice = Field(default="slider", description="the participant's input device")
+    device: InputDevice = Field(
+        default="slider", description="the participant's input device"
+    )
     dead_zone: NonNegFloat = Field(
         default=0.0, description="readings with |value| below this count as 0 (device units)"
     )
