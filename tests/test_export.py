@@ -16,7 +16,7 @@ import hitl_app
 from hitl_app.cli import main
 from hitl_app.config import load_preset
 from hitl_app.session.export import ExportError, export_sessions
-from hitl_app.session.log import SessionLogWriter
+from hitl_app.session.log import SessionIds, SessionLogWriter
 from hitl_app.session.logfile import read_session as read_dicts
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
@@ -30,16 +30,13 @@ def logs(tmp_path_factory) -> Path:
         load_preset("paper"),
         source="sim",
         sessions_dir=folder,
-        study="s1",
-        participant="P01",
-        condition="adaptive",
+        ids=SessionIds(study="s1", participant="P01", condition="adaptive"),
         duration_s=1.0,
         clock=FakeClock(),
     )
     asyncio.run(live.run())
     with SessionLogWriter.create(
-        folder, study="s1", participant="P02", session=1, condition="fixed", config={},
-        fsync=False,
+        folder, SessionIds("s1", "P02", 1, "fixed"), config={}, fsync=False,
     ) as w:  # fmt: skip
         for k in range(5):
             x = [0.1 * k, float("nan") if k == 2 else -0.1 * k, 0.01]

@@ -15,7 +15,7 @@ from mcap.writer import Writer
 
 from hitl_app.cli import main
 from hitl_app.config import load_preset
-from hitl_app.session.log import SessionLogWriter
+from hitl_app.session.log import SessionIds, SessionLogWriter
 from hitl_app.session.logfile import END_KINDS, end_kind, read_session, recover_session
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
@@ -31,8 +31,7 @@ def _live(tmp_path: Path, *, duration: float, stop_at: float | None = None, reas
         load_preset("paper"),
         source="sim",
         sessions_dir=tmp_path,
-        participant="P03",
-        condition="adaptive",
+        ids=SessionIds(participant="P03", condition="adaptive"),
         duration_s=duration,
         clock=clock,
     )
@@ -184,7 +183,9 @@ STUDY = {
 
 def _trial_log(folder: Path, plan, step, d_m: float) -> Path:
     cfg = plan.session_config(step, simulated=True)
-    with SessionLogWriter.create(folder, config=cfg, fsync=False, **plan.log_ids(step)) as w:
+    with SessionLogWriter.create(
+        folder, plan.log_ids(step), config=cfg, fsync=False, extra_metadata=plan.metadata(step)
+    ) as w:
         for k in range(25):
             w.log("/plant/state", k * 0.04, {"tick": k, "x": [d_m, 0.0, 0.0], "s": 0.0})
             w.log("/control", k * 0.04, {"tick": k, "u_h": 0.0, "u_a": 0.0, "K_a": [0, 0, 0]})
@@ -206,7 +207,7 @@ def test_summary_of_a_study_in_progress_reports_what_is_there(tmp_path, capsys):
     assert st["conditions"][first.condition]["mean"]["rmse_m"] == pytest.approx(0.2)
     assert (folder / "trials.csv").read_text().count("\n") == 2  # header and the trial
     assert not (folder / "comparison.png").exists()
-    assert [p.name for p in summary.files] == ["trials.csv", "stats.json"]
+    assert [p.name for p in summary.files] == ["trials.csv", "participants.csv", "stats.json"]
     # the CLI: exit 0, the note, what is there
     assert main(["study", "summary", str(folder), "--jobs", "1"]) == 0
     out = capsys.readouterr().out
