@@ -394,19 +394,14 @@ class EquilibriumCost:
     """
 
     def __init__(self, A, B, Q_g, R_g, *, X0=None, R_hh=None) -> None:
+        n = as_matrix(A, "A", (None, None)).shape[0]
         Bs = as_sequence(B, "B")
-        if len(Bs) != 2:
-            raise ShapeError(f"B must be [B_h, B_a], got {len(Bs)} entries")
-        A_ = as_matrix(A, "A", (None, None))
-        n = A_.shape[0]
-        m_h = as_matrix(Bs[0], "B[0]", (n, None)).shape[1]
-        m_a = as_matrix(Bs[1], "B[1]", (n, None)).shape[1]
-        R_hh = np.eye(m_h) if R_hh is None else R_hh
-        R = [[R_hh, np.zeros((m_a, m_a))], [np.zeros((m_h, m_h)), np.eye(m_a)]]
-        A_, Bs, Qs, R = check_game(A_, Bs, [np.eye(n), np.eye(n)], R)
-        self.Q_g, _, self.X0, self.Rg_big = _check_global(n, Bs, Q_g, R_g, X0)
-        self._game = _Game(A_, Bs, Qs, R)
-        self._game.Q = list(self._game.Q)
+        if R_hh is None and Bs:
+            R_hh = np.eye(as_matrix(Bs[0], "B[0]", (n, None)).shape[1])
+        # the state weights are set on every call
+        self._game, self.Q_g, self.Rg_big, self.X0, _ = _design_game(
+            A, B, np.eye(n), R_hh, Q_g, R_g, X0, None
+        )
         self.n = n
 
     def __call__(self, q_h, q_a, *, warm: NashSolution | None = None) -> tuple[float, NashSolution]:
