@@ -311,3 +311,25 @@ def test_scores_are_metrics_in_the_summary(tmp_path):
     assert len(parts) == 8
     p1 = next(r for r in parts if r["participant"] == "P1" and r["condition"] == "fixed")
     assert float(p1["q_nasa_tlx"]) == pytest.approx(40 + 5 + 2.5 + 15) and p1["trials"] == "2"
+
+
+def test_simulated_participants_are_complete_without_answers(tmp_path):
+    """No one answers a simulated participant's questionnaires: ``study simulate`` leaves
+    them out of what is pending and complete, while a person's stay pending."""
+    from hitl_app.study.simulate import simulate_study
+
+    s = validate_study(tomllib.loads(STUDY.replace("trials = 2", "trials = 1")))
+    result = simulate_study(s, 2, sessions_root=tmp_path, jobs=1, progress=False)
+    state = scan_study(s, result.folder)
+    for plan in result.plans:
+        assert state.simulated(plan.participant)
+        assert plan.complete(state) and plan.pending(state) == []
+    assert sum(state.row_counts()[0]) == 2  # both count for the counterbalancing
+    # the same trials logged as a person's: the questionnaires are pending, not complete
+    for e in state.logs:
+        e.simulated = False
+    plan = result.plans[0]
+    assert not plan.complete(state)
+    asked = [st for st in plan.steps if st.kind == "questionnaire"]
+    assert len(asked) == 5  # TLX after each trial, trust after each condition, one at the end
+    assert plan.pending(state) == asked
