@@ -313,21 +313,22 @@ def test_scores_are_metrics_in_the_summary(tmp_path):
     assert float(p1["q_nasa_tlx"]) == pytest.approx(40 + 5 + 2.5 + 15) and p1["trials"] == "2"
 
 
-def test_simulated_participants_are_complete_without_answers(tmp_path):
-    """No one answers a simulated participant's questionnaires: ``study simulate`` leaves
-    them out of what is pending and complete, while a person's stay pending."""
+def test_headless_participants_are_complete_without_answers(tmp_path):
+    """No one answers the questionnaires of ``study simulate``'s headless participants: they
+    are left out of what is pending and complete; on the page (a person, or serve's simulated
+    pilot) they stay pending."""
     from hitl_app.study.simulate import simulate_study
 
     s = validate_study(tomllib.loads(STUDY.replace("trials = 2", "trials = 1")))
     result = simulate_study(s, 2, sessions_root=tmp_path, jobs=1, progress=False)
     state = scan_study(s, result.folder)
     for plan in result.plans:
-        assert state.simulated(plan.participant)
+        assert state.headless(plan.participant)
         assert plan.complete(state) and plan.pending(state) == []
     assert sum(state.row_counts()[0]) == 2  # both count for the counterbalancing
-    # the same trials logged as a person's: the questionnaires are pending, not complete
+    # the same trials run on the page: the questionnaires are pending, not complete
     for e in state.logs:
-        e.simulated = False
+        e.headless = False
     plan = result.plans[0]
     assert not plan.complete(state)
     asked = [st for st in plan.steps if st.kind == "questionnaire"]

@@ -343,7 +343,7 @@ class ParticipantPlan:
         done = state.done_numbers(self.participant)
         tried = state.tried_numbers(self.participant)
         answered = state.answered_steps(self.participant)
-        asks = not state.simulated(self.participant)
+        asks = not state.headless(self.participant)
         out: list[Step] = []
         nxt: Step | None = None  # the first trial after the step (one pass from the end)
         for s in reversed(self.steps):
@@ -361,10 +361,10 @@ class ParticipantPlan:
 
     def complete(self, state: StudyState) -> bool:
         """Every practice and trial step has a completed log, every questionnaire step its
-        completed answers (a simulated participant's questionnaires are not asked)."""
+        completed answers (a headless participant's questionnaires are not asked)."""
         done = state.done_numbers(self.participant)
         answered = state.answered_steps(self.participant)
-        asks = not state.simulated(self.participant)
+        asks = not state.headless(self.participant)
         return all(s.number in done for s in self.trials) and all(
             s.index in answered for s in self.steps if s.kind == "questionnaire" and asks
         )
@@ -385,7 +385,7 @@ class LogEntry:
     completed: bool
     crashed: bool
     damage: str = ""  # a damaged log's one line (what was skipped, ticks missing), if checked
-    simulated: bool = False  # the simulated participant steered (participant_kind)
+    headless: bool = False  # run by ``study simulate``: no page, no one to answer
 
 
 @dataclass
@@ -413,11 +413,12 @@ class StudyState:
         """Trial numbers with a completed log."""
         return {e.number for e in self.entries(participant) if e.completed and e.number}
 
-    def simulated(self, participant: str) -> bool:
-        """Whether every log of the participant is the simulated participant's (``study
-        simulate``): no one answers its questionnaires, so they are not pending."""
+    def headless(self, participant: str) -> bool:
+        """Whether every log of the participant was run headless (``study simulate``): there
+        is no page to answer its questionnaires on, so they are not pending. (A simulated
+        pilot in ``serve`` runs on the page: its questionnaires are asked.)"""
         entries = self.entries(participant)
-        return bool(entries) and all(e.simulated for e in entries)
+        return bool(entries) and all(e.headless for e in entries)
 
     def answered_steps(self, participant: str) -> set[int]:
         """Indices of questionnaire steps with completed answers."""
@@ -503,7 +504,7 @@ def entry_of(scan: LogScan) -> LogEntry:
         scan.completed,
         scan.crashed,
         describe_damage(scan.damage, scan.missing_ticks),
-        m.get("participant_kind") == "simulated",
+        m.get("headless") == "true",
     )
 
 
