@@ -329,6 +329,17 @@ class ControllerConfig(StrictModel):
             " confidence set; false: the paper's guard (stability only)"
         ),
     )
+    improvement_measure: Literal["track", "x0"] = Field(
+        default="track",
+        description=(
+            "what the improvement test predicts, for the identified participant's response"
+            " to the gain in force and to the new design: 'track', J_g incurred over one pass"
+            " of the scenario's track (the loop with the participant's estimated delay and"
+            " lag, driven by the track's reference steps and curvature, in periodic steady"
+            " state: what a trial incurs); 'x0', the design's own criterion x0' P_g x0 (or"
+            " its expectation), which can fall while the cost on the track rises (Q_g x 0.3)"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(
@@ -400,9 +411,7 @@ class ScenarioConfig(StrictModel):
 class InputConfig(StrictModel):
     """How a device's reading becomes u_h: dead zone, scaling, clamping, staleness."""
 
-    device: InputDevice = Field(
-        default="slider", description="the participant's input device"
-    )
+    device: InputDevice = Field(default="slider", description="the participant's input device")
     dead_zone: NonNegFloat = Field(
         default=0.0, description="readings with |value| below this count as 0 (device units)"
     )

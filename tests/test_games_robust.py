@@ -164,3 +164,55 @@ def test_equilibrium_cost_is_solve_nash_then_global_cost():
         assert cost(q_h, q_a, warm=sol)[0] == pytest.approx(J, rel=1e-10)
     with pytest.raises(ValueError, match="player 1 must be 3 finite values"):
         cost([1.0, 1.0, 1.0], [1.0, float("nan"), 1.0])
+
+
+@pytest.mark.parametrize("delay, lag_pole", [(0, 0.0), (5, 0.0), (3, np.exp(-DT / 0.1))])
+def test_periodic_loop_cost_is_the_simulated_steady_state(paper_pair, delay, lag_pole):
+    """Over one period of a periodic input, the frequency-domain cost equals a direct
+    simulation run until the loop forgets its start (to 1e-12)."""
+    from hitl_app.games import PeriodicLoopCost
+
+    A, B, K_h, K_a = paper_pair
+    E = np.array([[-1.0, 0.0], [0.0, 0.0], [0.0, -1.0]])
+    Phi, (G_h, G_a, G_w) = zoh(A, [*B, E], DT)
+    w = np.random.default_rng(3).standard_normal((250, 2))
+    Q, R = np.diag([35.0, 1.0, 3.0]), [1.0, 1.0]
+    # a base loop other than the one evaluated: the result must not depend on it
+    cost = PeriodicLoopCost(Phi, [G_h, G_a], G_w, w, Q, R, DT, [0.8 * K_h, 1.2 * K_a])
+    J = cost([K_h, K_a], [delay, 0], [lag_pole, 0.0])
+    hist = [np.zeros(3)] * (delay + 1)
+    x, u_h = np.zeros(3), 0.0
+    for _ in range(40):  # the slowest pole decays to ~1e-25 in 40 periods of 10 s
+        total = 0.0
+        for k in range(len(w)):
+            u_h = lag_pole * u_h - (1 - lag_pole) * float(K_h[0] @ hist[-1 - delay])
+            u_a = -float(K_a[0] @ x)
+            total += (x @ Q @ x + R[0] * u_h**2 + R[1] * u_a**2) * DT
+            x = Phi @ x + G_h[:, 0] * u_h + G_a[:, 0] * u_a + G_w @ w[k]
+            hist = [*hist[1:], x]
+    assert J == pytest.approx(total, rel=1e-12)
+    assert J > 0
+
+
+def test_the_track_cost_predicts_what_a_run_incurs():
+    """The guard's track measure for the loop of a fixed-mode run (the participant's true
+    gain after the change, the offline K_a) against J_g incurred over the run's second lap:
+    within 0.5 % (the lap is one half of the period the measure takes); and it tells the
+    oracle's re-design at Q_g x 0.3 harmful (+1.3 %), at the paper's weights helpful (-4.3 %),
+    as the runs do."""
+    from hitl_app.config import apply_overrides
+    from hitl_app.sim.simulate import incurred_global_cost, run_headless
+
+    for q_g, sign in (("[10.5,0.3,0.9]", 1.0), ("[35.0,1.0,3.0]", -1.0)):
+        cfg = apply_overrides(load_preset("paper"), [f"game.Q_g={q_g}", "human.noise_std=0"])
+        c = SharedController(cfg)
+        fixed, oracle = run_headless(cfg, "fixed"), run_headless(cfg, "oracle")
+        T_fixed = c.problem.track_cost(fixed.K_h_true[-1][None], c.initial.K_a, 0, 0.0) / 2
+        design = c.problem.design(np.array([0.5, 0.2, 0.2]), None, online=False)
+        T_oracle = c.problem.track_cost(design.K_h, design.K_a, 0, 0.0) / 2
+        J_fixed = incurred_global_cost(fixed, since=60.0)
+        J_oracle = incurred_global_cost(oracle, since=60.0)
+        assert T_fixed == pytest.approx(J_fixed, rel=5e-3)
+        assert T_oracle == pytest.approx(J_oracle, rel=5e-3)
+        assert sign * (T_oracle / T_fixed - 1) > 0.01
+        assert sign * (J_oracle / J_fixed - 1) > 0.01

@@ -7,6 +7,8 @@
 - :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
 - :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective;
   :class:`EquilibriumCost`: J_g of the equilibrium of given weights, validated once.
+- :class:`PeriodicLoopCost`: the cost the sampled loop (delays and lags too) incurs over one
+  period of a known periodic input, such as a pass over the track.
 
 Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` weighs player
 j's input in player i's cost.
@@ -28,6 +30,7 @@ from hitl_app.games.nash import (
     nash_residual,
     solve_nash,
 )
+from hitl_app.games.periodic import PeriodicLoopCost
 from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rls_update
 
 __all__ = [
@@ -36,6 +39,7 @@ __all__ = [
     "DelayedGainEstimator",
     "LyapunovOperator",
     "NashSolution",
+    "PeriodicLoopCost",
     "RecursiveLeastSquares",
     "closed_loop_eigenvalues",
     "delayed_loop_abscissa",

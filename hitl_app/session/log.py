@@ -299,7 +299,15 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 "decay rate of the sampled loop with the participant's estimated delay and lag,"
                 " worst over the estimate's confidence set (max Re eig for the oracle)",
             ),
-            "J_g_before": number("1", "predicted J_g with the gain in force (identified cost)"),
+            "J_g_before": number(
+                "1",
+                "predicted J_g with the gain in force, for the identified participant, in the"
+                " guard's measure (controller.improvement_measure: J_g incurred over one pass"
+                " of the track, or x0' P_g x0)",
+            ),
+            "J_g_gain": number(
+                "1", "predicted improvement of J_g by the design, in the same measure"
+            ),
             "J_g_spread": number(
                 "1",
                 "largest change of the predicted improvement over the confidence set (computed"

@@ -17,7 +17,13 @@ uses the gain it applies, which it knows exactly). Every adaptation period
 4. applies the new gain only if the sampled loop with the participant's estimated delay and
    lag decays by ``stability_margin`` at the estimate and at every vertex of its confidence
    set (``confidence_sigma``), the predicted improvement of J_g exceeds its spread over
-   that set, and the gain moved by at most ``max_gain_step``.
+   that set, and the gain moved by at most ``max_gain_step``. The improvement is predicted
+   for the identified participant's equilibrium response, with the gain in force and with
+   the new design, as J_g incurred over one pass of the track (``improvement_measure``:
+   the loop with the participant's delay and lag, driven by the track's reference steps and
+   curvature; :class:`~hitl_app.games.PeriodicLoopCost`). The design itself minimises the
+   paper's x0' P_g x0, and the two can disagree: with the inputs weighted up (Q_g x 0.3) a
+   design that lowers x0' P_g x0 raises the cost on the track, and the guard keeps the gain.
 
 Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`). When the
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
@@ -48,13 +54,18 @@ from hitl_app.games import (
     CostEstimate,
     DelayedGainEstimator,
     EquilibriumCost,
+    PeriodicLoopCost,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
     delayed_loop_abscissa,
     design_automation,
+    global_cost,
     identify_cost,
+    lqr_gain,
     zoh,
 )
+from hitl_app.sim.plant import continuous_matrices, discretize_zoh
+from hitl_app.sim.track import build_track
 
 
 @dataclass(frozen=True)
@@ -117,8 +128,9 @@ class Adaptation:
     max_eig_real: float
     tick_applied: int = -1
     code: str = "accepted"  # see ADAPTATION_CODES
-    J_g_before: float = float("nan")  # predicted J_g with the gain in force (identified cost)
+    J_g_before: float = float("nan")  # predicted J_g of the loop in force (improvement_measure)
     J_g_spread: float = float("nan")  # spread of the predicted improvement over the confidence set
+    J_g_gain: float = float("nan")  # the predicted improvement (improvement_measure)
 
 
 @dataclass(frozen=True)
@@ -162,6 +174,27 @@ class AdaptationProblem:
         self.max_log_step = c.max_log_step
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
+        self.improvement_measure = c.improvement_measure
+        self._config = config
+        self._track_cost: PeriodicLoopCost | None = None  # built at its first use
+
+    def track_cost(self, K_h: np.ndarray, K_a: np.ndarray, delay_ticks: int, lag: float) -> float:
+        """J_g incurred over one pass of the scenario's track (the periodic steady state of
+        the sampled loop, the participant ``delay_ticks`` late with lag pole ``lag``, driven
+        by the track's reference steps and curvature; :class:`PeriodicLoopCost`); inf when
+        that loop is not stable."""
+        if self._track_cost is None:
+            self._track_cost = _track_loop_cost(self._config, self.Phi, self.Gamma)
+        if not self.abscissa(K_h, K_a, delay_ticks, lag) < 0.0:
+            return float("inf")
+        return self._track_cost([K_h, K_a], [delay_ticks, 0], [lag, 0.0])
+
+    def predicted(self, K_h: np.ndarray, K_a: np.ndarray, job: AdaptationJob) -> float:
+        """J_g predicted for the loop (K_h, K_a) in the guard's ``improvement_measure``:
+        incurred over one pass of the track, or the design's x0' P_g x0."""
+        if self.improvement_measure == "x0":
+            return global_cost(self.A, self.B, [K_h, K_a], self.Q_g, self.R_g, X0=self.X0)
+        return self.track_cost(K_h, K_a, job.delay_ticks, job.lag)
 
     def closed_loop_eig_real(self, K_h: np.ndarray, K_a: np.ndarray) -> np.ndarray:
         return np.sort(closed_loop_eigenvalues(self.A, self.B, [K_h, K_a]).real)
@@ -190,10 +223,6 @@ class AdaptationProblem:
             warm_start=warm,
             **kw,
         )
-
-    def predicted_cost(self, q_h: np.ndarray, q_a: np.ndarray, warm=None) -> float:
-        """J_g of the equilibrium the participant of cost diag(q_h) reaches with diag(q_a)."""
-        return self.equilibrium_cost(q_h, q_a, warm=warm)[0]
 
     def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
         """The design, or the point ``max_log_step`` along the way to it (trust region)."""
@@ -312,10 +341,13 @@ class AdaptationProblem:
             points = self._vertices(job)
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
-        J_before = spread = float("nan")
+        J_before = spread = gain = float("nan")
         if not known and job.warm is not None and self.require_improvement:
-            J_before, nash_before = self.equilibrium_cost(q_h, job.warm.q_a, warm=job.warm.nash)
-            gain = J_before - design.J_g
+            # the loop in force, the identified participant's equilibrium response with the
+            # gain in force, against the equilibrium of the new design
+            _, nash_before = self.equilibrium_cost(q_h, job.warm.q_a, warm=job.warm.nash)
+            J_before = self.predicted(nash_before.K[0], job.K_a, job)
+            gain = J_before - self.predicted(design.K_h, design.K_a, job)
             # the improvement at the confidence set's vertices along each principal direction
             # (one side computed, the other extrapolated: gain -+ (g_i - gain)); it must be
             # positive at all of them, i.e. the gain exceed its largest change
@@ -326,21 +358,23 @@ class AdaptationProblem:
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
                     break
-                g_i = self.predicted_cost(e.q, job.warm.q_a, warm=nash_before) - (
-                    self.predicted_cost(e.q, design.q_a, warm=design.nash)
-                )
+                _, before = self.equilibrium_cost(e.q, job.warm.q_a, warm=nash_before)
+                _, after = self.equilibrium_cost(e.q, design.q_a, warm=design.nash)
+                g_i = self.predicted(before.K[0], job.K_a, job) - self.predicted(*after.K, job)
                 spread = max(spread, abs(g_i - gain))
                 if spread >= gain:
                     break
             if not gain > spread:
                 return rejected(
                     "no_improvement",
-                    f"predicted improvement of J_g {gain:.3g} not above its spread {spread:.3g}",
+                    f"predicted improvement of J_g ({self.improvement_measure}) {gain:.3g}"
+                    f" not above its spread {spread:.3g}",
                     estimate,
                     design,
                     eig,
                     J_g_before=J_before,
                     J_g_spread=spread,
+                    J_g_gain=gain,
                 )
         for K in points:
             eig = max(eig, self.abscissa(K, design.K_a, job.delay_ticks, job.lag))
@@ -369,7 +403,30 @@ class AdaptationProblem:
             code="trust_region" if bounded else "accepted",
             J_g_before=J_before,
             J_g_spread=spread,
+            J_g_gain=gain,
         )
+
+
+def _track_loop_cost(config: SessionConfig, Phi: np.ndarray, Gamma) -> PeriodicLoopCost:
+    """The cost over one pass of ``config``'s track (its whole scenario, one period), with
+    the offline design's equilibrium as the base loop."""
+    dt = config.dt
+    track = build_track(config.scenario, config.seed)
+    N = max(2, int(round(config.scenario.duration_s / dt)))
+    s = track.speed * dt * np.arange(N + 1)
+    # the tick averages of w = [dr_m/dt, v kappa], as Track.disturbance gives them
+    w = (
+        np.stack(
+            [np.diff(np.asarray(track.r_m(s))), np.diff(np.asarray(track.tangent_angle(s)))], axis=1
+        )
+        / dt
+    )
+    Gamma_w = discretize_zoh(continuous_matrices(config.game), dt).Ed
+    g = config.game.matrices()
+    r = [float(R[0, 0]) for R in g["R_g"]]
+    # a base loop that is stable by construction: the LQR of both inputs for the global cost
+    K0 = lqr_gain(g["A"], np.hstack(g["B"]), g["Q_g"], np.diag(r))
+    return PeriodicLoopCost(Phi, Gamma, Gamma_w, w, g["Q_g"], r, dt, [K0[:1], K0[1:]])
 
 
 def _pole(T: float, dt: float) -> float:

@@ -5,6 +5,7 @@ grid of participant models (``hitl_app/presets/participants``) and single depart
 the ideal LQ player, each cell run for several seeds::
 
     share of the oracle = (RMSE_fixed - RMSE_adaptive) / (RMSE_fixed - RMSE_oracle)
+                          (and the same in J_g incurred)
     adaptive / fixed    = RMSE_adaptive / RMSE_fixed   (and the same for J_g incurred)
 
 both over the time after the participant's change of cost. Targets (issue 10): adaptive is
@@ -71,6 +72,13 @@ CELLS: tuple[Cell, ...] = (
         ("scenario.duration_s=30", 'human.schedule=[{"t_s": 10.0, "Q_h": [0.5, 0.2, 0.2]}]'),
         description="typical; a 30 s trial, the change at 10 s",
     ),
+    Cell(
+        "Q_g x 0.3",
+        "typical",
+        ("game.Q_g=[10.5,0.3,0.9]",),
+        description="typical; the global objective weighs the inputs up (Q_g x 0.3): the"
+        " re-design that lowers x0' P_g x0 raises the cost on the track",
+    ),
 )
 
 
@@ -93,6 +101,14 @@ class CellResult:
     @property
     def J_g_ratio(self) -> float:
         return self.J_g["adaptive"] / self.J_g["fixed"]
+
+    @property
+    def J_g_share(self) -> float:
+        """The same share in J_g incurred (nan when the oracle gains nothing)."""
+        gain = self.J_g["fixed"] - self.J_g["oracle"]
+        if gain <= 1e-6 * self.J_g["fixed"]:
+            return float("nan")
+        return (self.J_g["fixed"] - self.J_g["adaptive"]) / gain
 
     @property
     def share(self) -> float:
@@ -139,6 +155,7 @@ def summarize_cells(results: list[CellResult]) -> list[dict]:
         J_ratio = float(np.median([r.J_g_ratio for r in rs]))
         shares = [r.share for r in rs if np.isfinite(r.share)]
         share = float(np.median(shares)) if shares else float("nan")
+        J_shares = [r.J_g_share for r in rs if np.isfinite(r.J_g_share)]
         row = {
             "cell": name,
             "seeds": len(rs),
@@ -150,6 +167,7 @@ def summarize_cells(results: list[CellResult]) -> list[dict]:
             "J_g_adaptive_over_fixed": J_ratio,
             "J_g_adaptive_over_fixed_worst": float(max(r.J_g_ratio for r in rs)),
             "share_of_oracle": share,
+            "J_g_share_of_oracle": float(np.median(J_shares)) if J_shares else float("nan"),
             "accepted": sum(r.accepted for r in rs),
             "rejected": sum(r.rejected for r in rs),
             "reasons": _add(r.reasons for r in rs),
@@ -175,12 +193,16 @@ def format_table(rows: list[dict]) -> str:
     """The markdown table the README quotes."""
     lines = [
         "| participant | RMSE fixed / adaptive / oracle (m) | adaptive / fixed (worst seed)"
-        " | J_g adaptive / fixed (worst) | share of the oracle | accepted / rejected,"
+        " | J_g adaptive / fixed (worst) | share of the oracle, RMSE / J_g | accepted / rejected,"
         " main reasons |",
         "|---|---|---|---|---|---|",
     ]
+
+    def pct(v: float) -> str:
+        return "—" if not np.isfinite(v) else f"{v:.0%}"
+
     for r in rows:
-        share = "—" if not np.isfinite(r["share_of_oracle"]) else f"{r['share_of_oracle']:.0%}"
+        share = f"{pct(r['share_of_oracle'])} / {pct(r.get('J_g_share_of_oracle', float('nan')))}"
         reasons = ", ".join(f"{k} {v}" for k, v in list(r["reasons"].items())[:2])
         lines.append(
             f"| {r['cell']} | {r['rmse_fixed']:.4f} / {r['rmse_adaptive']:.4f} /"
