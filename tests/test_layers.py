@@ -157,3 +157,35 @@ def test_games_imports_no_framework() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert json.loads(out.stdout) == []
+
+
+#: Issue 13: no class holds more than about 300 lines or 20 methods.
+MAX_CLASS_LINES = 300
+MAX_CLASS_METHODS = 20
+
+
+def _class_sizes() -> list[tuple[str, int, int]]:
+    """(module.Class, lines from ``class`` to its last line, methods defined in its body)."""
+    out = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef):
+                methods = sum(
+                    isinstance(b, ast.FunctionDef | ast.AsyncFunctionDef) for b in node.body
+                )
+                lines = node.end_lineno - node.lineno + 1
+                out.append((f"{name}.{node.name}", lines, methods))
+    return out
+
+
+def test_no_class_is_too_big() -> None:
+    sizes = _class_sizes()
+    assert any(n.endswith("session.loop.FixedRateLoop") for n, _, _ in sizes)  # it sees them
+    over = sorted(
+        (n, lines, methods)
+        for n, lines, methods in sizes
+        if lines > MAX_CLASS_LINES or methods > MAX_CLASS_METHODS
+    )
+    assert not over, f"classes over {MAX_CLASS_LINES} lines or {MAX_CLASS_METHODS} methods:\n" + (
+        "\n".join(f"{n}: {lines} lines, {methods} methods" for n, lines, methods in over)
+    )
