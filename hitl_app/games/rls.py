@@ -218,6 +218,41 @@ class RecursiveLeastSquares:
         return float(w[-1] / w[0]) if w[0] > 0 else float("inf")
 
 
+class FilteredDelayLines:
+    """The last ``max_delay + 2`` lag-filtered states, one delay line per lag pole.
+
+    For each lag pole ``a`` the line holds ``f_k = a f_{k-1} + (1 - a) x_k``, newest first.
+    It is a ring: after :meth:`push` returned ``h``, slot ``h`` holds the newest ``f_k``,
+    slot ``h + 1`` the one before, and so on. Each line is stored twice in a row, so every
+    window of ``max_delay + 2`` slots from any head is contiguous: :attr:`flat` shows all
+    lines as the rows of one ``(lags * 2 (max_delay + 2), n)`` array, and ``f_{k-d}`` of
+    lag ``i`` is row ``row(i, d) + h`` (``f_{k-d-1}`` the row after it).
+    """
+
+    def __init__(self, lags: np.ndarray, max_delay: int, n: int) -> None:
+        self.length = int(max_delay) + 2  # slots per line
+        self._F = np.zeros((len(lags), 2 * self.length, int(n)))
+        self.flat = self._F.reshape(-1, int(n))  # a view of _F
+        self.head = 0
+        self.filled = 0  # states pushed so far
+        self._keep = np.asarray(lags, float)[:, None].copy()
+        self._take = (1.0 - np.asarray(lags, float))[:, None]
+
+    def row(self, lag_index: np.ndarray | int, delay: np.ndarray | int) -> np.ndarray | int:
+        """The row of :attr:`flat` of ``f_{k-delay}`` under lag ``lag_index`` at head 0."""
+        return lag_index * 2 * self.length + delay
+
+    def push(self, x: np.ndarray) -> int:
+        """Filter the state ``x`` (n) into every line as the newest slot; returns the head."""
+        n = self.length
+        h = self.head = (self.head - 1) % n
+        newest = self._keep * self._F[:, h + 1] + self._take * x
+        self._F[:, h] = newest
+        self._F[:, h + n] = newest
+        self.filled += 1
+        return h
+
+
 class DelayedGainEstimator:
     """The gain of a player who sees the state late, acts slowly and is coloured-noisy.
 
@@ -323,11 +358,8 @@ class DelayedGainEstimator:
         p0 = min(float(initial_covariance), self.max_trace / self.n)
         self._K = np.repeat(K[None], M, axis=0)  # (M, m, n)
         self._P = np.repeat((p0 * np.eye(self.n))[None], M, axis=0)  # (M, n, n)
-        self._F = np.zeros((L, 2 * (D + 2), self.n))  # filtered delay lines (a ring, twice)
-        self._head = 0
+        self._lines = FilteredDelayLines(self.lags, D, self.n)
         self._Z = np.empty((M, 2, self.n))  # the steady state's [φ, f] per member
-        self._lag_keep = self.lags[:, None].copy()
-        self._lag_take = (1.0 - self.lags)[:, None]
         self._rho = np.broadcast_to(self.remnant_poles[None, None, :], self._shape).reshape(-1)
         self._rho_col = self._rho[:, None].copy()
         # the innovation a coloured remnant must beat, relative to the white one's
@@ -335,8 +367,7 @@ class DelayedGainEstimator:
         self._all_started = False
         self._delays = np.broadcast_to(np.arange(D + 1)[None, :, None], self._shape).reshape(-1)
         lag_of = np.broadcast_to(np.arange(L)[:, None, None], self._shape).reshape(-1)
-        self._row = lag_of * 2 * (D + 2) + self._delays  # member -> row of F.reshape(-1, n)
-        self._filled = 0
+        self._row = self._lines.row(lag_of, self._delays)  # member -> row of the lines at head 0
         self._u_prev: np.ndarray | None = None  # the last sample's u, if it was used
         self._long = np.zeros((M, 2))  # [Σ μ^(k-l) |e_l|^2, S]
         self._short = np.zeros((M, 2))  # [Σ λ^(k-l) |e_l|^2, Σ λ^(k-l) |u_l + K f_{l-d}|^2]
@@ -364,14 +395,8 @@ class DelayedGainEstimator:
             self.left_out += 1  # a non-finite state never enters the delay lines
             self._u_prev = None
             return False
-        # the delay lines are a ring: slot h holds the newest filtered state, h + 1 the one
-        # before, and so on; each lag's line is stored twice so that any window is contiguous
-        D2 = self.max_delay + 2
-        h = self._head = (self._head - 1) % D2
-        newest = self._lag_keep * self._F[:, h + 1] + self._lag_take * x
-        self._F[:, h] = newest
-        self._F[:, h + D2] = newest
-        self._filled += 1
+        lines = self._lines
+        h = lines.push(x)
         u_prev, self._u_prev = self._u_prev, None
         if not use or not math.isfinite(float(u.sum())):
             self.left_out += 1
@@ -380,17 +405,17 @@ class DelayedGainEstimator:
         self.used += 1
         lam, mu = self.forgetting, self.selection_forgetting
         # members whose delay line is full, and whose prewhitening has its previous sample
-        if self._filled >= D2 and u_prev is not None:
+        if lines.filled >= lines.length and u_prev is not None:
             av = None  # the steady state: every member, whole arrays
             rows, r, K, P = self._row + h, self._rho_col, self._K, self._P
         else:
-            av = self._delays + 2 <= self._filled
+            av = self._delays + 2 <= lines.filled
             if u_prev is None:
                 av &= self._rho == 0.0
             if not av.any():
                 return False
             rows, r, K, P = self._row[av] + h, self._rho_col[av], self._K[av], self._P[av]
-        Ff = self._F.reshape(-1, self.n)
+        Ff = lines.flat
         Fd = Ff.take(rows, axis=0)
         Z = self._Z if av is None else np.empty((len(Fd), 2, self.n))
         Z[:, 1] = Fd
@@ -465,23 +490,20 @@ class DelayedGainEstimator:
         self._where = (lag, delay, remnant)
         self.member = first + remnant
 
-    def _index(self) -> tuple[int, int, int]:
-        return self._where
-
     @property
     def delay(self) -> int:
         """The reaction delay in force, ticks."""
-        return int(self._index()[1])
+        return int(self._where[1])
 
     @property
     def lag(self) -> float:
         """The lag pole in force (``e^(-dt/T)``; 0: none)."""
-        return float(self.lags[self._index()[0]])
+        return float(self.lags[self._where[0]])
 
     @property
     def remnant_pole(self) -> float:
         """The remnant pole in force (``e^(-dt/T)``; 0: white)."""
-        return float(self.remnant_poles[self._index()[2]])
+        return float(self.remnant_poles[self._where[2]])
 
     @property
     def K(self) -> np.ndarray:
