@@ -150,6 +150,102 @@ def _smoothstep(u: np.ndarray) -> np.ndarray:
     return u * u * (3.0 - 2.0 * u)
 
 
+class ReferenceProfile:
+    """The manipulator reference offset ``r_m`` over one lap (the module's *Manipulator
+    reference*): ``initial_offset`` at the lap start, moved by each :class:`Event` in turn,
+    by a step or a smoothstep blend. Queried by lap-local arc length (:meth:`of_lap`, arrays)
+    or by any arc length (:meth:`at`, the scalar hot path that :meth:`Track.disturbance`
+    calls twice a tick)."""
+
+    def __init__(self, initial_offset: float, events: tuple[Event, ...], lap_length: float):
+        self.initial_offset = float(initial_offset)
+        self.events = events
+        self.lap_length = float(lap_length)
+        self._s0 = np.array([e.s0 for e in events])
+        self._tr = np.array([e.transition for e in events])
+        self._delta = np.array([e.delta for e in events])
+        self._rows = [(e.s0, e.transition, e.delta) for e in events]
+        self._s0_list = [e.s0 for e in events]
+        self._cum = [self.initial_offset]
+        for e in events:
+            self._cum.append(self._cum[-1] + e.delta)
+        self._max_transition = max((e.transition for e in events), default=0.0)
+
+    @property
+    def final_offset(self) -> float:
+        """The offset after every change of the lap, m."""
+        return self._cum[-1]
+
+    def of_lap(self, sl: np.ndarray) -> np.ndarray:
+        """``r_m`` at lap-local arc lengths ``sl`` in ``[0, lap_length]``, m."""
+        out = np.full(sl.shape, self.initial_offset)
+        if self.events:
+            sl_ = sl[..., None]
+            tr = np.where(self._tr > 0.0, self._tr, 1.0)
+            blend = np.where(
+                self._tr > 0.0,
+                _smoothstep((sl_ - self._s0) / tr),
+                (sl_ >= self._s0).astype(float),
+            )
+            out = out + blend @ self._delta
+        return out
+
+    def at(self, s: float) -> float:
+        """``r_m`` at the arc length ``s`` of any lap, m (plain floats, no arrays)."""
+        L = self.lap_length
+        sl = s - math.floor(s / L) * L
+        if sl >= L:
+            sl -= L
+        n = bisect.bisect_right(self._s0_list, sl)  # events started
+        r = self._cum[n]
+        # subtract the part of started changes still blending in
+        lo = sl - self._max_transition
+        j = n - 1
+        while j >= 0:
+            e0, tr, delta = self._rows[j]
+            if e0 < lo:
+                break
+            if tr > 0.0:
+                u = (sl - e0) / tr
+                if u < 1.0:
+                    r -= delta * (1.0 - u * u * (3.0 - 2.0 * u))
+            j -= 1
+        return r
+
+
+class LapMotion:
+    """The rigid motions ``T^k`` that carry lap 0 onto lap ``k`` (the module's *Laps*).
+
+    ``T`` turns by the lap's heading change ``Theta`` and moves by its end point ``p``:
+    ``T X = R(Theta) X + p``. :meth:`of` gives ``T^k`` for any integer ``k`` (negative:
+    laps before the start) as its rotation angle and translation, each computed once from
+    its neighbour towards ``k = 0`` and kept."""
+
+    def __init__(self, heading_change: float, lap_end: np.ndarray) -> None:
+        self.heading_change = float(heading_change)
+        self.lap_end = lap_end
+        self._known: dict[int, tuple[float, np.ndarray]] = {0: (0.0, np.zeros(2))}
+
+    def of(self, k: int) -> tuple[float, np.ndarray]:
+        """Rotation angle and translation of ``T^k`` (lap 0 -> lap k)."""
+        if k not in self._known:
+            th, p = self.heading_change, self.lap_end
+            c, sn = math.cos(th), math.sin(th)
+            R = np.array([[c, -sn], [sn, c]])
+            if k > 0:
+                ang, q = self.of(k - 1)
+                # T^k = T^(k-1) o T: X -> R^(k-1) (R X + p) + q
+                ca, sa = math.cos(ang), math.sin(ang)
+                self._known[k] = (ang + th, np.array([[ca, -sa], [sa, ca]]) @ p + q)
+            else:
+                ang, q = self.of(k + 1)
+                # T^k = T^(k+1) o T^-1, T^-1: X -> R' (X - p)
+                ca, sa = math.cos(ang), math.sin(ang)
+                Rk1 = np.array([[ca, -sa], [sa, ca]])
+                self._known[k] = (ang - th, q - Rk1 @ (R.T @ p))
+        return self._known[k]
+
+
 class Track:
     """A built scenario: road centre line, road edges and manipulator reference (see module).
 
@@ -183,6 +279,10 @@ class Track:
         The built reference changes of one lap.
     initial_offset : float
         Reference offset at the start of each lap, m.
+    reference : ReferenceProfile
+        The reference offset of one lap (:meth:`r_m` reads it).
+    motion : LapMotion
+        The rigid motions from lap 0 to lap ``k`` (:meth:`centre` and :meth:`frame` use it).
     lap_heading_change : float
         ``theta(L) - theta(0)``, rad.
     """
@@ -227,16 +327,7 @@ class Track:
         last = segments[-1]
         self.lap_heading_change = last.theta0 + 0.5 * (last.kappa0 + last.kappa1) * last.length
 
-        # event tables
-        self._ev_s0 = np.array([e.s0 for e in events])
-        self._ev_tr = np.array([e.transition for e in events])
-        self._ev_delta = np.array([e.delta for e in events])
-        self._ev_rows = [(e.s0, e.transition, e.delta) for e in events]
-        self._ev_s0_list = [e.s0 for e in events]
-        self._ev_cum = [self.initial_offset]
-        for e in events:
-            self._ev_cum.append(self._ev_cum[-1] + e.delta)
-        self._max_transition = max((e.transition for e in events), default=0.0)
+        self.reference = ReferenceProfile(self.initial_offset, events, self.lap_length)
 
         # integration knots of the centre line (lap 0): cells of at most _MAX_CELL_M * scale
         # (every segment's first knot is exactly its s0, so a cell never straddles a boundary)
@@ -254,7 +345,7 @@ class Track:
         self._knot_s_list = self._knot_s.tolist()
         self._knot_xy_list = [tuple(p) for p in self._knot_xy.tolist()]
         self._gl = list(zip(_GL_X.tolist(), _GL_W.tolist(), strict=True))
-        self._transforms: dict[int, tuple[float, np.ndarray]] = {0: (0.0, np.zeros(2))}
+        self.motion = LapMotion(self.lap_heading_change, self._lap_end)
 
     # ------------------------------------------------------------------ lap bookkeeping
     def lap_of(self, s: float | np.ndarray) -> np.ndarray | int:
@@ -277,25 +368,6 @@ class Track:
         k = np.where(over, k + 1, k)
         sl = np.where(over, sl - self.lap_length, sl)
         return k.astype(int), np.clip(sl, 0.0, self.lap_length)
-
-    def _transform(self, k: int) -> tuple[float, np.ndarray]:
-        """Rotation angle and translation of ``T^k`` (lap 0 -> lap k)."""
-        if k not in self._transforms:
-            th, p = self.lap_heading_change, self._lap_end
-            c, sn = math.cos(th), math.sin(th)
-            R = np.array([[c, -sn], [sn, c]])
-            if k > 0:
-                ang, q = self._transform(k - 1)
-                # T^k = T^(k-1) o T: X -> R^(k-1) (R X + p) + q
-                ca, sa = math.cos(ang), math.sin(ang)
-                self._transforms[k] = (ang + th, np.array([[ca, -sa], [sa, ca]]) @ p + q)
-            else:
-                ang, q = self._transform(k + 1)
-                # T^k = T^(k+1) o T^-1, T^-1: X -> R' (X - p)
-                ca, sa = math.cos(ang), math.sin(ang)
-                Rk1 = np.array([[ca, -sa], [sa, ca]])
-                self._transforms[k] = (ang - th, q - Rk1 @ (R.T @ p))
-        return self._transforms[k]
 
     # ------------------------------------------------------------------ road
     def _segment_index(self, sl: np.ndarray) -> np.ndarray:
@@ -348,7 +420,7 @@ class Track:
         for kk in np.unique(k):
             if kk == 0:
                 continue
-            ang, q = self._transform(int(kk))
+            ang, q = self.motion.of(int(kk))
             c, sn = math.cos(ang), math.sin(ang)
             m = k == kk
             p = xy[m]
@@ -370,18 +442,8 @@ class Track:
     def r_m(self, s: float | np.ndarray) -> float | np.ndarray:
         """Manipulator reference offset ``r_m(s)`` from the road centre, m (positive left)."""
         if isinstance(s, float | int):
-            return self._rm_scalar(float(s))
-        _, sl = self._split(s)
-        out = np.full(sl.shape, self.initial_offset)
-        if self.events:
-            sl_ = sl[..., None]
-            tr = np.where(self._ev_tr > 0.0, self._ev_tr, 1.0)
-            blend = np.where(
-                self._ev_tr > 0.0,
-                _smoothstep((sl_ - self._ev_s0) / tr),
-                (sl_ >= self._ev_s0).astype(float),
-            )
-            out = out + blend @ self._ev_delta
+            return self.reference.at(float(s))
+        out = self.reference.of_lap(self._split(s)[1])
         return float(out) if out.ndim == 0 else out
 
     def reference_point(self, s: float | np.ndarray) -> np.ndarray:
@@ -401,27 +463,6 @@ class Track:
         g0, th0, k0, half_dk = self._seg_rows[i]
         d = sl - g0
         return th0 + d * (k0 + half_dk * d) + k * self.lap_heading_change
-
-    def _rm_scalar(self, s: float) -> float:
-        L = self.lap_length
-        sl = s - math.floor(s / L) * L
-        if sl >= L:
-            sl -= L
-        n = bisect.bisect_right(self._ev_s0_list, sl)  # events started
-        r = self._ev_cum[n]
-        # subtract the part of started changes still blending in
-        lo = sl - self._max_transition
-        j = n - 1
-        while j >= 0:
-            e0, tr, delta = self._ev_rows[j]
-            if e0 < lo:
-                break
-            if tr > 0.0:
-                u = (sl - e0) / tr
-                if u < 1.0:
-                    r -= delta * (1.0 - u * u * (3.0 - 2.0 * u))
-            j -= 1
-        return r
 
     def frame(self, s: float) -> tuple[float, float, float]:
         """Centre point and tangent angle ``(x, y, theta)`` at a scalar ``s``: the fast path
@@ -454,7 +495,7 @@ class Track:
         d = sl - g0
         theta = th0 + d * (k0 + half_dk * d)
         if k != 0:
-            ang, q = self._transform(k)
+            ang, q = self.motion.of(k)
             c, sn = math.cos(ang), math.sin(ang)
             px, py = c * px - sn * py + q[0], sn * px + c * py + q[1]
             theta += k * self.lap_heading_change
@@ -484,50 +525,55 @@ class Track:
         s0, s1 = v * t0, v * t1
         if out is None:
             out = np.empty(2)
-        out[0] = (self._rm_scalar(s1) - self._rm_scalar(s0)) / dt
+        out[0] = (self.reference.at(s1) - self.reference.at(s0)) / dt
         out[1] = (self._theta_scalar(s1) - self._theta_scalar(s0)) / dt
         return out
 
     # ------------------------------------------------------------------ drawing
     def sample(self, *, ds: float = 0.25, length: float | None = None) -> TrackSamples:
-        """Polylines of the whole run ``[0, total_length]`` (or ``[0, length]``: a session
-        longer than the scenario drives on, lap after lap) at spacing at most ``ds`` [m],
-        with every sudden reference change drawn as an exact step."""
-        if not ds > 0:
-            raise ShapeError(f"ds must be positive, got {ds!r}")
-        total = self.total_length if length is None else float(length)
-        if not total > 0:
-            raise ShapeError(f"length must be positive, got {length!r}")
-        n = max(2, math.ceil(total / ds) + 1)
-        s = np.linspace(0.0, total, n)
-        steps = [e.s0 for e in self.events if e.transition == 0.0]
-        if self.events and abs(self._ev_cum[-1] - self.initial_offset) > 0.0:
-            steps.append(0.0)  # the step back to the initial offset at each lap start
-        extra = np.array(
-            [
-                k * self.lap_length + x
-                for k in range(math.ceil(total / self.lap_length))
-                for x in steps
-                if 0.0 < k * self.lap_length + x < total
-            ]
-        )
-        left = np.nextafter(extra, -np.inf)
-        s_all = np.concatenate([s, left, extra])
-        order = np.argsort(s_all, kind="stable")
-        s_all = s_all[order]
-        centre, normal = self.centre(s_all), self.normal(s_all)
-        offset = np.asarray(self.r_m(s_all))
-        half = 0.5 * self.road_width
-        return TrackSamples(
-            s=s_all,
-            centre=centre,
-            left_edge=centre + half * normal,
-            right_edge=centre - half * normal,
-            reference=centre + offset[:, None] * normal,
-            heading=np.asarray(self.tangent_angle(s_all)),
-            curvature=np.asarray(self.curvature(s_all)),
-            offset=offset,
-        )
+        """The polylines that draw the track: :func:`sample_track` of this track."""
+        return sample_track(self, ds=ds, length=length)
+
+
+def sample_track(track: Track, *, ds: float = 0.25, length: float | None = None) -> TrackSamples:
+    """The drawing of ``track``: polylines of the whole run ``[0, total_length]`` (or
+    ``[0, length]``: a session longer than the scenario drives on, lap after lap) at spacing
+    at most ``ds`` [m], with every sudden reference change drawn as an exact step."""
+    if not ds > 0:
+        raise ShapeError(f"ds must be positive, got {ds!r}")
+    total = track.total_length if length is None else float(length)
+    if not total > 0:
+        raise ShapeError(f"length must be positive, got {length!r}")
+    n = max(2, math.ceil(total / ds) + 1)
+    s = np.linspace(0.0, total, n)
+    steps = [e.s0 for e in track.events if e.transition == 0.0]
+    if track.events and abs(track.reference.final_offset - track.initial_offset) > 0.0:
+        steps.append(0.0)  # the step back to the initial offset at each lap start
+    extra = np.array(
+        [
+            k * track.lap_length + x
+            for k in range(math.ceil(total / track.lap_length))
+            for x in steps
+            if 0.0 < k * track.lap_length + x < total
+        ]
+    )
+    left = np.nextafter(extra, -np.inf)
+    s_all = np.concatenate([s, left, extra])
+    order = np.argsort(s_all, kind="stable")
+    s_all = s_all[order]
+    centre, normal = track.centre(s_all), track.normal(s_all)
+    offset = np.asarray(track.r_m(s_all))
+    half = 0.5 * track.road_width
+    return TrackSamples(
+        s=s_all,
+        centre=centre,
+        left_edge=centre + half * normal,
+        right_edge=centre - half * normal,
+        reference=centre + offset[:, None] * normal,
+        heading=np.asarray(track.tangent_angle(s_all)),
+        curvature=np.asarray(track.curvature(s_all)),
+        offset=offset,
+    )
 
 
 def build_track(scenario: ScenarioConfig, seed: int) -> Track:
