@@ -283,6 +283,123 @@ def _ms(v: float | None) -> float | None:
     return None if v is None else v * 1e3
 
 
+class TickStats:
+    """The loop's timing record, bounded and preallocated (the module's *Timing storage*).
+
+    What :class:`FixedRateLoop` measures, apart from how it schedules: the counts (ticks,
+    overruns, late wakes, missed and paused deadlines, re-anchors), the jitter and compute
+    histograms with their exact minimum, maximum and sum, the ring of the last
+    ``ring_size`` ticks and the last ``max_events`` :class:`ReanchorEvent`. The loop
+    reports each tick to :meth:`record` and each deadline without a tick to :meth:`skip`;
+    :meth:`report` and :meth:`arrays` read it back.
+    """
+
+    def __init__(self, period: float, *, ring_size: int, max_events: int) -> None:
+        self.period = period
+        cap = self.cap = ring_size
+        self._ring_k = np.zeros(cap, dtype=np.int64)
+        self._ring_sched = np.zeros(cap, dtype=np.float64)
+        self._ring_wake = np.zeros(cap, dtype=np.float64)
+        self._ring_jitter = np.zeros(cap, dtype=np.float64)
+        self._ring_compute = np.zeros(cap, dtype=np.float64)
+        self.jitter = _Histogram(-0.005, 1e-5, 20_000)
+        self.compute = _Histogram(0.0, 1e-5, 20_000)
+        self.events: deque[ReanchorEvent] = deque(maxlen=max_events)
+        self.ticks = 0
+        self.overruns = 0
+        self.late_wakes = 0
+        self.missed = 0
+        self.reanchors = 0
+        self.paused = 0
+        self.first_wake: float | None = None
+        self.last_wake: float | None = None
+
+    def record(self, k: int, d: float, wake: float, compute: float, end: float) -> None:
+        """One tick of grid index ``k`` and deadline ``d``: woken at ``wake``, its compute
+        ``compute`` long, ended at ``end`` (s)."""
+        jitter = wake - d
+        i = self.ticks % self.cap
+        self._ring_k[i] = k
+        self._ring_sched[i] = d
+        self._ring_wake[i] = wake
+        self._ring_jitter[i] = jitter
+        self._ring_compute[i] = compute
+        self.jitter.add(jitter)
+        self.compute.add(compute)
+        if jitter > self.period:
+            self.late_wakes += 1
+        if end > d + self.period:
+            self.overruns += 1
+        if self.first_wake is None:
+            self.first_wake = wake
+        self.last_wake = wake
+        self.ticks += 1
+
+    def skip(self, now: float, k: int, k_new: int, *, paused: bool) -> None:
+        """Deadlines ``k .. k_new - 1`` got no tick: paused, or missed (a re-anchor at
+        ``now``)."""
+        skipped = k_new - k
+        if paused:
+            self.paused += skipped
+        else:
+            self.missed += skipped
+            self.reanchors += 1
+            self.events.append(ReanchorEvent(now, k, k_new, skipped))
+
+    def report(
+        self,
+        *,
+        rate_hz: float,
+        t0: float | None,
+        t_last: float | None,
+        k_next: int,
+        stop_reason: str | None,
+    ) -> dict[str, float | int | str | None]:
+        """The figures of :meth:`FixedRateLoop.timing_report` (``t0``: grid deadline 0,
+        ``t_last``: the run's end or now, s; None before the run)."""
+        achieved: float | None = None
+        elapsed = None if t0 is None or t_last is None else t_last - t0
+        if self.last_wake is not None and t0 is not None:
+            active = self.last_wake - t0 + self.period - self.paused * self.period
+            if active > 0:
+                achieved = self.ticks / active
+        j, c = self.jitter, self.compute
+        return {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "late_wakes": self.late_wakes,
+            "missed": self.missed,
+            "reanchors": self.reanchors,
+            "paused": self.paused,
+            "k_next": k_next,
+            "rate_hz": rate_hz,
+            "achieved_rate_hz": achieved,
+            "elapsed_s": elapsed,
+            "jitter_p50_ms": _ms(j.percentile(50)),
+            "jitter_p99_ms": _ms(j.percentile(99)),
+            "jitter_max_ms": _ms(j.vmax if j.n else None),
+            "jitter_mean_ms": _ms(j.mean()),
+            "compute_p50_ms": _ms(c.percentile(50)),
+            "compute_p99_ms": _ms(c.percentile(99)),
+            "compute_max_ms": _ms(c.vmax if c.n else None),
+            "compute_mean_ms": _ms(c.mean()),
+            "stop_reason": stop_reason,
+            "percentile_method": "session histogram, 10 us bins, nearest rank",
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the ring, oldest first (see :meth:`FixedRateLoop.timing_arrays`)."""
+        n = min(self.ticks, self.cap)
+        idx = np.arange(self.ticks - n, self.ticks) % self.cap
+        return {
+            "k": self._ring_k[idx],
+            "t_sched": self._ring_sched[idx],
+            "t_wake": self._ring_wake[idx],
+            "jitter_s": self._ring_jitter[idx],
+            "compute_s": self._ring_compute[idx],
+        }
+
+
 # --------------------------------------------------------------------------- the loop
 class FixedRateLoop:
     """Call ``tick(k, t_sched)`` at a fixed rate on absolute deadlines; keep timing stats.
@@ -334,28 +451,12 @@ class FixedRateLoop:
         self._period = 1.0 / self._rate
         self._clock: Clock = clock if clock is not None else MonotonicClock()
 
-        cap = ring_size
-        self._cap = cap
-        self._ring_k = np.zeros(cap, dtype=np.int64)
-        self._ring_sched = np.zeros(cap, dtype=np.float64)
-        self._ring_wake = np.zeros(cap, dtype=np.float64)
-        self._ring_jitter = np.zeros(cap, dtype=np.float64)
-        self._ring_compute = np.zeros(cap, dtype=np.float64)
-        self._jitter = _Histogram(-0.005, 1e-5, 20_000)
-        self._compute = _Histogram(0.0, 1e-5, 20_000)
-        self.reanchor_events: deque[ReanchorEvent] = deque(maxlen=max_events)
+        self.stats = TickStats(self._period, ring_size=ring_size, max_events=max_events)
+        """The timing record (counts, histograms, the ring of recent ticks)."""
+        self.reanchor_events: deque[ReanchorEvent] = self.stats.events
         """The most recent re-anchor events (bounded)."""
-
-        self._ticks = 0
-        self._overruns = 0
-        self._late_wakes = 0
-        self._missed = 0
-        self._reanchors = 0
-        self._n_paused = 0
         self._k_next = 0
         self._t0: float | None = None
-        self._first_wake: float | None = None
-        self._last_wake: float | None = None
         self._t_end: float | None = None
         self.wake_time = math.nan
         """Wake-up time of the current (or last) tick, s."""
@@ -399,7 +500,7 @@ class FixedRateLoop:
     @property
     def ticks(self) -> int:
         """Number of tick calls so far."""
-        return self._ticks
+        return self.stats.ticks
 
     @property
     def paused(self) -> bool:
@@ -496,7 +597,7 @@ class FixedRateLoop:
         now_fn = clock.now
         period = self._period
         tick = self._tick
-        cap = self._cap
+        stats = self.stats
         t0 = now_fn()
         self._t0 = t0
         k = 0
@@ -524,13 +625,7 @@ class FixedRateLoop:
                 k_new = max(math.ceil((now - t0) / period), k + 1)
                 if k_end is not None:
                     k_new = min(k_new, k_end)
-                skipped = k_new - k
-                if self._paused:
-                    self._n_paused += skipped
-                else:
-                    self._missed += skipped
-                    self._reanchors += 1
-                    self.reanchor_events.append(ReanchorEvent(now, k, k_new, skipped))
+                stats.skip(now, k, k_new, paused=self._paused)
                 k = k_new
                 continue
             if now < d:
@@ -552,7 +647,7 @@ class FixedRateLoop:
                     self.stop_reason = "stopped"
                     return
             if self._paused:
-                self._n_paused += 1
+                stats.paused += 1
                 k += 1
                 continue
 
@@ -564,25 +659,9 @@ class FixedRateLoop:
             end = now_fn()
             compute = end - wake
             self.last_compute_s = compute
-
-            i = self._ticks % cap
-            self._ring_k[i] = k
-            self._ring_sched[i] = d
-            self._ring_wake[i] = wake
-            self._ring_jitter[i] = jitter
-            self._ring_compute[i] = compute
-            self._jitter.add(jitter)
-            self._compute.add(compute)
-            if jitter > period:
-                self._late_wakes += 1
-            if end > d + period:
-                self._overruns += 1
-            if self._first_wake is None:
-                self._first_wake = wake
-            self._last_wake = wake
-            self._ticks += 1
+            stats.record(k, d, wake, compute, end)
             k += 1
-            if max_ticks is not None and self._ticks >= max_ticks:
+            if max_ticks is not None and stats.ticks >= max_ticks:
                 self._k_next = k
                 self.stop_reason = "max_ticks"
                 return
@@ -601,38 +680,16 @@ class FixedRateLoop:
             ``jitter_{p50,p99,max,mean}_ms``, ``compute_{p50,p99,max,mean}_ms``,
             ``stop_reason`` and ``percentile_method``.
         """
-        achieved: float | None = None
-        elapsed: float | None = None
+        t_last = None
         if self._t0 is not None:
             t_last = self._t_end if self._t_end is not None else self._clock.now()
-            elapsed = t_last - self._t0
-        if self._last_wake is not None and self._t0 is not None:
-            active = self._last_wake - self._t0 + self._period - self._n_paused * self._period
-            if active > 0:
-                achieved = self._ticks / active
-        j, c = self._jitter, self._compute
-        return {
-            "ticks": self._ticks,
-            "overruns": self._overruns,
-            "late_wakes": self._late_wakes,
-            "missed": self._missed,
-            "reanchors": self._reanchors,
-            "paused": self._n_paused,
-            "k_next": self._k_next,
-            "rate_hz": self._rate,
-            "achieved_rate_hz": achieved,
-            "elapsed_s": elapsed,
-            "jitter_p50_ms": _ms(j.percentile(50)),
-            "jitter_p99_ms": _ms(j.percentile(99)),
-            "jitter_max_ms": _ms(j.vmax if j.n else None),
-            "jitter_mean_ms": _ms(j.mean()),
-            "compute_p50_ms": _ms(c.percentile(50)),
-            "compute_p99_ms": _ms(c.percentile(99)),
-            "compute_max_ms": _ms(c.vmax if c.n else None),
-            "compute_mean_ms": _ms(c.mean()),
-            "stop_reason": self.stop_reason,
-            "percentile_method": "session histogram, 10 us bins, nearest rank",
-        }
+        return self.stats.report(
+            rate_hz=self._rate,
+            t0=self._t0,
+            t_last=t_last,
+            k_next=self._k_next,
+            stop_reason=self.stop_reason,
+        )
 
     def timing_arrays(self) -> dict[str, np.ndarray]:
         """Copies of the ring buffer, oldest first: the last ``min(ticks, ring_size)`` ticks.
@@ -642,15 +699,7 @@ class FixedRateLoop:
         dict of numpy.ndarray, each of shape (n,)
             ``k`` (int64 grid index), ``t_sched``, ``t_wake`` (s), ``jitter_s``, ``compute_s``.
         """
-        n = min(self._ticks, self._cap)
-        idx = np.arange(self._ticks - n, self._ticks) % self._cap
-        return {
-            "k": self._ring_k[idx],
-            "t_sched": self._ring_sched[idx],
-            "t_wake": self._ring_wake[idx],
-            "jitter_s": self._ring_jitter[idx],
-            "compute_s": self._ring_compute[idx],
-        }
+        return self.stats.arrays()
 
 
 # --------------------------------------------------------------------------- benchmark
