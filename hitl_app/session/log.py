@@ -503,6 +503,174 @@ def _iso(ns: int) -> str:
     return datetime.fromtimestamp(ns / 1e9, UTC).isoformat(timespec="milliseconds")
 
 
+def session_metadata(
+    ids: SessionIds,
+    seed: int | None,
+    origin_ns: int,
+    versions: Mapping[str, str],
+    extra: Mapping[str, str] | None = None,
+) -> dict[str, str]:
+    """The ``hitl_app.session`` record: layout, ids, seed, the open time (``origin_ns``, ns
+    since the epoch), package versions and ``extra`` key-values, all strings."""
+    return {
+        "layout": LAYOUT_VERSION,
+        "study": str(ids.study),
+        "participant": str(ids.participant),
+        "session": str(ids.session),
+        "condition": str(ids.condition or ""),
+        "seed": "" if seed is None else str(seed),
+        "start_time": _iso(origin_ns),
+        "log_time_origin_ns": str(origin_ns),
+        **versions,
+        **{str(k): str(v) for k, v in (extra or {}).items()},
+    }
+
+
+# --------------------------------------------------------------------------- the file
+class SessionLogFile:
+    """The MCAP file of one session, on the thread's side of the queue: its channels, its
+    messages and its crash-safe flushing (the module's *Crash safety*).
+
+    The constructor creates ``path`` (mode ``"xb"``: it must not exist), writes the header,
+    the ``hitl_app.session`` metadata, the config attachment and the channels, and flushes;
+    if that fails, a file left empty (a full disk at open) is removed and the error raised.
+    Then :meth:`write` adds a message, and first flushes (and fsyncs) if ``flush_period_s``
+    of log time or wall time has passed and the message starts a new tick, so that a chunk
+    holds whole ticks; :meth:`idle` flushes after a quiet period; :meth:`finish` writes the
+    end record. One thread at a time uses it: the opener, then the writer thread.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        library: str,
+        metadata: Mapping[str, str],
+        config_data: bytes,
+        origin_ns: int,
+        channels: Mapping[str, Mapping[str, Any]],
+        flush_period_s: float,
+        fsync: bool,
+        chunk_size: int,
+    ) -> None:
+        self.path = path
+        self.period = flush_period_s
+        self._fsync = fsync
+        self._channel_ids: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        """Messages written per topic."""
+        self.t_end_s = 0.0
+        """The latest session time written, s."""
+        self._file: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed by close()
+        try:
+            self._writer = Writer(
+                self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
+            )
+            self._writer.start(profile=PROFILE, library=library)
+            self._writer.add_metadata(SESSION_METADATA, dict(metadata))
+            self._writer.add_attachment(
+                create_time=origin_ns,
+                log_time=origin_ns,
+                name=CONFIG_ATTACHMENT,
+                media_type="application/json",
+                data=config_data,
+            )
+            for topic, schema in channels.items():
+                self.register(topic, schema)
+            self._sync()
+        except BaseException as err:
+            with contextlib.suppress(OSError):  # a full disk fails this flush too
+                self._file.close()
+            # the session never started: an empty file (a full disk at open) holds nothing,
+            # do not leave it for the folder scans to trip over; a partial one is kept
+            with contextlib.suppress(OSError):
+                if path.stat().st_size == 0:
+                    path.unlink()
+            if isinstance(err, OSError) and not err.filename:
+                raise OSError(err.errno, err.strerror, str(path)) from None
+            raise
+        self._dirty = False  # messages written since the last flush
+        self._last_wall = time.monotonic()  # of the last flush
+        self._last_t = -math.inf  # session time of the last flush (or of the first message)
+
+    def register(self, topic: str, schema: Mapping[str, Any]) -> None:
+        """Add the channel ``topic`` with its jsonschema ``schema``."""
+        schema_id = self._writer.register_schema(
+            name=str(schema["title"]),
+            encoding="jsonschema",
+            data=json.dumps(schema, separators=(",", ":")).encode(),
+        )
+        self._channel_ids[topic] = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=schema_id
+        )
+        self.counts[topic] = 0
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        self._writer.add_metadata(name, values)
+
+    def write(self, topic: str, t_s: float, data: bytes, offset_ns: int) -> None:
+        """Add the encoded message ``data`` of ``topic`` at session time ``t_s`` (s), at log
+        time ``offset_ns + round(t_s * 1e9)``, after a flush if one is due."""
+        now = time.monotonic()
+        if (
+            self._dirty
+            and t_s > self.t_end_s
+            and (now - self._last_wall >= self.period or self.t_end_s - self._last_t >= self.period)
+        ):
+            # flush before the first message of a new tick, never inside one: a chunk holds
+            # whole ticks, so a crash loses whole ticks (flushing after a tick's /plant/state
+            # left a recovered log with one more state than controls and estimates: 273 ticks
+            # by the end record, 272 replayed)
+            self._sync()
+            self._dirty = False
+            self._last_wall = now
+            self._last_t = self.t_end_s
+        log_time = max(0, offset_ns + round(t_s * 1e9))
+        self._writer.add_message(
+            self._channel_ids[topic], log_time, data, log_time, self.counts[topic]
+        )
+        self.counts[topic] += 1
+        self.t_end_s = max(self.t_end_s, t_s)
+        self._dirty = True
+        if self._last_t == -math.inf:
+            self._last_t = t_s
+
+    def idle(self) -> None:
+        """The queue stayed empty for a period (paused, or the end): flush if due."""
+        if self._dirty and time.monotonic() - self._last_wall >= self.period:
+            self._sync()
+            self._dirty = False
+            self._last_wall = time.monotonic()
+            self._last_t = self.t_end_s
+
+    def _sync(self) -> None:
+        self._writer.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def finish(self, *, reason: str, ticks: int | None) -> None:
+        """Write the end record (``ticks`` by default the ``/plant/state`` messages) and
+        the summary and index; fsync."""
+        messages = sum(self.counts.values())
+        end = {
+            "reason": reason,
+            "ticks": str(self.counts.get(TICK_TOPIC, 0) if ticks is None else ticks),
+            "messages": str(messages),
+            "t_end_s": repr(self.t_end_s),
+            "end_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
+        }
+        self._writer.flush()
+        self._writer.add_metadata(END_METADATA, end)
+        self._writer.finish()
+        self._file.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        """Close the file (on a full disk its last flush can fail: OSError)."""
+        self._file.close()
+
+
 # --------------------------------------------------------------------------- the writer
 _ADD_CHANNEL = object()
 _METADATA = object()
@@ -566,62 +734,26 @@ class SessionLogWriter:
         config_data = _config_bytes(config)
         self.path = Path(path)
         self._flush_period_s = float(flush_period_s)
-        self._fsync = fsync
         self._origin_ns = time.time_ns()
         self._offset_ns = self._origin_ns  # wall time of session time 0 (see set_clock)
         self._started = False
-        self._topics: set[str] = set()
-        self._channel_ids: dict[str, int] = {}
-        self._counts: dict[str, int] = {}
+        self._topics: set[str] = set(channels)
         self._queue: queue.SimpleQueue[tuple[Any, Any, Any, Any]] = queue.SimpleQueue()
         self._error: BaseException | None = None
         self._error_lock = threading.Lock()
         self._closed = False
-        self._t_end_s = 0.0
-
-        self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - owned by the thread
-        try:
-            self._writer = Writer(
-                self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD
-            )
-            versions = _versions()
-            self._writer.start(
-                profile=PROFILE, library=f"hitl_app/{versions.get('version.hitl-app', '?')}"
-            )
-            meta = {
-                "layout": LAYOUT_VERSION,
-                "study": str(ids.study),
-                "participant": str(ids.participant),
-                "session": str(ids.session),
-                "condition": str(ids.condition or ""),
-                "seed": "" if seed is None else str(seed),
-                "start_time": _iso(self._origin_ns),
-                "log_time_origin_ns": str(self._origin_ns),
-                **versions,
-                **{str(k): str(v) for k, v in (extra_metadata or {}).items()},
-            }
-            self._writer.add_metadata(SESSION_METADATA, meta)
-            self._writer.add_attachment(
-                create_time=self._origin_ns,
-                log_time=self._origin_ns,
-                name=CONFIG_ATTACHMENT,
-                media_type="application/json",
-                data=config_data,
-            )
-            for topic, schema in channels.items():
-                self._register(topic, schema)
-            self._sync()
-        except BaseException as err:
-            with contextlib.suppress(OSError):  # a full disk fails this flush too
-                self._file.close()
-            # the session never started: an empty file (a full disk at open) holds nothing,
-            # do not leave it for the folder scans to trip over; a partial one is kept
-            with contextlib.suppress(OSError):
-                if self.path.stat().st_size == 0:
-                    self.path.unlink()
-            if isinstance(err, OSError) and not err.filename:
-                raise OSError(err.errno, err.strerror, str(self.path)) from None
-            raise
+        versions = _versions()
+        self._file = SessionLogFile(
+            self.path,
+            library=f"hitl_app/{versions.get('version.hitl-app', '?')}",
+            metadata=session_metadata(ids, seed, self._origin_ns, versions, extra_metadata),
+            config_data=config_data,
+            origin_ns=self._origin_ns,
+            channels=channels,
+            flush_period_s=self._flush_period_s,
+            fsync=fsync,
+            chunk_size=chunk_size,
+        )
         self._thread = threading.Thread(target=self._run, name="session-log", daemon=True)
         self._thread.start()
         atexit.register(self._close_at_exit)
@@ -792,34 +924,13 @@ class SessionLogWriter:
             pass
 
     # ----------------------------------------------------------------- thread side
-    def _register(self, topic: str, schema: Mapping[str, Any]) -> None:
-        schema_id = self._writer.register_schema(
-            name=str(schema["title"]),
-            encoding="jsonschema",
-            data=json.dumps(schema, separators=(",", ":")).encode(),
-        )
-        self._channel_ids[topic] = self._writer.register_channel(
-            topic=topic, message_encoding="json", schema_id=schema_id
-        )
-        self._counts[topic] = 0
-        self._topics.add(topic)
-
-    def _sync(self) -> None:
-        self._writer.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
-
     def _report(self, err: BaseException) -> None:
         with self._error_lock:
             if self._error is None:
                 self._error = err
 
     def _run(self) -> None:
-        period = self._flush_period_s
-        get = self._queue.get
-        dirty = False
-        last_wall = time.monotonic()
-        last_t = -math.inf
+        file, get, period = self._file, self._queue.get, self._flush_period_s
         broken = False  # after an I/O error nothing more is written
         while True:
             try:
@@ -829,11 +940,11 @@ class SessionLogWriter:
             if topic is _CLOSE:
                 if not broken:
                     try:
-                        self._finish(reason=a, ticks=b)
+                        file.finish(reason=a, ticks=b)
                     except Exception as err:  # noqa: BLE001 - reported to the caller
                         self._report(err)
                 try:
-                    self._file.close()  # on a full disk this flush fails too
+                    file.close()  # on a full disk this flush fails too
                 except OSError as err:
                     self._report(err)
                 return
@@ -841,60 +952,18 @@ class SessionLogWriter:
                 continue
             try:
                 if topic is _ADD_CHANNEL:
-                    self._register(a, b)
+                    file.register(a, b)
                 elif topic is _METADATA:
-                    self._writer.add_metadata(a, b)
+                    file.add_metadata(a, b)
                 elif topic is not None:
                     try:
                         data = encode_message(a, b)
                     except (TypeError, ValueError) as err:
                         self._report(SessionLogError(f"{topic} at t={a}: {err}; message dropped"))
                         continue
-                    now = time.monotonic()
-                    if (
-                        dirty
-                        and a > self._t_end_s
-                        and (now - last_wall >= period or self._t_end_s - last_t >= period)
-                    ):
-                        # flush before the first message of a new tick, never inside one: a
-                        # chunk holds whole ticks, so a crash loses whole ticks (flushing after
-                        # a tick's /plant/state left a recovered log with one more state than
-                        # controls and estimates: 273 ticks by the end record, 272 replayed)
-                        self._sync()
-                        dirty = False
-                        last_wall = now
-                        last_t = self._t_end_s
-                    log_time = max(0, offset + round(a * 1e9))
-                    self._writer.add_message(
-                        self._channel_ids[topic], log_time, data, log_time, self._counts[topic]
-                    )
-                    self._counts[topic] += 1
-                    self._t_end_s = max(self._t_end_s, a)
-                    dirty = True
-                    if last_t == -math.inf:
-                        last_t = a
-                elif dirty and time.monotonic() - last_wall >= period:
-                    # the queue stayed empty for a period (paused, or the end): flush
-                    self._sync()
-                    dirty = False
-                    last_wall = time.monotonic()
-                    last_t = self._t_end_s
+                    file.write(topic, a, data, offset)
+                else:
+                    file.idle()
             except Exception as err:  # noqa: BLE001 - reported to the caller
                 broken = True
                 self._report(err)
-
-    def _finish(self, *, reason: str, ticks: int | None) -> None:
-        messages = sum(self._counts.values())
-        end = {
-            "reason": reason,
-            "ticks": str(self._counts.get(TICK_TOPIC, 0) if ticks is None else ticks),
-            "messages": str(messages),
-            "t_end_s": repr(self._t_end_s),
-            "end_time": datetime.now(UTC).isoformat(timespec="milliseconds"),
-        }
-        self._writer.flush()
-        self._writer.add_metadata(END_METADATA, end)
-        self._writer.finish()
-        self._file.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
