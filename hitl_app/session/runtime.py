@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hitl_app.config import SessionConfig
+from hitl_app.config import LiveConfig, SessionConfig
 from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
@@ -128,6 +128,227 @@ class SessionResult:
     adaptation_compute_ms: dict = field(default_factory=dict)
 
 
+class ThreadPlacement:
+    """Where and how urgently a live session's threads run, each step undone at the end.
+
+    With ``live.cpu_split`` and two CPUs or more, :meth:`split_cpus` keeps the last CPU for
+    the loop's thread and puts the log writer on the others (:attr:`other_cpus`, where the
+    adaptation worker goes too). With ``live.realtime_priority``, :meth:`ask_realtime_priority`
+    asks SCHED_FIFO for the loop's thread and one level below for the writer. Each says in
+    the log what it did (or why not) and returns its undo, or None when it did nothing. A
+    fake clock (tests) never sleeps: with one, nothing is moved.
+    """
+
+    def __init__(
+        self,
+        live: LiveConfig,
+        writer: SessionLogWriter,
+        recorder: SessionRecorder,
+        *,
+        real_clock: bool,
+    ) -> None:
+        self.live = live
+        self.writer = writer
+        self.recorder = recorder
+        self.real_clock = real_clock
+        self.other_cpus: set[int] = set()
+        """The CPUs of the split other than the loop's (empty without a split)."""
+
+    def ask_realtime_priority(self):
+        """SCHED_FIFO for this thread (the loop's) and, one level below, for the log's writer
+        thread, if the OS grants it; returns the undo.
+
+        The writer shares the GIL with the loop: at normal priority, a browser on the same
+        cores can preempt it while it holds the GIL, and the loop then waits for the whole
+        time slice (tick compute max 18 ms measured with Chromium rendering beside it)."""
+        prio = self.live.realtime_priority
+        if (
+            prio is None
+            or not hasattr(os, "sched_setscheduler")
+            or not self.real_clock  # a fake clock never sleeps
+        ):
+            return None
+        try:
+            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (PermissionError, OSError) as err:
+            self.recorder.event(
+                0.0,
+                f"real-time priority {prio} not granted ({err.strerror or err}):"
+                " ticks may be late when the CPUs are busy",
+                level="warning",
+            )
+            return None
+        writer, also = self.writer.thread_id, ""
+        if writer is not None:
+            wprio = max(prio - 1, 1)
+            try:
+                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(wprio))
+                also = f", {wprio} for the log writer"
+            except OSError:  # the loop's priority alone still helps
+                pass
+        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
+
+        def restore() -> None:
+            try:
+                os.sched_setscheduler(0, old_policy, old_param)
+            except OSError:
+                pass
+
+        return restore
+
+    def split_cpus(self):
+        """With ``live.cpu_split`` and two or more CPUs: this thread (the loop's) on the last
+        CPU, the log writer (and later the adaptation worker) on the others; returns the undo.
+        No privilege is needed; a fake clock (tests) is left alone."""
+        if not self.live.cpu_split or not self.real_clock:
+            return None
+        if not hasattr(os, "sched_getaffinity"):
+            return None
+        before = set(os.sched_getaffinity(0))
+        loop_cpu, others = split_cpus(before)
+        if loop_cpu is None or not pin_thread({loop_cpu}):
+            return None
+        self.other_cpus |= others
+        writer = self.writer.thread_id
+        if writer is not None:
+            pin_thread(others, writer)
+        self.recorder.event(
+            0.0,
+            f"CPU split: the loop on CPU {loop_cpu}, the writer and adaptation worker on"
+            f" {','.join(map(str, sorted(others)))}",
+        )
+        return lambda: pin_thread(before)
+
+
+class SessionWatch:
+    """The moments of a session worth an event in the log, apart from the controller's: the
+    vehicle leaving the road and coming back (:meth:`road`), the participant's input lost
+    and back (:meth:`input`)."""
+
+    def __init__(self, recorder: SessionRecorder, road_width: float) -> None:
+        self.recorder = recorder
+        self.road_width = float(road_width)
+        self._off_road = False
+        self._had_input = False
+        self._input_lost = False
+
+    def road(self, t: float, x: np.ndarray) -> bool:
+        """Whether the vehicle is off the road (its centre beyond an edge, ``|d_v| > w / 2``);
+        the log gets an event when it leaves the road and when it is back."""
+        half = 0.5 * self.road_width
+        off = abs(float(x[1])) > half
+        if off != self._off_road:
+            self._off_road = off
+            if off:
+                side = "left" if x[1] > 0 else "right"
+                self.recorder.event(
+                    t,
+                    f"off road: the vehicle left the road on the {side}"
+                    f" (d_v = {float(x[1]):+.2f} m, road half-width {half:g} m)",
+                    level="warning",
+                )
+            else:
+                self.recorder.event(t, "back on the road")
+        return off
+
+    def input(self, t: float, sample: InputSample) -> None:
+        """Log the moments the participant's input is lost (stale, gone) and comes back."""
+        lost = bool(_LOST_FLAGS & set(sample.flags))
+        if not lost:
+            self._had_input = True
+        if lost and self._had_input and not self._input_lost:
+            self._input_lost = True
+            self.recorder.event(
+                t,
+                f"input lost: {sample.device} ({', '.join(sorted(sample.flags))})",
+                level="warning",
+            )
+        elif not lost and self._input_lost:
+            self._input_lost = False
+            self.recorder.event(t, f"input back: {sample.device}")
+
+
+class AdaptationRunner:
+    """Runs a live session's adaptations (identify, design, guard: ``controller.problem``)
+    inline on the tick or in a worker thread, and keeps what each cost.
+
+    ``live.adaptation`` chooses: ``"inline"``, ``"worker"``, or ``"auto"``: inline while the
+    running estimate of an adaptation's cost (exponential, weight 0.2 on the newest) is at
+    most half a tick. The worker runs one adaptation at a time at normal priority on
+    ``worker_cpus`` (the CPUs the loop left to the others, empty when there is no split).
+    """
+
+    def __init__(self, controller: SharedController, mode: str, dt: float, worker_cpus: set[int]):
+        self.controller = controller
+        self.mode = mode
+        self.dt = dt
+        self.worker_cpus = worker_cpus
+        self._worker: concurrent.futures.ThreadPoolExecutor | None = None
+        self._pending: concurrent.futures.Future | None = None
+        self._inline_ms = 0.0  # running estimate of an adaptation's cost
+        self._adapt_ms: list[float] = []
+
+    @property
+    def inline(self) -> bool:
+        """Whether the next adaptation runs on the tick."""
+        if self.mode == "auto":
+            return self._inline_ms <= 0.5 * self.dt * 1e3
+        return self.mode == "inline"
+
+    def _run_timed(self, job):
+        t0 = time.perf_counter()
+        result = self.controller.problem.run(job)
+        return result, time.perf_counter() - t0
+
+    def run_now(self, job) -> tuple[Adaptation, float]:
+        """Run ``job`` on this thread: the adaptation and its compute time, s."""
+        result, compute_s = self._run_timed(job)
+        self._note_cost(compute_s)
+        return result, compute_s
+
+    def submit(self, job) -> bool:
+        """Hand ``job`` to the worker; False (and nothing done) while the last one runs."""
+        if self._pending is not None:
+            return False
+        if self._worker is None:
+            self._worker = concurrent.futures.ThreadPoolExecutor(
+                1, "hitl-adapt", initializer=_normal_priority, initargs=(self.worker_cpus,)
+            )
+        self._pending = self._worker.submit(self._run_timed, job)
+        return True
+
+    def finished(self) -> tuple[Adaptation, float] | None:
+        """The worker's adaptation and its compute time once it is done, else None."""
+        if self._pending is None or not self._pending.done():
+            return None
+        result, compute_s = self._pending.result()
+        self._pending = None
+        self._note_cost(compute_s)
+        return result, compute_s
+
+    def shutdown(self) -> None:
+        """Stop the worker, dropping an adaptation not yet started."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=False, cancel_futures=True)
+
+    def compute_ms(self) -> dict:
+        """The count, median and 99th percentile of the adaptations' compute times, ms."""
+        ms = np.array(self._adapt_ms) if self._adapt_ms else np.zeros(0)
+        return {
+            "count": int(len(ms)),
+            "p50": float(np.median(ms)) if len(ms) else None,
+            "p99": float(np.percentile(ms, 99)) if len(ms) else None,
+        }
+
+    def _note_cost(self, compute_s: float) -> None:
+        ms = compute_s * 1e3
+        self._adapt_ms.append(ms)
+        if len(self._adapt_ms) > 10_000:
+            del self._adapt_ms[:5000]
+        self._inline_ms = ms if self._inline_ms == 0 else 0.8 * self._inline_ms + 0.2 * ms
+
+
 class LiveSession:
     """One participant's session in real time.
 
@@ -207,10 +428,6 @@ class LiveSession:
         # time is wall time (a FakeClock gives a virtual wall clock, deterministic in tests)
         self._wall_ref = (time.time_ns(), self.clock.now())
         self._grid_next: int | None = None  # the loop deadline a tick without a gap has
-        self._worker: concurrent.futures.ThreadPoolExecutor | None = None
-        self._pending: concurrent.futures.Future | None = None
-        self._inline_ms = 0.0  # running estimate of an adaptation's cost
-        self._adapt_ms: list[float] = []
         self.x = self.plant.reset(seed=config.seed)
         self.k = 0  # session ticks (not counting pauses)
         self.q_h_hat: np.ndarray | None = None
@@ -218,12 +435,18 @@ class LiveSession:
         self.reason = "completed"
         self._lock = threading.Lock()
         self._last_compute = 0.0
-        self._had_input = False
-        self._input_lost = False
-        self._off_road = False
+        self.watch = SessionWatch(self.recorder, self.track.road_width)
         # before the warm-up's first solves; a process-wide limit (threadpoolctl)
         self._blas = limit_blas_threads(config.live.blas_threads)
-        self._other_cpus: set[int] = set()
+        self.placement = ThreadPlacement(
+            config.live,
+            self.writer,
+            self.recorder,
+            real_clock=isinstance(self.clock, MonotonicClock),
+        )
+        self.adaptations = AdaptationRunner(
+            self.controller, config.live.adaptation, self.dt, self.placement.other_cpus
+        )
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -289,22 +512,11 @@ class LiveSession:
         self.recorder.event(self.k * self.dt, message, level=level)
 
     # ------------------------------------------------------------------ the tick
-    def _adaptation_mode(self) -> str:
-        mode = self.config.live.adaptation
-        if mode == "auto":
-            return "inline" if self._inline_ms <= 0.5 * self.dt * 1e3 else "worker"
-        return mode
-
     def _take_in(self, result: Adaptation, compute_s: float, k_applied: int) -> None:
         applied = self.controller.apply(result, k_applied)
         if applied.accepted and applied.estimate is not None:
             self.q_h_hat = applied.estimate.q
         self.recorder.adaptation(self.k * self.dt, applied, compute_s=compute_s)
-
-    def _run_timed(self, job):
-        t0 = time.perf_counter()
-        result = self.controller.problem.run(job)
-        return result, time.perf_counter() - t0
 
     def _tick(self, loop_k: int, t_sched: float) -> None:
         c0 = time.perf_counter()
@@ -315,32 +527,21 @@ class LiveSession:
             # a pause or skipped deadlines: this tick's log time is its deadline's wall time
             self.writer.set_clock(t, self._wall_ns(t_sched), start=self._grid_next is None)
         self._grid_next = loop_k + 1
-        if self._pending is not None and self._pending.done():
-            result, compute_s = self._pending.result()
-            self._pending = None
-            self._note_cost(compute_s)
-            self._take_in(result, compute_s, k)
+        if (done := self.adaptations.finished()) is not None:
+            self._take_in(*done, k)
         sample = self.source.read(self.clock.now(), x)
         u_h = sample.u_h
-        self._watch_input(t, sample)
+        self.watch.input(t, sample)
         step = self.controller.step(
             k, t, x, u_h, end_stop="clamped" in sample.flags, adapt=False, eig=True
         )
         if self.controller.due(k):
             job = self.controller.job(k, t)
-            if self._adaptation_mode() == "inline":
-                result, compute_s = self._run_timed(job)
-                self._note_cost(compute_s)
+            if self.adaptations.inline:
                 # u_a of this tick is out: the gain is in force from the next tick, as in the
                 # headless runs
-                self._take_in(result, compute_s, k + 1)
-            elif self._pending is None:
-                if self._worker is None:
-                    self._worker = concurrent.futures.ThreadPoolExecutor(
-                        1, "hitl-adapt", initializer=_normal_priority, initargs=(self._other_cpus,)
-                    )
-                self._pending = self._worker.submit(self._run_timed, job)
-            else:
+                self._take_in(*self.adaptations.run_now(job), k + 1)
+            elif not self.adaptations.submit(job):
                 self.recorder.event(t, "adaptation skipped: the previous one is still running")
         w = self.track.disturbance(t, t + dt)
         s = self.track.arc_length(t)
@@ -364,7 +565,7 @@ class LiveSession:
         )
         wake = self.loop.wake_time
         self.recorder.timing(k, t, loop_k, t_sched, wake, self._last_compute)
-        off_road = self._watch_road(t, x)
+        off_road = self.watch.road(t, x)
         self.x = self.plant.step(u_h, step.u_a, w)
         self.k = k + 1
         self.snapshot = Snapshot(
@@ -398,114 +599,6 @@ class LiveSession:
             self.loop.stop()
         self._last_compute = time.perf_counter() - c0
 
-    def _ask_realtime_priority(self):
-        """SCHED_FIFO for this thread (the loop's) and, one level below, for the log's writer
-        thread, if the OS grants it; returns the undo.
-
-        The writer shares the GIL with the loop: at normal priority, a browser on the same
-        cores can preempt it while it holds the GIL, and the loop then waits for the whole
-        time slice (tick compute max 18 ms measured with Chromium rendering beside it)."""
-        prio = self.config.live.realtime_priority
-        if (
-            prio is None
-            or not hasattr(os, "sched_setscheduler")
-            or not isinstance(self.clock, MonotonicClock)  # a fake clock never sleeps
-        ):
-            return None
-        try:
-            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (PermissionError, OSError) as err:
-            self.recorder.event(
-                0.0,
-                f"real-time priority {prio} not granted ({err.strerror or err}):"
-                " ticks may be late when the CPUs are busy",
-                level="warning",
-            )
-            return None
-        writer, also = self.writer.thread_id, ""
-        if writer is not None:
-            wprio = max(prio - 1, 1)
-            try:
-                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(wprio))
-                also = f", {wprio} for the log writer"
-            except OSError:  # the loop's priority alone still helps
-                pass
-        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
-
-        def restore() -> None:
-            try:
-                os.sched_setscheduler(0, old_policy, old_param)
-            except OSError:
-                pass
-
-        return restore
-
-    def _split_cpus(self):
-        """With ``live.cpu_split`` and two or more CPUs: this thread (the loop's) on the last
-        CPU, the log writer (and later the adaptation worker) on the others; returns the undo.
-        No privilege is needed; a fake clock (tests) is left alone."""
-        if not self.config.live.cpu_split or not isinstance(self.clock, MonotonicClock):
-            return None
-        if not hasattr(os, "sched_getaffinity"):
-            return None
-        before = set(os.sched_getaffinity(0))
-        loop_cpu, others = split_cpus(before)
-        if loop_cpu is None or not pin_thread({loop_cpu}):
-            return None
-        self._other_cpus |= others
-        writer = self.writer.thread_id
-        if writer is not None:
-            pin_thread(others, writer)
-        self.recorder.event(
-            0.0,
-            f"CPU split: the loop on CPU {loop_cpu}, the writer and adaptation worker on"
-            f" {','.join(map(str, sorted(others)))}",
-        )
-        return lambda: pin_thread(before)
-
-    def _watch_road(self, t: float, x: np.ndarray) -> bool:
-        """Whether the vehicle is off the road (its centre beyond an edge, ``|d_v| > w / 2``);
-        the log gets an event when it leaves the road and when it is back."""
-        half = 0.5 * self.track.road_width
-        off = abs(float(x[1])) > half
-        if off != self._off_road:
-            self._off_road = off
-            if off:
-                side = "left" if x[1] > 0 else "right"
-                self.recorder.event(
-                    t,
-                    f"off road: the vehicle left the road on the {side}"
-                    f" (d_v = {float(x[1]):+.2f} m, road half-width {half:g} m)",
-                    level="warning",
-                )
-            else:
-                self.recorder.event(t, "back on the road")
-        return off
-
-    def _watch_input(self, t: float, sample: InputSample) -> None:
-        """Log the moments the participant's input is lost (stale, gone) and comes back."""
-        lost = bool(_LOST_FLAGS & set(sample.flags))
-        if not lost:
-            self._had_input = True
-        if lost and self._had_input and not self._input_lost:
-            self._input_lost = True
-            self.recorder.event(
-                t,
-                f"input lost: {sample.device} ({', '.join(sorted(sample.flags))})",
-                level="warning",
-            )
-        elif not lost and self._input_lost:
-            self._input_lost = False
-            self.recorder.event(t, f"input back: {sample.device}")
-
-    def _note_cost(self, compute_s: float) -> None:
-        ms = compute_s * 1e3
-        self._adapt_ms.append(ms)
-        if len(self._adapt_ms) > 10_000:
-            del self._adapt_ms[:5000]
-        self._inline_ms = ms if self._inline_ms == 0 else 0.8 * self._inline_ms + 0.2 * ms
-
     # ------------------------------------------------------------------ running
     async def run(self) -> SessionResult:
         """Run to the end (duration, stop or error); the log is finished in every case."""
@@ -517,8 +610,8 @@ class LiveSession:
             self._sync_clock_while_idle()  # the first tick sets it to its deadline
             self.recorder.event(0.0, f"start: {self.duration_s:g} s at {self.config.rate_hz:g} Hz")
             self.recorder.event(0.0, self._blas)
-            unpin = self._split_cpus()
-            restore = self._ask_realtime_priority()
+            unpin = self.placement.split_cpus()
+            restore = self.placement.ask_realtime_priority()
             timing = await self.loop.run(max_ticks=None)
         except BaseException as err:
             self.reason = f"error: {type(err).__name__}: {err}"
@@ -530,14 +623,12 @@ class LiveSession:
             if unpin is not None:
                 unpin()
             self.snapshot.state = "ended"
-            if self._worker is not None:
-                self._worker.shutdown(wait=False, cancel_futures=True)
+            self.adaptations.shutdown()
             if self.reason == "completed" and self.k < self.total_ticks:
                 self.reason = "stopped"
             self._sync_clock_while_idle()  # the end is now (also after a pause)
             self.recorder.event(self.k * self.dt, f"end: {self.reason}")
             self.writer.close(reason=self.reason, ticks=self.k)
-        ms = np.array(self._adapt_ms) if self._adapt_ms else np.zeros(0)
         return SessionResult(
             path=self.path,
             reason=self.reason,
@@ -545,11 +636,7 @@ class LiveSession:
             timing=timing,
             adaptations_accepted=self.controller.accepted,
             adaptations_rejected=self.controller.rejected,
-            adaptation_compute_ms={
-                "count": int(len(ms)),
-                "p50": float(np.median(ms)) if len(ms) else None,
-                "p99": float(np.percentile(ms, 99)) if len(ms) else None,
-            },
+            adaptation_compute_ms=self.adaptations.compute_ms(),
         )
 
 
