@@ -110,10 +110,10 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
         view.set_track(track, 300.0)  # longer than the track's 120 s: the road goes on
         start = world_pose(track, 0.0, np.zeros(3))
         # before the first tick the tip is drawn where it is (on its target), not at the car
-        assert np.allclose(view.tip.position[:2], start.tip, atol=1e-6)
-        assert np.allclose(view.ref_marker.position[:2], start.reference, atol=1e-6)
+        assert np.allclose(view.scene.tip.position[:2], start.tip, atol=1e-6)
+        assert np.allclose(view.scene.ref_marker.position[:2], start.reference, atol=1e-6)
         assert not np.allclose(start.tip, start.vehicle)
-        assert view._ref_s[-1] >= track.speed * 300.0
+        assert view.scene._ref_s[-1] >= track.speed * 300.0
         view.show_screen("instructions", "", "Track the ring.")
         msg = sent[-1]
         assert msg["type"] == "page" and msg["screen"]["text"] == "Track the ring."

@@ -155,8 +155,8 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
 
     pview.ROAD_LINES_AS_MESHES = meshes
     try:
-        app.participant._build_dynamic()  # between sessions; the same node names: replaced
-        app.participant.track = None  # the road is drawn again at the next start
+        app.participant.scene.build()  # between sessions; the same node names: replaced
+        app.participant.scene.track = None  # the road is drawn again at the next start
         out: list[Timing] = []
         page = ctx.new_page()
         page.goto(app.urls["participant"] + query, timeout=20_000)

@@ -45,7 +45,7 @@ from hitl_app.session.runtime import Snapshot
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track
 
-__all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView"]
+__all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView", "TrackScene"]
 
 #: The road's edges and centre line as thin triangle meshes (False: viser's line segments,
 #: about half the frame rate in software WebGL; ``hitl-app bench --only gui`` measures both).
@@ -179,6 +179,180 @@ def deviation_level(d_m: float) -> int:
     return 0 if a < DEV_OK_M else 1 if a < DEV_WARN_M else 2
 
 
+class TrackScene:
+    """The participant's viser scene (the module's *scene* and *camera*): the road, drawn
+    once per session by :meth:`set_track`; the vehicle, arm, tip, target ring and preview,
+    moved every tick in one atomic block by :meth:`move`; and each client's camera, straight
+    down at the road ahead (:meth:`follow`, :meth:`aim`). :attr:`frames` counts the frames
+    drawn."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.server = server
+        self.track: Track | None = None
+        self._length: float | None = None
+        self._static: list = []
+        self._ref_s = np.zeros(0)
+        self._ref_xy = np.zeros((0, 2))
+        self._off = False
+        self.frames = 0
+        self.build()
+
+    def build(self) -> None:
+        """(Re)create the moving nodes: vehicle, arm, tip and its ring, target, preview."""
+        sc = self.server.scene
+        one = np.zeros((1, 2, 3), dtype=np.float32)
+        self.car = sc.add_box(
+            "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR),
+            **_NO_SHADOW,
+        )  # fmt: skip
+        self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
+        # the rings stay line segments (unlit: the colour the robot test reads is the
+        # colour given; 28 segments each, a small part of a frame)
+        self.ref_marker = sc.add_line_segments(
+            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
+        )
+        self.tip = sc.add_icosphere(
+            "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
+        )
+        self.tip_ring = sc.add_line_segments(
+            "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
+        )
+        self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
+
+    def set_track(self, track: Track, duration_s: float | None = None) -> None:
+        """Draw a track (once per session) for ``duration_s`` of driving (default the
+        track's own; a longer session drives on, lap after lap), and the start pose."""
+        length = track.total_length if duration_s is None else track.speed * duration_s
+        length = max(length, track.total_length)
+        if self.track is not track or self._length != length:
+            for h in self._static:
+                h.remove()
+            samples = track.sample(ds=0.25, length=length + 2 * CAMERA_HEIGHT_M * 0.3)
+            sc = self.server.scene
+            left, right, centre = _lead_in(track, samples)
+            verts, faces = _strip(left, right, _Z_ROAD)
+            with self.server.atomic():
+                self._static = [
+                    sc.add_mesh_simple(
+                        "/road/surface", verts, faces, color=_COL_ROAD, side="double",
+                        **_NO_SHADOW,
+                    ),
+                    *self._road_lines(left, right, centre),
+                ]  # fmt: skip
+            self._ref_s = samples.s
+            self._ref_xy = samples.reference
+            self.track = track
+            self._length = length
+        self.show_start(track)
+
+    def add_client(self, client) -> None:
+        """One browser's camera: pinned at :data:`CAMERA_HEIGHT_M`, aimed at the start."""
+        cam = client.camera
+        try:
+            cam.fov = CAMERA_FOV
+            cam.far = 500.0
+            cam.max_orbit_distance = CAMERA_HEIGHT_M
+            cam.min_orbit_distance = CAMERA_HEIGHT_M
+        except (AttributeError, ValueError):  # older viser: follow() still pins the view
+            pass
+        if self.track is not None:
+            pose = world_pose(self.track, 0.0, np.zeros(3))
+            self.follow_pose(client, pose)
+        else:
+            self.aim(client, (LOOK_AHEAD_M, 0.0), (1.0, 0.0))
+
+    def _road_lines(self, left, right, centre) -> list:
+        sc = self.server.scene
+        if not ROAD_LINES_AS_MESHES:  # viser's line segments (the bench's baseline)
+            edges = np.concatenate([_segments(left, _Z_LINE), _segments(right, _Z_LINE)])
+            return [
+                sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.16),
+                sc.add_line_segments(
+                    "/road/centre", _segments(centre, _Z_LINE, every=3, dash=True),
+                    _COL_CENTRE, thickness=0.07,
+                ),
+            ]  # fmt: skip
+        lv, lf = _band(left, 0.16, _Z_LINE)
+        rv, rf = _band(right, 0.16, _Z_LINE)
+        cv, cf = _band(centre, 0.07, _Z_LINE, every=3, dash=True)
+        edges_v = np.concatenate([lv, rv])
+        edges_f = np.concatenate([lf, rf + len(lv)])
+        return [
+            sc.add_mesh_simple("/road/edges", edges_v, edges_f, color=_COL_EDGE, side="double",
+                               **_NO_SHADOW),
+            sc.add_mesh_simple("/road/centre", cv, cf, color=_COL_CENTRE, side="double",
+                               **_NO_SHADOW),
+        ]  # fmt: skip
+
+    def show_start(self, track: Track, x0: np.ndarray | None = None) -> None:
+        """Everything where it is before the first tick (``x0``, zero by default: the tip on
+        its target, the vehicle on the centre line)."""
+        pose = world_pose(track, 0.0, np.zeros(3) if x0 is None else np.asarray(x0, float))
+        snap = Snapshot(
+            x=tuple(np.zeros(3) if x0 is None else x0),
+            vehicle=tuple(pose.vehicle),
+            heading=float(pose.vehicle_heading),
+            tip=tuple(pose.tip),
+            reference=tuple(pose.reference),
+            centre=tuple(pose.centre),
+            road_heading=float(pose.road_heading),
+        )
+        self.move(snap)
+
+    def move(self, snap: Snapshot, *, follow_camera: bool = True) -> None:
+        """Move everything to the snapshot's tick: one atomic block (call on one thread)."""
+        vx, vy = snap.vehicle
+        tx, ty = snap.tip
+        rx, ry = snap.reference
+        i0 = int(np.searchsorted(self._ref_s, snap.s))
+        speed = self.track.speed if self.track is not None else 1.0
+        i1 = int(np.searchsorted(self._ref_s, snap.s + PREVIEW_S * speed))
+        pts = self._ref_xy[i0 : max(i1, i0 + 2)]
+        with self.server.atomic():
+            self.car.position = (vx, vy, _Z_CAR)
+            self.car.wxyz = _yaw_wxyz(snap.heading)
+            self.arm.points = np.array(
+                [[[vx, vy, _Z_CAR + 0.04], [tx, ty, _Z_CAR + 0.04]]], dtype=np.float32
+            )
+            self.tip.position = (tx, ty, _Z_CAR + 0.05)
+            self.tip_ring.position = (tx, ty, _Z_CAR + 0.2)
+            self.ref_marker.position = (rx, ry, _Z_REF)
+            if len(pts) >= 2:
+                self.preview.points = _segments(pts, _Z_REF - 0.01)
+            if snap.off_road != self._off:
+                self._off = snap.off_road
+                self.car.color = _COL_CAR_OFF if snap.off_road else _COL_CAR
+        if follow_camera:
+            self.follow(snap)
+        self.frames += 1
+
+    def follow(self, snap: Snapshot, *, clients: list | None = None) -> None:
+        """Point every client's camera straight down at the road ahead, road heading up."""
+        theta = snap.road_heading
+        c, s = math.cos(theta), math.sin(theta)
+        cx, cy = snap.centre
+        for client in clients if clients is not None else self.server.get_clients().values():
+            self.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
+
+    @staticmethod
+    def follow_pose(client, pose) -> None:
+        """One client's camera for a :class:`~hitl_app.sim.plant.WorldPose`, as :meth:`follow`
+        sets it (the sign test projects the drawn tip through it)."""
+        theta = float(pose.road_heading)
+        c, s = math.cos(theta), math.sin(theta)
+        cx, cy = pose.centre
+        TrackScene.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
+
+    @staticmethod
+    def aim(client, centre: tuple[float, float], up: tuple[float, float]) -> None:
+        """One client's camera: above ``centre`` looking down, screen-up along ``up``."""
+        cam = client.camera
+        with client.atomic():
+            cam.up_direction = (up[0], up[1], 0.0)
+            cam.position = (centre[0] - 1e-3 * up[0], centre[1] - 1e-3 * up[1], CAMERA_HEIGHT_M)
+            cam.look_at = (centre[0], centre[1], 0.0)
+
+
 class ParticipantView:
     """The participant's viser server, what it draws, and the wrapper page's state.
 
@@ -227,14 +401,7 @@ class ParticipantView:
         self._modal = None
         self._modal_md = None
         self._screen: tuple[str, str] | None = None
-        self.track: Track | None = None
-        self._length: float | None = None
-        self._static: list = []
-        self._ref_s = np.zeros(0)
-        self._ref_xy = np.zeros((0, 2))
-        self._off = False
         self._last_dev_text = ""
-        self._frame = 0
         self.state: dict = {
             "type": "page",
             "label": WAITING,
@@ -242,151 +409,28 @@ class ParticipantView:
             "device": "none",
             "slider": {"full_scale": float(full_scale), "spring": bool(slider_spring)},
         }
-        self._build_dynamic()
+        self.scene = TrackScene(server)
+        """The road, the vehicle and the cameras."""
 
-    # ------------------------------------------------------------------ the scene
-    def _build_dynamic(self) -> None:
-        sc = self.server.scene
-        one = np.zeros((1, 2, 3), dtype=np.float32)
-        self.car = sc.add_box(
-            "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR),
-            **_NO_SHADOW,
-        )  # fmt: skip
-        self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
-        # the rings stay line segments (unlit: the colour the robot test reads is the
-        # colour given; 28 segments each, a small part of a frame)
-        self.ref_marker = sc.add_line_segments(
-            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
-        )
-        self.tip = sc.add_icosphere(
-            "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
-        )
-        self.tip_ring = sc.add_line_segments(
-            "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
-        )
-        self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
+    # class attributes, not methods: the camera of one client, as the scene sets it
+    follow_pose = staticmethod(TrackScene.follow_pose)
+    aim = staticmethod(TrackScene.aim)
 
     def set_track(self, track: Track, duration_s: float | None = None) -> None:
         """Draw a track (once per session) for ``duration_s`` of driving (default the
         track's own; a longer session drives on, lap after lap), and the start pose."""
-        length = track.total_length if duration_s is None else track.speed * duration_s
-        length = max(length, track.total_length)
-        if self.track is not track or self._length != length:
-            for h in self._static:
-                h.remove()
-            samples = track.sample(ds=0.25, length=length + 2 * CAMERA_HEIGHT_M * 0.3)
-            sc = self.server.scene
-            left, right, centre = _lead_in(track, samples)
-            verts, faces = _strip(left, right, _Z_ROAD)
-            with self.server.atomic():
-                self._static = [
-                    sc.add_mesh_simple(
-                        "/road/surface", verts, faces, color=_COL_ROAD, side="double",
-                        **_NO_SHADOW,
-                    ),
-                    *self._road_lines(left, right, centre),
-                ]  # fmt: skip
-            self._ref_s = samples.s
-            self._ref_xy = samples.reference
-            self.track = track
-            self._length = length
-        self.show_start(track)
-
-    def _road_lines(self, left, right, centre) -> list:
-        sc = self.server.scene
-        if not ROAD_LINES_AS_MESHES:  # viser's line segments (the bench's baseline)
-            edges = np.concatenate([_segments(left, _Z_LINE), _segments(right, _Z_LINE)])
-            return [
-                sc.add_line_segments("/road/edges", edges, _COL_EDGE, thickness=0.16),
-                sc.add_line_segments(
-                    "/road/centre", _segments(centre, _Z_LINE, every=3, dash=True),
-                    _COL_CENTRE, thickness=0.07,
-                ),
-            ]  # fmt: skip
-        lv, lf = _band(left, 0.16, _Z_LINE)
-        rv, rf = _band(right, 0.16, _Z_LINE)
-        cv, cf = _band(centre, 0.07, _Z_LINE, every=3, dash=True)
-        edges_v = np.concatenate([lv, rv])
-        edges_f = np.concatenate([lf, rf + len(lv)])
-        return [
-            sc.add_mesh_simple("/road/edges", edges_v, edges_f, color=_COL_EDGE, side="double",
-                               **_NO_SHADOW),
-            sc.add_mesh_simple("/road/centre", cv, cf, color=_COL_CENTRE, side="double",
-                               **_NO_SHADOW),
-        ]  # fmt: skip
-
-    def show_start(self, track: Track, x0: np.ndarray | None = None) -> None:
-        """Everything where it is before the first tick (``x0``, zero by default: the tip on
-        its target, the vehicle on the centre line)."""
-        pose = world_pose(track, 0.0, np.zeros(3) if x0 is None else np.asarray(x0, float))
-        snap = Snapshot(
-            x=tuple(np.zeros(3) if x0 is None else x0),
-            vehicle=tuple(pose.vehicle),
-            heading=float(pose.vehicle_heading),
-            tip=tuple(pose.tip),
-            reference=tuple(pose.reference),
-            centre=tuple(pose.centre),
-            road_heading=float(pose.road_heading),
-        )
-        self.update(snap, readout=False)
+        self.scene.set_track(track, duration_s)
 
     def update(self, snap: Snapshot, *, follow_camera: bool = True, readout: bool = True) -> None:
-        """Move everything to the snapshot's tick: one atomic block (call on one thread)."""
-        vx, vy = snap.vehicle
-        tx, ty = snap.tip
-        rx, ry = snap.reference
+        """Draw the snapshot's tick (:meth:`TrackScene.move`) and, with ``readout``, send the
+        page its deviation every :data:`DEV_EVERY` frames."""
+        self.scene.move(snap, follow_camera=follow_camera)
         d_m = snap.x[0] if snap.x else 0.0
-        i0 = int(np.searchsorted(self._ref_s, snap.s))
-        speed = self.track.speed if self.track is not None else 1.0
-        i1 = int(np.searchsorted(self._ref_s, snap.s + PREVIEW_S * speed))
-        pts = self._ref_xy[i0 : max(i1, i0 + 2)]
-        with self.server.atomic():
-            self.car.position = (vx, vy, _Z_CAR)
-            self.car.wxyz = _yaw_wxyz(snap.heading)
-            self.arm.points = np.array(
-                [[[vx, vy, _Z_CAR + 0.04], [tx, ty, _Z_CAR + 0.04]]], dtype=np.float32
-            )
-            self.tip.position = (tx, ty, _Z_CAR + 0.05)
-            self.tip_ring.position = (tx, ty, _Z_CAR + 0.2)
-            self.ref_marker.position = (rx, ry, _Z_REF)
-            if len(pts) >= 2:
-                self.preview.points = _segments(pts, _Z_REF - 0.01)
-            if snap.off_road != self._off:
-                self._off = snap.off_road
-                self.car.color = _COL_CAR_OFF if snap.off_road else _COL_CAR
-        if follow_camera:
-            self.follow(snap)
-        self._frame += 1
-        if readout and self._frame % DEV_EVERY == 0:
+        frame = self.scene.frames
+        if readout and frame % DEV_EVERY == 0:
             self.on_page({"type": "dev", "d_m": float(d_m), "off_road": bool(snap.off_road)})
-        if readout and self._frame % 5 == 0:
+        if readout and frame % 5 == 0:
             self.set_deviation(d_m)
-
-    def follow(self, snap: Snapshot, *, clients: list | None = None) -> None:
-        """Point every client's camera straight down at the road ahead, road heading up."""
-        theta = snap.road_heading
-        c, s = math.cos(theta), math.sin(theta)
-        cx, cy = snap.centre
-        for client in clients if clients is not None else self.server.get_clients().values():
-            self.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
-
-    @staticmethod
-    def follow_pose(client, pose) -> None:
-        """One client's camera for a :class:`~hitl_app.sim.plant.WorldPose`, as :meth:`follow`
-        sets it (the sign test projects the drawn tip through it)."""
-        theta = float(pose.road_heading)
-        c, s = math.cos(theta), math.sin(theta)
-        cx, cy = pose.centre
-        ParticipantView.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
-
-    @staticmethod
-    def aim(client, centre: tuple[float, float], up: tuple[float, float]) -> None:
-        """One client's camera: above ``centre`` looking down, screen-up along ``up``."""
-        cam = client.camera
-        with client.atomic():
-            cam.up_direction = (up[0], up[1], 0.0)
-            cam.position = (centre[0] - 1e-3 * up[0], centre[1] - 1e-3 * up[1], CAMERA_HEIGHT_M)
-            cam.look_at = (centre[0], centre[1], 0.0)
 
     # ------------------------------------------------------------------ the wrapper page
     def page_state(self) -> dict:
@@ -496,19 +540,7 @@ class ParticipantView:
     # ------------------------------------------------------------------ clients
     def add_client(self, client, role: str) -> None:
         """Per-browser setup: the camera; a note for watchers of the direct viser view."""
-        cam = client.camera
-        try:
-            cam.fov = CAMERA_FOV
-            cam.far = 500.0
-            cam.max_orbit_distance = CAMERA_HEIGHT_M
-            cam.min_orbit_distance = CAMERA_HEIGHT_M
-        except (AttributeError, ValueError):  # older viser: follow() still pins the view
-            pass
-        if self.track is not None:
-            pose = world_pose(self.track, 0.0, np.zeros(3))
-            self.follow_pose(client, pose)
-        else:
-            self.aim(client, (LOOK_AHEAD_M, 0.0), (1.0, 0.0))
+        self.scene.add_client(client)
         handles: list = []
         if role != "participant":
             handles.append(
