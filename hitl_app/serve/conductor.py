@@ -321,18 +321,15 @@ class Conductor:
             result = await run
         except Exception as err:  # the log is finished with the error as its reason
             why = str(err) if isinstance(err, HitlError) else f"{type(err).__name__}: {err}"
-            self._end(f"Session failed: {why}")
-            self.step_ended(False, "")
-            return
+            text, completed, what = f"Session failed: {why}", False, ""
+        else:
+            self.results.append(result)
+            text = (
+                f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
+            )
+            completed, what = result.reason == "completed", f"{st.label}: {result.reason}"
         finally:
             self.away.cancel()
-        self.results.append(result)
-        self._end(
-            f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
-        )
-        self.step_ended(result.reason == "completed", f"{st.label}: {result.reason}")
-
-    def _end(self, text: str) -> None:
         self.update(
             phase=Phase.ENDED,
             screen=("end", "", None),
@@ -340,6 +337,7 @@ class Conductor:
             ended=self.state.ended + 1,
             console=self.said(text),
         )
+        self.step_ended(completed, what)
 
     def pause(self) -> None:
         if self.session is not None and self.active:
