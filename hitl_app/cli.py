@@ -654,3 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+if __name__ == "__main__":  # `python -m hitl_app.cli` as `python -m hitl_app`
+    raise SystemExit(main())
