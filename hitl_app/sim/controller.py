@@ -176,7 +176,9 @@ class AdaptationProblem:
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
         self._config = config
-        self._track_cost: PeriodicLoopCost | None = None  # built at its first use
+        self._track_cost: PeriodicLoopCost | None = None  # built at its first use, or now:
+        if c.mode == "adaptive" and c.require_improvement and c.improvement_measure == "track":
+            self._track_cost = _track_loop_cost(config, self.Phi, self.Gamma)
 
     def track_cost(self, K_h: np.ndarray, K_a: np.ndarray, delay_ticks: int, lag: float) -> float:
         """J_g incurred over one pass of the scenario's track (the periodic steady state of
@@ -353,7 +355,8 @@ class AdaptationProblem:
             # positive at all of them, i.e. the gain exceed its largest change
             # (evaluated only until the spread reaches the gain: the verdict is then known)
             spread = 0.0
-            for K in points[::2] if gain > 0 else ():
+            # (the widest direction first: a spread that reaches the gain is found soonest)
+            for K in points[-2::-2] if gain > 0 else ():
                 e = identify_cost(self.A, self.B, [K, job.K_a], 0)
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
