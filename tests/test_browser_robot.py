@@ -33,7 +33,10 @@ from hitl_app.study.runner import SessionSettings
 
 CHROMIUM = Path("/usr/bin/chromium")
 SCREENS = Path(__file__).parent / "artifacts" / "screens"
-VIEWPORT = {"width": 960, "height": 600}
+VIEWPORT = {"width": 960, "height": 600}  # the screens: their pixels are read
+# the robot reads only the page's readout, never the scene's pixels: a small window at a low
+# pixel ratio costs the software renderer (SwiftShader) a fraction of the CPU
+TRACK_VIEWPORT, TRACK_DPR = {"width": 640, "height": 400}, 0.5
 FAKE_GAMEPAD = """
 window.__axis = 0;
 navigator.getGamepads = () => [{id: "robot pad", index: 0, connected: true,
@@ -45,8 +48,12 @@ navigator.getGamepads = () => [{id: "robot pad", index: 0, connected: true,
 # sees nothing else to do) left the road once in three gamepad runs (max |d_v| 1.5-2.7 m),
 # which is the controller's business (issue 10), not the page's.
 CONDITION = "fixed"
-RUN_S = 30.0  # one robot run per device
-FLIPPED_S = 10.0
+# One robot run per device. 20 s holds the hardest part of the track for it: in 30 s runs
+# (keyboard, slider, gamepad, twice each) the tip's largest error came at 3.4 s (the first
+# reference step) and the vehicle's largest swing at 14.6-17.0 s (the first bend); the RMS
+# of the first 20 s was 0.052-0.072 m against 0.050-0.068 m over 30 s.
+RUN_S = 20.0
+FLIPPED_S = 10.0  # flipped, the tip's RMS is 0.70 m at 10 s (0.43 m at 8 s): far past the bar
 RMS_BAR_M = 0.3  # the issue's bar; a good robot reaches 0.05-0.10 m (see test_robot_...)
 ROAD_HALF_M = 1.75  # the paper preset's road: 3.5 m wide
 
@@ -102,13 +109,19 @@ def wait_for(cond, timeout=20.0, what="condition"):
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def open_page(browser, app, *, gamepad=False):
-    ctx = browser.new_context(viewport=VIEWPORT)
+def use_countdown(app, seconds: float) -> None:
+    """The countdown of the sessions started from now on (the app reads its options' config
+    at each start): the screens test shows it, the robot runs need not wait for it."""
+    app.opts.config = apply_overrides(app.opts.config, [f"live.countdown_s={seconds:g}"])
+
+
+def open_page(browser, app, *, gamepad=False, viewport=VIEWPORT, dpr=0.75):
+    ctx = browser.new_context(viewport=viewport)
     if gamepad:
         ctx.add_init_script(FAKE_GAMEPAD)
     page = ctx.new_page()
     # a fixed pixel ratio keeps the software renderer's frames short on a loaded machine
-    page.goto(app.urls["participant"] + "?dpr=0.75", timeout=15_000)
+    page.goto(app.urls["participant"] + f"?dpr={dpr:g}", timeout=15_000)
     page.frame_locator("#view").locator("canvas").first.wait_for(timeout=30_000)
     wait_for(lambda: app.presence.socket.participant is not None, what="the page's socket")
     wait_for(lambda: app.presence.view.participant is not None, what="the scene's client")
@@ -330,6 +343,7 @@ TARGET_RGB = (240, 90, 0)  # _COL_REF
 def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
     SCREENS.mkdir(parents=True, exist_ok=True)
     shots: dict = {}
+    use_countdown(app, 3.0)
     ctx, page = open_page(browser, app, gamepad=True)
     try:
         shots["waiting"] = page.screenshot(path=str(SCREENS / "waiting.png"))
@@ -408,7 +422,10 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
 
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, browser, device):
-    ctx, page = open_page(browser, app, gamepad=device == "gamepad")
+    use_countdown(app, 0.0)
+    ctx, page = open_page(
+        browser, app, gamepad=device == "gamepad", viewport=TRACK_VIEWPORT, dpr=TRACK_DPR
+    )
     try:
         start(app, page, device, RUN_S)
         robot = Robot(page, device)
@@ -425,7 +442,8 @@ def test_robot_participant_tracks_through_the_page(app, browser, device):
 
 
 def test_robot_with_the_sign_flipped_fails_the_same_check(app, browser):
-    ctx, page = open_page(browser, app, gamepad=True)
+    use_countdown(app, 0.0)
+    ctx, page = open_page(browser, app, gamepad=True, viewport=TRACK_VIEWPORT, dpr=TRACK_DPR)
     try:
         start(app, page, "gamepad", FLIPPED_S)
         robot = Robot(page, "gamepad", flip=True)
