@@ -22,6 +22,7 @@ from study_fixtures import TINY_STUDY
 
 from hitl_app.bench.gui import CHROMIUM_ARGS
 from hitl_app.config import apply_overrides, load_preset
+from hitl_app.errors import LogFormatError
 from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.logfile import read_session
 from hitl_app.study.logscan import scan_log
@@ -30,6 +31,9 @@ from hitl_app.study.runner import FILE_CHOICE, SessionSettings
 CHROMIUM = Path("/usr/bin/chromium")
 ARGS = CHROMIUM_ARGS  # the launch flags that work here (REFERENCE.md), shared with the bench
 ARTIFACTS = Path(__file__).parent / "artifacts"
+# No test here reads the scene's pixels: drawn at half the pixel ratio the software renderer
+# (SwiftShader, a full core at 1) leaves the CPU to the server and the session under test
+DPR = "?dpr=0.5"
 FAKE_GAMEPAD = """
 window.__axis = 0.6;
 navigator.getGamepads = () => [{id: "fake pad", index: 0, connected: true,
@@ -135,7 +139,7 @@ def open_participant(browser, app, *, init_script=None):
     if init_script:
         ctx.add_init_script(init_script)
     page = ctx.new_page()
-    page.goto(app.urls["participant"], timeout=15_000)
+    page.goto(app.urls["participant"] + DPR, timeout=15_000)
     frame = page.frame_locator("#view")
     frame.locator("canvas").first.wait_for(timeout=20_000)
     wait_for(lambda: app.presence.view.participant is not None, what="the viser client")
@@ -475,38 +479,63 @@ def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_pa
     assert set(reasons.values()) == {"completed"}
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser, tmp_path, sig):
-    # the command as a person runs it: a session starts when the participant's page opens;
-    # Ctrl-C (SIGINT) or SIGTERM ends it, and its log says so
-    serve = subprocess.Popen(
-        [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
-         "--page-port", "0", "--sessions", str(tmp_path), "--duration", "60",
-         "--set", "live.countdown_s=0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    ctx = None
+def _ticks_on_disk(path: Path) -> int:
+    """The ticks of a log being written that are already in the file (complete chunks)."""
     try:
-        line = serve.stdout.readline()
-        url = re.search(r"participant\s+(http://\S+)", line)
-        assert url, line + serve.stderr.read() if serve.poll() is not None else line
-        ctx = browser.new_context(viewport={"width": 800, "height": 520})
-        page = ctx.new_page()
-        page.goto(url.group(1), timeout=15_000)
-        page.locator("#s-button").click(timeout=20_000)  # Start, under the instructions
-        wait_for(lambda: list(tmp_path.glob("*.mcap")), what="the session's log")
-        path = next(tmp_path.glob("*.mcap"))
-        time.sleep(1.5)  # a few ticks in
-        serve.send_signal(sig)
-        out, err = serve.communicate(timeout=30)
+        return read_session(path, topics=["/plant/state"]).ticks
+    except LogFormatError:  # no complete chunk yet
+        return 0
+
+
+def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser, tmp_path):
+    # the command as a person runs it: a session starts when the participant's page opens;
+    # Ctrl-C (SIGINT) or SIGTERM ends it, and its log says so. One serve per signal, side by
+    # side: their start-ups (the interpreter, viser, the session process) overlap
+    signals = (signal.SIGINT, signal.SIGTERM)
+    folders = {sig: tmp_path / sig.name for sig in signals}
+    argv = [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
+            "--page-port", "0", "--duration", "60", "--set", "live.countdown_s=0"]  # fmt: skip
+    serves = {
+        sig: subprocess.Popen(
+            [*argv, "--sessions", str(folders[sig])],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for sig in signals
+    }
+    ctxs, pages, paths, ends = [], {}, {}, {}
+    try:
+        for sig, serve in serves.items():
+            line = serve.stdout.readline()
+            url = re.search(r"participant\s+(http://\S+)", line)
+            assert url, line + serve.stderr.read() if serve.poll() is not None else line
+            ctxs.append(browser.new_context(viewport={"width": 800, "height": 520}))
+            pages[sig] = ctxs[-1].new_page()
+            pages[sig].goto(url.group(1) + DPR, timeout=15_000)
+        for page in pages.values():
+            page.locator("#s-button").click(timeout=20_000)  # Start, under the instructions
+        for sig, folder in folders.items():
+            wait_for(lambda f=folder: list(f.glob("*.mcap")), what=f"the {sig.name} session's log")
+            paths[sig] = next(folder.glob("*.mcap"))
+        for sig, path in paths.items():
+            # a second of ticks in, on disk (the writer flushes as it goes), whatever the load
+            wait_for(lambda p=path: _ticks_on_disk(p) >= 25, timeout=30, what=f"{sig.name}: ticks")
+        for sig, serve in serves.items():
+            serve.send_signal(sig)
+        for sig, serve in serves.items():
+            ends[sig] = serve.communicate(timeout=30)
     finally:
-        if ctx is not None:
+        for ctx in ctxs:
             ctx.close()
-        if serve.poll() is None:
-            serve.kill()
-            serve.wait()
-    assert serve.returncode == 0, err
-    data = read_session(path)
-    name = signal.Signals(sig).name
-    assert data.end["reason"] == f"stopped by {name}" and int(data.end["ticks"]) >= 25
-    assert f"session stopped by {name}" in out and str(path.name) in out
+        for serve in serves.values():
+            if serve.poll() is None:
+                serve.kill()
+                serve.wait()
+    for sig, (out, err) in ends.items():
+        name = sig.name
+        assert serves[sig].returncode == 0, (name, err)
+        data = read_session(paths[sig])
+        assert data.end["reason"] == f"stopped by {name}" and int(data.end["ticks"]) >= 25
+        assert int(data.end["ticks"]) == data.ticks and not data.missing_ticks  # none lost
+        assert f"session stopped by {name}" in out and str(paths[sig].name) in out
