@@ -129,6 +129,18 @@ def open_page(browser, app, *, gamepad=False, viewport=VIEWPORT, dpr=0.75):
     return ctx, page
 
 
+@pytest.fixture(scope="module")
+def track_page(app, browser):
+    """One participant page for the robot's runs, one session after another as on a study
+    day (the screens test opens its own, and a later connection). It has the fake gamepad,
+    at rest unless the robot holds it: the keyboard and slider runs check that only their
+    own device reaches the log."""
+    use_countdown(app, 0.0)
+    ctx, page = open_page(browser, app, gamepad=True, viewport=TRACK_VIEWPORT, dpr=TRACK_DPR)
+    yield page
+    ctx.close()
+
+
 def settings(device: str, duration: float) -> SessionSettings:
     return SessionSettings(
         participant="R01",
@@ -191,7 +203,7 @@ class Robot:
         self.page, self.device, self.sign = page, device, -1.0 if flip else 1.0
         self.held: str | None = None
         self.cdp = None
-        self.reads = 0
+        self.looks = self.reads = 0  # readouts looked at, and those that said where the tip is
         if device == "slider":
             box = page.locator("#steer").bounding_box()
             self.y = box["y"] + box["height"] / 2
@@ -212,6 +224,7 @@ class Robot:
 
     def position(self) -> float | None:
         """The tip's position relative to its target as the page says it, m, right positive."""
+        self.looks += 1
         m = _READOUT.search(self.page.inner_text("#dev"))
         if m is None:
             return None
@@ -421,37 +434,25 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
 
 
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
-def test_robot_participant_tracks_through_the_page(app, browser, device):
-    use_countdown(app, 0.0)
-    ctx, page = open_page(
-        browser, app, gamepad=device == "gamepad", viewport=TRACK_VIEWPORT, dpr=TRACK_DPR
-    )
-    try:
-        start(app, page, device, RUN_S)
-        robot = Robot(page, device)
-        robot.steer(app, RUN_S + 5)
-        path = end(app)
-    finally:
-        ctx.close()
-    r = tracking(path)
-    print(f"robot {device}: {r} ({robot.reads} readouts)")
+def test_robot_participant_tracks_through_the_page(app, track_page, device):
+    start(app, track_page, device, RUN_S)
+    robot = Robot(track_page, device)
+    robot.steer(app, RUN_S + 5)
+    r = tracking(end(app))
+    print(f"robot {device}: {r} ({robot.reads} of {robot.looks} looks read)")
     assert r["reason"] == "completed" and r["device"] == [device]
     assert r["ticks"] >= int(RUN_S * 25) - 1
-    assert robot.reads >= 5 * RUN_S  # it saw the readout at least 5 times a second
+    # the page said where the tip is when the robot looked (up to 25 looks a second: 16-19 at
+    # a load of 3-8, 3 at 14; how often is the machine's business, not the page's)
+    assert robot.looks >= 2 * RUN_S and robot.reads >= 0.9 * robot.looks, robot.looks
     assert passes(r), r
 
 
-def test_robot_with_the_sign_flipped_fails_the_same_check(app, browser):
-    use_countdown(app, 0.0)
-    ctx, page = open_page(browser, app, gamepad=True, viewport=TRACK_VIEWPORT, dpr=TRACK_DPR)
-    try:
-        start(app, page, "gamepad", FLIPPED_S)
-        robot = Robot(page, "gamepad", flip=True)
-        robot.steer(app, FLIPPED_S + 5)
-        path = end(app)
-    finally:
-        ctx.close()
-    r = tracking(path)
+def test_robot_with_the_sign_flipped_fails_the_same_check(app, track_page):
+    start(app, track_page, "gamepad", FLIPPED_S)
+    robot = Robot(track_page, "gamepad", flip=True)
+    robot.steer(app, FLIPPED_S + 5)
+    r = tracking(end(app))
     print(f"flipped robot: {r}")
     assert r["reason"] == "completed"
     assert not passes(r), r
