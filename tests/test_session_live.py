@@ -323,9 +323,13 @@ def test_simulate_cli_writes_summary_figures_and_logs(tmp_path):
 def test_headless_logs_replay_exactly_in_every_mode(tmp_path, mode):
     from hitl_app.session.headless import log_run
 
-    run, path = log_run(short(), mode, tmp_path, study="t")
+    # 30 s, not the scenario's 120 s: the adaptive run changes its gain (twice, seed 0), the
+    # oracle's once (at the change), and the replay must follow each change to the tick
+    run, path = log_run(short("paper", "scenario.duration_s=30"), mode, tmp_path, study="t")
+    accepted = sum(a.accepted for a in run.adaptations)
+    assert accepted >= 1 if mode == "adaptive" else accepted == {"fixed": 0, "oracle": 1}[mode]
     replay = replay_session(path)
-    assert replay.ticks == len(run.t) and replay.max_abs_diff == 0.0
+    assert replay.ticks == len(run.t) == 750 and replay.max_abs_diff == 0.0
     assert np.array_equal(replay.K_a, run.K_a)  # the gain each tick's u_a was computed with
     assert np.array_equal(replay.K_a, read_session(path).arrays("/control")["K_a"])
     assert sum(a.accepted for a in replay.adaptations) == sum(a.accepted for a in run.adaptations)
