@@ -127,6 +127,12 @@ def start(app: ServeApp, device="slider", duration=30.0, block="trial") -> None:
     )
 
 
+def ticks(app: ServeApp, n: int) -> None:
+    """Let the session run ``n`` more ticks (a fixed sleep gives fewer on a loaded machine)."""
+    k0 = app.session.snapshot.k
+    wait_for(lambda: app.session.snapshot.k >= k0 + n, what=f"{n} more ticks")
+
+
 def finish(app: ServeApp) -> Path:
     path = app.session.path
     app.call(app.abort)
@@ -173,7 +179,7 @@ def test_participant_page_renders_and_slider_drives_u_h(app, browser):
         for f in (0.7, 0.9, 1.0):
             _mouse(cdp, "mouseMoved", box["x"] + f * box["width"], y, 1)
         wait_for(lambda: app.session.snapshot.u_h < -0.99, what="u_h from the slider")
-        time.sleep(0.3)
+        ticks(app, 8)
         _mouse(cdp, "mouseReleased", box["x"] + box["width"], y, 0)
         wait_for(lambda: app.session.snapshot.u_h == 0.0, what="the slider springing back")
         time.sleep(0.2)
@@ -195,10 +201,10 @@ def test_fake_gamepad_drives_u_h_through_the_wrapper_page(app, browser):
         wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
         start(app, device="gamepad")
         wait_for(lambda: abs(app.session.snapshot.u_h + 0.6) < 1e-12, what="u_h from the pad")
-        time.sleep(1.0)
+        ticks(app, 25)
         page.evaluate("window.__axis = -0.3")
         wait_for(lambda: abs(app.session.snapshot.u_h - 0.3) < 1e-12, what="the new axis value")
-        time.sleep(0.5)
+        ticks(app, 12)
         path = finish(app)
     finally:
         ctx.close()
@@ -223,11 +229,11 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
         page.keyboard.down("ArrowRight")
         k = app.base.input.keyboard_step  # right: u_h = -k (the tip goes right)
         wait_for(lambda: app.session.snapshot.u_h == -k, what="u_h from the right arrow")
-        time.sleep(0.3)
+        ticks(app, 8)
         page.keyboard.up("ArrowRight")
         page.keyboard.down("ArrowLeft")
         wait_for(lambda: app.session.snapshot.u_h == k, what="u_h from the left arrow")
-        time.sleep(0.3)
+        ticks(app, 8)
         page.keyboard.up("ArrowLeft")
         wait_for(lambda: app.session.snapshot.u_h == 0.0, what="u_h back to neutral")
         path = finish(app)
