@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_fork import run_many
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.session.headless import log_run
@@ -112,12 +113,10 @@ def _argv(files, args) -> list[str]:
 
 @pytest.fixture(scope="module")
 def outcomes(files) -> dict[tuple[str, ...], subprocess.CompletedProcess]:
-    """Every case run once, four at a time (each is mostly the interpreter's start)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(4) as pool:
-        futures = {tuple(a): pool.submit(run, *_argv(files, a), timeout=60) for a, _ in CASES}
-        return {k: f.result() for k, f in futures.items()}  # a hang hits the timeout
+    """Every case run once, each its own process, forked from one interpreter that imported
+    what they need (a case was mostly the interpreter's start: tests/cli_fork.py)."""
+    outs = run_many([_argv(files, a) for a, _ in CASES], cwd=REPO, timeout=120)
+    return {tuple(a): out for (a, _), out in zip(CASES, outs, strict=True)}  # a hang: timeout
 
 
 @pytest.mark.parametrize(("args", "words"), CASES, ids=[" ".join(a) for a, _ in CASES])
