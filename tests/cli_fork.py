@@ -24,7 +24,9 @@ PRELOAD = (
     "hitl_app.config",
     "hitl_app.session.runtime",
     "hitl_app.session.logfile",
+    "hitl_app.session.replay",
     "hitl_app.study.cli",
+    "hitl_app.sweep.spec",
 )
 
 FORKER = r"""

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_fork import run_many
 from mcap.reader import make_reader
 
 from hitl_app.config import apply_overrides, load_preset
@@ -191,33 +192,24 @@ def test_killed_run_loses_at_most_a_second_and_recovers(tmp_path):
 
 def test_replay_cli_json_and_clear_errors(tmp_path):
     _, result = run_session(short(), tmp_path, duration=2.0)
-    out = subprocess.run(
-        [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--json"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    foreign = tmp_path / "notes.mcap"
+    foreign.write_text("not a log")
+    errors = ((foreign, "not an MCAP"), (tmp_path / "missing.mcap", "no such file"))
+    out, *bad_paths, bad = run_many(
+        [
+            ["replay", str(result.path), "--json"],
+            *(["replay", str(path)] for path, _ in errors),
+            ["replay", str(result.path), "--set", "controller.x=1"],
+        ],
+        cwd=Path(__file__).resolve().parents[1],
+    )  # each its own process (tests/cli_fork.py)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["ticks"] == 50 and summary["crashed"] is False
     assert summary["max_abs_diff"] == 0.0
-    foreign = tmp_path / "notes.mcap"
-    foreign.write_text("not a log")
-    for path, words in ((foreign, "not an MCAP"), (tmp_path / "missing.mcap", "no such file")):
-        out = subprocess.run(
-            [sys.executable, "-m", "hitl_app", "replay", str(path)],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+    for (_, words), out in zip(errors, bad_paths, strict=True):
         assert out.returncode == 2 and words in out.stderr
         assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
-    bad = subprocess.run(
-        [sys.executable, "-m", "hitl_app", "replay", str(result.path), "--set", "controller.x=1"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
     assert bad.returncode == 2 and "controller.x" in bad.stderr
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from cli_fork import run_many
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import ConfigError
@@ -226,19 +227,26 @@ def test_a_bad_cell_value_fails_before_anything_runs(tmp_path):
 def test_config_check_and_sweep_cli_errors_are_one_line(tmp_path):
     good = tmp_path / "good.toml"
     good.write_text(TINY)
-    p = cli("config", "check", str(good))
-    assert p.returncode == 0, p.stderr
-    assert "OK (sweep tiny: simulate, 4 cell(s)" in p.stdout and "4 task(s)" in p.stdout
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "b"\n[[axes]]\nkey = "human.noise_std"\nvalues = [0.01, -1]\n')
-    p = cli("config", "check", str(bad))
+    ok, check_bad, sweep_bad, workers = run_many(
+        [
+            ["config", "check", str(good)],
+            ["config", "check", str(bad)],
+            ["sweep", str(bad), "--out", str(tmp_path / "o")],
+            ["sweep", str(good), "--workers", "0"],
+        ],
+        cwd=REPO,
+    )  # each its own process (tests/cli_fork.py)
+    assert ok.returncode == 0, ok.stderr
+    assert "OK (sweep tiny: simulate, 4 cell(s)" in ok.stdout and "4 task(s)" in ok.stdout
+    p = check_bad
     assert p.returncode == 2 and "cell 1 (human.noise_std=-1)" in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1
-    p = cli("sweep", str(bad), "--out", str(tmp_path / "o"))
+    p = sweep_bad
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr
     assert not (tmp_path / "o").exists()  # nothing started, nothing written
-    p = cli("sweep", str(good), "--workers", "0")
-    assert p.returncode == 2 and "--workers 0" in p.stderr
+    assert workers.returncode == 2 and "--workers 0" in workers.stderr
 
 
 def test_random_axes_are_seeded_and_in_range():
