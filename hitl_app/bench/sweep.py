@@ -16,17 +16,26 @@ def bench_sweep(*, quick: bool = False) -> list[Timing]:
     per cell against one 120 s paper cell (three modes; target < 5 %), and a batch replay of
     a folder of logs on 1 and 2 workers (target >= 1.8x). Wall times exclude the cluster's
     start, reported apart. --quick: 5 s cells, 10 logs of 10 s (else 10 s cells, 100 logs
-    of 20 s)."""
+    of 20 s). Each comparison runs ``pairs`` interleaved pairs (1 worker, then 2) and takes
+    the median ratio: on a shared machine one pair can be off by 30 % either way."""
     if quick:
-        return sweep_timings(cell_s=5.0, n_logs=10, log_s=10.0)
-    return sweep_timings(cell_s=10.0, n_logs=100, log_s=20.0)
+        return sweep_timings(cell_s=5.0, n_logs=10, log_s=10.0, pairs=1)
+    return sweep_timings(cell_s=10.0, n_logs=100, log_s=20.0, pairs=3)
 
 
 def sweep_timings(
-    *, cell_s: float, n_logs: int, log_s: float, forgetting: int = 8, margins: int = 5
+    *,
+    cell_s: float,
+    n_logs: int,
+    log_s: float,
+    forgetting: int = 8,
+    margins: int = 5,
+    pairs: int = 1,
 ) -> list[Timing]:
     """:func:`bench_sweep` with its sizes: ``forgetting x margins`` cells of ``cell_s``
-    seconds, ``n_logs`` logs of ``log_s`` seconds."""
+    seconds, ``n_logs`` logs of ``log_s`` seconds, ``pairs`` interleaved 1-then-2-worker
+    pairs per comparison (the wall times reported are the medians, the speedup the median
+    of the pairs' ratios)."""
     import os
     import tempfile
     from concurrent.futures import ProcessPoolExecutor
@@ -59,27 +68,22 @@ def sweep_timings(
         }
     )
     out: list[Timing] = []
-    runs = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for n in (1, 2):
-            r = run_sweep(spec, Path(tmp) / f"w{n}", workers=n, progress=False, figures=False)
-            runs[n] = (r, (Path(tmp) / f"w{n}" / "results.parquet").read_bytes())
-        r1, r2 = runs[1][0], runs[2][0]
-        cells = len(r1.plan.tasks)
-        for n, r in ((1, r1), (2, r2)):
-            out.append(
-                _single(f"sweep {cells} cells ({cell_s:g} s), {n} worker(s)", r.wall_s * 1e3)
-            )
-            out.append(_single(f"sweep: cluster start, {n} worker(s)", r.startup_s * 1e3))
-            # the tasks' own time, summed: it grows with 2 workers when the cores are not free
-            out.append(_single(f"sweep: tasks' own time, {n} worker(s)", r.task_s * 1e3))
-        speedup = r1.wall_s / r2.wall_s
-        out.append(
-            _single(
-                "sweep: 2 workers over 1", speedup, unit="x", target=">= 1.8", met=speedup >= 1.8
-            )
+        sweeps = []
+        for i in range(pairs):
+            pair = {}
+            for n in (1, 2):
+                folder = Path(tmp) / f"w{n}-{i}"
+                r = run_sweep(spec, folder, workers=n, progress=False, figures=False)
+                pair[n] = (r, (folder / "results.parquet").read_bytes())
+            sweeps.append(pair)
+        runs = sweeps[0]
+        out += _pair_rows(
+            "sweep", f"sweep {len(runs[1][0].plan.tasks)} cells ({cell_s:g} s)", sweeps
         )
-        same = runs[1][1] == runs[2][1]
+        r1 = runs[1][0]
+        cells = len(r1.plan.tasks)
+        same = all(p[n][1] == runs[1][1] for p in sweeps for n in (1, 2))
         out.append(
             _single(
                 "sweep: table 1 vs 2 workers identical",
@@ -133,31 +137,19 @@ def sweep_timings(
                     range(n_logs),
                 )
             )
-        reps = {}
-        for n in (1, 2):
-            r = replay_folder(logs, out=Path(tmp) / f"replay{n}", workers=n, progress=False)
-            reps[n] = (r, (Path(tmp) / f"replay{n}" / "results.parquet").read_bytes())
-        for n in (1, 2):
-            out.append(
-                _single(
-                    f"replay a folder of {n_logs} logs ({log_s:g} s), {n} worker(s)",
-                    reps[n][0].wall_s * 1e3,
-                )
-            )
-            out.append(
-                _single(f"batch replay: tasks' own time, {n} worker(s)", reps[n][0].task_s * 1e3)
-            )
-        speedup = reps[1][0].wall_s / reps[2][0].wall_s
-        out.append(
-            _single(
-                "batch replay: 2 workers over 1",
-                speedup,
-                unit="x",
-                target=">= 1.8",
-                met=speedup >= 1.8,
-            )
+        replays = []
+        for i in range(pairs):
+            pair = {}
+            for n in (1, 2):
+                folder = Path(tmp) / f"replay{n}-{i}"
+                r = replay_folder(logs, out=folder, workers=n, progress=False)
+                pair[n] = (r, (folder / "results.parquet").read_bytes())
+            replays.append(pair)
+        reps = replays[0]
+        out += _pair_rows(
+            "batch replay", f"replay a folder of {n_logs} logs ({log_s:g} s)", replays
         )
-        same = reps[1][1] == reps[2][1]
+        same = all(p[n][1] == reps[1][1] for p in replays for n in (1, 2))
         out.append(
             _single(
                 "batch replay: table 1 vs 2 workers identical",
@@ -170,6 +162,53 @@ def sweep_timings(
     out.append(_single("load average (1 min) at the end", os.getloadavg()[0], unit="1"))
     out.append(_single("load average (15 min) at the end", os.getloadavg()[2], unit="1"))
     return out
+
+
+def _pair_rows(label: str, what: str, pairs: list[dict]) -> list[Timing]:
+    """Median wall times, start-up and tasks' own time of 1 and 2 workers over the pairs, and
+    the median of the pairs' speedups against the 1.8x target."""
+    import numpy as np
+
+    rows = []
+    for n in (1, 2):
+        rs = [p[n][0] for p in pairs]
+        rows.append(
+            _single(f"{what}, {n} worker(s)", float(np.median([r.wall_s for r in rs])) * 1e3)
+        )
+        rows.append(
+            _single(
+                f"{label}: cluster start, {n} worker(s)",
+                float(np.median([r.startup_s for r in rs])) * 1e3,
+            )
+        )
+        # the tasks' own time, summed: it grows with 2 workers when the cores are not free
+        rows.append(
+            _single(
+                f"{label}: tasks' own time, {n} worker(s)",
+                float(np.median([r.task_s for r in rs])) * 1e3,
+            )
+        )
+    ratios = [p[1][0].wall_s / p[2][0].wall_s for p in pairs]
+    if len(ratios) > 1:
+        rows.append(
+            _single(
+                f"{label}: 2 over 1, each pair ({', '.join(f'{x:.2f}' for x in ratios)})",
+                float(np.median(ratios)),
+                unit="x",
+            )
+        )
+    speedup = float(np.median(ratios))
+    rows.append(
+        _single(
+            f"{label}: 2 workers over 1"
+            + (f" (median of {len(ratios)})" if len(ratios) > 1 else ""),
+            speedup,
+            unit="x",
+            target=">= 1.8",
+            met=speedup >= 1.8,
+        )
+    )
+    return rows
 
 
 def _bench_log(cfg, folder, i: int) -> None:
