@@ -412,7 +412,7 @@ class AdaptationProblem:
 
 def _track_loop_cost(config: SessionConfig, Phi: np.ndarray, Gamma) -> PeriodicLoopCost:
     """The cost over one pass of ``config``'s track (its whole scenario, one period), with
-    the offline design's equilibrium as the base loop."""
+    the LQR of both inputs for the global cost as the (stable) base loop."""
     dt = config.dt
     track = build_track(config.scenario, config.seed)
     N = max(2, int(round(config.scenario.duration_s / dt)))
