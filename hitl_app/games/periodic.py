@@ -16,8 +16,9 @@ steady state is periodic too, and at the DFT frequencies ``z_f = e^{2π j f / N}
     J      = dt / N Σ_f c_f (X_f^H Q X_f + Σ_i r_i |h_i(z_f) K_i X_f|^2)
 
 (Parseval, ``c_f`` the one-sided weights of a real signal): the sum over one period of
-``(x' Q x + Σ_i r_i u_i^2) dt``, the same sum the incurred J_g takes over a trial. One
-batched n x n solve per frequency, whatever the delay: no augmented state.
+``(x' Q x + Σ_i r_i u_i^2) dt``, the same sum the incurred J_g takes over a trial. The
+delay costs nothing extra (no augmented state), and a call needs no n x n solve
+(:class:`PeriodicLoopCost`).
 """
 
 from __future__ import annotations
@@ -34,10 +35,10 @@ class PeriodicLoopCost:
 
     The input's spectrum and everything that does not depend on the gains is computed once.
     Each call is then a rank-p correction (p players, Woodbury) of a fixed *base* loop
-    ``z I - Φ + Σ_i Γ_i K0_i``: with ``K0`` any gains that make the base loop stable (the
-    offline design), ``z I - Φ`` itself being singular at z = 1 for a plant with an
-    integrator. The cost per call is O(F p^2 n) for the F <= N/2 + 1 frequencies the input
-    reaches, no n x n solve.
+    ``z I - Φ + Σ_i Γ_i K0_i``, with ``K0`` any gains that make the base loop stable (the
+    controller takes the LQR of both inputs); ``z I - Φ`` itself is singular at z = 1 for a
+    plant with an integrator. The cost per call is O(F p^2 n) for the F <= N/2 + 1
+    frequencies the input reaches, no n x n solve.
 
     Parameters
     ----------
