@@ -10,7 +10,7 @@ from scipy.special import fresnel
 
 from hitl_app.config import ReferenceEvent, RoadSegment, ScenarioConfig, load_preset
 from hitl_app.errors import ConfigError, ShapeError
-from hitl_app.sim.track import build_track
+from hitl_app.sim.track import build_track, tick_disturbances
 
 PRESETS = ["paper", "smooth", "steps", "mixed"]
 
@@ -244,3 +244,16 @@ def test_presets_load_build_and_excite_both_references(name):
     assert 1.0 <= smp.offset.min() and smp.offset.max() <= 2.1
     assert np.abs(np.diff(smp.offset)).max() <= 0.55
     assert all(abs(e.delta) >= 0.05 for e in tr.events)
+
+
+@pytest.mark.parametrize("preset", ["paper", "mixed"])
+def test_tick_disturbances_are_the_per_tick_disturbance_at_once(preset):
+    cfg = load_preset(preset)
+    track, dt = build_track(cfg.scenario, cfg.seed), cfg.dt
+    n = int(round(cfg.scenario.duration_s / dt))
+    w = tick_disturbances(track, n, dt)
+    each = np.array([track.disturbance(k * dt, (k + 1) * dt) for k in range(n)])
+    assert w.shape == (n, 2)
+    # the same averages; only t = k dt against (k + 1) dt - dt rounds differently
+    np.testing.assert_allclose(w, each, rtol=0, atol=1e-10)
+    assert np.abs(each[:, 0]).max() > 1.0  # the reference steps are in it

@@ -65,7 +65,7 @@ from hitl_app.games import (
     zoh,
 )
 from hitl_app.sim.plant import continuous_matrices, discretize_zoh
-from hitl_app.sim.track import build_track
+from hitl_app.sim.track import build_track, tick_disturbances
 
 
 @dataclass(frozen=True)
@@ -416,14 +416,7 @@ def _track_loop_cost(config: SessionConfig, Phi: np.ndarray, Gamma) -> PeriodicL
     dt = config.dt
     track = build_track(config.scenario, config.seed)
     N = max(2, int(round(config.scenario.duration_s / dt)))
-    s = track.speed * dt * np.arange(N + 1)
-    # the tick averages of w = [dr_m/dt, v kappa], as Track.disturbance gives them
-    w = (
-        np.stack(
-            [np.diff(np.asarray(track.r_m(s))), np.diff(np.asarray(track.tangent_angle(s)))], axis=1
-        )
-        / dt
-    )
+    w = tick_disturbances(track, N, dt)
     Gamma_w = discretize_zoh(continuous_matrices(config.game), dt).Ed
     g = config.game.matrices()
     r = [float(R[0, 0]) for R in g["R_g"]]

@@ -576,6 +576,15 @@ def sample_track(track: Track, *, ds: float = 0.25, length: float | None = None)
     )
 
 
+def tick_disturbances(track: Track, n: int, dt: float) -> np.ndarray:
+    """``Track.disturbance`` over the ticks ``[k dt, (k + 1) dt]``, k = 0..n-1, at once: shape
+    ``(n, 2)``, the tick averages of ``w = [dr_m/dt, v kappa]`` (for a whole pass of the track,
+    where a tick's call each would be slow)."""
+    s = track.speed * dt * np.arange(n + 1)
+    r_m, theta = np.asarray(track.r_m(s)), np.asarray(track.tangent_angle(s))
+    return np.stack([np.diff(r_m), np.diff(theta)], axis=1) / dt
+
+
 def build_track(scenario: ScenarioConfig, seed: int) -> Track:
     """Build the track of ``scenario`` with the random variation drawn from ``seed``.
 
