@@ -205,6 +205,9 @@ class Robot:
         self.cdp = None
         self.looks = self.reads = 0  # readouts looked at, and those that said where the tip is
         if device == "slider":
+            # the page shows the slider once it is told the device: after another device's
+            # run on the same page, that can come a moment after the session runs
+            page.locator("#steer").wait_for(state="visible", timeout=10_000)
             box = page.locator("#steer").bounding_box()
             self.y = box["y"] + box["height"] / 2
             self.x0 = box["x"] + box["width"] / 2
@@ -436,9 +439,14 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device):
     start(app, track_page, device, RUN_S)
-    robot = Robot(track_page, device)
-    robot.steer(app, RUN_S + 5)
-    r = tracking(end(app))
+    try:
+        robot = Robot(track_page, device)
+        robot.steer(app, RUN_S + 5)
+        r = tracking(end(app))
+    finally:  # a failed run must not leave its session to the next device's run on this page
+        if app.active:
+            app.call(app.abort)
+            wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
     print(f"robot {device}: {r} ({robot.reads} of {robot.looks} looks read)")
     assert r["reason"] == "completed" and r["device"] == [device]
     assert r["ticks"] >= int(RUN_S * 25) - 1
