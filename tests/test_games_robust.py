@@ -34,17 +34,55 @@ def test_stacked_map_is_the_delayed_lagged_loop(paper_pair):
     Phi, (G_h, G_a) = zoh(A, B, DT)
     d, a = 5, np.exp(-DT / 0.1)
     F = delayed_closed_loop(Phi, [G_h, G_a], [K_h, K_a], [d, 0], [a, 0.0])
-    assert F.shape == (3 * (d + 1) + 1,) * 2
+    assert F.shape == (3 + d + 1,) * 2  # x, the participant's d outputs K_h x, the lag
     x0 = np.array([0.5, 1.0, 0.1])
     hist = [x0.copy()] * (d + 1)
     x, v = x0.copy(), 0.0
-    z = np.concatenate([x0] * (d + 1) + [np.zeros(1)])
+    z = np.concatenate([x0, np.full(d, float(K_h[0] @ x0)), np.zeros(1)])
     for _ in range(40):
         hist.append(x.copy())
         v = a * v - (1 - a) * float(K_h[0] @ hist[-1 - d])
         x = Phi @ x + G_h[:, 0] * v - G_a[:, 0] * float(K_a[0] @ x)
         z = F @ z
     assert np.max(np.abs(z[:3] - x)) < 1e-12
+
+
+def test_both_players_delayed_and_lagging(paper_pair):
+    """Both delay lines and both lags in one map, against the loop run directly; its
+    spectral radius is that of the loop stacked on the delayed *state* (the textbook form,
+    n (D + 1) + lags entries), which only adds zero eigenvalues."""
+    A, B, K_h, K_a = paper_pair
+    Phi, (G_h, G_a) = zoh(A, B, DT)
+    d, a = [4, 2], [np.exp(-DT / 0.1), np.exp(-DT / 0.05)]
+    K = [K_h, K_a]
+    F = delayed_closed_loop(Phi, [G_h, G_a], K, d, a)
+    assert F.shape == (3 + 4 + 2 + 2,) * 2
+    x0 = np.array([0.5, 1.0, 0.1])
+    hist = [x0.copy()] * 5
+    x, v = x0.copy(), [0.0, 0.0]
+    z = np.concatenate([x0, np.full(4, K_h[0] @ x0), np.full(2, K_a[0] @ x0), np.zeros(2)])
+    for _ in range(40):
+        hist.append(x.copy())
+        v = [a[i] * v[i] - (1 - a[i]) * float(K[i][0] @ hist[-1 - d[i]]) for i in range(2)]
+        x = Phi @ x + G_h[:, 0] * v[0] + G_a[:, 0] * v[1]
+        z = F @ z
+    assert np.max(np.abs(z[:3] - x)) < 1e-12
+    # the state-stacked map: z = [x_k .. x_{k-4}, u_h,k-1, u_a,k-1]
+    S = np.zeros((17, 17))
+    S[:3, :3] = Phi
+    S[3:15, :12] = np.eye(12)
+    for i, (G, row) in enumerate(((G_h, 15), (G_a, 16))):
+        U = np.zeros(17)
+        U[3 * d[i] : 3 * d[i] + 3] = -(1 - a[i]) * K[i][0]
+        U[row] = a[i]
+        S[row] = U
+        S[:3] += np.outer(G[:, 0], U)
+    rho = lambda M: np.max(np.abs(np.linalg.eigvals(M)))  # noqa: E731
+    assert rho(F) == pytest.approx(rho(S), rel=1e-12)
+    # every eigenvalue of the compact map is one of the state-stacked map (S - λ I singular)
+    for lam in np.linalg.eigvals(F):
+        sv = np.linalg.svd(S - lam * np.eye(17), compute_uv=False)
+        assert sv[-1] < 1e-9 * sv[0]
 
 
 def test_abscissa_without_delay_is_the_sampled_continuous_loop(paper_pair):

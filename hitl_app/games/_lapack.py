@@ -45,6 +45,14 @@ def max_real_eig(a: np.ndarray) -> float:
     return float(wr.max())
 
 
+def spectral_radius(a: np.ndarray) -> float:
+    """The largest modulus of the eigenvalues of a real square matrix."""
+    wr, wi, _, _, info = _geev(a, compute_vl=0, compute_vr=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"eigenvalues did not converge (dgeev info {info})")
+    return float(np.sqrt(np.max(wr * wr + wi * wi)))
+
+
 def eigvalsh(a: np.ndarray) -> np.ndarray:
     """Eigenvalues of a symmetric matrix, ascending."""
     w, _, info = _syevd(a, compute_v=0)

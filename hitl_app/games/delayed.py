@@ -8,12 +8,16 @@ hold) the loop of players ``i`` with gains ``K_i``, delays ``d_i`` (ticks) and l
     u_i,k   = a_i u_i,k-1 - (1 - a_i) K_i x_{k - d_i}
     x_{k+1} = Φ x_k + Σ_i Γ_i u_i,k,     Φ = e^{A dt},  Γ_i = ∫_0^dt e^{A s} ds B_i
 
-and with the stacked state ``z_k = [x_k, x_{k-1}, ..., x_{k-D}, u_{i,k-1} (lagged players)]``
-(``D = max d_i``) it is the linear map ``z_{k+1} = F z_k``. The loop is stable when the
-spectral radius ``ρ(F) < 1``; :func:`delayed_loop_abscissa` returns ``ln ρ(F) / dt``, the
-decay rate in 1/s that compares with the continuous loop's ``max Re λ`` (equal to it for
-``d = 0``, no lag, as ``dt -> 0``). A delay-free design can be unstable once the human's
-delay is in the loop; the adaptive controller checks this before it changes its gain.
+and with the stacked state ``z_k = [x_k, y_{i,k-1}, ..., y_{i,k-d_i} (delayed players),
+u_{i,k-1} (lagged players)]``, ``y_{i,j} = K_i x_j`` what player i sees of the state (m_i
+entries a tick, not n: the delay line holds the players' outputs, not the state), it is the
+linear map ``z_{k+1} = F z_k``. The loop is stable when the spectral radius ``ρ(F) < 1``;
+:func:`delayed_loop_abscissa` returns ``ln ρ(F) / dt``, the decay rate in 1/s that compares
+with the continuous loop's ``max Re λ`` (equal to it for ``d = 0``, no lag, as ``dt -> 0``).
+(Stacking the delayed state itself, ``n (D + 1)`` entries, gives the same nonzero spectrum
+and only adds zero eigenvalues: for one delayed player of a 3-state plant 5 ticks late, F is
+9 x 9 instead of 19 x 19.) A delay-free design can be unstable once the human's delay is in
+the loop; the adaptive controller checks this before it changes its gain.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import expm
+
+from hitl_app.games import _lapack
 
 __all__ = ["delayed_closed_loop", "delayed_loop_abscissa", "zoh"]
 
@@ -47,7 +53,7 @@ def delayed_closed_loop(
     delays: Sequence[int],
     lags: Sequence[float] | None = None,
 ) -> np.ndarray:
-    """The stacked one-tick map ``F`` (module docstring)."""
+    """The stacked one-tick map ``F`` (module docstring), the state ``x_k`` first."""
     n = Phi.shape[0]
     delays = [int(d) for d in delays]
     lags = [0.0] * len(delays) if lags is None else [float(a) for a in lags]
@@ -55,26 +61,35 @@ def delayed_closed_loop(
         raise ValueError(f"delays must be >= 0 ticks, got {delays}")
     if not all(0.0 <= a < 1.0 for a in lags):
         raise ValueError(f"lag poles must be in [0, 1), got {lags}")
-    D = max(delays)
     Ks = [np.asarray(Ki, float).reshape(-1, n) for Ki in K]
-    lagged = [i for i, a in enumerate(lags) if a > 0]
-    extra = sum(Ks[i].shape[0] for i in lagged)
-    N = n * (D + 1)
-    F = np.zeros((N + extra, N + extra))
+    # the blocks of z after x: each delayed player's line of outputs, then the lagged inputs
+    line, size = [], n
+    for Ki, d in zip(Ks, delays, strict=True):
+        line.append(size)
+        size += Ki.shape[0] * d
+    held = []
+    for Ki, a in zip(Ks, lags, strict=True):
+        held.append(size if a > 0 else -1)
+        size += Ki.shape[0] if a > 0 else 0
+    F = np.zeros((size, size))
     F[:n, :n] = Phi
-    row = N
-    for i, (G, Ki, d, a) in enumerate(zip(Gamma, Ks, delays, lags, strict=True)):
-        G = np.asarray(G, float)
-        # u_i,k as a row block over z_k
-        U = np.zeros((Ki.shape[0], N + extra))
-        U[:, n * d : n * (d + 1)] = -(1.0 - a) * Ki
-        if i in lagged:
-            U[:, row : row + Ki.shape[0]] = a * np.eye(Ki.shape[0])
-            F[row : row + Ki.shape[0]] = U
-            row += Ki.shape[0]
-        F[:n] += G @ U
-    if D:
-        F[n:N, : N - n] = np.eye(n * D)
+    for G, Ki, d, a, start, at in zip(Gamma, Ks, delays, lags, line, held, strict=True):
+        mi = Ki.shape[0]
+        # u_i,k as a row block over z_k: what the player sees (x_k, or the oldest entry of
+        # its line, y_{i,k-d}), through the lag
+        U = np.zeros((mi, size))
+        if d == 0:
+            U[:, :n] = (a - 1.0) * Ki
+        else:
+            old = start + mi * (d - 1)
+            U[:, old : old + mi] = (a - 1.0) * np.eye(mi)
+            F[start : start + mi, :n] = Ki  # y_{i,k} = K_i x_k enters at the line's head
+            shift = np.arange(start + mi, start + mi * d)
+            F[shift, shift - mi] = 1.0
+        if at >= 0:
+            U[:, at : at + mi] += a * np.eye(mi)
+            F[at : at + mi] = U
+        F[:n] += np.asarray(G, float).reshape(n, mi) @ U
     return F
 
 
@@ -88,5 +103,5 @@ def delayed_loop_abscissa(
 ) -> float:
     """``ln ρ(F) / dt`` in 1/s: negative for a stable sampled loop with these delays."""
     F = delayed_closed_loop(Phi, Gamma, K, delays, lags)
-    rho = float(np.max(np.abs(np.linalg.eigvals(F))))
+    rho = _lapack.spectral_radius(F)
     return float("inf") if not np.isfinite(rho) else (np.log(rho) / dt if rho > 0 else -np.inf)
