@@ -24,9 +24,17 @@ def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+_EYES: dict[int, np.ndarray] = {}
+
+
 def inv(a: np.ndarray) -> np.ndarray:
     """The inverse of a square matrix."""
-    return solve(a, np.eye(a.shape[0]))
+    n = a.shape[0]
+    eye = _EYES.get(n)
+    if eye is None:
+        eye = _EYES[n] = np.eye(n)
+        eye.flags.writeable = False
+    return solve(a, eye)
 
 
 def eigvals(a: np.ndarray) -> np.ndarray:

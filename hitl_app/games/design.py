@@ -22,6 +22,7 @@ human's cost costs a few Nash solves.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -307,6 +308,7 @@ def design_automation(
     *,
     X0=None,
     warm_start: AutomationDesign | None = None,
+    warm_gains: Sequence[np.ndarray] | None = None,
     q0=None,
     R_cross=None,
     gtol: float = 1e-7,
@@ -326,6 +328,9 @@ def design_automation(
         Initial-state weight of J_g = trace(P_g X0); the identity by default.
     warm_start : AutomationDesign, optional
         A previous design (for a nearby Q_h): its Q_a, equilibrium and curvature are reused.
+    warm_gains : [K_h, K_a], optional
+        With ``warm_start``: the gains the first equilibrium's Newton starts from, instead
+        of the warm start's (the human's estimated gain is nearer the new Q_h's response).
     q0 : (n,) array, optional
         Cold start for diag(Q_a); diag(Q_g) (floored at 1e-3) by default.
     R_cross : [[R_hh, R_ha], [R_ah, R_aa]] cross weights, optional; zero by default.
@@ -347,13 +352,14 @@ def design_automation(
     game, Q_g, Rg_big, X0, Q_start = _design_game(A, B, Q_h, R_hh, Q_g, R_g, X0, R_cross)
     if warm_start is not None:
         z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
-        K_warm = np.concatenate(warm_start.nash.K)
+        K_warm = np.concatenate(warm_start.nash.K if warm_gains is None else warm_gains)
         H = warm_start.hess_inv.copy()
     else:
         z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
         K_warm = None
         H = None
-    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=min(1e-9, gtol * 1e-3))
+    # the equilibrium three digits tighter than the gradient's test (no tighter than 1e-9)
+    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9))
     x = _first_point(f, z, Q_start, warm=warm_start is not None)
     if H is None:
         H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
@@ -391,10 +397,14 @@ class EquilibriumCost:
         As :func:`design_automation` (``B = [B_h, B_a]``, ``R_aa = I``).
     R_hh : (m_h, m_h) positive definite, optional
         The human's input weight; the identity by default.
+    tol : float
+        Newton's tolerance on the gains (:func:`solve_nash`); a prediction that compares
+        costs to a few digits needs less than the equilibrium a gain is taken from.
     """
 
-    def __init__(self, A, B, Q_g, R_g, *, X0=None, R_hh=None) -> None:
+    def __init__(self, A, B, Q_g, R_g, *, X0=None, R_hh=None, tol: float = 1e-10) -> None:
         n = as_matrix(A, "A", (None, None)).shape[0]
+        self.tol = float(tol)
         Bs = as_sequence(B, "B")
         if R_hh is None and Bs:
             R_hh = np.eye(as_matrix(Bs[0], "B[0]", (n, None)).shape[1])
@@ -404,8 +414,11 @@ class EquilibriumCost:
         )
         self.n = n
 
-    def __call__(self, q_h, q_a, *, warm: NashSolution | None = None) -> tuple[float, NashSolution]:
-        """(J_g, the equilibrium) for diag(q_h), diag(q_a); ``warm`` starts Newton.
+    def __call__(
+        self, q_h, q_a, *, warm: NashSolution | Sequence[np.ndarray] | None = None
+    ) -> tuple[float, NashSolution]:
+        """(J_g, the equilibrium) for diag(q_h), diag(q_a); ``warm`` (an equilibrium, or
+        the players' gains) starts Newton.
 
         Raises
         ------
@@ -415,8 +428,8 @@ class EquilibriumCost:
             q_h or q_a is not n nonnegative finite weights.
         """
         g = self._weighted(q_h, q_a)
-        K_warm = None if warm is None else np.concatenate(warm.K)
-        sol = _solve(g, K_warm, tol=1e-10, max_newton=30, max_sweeps=300, psd_tol=1e-9)
+        K_warm = None if warm is None else np.concatenate(getattr(warm, "K", warm))
+        sol = _solve(g, K_warm, tol=self.tol, max_newton=30, max_sweeps=300, psd_tol=1e-9)
         J, _, _ = _global_terms(
             sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0
         )

@@ -18,6 +18,7 @@ player per sweep) from a jointly stabilising gain. Only a stabilising equilibriu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -140,8 +141,8 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
     A_cl = game.closed_loop(K_all)
     P, op = game.values(K_all, A_cl)
     F = game.fixed_point(K_all, P)
-    norm = float(np.linalg.norm(F))
-    scale = max(1.0, float(np.linalg.norm(K_all)))
+    norm = _norm(F)
+    scale = max(1.0, _norm(K_all))
     if norm <= tol * scale:
         return K_all, P, A_cl, 0, True
     for it in range(1, max_iter + 1):
@@ -160,17 +161,23 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
                 P_new = None
             if P_new is not None:
                 F_new = game.fixed_point(K_new, P_new)
-                norm_new = float(np.linalg.norm(F_new))
+                norm_new = _norm(F_new)
                 if norm_new < (1 - 1e-4 * t) * norm or norm_new <= tol * scale:
                     break
             t *= 0.5
             if t < 1e-4:
                 return K_all, P, A_cl, it, False
         K_all, P, op, A_cl, F, norm = K_new, P_new, op_new, A_new, F_new, norm_new
-        scale = max(1.0, float(np.linalg.norm(K_all)))
+        scale = max(1.0, _norm(K_all))
         if norm <= tol * scale:
             return K_all, P, A_cl, it, True
     return K_all, P, A_cl, max_iter, False
+
+
+def _norm(a: np.ndarray) -> float:
+    """The Frobenius norm (np.linalg.norm without its checks: this is the inner loop)."""
+    v = a.ravel()
+    return math.sqrt(float(v @ v))
 
 
 def nash_residual(A, B, Q, R, P: Sequence[np.ndarray]) -> float:
@@ -206,9 +213,10 @@ def _relative_residual(game: _Game, K_all, P, A_cl) -> float:
     (over the norms of its terms) plus the gain condition |K_i - R_ii^-1 B_i' P_i| / |K|."""
     T = np.swapaxes(A_cl, 0, 1) @ P  # A_cl' P_i, stacked
     C = game.Qs + K_all.T @ game.Rbig @ K_all
-    res = np.linalg.norm(T + np.swapaxes(T, 1, 2) + C, axis=(1, 2))
-    scale = 2 * np.linalg.norm(T, axis=(1, 2)) + np.linalg.norm(C, axis=(1, 2))
-    gain = np.linalg.norm(game.fixed_point(K_all, P)) / max(1.0, float(np.linalg.norm(K_all)))
+    E = T + np.swapaxes(T, 1, 2) + C
+    res = np.sqrt(np.einsum("ijk,ijk->i", E, E))
+    scale = 2 * np.sqrt(np.einsum("ijk,ijk->i", T, T)) + np.sqrt(np.einsum("ijk,ijk->i", C, C))
+    gain = _norm(game.fixed_point(K_all, P)) / max(1.0, _norm(K_all))
     return float((res / np.maximum(scale, 1e-300)).max() + gain)
 
 

@@ -95,7 +95,8 @@ class PeriodicLoopCost:
         sol = np.linalg.solve(base, cols)  # (F, n, 1 + p)
         self.Y = np.ascontiguousarray(sol[:, :, 0].T)  # (n, F)
         self.Z = np.ascontiguousarray(sol[:, :, 1:].transpose(1, 2, 0))  # (n, p, F)
-        self.K0Z = np.tensordot(K0, self.Z, axes=(1, 0))  # (p, p, F)
+        self._Z_flat = self.Z.reshape(n, -1)  # (n, p F): K Z as one matrix product
+        self.K0Z = (K0 @ self._Z_flat).reshape(self.p, self.p, F)  # (p, p, F)
         self.K0Y = K0 @ self.Y  # (p, F)
         self.Q = np.asarray(Q, float)
         self.R = np.asarray(R, float)
@@ -124,16 +125,19 @@ class PeriodicLoopCost:
                 h[i] *= (1.0 - float(a)) * z / (z - float(a))
         # M = base + G D(z), the rows of D(z) = h_i(z) K_i - K0_i; Woodbury:
         # X = Y - Z (I + D Z)^-1 D Y with S = I + D Z (p x p) and r = D Y per frequency
-        S = h[:, None, :] * np.tensordot(Ks, self.Z, axes=(1, 0)) - self.K0Z
-        S[range(p), range(p)] += 1.0
+        S = h[:, None, :] * (Ks @ self._Z_flat).reshape(p, p, -1) - self.K0Z
         r = h * (Ks @ self.Y) - self.K0Y
         if p == 2:  # the shared-control case: the 2 x 2 inverse in closed form
-            a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+            a, b, c, d = S[0, 0] + 1.0, S[0, 1], S[1, 0], S[1, 1] + 1.0
             det = a * d - b * c
-            y = np.stack([(d * r[0] - b * r[1]) / det, (a * r[1] - c * r[0]) / det])
+            y0 = (d * r[0] - b * r[1]) / det
+            y1 = (a * r[1] - c * r[0]) / det
+            Z = self.Z
+            X = self.Y - Z[:, 0] * y0 - Z[:, 1] * y1
         else:
+            S[range(p), range(p)] += 1.0
             y = np.linalg.solve(S.transpose(2, 0, 1), r.T[:, :, None])[:, :, 0].T
-        X = self.Y - np.einsum("npf,pf->nf", self.Z, y)
+            X = self.Y - np.einsum("npf,pf->nf", self.Z, y)
         QX = self.Q @ X
         per_f = (X.real * QX.real + X.imag * QX.imag).sum(axis=0)  # Re(x^H Q x), Q symmetric
         U = h * (Ks @ X)  # (p, F): u_i = -h_i K_i x

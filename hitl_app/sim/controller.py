@@ -82,6 +82,9 @@ class AdaptationJob:
     lag: float = 0.0  # and lag pole (e^(-dt/T); 0: none)
     fit: float = 1.0  # share of the mean square of u_h the estimate explains (sustained)
     covariance: np.ndarray | None = None  # of each row of K_h_hat (n x n)
+    # where the design's search starts: the last converged design computed, accepted or not
+    # (the design for the cost identified a period ago; None: the design in force)
+    start: AutomationDesign | None = None
 
 
 ADAPTATION_CODES = {
@@ -163,6 +166,11 @@ class AdaptationProblem:
         self.dt = config.dt
         self.Phi, self.Gamma = zoh(self.A, self.B, self.dt)
         self.equilibrium_cost = EquilibriumCost(self.A, self.B, self.Q_g, self.R_g, X0=self.X0)
+        # the guard's predictions compare costs to a few digits: Newton stops at 1e-7 on the
+        # gains instead of 1e-10 (one step less in four; the verdicts are the same)
+        self.predicted_equilibrium = EquilibriumCost(
+            self.A, self.B, self.Q_g, self.R_g, X0=self.X0, tol=1e-7
+        )
         self.margin = c.stability_margin
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
@@ -209,11 +217,19 @@ class AdaptationProblem:
         )
 
     def design(
-        self, q_h: np.ndarray, warm: AutomationDesign | None, *, online: bool = True
+        self,
+        q_h: np.ndarray,
+        warm: AutomationDesign | None,
+        *,
+        online: bool = True,
+        K_h: np.ndarray | None = None,
     ) -> AutomationDesign:
         """The automation design for the human cost diag(q_h); online designs are warm and
-        stop at ``design_tolerance``, the offline one converges tightly."""
+        stop at ``design_tolerance``, the offline one converges tightly. ``K_h``, the
+        human's estimated gain, is where the first equilibrium's Newton starts."""
         kw = {"gtol": self.gtol, "max_iter": self.max_iter} if online else {}
+        if K_h is not None and warm is not None:
+            kw["warm_gains"] = [K_h, warm.nash.K[1]]
         return design_automation(
             self.A,
             self.B,
@@ -322,7 +338,8 @@ class AdaptationProblem:
         else:
             q_h = job.q_h_known
         try:
-            design = self.design(q_h, job.warm)
+            start = job.start if job.start is not None else job.warm
+            design = self.design(q_h, start, K_h=job.K_h_hat)
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
         if not design.converged:
@@ -347,7 +364,11 @@ class AdaptationProblem:
         if not known and job.warm is not None and self.require_improvement:
             # the loop in force, the identified participant's equilibrium response with the
             # gain in force, against the equilibrium of the new design
-            _, nash_before = self.equilibrium_cost(q_h, job.warm.q_a, warm=job.warm.nash)
+            equilibrium = self.predicted_equilibrium
+            # (Newton starts from the estimated gain: the identified participant's response)
+            _, nash_before = equilibrium(
+                q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]]
+            )
             J_before = self.predicted(nash_before.K[0], job.K_a, job)
             gain = J_before - self.predicted(design.K_h, design.K_a, job)
             # the improvement at the confidence set's vertices along each principal direction
@@ -361,8 +382,17 @@ class AdaptationProblem:
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
                     break
-                _, before = self.equilibrium_cost(e.q, job.warm.q_a, warm=nash_before)
-                _, after = self.equilibrium_cost(e.q, design.q_a, warm=design.nash)
+                # Newton starts where the vertex moves the point estimate's equilibria: the
+                # participant's gain by the vertex's offset, then by the design's change
+                dK = K - job.K_h_hat
+                _, before = equilibrium(
+                    e.q, job.warm.q_a, warm=[nash_before.K[0] + dK, nash_before.K[1]]
+                )
+                _, after = equilibrium(
+                    e.q,
+                    design.q_a,
+                    warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
+                )
                 g_i = self.predicted(before.K[0], job.K_a, job) - self.predicted(*after.K, job)
                 spread = max(spread, abs(g_i - gain))
                 if spread >= gain:
@@ -479,6 +509,7 @@ class SharedController:
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         self._unexplained_since: float | None = None  # see apply()
+        self._start: AutomationDesign | None = None  # the next design's start (job())
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -511,6 +542,7 @@ class SharedController:
             lag=self.rls.lag,
             fit=self.rls.sustained_fit,
             covariance=self.rls.covariance(),
+            start=self._start,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -535,6 +567,11 @@ class SharedController:
             if not eig <= -self.problem.margin:
                 accepted, code = False, "unstable"
                 reason = f"stability guard at apply: decay rate {eig:.3g}"
+        if code == "fallback":
+            self._start = None
+        elif result.design is not None and result.design.converged:
+            # the design's optimum moves little in a period: the next search starts here
+            self._start = result.design
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
