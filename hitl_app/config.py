@@ -296,6 +296,22 @@ class ControllerConfig(StrictModel):
         le=1.0,
         description="forgetting factor of the prediction errors that choose the delay",
     )
+    change_threshold: Annotated[float, Field(gt=1.0)] | None = Field(
+        default=10.0,
+        description=(
+            "restart the estimate (every member's covariance grows by the initial one) when"
+            " the mean square of what it leaves unexplained of u_h, over change_window_s,"
+            " exceeds this multiple of its long-run mean (1): the participant changed, and"
+            " the samples since then, not the minutes before, should decide the estimate;"
+            " null: never (the gain is followed only as fast as forgetting allows)"
+        ),
+    )
+    change_window_s: PositiveFloat = Field(
+        default=0.25, description="time constant of that short mean square, s"
+    )
+    change_refractory_s: NonNegFloat = Field(
+        default=2.0, description="no second restart within this time of one, s"
+    )
     min_fit: Annotated[float, Field(le=1.0)] = Field(
         default=0.9,
         description=(

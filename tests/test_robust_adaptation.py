@@ -36,17 +36,16 @@ def test_adaptation_does_no_harm(grid, name):
 
 @pytest.mark.parametrize("name", ["delay 0.3 s", "end stop 1.0"])
 def test_adaptation_helps_an_lq_player_with_a_persons_limits(grid, name):
-    # measured (seed 0): 77 %, 79 % of the oracle's improvement over fixed
+    # measured (seed 0): 87 %, 87 % of the oracle's improvement over fixed
     assert grid[name].share >= 0.5, grid[name]
 
 
 def test_coloured_remnant_is_helped_less(grid):
-    # the target (half the oracle's improvement) is met only at the median over seeds 0-2
-    # (50 %); seed 0 measured 40 % in RMSE: the remnant's bias leaves the identification
-    # inconsistent for 28 of 119 adaptations, and J_g incurred ends 0.7 % above fixed (RMSE
-    # 12 % below). Pinned so that it cannot get worse unseen.
+    # half the oracle's improvement, now at seed 0 too (measured 63 % in RMSE, J_g 1.8 %
+    # below fixed; 40 % and 0.7 % above before the estimate restarted at a change): the
+    # remnant's bias still leaves the identification inconsistent for 28 of 119 adaptations
     r = grid["coloured remnant"]
-    assert r.share >= 0.3 and r.J_g_ratio <= 1.015, r
+    assert r.share >= 0.5 and r.J_g_ratio <= 1.0, r
 
 
 def test_the_guard_keeps_the_gain_where_the_objective_says_redesign_harms(grid):
@@ -60,8 +59,8 @@ def test_the_guard_keeps_the_gain_where_the_objective_says_redesign_harms(grid):
 
 def test_the_typical_person_is_helped(grid):
     r = grid["typical"]
-    # measured (seed 0): 2 changes accepted, 77 % of the oracle's improvement
-    assert r.accepted >= 1 and r.share >= 0.6, r
+    # measured (seed 0): 2 changes accepted, 78 % of the oracle's improvement
+    assert r.accepted >= 1 and r.share >= 0.65, r
 
 
 def test_on_off_keys_are_not_explained_and_left_to_the_offline_design(grid):

@@ -37,12 +37,27 @@ def test_adaptation_beats_fixed_after_the_change(paper_summary):
 def test_the_guard_adapts_where_it_helps_and_says_why_not(paper_summary):
     s = paper_summary["adaptive"]
     # one adaptation a second: most find no improvement above its spread (the design in
-    # force is as good), a few pass, and each rejection has its code
-    assert s["adaptations_accepted"] >= 5
+    # force is as good), a few pass, and each rejection has its code (measured: 4 accepted,
+    # 7 before the estimate restarted at a change)
+    assert s["adaptations_accepted"] >= 3
     assert s["adaptations_accepted"] + s["adaptations_rejected"] == 119
     assert set(s["rejection_reasons"]) <= set(ADAPTATION_CODES)
     assert s["rejection_reasons"].get("unstable", 0) <= 2
     assert all(m["max_eig_real"] < -0.1 for m in paper_summary.values())
+
+
+def test_the_estimate_restarts_at_the_change_and_follows_it_within_seconds(paper_runs):
+    run = paper_runs["adaptive"]
+    # the participant changes at 60 s; the change shows when the reference next steps
+    # (63.4 s): the estimate restarts there, and once at the start (the estimate's own
+    # start-up from the offline design), nowhere else
+    assert [t for t in run.restarts if t > 10.0] == pytest.approx([63.36], abs=0.5)
+    assert len(run.restarts) <= 2
+    err = np.linalg.norm(run.K_h_hat - run.K_h_true, axis=1)
+    err /= np.linalg.norm(run.K_h_true, axis=1)
+    # a second after the restart within 5 % (measured 3.4 %; forgetting alone: 13 %, and
+    # still 13 % at 69 s). (Later the accepted designs move the participant's gain again.)
+    assert err[int(round(64.5 / run.config.dt))] < 0.05
 
 
 def test_estimate_converges_after_the_change(paper_runs, paper_summary):

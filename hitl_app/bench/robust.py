@@ -38,6 +38,7 @@ PAPER_GUARD = [
     "controller.require_improvement=false",
     "controller.max_identification_residual=1e9",
     "controller.fallback_after_s=1e9",
+    "controller.change_threshold=null",
 ]
 
 

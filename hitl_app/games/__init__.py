@@ -2,7 +2,8 @@
 
 - :func:`solve_nash`: the stabilising feedback Nash equilibrium of an N-player LQ game.
 - :class:`RecursiveLeastSquares`, :func:`rls_update`: online estimates of feedback gains;
-  :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late.
+  :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late;
+  :class:`ChangeDetector`: when to restart it, the player having changed.
 - :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays.
 - :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
 - :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective;
@@ -14,6 +15,7 @@ Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` wei
 j's input in player i's cost.
 """
 
+from hitl_app.games.change import ChangeDetector
 from hitl_app.games.delayed import delayed_loop_abscissa, zoh
 from hitl_app.games.design import (
     AutomationDesign,
@@ -35,6 +37,7 @@ from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rls_
 
 __all__ = [
     "AutomationDesign",
+    "ChangeDetector",
     "CostEstimate",
     "DelayedGainEstimator",
     "LyapunovOperator",

@@ -253,6 +253,28 @@ class FilteredDelayLines:
         return h
 
 
+def _check_bank(
+    max_delay, lags, remnant_poles, remnant_margin, forgetting, selection_forgetting, p0, max_trace
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The :class:`DelayedGainEstimator`'s arguments checked; its lags and remnant poles."""
+    if max_delay < 0:
+        raise ShapeError(f"max_delay must be >= 0 ticks, got {max_delay}")
+    if not (0.0 < forgetting <= 1.0 and 0.0 < selection_forgetting <= 1.0):
+        raise ShapeError(
+            f"forgetting factors must be in (0, 1], got {forgetting}, {selection_forgetting}"
+        )
+    if not (p0 > 0 and max_trace > 0):
+        raise ShapeError("initial_covariance and max_trace must be positive")
+    lags = tuple(float(a) for a in lags)
+    poles = tuple(float(r) for r in remnant_poles)
+    for name, v in (("lags", lags), ("remnant_poles", poles)):
+        if not v or not all(0.0 <= a < 1.0 for a in v):
+            raise ShapeError(f"{name} must be poles in [0, 1), got {v}")
+    if not 0.0 < remnant_margin <= 1.0:
+        raise ShapeError(f"remnant_margin must be in (0, 1], got {remnant_margin}")
+    return lags, poles
+
+
 class DelayedGainEstimator:
     """The gain of a player who sees the state late, acts slowly and is coloured-noisy.
 
@@ -327,25 +349,14 @@ class DelayedGainEstimator:
         min_excitation: float = 1e-12,
         K0: np.ndarray | None = None,
     ) -> None:
-        if max_delay < 0:
-            raise ShapeError(f"max_delay must be >= 0 ticks, got {max_delay}")
-        if not (0.0 < forgetting <= 1.0 and 0.0 < selection_forgetting <= 1.0):
-            raise ShapeError(
-                f"forgetting factors must be in (0, 1], got {forgetting}, {selection_forgetting}"
-            )
-        if not (initial_covariance > 0 and max_trace > 0):
-            raise ShapeError("initial_covariance and max_trace must be positive")
-        lags = tuple(float(a) for a in lags)
-        poles = tuple(float(r) for r in remnant_poles)
-        for name, v in (("lags", lags), ("remnant_poles", poles)):
-            if not v or not all(0.0 <= a < 1.0 for a in v):
-                raise ShapeError(f"{name} must be poles in [0, 1), got {v}")
+        lags, poles = _check_bank(
+            max_delay, lags, remnant_poles, remnant_margin, forgetting, selection_forgetting,
+            initial_covariance, max_trace,
+        )  # fmt: skip
         self.n, self.m = int(n), int(m)
         self.max_delay = D = int(max_delay)
         self.lags = np.array(lags)
         self.remnant_poles = np.array(poles)
-        if not 0.0 < remnant_margin <= 1.0:
-            raise ShapeError(f"remnant_margin must be in (0, 1], got {remnant_margin}")
         self.remnant_margin = float(remnant_margin)
         L, C = len(lags), len(poles)
         self._shape = (L, D + 1, C)  # member index: (lag, delay, remnant pole)
@@ -378,9 +389,11 @@ class DelayedGainEstimator:
         self.updates = np.zeros(M, int)
         self.member = 0
         self._where = (0, 0, 0)  # the member in force as (lag, delay, remnant pole) indices
+        self._p0 = p0
         self._trace_bound = p0 * self.n  # >= the largest trace(P) of the bank
         self.used = 0
         self.left_out = 0
+        self.unexplained = float("nan")  # u + K f of the last sample, member in force
 
     def update(self, x: np.ndarray, u: np.ndarray | float, *, use: bool = True) -> bool:
         """Push the state into the delay lines and, with ``use``, fold in the sample (x, u)
@@ -427,6 +440,8 @@ class DelayedGainEstimator:
         es[:, :, 0] -= u if u_prev is None else u - r * u_prev
         es[:, :, 1] += u
         es2 = np.einsum("dmj,dmj->dj", es, es)  # [|e|^2, |s|^2]
+        if av is None:  # what the gain in force leaves unexplained, before the sample
+            self.unexplained = math.sqrt(float(es2[self.member, 1]))
         long = self._long if av is None else self._long[av]  # [Σ μ |e|^2, S]
         short = self._short if av is None else self._short[av]  # [Σ λ |e|^2, Σ λ |s|^2]
         # the selection clips each error at (3 sigma)^2 of the member's own mean: a change of
@@ -489,6 +504,14 @@ class DelayedGainEstimator:
         remnant = int(np.argmin(inn[first : first + C] / self._remnant_margins))
         self._where = (lag, delay, remnant)
         self.member = first + remnant
+
+    def restart(self) -> None:
+        """Forget the past at once (the player changed): every member's covariance grows
+        by the initial one, and the short windows of the fit and ``σ^2`` start empty."""
+        self._P += self._p0 * np.eye(self.n)
+        self._trace_bound = float(np.einsum("dii->d", self._P).max())
+        self._short[:] = 0.0
+        self._uu = self._w = 0.0
 
     @property
     def delay(self) -> int:

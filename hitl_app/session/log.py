@@ -262,6 +262,10 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "sustained_fit": number(
                 "1", "the same over the delay selection's longer window (the guard's fit)"
             ),
+            "restarted": boolean(
+                "the participant changed (what the estimate leaves unexplained jumped): the"
+                " estimate restarted at this sample; absent otherwise"
+            ),
         },
     ),
     "/identification": channel_schema(

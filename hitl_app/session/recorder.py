@@ -87,6 +87,8 @@ class SessionRecorder:
         for key in ("fit", "sustained_fit"):
             if math.isfinite(getattr(step, key)):
                 est[key] = float(getattr(step, key))
+        if step.restarted:
+            est["restarted"] = True
         if step.K_a_hat is not None:
             est["K_a_hat"] = _vec(step.K_a_hat)
         log("/estimate", t, est)

@@ -51,6 +51,7 @@ from hitl_app.config import SessionConfig
 from hitl_app.errors import NashError
 from hitl_app.games import (
     AutomationDesign,
+    ChangeDetector,
     CostEstimate,
     DelayedGainEstimator,
     EquilibriumCost,
@@ -153,6 +154,7 @@ class ControlStep:
     lag_s: float = 0.0  # and neuromuscular lag time constant
     fit: float = float("nan")  # share of the mean square of u_h the estimate explains
     sustained_fit: float = float("nan")  # the same over the delay selection's longer window
+    restarted: bool = False  # a change of the participant was detected: the estimate restarted
 
 
 class AdaptationProblem:
@@ -506,6 +508,17 @@ class SharedController:
             **kw,
         )
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
+        # a change of the participant restarts the estimate (games/change.py)
+        self.change = (
+            None
+            if c.change_threshold is None
+            else ChangeDetector(
+                c.change_threshold,
+                window=c.change_window_s / self.dt,
+                refractory=int(round(c.change_refractory_s / self.dt)),
+            )
+        )
+        self.restarted = False  # the last sample restarted the estimate
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         self._unexplained_since: float | None = None  # see apply()
@@ -595,6 +608,11 @@ class SharedController:
         end stop (``end_stop``) tells the stop, not the participant's intent: it is left out
         of the human's estimate."""
         updated = self.rls.update(x, u_h, use=not end_stop)
+        self.restarted = bool(
+            updated and self.change is not None and self.change.update(self.rls.unexplained)
+        )
+        if self.restarted:
+            self.rls.restart()
         if self.rls_a is not None:
             self.rls_a.update(x, u_a)
         return updated
@@ -647,4 +665,5 @@ class SharedController:
             lag_s=-self.dt / math.log(self.rls.lag) if self.rls.lag > 0 else 0.0,
             fit=self.rls.fit,
             sustained_fit=self.rls.sustained_fit,
+            restarted=self.restarted,
         )

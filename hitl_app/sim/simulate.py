@@ -61,6 +61,7 @@ class Run:
     eig_est: np.ndarray  # real parts of eig(A - B_h K̂_h - B_a K_a)
     eig_true: np.ndarray  # real parts of eig(A - B_h K_h - B_a K_a)
     adaptations: list[Adaptation] = field(default_factory=list)
+    restarts: list[float] = field(default_factory=list)  # times the estimate restarted, s
 
 
 def closed_loop_eig_real(A, B_h, B_a, K_h, K_a) -> np.ndarray:
@@ -124,6 +125,8 @@ def run_headless(
         u_h = human.act(x)
         step = controller.step(k, t, x, u_h, end_stop=human.saturated, eig=False)
         a = step.adaptation
+        if step.restarted:
+            out.restarts.append(t)
         if a is not None:
             out.adaptations.append(a)
             if a.accepted and a.estimate is not None:
@@ -203,6 +206,7 @@ def summarize(run: Run) -> dict:
         "J_g": incurred_global_cost(run),
         "adaptations_accepted": sum(a.accepted for a in run.adaptations),
         "adaptations_rejected": sum(not a.accepted for a in run.adaptations),
+        "estimate_restarts": [round(t, 2) for t in run.restarts],
         "rejection_reasons": reasons,
         "settle_s": settle_time(run, t_ch) if t_ch is not None else None,
         "final_K_h_rel_error": final_err,
