@@ -23,8 +23,8 @@ def paper_summary(paper_runs):
 
 def test_adaptation_beats_fixed_after_the_change(paper_summary):
     f, a, o = (paper_summary[m]["rmse_after"] for m in ("fixed", "adaptive", "oracle"))
-    # measured (seed 0): fixed 0.0459, adaptive 0.0363, oracle 0.0323: 71 % of the oracle's
-    # improvement (seeds 0-2: median 77 %; the paper's estimator without the guard: 91 %)
+    # measured (seed 0): fixed 0.0459, adaptive 0.0342, oracle 0.0323: 86 % of the oracle's
+    # improvement (seeds 0-2: median 83 %; the paper's estimator without the guard: 91 %)
     assert a < 0.85 * f
     assert o <= a * 1.001
     assert (f - a) / (f - o) >= 0.6
@@ -63,7 +63,8 @@ def test_the_estimate_restarts_at_the_change_and_follows_it_within_seconds(paper
 def test_estimate_converges_after_the_change(paper_runs, paper_summary):
     run = paper_runs["adaptive"]
     s = paper_summary["adaptive"]
-    # measured 21.1 s (8.5 s before the guard's track measure): the changes it accepts come
+    # measured 10.5 s (21.1 s before the estimate restarted at a change, 8.5 s before the
+    # guard's track measure): the changes it accepts come
     # later, and each moves the participant's gain again (the participant answers the design)
     assert s["settle_s"] is not None and s["settle_s"] <= 30.0
     assert s["final_K_h_rel_error"] < 0.05

@@ -35,11 +35,13 @@ from hitl_app.games.lyapunov import LyapunovOperator
 from hitl_app.games.nash import NashSolution, _Game, _jacobian, _solve
 
 
-def _global_terms(A_cl, B_all, K_all, Q_g, Rg_big, X0):
-    """J_g, P_g and the Lyapunov operator of the closed loop (J_g = inf when unstable)."""
-    if _lapack.max_real_eig(A_cl) >= 0:
-        return float("inf"), None, None
-    op = LyapunovOperator(A_cl)
+def _global_terms(A_cl, B_all, K_all, Q_g, Rg_big, X0, op=None):
+    """J_g, P_g and the Lyapunov operator of the closed loop (J_g = inf when unstable);
+    ``op``, the operator of a loop known to be stable (a Nash solution's), is reused."""
+    if op is None:
+        if _lapack.max_real_eig(A_cl) >= 0:
+            return float("inf"), None, None
+        op = LyapunovOperator(A_cl)
     P_g = op.solve(Q_g + K_all.T @ Rg_big @ K_all)
     return float(np.sum(P_g * X0)), P_g, op
 
@@ -165,7 +167,9 @@ class _Objective:
             return float("inf"), None, None
         K_all = np.concatenate(sol.K)
         A_cl = sol.A_cl
-        J, P_g, op = _global_terms(A_cl, g.B_all, K_all, self.Q_g, self.Rg_big, self.X0)
+        J, P_g, op = _global_terms(
+            A_cl, g.B_all, K_all, self.Q_g, self.Rg_big, self.X0, sol.lyapunov
+        )
         if not np.isfinite(J):
             return J, None, None
         P = np.stack(sol.P)
@@ -431,7 +435,7 @@ class EquilibriumCost:
         K_warm = None if warm is None else np.concatenate(getattr(warm, "K", warm))
         sol = _solve(g, K_warm, tol=self.tol, max_newton=30, max_sweeps=300, psd_tol=1e-9)
         J, _, _ = _global_terms(
-            sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0
+            sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0, sol.lyapunov
         )
         return J, sol
 
@@ -439,8 +443,9 @@ class EquilibriumCost:
         g = self._game
         for i, q in enumerate((q_h, q_a)):
             q = np.asarray(q, float)
-            if q.shape != (self.n,) or not (np.isfinite(q).all() and (q >= 0).all()):
+            # (NaN fails the first comparison, inf the second)
+            if q.shape != (self.n,) or not (q.min() >= 0.0 and q.max() < np.inf):
                 raise ShapeError(f"the weights of player {i} must be {self.n} finite values >= 0")
-            g.Qs[i] = np.diag(q)
+            g.Qs[i].flat[:: self.n + 1] = q  # the diagonal; the rest stays zero
             g.Q[i] = g.Qs[i]
         return g

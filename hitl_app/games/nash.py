@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sla
@@ -54,6 +54,8 @@ class NashSolution:
         Eigenvalues of ``A_cl``.
     stable : bool
         ``A_cl`` is Hurwitz (always true for a returned solution).
+    lyapunov : LyapunovOperator
+        ``A_cl``'s Lyapunov operator, factorised (for a caller's own Lyapunov solves).
     """
 
     K: list[np.ndarray]
@@ -64,6 +66,7 @@ class NashSolution:
     A_cl: np.ndarray
     eigenvalues: np.ndarray
     stable: bool
+    lyapunov: LyapunovOperator | None = field(default=None, repr=False, compare=False)
 
 
 class _Game:
@@ -133,7 +136,8 @@ def _jacobian(game: _Game, K_all, P, op: LyapunovOperator) -> np.ndarray:
 
 
 def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
-    """Damped Newton on F(K) = 0; returns (K_all, P, A_cl, iterations, converged).
+    """Damped Newton on F(K) = 0; returns (K_all, P, A_cl, A_cl's Lyapunov operator,
+    iterations, converged).
 
     The line search only asks for a decrease of |F|; stability and definiteness of the end
     point are checked by the caller, so a step through an unstable iterate cannot pass.
@@ -144,13 +148,13 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
     norm = _norm(F)
     scale = max(1.0, _norm(K_all))
     if norm <= tol * scale:
-        return K_all, P, A_cl, 0, True
+        return K_all, P, A_cl, op, 0, True
     for it in range(1, max_iter + 1):
         J = _jacobian(game, K_all, P, op)
         try:
             step = _lapack.solve(J, -F.ravel()).reshape(K_all.shape)
         except np.linalg.LinAlgError:
-            return K_all, P, A_cl, it, False
+            return K_all, P, A_cl, op, it, False
         t = 1.0
         while True:
             K_new = K_all + t * step
@@ -166,12 +170,12 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
                     break
             t *= 0.5
             if t < 1e-4:
-                return K_all, P, A_cl, it, False
+                return K_all, P, A_cl, op, it, False
         K_all, P, op, A_cl, F, norm = K_new, P_new, op_new, A_new, F_new, norm_new
         scale = max(1.0, _norm(K_all))
         if norm <= tol * scale:
-            return K_all, P, A_cl, it, True
-    return K_all, P, A_cl, max_iter, False
+            return K_all, P, A_cl, op, it, True
+    return K_all, P, A_cl, op, max_iter, False
 
 
 def _norm(a: np.ndarray) -> float:
@@ -211,13 +215,13 @@ def nash_residual(A, B, Q, R, P: Sequence[np.ndarray]) -> float:
 def _relative_residual(game: _Game, K_all, P, A_cl) -> float:
     """Largest relative residual over the players, of the Lyapunov form of the coupled AREs
     (over the norms of its terms) plus the gain condition |K_i - R_ii^-1 B_i' P_i| / |K|."""
-    T = np.swapaxes(A_cl, 0, 1) @ P  # A_cl' P_i, stacked
+    T = A_cl.T @ P  # A_cl' P_i, stacked
     C = game.Qs + K_all.T @ game.Rbig @ K_all
-    E = T + np.swapaxes(T, 1, 2) + C
-    res = np.sqrt(np.einsum("ijk,ijk->i", E, E))
-    scale = 2 * np.sqrt(np.einsum("ijk,ijk->i", T, T)) + np.sqrt(np.einsum("ijk,ijk->i", C, C))
-    gain = _norm(game.fixed_point(K_all, P)) / max(1.0, _norm(K_all))
-    return float((res / np.maximum(scale, 1e-300)).max() + gain)
+    E = T + T.transpose(0, 2, 1) + C
+    worst = 0.0
+    for e, t, c in zip(E, T, C, strict=True):
+        worst = max(worst, _norm(e) / max(2.0 * _norm(t) + _norm(c), 1e-300))
+    return worst + _norm(game.fixed_point(K_all, P)) / max(1.0, _norm(K_all))
 
 
 def _care_gain(A, B, Q, R) -> np.ndarray:
@@ -326,9 +330,9 @@ def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSo
 
     def attempt(K_start, method):
         nonlocal best_residual, iterations
-        K, P, A_cl, its, ok = _newton(game, K_start, tol=tol, max_iter=max_newton)
+        K, P, A_cl, op, its, ok = _newton(game, K_start, tol=tol, max_iter=max_newton)
         iterations += its
-        sol = _accept(game, K, P, A_cl, ok, method, iterations, tol, psd_tol)
+        sol = _accept(game, K, P, A_cl, ok, method, iterations, tol, psd_tol, op)
         if sol is None:
             best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
         return sol
@@ -360,17 +364,18 @@ def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSo
     )
 
 
-def _accept(game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol) -> NashSolution | None:
+def _accept(
+    game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol, op=None
+) -> NashSolution | None:
     """The solution if it is converged, stabilising and every P_i is PSD; else None."""
     if not ok:
         return None
     eig = _lapack.eigvals(A_cl)
-    if not np.max(eig.real) < 0:
+    if not eig.real.max() < 0:
         return None
-    w = np.stack([_lapack.eigvalsh(p) for p in P])  # (N, n)
-    scale = np.maximum(1.0, np.max(np.abs(P), axis=(1, 2)))
-    if np.any(w[:, 0] < -psd_tol * scale):
-        return None
+    for p in P:  # each P_i PSD: its least eigenvalue, relative to its largest entry
+        if _lapack.eigvalsh(p)[0] < -psd_tol * max(1.0, float(np.abs(p).max())):
+            return None
     residual = _relative_residual(game, K_all, P, A_cl)
     if not residual < max(tol * 1e3, 1e-9):
         return None
@@ -383,6 +388,7 @@ def _accept(game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol) -> NashS
         A_cl=A_cl,
         eigenvalues=eig,
         stable=True,
+        lyapunov=op,
     )
 
 
