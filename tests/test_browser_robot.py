@@ -207,8 +207,16 @@ class Robot:
         if device == "slider":
             # the page shows the slider once it is told the device: after another device's
             # run on the same page, that can come a moment after the session runs
-            page.locator("#steer").wait_for(state="visible", timeout=10_000)
-            box = page.locator("#steer").bounding_box()
+            # (visible, then laid out: the box can still be None a moment after, when the
+            # page re-renders its controls as the session starts)
+            box = None
+            for _ in range(100):
+                page.locator("#steer").wait_for(state="visible", timeout=10_000)
+                box = page.locator("#steer").bounding_box()
+                if box is not None:
+                    break
+                page.wait_for_timeout(100)
+            assert box is not None, "the slider is shown but has no box after 10 s"
             self.y = box["y"] + box["height"] / 2
             self.x0 = box["x"] + box["width"] / 2
             self.half = box["width"] / 2 - 24  # the thumb's centre reaches the ends
