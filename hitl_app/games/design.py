@@ -142,6 +142,7 @@ class _Objective:
         self.game, self.Q_g, self.Rg_big, self.X0 = game, Q_g, Rg_big, X0
         self.player = player
         self.K_warm = K_warm
+        self.K_fallback: np.ndarray | None = None  # the first call's second warm start
         self.nash_tol = nash_tol
         self.evaluations = 0
         self._z_last: np.ndarray | None = None
@@ -162,9 +163,13 @@ class _Objective:
             # first-order prediction of the equilibrium at z: Newton then needs a step or two
             K_start = K_start + (self._dK_dz @ (z - self._z_last)).reshape(K_start.shape)
         try:
-            sol = _solve(g, K_start, tol=self.nash_tol, max_newton=20, max_sweeps=200, psd_tol=1e-9)
+            sol = _solve(
+                g, K_start, tol=self.nash_tol, max_newton=20, max_sweeps=200, psd_tol=1e-9,
+                fallback=self.K_fallback,
+            )  # fmt: skip
         except NashError:
             return float("inf"), None, None
+        self.K_fallback = None
         K_all = np.concatenate(sol.K)
         A_cl = sol.A_cl
         J, P_g, op = _global_terms(
@@ -333,8 +338,9 @@ def design_automation(
     warm_start : AutomationDesign, optional
         A previous design (for a nearby Q_h): its Q_a, equilibrium and curvature are reused.
     warm_gains : [K_h, K_a], optional
-        With ``warm_start``: the gains the first equilibrium's Newton starts from, instead
-        of the warm start's (the human's estimated gain is nearer the new Q_h's response).
+        With ``warm_start``: the gains the first equilibrium's Newton starts from, before
+        the warm start's (the human's estimated gain is nearer the new Q_h's response,
+        when the estimate is a Nash gain at all).
     q0 : (n,) array, optional
         Cold start for diag(Q_a); diag(Q_g) (floored at 1e-3) by default.
     R_cross : [[R_hh, R_ha], [R_ah, R_aa]] cross weights, optional; zero by default.
@@ -357,13 +363,15 @@ def design_automation(
     if warm_start is not None:
         z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
         K_warm = np.concatenate(warm_start.nash.K if warm_gains is None else warm_gains)
+        K_fallback = None if warm_gains is None else np.concatenate(warm_start.nash.K)
         H = warm_start.hess_inv.copy()
     else:
         z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
-        K_warm = None
+        K_warm = K_fallback = None
         H = None
     # the equilibrium three digits tighter than the gradient's test (no tighter than 1e-9)
     f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9))
+    f.K_fallback = K_fallback
     x = _first_point(f, z, Q_start, warm=warm_start is not None)
     if H is None:
         H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
@@ -419,10 +427,16 @@ class EquilibriumCost:
         self.n = n
 
     def __call__(
-        self, q_h, q_a, *, warm: NashSolution | Sequence[np.ndarray] | None = None
+        self,
+        q_h,
+        q_a,
+        *,
+        warm: NashSolution | Sequence[np.ndarray] | None = None,
+        fallback: NashSolution | None = None,
     ) -> tuple[float, NashSolution]:
         """(J_g, the equilibrium) for diag(q_h), diag(q_a); ``warm`` (an equilibrium, or
-        the players' gains) starts Newton.
+        the players' gains) starts Newton, ``fallback`` (an equilibrium) next, before the
+        cold start.
 
         Raises
         ------
@@ -433,7 +447,11 @@ class EquilibriumCost:
         """
         g = self._weighted(q_h, q_a)
         K_warm = None if warm is None else np.concatenate(getattr(warm, "K", warm))
-        sol = _solve(g, K_warm, tol=self.tol, max_newton=30, max_sweeps=300, psd_tol=1e-9)
+        K_fallback = None if fallback is None else np.concatenate(fallback.K)
+        sol = _solve(
+            g, K_warm, tol=self.tol, max_newton=30, max_sweeps=300, psd_tol=1e-9,
+            fallback=K_fallback,
+        )  # fmt: skip
         J, _, _ = _global_terms(
             sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0, sol.lyapunov
         )

@@ -323,8 +323,12 @@ def solve_nash(
     )
 
 
-def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSolution:
-    """solve_nash on a validated game (the design's inner loop calls this directly)."""
+def _solve(
+    game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol, fallback=None
+) -> NashSolution:
+    """solve_nash on a validated game (the design's inner loop calls this directly);
+    ``fallback``, a second warm start, is tried before the cold start (a guess that may be
+    far off first, then a known equilibrium nearby)."""
     best_residual = float("inf")
     iterations = 0
 
@@ -337,8 +341,9 @@ def _solve(game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol) -> NashSo
             best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
         return sol
 
-    if warm is not None and (sol := attempt(warm, "newton")) is not None:
-        return sol
+    for start in (warm, fallback):
+        if start is not None and (sol := attempt(start, "newton")) is not None:
+            return sol
     # cold start: best responses from a jointly stabilising gain, then Newton to polish
     try:
         K = _joint_stabilising_gain(game)

@@ -83,8 +83,9 @@ class AdaptationJob:
     lag: float = 0.0  # and lag pole (e^(-dt/T); 0: none)
     fit: float = 1.0  # share of the mean square of u_h the estimate explains (sustained)
     covariance: np.ndarray | None = None  # of each row of K_h_hat (n x n)
-    # where the design's search starts: the last converged design computed, accepted or not
-    # (the design for the cost identified a period ago; None: the design in force)
+    # where the design's search starts: the last design that passed the stability guard,
+    # accepted or not (the design for the cost identified a period ago; None: the design in
+    # force)
     start: AutomationDesign | None = None
 
 
@@ -369,7 +370,7 @@ class AdaptationProblem:
             equilibrium = self.predicted_equilibrium
             # (Newton starts from the estimated gain: the identified participant's response)
             _, nash_before = equilibrium(
-                q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]]
+                q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]], fallback=job.warm.nash
             )
             J_before = self.predicted(nash_before.K[0], job.K_a, job)
             gain = J_before - self.predicted(design.K_h, design.K_a, job)
@@ -388,12 +389,16 @@ class AdaptationProblem:
                 # participant's gain by the vertex's offset, then by the design's change
                 dK = K - job.K_h_hat
                 _, before = equilibrium(
-                    e.q, job.warm.q_a, warm=[nash_before.K[0] + dK, nash_before.K[1]]
+                    e.q,
+                    job.warm.q_a,
+                    warm=[nash_before.K[0] + dK, nash_before.K[1]],
+                    fallback=nash_before,
                 )
                 _, after = equilibrium(
                     e.q,
                     design.q_a,
                     warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
+                    fallback=design.nash,
                 )
                 g_i = self.predicted(before.K[0], job.K_a, job) - self.predicted(*after.K, job)
                 spread = max(spread, abs(g_i - gain))
@@ -580,11 +585,11 @@ class SharedController:
             if not eig <= -self.problem.margin:
                 accepted, code = False, "unstable"
                 reason = f"stability guard at apply: decay rate {eig:.3g}"
-        if code == "fallback":
-            self._start = None
-        elif result.design is not None and result.design.converged:
-            # the design's optimum moves little in a period: the next search starts here
-            self._start = result.design
+        # the design's optimum moves little in a period: the next search starts from this
+        # one, if it was a sound design (passed the stability guard); else from the design
+        # in force (a design for a wild estimate is a poor start: Newton fails from it)
+        sound = code in ("accepted", "trust_region", "no_improvement")
+        self._start = result.design if sound and result.design is not None else None
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
