@@ -204,7 +204,27 @@ def test_equilibrium_cost_is_solve_nash_then_global_cost():
         cost([1.0, 1.0, 1.0], [1.0, float("nan"), 1.0])
 
 
-@pytest.mark.parametrize("delay, lag_pole", [(0, 0.0), (5, 0.0), (3, np.exp(-DT / 0.1))])
+def test_an_equilibrium_far_from_every_warm_start_is_refused_without_a_cold_start():
+    """The guard's vertices ask for equilibria near the estimate's: one that only the cold
+    start reaches (best responses, about a second) is refused with cold=False, after the
+    two warm starts' Newton steps alone."""
+    from hitl_app.config import load_preset
+    from hitl_app.errors import NashError
+    from hitl_app.games import EquilibriumCost
+
+    g = load_preset("paper").game.matrices()
+    cost = EquilibriumCost(g["A"], g["B"], g["Q_g"], g["R_g"], X0=g["X0"], tol=1e-7)
+    q_a = [34.684, 1.107, 3.701]
+    _, near = cost([0.5, 0.2, 0.2], q_a)
+    far_q_h = [0.0, 0.003, 2.641]  # a vertex's identified cost in a replayed session
+    with pytest.raises(NashError, match="no equilibrium near the warm starts") as err:
+        cost(far_q_h, q_a, warm=near, fallback=near, cold=False)
+    assert err.value.iterations <= 60  # Newton only (2 x 30 steps at most)
+    _, sol = cost(far_q_h, q_a, warm=near)  # the cold start finds it: measured 338 steps
+    assert sol.method == "best_response+newton" and sol.iterations > 100
+    assert sol.K[1][0, 2] > 5.0  # the automation all on the heading (the issue's collapse)
+
+
 def test_periodic_loop_cost_is_the_simulated_steady_state(paper_pair, delay, lag_pole):
     """Over one period of a periodic input, the frequency-domain cost equals a direct
     simulation run until the loop forgets its start (to 1e-12)."""

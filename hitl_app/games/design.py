@@ -433,10 +433,11 @@ class EquilibriumCost:
         *,
         warm: NashSolution | Sequence[np.ndarray] | None = None,
         fallback: NashSolution | None = None,
+        cold: bool = True,
     ) -> tuple[float, NashSolution]:
         """(J_g, the equilibrium) for diag(q_h), diag(q_a); ``warm`` (an equilibrium, or
         the players' gains) starts Newton, ``fallback`` (an equilibrium) next, before the
-        cold start.
+        cold start (none with ``cold=False``: NashError instead).
 
         Raises
         ------
@@ -450,7 +451,7 @@ class EquilibriumCost:
         K_fallback = None if fallback is None else np.concatenate(fallback.K)
         sol = _solve(
             g, K_warm, tol=self.tol, max_newton=30, max_sweeps=300, psd_tol=1e-9,
-            fallback=K_fallback,
+            fallback=K_fallback, cold=cold,
         )  # fmt: skip
         J, _, _ = _global_terms(
             sol.A_cl, g.B_all, np.concatenate(sol.K), self.Q_g, self.Rg_big, self.X0, sol.lyapunov

@@ -324,11 +324,13 @@ def solve_nash(
 
 
 def _solve(
-    game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol, fallback=None
+    game: _Game, warm, *, tol, max_newton, max_sweeps, psd_tol, fallback=None, cold=True
 ) -> NashSolution:
     """solve_nash on a validated game (the design's inner loop calls this directly);
     ``fallback``, a second warm start, is tried before the cold start (a guess that may be
-    far off first, then a known equilibrium nearby)."""
+    far off first, then a known equilibrium nearby). With ``cold=False`` there is no cold
+    start: NashError when Newton reaches no equilibrium from the warm starts (the cold
+    start's best responses can take a second)."""
     best_residual = float("inf")
     iterations = 0
 
@@ -344,6 +346,12 @@ def _solve(
     for start in (warm, fallback):
         if start is not None and (sol := attempt(start, "newton")) is not None:
             return sol
+    if not cold:
+        raise NashError(
+            f"no equilibrium near the warm starts: best relative residual {best_residual:.3g}",
+            residual=best_residual,
+            iterations=iterations,
+        )
     # cold start: best responses from a jointly stabilising gain, then Newton to polish
     try:
         K = _joint_stabilising_gain(game)

@@ -388,18 +388,24 @@ class AdaptationProblem:
                 # Newton starts where the vertex moves the point estimate's equilibria: the
                 # participant's gain by the vertex's offset, then by the design's change
                 dK = K - job.K_h_hat
-                _, before = equilibrium(
-                    e.q,
-                    job.warm.q_a,
-                    warm=[nash_before.K[0] + dK, nash_before.K[1]],
-                    fallback=nash_before,
-                )
-                _, after = equilibrium(
-                    e.q,
-                    design.q_a,
-                    warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
-                    fallback=design.nash,
-                )
+                try:  # (a vertex whose equilibria are far from the estimate's: unknown)
+                    _, before = equilibrium(
+                        e.q,
+                        job.warm.q_a,
+                        warm=[nash_before.K[0] + dK, nash_before.K[1]],
+                        fallback=nash_before,
+                        cold=False,
+                    )
+                    _, after = equilibrium(
+                        e.q,
+                        design.q_a,
+                        warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
+                        fallback=design.nash,
+                        cold=False,
+                    )
+                except NashError:
+                    spread = float("inf")
+                    break
                 g_i = self.predicted(before.K[0], job.K_a, job) - self.predicted(*after.K, job)
                 spread = max(spread, abs(g_i - gain))
                 if spread >= gain:
