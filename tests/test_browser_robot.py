@@ -348,6 +348,7 @@ def _drawn_dx(png: bytes, clip) -> float | None:
 def _side_on_screen(page, robot, clip, name: str) -> tuple[float, float] | None:
     """(readout m, drawn px) for a screenshot taken while the readout stayed on one side of
     the target, clearly (the frame is drawn later than the page's own readout)."""
+    last = None
     for _ in range(10):
         e0 = robot.position()
         png = page.screenshot(path=str(SCREENS / f"{name}.png"))
@@ -355,8 +356,12 @@ def _side_on_screen(page, robot, clip, name: str) -> tuple[float, float] | None:
         if e0 is not None and e1 is not None and min(abs(e0), abs(e1)) > 0.06 and e0 * e1 > 0:
             dx = _drawn_dx(png, clip)
             if dx is not None:
-                return e1, dx
-    return None
+                last = (e1, dx)
+                # a frame clearly off the target answers; one still on it may be an older
+                # frame (software WebGL under load draws a few a second): look again
+                if abs(dx) >= 3.0:
+                    return last
+    return last
 
 
 TIP_RGB = (23, 70, 209)  # participant.py _COL_TIP, as drawn (lit from above: within tol)
@@ -429,6 +434,9 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         shots["end"] = page.screenshot(path=str(SCREENS / "end.png"))
     finally:
         ctx.close()
+        if app.active:  # a failed check must not leave its session to the next test
+            app.call(app.abort)
+            wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
     # a later connection: the waiting screen, not the last one's "Thank you"
     ctx, page = open_page(browser, app)
     try:

@@ -225,6 +225,7 @@ def test_an_equilibrium_far_from_every_warm_start_is_refused_without_a_cold_star
     assert sol.K[1][0, 2] > 5.0  # the automation all on the heading (the issue's collapse)
 
 
+@pytest.mark.parametrize("delay, lag_pole", [(0, 0.0), (5, 0.0), (3, np.exp(-DT / 0.1))])
 def test_periodic_loop_cost_is_the_simulated_steady_state(paper_pair, delay, lag_pole):
     """Over one period of a periodic input, the frequency-domain cost equals a direct
     simulation run until the loop forgets its start (to 1e-12)."""
