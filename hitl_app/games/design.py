@@ -138,11 +138,14 @@ class AutomationDesign:
 class _Objective:
     """J_g(z) and its gradient for z = log diag(Q_a), with the equilibrium warm-started."""
 
-    def __init__(self, game: _Game, Q_g, Rg_big, X0, player: int, K_warm, *, nash_tol: float):
+    def __init__(
+        self, game: _Game, Q_g, Rg_big, X0, player: int, K_warm, *, nash_tol: float,
+        K_fallback: np.ndarray | None = None,
+    ) -> None:  # fmt: skip
         self.game, self.Q_g, self.Rg_big, self.X0 = game, Q_g, Rg_big, X0
         self.player = player
         self.K_warm = K_warm
-        self.K_fallback: np.ndarray | None = None  # the first call's second warm start
+        self.K_fallback = K_fallback  # the first call's second warm start
         self.nash_tol = nash_tol
         self.evaluations = 0
         self._z_last: np.ndarray | None = None
@@ -370,8 +373,9 @@ def design_automation(
         K_warm = K_fallback = None
         H = None
     # the equilibrium three digits tighter than the gradient's test (no tighter than 1e-9)
-    f = _Objective(game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9))
-    f.K_fallback = K_fallback
+    f = _Objective(
+        game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9), K_fallback=K_fallback
+    )
     x = _first_point(f, z, Q_start, warm=warm_start is not None)
     if H is None:
         H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
