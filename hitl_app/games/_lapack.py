@@ -27,14 +27,18 @@ def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _EYES: dict[int, np.ndarray] = {}
 
 
+def eye(n: int) -> np.ndarray:
+    """np.eye(n), made once per size (read only)."""
+    e = _EYES.get(n)
+    if e is None:
+        e = _EYES[n] = np.eye(n)
+        e.flags.writeable = False
+    return e
+
+
 def inv(a: np.ndarray) -> np.ndarray:
     """The inverse of a square matrix."""
-    n = a.shape[0]
-    eye = _EYES.get(n)
-    if eye is None:
-        eye = _EYES[n] = np.eye(n)
-        eye.flags.writeable = False
-    return solve(a, eye)
+    return solve(a, eye(a.shape[0]))
 
 
 def eigvals(a: np.ndarray) -> np.ndarray:

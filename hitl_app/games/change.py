@@ -12,8 +12,8 @@ The detector watches ``s_k = u_k + K f_k``, what the gain in force does not expl
 sample (``f_k`` the regressor of the member in force, before the sample is folded in), and
 compares a short exponentially weighted mean of ``s_k^2`` with its long-run mean square::
 
-    ν_k = α ν_{k-1} + (1 - α) min(s_k^2 / v_{k-1}, clip)        (α = e^(-dt / window))
-    v_k = μ v_{k-1} + (1 - μ) s_k^2                              (not after an alarm)
+    ν_k = α ν_{k-1} + (1 - α) min(s_k^2 / v_{k-1}, clip)   (α = e^(-1 / window), in samples)
+    v_k = μ v_{k-1} + (1 - μ) s_k^2                         (not after an alarm)
 
 A change is declared when ``ν_k`` exceeds ``threshold`` (for a player the estimate explains,
 ``ν`` stays near 1), at most once per ``refractory`` samples. The long-run mean ``v`` is

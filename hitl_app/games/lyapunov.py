@@ -12,17 +12,6 @@ import numpy as np
 
 from hitl_app.games import _lapack
 
-_EYES: dict[int, np.ndarray] = {}
-
-
-def _eye(n: int) -> np.ndarray:
-    """np.eye(n), made once per size (read only)."""
-    eye = _EYES.get(n)
-    if eye is None:
-        eye = _EYES[n] = np.eye(n)
-        eye.flags.writeable = False
-    return eye
-
 
 class LyapunovOperator:
     """The map ``X -> F' X + X F`` on n x n matrices, factorised once.
@@ -40,7 +29,7 @@ class LyapunovOperator:
         n = F.shape[0]
         self.n = n
         G = F if transpose else F.T
-        eye = _eye(n)
+        eye = _lapack.eye(n)
         # column-major vec: vec(G X) = (I kron G) vec X,  vec(X G') = (G kron I) vec X;
         # the two Kronecker products written as one broadcast (np.kron is slow at this size)
         L = (

@@ -393,7 +393,7 @@ class DelayedGainEstimator:
         self._trace_bound = p0 * self.n  # >= the largest trace(P) of the bank
         self.used = 0
         self.left_out = 0
-        self.unexplained = float("nan")  # u + K f of the last sample, member in force
+        self.unexplained = float("nan")  # |u + K f| of the last sample, member in force
 
     def update(self, x: np.ndarray, u: np.ndarray | float, *, use: bool = True) -> bool:
         """Push the state into the delay lines and, with ``use``, fold in the sample (x, u)
