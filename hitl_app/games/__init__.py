@@ -5,8 +5,10 @@
   :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late;
   :class:`ChangeDetector`: when to restart it, the player having changed.
 - :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays.
-- :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP).
-- :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective;
+- :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP);
+  :class:`CostIdentifier`: the same for one game and player, checked once.
+- :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective
+  (:class:`AutomationDesigner`: the same for one game, checked once);
   :class:`EquilibriumCost`: J_g of the equilibrium of given weights, validated once.
 - :class:`PeriodicLoopCost`: the cost the sampled loop (delays and lags too) incurs over one
   period of a known periodic input, such as a pass over the track.
@@ -19,11 +21,17 @@ from hitl_app.games.change import ChangeDetector
 from hitl_app.games.delayed import delayed_loop_abscissa, zoh
 from hitl_app.games.design import (
     AutomationDesign,
+    AutomationDesigner,
     EquilibriumCost,
     design_automation,
     global_cost,
 )
-from hitl_app.games.inverse import CostEstimate, identify_cost, nash_condition_matrix
+from hitl_app.games.inverse import (
+    CostEstimate,
+    CostIdentifier,
+    identify_cost,
+    nash_condition_matrix,
+)
 from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
 from hitl_app.games.nash import (
     NashSolution,
@@ -37,8 +45,10 @@ from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rls_
 
 __all__ = [
     "AutomationDesign",
+    "AutomationDesigner",
     "ChangeDetector",
     "CostEstimate",
+    "CostIdentifier",
     "DelayedGainEstimator",
     "LyapunovOperator",
     "NashSolution",

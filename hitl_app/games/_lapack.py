@@ -46,7 +46,7 @@ def eigvals(a: np.ndarray) -> np.ndarray:
     wr, wi, _, _, info = _geev(a, compute_vl=0, compute_vr=0)
     if info != 0:
         raise np.linalg.LinAlgError(f"eigenvalues did not converge (dgeev info {info})")
-    return wr + 1j * wi if np.any(wi) else wr.astype(complex)
+    return wr + 1j * wi if wi.any() else wr.astype(complex)  # (the method: np.any is slower)
 
 
 def max_real_eig(a: np.ndarray) -> float:

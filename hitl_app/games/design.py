@@ -362,41 +362,82 @@ def design_automation(
     NashError
         When not even the starting point has a stabilising equilibrium.
     """
-    game, Q_g, Rg_big, X0, Q_start = _design_game(A, B, Q_h, R_hh, Q_g, R_g, X0, R_cross)
-    if warm_start is not None:
-        z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
-        K_warm = np.concatenate(warm_start.nash.K if warm_gains is None else warm_gains)
-        K_fallback = None if warm_gains is None else np.concatenate(warm_start.nash.K)
-        H = warm_start.hess_inv.copy()
-    else:
-        z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
-        K_warm = K_fallback = None
-        H = None
-    # the equilibrium three digits tighter than the gradient's test (no tighter than 1e-9)
-    f = _Objective(
-        game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9), K_fallback=K_fallback
+    return AutomationDesigner(A, B, R_hh, Q_g, R_g, X0=X0, R_cross=R_cross)(
+        Q_h, warm_start=warm_start, warm_gains=warm_gains, q0=q0, gtol=gtol, max_iter=max_iter
     )
-    x = _first_point(f, z, Q_start, warm=warm_start is not None)
-    if H is None:
-        H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
-    found = _bfgs(f, x, H, gtol=gtol, max_iter=max_iter)
-    # the last accepted equilibrium is sol at z; report the design at z
-    z, J, grad, sol = found.point
-    m_a = sol.K[1].shape[0]
-    return AutomationDesign(
-        Q_a=np.diag(np.exp(z)),
-        R_aa=np.eye(m_a),
-        K_a=sol.K[1].copy(),
-        K_h=sol.K[0].copy(),
-        J_g=float(J),
-        iterations=found.iterations,
-        evaluations=f.evaluations,
-        converged=found.converged,
-        gradient=grad.copy(),
-        nash=sol,
-        status=found.status,
-        hess_inv=found.hess_inv,
-    )
+
+
+class AutomationDesigner:
+    """:func:`design_automation` for one game and global objective, the arrays checked once:
+    an online adaptation designs for a new human cost every second, and checking the game
+    again costs as much as a warm design's first Nash solve.
+
+    Parameters
+    ----------
+    A, B, R_hh, Q_g, R_g, X0, R_cross
+        As :func:`design_automation`.
+    """
+
+    def __init__(self, A, B, R_hh, Q_g, R_g, *, X0=None, R_cross=None) -> None:
+        n = as_matrix(A, "A", (None, None)).shape[0]
+        self.n = n
+        # the human's weight is set on every call (the identity stands in until then)
+        self._game, self.Q_g, self.Rg_big, self.X0, self._Q_start = _design_game(
+            A, B, np.eye(n), R_hh, Q_g, R_g, X0, R_cross
+        )
+
+    def __call__(
+        self,
+        Q_h,
+        *,
+        warm_start: AutomationDesign | None = None,
+        warm_gains: Sequence[np.ndarray] | None = None,
+        q0=None,
+        gtol: float = 1e-7,
+        max_iter: int = 100,
+    ) -> AutomationDesign:
+        """The design for the human's state weight ``Q_h`` ((n, n) symmetric PSD); the
+        keywords as :func:`design_automation`'s."""
+        Q_h = check_symmetric_psd(as_matrix(Q_h, "Q_h", (self.n, self.n)), "Q_h")
+        game, Q_g, Rg_big, X0, Q_start = (
+            self._game, self.Q_g, self.Rg_big, self.X0, self._Q_start
+        )  # fmt: skip
+        game.Qs[0] = Q_h
+        game.Q[0] = game.Qs[0]
+        if warm_start is not None:
+            z = np.log(np.maximum(np.diag(warm_start.Q_a), 1e-12))
+            K_warm = np.concatenate(warm_start.nash.K if warm_gains is None else warm_gains)
+            K_fallback = None if warm_gains is None else np.concatenate(warm_start.nash.K)
+            H = warm_start.hess_inv.copy()
+        else:
+            z = np.log(np.diag(Q_start) if q0 is None else np.maximum(np.asarray(q0, float), 1e-12))
+            K_warm = K_fallback = None
+            H = None
+        # the equilibrium three digits tighter than the gradient's test (no tighter than 1e-9)
+        f = _Objective(
+            game, Q_g, Rg_big, X0, 1, K_warm, nash_tol=max(gtol * 1e-3, 1e-9), K_fallback=K_fallback
+        )
+        x = _first_point(f, z, Q_start, warm=warm_start is not None)
+        if H is None:
+            H = np.eye(game.n) / max(float(np.linalg.norm(x.grad)), 1e-12) * 0.5
+        found = _bfgs(f, x, H, gtol=gtol, max_iter=max_iter)
+        # the last accepted equilibrium is sol at z; report the design at z
+        z, J, grad, sol = found.point
+        m_a = sol.K[1].shape[0]
+        return AutomationDesign(
+            Q_a=np.diag(np.exp(z)),
+            R_aa=np.eye(m_a),
+            K_a=sol.K[1].copy(),
+            K_h=sol.K[0].copy(),
+            J_g=float(J),
+            iterations=found.iterations,
+            evaluations=f.evaluations,
+            converged=found.converged,
+            gradient=grad.copy(),
+            nash=sol,
+            status=found.status,
+            hess_inv=found.hess_inv,
+        )
 
 
 class EquilibriumCost:

@@ -230,54 +230,77 @@ def identify_cost(
     ShapeError
         Malformed arguments (programming errors, not data).
     """
-    A = as_matrix(A, "A", (None, None))
-    n = A.shape[0]
-    if A.shape != (n, n):
-        raise ShapeError(f"A must be square, got {A.shape[0]}x{A.shape[1]}")
-    B = [as_matrix(b, f"B[{j}]", (n, None)) for j, b in enumerate(as_sequence(B, "B"))]
-    K_in = as_sequence(K, "K")
-    if len(K_in) != len(B):
-        raise ShapeError(f"K must have {len(B)} entries (one per player), got {len(K_in)}")
-    if not 0 <= player < len(B):
-        raise ShapeError(f"player must be in 0..{len(B) - 1}, got {player}")
-    m = B[player].shape[1]
-    try:
-        K = [np.asarray(k, float).reshape(B[j].shape[1], n) for j, k in enumerate(K_in)]
-    except ValueError:
-        raise ShapeError(
-            "K[j] must be m_j x n: " + ", ".join(str(np.shape(k)) for k in K_in)
-        ) from None
-    if not all(np.isfinite(k).all() for k in K):
-        return _not_found(n, m, "non-finite gains")
-    A_cl = A - sum(Bj @ Kj for Bj, Kj in zip(B, K, strict=True))
-    if _lapack.max_real_eig(A_cl) >= 0:
-        return _not_found(n, m, "unstable closed loop: the gains are no stabilising equilibrium")
-    try:
-        M = nash_condition_matrix(A, B, K, player, R_cross)
-    except np.linalg.LinAlgError:
-        return _not_found(n, m, "singular Lyapunov operator")
-    col_norm = np.linalg.norm(M, axis=0)
-    if not np.all(col_norm > 0) or not np.isfinite(M).all():
-        return _not_found(n, m, "degenerate Nash-condition matrix (a weight has no effect)")
+    return CostIdentifier(A, B, player, R_cross=R_cross, eps=eps, max_iter=max_iter)(K)
 
-    G, h = M[:, :n], -M[:, n]
-    scale = col_norm[:n]  # solve for q~ = q * scale: unit columns, better conditioned
-    Gs = G / scale
-    H = Gs.T @ Gs
-    x, status = solve_nonnegative_qp(H, -(Gs.T @ h), eps=eps, max_iter=max_iter)
-    if x is None or not np.isfinite(x).all() or status not in ("solved", "solved inaccurate"):
-        return _not_found(n, m, f"osqp: {status}")
-    q = np.maximum(x, 0.0) / scale
-    residual = float(np.linalg.norm(G @ q - h) / max(np.linalg.norm(h), 1e-300))
-    theta = np.append(np.maximum(q, 1e-6 * max(float(q.max()), 1e-300)), 1.0)
-    sv = np.linalg.svd(M * theta, compute_uv=False)
-    identifiability = float(sv[n - 1] / sv[0]) if len(sv) >= n and sv[0] > 0 else 0.0
-    return CostEstimate(
-        Q=np.diag(q),
-        R=np.eye(m),
-        found=True,
-        status="solved" if status == "solved" else "solved inaccurate",
-        residual=residual,
-        identifiability=identifiability,
-        singular_values=sv,
-    )
+
+class CostIdentifier:
+    """:func:`identify_cost` for one game and player, the arrays checked once (the guard
+    of an adaptation identifies a cost at the estimate and at each vertex of its
+    confidence set).
+
+    Parameters
+    ----------
+    A, B, player, R_cross, eps, max_iter
+        As :func:`identify_cost`.
+    """
+
+    def __init__(self, A, B, player: int, *, R_cross=None, eps=1e-10, max_iter=20000) -> None:
+        A = as_matrix(A, "A", (None, None))
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ShapeError(f"A must be square, got {A.shape[0]}x{A.shape[1]}")
+        B = [as_matrix(b, f"B[{j}]", (n, None)) for j, b in enumerate(as_sequence(B, "B"))]
+        if not 0 <= player < len(B):
+            raise ShapeError(f"player must be in 0..{len(B) - 1}, got {player}")
+        self.A, self.B, self.n, self.player = A, B, n, player
+        self.R_cross, self.eps, self.max_iter = R_cross, eps, max_iter
+
+    def __call__(self, K) -> CostEstimate:
+        """The identified cost for every player's gain ``K`` (a list of (m_j, n) arrays)."""
+        A, B, n, player = self.A, self.B, self.n, self.player
+        K_in = as_sequence(K, "K")
+        if len(K_in) != len(B):
+            raise ShapeError(f"K must have {len(B)} entries (one per player), got {len(K_in)}")
+        m = B[player].shape[1]
+        try:
+            K = [np.asarray(k, float).reshape(B[j].shape[1], n) for j, k in enumerate(K_in)]
+        except ValueError:
+            raise ShapeError(
+                "K[j] must be m_j x n: " + ", ".join(str(np.shape(k)) for k in K_in)
+            ) from None
+        if not all(np.isfinite(k).all() for k in K):
+            return _not_found(n, m, "non-finite gains")
+        A_cl = A - sum(Bj @ Kj for Bj, Kj in zip(B, K, strict=True))
+        if _lapack.max_real_eig(A_cl) >= 0:
+            return _not_found(
+                n, m, "unstable closed loop: the gains are no stabilising equilibrium"
+            )
+        try:
+            M = nash_condition_matrix(A, B, K, player, self.R_cross)
+        except np.linalg.LinAlgError:
+            return _not_found(n, m, "singular Lyapunov operator")
+        col_norm = np.linalg.norm(M, axis=0)
+        if not np.all(col_norm > 0) or not np.isfinite(M).all():
+            return _not_found(n, m, "degenerate Nash-condition matrix (a weight has no effect)")
+
+        G, h = M[:, :n], -M[:, n]
+        scale = col_norm[:n]  # solve for q~ = q * scale: unit columns, better conditioned
+        Gs = G / scale
+        H = Gs.T @ Gs
+        x, status = solve_nonnegative_qp(H, -(Gs.T @ h), eps=self.eps, max_iter=self.max_iter)
+        if x is None or not np.isfinite(x).all() or status not in ("solved", "solved inaccurate"):
+            return _not_found(n, m, f"osqp: {status}")
+        q = np.maximum(x, 0.0) / scale
+        residual = float(np.linalg.norm(G @ q - h) / max(np.linalg.norm(h), 1e-300))
+        theta = np.append(np.maximum(q, 1e-6 * max(float(q.max()), 1e-300)), 1.0)
+        sv = np.linalg.svd(M * theta, compute_uv=False)
+        identifiability = float(sv[n - 1] / sv[0]) if len(sv) >= n and sv[0] > 0 else 0.0
+        return CostEstimate(
+            Q=np.diag(q),
+            R=np.eye(m),
+            found=True,
+            status="solved" if status == "solved" else "solved inaccurate",
+            residual=residual,
+            identifiability=identifiability,
+            singular_values=sv,
+        )

@@ -104,10 +104,11 @@ class _Game:
         return self.A - self.B_all @ K_all
 
     def values(self, K_all: np.ndarray, A_cl: np.ndarray):
-        """P_i of every player for the gains K_all, and the Lyapunov operator for reuse."""
+        """P_i of every player for the gains K_all, the Lyapunov operator for reuse and the
+        right-hand sides ``C_i = Q_i + K' R_i K`` (for the residual)."""
         op = LyapunovOperator(A_cl)
         C = self.Qs + K_all.T @ self.Rbig @ K_all  # (N, n, n)
-        return op.solve(C), op
+        return op.solve(C), op, C
 
     def fixed_point(self, K_all: np.ndarray, P: np.ndarray) -> np.ndarray:
         """F(K) = K - R^-1 B' P(K), stacked like K."""
@@ -136,31 +137,31 @@ def _jacobian(game: _Game, K_all, P, op: LyapunovOperator) -> np.ndarray:
 
 
 def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
-    """Damped Newton on F(K) = 0; returns (K_all, P, A_cl, A_cl's Lyapunov operator,
-    iterations, converged).
+    """Damped Newton on F(K) = 0; returns (K_all, P, C, A_cl, A_cl's Lyapunov operator,
+    iterations, converged, |F|) at the last iterate (C: the Lyapunov right-hand sides).
 
     The line search only asks for a decrease of |F|; stability and definiteness of the end
     point are checked by the caller, so a step through an unstable iterate cannot pass.
     """
     A_cl = game.closed_loop(K_all)
-    P, op = game.values(K_all, A_cl)
+    P, op, C = game.values(K_all, A_cl)
     F = game.fixed_point(K_all, P)
     norm = _norm(F)
     scale = max(1.0, _norm(K_all))
     if norm <= tol * scale:
-        return K_all, P, A_cl, op, 0, True
+        return K_all, P, C, A_cl, op, 0, True, norm
     for it in range(1, max_iter + 1):
         J = _jacobian(game, K_all, P, op)
         try:
             step = _lapack.solve(J, -F.ravel()).reshape(K_all.shape)
         except np.linalg.LinAlgError:
-            return K_all, P, A_cl, op, it, False
+            return K_all, P, C, A_cl, op, it, False, norm
         t = 1.0
         while True:
             K_new = K_all + t * step
             A_new = game.closed_loop(K_new)
             try:
-                P_new, op_new = game.values(K_new, A_new)
+                P_new, op_new, C_new = game.values(K_new, A_new)
             except np.linalg.LinAlgError:
                 P_new = None
             if P_new is not None:
@@ -170,12 +171,12 @@ def _newton(game: _Game, K_all, *, tol: float, max_iter: int):
                     break
             t *= 0.5
             if t < 1e-4:
-                return K_all, P, A_cl, op, it, False
-        K_all, P, op, A_cl, F, norm = K_new, P_new, op_new, A_new, F_new, norm_new
+                return K_all, P, C, A_cl, op, it, False, norm
+        K_all, P, C, op, A_cl, F, norm = K_new, P_new, C_new, op_new, A_new, F_new, norm_new
         scale = max(1.0, _norm(K_all))
         if norm <= tol * scale:
-            return K_all, P, A_cl, op, it, True
-    return K_all, P, A_cl, op, max_iter, False
+            return K_all, P, C, A_cl, op, it, True, norm
+    return K_all, P, C, A_cl, op, max_iter, False, norm
 
 
 def _norm(a: np.ndarray) -> float:
@@ -212,16 +213,21 @@ def nash_residual(A, B, Q, R, P: Sequence[np.ndarray]) -> float:
     return float(worst)
 
 
-def _relative_residual(game: _Game, K_all, P, A_cl) -> float:
+def _relative_residual(game: _Game, K_all, P, A_cl, C=None, F_norm=None) -> float:
     """Largest relative residual over the players, of the Lyapunov form of the coupled AREs
-    (over the norms of its terms) plus the gain condition |K_i - R_ii^-1 B_i' P_i| / |K|."""
+    (over the norms of its terms) plus the gain condition |K_i - R_ii^-1 B_i' P_i| / |K|;
+    ``C`` (the right-hand sides ``Q_i + K' R_i K``) and ``F_norm`` (the gain condition's
+    norm) as Newton left them, or computed here."""
     T = A_cl.T @ P  # A_cl' P_i, stacked
-    C = game.Qs + K_all.T @ game.Rbig @ K_all
+    if C is None:
+        C = game.Qs + K_all.T @ game.Rbig @ K_all
     E = T + T.transpose(0, 2, 1) + C
     worst = 0.0
     for e, t, c in zip(E, T, C, strict=True):
         worst = max(worst, _norm(e) / max(2.0 * _norm(t) + _norm(c), 1e-300))
-    return worst + _norm(game.fixed_point(K_all, P)) / max(1.0, _norm(K_all))
+    if F_norm is None:
+        F_norm = _norm(game.fixed_point(K_all, P))
+    return worst + F_norm / max(1.0, _norm(K_all))
 
 
 def _care_gain(A, B, Q, R) -> np.ndarray:
@@ -336,11 +342,11 @@ def _solve(
 
     def attempt(K_start, method):
         nonlocal best_residual, iterations
-        K, P, A_cl, op, its, ok = _newton(game, K_start, tol=tol, max_iter=max_newton)
+        K, P, C, A_cl, op, its, ok, F_norm = _newton(game, K_start, tol=tol, max_iter=max_newton)
         iterations += its
-        sol = _accept(game, K, P, A_cl, ok, method, iterations, tol, psd_tol, op)
+        sol = _accept(game, K, P, A_cl, ok, method, iterations, tol, psd_tol, op, C, F_norm)
         if sol is None:
-            best_residual = min(best_residual, _relative_residual(game, K, P, A_cl))
+            best_residual = min(best_residual, _relative_residual(game, K, P, A_cl, C, F_norm))
         return sol
 
     for start in (warm, fallback):
@@ -378,7 +384,7 @@ def _solve(
 
 
 def _accept(
-    game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol, op=None
+    game, K_all, P, A_cl, ok, method, iterations, tol, psd_tol, op=None, C=None, F_norm=None
 ) -> NashSolution | None:
     """The solution if it is converged, stabilising and every P_i is PSD; else None."""
     if not ok:
@@ -387,9 +393,9 @@ def _accept(
     if not eig.real.max() < 0:
         return None
     for p in P:  # each P_i PSD: its least eigenvalue, relative to its largest entry
-        if _lapack.eigvalsh(p)[0] < -psd_tol * max(1.0, float(np.abs(p).max())):
+        if _lapack.eigvalsh(p)[0] < -psd_tol * max(1.0, float(abs(p).max())):
             return None
-    residual = _relative_residual(game, K_all, P, A_cl)
+    residual = _relative_residual(game, K_all, P, A_cl, C, F_norm)
     if not residual < max(tol * 1e3, 1e-9):
         return None
     return NashSolution(

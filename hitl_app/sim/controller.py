@@ -51,17 +51,17 @@ from hitl_app.config import SessionConfig
 from hitl_app.errors import NashError
 from hitl_app.games import (
     AutomationDesign,
+    AutomationDesigner,
     ChangeDetector,
     CostEstimate,
+    CostIdentifier,
     DelayedGainEstimator,
     EquilibriumCost,
     PeriodicLoopCost,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
     delayed_loop_abscissa,
-    design_automation,
     global_cost,
-    identify_cost,
     lqr_gain,
     zoh,
 )
@@ -169,6 +169,10 @@ class AdaptationProblem:
         self.dt = config.dt
         self.Phi, self.Gamma = zoh(self.A, self.B, self.dt)
         self.equilibrium_cost = EquilibriumCost(self.A, self.B, self.Q_g, self.R_g, X0=self.X0)
+        self.identify = CostIdentifier(self.A, self.B, 0)  # the participant's cost
+        self.designer = AutomationDesigner(
+            self.A, self.B, np.eye(1), self.Q_g, self.R_g, X0=self.X0
+        )
         # the guard's predictions compare costs to a few digits: Newton stops at 1e-7 on the
         # gains instead of 1e-10 (one step less in four; the verdicts are the same)
         self.predicted_equilibrium = EquilibriumCost(
@@ -233,17 +237,7 @@ class AdaptationProblem:
         kw = {"gtol": self.gtol, "max_iter": self.max_iter} if online else {}
         if K_h is not None and warm is not None:
             kw["warm_gains"] = [K_h, warm.nash.K[1]]
-        return design_automation(
-            self.A,
-            self.B,
-            np.diag(q_h),
-            np.eye(1),
-            self.Q_g,
-            self.R_g,
-            X0=self.X0,
-            warm_start=warm,
-            **kw,
-        )
+        return self.designer(np.diag(q_h), warm_start=warm, **kw)
 
     def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
         """The design, or the point ``max_log_step`` along the way to it (trust region)."""
@@ -312,7 +306,7 @@ class AdaptationProblem:
         if not known and not job.fit >= self.min_fit:
             return rejected("poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}")
         if not known:
-            estimate = identify_cost(self.A, self.B, [job.K_h_hat, job.K_a], 0)
+            estimate = self.identify([job.K_h_hat, job.K_a])
             if not estimate.found:
                 return rejected(
                     "identification_failed", f"identification failed: {estimate.status}", estimate
@@ -381,7 +375,7 @@ class AdaptationProblem:
             spread = 0.0
             # (the widest direction first: a spread that reaches the gain is found soonest)
             for K in points[-2::-2] if gain > 0 else ():
-                e = identify_cost(self.A, self.B, [K, job.K_a], 0)
+                e = self.identify([K, job.K_a])
                 if not e.found or float(e.q.max()) > self.max_weight:
                     spread = float("inf")
                     break
