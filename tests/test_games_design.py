@@ -5,6 +5,8 @@ import pytest
 
 from hitl_app.errors import ShapeError
 from hitl_app.games import (
+    AutomationDesigner,
+    CostIdentifier,
     RecursiveLeastSquares,
     design_automation,
     global_cost,
@@ -68,6 +70,35 @@ def test_warm_start_matches_cold_and_is_cheaper(paper_design):
     assert warm.converged and cold.converged
     np.testing.assert_allclose(warm.K_a, cold.K_a, atol=1e-4)
     assert warm.evaluations < cold.evaluations
+
+
+def test_a_designer_checked_once_designs_as_the_function_for_each_human_cost(paper_design):
+    # one designer, two human costs in turn and back: nothing of one design leaks into the
+    # next (the game's arrays are reused, the human's weight set on each call)
+    designer = AutomationDesigner(A, B, np.eye(1), Q_g, R_g, X0=X0)
+    first = designer(Q_h)
+    changed = designer(Q_h_ch, warm_start=first)
+    again = designer(Q_h)
+    for d in (first, again):
+        np.testing.assert_array_equal(d.q_a, paper_design.q_a)
+        np.testing.assert_array_equal(d.K_a, paper_design.K_a)
+    direct = design_automation(A, B, Q_h_ch, np.eye(1), Q_g, R_g, X0=X0, warm_start=first)
+    np.testing.assert_array_equal(changed.q_a, direct.q_a)
+    assert changed.evaluations == direct.evaluations
+    with pytest.raises(ShapeError, match="Q_h must be 3x3"):
+        designer(np.eye(2))
+
+
+def test_an_identifier_checked_once_identifies_as_the_function(paper_design):
+    identify = CostIdentifier(A, B, 0)
+    K = [paper_design.K_h, paper_design.K_a]
+    e, direct = identify(K), identify_cost(A, B, K, 0)
+    np.testing.assert_array_equal(e.q, direct.q)
+    np.testing.assert_allclose(e.q, np.diag(Q_h), rtol=1e-4)
+    assert e.identifiability == direct.identifiability
+    assert not identify([K[0] * np.nan, K[1]]).found
+    with pytest.raises(ShapeError, match="K must have 2 entries"):
+        identify(K[:1])
 
 
 def test_global_cost_is_infinite_for_an_unstable_loop():
