@@ -356,6 +356,16 @@ class ControllerConfig(StrictModel):
             " its expectation), which can fall while the cost on the track rises (Q_g x 0.3)"
         ),
     )
+    tracking_tolerance: NonNegFloat | None = Field(
+        default=0.005,
+        description=(
+            "with improvement_measure 'track': a design whose J_g is not predicted to improve"
+            " is still taken when it lowers the participant's tracking error (the mean square"
+            " of d_m over one pass of the track) by more than that error's spread over the"
+            " confidence set, and J_g on the track rises by at most this fraction at every"
+            " vertex (1: J_g may double); null: J_g alone decides"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

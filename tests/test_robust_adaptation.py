@@ -13,10 +13,18 @@ from hitl_app.bench.robust import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.session.log import SessionIds
 from hitl_app.sim.controller import ADAPTATION_CODES
-from hitl_app.sim.robustness import CELLS, run_cell
+from hitl_app.sim.robustness import CELLS, cell_config, run_cell
 from hitl_app.sim.simulate import run_headless, summarize
 
-PINNED = ("delay 0.3 s", "end stop 1.0", "coloured remnant", "typical", "keyboard", "Q_g x 0.3")
+PINNED = (
+    "ideal",
+    "delay 0.3 s",
+    "end stop 1.0",
+    "coloured remnant",
+    "typical",
+    "keyboard",
+    "Q_g x 0.3",
+)
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +46,36 @@ def test_adaptation_does_no_harm(grid, name):
 def test_adaptation_helps_an_lq_player_with_a_persons_limits(grid, name):
     # measured (seed 0): 87 %, 87 % of the oracle's improvement over fixed
     assert grid[name].share >= 0.5, grid[name]
+
+
+def test_the_ideal_participant_keeps_nine_tenths_of_the_oracles_improvement(grid):
+    # measured (seed 0): 91 % in RMSE, 103 % in J_g; 86 % in RMSE without the tracking
+    # error's test (next test)
+    r = grid["ideal"]
+    assert r.share >= 0.88 and r.J_g_share >= 0.95, r
+
+
+def test_the_tracking_error_takes_a_design_that_costs_little_J_g(grid):
+    """After the change the design's optimum for x0' P_g x0 is predicted 0.4 % worse in J_g
+    on the track than the design in force, and better for the tracking error: the tracking
+    error's test takes it (J_g's rise within tracking_tolerance at every vertex), J_g alone
+    never would (the ideal participant, seed 0)."""
+    cfg = cell_config(next(c for c in CELLS if c.name == "ideal"), 0)
+    run = run_headless(cfg, "adaptive")
+    tol = cfg.controller.tracking_tolerance
+    by_error = [a for a in run.adaptations if a.accepted and "tracking error falls" in a.reason]
+    assert any(a.t > 60.0 for a in by_error), [a.t for a in by_error]
+    for a in by_error:
+        assert a.J_g_gain <= a.J_g_spread  # J_g alone: no improvement
+        assert a.J_g_rise <= tol * a.J_g_before
+        assert a.error_gain > a.error_spread >= 0.0
+    alone = run_headless(
+        apply_overrides(cfg, ["controller.tracking_tolerance=null"]), "adaptive"
+    )
+    assert not any("tracking error" in a.reason for a in alone.adaptations)
+    after = run.t >= 60.0
+    rmse = [float(np.sqrt(np.mean(r.x[after, 0] ** 2))) for r in (run, alone)]
+    assert rmse[0] < 0.99 * rmse[1], rmse  # measured: 0.0335 m against 0.0342 m
 
 
 def test_coloured_remnant_is_helped_less(grid):

@@ -113,6 +113,17 @@ class PeriodicLoopCost:
         state of the loop with gains ``K`` (one (1, n) per player), ``delays`` (ticks) and
         lag poles ``lags``. The loop must be stable (check it with
         :func:`~hitl_app.games.delayed_loop_abscissa`): an unstable loop has no steady state."""
+        X, U = self._response(K, delays, lags)
+        return self._cost(X, U, self.Q, self.R)
+
+    def costs(self, K, delays, lags, weights) -> list[float]:
+        """The cost of :meth:`__call__` for each ``(Q, R)`` of ``weights`` (an (n, n)
+        symmetric Q and one R per player), from the one periodic response of the loop."""
+        X, U = self._response(K, delays, lags)
+        return [self._cost(X, U, np.asarray(Q, float), np.asarray(R, float)) for Q, R in weights]
+
+    def _response(self, K, delays, lags):
+        """The periodic steady state at the frequencies: x (n, F) and u (p, F)."""
         n, p, z = self.n, self.p, self.z
         lags = [0.0] * p if lags is None else lags
         Ks = np.vstack([np.asarray(k, float).reshape(1, n) for k in K])
@@ -138,8 +149,10 @@ class PeriodicLoopCost:
             S[range(p), range(p)] += 1.0
             y = np.linalg.solve(S.transpose(2, 0, 1), r.T[:, :, None])[:, :, 0].T
             X = self.Y - np.einsum("npf,pf->nf", self.Z, y)
-        QX = self.Q @ X
+        return X, h * (Ks @ X)  # (p, F): u_i = -h_i K_i x
+
+    def _cost(self, X, U, Q, R) -> float:
+        QX = Q @ X
         per_f = (X.real * QX.real + X.imag * QX.imag).sum(axis=0)  # Re(x^H Q x), Q symmetric
-        U = h * (Ks @ X)  # (p, F): u_i = -h_i K_i x
-        per_f = per_f + self.R @ (U.real**2 + U.imag**2)
+        per_f = per_f + R @ (U.real**2 + U.imag**2)
         return float(self.dt * np.dot(self.weights, per_f))

@@ -317,6 +317,18 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 "largest change of the predicted improvement over the confidence set (computed"
                 " until it reaches the improvement)",
             ),
+            "error_before": number(
+                "m^2",
+                "the tracking error's test (controller.tracking_tolerance), when it ran: the"
+                " mean square of d_m over one pass of the track with the gain in force",
+            ),
+            "error_gain": number("m^2", "its predicted fall by the design"),
+            "error_spread": number(
+                "m^2", "largest change of that fall over the confidence set (until it decides)"
+            ),
+            "J_g_rise": number(
+                "1", "largest predicted rise of J_g on the track over the confidence set"
+            ),
             "compute": number("s", "wall time of identification and design (live sessions)"),
         },
     ),

@@ -122,7 +122,10 @@ class SessionRecorder:
             "code": a.code,
             "reason": a.reason,
         }
-        for key in ("max_eig_real", "J_g_before", "J_g_gain", "J_g_spread"):
+        for key in (
+            "max_eig_real", "J_g_before", "J_g_gain", "J_g_spread",
+            "error_before", "error_gain", "error_spread", "J_g_rise",
+        ):  # fmt: skip
             if math.isfinite(getattr(a, key)):
                 d[key] = float(getattr(a, key))
         if a.design is not None:

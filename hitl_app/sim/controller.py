@@ -87,6 +87,8 @@ class AdaptationJob:
     # accepted or not (the design for the cost identified a period ago; None: the design in
     # force)
     start: AutomationDesign | None = None
+    # the offline design (the fixed mode's): what "no harm" compares with
+    offline: AutomationDesign | None = None
 
 
 ADAPTATION_CODES = {
@@ -104,7 +106,8 @@ ADAPTATION_CODES = {
     "design_not_converged": "the design did not converge",
     "unstable": "the loop with the participant's delay is not stable by the margin, at the"
     " estimate or somewhere in its confidence set",
-    "no_improvement": "the predicted improvement of J_g does not exceed its spread",
+    "no_improvement": "the predicted improvement of J_g does not exceed its spread (nor,"
+    " within tracking_tolerance of J_g, the tracking error's)",
     "gain_step": "the gain moved by more than max_gain_step",
 }
 # the codes that mean the participant is not explained (by a linear law, or by a cost)
@@ -136,6 +139,13 @@ class Adaptation:
     J_g_before: float = float("nan")  # predicted J_g of the loop in force (improvement_measure)
     J_g_spread: float = float("nan")  # spread of the predicted improvement over the confidence set
     J_g_gain: float = float("nan")  # the predicted improvement (improvement_measure)
+    # the tracking error's test (tracking_tolerance), when it ran: the mean square of d_m
+    # over one pass of the track with the gain in force, its predicted fall and that fall's
+    # spread over the confidence set, and J_g's largest predicted rise
+    error_before: float = float("nan")
+    error_gain: float = float("nan")
+    error_spread: float = float("nan")
+    J_g_rise: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -191,6 +201,8 @@ class AdaptationProblem:
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
         self._config = config
+        self.tracking_tolerance = c.tracking_tolerance
+        self._track_weights: list | None = None  # J_g's weights and the tracking error's
         self._track_cost: PeriodicLoopCost | None = None  # built at its first use, or now:
         if c.mode == "adaptive" and c.require_improvement and c.improvement_measure == "track":
             self._track_cost = _track_loop_cost(config, self.Phi, self.Gamma)
@@ -200,18 +212,31 @@ class AdaptationProblem:
         the sampled loop, the participant ``delay_ticks`` late with lag pole ``lag``, driven
         by the track's reference steps and curvature; :class:`PeriodicLoopCost`); inf when
         that loop is not stable."""
+        return self.track_costs(K_h, K_a, delay_ticks, lag)[0]
+
+    def track_costs(self, K_h, K_a, delay_ticks: int, lag: float) -> tuple[float, float]:
+        """(J_g, the tracking error) over one pass of the track for that loop; the tracking
+        error is the mean square of d_m (m^2). Both inf when the loop is not stable."""
         if self._track_cost is None:
             self._track_cost = _track_loop_cost(self._config, self.Phi, self.Gamma)
         if not self.abscissa(K_h, K_a, delay_ticks, lag) < 0.0:
-            return float("inf")
-        return self._track_cost([K_h, K_a], [delay_ticks, 0], [lag, 0.0])
+            return float("inf"), float("inf")
+        c = self._track_cost
+        if self._track_weights is None:
+            error = np.zeros_like(c.Q)
+            error[0, 0] = 1.0 / (c.N * c.dt)  # d_m, the state the participant steers
+            self._track_weights = [(c.Q, c.R), (error, np.zeros_like(c.R))]
+        J, error = c.costs([K_h, K_a], [delay_ticks, 0], [lag, 0.0], self._track_weights)
+        return J, error
 
-    def predicted(self, K_h: np.ndarray, K_a: np.ndarray, job: AdaptationJob) -> float:
-        """J_g predicted for the loop (K_h, K_a) in the guard's ``improvement_measure``:
-        incurred over one pass of the track, or the design's x0' P_g x0."""
+    def predicted(self, K_h: np.ndarray, K_a: np.ndarray, job: AdaptationJob):
+        """(J_g, tracking error) predicted for the loop (K_h, K_a): J_g in the guard's
+        ``improvement_measure`` (incurred over one pass of the track, or the design's
+        x0' P_g x0), the tracking error over one pass (NaN with the x0 measure)."""
         if self.improvement_measure == "x0":
-            return global_cost(self.A, self.B, [K_h, K_a], self.Q_g, self.R_g, X0=self.X0)
-        return self.track_cost(K_h, K_a, job.delay_ticks, job.lag)
+            J = global_cost(self.A, self.B, [K_h, K_a], self.Q_g, self.R_g, X0=self.X0)
+            return J, float("nan")
+        return self.track_costs(K_h, K_a, job.delay_ticks, job.lag)
 
     def closed_loop_eig_real(self, K_h: np.ndarray, K_a: np.ndarray) -> np.ndarray:
         return np.sort(closed_loop_eigenvalues(self.A, self.B, [K_h, K_a]).real)
@@ -288,6 +313,97 @@ class AdaptationProblem:
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
+    def _vertex_gains(self, job, design, nash_before, K) -> tuple[float, float] | None:
+        """(J_g's improvement, the tracking error's) at the vertex gain K of the confidence
+        set; None when the vertex admits no plausible cost or equilibrium (unknown)."""
+        e = self.identify([K, job.K_a])
+        if not e.found or float(e.q.max()) > self.max_weight:
+            return None
+        # Newton starts where the vertex moves the point estimate's equilibria: the
+        # participant's gain by the vertex's offset, then by the design's change
+        dK = K - job.K_h_hat
+        try:  # (a vertex whose equilibria are far from the estimate's: unknown)
+            _, before = self.predicted_equilibrium(
+                e.q,
+                job.warm.q_a,
+                warm=[nash_before.K[0] + dK, nash_before.K[1]],
+                fallback=nash_before,
+                cold=False,
+            )
+            _, after = self.predicted_equilibrium(
+                e.q,
+                design.q_a,
+                warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
+                fallback=design.nash,
+                cold=False,
+            )
+        except NashError:
+            return None
+        J_0, E_0 = self.predicted(before.K[0], job.K_a, job)
+        J_1, E_1 = self.predicted(*after.K, job)
+        # (both loops unstable: inf - inf, no verdict either way)
+        return None if math.isnan(J_0 - J_1) else (J_0 - J_1, E_0 - E_1)
+
+    def _tracking_test(self, job, q_h, J_before, gain, E_before, e_gain, widest, vertex) -> dict:
+        """A design that does not improve J_g beyond its spread, taken when it lowers the
+        tracking error beyond that error's spread while J_g rises by at most
+        ``tracking_tolerance`` (of J_g before) at every vertex and stays within it of what
+        the offline design would incur with this participant (successive changes cannot
+        add up): the dict's "passed", "why" (the verdict's words) and "log" (its figures)."""
+        tol = self.tracking_tolerance
+        if tol is None or self.improvement_measure != "track" or not e_gain > 0:
+            return {}
+        limit = tol * J_before
+        rise = -gain  # J_g's largest rise, over the point and the vertices' two sides
+        spread = 0.0
+        for i in widest:
+            if not rise <= limit or spread >= e_gain:
+                break
+            v = vertex(i)
+            if v is None:
+                spread = float("inf")
+                break
+            rise = max(rise, -v[0], v[0] - 2.0 * gain)
+            change = abs(v[1] - e_gain)
+            spread = max(spread, change) if not math.isnan(change) else float("inf")
+        log = {
+            "error_before": E_before,
+            "error_gain": e_gain,
+            "error_spread": spread,
+            "J_g_rise": rise,
+        }
+        if not rise <= limit:
+            why = f"; J_g would rise by {rise / J_before:.2%}, above {tol:.2%}"
+            return {"why": f"{why} (the tracking error would fall)", "log": log}
+        if not e_gain > spread:
+            why = f"; tracking error's improvement {e_gain:.3g} not above its spread {spread:.3g}"
+            return {"why": why, "log": log}
+        over = self._above_offline(job, q_h, J_before - gain)
+        if not over <= tol:
+            why = f"; J_g would be {over:.2%} above the offline design's, more than {tol:.2%}"
+            return {"why": f"{why} (the tracking error would fall)", "log": log}
+        why = (
+            f": the tracking error falls by {e_gain / E_before:.1%} (spread {spread:.3g}),"
+            f" J_g rises by at most {max(rise, 0.0) / J_before:.2%}"
+        )
+        return {"passed": True, "why": why, "log": log}
+
+    def _above_offline(self, job, q_h, J_after: float) -> float:
+        """How far (relative) the predicted J_g after the change lies above the offline
+        design's for the identified participant (its equilibrium answer to that design);
+        inf when that has no equilibrium."""
+        offline = job.offline
+        if offline is None:
+            return 0.0
+        try:
+            _, nash = self.predicted_equilibrium(
+                q_h, offline.q_a, warm=[job.K_h_hat, offline.K_a], fallback=offline.nash
+            )
+        except NashError:
+            return float("inf")
+        J_offline, _ = self.predicted(nash.K[0], offline.K_a, job)
+        return J_after / J_offline - 1.0
+
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
         return rejected(
@@ -358,64 +474,54 @@ class AdaptationProblem:
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = gain = float("nan")
+        tracking: dict = {}  # the tracking error's test, when it ran (for the log)
+        why = ""
         if not known and job.warm is not None and self.require_improvement:
             # the loop in force, the identified participant's equilibrium response with the
             # gain in force, against the equilibrium of the new design
-            equilibrium = self.predicted_equilibrium
             # (Newton starts from the estimated gain: the identified participant's response)
-            _, nash_before = equilibrium(
+            _, nash_before = self.predicted_equilibrium(
                 q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]], fallback=job.warm.nash
             )
-            J_before = self.predicted(nash_before.K[0], job.K_a, job)
-            gain = J_before - self.predicted(design.K_h, design.K_a, job)
-            # the improvement at the confidence set's vertices along each principal direction
-            # (one side computed, the other extrapolated: gain -+ (g_i - gain)); it must be
-            # positive at all of them, i.e. the gain exceed its largest change
-            # (evaluated only until the spread reaches the gain: the verdict is then known)
+            J_before, E_before = self.predicted(nash_before.K[0], job.K_a, job)
+            J_after, E_after = self.predicted(design.K_h, design.K_a, job)
+            gain, e_gain = J_before - J_after, E_before - E_after
+            # the improvements at the confidence set's vertices along each principal direction
+            # (one side computed, the other extrapolated: gain -+ (g_i - gain)), each vertex
+            # computed once, the widest direction first, and only until the verdict is known
+            at: dict[int, tuple[float, float] | None] = {}
+
+            def vertex(i: int):
+                if i not in at:
+                    at[i] = self._vertex_gains(job, design, nash_before, points[i])
+                return at[i]
+
+            widest = range(len(points) - 2, -1, -2)
+            # J_g's improvement must be positive at every vertex: exceed its largest change
             spread = 0.0
-            # (the widest direction first: a spread that reaches the gain is found soonest)
-            for K in points[-2::-2] if gain > 0 else ():
-                e = self.identify([K, job.K_a])
-                if not e.found or float(e.q.max()) > self.max_weight:
-                    spread = float("inf")
-                    break
-                # Newton starts where the vertex moves the point estimate's equilibria: the
-                # participant's gain by the vertex's offset, then by the design's change
-                dK = K - job.K_h_hat
-                try:  # (a vertex whose equilibria are far from the estimate's: unknown)
-                    _, before = equilibrium(
-                        e.q,
-                        job.warm.q_a,
-                        warm=[nash_before.K[0] + dK, nash_before.K[1]],
-                        fallback=nash_before,
-                        cold=False,
-                    )
-                    _, after = equilibrium(
-                        e.q,
-                        design.q_a,
-                        warm=[design.K_h + (before.K[0] - nash_before.K[0]), design.K_a],
-                        fallback=design.nash,
-                        cold=False,
-                    )
-                except NashError:
-                    spread = float("inf")
-                    break
-                g_i = self.predicted(before.K[0], job.K_a, job) - self.predicted(*after.K, job)
-                spread = max(spread, abs(g_i - gain))
+            for i in widest if gain > 0 else ():
+                v = vertex(i)
+                spread = float("inf") if v is None else max(spread, abs(v[0] - gain))
                 if spread >= gain:
                     break
             if not gain > spread:
-                return rejected(
-                    "no_improvement",
-                    f"predicted improvement of J_g ({self.improvement_measure}) {gain:.3g}"
-                    f" not above its spread {spread:.3g}",
-                    estimate,
-                    design,
-                    eig,
-                    J_g_before=J_before,
-                    J_g_spread=spread,
-                    J_g_gain=gain,
+                tracking = self._tracking_test(
+                    job, q_h, J_before, gain, E_before, e_gain, widest, vertex
                 )
+                if not tracking.get("passed"):
+                    return rejected(
+                        "no_improvement",
+                        f"predicted improvement of J_g ({self.improvement_measure}) {gain:.3g}"
+                        f" not above its spread {spread:.3g}{tracking.get('why', '')}",
+                        estimate,
+                        design,
+                        eig,
+                        J_g_before=J_before,
+                        J_g_spread=spread,
+                        J_g_gain=gain,
+                        **tracking.get("log", {}),
+                    )
+                why = tracking["why"]
         for K in points:
             eig = max(eig, self.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
@@ -438,12 +544,13 @@ class AdaptationProblem:
             estimate,
             design,
             True,
-            "accepted, step bounded by the trust region" if bounded else "accepted",
+            ("accepted, step bounded by the trust region" if bounded else "accepted") + why,
             eig,
             code="trust_region" if bounded else "accepted",
             J_g_before=J_before,
             J_g_spread=spread,
             J_g_gain=gain,
+            **tracking.get("log", {}),
         )
 
 
@@ -561,6 +668,7 @@ class SharedController:
             fit=self.rls.sustained_fit,
             covariance=self.rls.covariance(),
             start=self._start,
+            offline=self.initial,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
