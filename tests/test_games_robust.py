@@ -11,6 +11,7 @@ import pytest
 from hitl_app.config import load_preset
 from hitl_app.games import (
     DelayedGainEstimator,
+    DelayedLoop,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
     delayed_loop_abscissa,
@@ -83,6 +84,23 @@ def test_both_players_delayed_and_lagging(paper_pair):
     for lam in np.linalg.eigvals(F):
         sv = np.linalg.svd(S - lam * np.eye(17), compute_uv=False)
         assert sv[-1] < 1e-9 * sv[0]
+
+
+@pytest.mark.parametrize(
+    "delays, lags", [([5, 0], [0.67, 0.0]), ([0, 0], [0.0, 0.5]), ([3, 2], [0.0, 0.3])]
+)
+def test_the_loop_built_once_is_the_map_for_every_gain(paper_pair, delays, lags):
+    # the structure built once and the gains written in: the same map to the bit, for gains
+    # that change from call to call (the guard checks a dozen per adaptation)
+    A, B, K_h, K_a = paper_pair
+    Phi, Gamma = zoh(A, B, DT)
+    loop = DelayedLoop(Phi, Gamma, [1, 1], delays, DT, lags)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        K = [K_h * (1 + 0.3 * rng.normal(size=3)), K_a * (1 + 0.3 * rng.normal(size=3))]
+        F = delayed_closed_loop(Phi, Gamma, K, delays, lags)
+        np.testing.assert_array_equal(loop.closed_loop(K), F)
+        assert loop.abscissa(K) == delayed_loop_abscissa(Phi, Gamma, K, delays, DT, lags)
 
 
 def test_abscissa_without_delay_is_the_sampled_continuous_loop(paper_pair):

@@ -4,7 +4,8 @@
 - :class:`RecursiveLeastSquares`, :func:`rls_update`: online estimates of feedback gains;
   :class:`DelayedGainEstimator`: the gain and reaction delay of a player who sees late;
   :class:`ChangeDetector`: when to restart it, the player having changed.
-- :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays.
+- :func:`delayed_loop_abscissa`: stability of the sampled loop with players' delays
+  (:class:`DelayedLoop`: the same loop for many gains, its structure built once).
 - :func:`identify_cost`: a player's cost from the gains (inverse LQ game, QP with OSQP);
   :class:`CostIdentifier`: the same for one game and player, checked once.
 - :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective
@@ -18,7 +19,7 @@ j's input in player i's cost.
 """
 
 from hitl_app.games.change import ChangeDetector
-from hitl_app.games.delayed import delayed_loop_abscissa, zoh
+from hitl_app.games.delayed import DelayedLoop, delayed_loop_abscissa, zoh
 from hitl_app.games.design import (
     AutomationDesign,
     AutomationDesigner,
@@ -50,6 +51,7 @@ __all__ = [
     "CostEstimate",
     "CostIdentifier",
     "DelayedGainEstimator",
+    "DelayedLoop",
     "LyapunovOperator",
     "NashSolution",
     "PeriodicLoopCost",

@@ -29,7 +29,7 @@ from scipy.linalg import expm
 
 from hitl_app.games import _lapack
 
-__all__ = ["delayed_closed_loop", "delayed_loop_abscissa", "zoh"]
+__all__ = ["DelayedLoop", "delayed_closed_loop", "delayed_loop_abscissa", "zoh"]
 
 
 def zoh(A: np.ndarray, B: Sequence[np.ndarray], dt: float) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -105,3 +105,67 @@ def delayed_loop_abscissa(
     F = delayed_closed_loop(Phi, Gamma, K, delays, lags)
     rho = _lapack.spectral_radius(F)
     return float("inf") if not np.isfinite(rho) else (np.log(rho) / dt if rho > 0 else -np.inf)
+
+
+class DelayedLoop:
+    """The loop of :func:`delayed_closed_loop` for fixed delays and lags, its structure
+    built once: a call only writes the gains in (the guard of one adaptation checks a dozen
+    gain pairs with the same estimated delay and lag, and building the map is most of the
+    cost of its spectral radius). The map is affine in the gains: the delayed players' K_i
+    head their delay lines, the others' enter x's rows through Γ_i (and their lag rows)."""
+
+    def __init__(
+        self,
+        Phi: np.ndarray,
+        Gamma: Sequence[np.ndarray],
+        m: Sequence[int],
+        delays: Sequence[int],
+        dt: float,
+        lags: Sequence[float] | None = None,
+    ) -> None:
+        Phi = np.asarray(Phi, float)
+        self.n = n = Phi.shape[0]
+        self.dt = float(dt)
+        self.delays = [int(d) for d in delays]
+        self.lags = [0.0] * len(self.delays) if lags is None else [float(a) for a in lags]
+        self.F0 = delayed_closed_loop(
+            Phi, Gamma, [np.zeros((mi, n)) for mi in m], self.delays, self.lags
+        )
+        self.m = [int(mi) for mi in m]
+        self.Gamma = [np.asarray(G, float).reshape(n, mi) for G, mi in zip(Gamma, m, strict=True)]
+        # where each player's gain is written: its delay line's head, or its lag row
+        self._rows = []
+        size = n
+        for mi, d in zip(self.m, self.delays, strict=True):
+            self._rows.append(size if d > 0 else -1)
+            size += mi * d
+        self._held = []
+        for mi, a in zip(self.m, self.lags, strict=True):
+            self._held.append(size if a > 0 else -1)
+            size += mi if a > 0 else 0
+
+    def closed_loop(self, K: Sequence[np.ndarray]) -> np.ndarray:
+        """The map F for the gains K (the same as :func:`delayed_closed_loop`'s)."""
+        n = self.n
+        F = self.F0.copy()
+        for Ki, G, mi, d, a, row, at in zip(
+            K, self.Gamma, self.m, self.delays, self.lags, self._rows, self._held, strict=True
+        ):
+            Ki = np.asarray(Ki, float).reshape(mi, n)
+            if d > 0:
+                F[row : row + mi, :n] = Ki
+                continue
+            V = (a - 1.0) * Ki
+            F[:n, :n] += G @ V
+            if at >= 0:
+                F[at : at + mi, :n] = V
+        return F
+
+    def abscissa(self, K: Sequence[np.ndarray]) -> float:
+        """``ln ρ(F) / dt`` in 1/s, as :func:`delayed_loop_abscissa`."""
+        rho = _lapack.spectral_radius(self.closed_loop(K))
+        return (
+            float("inf")
+            if not np.isfinite(rho)
+            else (np.log(rho) / self.dt if rho > 0 else -np.inf)
+        )

@@ -56,11 +56,11 @@ from hitl_app.games import (
     CostEstimate,
     CostIdentifier,
     DelayedGainEstimator,
+    DelayedLoop,
     EquilibriumCost,
     PeriodicLoopCost,
     RecursiveLeastSquares,
     closed_loop_eigenvalues,
-    delayed_loop_abscissa,
     global_cost,
     lqr_gain,
     zoh,
@@ -202,6 +202,7 @@ class AdaptationProblem:
         self.improvement_measure = c.improvement_measure
         self._config = config
         self.tracking_tolerance = c.tracking_tolerance
+        self._loops: dict[tuple[int, float], DelayedLoop] = {}  # the sampled loops, by delay, lag
         self._track_weights: list | None = None  # J_g's weights and the tracking error's
         self._track_cost: PeriodicLoopCost | None = None  # built at its first use, or now:
         if c.mode == "adaptive" and c.require_improvement and c.improvement_measure == "track":
@@ -244,9 +245,12 @@ class AdaptationProblem:
     def abscissa(self, K_h: np.ndarray, K_a: np.ndarray, delay_ticks: int, lag: float) -> float:
         """Decay rate (1/s) of the sampled loop with the participant ``delay_ticks`` late and
         lagging with the pole ``lag``."""
-        return delayed_loop_abscissa(
-            self.Phi, self.Gamma, [K_h, K_a], [delay_ticks, 0], self.dt, [lag, 0.0]
-        )
+        loop = self._loops.get((delay_ticks, lag))
+        if loop is None:  # (the delays and lags the estimator can pick: a few dozen)
+            m = [b.shape[1] for b in self.B]
+            loop = DelayedLoop(self.Phi, self.Gamma, m, [delay_ticks, 0], self.dt, [lag, 0.0])
+            self._loops[(delay_ticks, lag)] = loop
+        return loop.abscissa([K_h, K_a])
 
     def design(
         self,
