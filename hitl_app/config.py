@@ -264,7 +264,12 @@ class ControllerConfig(StrictModel):
         ),
     )
     design_max_iterations: Annotated[int, Field(ge=1)] = Field(
-        default=30, description="bound on the BFGS iterations of one online design"
+        default=6,
+        description=(
+            "bound on the BFGS iterations of one online design (the adaptation's work is"
+            " bounded): a design that reaches it is checked as it stands, and the next"
+            " adaptation's search goes on from it"
+        ),
     )
     max_delay_s: NonNegFloat = Field(
         default=0.4,

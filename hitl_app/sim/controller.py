@@ -103,7 +103,7 @@ ADAPTATION_CODES = {
     "inconsistent_gain": "the estimated gain is the Nash gain of no admissible cost"
     " (identification residual above max_identification_residual)",
     "design_failed": "the design raised a numerical error",
-    "design_not_converged": "the design did not converge",
+    "design_not_converged": "the design's search failed (its line search found no descent)",
     "unstable": "the loop with the participant's delay is not stable by the margin, at the"
     " estimate or somewhere in its confidence set",
     "no_improvement": "the predicted improvement of J_g does not exceed its spread (nor,"
@@ -259,11 +259,13 @@ class AdaptationProblem:
         *,
         online: bool = True,
         K_h: np.ndarray | None = None,
+        bounded: bool = True,
     ) -> AutomationDesign:
         """The automation design for the human cost diag(q_h); online designs are warm and
-        stop at ``design_tolerance``, the offline one converges tightly. ``K_h``, the
-        human's estimated gain, is where the first equilibrium's Newton starts."""
-        kw = {"gtol": self.gtol, "max_iter": self.max_iter} if online else {}
+        stop at ``design_tolerance`` (or, ``bounded``, after ``design_max_iterations``), the
+        offline one converges tightly. ``K_h``, the human's estimated gain, is where the
+        first equilibrium's Newton starts."""
+        kw = {"gtol": self.gtol, "max_iter": self.max_iter if bounded else 100} if online else {}
         if K_h is not None and warm is not None:
             kw["warm_gains"] = [K_h, warm.nash.K[1]]
         return self.designer(np.diag(q_h), warm_start=warm, **kw)
@@ -456,10 +458,13 @@ class AdaptationProblem:
             q_h = job.q_h_known
         try:
             start = job.start if job.start is not None else job.warm
-            design = self.design(q_h, start, K_h=job.K_h_hat)
+            # (the oracle's design for the true cost converges: it bounds what adapting gains)
+            design = self.design(q_h, start, K_h=job.K_h_hat, bounded=not known)
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
-        if not design.converged:
+        # (an online search stopped by design_max_iterations descended all the way: it is
+        # checked as it stands and the next adaptation's search goes on from it)
+        if not design.converged and design.status != "iteration limit":
             return rejected(
                 "design_not_converged",
                 f"design did not converge ({design.status})",
