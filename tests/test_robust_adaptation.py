@@ -12,7 +12,7 @@ import pytest
 from hitl_app.bench.robust import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.session.log import SessionIds
-from hitl_app.sim.controller import ADAPTATION_CODES
+from hitl_app.sim.controller import ADAPTATION_CODES, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config, run_cell
 from hitl_app.sim.simulate import run_headless, summarize
 
@@ -68,14 +68,28 @@ def test_the_tracking_error_takes_a_design_that_costs_little_J_g(grid):
     for a in by_error:
         assert a.J_g_gain <= a.J_g_spread  # J_g alone: no improvement
         assert a.J_g_rise <= tol * a.J_g_before
+        assert a.J_g_above_offline <= tol
         assert a.error_gain > a.error_spread >= 0.0
-    alone = run_headless(
-        apply_overrides(cfg, ["controller.tracking_tolerance=null"]), "adaptive"
-    )
+    alone = run_headless(apply_overrides(cfg, ["controller.tracking_tolerance=null"]), "adaptive")
     assert not any("tracking error" in a.reason for a in alone.adaptations)
     after = run.t >= 60.0
     rmse = [float(np.sqrt(np.mean(r.x[after, 0] ** 2))) for r in (run, alone)]
     assert rmse[0] < 0.99 * rmse[1], rmse  # measured: 0.0335 m against 0.0342 m
+
+
+def test_the_offline_bound_measures_against_what_the_fixed_mode_would_incur():
+    """The design in force being the offline one, the bound's J_g is the loop in force's:
+    the two predictions (the equilibrium against the offline design, and against the
+    design in force) agree."""
+    cfg = with_participant_model(load_preset("paper"), "ideal")
+    c = SharedController(cfg)
+    job = c.job(0, 0.0)  # nothing adapted yet: the design in force is the offline design
+    q_h = np.asarray(cfg.human.Q_h, float)
+    p = c.problem
+    _, nash = p.predicted_equilibrium(q_h, job.warm.q_a, warm=job.warm.nash)
+    J_before, _ = p.predicted(nash.K[0], job.K_a, job)
+    assert abs(p._above_offline(job, q_h, J_before)) < 1e-9
+    assert p._above_offline(job, q_h, 1.01 * J_before) == pytest.approx(0.01, abs=1e-9)
 
 
 def test_coloured_remnant_is_helped_less(grid):

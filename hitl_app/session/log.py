@@ -329,6 +329,11 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "J_g_rise": number(
                 "1", "largest predicted rise of J_g on the track over the confidence set"
             ),
+            "J_g_above_offline": number(
+                "1",
+                "predicted J_g on the track after the change over the offline design's for"
+                " the identified participant, minus 1 (at most tracking_tolerance)",
+            ),
             "compute": number("s", "wall time of identification and design (live sessions)"),
         },
     ),

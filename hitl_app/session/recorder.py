@@ -124,7 +124,7 @@ class SessionRecorder:
         }
         for key in (
             "max_eig_real", "J_g_before", "J_g_gain", "J_g_spread",
-            "error_before", "error_gain", "error_spread", "J_g_rise",
+            "error_before", "error_gain", "error_spread", "J_g_rise", "J_g_above_offline",
         ):  # fmt: skip
             if math.isfinite(getattr(a, key)):
                 d[key] = float(getattr(a, key))

@@ -146,6 +146,7 @@ class Adaptation:
     error_gain: float = float("nan")
     error_spread: float = float("nan")
     J_g_rise: float = float("nan")
+    J_g_above_offline: float = float("nan")  # relative, against the offline design's J_g
 
 
 @dataclass(frozen=True)
@@ -385,6 +386,7 @@ class AdaptationProblem:
             why = f"; tracking error's improvement {e_gain:.3g} not above its spread {spread:.3g}"
             return {"why": why, "log": log}
         over = self._above_offline(job, q_h, J_before - gain)
+        log["J_g_above_offline"] = over
         if not over <= tol:
             why = f"; J_g would be {over:.2%} above the offline design's, more than {tol:.2%}"
             return {"why": f"{why} (the tracking error would fall)", "log": log}
