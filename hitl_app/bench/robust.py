@@ -39,6 +39,10 @@ PAPER_GUARD = [
     "controller.max_identification_residual=1e9",
     "controller.fallback_after_s=1e9",
     "controller.change_threshold=null",
+    "controller.tracking_tolerance=null",
+    # the paper's design converges (an unconverged one in force, with no guard against it,
+    # makes the next designs start cold)
+    "controller.design_max_iterations=30",
 ]
 
 
