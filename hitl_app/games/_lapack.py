@@ -14,6 +14,7 @@ from scipy.linalg import lapack
 _gesv = lapack.dgesv
 _geev = lapack.dgeev
 _syevd = lapack.dsyevd
+_gesdd = lapack.dgesdd
 
 
 def solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -71,3 +72,11 @@ def eigvalsh(a: np.ndarray) -> np.ndarray:
     if info != 0:
         raise np.linalg.LinAlgError(f"eigenvalues did not converge (dsyevd info {info})")
     return w
+
+
+def singular_values(a: np.ndarray) -> np.ndarray:
+    """Singular values of a real matrix, descending (numpy's svd without the vectors)."""
+    _, s, _, info = _gesdd(a, compute_uv=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"SVD did not converge (dgesdd info {info})")
+    return s

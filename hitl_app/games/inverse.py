@@ -30,6 +30,7 @@ spread of q_3 for 1 % gain noise; 0.27 and 4 % for Q_h = diag(50, 50, 50)).
 from __future__ import annotations
 
 import importlib
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,8 +96,13 @@ def nash_condition_matrix(
     Shapes: (m_i n) x (n + 1). Requires the closed loop to admit the Lyapunov solves (no two
     eigenvalues of A_cl summing to zero); raises ``numpy.linalg.LinAlgError`` otherwise.
     """
-    n = A.shape[0]
     A_cl = A - sum(Bj @ Kj for Bj, Kj in zip(B, K, strict=True))
+    return _condition_matrix(A_cl, B, K, player, R_cross)
+
+
+def _condition_matrix(A_cl, B, K, player, R_cross) -> np.ndarray:
+    """:func:`nash_condition_matrix` for the closed loop ``A_cl`` of the gains K."""
+    n = A_cl.shape[0]
     op = LyapunovOperator(A_cl)
     C = np.zeros((n + 1, n, n))
     C[np.arange(n), np.arange(n), np.arange(n)] = 1.0
@@ -132,6 +138,16 @@ def _osqp_public(H, f, eps, max_iter):
     return (None if res.x is None else np.array(res.x)), str(res.info.status)
 
 
+class _CSCArrays:
+    """The attributes of a scipy CSC matrix that OSQP's extension reads."""
+
+    __slots__ = ("shape", "nnz", "data", "indices", "indptr")
+
+    def __init__(self, shape, data, indices, indptr) -> None:
+        self.shape, self.nnz = shape, len(data)
+        self.data, self.indices, self.indptr = data, indices, indptr
+
+
 class _DirectOSQP:
     """OSQP's compiled solver without the Python wrapper's per-call sparse conversions
     (about 2 ms of the wrapper's setup against 0.2 ms here); same settings, same solver."""
@@ -154,13 +170,21 @@ class _DirectOSQP:
                 (np.ones(n), np.arange(n).astype(self.itype), np.arange(n + 1).astype(self.itype)),
                 shape=(n, n),
             )
-            self._patterns[n] = (r, c, indptr.astype(self.itype), self.ext.CSC(eye))
+            self._patterns[n] = (
+                r,
+                c,
+                r.astype(self.itype),
+                indptr.astype(self.itype),
+                self.ext.CSC(eye),
+            )
         return self._patterns[n]
 
     def __call__(self, H, f, eps, max_iter):
         ext, n = self.ext, len(f)
-        r, c, indptr, A = self.pattern(n)
-        P = sp.csc_matrix((H[r, c], r.astype(self.itype), indptr), shape=(n, n))
+        r, c, rows, indptr, A = self.pattern(n)
+        # the upper triangle in CSC arrays, read by the extension as scipy's matrix would be
+        # (scipy's constructor and its format checks cost more than the solve)
+        P = _CSCArrays((n, n), np.ascontiguousarray(H[r, c], dtype=float), rows, indptr)
         st = ext.OSQPSettings()
         ext.osqp_set_default_settings(st)
         st.verbose, st.eps_abs, st.eps_rel, st.polishing, st.max_iter = (
@@ -276,11 +300,11 @@ class CostIdentifier:
                 n, m, "unstable closed loop: the gains are no stabilising equilibrium"
             )
         try:
-            M = nash_condition_matrix(A, B, K, player, self.R_cross)
+            M = _condition_matrix(A_cl, B, K, player, self.R_cross)
         except np.linalg.LinAlgError:
             return _not_found(n, m, "singular Lyapunov operator")
-        col_norm = np.linalg.norm(M, axis=0)
-        if not np.all(col_norm > 0) or not np.isfinite(M).all():
+        col_norm = np.sqrt((M * M).sum(axis=0))  # (np.linalg.norm's sum, without its checks)
+        if not (col_norm > 0).all() or not np.isfinite(M).all():
             return _not_found(n, m, "degenerate Nash-condition matrix (a weight has no effect)")
 
         G, h = M[:, :n], -M[:, n]
@@ -291,9 +315,11 @@ class CostIdentifier:
         if x is None or not np.isfinite(x).all() or status not in ("solved", "solved inaccurate"):
             return _not_found(n, m, f"osqp: {status}")
         q = np.maximum(x, 0.0) / scale
-        residual = float(np.linalg.norm(G @ q - h) / max(np.linalg.norm(h), 1e-300))
-        theta = np.append(np.maximum(q, 1e-6 * max(float(q.max()), 1e-300)), 1.0)
-        sv = np.linalg.svd(M * theta, compute_uv=False)
+        r = G @ q - h
+        residual = math.sqrt(float(r @ r)) / max(math.sqrt(float(h @ h)), 1e-300)
+        theta = np.ones(n + 1)
+        theta[:n] = np.maximum(q, 1e-6 * max(float(q.max()), 1e-300))
+        sv = _lapack.singular_values(M * theta)
         identifiability = float(sv[n - 1] / sv[0]) if len(sv) >= n and sv[0] > 0 else 0.0
         return CostEstimate(
             Q=np.diag(q),
