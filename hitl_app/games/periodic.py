@@ -87,6 +87,7 @@ class PeriodicLoopCost:
         self.z = np.exp(2j * np.pi * np.flatnonzero(keep) / N)
         F = self.z.size
         self.weights = c[keep] / N
+        self._weights2 = np.repeat(self.weights, 2)  # for interleaved (re, im) pairs
         base = self.z[:, None, None] * np.eye(n) - (Phi - G @ K0)[None]
         self.K0 = K0
         # base^-1 Γ_w W_f and base^-1 G at every frequency, once; stored frequency-last so a
@@ -101,6 +102,7 @@ class PeriodicLoopCost:
         self.Q = np.asarray(Q, float)
         self.R = np.asarray(R, float)
         self._delays: dict[int, np.ndarray] = {}
+        self._transfers: dict[tuple, np.ndarray] = {}
 
     def _delay(self, d: int) -> np.ndarray:
         """z^-d at the frequencies (cached: the delays are a few ticks)."""
@@ -113,46 +115,64 @@ class PeriodicLoopCost:
         state of the loop with gains ``K`` (one (1, n) per player), ``delays`` (ticks) and
         lag poles ``lags``. The loop must be stable (check it with
         :func:`~hitl_app.games.delayed_loop_abscissa`): an unstable loop has no steady state."""
-        X, U = self._response(K, delays, lags)
-        return self._cost(X, U, self.Q, self.R)
+        return self.costs(K, delays, lags, [(self.Q, self.R)])[0]
 
     def costs(self, K, delays, lags, weights) -> list[float]:
         """The cost of :meth:`__call__` for each ``(Q, R)`` of ``weights`` (an (n, n)
-        symmetric Q and one R per player), from the one periodic response of the loop."""
+        symmetric Q and one R per player), from the one periodic response of the loop: its
+        second moments ``Σ_f w_f x_f x_f^H`` and ``Σ_f w_f |u_i,f|^2`` once, each cost a
+        weighted sum of them."""
         X, U = self._response(K, delays, lags)
-        return [self._cost(X, U, np.asarray(Q, float), np.asarray(R, float)) for Q, R in weights]
+        # as real arrays of interleaved (re, im): Re(x_j conj(x_k)) = re_j re_k + im_j im_k
+        Xv, Uv = X.view(float), U.view(float)
+        Sxx = (Xv * self._weights2) @ Xv.T  # (n, n): the sum's real part (Q is symmetric)
+        Suu = (Uv * Uv) @ self._weights2  # (p,)
+        return [
+            float(self.dt * (np.sum(np.asarray(Q, float) * Sxx) + np.asarray(R, float) @ Suu))
+            for Q, R in weights
+        ]
 
     def _response(self, K, delays, lags):
         """The periodic steady state at the frequencies: x (n, F) and u (p, F)."""
-        n, p, z = self.n, self.p, self.z
+        n, p = self.n, self.p
         lags = [0.0] * p if lags is None else lags
-        Ks = np.vstack([np.asarray(k, float).reshape(1, n) for k in K])
+        Ks = np.asarray(K, float).reshape(-1, n)
         if Ks.shape[0] != p or len(delays) != p or len(lags) != p:
             raise ValueError(f"K, delays and lags need one entry per player ({p})")
-        h = np.empty((p, z.size), complex)
-        for i, (d, a) in enumerate(zip(delays, lags, strict=True)):
-            h[i] = self._delay(int(d))
-            if a:
-                h[i] *= (1.0 - float(a)) * z / (z - float(a))
+        h = self._transfer(tuple(int(d) for d in delays), tuple(float(a) for a in lags))
         # M = base + G D(z), the rows of D(z) = h_i(z) K_i - K0_i; Woodbury:
         # X = Y - Z (I + D Z)^-1 D Y with S = I + D Z (p x p) and r = D Y per frequency
-        S = h[:, None, :] * (Ks @ self._Z_flat).reshape(p, p, -1) - self.K0Z
-        r = h * (Ks @ self.Y) - self.K0Y
+        # (a real gain times a complex array: one real product on its (re, im) pairs)
+        S = h[:, None, :] * _times(Ks, self._Z_flat).reshape(p, p, -1) - self.K0Z
+        r = h * _times(Ks, self.Y) - self.K0Y
         if p == 2:  # the shared-control case: the 2 x 2 inverse in closed form
             a, b, c, d = S[0, 0] + 1.0, S[0, 1], S[1, 0], S[1, 1] + 1.0
-            det = a * d - b * c
-            y0 = (d * r[0] - b * r[1]) / det
-            y1 = (a * r[1] - c * r[0]) / det
+            inv_det = 1.0 / (a * d - b * c)
+            y0 = (d * r[0] - b * r[1]) * inv_det
+            y1 = (a * r[1] - c * r[0]) * inv_det
             Z = self.Z
             X = self.Y - Z[:, 0] * y0 - Z[:, 1] * y1
         else:
             S[range(p), range(p)] += 1.0
             y = np.linalg.solve(S.transpose(2, 0, 1), r.T[:, :, None])[:, :, 0].T
             X = self.Y - np.einsum("npf,pf->nf", self.Z, y)
-        return X, h * (Ks @ X)  # (p, F): u_i = -h_i K_i x
+        return X, h * _times(Ks, X)  # (p, F): u_i = -h_i K_i x
 
-    def _cost(self, X, U, Q, R) -> float:
-        QX = Q @ X
-        per_f = (X.real * QX.real + X.imag * QX.imag).sum(axis=0)  # Re(x^H Q x), Q symmetric
-        per_f = per_f + R @ (U.real**2 + U.imag**2)
-        return float(self.dt * np.dot(self.weights, per_f))
+    def _transfer(self, delays: tuple, lags: tuple) -> np.ndarray:
+        """h_i(z) of every player, z^-d_i through the lag (cached: a few delays and lags)."""
+        h = self._transfers.get((delays, lags))
+        if h is None:
+            z = self.z
+            h = np.empty((self.p, z.size), complex)
+            for i, (d, a) in enumerate(zip(delays, lags, strict=True)):
+                h[i] = self._delay(d)
+                if a:
+                    h[i] *= (1.0 - a) * z / (z - a)
+            h.flags.writeable = False
+            self._transfers[(delays, lags)] = h
+        return h
+
+
+def _times(K: np.ndarray, Z: np.ndarray) -> np.ndarray:
+    """The real matrix K times the complex matrix Z (C-contiguous), as one real product."""
+    return np.ascontiguousarray(K @ Z.view(float)).view(complex)
