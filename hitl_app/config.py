@@ -371,6 +371,13 @@ class ControllerConfig(StrictModel):
             " vertex (1: J_g may double); null: J_g alone decides"
         ),
     )
+    tracking_min_fall: NonNegFloat = Field(
+        default=0.01,
+        description=(
+            "the smallest relative fall of the tracking error that the tracking error's test"
+            " takes a design for (smaller falls are no reason to change the automation)"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

@@ -70,6 +70,7 @@ def test_the_tracking_error_takes_a_design_that_costs_little_J_g(grid):
         assert a.J_g_rise <= tol * a.J_g_before
         assert a.J_g_above_offline <= tol
         assert a.error_gain > a.error_spread >= 0.0
+        assert a.error_gain >= cfg.controller.tracking_min_fall * a.error_before
     alone = run_headless(apply_overrides(cfg, ["controller.tracking_tolerance=null"]), "adaptive")
     assert not any("tracking error" in a.reason for a in alone.adaptations)
     after = run.t >= 60.0

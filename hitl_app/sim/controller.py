@@ -203,6 +203,7 @@ class AdaptationProblem:
         self.improvement_measure = c.improvement_measure
         self._config = config
         self.tracking_tolerance = c.tracking_tolerance
+        self.tracking_min_fall = c.tracking_min_fall
         self._loops: dict[tuple[int, float], DelayedLoop] = {}  # the sampled loops, by delay, lag
         self._track_weights: list | None = None  # J_g's weights and the tracking error's
         self._track_cost: PeriodicLoopCost | None = None  # built at its first use, or now:
@@ -353,12 +354,15 @@ class AdaptationProblem:
 
     def _tracking_test(self, job, q_h, J_before, gain, E_before, e_gain, widest, vertex) -> dict:
         """A design that does not improve J_g beyond its spread, taken when it lowers the
-        tracking error beyond that error's spread while J_g rises by at most
+        tracking error by ``tracking_min_fall`` at least and beyond that error's spread
+        while J_g rises by at most
         ``tracking_tolerance`` (of J_g before) at every vertex and stays within it of what
         the offline design would incur with this participant (successive changes cannot
         add up): the dict's "passed", "why" (the verdict's words) and "log" (its figures)."""
         tol = self.tracking_tolerance
-        if tol is None or self.improvement_measure != "track" or not e_gain > 0:
+        if tol is None or self.improvement_measure != "track":
+            return {}
+        if not e_gain > self.tracking_min_fall * E_before:  # (not worth a change)
             return {}
         limit = tol * J_before
         rise = -gain  # J_g's largest rise, over the point and the vertices' two sides
