@@ -284,9 +284,11 @@ def test_the_track_cost_predicts_what_a_run_incurs():
         cfg = apply_overrides(load_preset("paper"), [f"game.Q_g={q_g}", "human.noise_std=0"])
         c = SharedController(cfg)
         fixed, oracle = run_headless(cfg, "fixed"), run_headless(cfg, "oracle")
-        T_fixed = c.problem.track_cost(fixed.K_h_true[-1][None], c.initial.K_a, 0, 0.0) / 2
+        T_fixed = (
+            c.problem.prediction.track_cost(fixed.K_h_true[-1][None], c.initial.K_a, 0, 0.0) / 2
+        )
         design = c.problem.design(np.array([0.5, 0.2, 0.2]), None, online=False)
-        T_oracle = c.problem.track_cost(design.K_h, design.K_a, 0, 0.0) / 2
+        T_oracle = c.problem.prediction.track_cost(design.K_h, design.K_a, 0, 0.0) / 2
         J_fixed = incurred_global_cost(fixed, since=60.0)
         J_oracle = incurred_global_cost(oracle, since=60.0)
         assert T_fixed == pytest.approx(J_fixed, rel=5e-3)

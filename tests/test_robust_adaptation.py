@@ -88,9 +88,9 @@ def test_the_offline_bound_measures_against_what_the_fixed_mode_would_incur():
     q_h = np.asarray(cfg.human.Q_h, float)
     p = c.problem
     _, nash = p.predicted_equilibrium(q_h, job.warm.q_a, warm=job.warm.nash)
-    J_before, _ = p.predicted(nash.K[0], job.K_a, job)
-    assert abs(p._above_offline(job, q_h, J_before)) < 1e-9
-    assert p._above_offline(job, q_h, 1.01 * J_before) == pytest.approx(0.01, abs=1e-9)
+    J_before, _ = p.prediction.predicted(nash.K[0], job.K_a, job)
+    assert abs(p.prediction.above_offline(job, q_h, J_before)) < 1e-9
+    assert p.prediction.above_offline(job, q_h, 1.01 * J_before) == pytest.approx(0.01, abs=1e-9)
 
 
 def test_coloured_remnant_is_helped_less(grid):
