@@ -140,11 +140,13 @@ class ChangePrediction:
 
     def tracking_test(self, job, q_h, J_before, gain, E_before, e_gain, widest, vertex) -> dict:
         """A design that does not improve J_g beyond its spread, taken when it lowers the
-        tracking error by ``tracking_min_fall`` at least and beyond that error's spread
-        while J_g rises by at most
-        ``tracking_tolerance`` (of J_g before) at every vertex and stays within it of what
-        the offline design would incur with this participant (successive changes cannot
-        add up): the dict's "passed", "why" (the verdict's words) and "log" (its figures)."""
+        tracking error by ``tracking_min_fall`` at least and beyond that fall's spread, while
+        J_g rises by at most ``tracking_tolerance`` (of J_g before) at every vertex and stays
+        within it of what the offline design would incur with this participant (successive
+        changes cannot add up). ``widest`` orders the vertices, ``vertex(i)`` gives vertex
+        i's (J_g gain, tracking error gain), computed once. Returns the dict's "passed",
+        "why" (the verdict's words) and "log" (its figures); empty when the test does not
+        apply."""
         tol = self.tracking_tolerance
         if tol is None or self.improvement_measure != "track":
             return {}
