@@ -90,6 +90,29 @@ def browser(app):
 _APP: list[ServeApp] = []
 
 
+@pytest.fixture(autouse=True)
+def _no_session_left(request):
+    """A test that fails mid-session leaves no session running into the next one."""
+    yield
+    if "app" in request.fixturenames:
+        app = request.getfixturevalue("app")
+        if app.active:
+            app.call(app.abort)
+            wait_for(lambda: not app.active, what="the failed test's session to end")
+
+
+def _box(page, selector: str) -> dict:
+    """The element's box once it is laid out: visible, it can still have none a moment,
+    while the page re-renders its controls as the session starts (a loaded machine)."""
+    for _ in range(100):
+        page.locator(selector).wait_for(state="visible", timeout=10_000)
+        box = page.locator(selector).bounding_box()
+        if box is not None:
+            return box
+        page.wait_for_timeout(100)
+    raise AssertionError(f"{selector} is shown but has no box after 10 s")
+
+
 def wait_for(cond, timeout=15.0, what="condition"):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -165,9 +188,7 @@ def test_participant_page_renders_and_slider_drives_u_h(app, browser):
     ctx, page, frame = open_participant(browser, app)
     try:
         start(app, device="slider")
-        page.locator("#steer").wait_for(state="visible", timeout=10_000)
-        box = page.locator("#steer").bounding_box()
-        thumb = page.locator("#thumb").bounding_box()
+        box, thumb = _box(page, "#steer"), _box(page, "#thumb")
         assert box["width"] >= 0.9 * 800 and thumb["width"] >= 24 and thumb["height"] >= 24
         time.sleep(1.0)
         ARTIFACTS.mkdir(exist_ok=True)
