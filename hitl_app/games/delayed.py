@@ -62,15 +62,7 @@ def delayed_closed_loop(
     if not all(0.0 <= a < 1.0 for a in lags):
         raise ValueError(f"lag poles must be in [0, 1), got {lags}")
     Ks = [np.asarray(Ki, float).reshape(-1, n) for Ki in K]
-    # the blocks of z after x: each delayed player's line of outputs, then the lagged inputs
-    line, size = [], n
-    for Ki, d in zip(Ks, delays, strict=True):
-        line.append(size)
-        size += Ki.shape[0] * d
-    held = []
-    for Ki, a in zip(Ks, lags, strict=True):
-        held.append(size if a > 0 else -1)
-        size += Ki.shape[0] if a > 0 else 0
+    line, held, size = _layout(n, [Ki.shape[0] for Ki in Ks], delays, lags)
     F = np.zeros((size, size))
     F[:n, :n] = Phi
     for G, Ki, d, a, start, at in zip(Gamma, Ks, delays, lags, line, held, strict=True):
@@ -102,7 +94,26 @@ def delayed_loop_abscissa(
     lags: Sequence[float] | None = None,
 ) -> float:
     """``ln ρ(F) / dt`` in 1/s: negative for a stable sampled loop with these delays."""
-    F = delayed_closed_loop(Phi, Gamma, K, delays, lags)
+    return _decay_rate(delayed_closed_loop(Phi, Gamma, K, delays, lags), dt)
+
+
+def _layout(n: int, m: Sequence[int], delays: Sequence[int], lags: Sequence[float]):
+    """Where the blocks of z start after x: each delayed player's line of outputs (its
+    start; the head for a player with no delay is unused), then each lagged player's held
+    input (-1: not lagged); and z's size."""
+    line, size = [], n
+    for mi, d in zip(m, delays, strict=True):
+        line.append(size)
+        size += mi * d
+    held = []
+    for mi, a in zip(m, lags, strict=True):
+        held.append(size if a > 0 else -1)
+        size += mi if a > 0 else 0
+    return line, held, size
+
+
+def _decay_rate(F: np.ndarray, dt: float) -> float:
+    """``ln ρ(F) / dt`` (inf when ρ is not finite, -inf when it is 0)."""
     rho = _lapack.spectral_radius(F)
     return float("inf") if not np.isfinite(rho) else (np.log(rho) / dt if rho > 0 else -np.inf)
 
@@ -134,15 +145,7 @@ class DelayedLoop:
         self.m = [int(mi) for mi in m]
         self.Gamma = [np.asarray(G, float).reshape(n, mi) for G, mi in zip(Gamma, m, strict=True)]
         # where each player's gain is written: its delay line's head, or its lag row
-        self._rows = []
-        size = n
-        for mi, d in zip(self.m, self.delays, strict=True):
-            self._rows.append(size if d > 0 else -1)
-            size += mi * d
-        self._held = []
-        for mi, a in zip(self.m, self.lags, strict=True):
-            self._held.append(size if a > 0 else -1)
-            size += mi if a > 0 else 0
+        self._rows, self._held, _ = _layout(n, self.m, self.delays, self.lags)
 
     def closed_loop(self, K: Sequence[np.ndarray]) -> np.ndarray:
         """The map F for the gains K (the same as :func:`delayed_closed_loop`'s)."""
@@ -152,7 +155,7 @@ class DelayedLoop:
             K, self.Gamma, self.m, self.delays, self.lags, self._rows, self._held, strict=True
         ):
             Ki = np.asarray(Ki, float).reshape(mi, n)
-            if d > 0:
+            if d > 0:  # (the line's head)
                 F[row : row + mi, :n] = Ki
                 continue
             V = (a - 1.0) * Ki
@@ -163,9 +166,4 @@ class DelayedLoop:
 
     def abscissa(self, K: Sequence[np.ndarray]) -> float:
         """``ln ρ(F) / dt`` in 1/s, as :func:`delayed_loop_abscissa`."""
-        rho = _lapack.spectral_radius(self.closed_loop(K))
-        return (
-            float("inf")
-            if not np.isfinite(rho)
-            else (np.log(rho) / self.dt if rho > 0 else -np.inf)
-        )
+        return _decay_rate(self.closed_loop(K), self.dt)
