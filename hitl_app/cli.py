@@ -568,6 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hitl-app",
         description="Human-in-the-loop studies of adaptive shared control (LQ differential games)",
     )
+    from hitl_app import __version__
+
+    parser.add_argument("--version", action="version", version=f"hitl-app {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("design", help="print the offline design of the automation")

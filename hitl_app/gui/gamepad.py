@@ -53,6 +53,7 @@ import re
 import time
 import weakref
 from collections.abc import Callable
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -81,14 +82,18 @@ TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility", "answer")
 
 
 def static_dir() -> Path:
-    """The repository's ``static/`` folder (beside the package); a clear error if missing."""
-    d = Path(__file__).resolve().parents[2] / "static"
-    if not (d / "participant.html").is_file():
-        raise HitlError(
-            f"static files not found: {d}/participant.html is missing (run from a source"
-            " checkout or an install that ships static/)"
-        )
-    return d
+    """The participant page's files: ``hitl_app/static`` in an installed wheel, else the
+    source checkout's top-level ``static/`` (an editable install, a worktree); a clear error
+    if neither holds ``participant.html``."""
+    shipped = Path(str(resources.files("hitl_app") / "static"))
+    checkout = Path(__file__).resolve().parents[2] / "static"
+    for d in (shipped, checkout):
+        if (d / "participant.html").is_file():
+            return d
+    raise HitlError(
+        f"static files not found: neither {shipped} nor {checkout} holds participant.html"
+        " (reinstall hitl-app, or run from a source checkout)"
+    )
 
 
 def _numbers(msg: dict, key: str) -> list:
