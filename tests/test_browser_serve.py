@@ -29,7 +29,7 @@ from hitl_app.study.logscan import scan_log
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings
 
 CHROMIUM = Path("/usr/bin/chromium")
-ARGS = CHROMIUM_ARGS  # the launch flags that work here (REFERENCE.md), shared with the bench
+ARGS = CHROMIUM_ARGS  # the launch flags that work here, shared with the bench
 ARTIFACTS = Path(__file__).parent / "artifacts"
 # No test here reads the scene's pixels: drawn at half the pixel ratio the software renderer
 # (SwiftShader, a full core at 1) leaves the CPU to the server and the session under test

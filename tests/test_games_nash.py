@@ -12,7 +12,7 @@ A = np.array([[-0.1, 0, 0], [0, 0, 0.9], [0, 0, 0]])
 B_h = np.array([[0.85], [0], [0]])
 B_a = np.array([[1.95], [0], [1.25]])
 Q_h = np.diag([50, 0.2, 0.2])
-Q_a = np.diag([35.49, 1.044, 3.589])  # REFERENCE.md: the design that gives the paper's gains
+Q_a = np.diag([35.49, 1.044, 3.589])  # gives the paper's gains (docs/results/paper.md)
 R = [np.eye(1), np.eye(1)]
 
 
@@ -45,7 +45,7 @@ def test_paper_game_equilibrium_is_the_published_one():
 
 def test_changed_human_with_the_old_automation():
     sol = solve_nash(A, [B_h, B_a], [np.diag([0.5, 0.2, 0.2]), Q_a], R)
-    # published [0.72, -0.38, -1.13]; the consistent reading gives -1.137 (REFERENCE.md)
+    # published [0.72, -0.38, -1.13]; the consistent reading gives -1.137 (docs/results/paper.md)
     np.testing.assert_allclose(sol.K[0].ravel(), [0.72, -0.38, -1.14], atol=0.005)
 
 

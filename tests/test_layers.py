@@ -1,4 +1,4 @@
-"""The layering of shared/DESIGN.md, checked on the source: imports point down, no cycles.
+"""The layering of docs/architecture.md, checked on the source: imports point down, no cycles.
 
 Layers, bottom to top (a module may import from its own layer and the ones below)::
 
