@@ -494,9 +494,18 @@ def _register_session_commands(sub) -> None:
     p.add_argument("file", type=Path)
     p.set_defaults(func=cmd_recover)
 
-    p = sub.add_parser("export", help="session logs as tidy tables, one per channel: Parquet, CSV")
+    p = sub.add_parser(
+        "export",
+        help="session logs as tidy tables, one per channel (Parquet, CSV), or for Foxglove",
+    )
     p.add_argument("source", type=Path, metavar="FILE_OR_DIR", help="a log or a folder of logs")
-    p.add_argument("--format", choices=["parquet", "csv"], default="parquet")
+    p.add_argument(
+        "--format",
+        choices=["parquet", "csv", "foxglove"],
+        default="parquet",
+        help="parquet, csv (tables) or foxglove (a copy of each log with the 3D scene and the"
+        " layout; default: %(default)s)",
+    )
     p.add_argument(
         "--topics", nargs="+", metavar="TOPIC", help="channels to export, e.g. /control (all)"
     )

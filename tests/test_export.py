@@ -85,7 +85,7 @@ def test_parquet_tables_are_tidy_with_units_ids_and_nulls(logs, tmp_path):
     state2 = pd.read_parquet(next((tmp_path / "hand" / "plant_state").glob("*.parquet")))
     assert state2["x.d_v"].isna().tolist() == [False, False, True, False, False]
     assert list(state2.loc[2, "nonfinite"]) == ["x"] and state2.loc[1, "x.d_v"] == -0.1
-    assert len(hand.files) == 3  # session.json, /plant/state and /input/raw
+    assert len(hand.files) == 4  # session.json, /plant/state, /input/raw, the Foxglove layout
 
 
 def test_csv_with_sidecar_units_and_lists_joined(logs, tmp_path):

@@ -55,8 +55,8 @@ import pyarrow.parquet as pq
 from hitl_app.errors import HitlError, LogFormatError
 from hitl_app.session.logfile import SessionPayloads, read_payloads
 
-FORMATS = ("parquet", "csv")
-Format = Literal["parquet", "csv"]
+FORMATS = ("parquet", "csv", "foxglove")
+Format = Literal["parquet", "csv", "foxglove"]
 ID_COLUMNS = ("study", "participant", "session", "condition")
 _UNIT = re.compile(r"\[([^\[\]]*)\]\s*$")
 _SLUG = re.compile(r"[^A-Za-z0-9_-]+")
@@ -472,6 +472,8 @@ def export_sessions(
                 f"no channel {', '.join(unknown)} in the log(s);"
                 f" channels: {', '.join(sorted(have))}"
             )
+    if fmt == "foxglove":
+        return _export_foxglove(loaded, out_dir, skipped, t0, warn)
     ext = "parquet" if fmt == "parquet" else "csv"
     plan: list[tuple[Session, str, Path]] = []
     sidecars: list[tuple[Session, Path]] = []
@@ -509,6 +511,45 @@ def export_sessions(
             result.files.append(side)
         result.files.append(path)
         result.rows += table.num_rows
+    result.files.append(_layout_beside(out_dir))
+    result.sessions = len(loaded)
+    result.seconds = time.perf_counter() - t0
+    if warn is not None:
+        for why in skipped:
+            warn(why)
+    return result
+
+
+def _layout_beside(out_dir: Path) -> Path:
+    """``foxglove-layout.json`` in the export's folder (kept if it is already there: it is
+    the same file for every export)."""
+    from hitl_app.session.foxglove import LAYOUT_FILE, layout
+
+    path = out_dir / LAYOUT_FILE
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not path.exists():
+        body = (json.dumps(layout(), indent=1, ensure_ascii=False) + "\n").encode()
+        _write_new(path, lambda f: f.write(body))
+    return path
+
+
+def _export_foxglove(loaded, out_dir: Path, skipped, t0: float, warn) -> ExportResult:
+    """Each log as ``STEM.foxglove.mcap``: the log with the scene and the layout
+    (:func:`hitl_app.session.foxglove.write_foxglove_copy`)."""
+    from hitl_app.session.foxglove import write_foxglove_copy
+
+    result = ExportResult(out_dir, skipped=skipped)
+    for s in loaded:
+        stem = s.path.name[: -len(".mcap")] if s.path.name.endswith(".mcap") else s.path.name
+        if (out_dir / f"{stem}.foxglove.mcap").exists():
+            raise ExportError(
+                f"{out_dir / (stem + '.foxglove.mcap')} exists: an export never overwrites;"
+                " use another --out"
+            )
+    for s in loaded:
+        result.files.append(write_foxglove_copy(s.path, out_dir))
+        result.rows += len(s.data.messages.get("/plant/state", []))
+    result.files.append(_layout_beside(out_dir))
     result.sessions = len(loaded)
     result.seconds = time.perf_counter() - t0
     if warn is not None:

@@ -8,6 +8,8 @@ A session log is an MCAP file with JSON messages (``message_encoding="json"``), 
   versions, start time (ISO and ns), ``layout``; written and flushed at open;
 - attachment ``config.json``: the full session config; written and flushed at open, before
   any message, so that a crashed file still has it;
+- metadata ``foxglove.layout``: the Foxglove layout the log opens with (key ``""``, the
+  layout's JSON; :mod:`hitl_app.session.foxglove`); written at open, after the config;
 - messages: one channel per topic of :data:`CHANNELS` (plus
   :meth:`SessionLogWriter.add_channel`); every message has ``t``;
 - metadata ``hitl_app.session_start`` (live sessions): ``start_time`` (ISO) and
@@ -74,6 +76,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import SessionLogError
+from hitl_app.session.foxglove import LAYOUT_METADATA, layout_json
 
 LAYOUT_NAME = "hitl_app.session"
 LAYOUT_NUMBER = 1
@@ -604,6 +607,9 @@ class SessionLogFile:
                 media_type="application/json",
                 data=config_data,
             )
+            # after the config, which a cut file must keep: Foxglove opens the log with its
+            # panels (hitl_app.session.foxglove)
+            self._writer.add_metadata(LAYOUT_METADATA, {"": layout_json()})
             for topic, schema in channels.items():
                 self.register(topic, schema)
             self._sync()
