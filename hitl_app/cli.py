@@ -320,6 +320,7 @@ def cmd_serve(args) -> int:
         autostart=not args.manual,
         simulated=args.pilot,
         in_process=args.in_process,
+        max_watchers=args.max_watchers,
     )
     return serve(opts, echo=lambda s: print(s, flush=True))
 
@@ -504,6 +505,10 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_export)
 
 
+#: The most watchers ``--max-watchers`` allows (each is a scene serialisation per tick).
+MAX_WATCHERS_LIMIT = 32
+
+
 def _register_serve(sub) -> None:
     from hitl_app.config import PERSON_DEVICES, PERSON_MODES
 
@@ -542,6 +547,14 @@ def _register_serve(sub) -> None:
             "run sessions in the server's process, not in a process of their own (debugging;"
             " ticks are late more often while a browser is connected)"
         ),
+    )
+    from hitl_app.gui.guard import MAX_WATCHERS
+
+    p.add_argument(
+        "--max-watchers",
+        type=int,
+        default=MAX_WATCHERS,
+        help=f"view-only links open at once (0 to {MAX_WATCHERS_LIMIT}; default {MAX_WATCHERS})",
     )
     p.set_defaults(func=cmd_serve)
 
@@ -606,6 +619,12 @@ def check_args(args) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    w = getattr(args, "max_watchers", None)
+    if w is not None and not 0 <= w <= MAX_WATCHERS_LIMIT:
+        raise HitlError(
+            f"--max-watchers {w}: use 0 to {MAX_WATCHERS_LIMIT} (each watcher costs the"
+            " participant's view a scene update a tick)"
+        )
     if hasattr(args, "console_host"):  # serve: its three servers
         from hitl_app.gui.guard import check_address
 

@@ -63,6 +63,7 @@ from websockets.http11 import Request, Response
 
 from hitl_app.errors import HitlError, MalformedMessage
 from hitl_app.gui.guard import Guard
+from hitl_app.gui.sendqueue import SendQueue
 from hitl_app.gui.viewer import viewer_html
 
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
@@ -258,6 +259,7 @@ class SideServer:
         self._next_id = 1
         self._tasks: set[asyncio.Future] = set()
         self.connections: dict[int, ServerConnection] = {}
+        self.queues: dict[int, SendQueue] = {}  # each socket's bounded send queue
         self.refused = 0
         self.malformed = 0
         self.flood_drops = 0
@@ -377,6 +379,9 @@ class SideServer:
         finally:
             inbox.close()
             self.connections.pop(cid, None)
+            q = self.queues.pop(cid, None)
+            if q is not None:
+                q.close()
             self.on_disconnect(cid)
 
     def _deliver(self, cid: int, text: str | bytes, t_rx: float) -> str | None:
@@ -396,15 +401,23 @@ class SideServer:
         task.add_done_callback(self._tasks.discard)
 
     async def send_all(self, message: dict) -> None:
-        """Send a JSON message to every page."""
-        for cid in list(self.connections):
+        """Queue a JSON message for every page, the participant's first; never waits on a
+        socket (each has a bounded :class:`~hitl_app.gui.sendqueue.SendQueue`)."""
+        cids = sorted(self.connections, key=lambda cid: not self.listens(cid))
+        for cid in cids:
             await self.send(cid, message)
 
     async def send(self, cid: int, message: dict) -> None:
-        """Send a JSON message to one page (gone: nothing happens)."""
+        """Queue a JSON message for one page (gone: nothing happens)."""
         conn = self.connections.get(cid)
-        if conn is not None:
-            try:
-                await conn.send(json.dumps(message))
-            except ConnectionClosed:
-                pass
+        if conn is None:
+            return
+        q = self.queues.get(cid)
+        if q is None:
+            q = self.queues[cid] = SendQueue(conn.send)
+        q.put(message)
+
+    @property
+    def send_drops(self) -> int:
+        """Messages dropped for the sockets open now (their pages did not read in time)."""
+        return sum(q.dropped for q in self.queues.values())

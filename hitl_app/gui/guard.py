@@ -24,11 +24,13 @@ rather than run unguarded.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import gc
 import hmac
 import http
 import ipaddress
+import logging
 import secrets
 import socket
 import threading
@@ -38,19 +40,23 @@ from collections.abc import Callable
 
 from websockets.asyncio.server import Server, ServerConnection
 from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosedError
 from websockets.http11 import Request, Response
 
 from hitl_app.errors import HitlError
 
 __all__ = [
     "Guard",
+    "MAX_WATCHERS",
     "RecvLimit",
+    "ShareRefused",
     "check_address",
     "Verdict",
     "allowed_hosts",
     "guard_viser",
     "is_local",
     "new_token",
+    "refuse_share_url",
 ]
 
 LOCAL_NAMES = frozenset({"localhost", "127.0.0.1", "[::1]"})
@@ -193,6 +199,7 @@ class Guard:
         self.cookie = cookie
         self._public = public or (lambda path: False)
         self.refused = 0
+        self.watchers_refused = 0
         self.last_refusal = ""
         self._lock = threading.Lock()
 
@@ -275,6 +282,20 @@ class Guard:
         status = http.HTTPStatus.FORBIDDEN
         return Response(status.value, status.phrase, headers, body)
 
+    def busy(self, reason: str) -> Response:
+        """HTTP 503 with a one-line reason (a limit, not a refusal of the credential)."""
+        body = f"hitl_app {self.name}: busy: {reason}\n".encode()
+        headers = Headers(
+            [
+                ("Content-Type", "text/plain; charset=utf-8"),
+                ("Content-Length", str(len(body))),
+                ("Cache-Control", "no-store"),
+                ("Connection", "close"),
+            ]
+        )
+        status = http.HTTPStatus.SERVICE_UNAVAILABLE
+        return Response(status.value, status.phrase, headers, body)
+
     def cookie_header(self, token: str) -> tuple[str, str]:
         """The ``Set-Cookie`` that carries ``token`` for this server's later requests."""
         return ("Set-Cookie", f"{self.cookie_name}={token}; Path=/; HttpOnly; SameSite=Strict")
@@ -305,6 +326,18 @@ def _find_websockets_server(port: int) -> Server:
 VISER_RATE_PER_S = 200.0
 VISER_BURST = 100
 VISER_CLOSE_PER_S = 2000
+#: The largest viser message a browser may send, in bytes. A camera update or a GUI value is
+#: well under 1 kB; viser accepts 50 MB (for renders a script asks for, which serve never
+#: does). A bigger frame is dropped before viser deserialises it (counted in the flood note).
+VISER_MAX_MESSAGE = 64 * 1024
+#: The most watchers (view-only links) one serve admits at once on the participant view;
+#: each costs a scene serialisation per tick on the participant's server (default of
+#: ``serve --max-watchers``).
+MAX_WATCHERS = 4
+#: A viser client whose unsent bytes exceed this is closed (1008, "too slow"): viser's
+#: scene updates are increments, so a frame cannot be dropped without breaking the client's
+#: scene; a reconnect replays the whole state. Checked before each send.
+VISER_MAX_BACKLOG = 4 * 1024 * 1024
 
 
 class RecvLimit:
@@ -321,6 +354,7 @@ class RecvLimit:
         self.t_fill = self.window_start = time.perf_counter()
         self.received = self.dropped = 0
         self.delivered = self.dropped_total = 0
+        self.oversize = 0
         self.closed_for_flood = False
 
     def _account(self, now: float) -> None:
@@ -341,6 +375,11 @@ class RecvLimit:
             self.tokens = min(float(VISER_BURST),
                               self.tokens + (now - self.t_fill) * VISER_RATE_PER_S)  # fmt: skip
             self.t_fill = now
+            if len(raw) > VISER_MAX_MESSAGE:  # dropped unparsed, whatever the bucket holds
+                self.oversize += 1
+                self.dropped += 1
+                self.dropped_total += 1
+                continue
             if self.tokens >= 1.0:
                 self.tokens -= 1.0
                 self.delivered += 1
@@ -352,27 +391,160 @@ class RecvLimit:
                 await self.conn.close(1008, "too many messages")  # the next recv raises
 
 
+class ShareRefused(HitlError):
+    """viser's share tunnel was asked for: serve never opens an outbound connection."""
+
+
+def refuse_share_url(server) -> None:
+    """Take viser's share-URL handlers off ``server``: a ``ShareUrlRequest`` from any client
+    (viser answers it whatever ``show_share_button`` says) would build a
+    ``ViserTunnel("share.viser.studio", port)``, an outbound connection relaying the internet
+    to this port. Without a handler viser drops the message; ``request_share_url`` itself is
+    replaced by one that raises, so no code path of this process opens the tunnel."""
+    from viser import _messages
+
+    handlers = server._websock_server._incoming_handlers
+    for cls in (_messages.ShareUrlRequest, _messages.ShareUrlDisconnect):
+        handlers.pop(cls, None)
+
+    def request_share_url(*_args, **_kwargs):
+        raise ShareRefused("serve never opens viser's share tunnel")
+
+    server.request_share_url = request_share_url
+    server.disconnect_share_url = lambda *_a, **_k: None
+
+
+#: A viser send (one window of scene updates to one client) that has not reached the
+#: socket's buffer within this many seconds closes that client (a frozen tab, a watcher that
+#: never reads); the others never wait on it (viser sends to each client from its own task).
+VISER_SEND_TIMEOUT_S = 2.0
+
+
+def _bounded_send(conn: ServerConnection, on_slow: Callable[[], None] | None):
+    inner = conn.send
+
+    async def send(message, *args, **kwargs):
+        transport = conn.transport
+        try:
+            backlog = transport.get_write_buffer_size() if transport is not None else 0
+        except (AttributeError, RuntimeError):
+            backlog = 0
+        if backlog <= VISER_MAX_BACKLOG:
+            try:
+                return await asyncio.wait_for(inner(message, *args, **kwargs),
+                                              VISER_SEND_TIMEOUT_S)  # fmt: skip
+            except TimeoutError:
+                pass
+        if on_slow is not None:  # too slow: this client is closed, nobody else waited
+            try:
+                on_slow()
+            except Exception:  # a report must not keep the socket
+                pass
+        if transport is not None:
+            transport.abort()
+        raise ConnectionClosedError(None, None)
+
+    return send
+
+
+#: At most one line per this many seconds about viser connections that ended on an error.
+HANDLER_ERROR_EVERY_S = 10.0
+
+
+class _HandlerErrors(logging.Filter):
+    """websockets logs "connection handler failed" with a full traceback whenever viser's
+    handler raises, as it does on every malformed frame from a browser (a frame that is not
+    msgpack, a message of no known type): a page reconnecting in a loop wrote thousands of
+    lines. This filter turns them into one line (the error's type and start) at most every
+    :data:`HANDLER_ERROR_EVERY_S` seconds, with how many were folded in."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lock = threading.Lock()
+        self.last = -float("inf")
+        self.folded = 0
+        self.seen = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.msg != "connection handler failed":
+            return True
+        err = record.exc_info[1] if record.exc_info else None
+        now = time.monotonic()
+        with self.lock:
+            self.seen += 1
+            if now - self.last < HANDLER_ERROR_EVERY_S:
+                self.folded += 1
+                return False
+            folded, self.folded, self.last = self.folded, 0, now
+        what = f"{type(err).__name__}: {str(err)[:120]!r}" if err is not None else "an error"
+        more = f" ({folded} more since the last line)" if folded else ""
+        record.msg = f"hitl_app: a viser connection was closed on {what}{more}"
+        record.args = ()
+        record.exc_info = record.exc_text = None
+        record.stack_info = None
+        return True
+
+
+HANDLER_ERRORS = _HandlerErrors()
+
+
+def _throttle_handler_errors() -> None:
+    log = logging.getLogger("websockets.server")
+    if HANDLER_ERRORS not in log.filters:
+        log.addFilter(HANDLER_ERRORS)
+
+
 def guard_viser(
-    server, guard: Guard, *, on_flood: Callable[[str, int, int], None] | None = None
+    server,
+    guard: Guard,
+    *,
+    on_flood: Callable[[str, int, int], None] | None = None,
+    max_watchers: int | None = None,
+    on_slow: Callable[[str], None] | None = None,
 ) -> weakref.WeakKeyDictionary:
     """Put ``guard`` in front of a running :class:`viser.ViserServer`.
 
     Returns a mapping from each accepted websocket connection to its role; look a viser
     client up with :func:`role_of_client`. Requests with the token in their path reach
     viser with the path after it (``/<token>/`` serves viser's page). Each accepted
-    websocket reads through a :class:`RecvLimit` (``on_flood`` reports its drops).
+    websocket reads through a :class:`RecvLimit` (``on_flood`` reports its drops), refuses
+    frames over :data:`VISER_MAX_MESSAGE` before reading them (closed, 1009) and sends
+    within :data:`VISER_SEND_TIMEOUT_S` (else it is closed; ``on_slow(role)`` says so).
+    ``max_watchers``: a websocket of the ``watcher`` role beyond that many open ones is
+    refused (503). viser's share-URL request is refused (:func:`refuse_share_url`).
     """
+    refuse_share_url(server)
+    _throttle_handler_errors()
     ws = _find_websockets_server(server.get_port())
     inner = ws.process_request
     roles: weakref.WeakKeyDictionary[ServerConnection, str] = weakref.WeakKeyDictionary()
+    live: weakref.WeakSet[ServerConnection] = weakref.WeakSet()
+
+    def watchers_open() -> int:
+        return sum(
+            1 for c in list(live) if roles.get(c) == "watcher" and c.state.name != "CLOSED"
+        )
 
     def process_request(connection: ServerConnection, request: Request):
         verdict = guard.check(request)
         if not verdict.ok:
             return guard.refusal(verdict)
+        upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
+        if upgrade and verdict.role == "watcher" and max_watchers is not None:
+            if watchers_open() >= max_watchers:
+                guard.watchers_refused += 1
+                return guard.busy(f"{max_watchers} watchers are open already (the limit)")
         roles[connection] = verdict.role
-        if "websocket" in request.headers.get("Upgrade", "").lower():
+        if upgrade:
+            live.add(connection)
+            protocol = getattr(connection, "protocol", None)
+            if protocol is not None and hasattr(protocol, "max_message_size"):
+                protocol.max_message_size = VISER_MAX_MESSAGE
             connection.recv = RecvLimit(connection, verdict.role, on_flood)
+            role = verdict.role
+            connection.send = _bounded_send(
+                connection, (lambda: on_slow(role)) if on_slow is not None else None
+            )
             return None
         if inner is None:
             return None

@@ -46,6 +46,7 @@ from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole
 from hitl_app.gui.gamepad import SideServer, static_dir
 from hitl_app.gui.guard import (
+    MAX_WATCHERS,
     Guard,
     check_address,
     guard_viser,
@@ -91,6 +92,8 @@ class ServeOptions:
     in_process: bool = False  # run sessions in this process (baseline, debugging)
     # the instructions screen before the first practice (a study) or the first session
     instructions: bool = True
+    # view-only links open at once on the participant view (hitl_app.gui.guard.MAX_WATCHERS)
+    max_watchers: int = MAX_WATCHERS
 
 
 class ServeApp:
@@ -230,8 +233,20 @@ class ServeApp:
             tokens={tok["console"]: "console"},
             port=cserver.get_port,
         )
-        view_roles = guard_viser(pserver, self.guards["view"], on_flood=self.router.viser_flood)
-        guard_viser(cserver, self.guards["console"], on_flood=self.router.viser_flood)
+        r = self.router
+        view_roles = guard_viser(
+            pserver,
+            self.guards["view"],
+            on_flood=r.viser_flood,
+            max_watchers=o.max_watchers,
+            on_slow=lambda role: self.post(lambda: r.viser_slow(role)),
+        )
+        guard_viser(
+            cserver,
+            self.guards["console"],
+            on_flood=r.viser_flood,
+            on_slow=lambda role: self.post(lambda: r.viser_slow(role)),
+        )
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,

@@ -150,5 +150,12 @@ class Router:
             level="warning",
         )
 
+    def viser_slow(self, role: str) -> None:
+        self.c.note(
+            f"viser socket ({role}) closed: it did not take the scene's updates in time"
+            " (a frozen tab or a page that does not read); it may reconnect",
+            level="warning",
+        )
+
     def socket_malformed(self, cid: int, why: str) -> None:
         self.c.note(f"wrapper page: socket {cid} closed: malformed message: {why}", level="warning")

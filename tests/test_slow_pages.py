@@ -1,0 +1,335 @@
+"""One slow page never holds another's updates; watchers are capped (loopback only).
+
+- the side server: an older participant-token socket that never reads (a frozen tab) beside
+  the real page, which counts its readouts per second while the server sends 50 a second;
+- the participant view (viser): watchers beyond ``--max-watchers`` are refused with 503, a
+  watcher's share-URL request builds no tunnel, a frame above the size cap closes only that
+  socket, malformed frames print one throttled line.
+
+Bounded: each test a few seconds, 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import socket
+import threading
+import time
+
+import msgspec
+import pytest
+import viser
+import websockets
+
+from hitl_app.gui.gamepad import SideServer
+from hitl_app.gui.guard import VISER_MAX_MESSAGE, Guard
+from hitl_app.gui.sendqueue import MAX_QUEUED, SendQueue
+from hitl_app.serve.app import ServeApp, ServeOptions
+
+PROTO = [f"viser-v{viser.__version__}"]
+
+
+# --------------------------------------------------------------------------- side server
+def _side_server(box: dict, ready: threading.Event) -> None:
+    async def main():
+        side: SideServer
+        order: list[int] = []
+
+        def connect(cid, role):
+            order.append(cid)
+            return "participant"
+
+        guard = Guard(
+            "side server", bind="127.0.0.1", tokens={"tok": "participant"},
+            port=lambda: side.port, cookie=True,
+        )  # fmt: skip
+        side = SideServer(
+            viser_port=lambda: 1,
+            guard=guard,
+            on_connect=connect,
+            on_disconnect=lambda cid: None,
+            on_message=lambda cid, msg, t: None,
+            on_malformed=lambda cid, why: None,
+            listens=lambda cid: bool(order) and cid == order[-1],  # the newest is the page
+        )
+        box["port"] = await side.start("127.0.0.1", 0)
+        box["side"], box["loop"], box["stop"] = side, asyncio.get_running_loop(), asyncio.Event()
+        ready.set()
+
+        async def readouts():  # 50 readouts a second, each about 8 kB, to every page
+            k = 0
+            while not box["stop"].is_set():
+                await side.send_all({"type": "dev", "d_m": k * 1e-3, "pad": "x" * 8000})
+                k += 1
+                await asyncio.sleep(0.02)
+
+        task = asyncio.create_task(readouts())
+        await box["stop"].wait()
+        task.cancel()
+        await side.stop()
+
+    asyncio.run(main())
+
+
+def _frozen_socket(port: int) -> socket.socket:
+    """A websocket to ``/tok/ws`` that completes its handshake and then never reads."""
+    import base64
+    import os
+
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.settimeout(5)
+    s.connect(("127.0.0.1", port))
+    key = base64.b64encode(os.urandom(16)).decode()
+    s.sendall(
+        (
+            f"GET /tok/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+            f"Sec-WebSocket-Version: 13\r\nOrigin: http://127.0.0.1:{port}\r\n\r\n"
+        ).encode()
+    )
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)  # byte by byte: nothing after the handshake is read
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return s
+
+
+def test_a_page_that_never_reads_does_not_delay_the_real_page():
+    box: dict = {}
+    ready = threading.Event()
+    th = threading.Thread(target=_side_server, args=(box, ready), daemon=True)
+    th.start()
+    assert ready.wait(10)
+    port = box["port"]
+    url, origin = f"ws://127.0.0.1:{port}/tok/ws", f"http://127.0.0.1:{port}"
+
+    async def main():
+        frozen = _frozen_socket(port)  # a frozen tab: reads nothing after its handshake
+        await asyncio.sleep(0.2)
+        side = box["side"]
+        for conn in side.connections.values():  # a congested link: a tiny send buffer
+            conn.transport.get_extra_info("socket").setsockopt(
+                socket.SOL_SOCKET, socket.SO_SNDBUF, 4096
+            )
+        per_s: list[int] = []
+        async with websockets.connect(url, origin=origin) as page:
+            for _ in range(4):
+                n, end = 0, time.monotonic() + 1.0
+                while time.monotonic() < end:
+                    try:
+                        msg = json.loads(await asyncio.wait_for(page.recv(), 0.2))
+                    except TimeoutError:
+                        continue
+                    n += msg["type"] == "dev"
+                per_s.append(n)
+        drops = side.send_drops  # the frozen page's readouts, dropped oldest first
+        frozen.close()
+        return per_s, drops
+
+    try:
+        per_s, drops = asyncio.run(main())
+    finally:
+        box["loop"].call_soon_threadsafe(box["stop"].set)
+        th.join(10)
+    print(f"\nreal page's readouts per second beside a frozen page: {per_s}; {drops} dropped")
+    # about 50 a second (25 at least on a loaded 2-core machine), every second, none frozen
+    assert min(per_s) >= 25, per_s
+    assert drops > 50  # the frozen page's queue stayed bounded: its readouts went
+
+
+def test_a_full_send_queue_drops_the_oldest_readout_first():
+    async def main():
+        sent: list[str] = []
+        stall = asyncio.Event()
+
+        async def send(text):
+            await stall.wait()
+            sent.append(text)
+
+        q = SendQueue(send)
+        await asyncio.sleep(0)  # the sender takes the first message and waits on it
+        q.put({"type": "other", "n": -1})
+        await asyncio.sleep(0)
+        q.put({"type": "answer-ack", "n": 0})  # not replaceable: kept
+        for k in range(MAX_QUEUED + 5):
+            q.put({"type": "dev", "n": k})
+        assert len(q) == MAX_QUEUED and q.dropped == 6
+        stall.set()
+        for _ in range(100):
+            await asyncio.sleep(0)
+        q.close()
+        return [json.loads(t) for t in sent]
+
+    got = asyncio.run(main())
+    assert [m["type"] for m in got[:2]] == ["other", "answer-ack"]
+    assert [m["n"] for m in got[2:]] == list(range(6, MAX_QUEUED + 5))  # the newest readouts
+
+
+# --------------------------------------------------------------------------- viser
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    a = ServeApp(
+        ServeOptions(
+            port=0, console_port=0, page_port=0, sessions_dir=tmp_path_factory.mktemp("s"),
+            autostart=False, in_process=True, max_watchers=2,
+        )
+    )  # fmt: skip
+    th = a.run_in_thread()
+    yield a
+    a.stop_threadsafe("tests done")
+    th.join(15)
+
+
+def _view(app, role="view"):
+    port = app.participant.server.get_port()
+    return f"ws://127.0.0.1:{port}/{app.tokens[role]}", f"http://127.0.0.1:{port}"
+
+
+async def _first_frame(ws) -> int:
+    return len(await asyncio.wait_for(ws.recv(), 5))
+
+
+def test_no_role_can_open_the_share_tunnel(app, monkeypatch):
+    """A ShareUrlRequest from a watcher, the participant and the console: no tunnel is
+    built (a counting stub stands in for viser's ViserTunnel), every socket stays usable."""
+    import viser._viser as viser_module
+
+    built: list[tuple] = []
+
+    class Tunnel:
+        def __init__(self, *args, **kwargs):
+            built.append(args)
+
+        def get_status(self):
+            return "failed"
+
+        def __getattr__(self, name):
+            return lambda *a, **k: (lambda f: f) if name.startswith("on_") else None
+
+    monkeypatch.setattr(viser_module, "ViserTunnel", Tunnel)
+    request = msgspec.msgpack.encode({"type": "ShareUrlRequest"})
+    cport = app.console.server.get_port()
+    targets = [
+        _view(app, "view"),
+        _view(app, "participant"),
+        (f"ws://127.0.0.1:{cport}/{app.tokens['console']}", f"http://127.0.0.1:{cport}"),
+    ]
+
+    async def main():
+        sizes = []
+        for url, origin in targets:
+            async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
+                await _first_frame(ws)
+                for _ in range(3):
+                    await ws.send(request)
+                await asyncio.sleep(0.5)
+                await ws.send(msgspec.msgpack.encode({"type": "ShareUrlDisconnect"}))
+                await ws.ping()  # the socket still answers
+                sizes.append(ws.state.name)
+        return sizes
+
+    states = asyncio.run(main())
+    assert states == ["OPEN"] * 3
+    assert built == []
+    with pytest.raises(Exception, match="never opens"):
+        app.participant.server.request_share_url()
+    # the stub does count: a bare viser server (no guard) builds one at the first request
+    bare = viser.ViserServer(port=0, verbose=False)
+    try:
+        bare.request_share_url(verbose=False)
+    finally:
+        bare.stop()
+    assert len(built) == 1 and built[0][0] == "share.viser.studio"
+
+
+def test_watchers_beyond_the_cap_are_refused_and_the_participant_is_not(app):
+    async def main():
+        url, origin = _view(app, "view")
+        open_ = []
+        statuses = []
+        for _ in range(4):
+            try:
+                ws = await websockets.connect(url, origin=origin, subprotocols=PROTO)
+                await _first_frame(ws)
+                open_.append(ws)
+                statuses.append(101)
+            except websockets.exceptions.InvalidStatus as err:
+                statuses.append(err.response.status_code)
+        purl, porigin = _view(app, "participant")
+        async with websockets.connect(purl, origin=porigin, subprotocols=PROTO) as ws:
+            statuses.append(101 if await _first_frame(ws) else 0)
+        await open_[0].close()
+        await asyncio.sleep(0.3)
+        ws = await websockets.connect(url, origin=origin, subprotocols=PROTO)  # room again
+        statuses.append(101 if await _first_frame(ws) else 0)
+        open_.append(ws)
+        for w in open_[1:]:
+            await w.close()
+        return statuses
+
+    assert asyncio.run(main()) == [101, 101, 503, 503, 101, 101]
+    assert app.guards["view"].watchers_refused == 2
+
+
+def test_a_frame_over_the_size_cap_closes_only_that_socket(app):
+    async def main():
+        url, origin = _view(app, "view")
+        async with websockets.connect(url, origin=origin, subprotocols=PROTO) as other:
+            await _first_frame(other)
+            ws = await websockets.connect(
+                url, origin=origin, subprotocols=PROTO, max_size=None
+            )
+            await _first_frame(ws)
+            t0 = time.perf_counter()
+            try:
+                await ws.send(b"\x81" + b"\x00" * (5 * VISER_MAX_MESSAGE))
+                await asyncio.wait_for(ws.wait_closed(), 5)
+            except websockets.exceptions.ConnectionClosed:
+                pass
+            code = ws.close_code
+            took = time.perf_counter() - t0
+            await other.ping()
+            return code, took, other.state.name
+
+    code, took, other = asyncio.run(main())
+    assert code == 1009 and took < 2.0  # "message too big", before viser parses anything
+    assert other == "OPEN"
+
+
+def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog):
+    from hitl_app.gui import guard
+
+    guard.HANDLER_ERRORS.last = -float("inf")
+    lines: list[logging.LogRecord] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            lines.append(record)
+
+    keep = Keep()
+    log = logging.getLogger("websockets.server")
+    log.addHandler(keep)
+
+    async def main():
+        url, origin = _view(app, "participant")
+        for _ in range(20):
+            async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
+                await _first_frame(ws)
+                await ws.send(b"\x00not msgpack")
+                try:
+                    await asyncio.wait_for(ws.wait_closed(), 5)
+                except TimeoutError:
+                    pass
+
+    try:
+        asyncio.run(main())
+        time.sleep(0.3)
+    finally:
+        log.removeHandler(keep)
+    failed = [r for r in lines if "viser connection was closed" in r.getMessage()]
+    assert len(failed) == 1, [r.getMessage() for r in lines]
+    assert failed[0].exc_info is None and "DecodeError" in failed[0].getMessage()
+    assert guard.HANDLER_ERRORS.seen >= 20
