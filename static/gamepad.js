@@ -66,6 +66,9 @@
       if (msg.type === "device") setDevice(String(msg.device));
       else if (msg.type === "page") showPage(msg);
       else if (msg.type === "dev") showDeviation(msg);
+      else if (msg.type === "role" && msg.role === "watcher") {
+        el("link").textContent = "watching only: a newer page with this link took over";
+      }
     };
   }
 

@@ -188,6 +188,17 @@ def _view(app, role="view"):
     return f"ws://127.0.0.1:{port}/{app.tokens[role]}", f"http://127.0.0.1:{port}"
 
 
+def _camera() -> bytes:
+    return msgspec.msgpack.encode(
+        {
+            "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0],
+            "position": [0.0, 0.0, 5.0], "fov": 1.0, "near": 0.01, "far": 100.0,
+            "image_height": 600, "image_width": 800, "look_at": [0.0, 0.0, 0.0],
+            "up_direction": [0.0, 0.0, 1.0],
+        }
+    )  # fmt: skip
+
+
 async def _first_frame(ws) -> int:
     return len(await asyncio.wait_for(ws.recv(), 5))
 
@@ -333,3 +344,45 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
     assert len(failed) == 1, [r.getMessage() for r in lines]
     assert failed[0].exc_info is None and "DecodeError" in failed[0].getMessage()
     assert guard.HANDLER_ERRORS.seen >= 20
+
+
+def test_watchers_connecting_make_one_note_and_a_displaced_page_is_told(app):
+    from hitl_app.serve.routing import WATCHER_NOTE_EVERY_S
+
+    before = len(app.conductor.state.notes)
+    sport = app.side.port
+    side_url = f"ws://127.0.0.1:{sport}/{app.tokens['participant']}/ws"
+    side_origin = f"http://127.0.0.1:{sport}"
+
+    async def main():
+        url, origin = _view(app, "view")
+        for _ in range(3):  # two watchers come and go, three times
+            a = await websockets.connect(url, origin=origin, subprotocols=PROTO)
+            b = await websockets.connect(url, origin=origin, subprotocols=PROTO)
+            for ws in (a, b):
+                await _first_frame(ws)
+                await ws.send(_camera())  # viser counts a client from its first camera on
+            await asyncio.sleep(0.3)
+            await a.close()
+            await b.close()
+        await asyncio.sleep(WATCHER_NOTE_EVERY_S + 0.8)
+        # a second participant page: the first one's socket is told it only watches
+        first = await websockets.connect(side_url, origin=side_origin)
+        await asyncio.sleep(0.3)
+        second = await websockets.connect(side_url, origin=side_origin)
+        told = None
+        end = time.monotonic() + 5
+        while time.monotonic() < end and told is None:
+            msg = json.loads(await asyncio.wait_for(first.recv(), 5))
+            told = msg if msg["type"] == "role" else None
+        await first.close()
+        await second.close()
+        return told
+
+    told = asyncio.run(main())
+    assert told == {"type": "role", "role": "watcher"}
+    notes = app.conductor.state.notes[before:]
+    watcher_notes = [n for n in notes if "watchers" in n and "connected" in n]
+    assert 1 <= len(watcher_notes) <= 2, notes  # six connects, not six notes (nor twelve)
+    assert sum(int(n.split("watchers ")[1].split()[0]) for n in watcher_notes) == 6
+    assert any("only watches now" in n for n in notes)

@@ -33,7 +33,11 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 From the server: ``{"type": "device", "device": str}``, the session's input device, on
 connect and whenever a session starts or ends; ``{"type": "page", ...}``, what the page
 shows (:meth:`hitl_app.gui.participant.ParticipantView.page_state`: label, screen, device,
-slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, the readout.
+slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, the readout;
+``{"type": "role", "role": "watcher"}``: a newer page with the link took the participant's
+role, this one only watches. Each socket's messages wait in a bounded queue
+(:mod:`hitl_app.gui.sendqueue`): a page that does not read loses its oldest readouts and
+holds up nobody else.
 ``GET /view`` is the scene's frame: viser's client without its panel (:mod:`hitl_app.gui.
 viewer`); the page holds it with ``pointer-events: none``, so the keys and the pointer stay
 with the page.

@@ -552,6 +552,23 @@ class ParticipantView:
         with self._lock:
             self._client_gui[client.client_id] = handles
 
+    def now_watching(self, client_id: int) -> None:
+        """Browser ``client_id`` was the participant's and a newer page with the link took
+        the role: it is told that it only watches from now on."""
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return
+        with self._lock:
+            handles = self._client_gui.setdefault(client_id, [])
+            if handles:
+                return
+        handles.append(
+            client.gui.add_markdown(
+                "_You are watching now: a newer page with the participant's link took over;"
+                " input here is ignored._"
+            )
+        )
+
     def remove_client(self, client_id: int) -> None:
         with self._lock:
             self._client_gui.pop(client_id, None)

@@ -10,6 +10,7 @@ console's device test, and tells the pages the running session's device.
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Callable, Coroutine
 from typing import Any
@@ -17,7 +18,10 @@ from typing import Any
 from hitl_app.serve.conductor import Conductor
 from hitl_app.serve.state import ServeState
 
-__all__ = ["Router"]
+__all__ = ["Router", "WATCHER_NOTE_EVERY_S"]
+
+#: Watchers' connects and disconnects within this many seconds make one note.
+WATCHER_NOTE_EVERY_S = 1.0
 
 
 class Router:
@@ -51,6 +55,8 @@ class Router:
         self._ignored: set[tuple[str, int]] = set()
         self.side = None  # the SideServer and the ParticipantView, once they are up
         self.participant = None
+        self._watchers_joined = self._watchers_left = 0
+        self._watcher_timer: asyncio.TimerHandle | None = None
         conductor.watchers.append(self._changed)
 
     def _changed(self, old: ServeState, new: ServeState) -> None:
@@ -67,23 +73,60 @@ class Router:
         was = self.presence.view.participant
         role = self.presence.view_connect(client.client_id, claim=token_role == "participant")
         self.ui(self.participant.add_client, client, role)
+        if role == "watcher" and token_role == "watcher":
+            self._watcher_event(joined=1)
+            return
         self.c.note(f"participant view: browser {client.client_id} connected as {role}")
         if role == "participant" and was is not None:
             self.c.note(
                 f"participant view: browser {was} only watches now (a newer page with the link)"
             )
+            self.ui(self.participant.now_watching, was)  # and that page is told so
         if role == "participant":
             self.c.participant_connected()
 
     def view_disconnect(self, client) -> None:
-        role = self.presence.view_disconnect(client.client_id)
-        self.ui(self.participant.remove_client, client.client_id)
-        if role is not None:
-            self.c.note(f"participant view: browser {client.client_id} ({role}) disconnected")
+        cid = client.client_id
+        displaced = cid in self.presence.view.claimants
+        role = self.presence.view_disconnect(cid)
+        self.ui(self.participant.remove_client, cid)
+        if role == "watcher" and not displaced:
+            self._watcher_event(left=1)
+        elif role is not None:
+            self.c.note(f"participant view: browser {cid} ({role}) disconnected")
+
+    def _watcher_event(self, *, joined: int = 0, left: int = 0) -> None:
+        """Watchers' connects and disconnects: one note (one event in the running
+        session's log) for all of them within :data:`WATCHER_NOTE_EVERY_S`, not one each."""
+        self._watchers_joined += joined
+        self._watchers_left += left
+        if self._watcher_timer is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no loop (a test calling in directly): at once
+            self._flush_watchers()
+            return
+        self._watcher_timer = loop.call_later(WATCHER_NOTE_EVERY_S, self._flush_watchers)
+
+    def _flush_watchers(self) -> None:
+        self._watcher_timer = None
+        joined, left = self._watchers_joined, self._watchers_left
+        self._watchers_joined = self._watchers_left = 0
+        if joined or left:
+            n = len(self.presence.view.watchers)
+            self.c.note(
+                f"participant view: watchers {joined} connected, {left} disconnected"
+                f" ({n} watching)"
+            )
 
     # ------------------------------------------------------------------ side server
     def socket_connect(self, cid: int, token_role: str) -> str:
+        was = self.presence.socket.participant
         role = self.presence.socket_connect(cid, claim=token_role == "participant")
+        if role == "participant" and was is not None and was != cid:  # displaced: told so
+            self.spawn(self.side.send(was, {"type": "role", "role": "watcher"}))
+            self.c.note(f"wrapper page: socket {was} only watches now (a newer page with the link)")
         self.spawn(self.side.send(cid, {"type": "device", "device": self.c.state.device}))
         self.spawn(self.side.send(cid, self.participant.page_state()))
         self.sockets[cid] = {"role": role, "t": time.perf_counter()}
