@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, get_args
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from hitl_app import files
 from hitl_app.errors import ConfigError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -603,12 +604,12 @@ def load_preset(name: str) -> SessionConfig:
 
 def read_text(p: Path) -> str:
     """A config file's text; :class:`ConfigError` (one line) when it cannot be read as text."""
-    try:
-        return p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{p}: not a text file (byte {err.start} is not UTF-8)") from None
+    try:  # a regular file of a bounded size only (a FIFO would block, /dev/zero never end)
+        return files.read_text(p, limit=files.MAX_CONFIG_BYTES, what="a config file")
+    except files.BadFile as err:
+        raise ConfigError(str(err)) from None
     except OSError as err:
-        raise ConfigError(f"{p}: cannot be read: {err.strerror or err}") from None
+        raise ConfigError(f"{files.shown(p)}: cannot be read: {err.strerror or err}") from None
 
 
 def load_config(path: str | Path) -> SessionConfig:

@@ -29,6 +29,7 @@ ROOT = Path(hitl_app.__file__).parent
 #: Bottom to top; the key is the first part of the module's name below ``hitl_app``.
 LAYERS = {
     "errors": 0,
+    "files": 0.5,  # bounded reads of regular files only (standard library and errors)
     "games": 1,
     "config": 2,
     "sim": 3,

@@ -471,3 +471,20 @@ def test_the_session_device_is_the_one_the_pages_see(tmp_path, simulated):
         assert seen == ["simulated" if simulated else "gamepad", "none"]
 
     asyncio.run(day())
+
+
+def test_a_fifo_in_the_study_folder_is_one_console_line_and_assign_goes_on(tmp_path):
+    """A FIFO named as an answers file used to block Assign for ever (and SIGTERM with it)."""
+    import os
+
+    async def day() -> None:
+        c, host, _, steps, path = study(tmp_path)
+        folder = tmp_path / "sessions" / "unit"
+        folder.mkdir(parents=True)
+        os.mkfifo(folder / "unit_P009_x.answers.jsonl")
+        steps.assign(StudyRequest(study=path, pilot=True))
+        await until(lambda: steps.runner is not None, "the assignment")
+        skipped = [n for n in c.state.notes if "skipped" in n]
+        assert len(skipped) == 1 and "a FIFO" in skipped[0], c.state.notes
+
+    asyncio.run(day())

@@ -233,20 +233,7 @@ class ServeApp:
             tokens={tok["console"]: "console"},
             port=cserver.get_port,
         )
-        r = self.router
-        view_roles = guard_viser(
-            pserver,
-            self.guards["view"],
-            on_flood=r.viser_flood,
-            max_watchers=o.max_watchers,
-            on_slow=lambda role: self.post(lambda: r.viser_slow(role)),
-        )
-        guard_viser(
-            cserver,
-            self.guards["console"],
-            on_flood=r.viser_flood,
-            on_slow=lambda role: self.post(lambda: r.viser_slow(role)),
-        )
+        view_roles = _guard_views(self, pserver, cserver)
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
@@ -409,6 +396,25 @@ class ServeApp:
 
 
 LOCK_NAME = ".hitl-serve.lock"
+
+
+def _guard_views(app: ServeApp, pserver, cserver):
+    """Both viser servers behind their guards (the participant view's watchers capped);
+    returns the view's connection roles."""
+    r = app.router
+
+    def on_slow(role: str) -> None:
+        app.post(lambda: r.viser_slow(role))
+
+    view_roles = guard_viser(
+        pserver,
+        app.guards["view"],
+        on_flood=r.viser_flood,
+        max_watchers=app.opts.max_watchers,
+        on_slow=on_slow,
+    )
+    guard_viser(cserver, app.guards["console"], on_flood=r.viser_flood, on_slow=on_slow)
+    return view_roles
 
 
 def _hold_folder(folder: Path):

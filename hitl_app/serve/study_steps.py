@@ -32,6 +32,24 @@ from hitl_app.study.runner import SessionSettings, StudyRequest, StudyRunner, fo
 __all__ = ["StudySteps"]
 
 
+#: Files of the study folder skipped at Assign that get a console note each (then a count).
+FOREIGN_NOTES = 5
+
+
+def note_skipped(c: Conductor, skipped: list[tuple]) -> None:
+    """The study folder's skipped files (a FIFO, a device, a foreign log): a console line
+    each, up to :data:`FOREIGN_NOTES`, then how many more."""
+    for _, why in skipped[:FOREIGN_NOTES]:
+        c.note(f"study folder: skipped {why}", level="warning", log=False)
+    if len(skipped) > FOREIGN_NOTES:
+        c.note(
+            f"study folder: {len(skipped) - FOREIGN_NOTES} more files skipped"
+            " (`hitl-app study status` lists them)",
+            level="warning",
+            log=False,
+        )
+
+
 class StudySteps:
     """The Study tab's actions (see the module docstring); every method runs on the loop.
 
@@ -105,6 +123,7 @@ class StudySteps:
             + (f"next: **{runner.label(nxt)}**." if nxt else "nothing left to run.")
         )
         self.c.note(f"study {runner.study.id}: participant {plan.participant} {what}")
+        note_skipped(self.c, runner.state.foreign)
         self.c.update(plan=text)
 
     # ------------------------------------------------------------------ next

@@ -27,6 +27,7 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import LogFormatError
+from hitl_app.files import MAX_LOG_BYTES, open_regular, shown
 from hitl_app.session.log import (
     CONFIG_ATTACHMENT,
     END_METADATA,
@@ -633,13 +634,18 @@ def _read_raw(path: Path, topics: set[str] | None = None) -> _RawLog:
     boundaries. Either way a damaged chunk (CRC mismatch, undecodable) or record is skipped
     and noted in ``damage``, and everything else is read.
     """
-    if path.is_dir():
-        raise LogFormatError(f"{path}: a directory, not a session log")
-    data = path.read_bytes()
-    if not data:
-        raise LogFormatError(f"{path}: empty file, not an MCAP session log")
-    if data[: len(MCAP_MAGIC)] != MCAP_MAGIC:
-        raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
+    # a regular file of a bounded size only (no FIFO, device, link out of its folder),
+    # and its magic checked before the whole file is read
+    f, size = open_regular(path, limit=MAX_LOG_BYTES, what="a session log", root=path.parent)
+    with f:
+        head = f.read(len(MCAP_MAGIC))
+        if not head:
+            raise LogFormatError(f"{shown(path)}: empty file, not an MCAP session log")
+        if head != MCAP_MAGIC:
+            raise LogFormatError(
+                f"{shown(path)}: not an MCAP file (it does not start with MCAP magic)"
+            )
+        data = head + f.read(size)
     raw = _RawLog()
     keep: dict[int, bool] = {}
 
@@ -660,11 +666,11 @@ def _read_raw(path: Path, topics: set[str] | None = None) -> _RawLog:
         _read_records(raw, data, wanted)
     raw.messages.sort(key=lambda m: m.log_time)  # stable: ties keep the file order
     if raw.header is None:
-        raise LogFormatError(f"{path}: MCAP file damaged before its header record")
+        raise LogFormatError(f"{shown(path)}: MCAP file damaged before its header record")
     session = [m for m in raw.metadata if m.name == SESSION_METADATA]
     if not session:
         raise LogFormatError(
-            f"{path}: an MCAP file but not a hitl_app session log"
+            f"{shown(path)}: an MCAP file but not a hitl_app session log"
             f" (no {SESSION_METADATA!r} metadata record)"
         )
     _check_layout(path, session[0].metadata.get("layout", ""))
@@ -674,10 +680,12 @@ def _read_raw(path: Path, topics: set[str] | None = None) -> _RawLog:
 def _check_layout(path: Path, layout: str) -> None:
     name, _, number = layout.partition("/")
     if name != LAYOUT_NAME or not number.isdigit():
-        raise LogFormatError(f"{path}: unknown log layout {layout!r}, expected {LAYOUT_VERSION}")
+        raise LogFormatError(
+            f"{shown(path)}: unknown log layout {layout!r}, expected {LAYOUT_VERSION}"
+        )
     if int(number) > LAYOUT_NUMBER:
         raise LogFormatError(
-            f"{path}: log layout {layout} is newer than this hitl_app reads"
+            f"{shown(path)}: log layout {layout} is newer than this hitl_app reads"
             f" ({LAYOUT_VERSION}); upgrade hitl_app to read it"
         )
 
@@ -697,10 +705,13 @@ def _decode_topic(path: Path, topic: str, msgs: list[Message], origin: int) -> l
                 payload = json.loads(m.data)
             except ValueError:
                 raise LogFormatError(
-                    f"{path}: message on {topic} at log time {m.log_time} ns is not valid JSON"
+                    f"{shown(path)}: message on {topic} at log time {m.log_time} ns is not"
+                    " valid JSON"
                 ) from None
             if not isinstance(payload, dict):
-                raise LogFormatError(f"{path}: message on {topic} is not a JSON object") from None
+                raise LogFormatError(
+                    f"{shown(path)}: message on {topic} is not a JSON object"
+                ) from None
             payloads.append(payload)
     for m, payload in zip(msgs, payloads, strict=True):
         if "t" not in payload:
@@ -760,7 +771,9 @@ def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> S
             try:
                 config = json.loads(attachment.data)
             except ValueError as err:
-                raise LogFormatError(f"{path}: {CONFIG_ATTACHMENT} is not JSON: {err}") from None
+                raise LogFormatError(
+                    f"{shown(path)}: {CONFIG_ATTACHMENT} is not JSON: {err}"
+                ) from None
             break
     schemas: dict[str, dict[str, Any]] = {}
     per_topic: dict[str, list[Message]] = {}
@@ -771,7 +784,9 @@ def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> S
             try:
                 schemas[channel.topic] = json.loads(schema.data)
             except ValueError:
-                raise LogFormatError(f"{path}: schema of {channel.topic} is not JSON") from None
+                raise LogFormatError(
+                    f"{shown(path)}: schema of {channel.topic} is not JSON"
+                ) from None
     wanted = None if topics is None else set(topics)
     for message in raw.messages:
         channel = raw.channels.get(message.channel_id)
@@ -780,10 +795,12 @@ def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> S
         if channel is None:
             if raw.damage:  # its channel record was in a damaged part: the message is lost
                 continue
-            raise LogFormatError(f"{path}: message on unknown channel id {message.channel_id}")
+            raise LogFormatError(
+                f"{shown(path)}: message on unknown channel id {message.channel_id}"
+            )
         if channel.message_encoding != "json":
             raise LogFormatError(
-                f"{path}: channel {channel.topic} has encoding {channel.message_encoding!r},"
+                f"{shown(path)}: channel {channel.topic} has encoding {channel.message_encoding!r},"
                 " expected 'json'"
             )
         per_topic[channel.topic].append(message)

@@ -26,6 +26,7 @@ import numpy as np
 
 from hitl_app.config import SessionConfig, apply_overrides, validate_config
 from hitl_app.errors import ConfigError, LogFormatError
+from hitl_app.files import shown
 from hitl_app.session.logfile import (
     SessionData,
     end_kind,
@@ -151,7 +152,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     """
     data = read_session(path, topics=REPLAY_TOPICS)
     try:
-        config = validate_config(data.config, source=f"{path}: logged config")
+        config = validate_config(data.config, source=f"{shown(path)}: logged config")
     except ConfigError as err:
         raise LogFormatError(str(err)) from None
     config = apply_overrides(config, list(overrides))
@@ -182,7 +183,7 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     )
     if not len(ticks):
         raise LogFormatError(
-            f"{path}: no whole tick in the log (it ended or was cut within its first"
+            f"{shown(path)}: no whole tick in the log (it ended or was cut within its first"
             " chunk, or every tick lacks a value): nothing to replay"
         )
     missing = missing_ranges(ticks.tolist(), data.end if data.damaged else None)
@@ -206,7 +207,9 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
     if config.controller.mode == "oracle":  # the truth it re-designed with: read it too
         H = read_session(path, topics=["/sim/human"]).messages.get("/sim/human", [])
         if not H:
-            raise LogFormatError(f"{path}: an oracle session without /sim/human cannot be replayed")
+            raise LogFormatError(
+                f"{shown(path)}: an oracle session without /sim/human cannot be replayed"
+            )
         q_by_tick = {int(m["tick"]): np.array(m["Q_h"], float) for m in H}
 
         def true_cost(t, _dt=config.dt):

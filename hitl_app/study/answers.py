@@ -30,7 +30,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from hitl_app.errors import ConfigError
+from hitl_app.errors import ConfigError, LogFormatError
+from hitl_app.files import MAX_ANSWERS_BYTES, read_text, shown
 from hitl_app.session.log import sanitize_id
 from hitl_app.study.questionnaire import Questionnaire, check_answer, score_answers
 
@@ -212,23 +213,26 @@ def read_answers(path: Path) -> AnswerEntry:
     """One answers file; :class:`ConfigError` if it has no readable ``start`` record. A torn
     last line (a crash mid-write) is skipped: the file then has no end and is not done."""
     start, end, answers = None, None, []
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if not isinstance(rec, dict):
-                continue
-            kind = rec.get("record")
-            if kind == "start" and start is None:
-                start = rec
-            elif kind == "answer":
-                answers.append(rec)
-            elif kind == "end":
-                end = rec
+    path = Path(path)
+    # a regular file of a bounded size only: a FIFO would block open for ever, a link to
+    # /dev/zero fill the memory (hitl_app.files)
+    text = read_text(path, limit=MAX_ANSWERS_BYTES, what="an answers file", root=path.parent)
+    for line in text.splitlines():
+        try:
+            rec = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):  # torn, or nested beyond reason
+            continue
+        if not isinstance(rec, dict):
+            continue
+        kind = rec.get("record")
+        if kind == "start" and start is None:
+            start = rec
+        elif kind == "answer":
+            answers.append(rec)
+        elif kind == "end":
+            end = rec
     if start is None:
-        raise ConfigError(f"{path}: no start record: not an answers file")
+        raise ConfigError(f"{shown(path)}: no start record: not an answers file")
     return AnswerEntry(path, start, end, answers)
 
 
@@ -241,11 +245,11 @@ def scan_answers(folder: str | Path, study: str) -> tuple[list[AnswerEntry], lis
     for path in sorted(folder.glob(f"*{ANSWERS_SUFFIX}")):
         try:
             e = read_answers(path)
-        except (ConfigError, OSError, UnicodeDecodeError) as err:
+        except (ConfigError, LogFormatError, OSError, UnicodeDecodeError) as err:
             foreign.append((path, str(err)))
             continue
         if e.start.get("study") != study:
-            foreign.append((path, f"{path}: answers of study {e.start.get('study')!r}"))
+            foreign.append((path, f"{shown(path)}: answers of study {e.start.get('study')!r}"))
             continue
         out.append(e)
     return out, foreign

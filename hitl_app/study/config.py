@@ -70,6 +70,7 @@ from hitl_app.config import (
     read_text,
 )
 from hitl_app.errors import ConfigError
+from hitl_app.files import shown
 from hitl_app.study.questionnaire import QuestionnaireUse
 
 SAFE_ID = r"^[A-Za-z0-9_-]{1,64}$"
@@ -492,15 +493,15 @@ def read_data(path: str | Path) -> dict[str, Any]:
     """The plain data of a TOML or JSON file; :class:`ConfigError` with one line if unreadable."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{p}: no such file")
+        raise ConfigError(f"{shown(p)}: no such file")
     text = read_text(p)
     try:
         data = json.loads(text) if p.suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         kind = "JSON" if p.suffix == ".json" else "TOML"
-        raise ConfigError(f"{p}: not valid {kind}: {err}") from None
+        raise ConfigError(f"{shown(p)}: not valid {kind}: {err}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"{p}: expected a table at the top level")
+        raise ConfigError(f"{shown(p)}: expected a table at the top level")
     return data
 
 

@@ -30,6 +30,7 @@ from typing import Any
 import zstandard
 
 from hitl_app.errors import LogFormatError
+from hitl_app.files import MAX_LOG_BYTES, open_regular, shown
 from hitl_app.session.log import (
     CONFIG_ATTACHMENT,
     END_METADATA,
@@ -161,18 +162,20 @@ def _scan_records(buf, pos, end, topics, channels, wanted, messages) -> None:
 
 
 def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
-    data = path.read_bytes() if topics else None
-    with open(path, "rb") as f:
-        if data is None:
-            size = f.seek(0, 2)
-            f.seek(0)
-        else:
-            size = len(data)
-        head = data[:8] if data is not None else f.read(8)
-        if size == 0:
-            raise LogFormatError(f"{path}: empty file, not an MCAP session log")
+    # a regular file of a bounded size only (no FIFO, device, link out of its folder)
+    f, size = open_regular(path, limit=MAX_LOG_BYTES, what="a session log", root=path.parent)
+    with f:
+        head = f.read(8)
+        if size == 0 or not head:
+            raise LogFormatError(f"{shown(path)}: empty file, not an MCAP session log")
         if head != MCAP_MAGIC:
-            raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
+            raise LogFormatError(
+                f"{shown(path)}: not an MCAP file (it does not start with MCAP magic)"
+            )
+        data = None
+        if topics:  # read whole only once it is known to be MCAP
+            data = head + f.read(size)
+            size = len(data)
         meta: dict[str, str] | None = None
         start: dict[str, str] | None = None
         end: dict[str, str] | None = None
@@ -251,11 +254,11 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
     decoded = {t: _decode(raw) for t, raw in messages.items()}
     if meta is None:
         raise LogFormatError(
-            f"{path}: an MCAP file but not a hitl_app session log"
+            f"{shown(path)}: an MCAP file but not a hitl_app session log"
             f" (no {SESSION_METADATA!r} metadata record)"
         )
     if not meta.get("layout", "").startswith(LAYOUT_NAME + "/"):
-        raise LogFormatError(f"{path}: unknown log layout {meta.get('layout', '')!r}")
+        raise LogFormatError(f"{shown(path)}: unknown log layout {meta.get('layout', '')!r}")
     if start is not None:
         meta = with_start(meta, start)
     return LogScan(path, meta, end, config, decoded)

@@ -46,6 +46,7 @@ from typing import Literal
 
 from hitl_app.config import ScenarioConfig, SessionConfig
 from hitl_app.errors import ConfigError, LogFormatError
+from hitl_app.files import shown
 from hitl_app.session.log import TICK_TOPIC, SessionIds, sanitize_id
 from hitl_app.session.logfile import describe_damage
 from hitl_app.study.answers import AnswerEntry, scan_answers
@@ -533,14 +534,16 @@ def scan_study(
             state.foreign.append((path, str(err)))
             continue
         if scan.metadata.get("study") != study.id:
-            state.foreign.append((path, f"{path}: a log of study {scan.metadata.get('study')!r}"))
+            state.foreign.append(
+                (path, f"{shown(path)}: a log of study {scan.metadata.get('study')!r}")
+            )
             continue
         if scan.end is not None and scan.end.get("recovered") == "true":
-            state.foreign.append((path, f"{path}: a recovered copy (its original counts)"))
+            state.foreign.append((path, f"{shown(path)}: a recovered copy (its original counts)"))
             continue
         entry = entry_of(scan)
         if entry.row is None or entry.number is None:
-            state.foreign.append((path, f"{path}: no study protocol metadata"))
+            state.foreign.append((path, f"{shown(path)}: no study protocol metadata"))
             continue
         state.logs.append(entry)
     state.answers, foreign = scan_answers(folder, study.id)

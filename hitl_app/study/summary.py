@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 
 from hitl_app.errors import LogFormatError, StudySummaryError
+from hitl_app.files import shown
 from hitl_app.session.headless import Progress
 from hitl_app.sim.metrics import (
     incurred_global_cost,
@@ -227,9 +228,9 @@ def read_trial(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     except (LogFormatError, OSError) as err:
         return None, str(err)
     if "trial_number" not in scan.metadata or "condition_order" not in scan.metadata:
-        return None, f"{path}: a session log without study protocol metadata"
+        return None, f"{shown(path)}: a session log without study protocol metadata"
     if scan.end is not None and scan.end.get("recovered") == "true":
-        return None, f"{path}: a recovered copy (its original is read)"
+        return None, f"{shown(path)}: a recovered copy (its original is read)"
     return trial_row(scan), None
 
 
@@ -246,7 +247,8 @@ def read_trials(
     if not folder.is_dir():
         what = "a file, not a folder" if folder.exists() else "no such folder"
         raise StudySummaryError(f"{folder}: {what}")
-    paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix == ".mcap")
+    # every *.mcap, whatever it is: a FIFO, a device or a link out is named and skipped
+    paths = sorted(p for p in folder.iterdir() if p.suffix == ".mcap" and not p.is_dir())
     jobs = max(1, int(jobs or os.cpu_count() or 1))
     bar = Progress(len(paths), "summary") if progress else None
     results: list[tuple[dict[str, Any] | None, str | None]] = []
