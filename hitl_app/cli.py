@@ -619,6 +619,11 @@ def check_args(args) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:  # "" too: refused, not silently run here
+        from hitl_app.study.scheduler import check_address as check_scheduler
+
+        check_scheduler(scheduler)
     w = getattr(args, "max_watchers", None)
     if w is not None and not 0 <= w <= MAX_WATCHERS_LIMIT:
         raise HitlError(

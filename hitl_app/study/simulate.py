@@ -22,7 +22,6 @@ from concurrent.futures import as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hitl_app.errors import ConfigError
 from hitl_app.session.cpu import background_pool, stop_pool
 from hitl_app.session.headless import Progress, log_run
 from hitl_app.study.config import StudyConfig
@@ -134,14 +133,12 @@ def simulate_study(
     result = SimulationResult(folder, plans, jobs=jobs)
     bar = Progress(len(tasks), "simulate") if progress else None
     t0 = time.perf_counter()
-    if scheduler:
-        from distributed import Client
+    if scheduler is not None:
         from distributed import as_completed as dask_completed
 
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as err:
-            raise ConfigError(f"--scheduler {scheduler}: cannot connect: {err}") from None
+        from hitl_app.study.scheduler import connect
+
+        client = connect(scheduler)  # checked, with a deadline around the whole start
         with client:
             result.jobs = len(client.nthreads())
             futures = [

@@ -22,7 +22,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hitl_app.errors import ConfigError
 from hitl_app.sweep.spec import SweepPlan, SweepSpec, describe, plan_sweep
 from hitl_app.sweep.store import ResultStore, build_table, write_table, write_timing
 from hitl_app.sweep.tasks import run_task
@@ -94,11 +93,10 @@ def dask_client(scheduler: str | None = None, workers: int | None = None, *, pro
     single-threaded workers (processes unless ``processes=False``)."""
     from distributed import Client, LocalCluster
 
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as err:
-            raise ConfigError(f"--scheduler {scheduler}: cannot connect: {err}") from None
+    if scheduler is not None:
+        from hitl_app.study.scheduler import connect
+
+        client = connect(scheduler)  # checked, with a deadline around the whole start
         try:
             yield client
         finally:
