@@ -255,7 +255,6 @@ def cmd_replay(args) -> int:
 def _replay_folder(args) -> int:
     from hitl_app.sweep.batch import as_json, format_sessions, replay_folder
 
-    _check_workers(args)
     result = replay_folder(
         args.file,
         args.set or [],
@@ -326,15 +325,9 @@ def cmd_serve(args) -> int:
 
 
 # --------------------------------------------------------------------------- sweep
-def _check_workers(args) -> None:
-    if args.workers is not None and args.workers < 1:
-        raise HitlError(f"--workers {args.workers}: use 1 or more")
-
-
 def cmd_sweep(args) -> int:
     from hitl_app.sweep import load_sweep, run_sweep
 
-    _check_workers(args)
     spec, base_dir = load_sweep(args.sweep)
     result = run_sweep(
         spec,
@@ -505,6 +498,12 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_export)
 
 
+#: The most worker processes ``--workers`` and ``--jobs`` start (each holds 0.1 to 0.3 GB:
+#: 64 fit a 24 GB machine with room for the data).
+MAX_PROCESSES = 64
+#: The most simulated participants ``study simulate --participants`` plans (each a full
+#: counterbalanced schedule of trials, each trial a log).
+MAX_PARTICIPANTS = 10_000
 #: The most watchers ``--max-watchers`` allows (each is a scene serialisation per tick).
 MAX_WATCHERS_LIMIT = 32
 
@@ -619,6 +618,16 @@ def check_args(args) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    if seed is not None and seed > 2**63 - 1:
+        raise HitlError(f"--seed {str(seed)[:30]}...: seeds are at most 2**63 - 1")
+    for flag, most in (("workers", MAX_PROCESSES), ("jobs", MAX_PROCESSES),
+                       ("participants", MAX_PARTICIPANTS)):  # fmt: skip
+        n = getattr(args, flag, None)
+        if n is not None and not 1 <= n <= most:
+            raise HitlError(
+                f"--{flag} {n}: use 1 to {most}"
+                + (" (each is a process of its own)" if most == MAX_PROCESSES else "")
+            )
     scheduler = getattr(args, "scheduler", None)
     if scheduler is not None:  # "" too: refused, not silently run here
         from hitl_app.study.scheduler import check_address as check_scheduler
@@ -675,6 +684,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except BrokenPipeError:
         return 0
+    except (RecursionError, OverflowError, MemoryError) as err:  # a value beyond any limit
+        from hitl_app.config import beyond_reason
+
+        why = "out of memory" if isinstance(err, MemoryError) else beyond_reason(err)
+        print(f"hitl-app {args.command}: error: {why}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -54,6 +54,8 @@ class StrictModel(BaseModel):
 MAX_RATE_HZ = 100.0
 MIN_RATE_HZ = 1.0
 MAX_DURATION_S = 4 * 3600.0
+#: Seeds are stored as 64-bit integers (the logs' tables): 0 to 2**63 - 1.
+MAX_SEED = 2**63 - 1
 MAX_LAPS = 100
 MAX_SPEED_MPS = 50.0
 
@@ -539,7 +541,9 @@ class SessionConfig(StrictModel):
     rate_hz: Annotated[float, Field(ge=MIN_RATE_HZ, le=MAX_RATE_HZ)] = Field(
         default=25.0, description="loop and discretisation rate, Hz (1 to 100: what the loop keeps)"
     )
-    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every random draw")
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] = Field(
+        default=0, description="seed of every random draw (0 to 2**63 - 1)"
+    )
     game: GameConfig = GameConfig()
     human: HumanConfig = HumanConfig()
     controller: ControllerConfig = ControllerConfig()
@@ -579,6 +583,8 @@ def validate_config(data: dict[str, Any], *, source: str = "config") -> SessionC
         return SessionConfig.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_validation(err, source)) from None
+    except RecursionError as err:
+        raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 
 
 def preset_names() -> list[str]:
@@ -587,11 +593,33 @@ def preset_names() -> list[str]:
     return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
 
 
+def beyond_reason(err: BaseException) -> str:
+    """Why a value could not even be parsed: nested too deeply, or a number too long."""
+    if isinstance(err, RecursionError):
+        return "nested too deeply to be read (a config is a few levels deep)"
+    if isinstance(err, OverflowError) or "digits" in str(err):
+        return "a number too long to be read"
+    return f"cannot be read: {str(err)[:120]}"
+
+
 def _read_toml(text: str, source: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{source}: not valid TOML: {err}") from None
+    except (RecursionError, ValueError, OverflowError) as err:
+        raise ConfigError(f"{source}: {beyond_reason(err)}") from None
+
+
+def read_json(text: str, source: str) -> Any:
+    """JSON text as data; :class:`ConfigError` (one line) when it is not valid, nested
+    beyond reason or holds a number too long to convert."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{source}: not valid JSON: {err}") from None
+    except (RecursionError, ValueError, OverflowError) as err:
+        raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 
 
 def load_preset(name: str) -> SessionConfig:
@@ -619,10 +647,7 @@ def load_config(path: str | Path) -> SessionConfig:
         raise ConfigError(f"{p}: no such config file")
     text = read_text(p)
     if p.suffix == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ConfigError(f"{p}: not valid JSON: {err}") from None
+        data = read_json(text, files.shown(p))
     else:
         data = _read_toml(text, str(p))
     return validate_config(data, source=str(p))
@@ -672,6 +697,8 @@ def apply_overrides(config: SessionConfig, overrides: list[str]) -> SessionConfi
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
+        except (RecursionError, ValueError) as err:  # 100,000 brackets, 5,000 digits
+            raise ConfigError(f"override {key.strip()[:80]!r}: {beyond_reason(err)}") from None
         node = data
         parts = key.strip().split(".")
         for part in parts[:-1]:

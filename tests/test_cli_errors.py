@@ -92,7 +92,7 @@ CASES = [
     (["config", "check", "{binary}"], "not a text file"),
     (["config", "check", "{nan}"], "scenario.road.2.curvature: Input should be a finite"),
     (["config", "check", "{inf}"], "scenario.initial_offset_m: Input should be a finite"),
-    (["replay", "{dir}", "--workers", "0"], "--workers 0: use 1 or more"),  # DIR: batch replay
+    (["replay", "{dir}", "--workers", "0"], "--workers 0: use 1 to 64"),  # DIR: batch replay
     (["recover", "{dir}"], "a directory, not a session log"),
     (["replay", "{cut}"], "nothing to replay"),
     (["run", "--sessions", "{file}"], "is a file, not a folder"),

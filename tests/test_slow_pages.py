@@ -386,3 +386,62 @@ def test_watchers_connecting_make_one_note_and_a_displaced_page_is_told(app):
     assert 1 <= len(watcher_notes) <= 2, notes  # six connects, not six notes (nor twelve)
     assert sum(int(n.split("watchers ")[1].split()[0]) for n in watcher_notes) == 6
     assert any("only watches now" in n for n in notes)
+
+
+def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
+    """A session runs (a raw viser client with the participant's link, Start from the side
+    socket); SIGHUP then ends it as SIGTERM does: the log's end says why, the summary line
+    prints, exit 0 (not killed by the signal)."""
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from hitl_app.session.logfile import read_session
+
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
+         "--page-port", "0", "--duration", "60", "--set", "live.countdown_s=0", "--pilot",
+         "--sessions", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        m = re.search(
+            r"http://localhost:(\d+)/([^/\s]+)/.*view only: http://localhost:(\d+)/", line
+        )
+        assert m, line
+        page_port, token, view_port = int(m.group(1)), m.group(2), int(m.group(3))
+
+        async def participant():
+            vurl = f"ws://127.0.0.1:{view_port}/{token}"
+            async with websockets.connect(
+                vurl, origin=f"http://127.0.0.1:{view_port}", subprotocols=PROTO
+            ) as view:
+                await _first_frame(view)
+                await view.send(_camera())
+                async with websockets.connect(
+                    f"ws://127.0.0.1:{page_port}/{token}/ws",
+                    origin=f"http://127.0.0.1:{page_port}",
+                ) as side:
+                    await asyncio.sleep(1.0)
+                    await side.send(json.dumps({"type": "ready"}))
+                    end = time.monotonic() + 30
+                    while time.monotonic() < end and not list(tmp_path.glob("*.mcap")):
+                        await asyncio.sleep(0.2)
+                    await asyncio.sleep(2.0)  # some ticks on disk
+                    proc.send_signal(signal.SIGHUP)
+                    out = await asyncio.to_thread(proc.communicate, timeout=30)
+                    return out
+
+        out, err = asyncio.run(participant())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, (proc.returncode, err[-2000:])
+    assert "session stopped by SIGHUP" in out, out
+    (log,) = tmp_path.glob("*.mcap")
+    assert read_session(log).end["reason"] == "stopped by SIGHUP"

@@ -217,7 +217,7 @@ def test_a_bad_cell_value_fails_before_anything_runs(tmp_path):
     )
     assert "\n" not in msg
     axes = [{"key": f"k{i}", "random": {"low": 0, "high": 1, "n": 1000}} for i in range(4)]
-    with pytest.raises(ConfigError, match="1000000000000 cells; at most 200000"):
+    with pytest.raises(ConfigError, match="1000000000000 cells; at most 50000"):
         plan_sweep(validate_sweep({"name": "a", "axes": axes}))
     spec = validate_sweep({"name": "a", "axes": [{"key": "controller.nope", "values": [1]}]})
     with pytest.raises(ConfigError, match="no setting 'controller.nope'"):

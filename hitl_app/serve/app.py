@@ -475,7 +475,9 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        # SIGHUP (the terminal closed, an ssh session dropped) ends serve as SIGTERM does:
+        # the running session's log and answers file get their end, the summary prints
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             try:
                 loop.add_signal_handler(sig, app.request_stop, f"stopped by {sig.name}")
             except (NotImplementedError, RuntimeError):

@@ -387,7 +387,10 @@ class Conductor:
         """The participant answered a questionnaire item (ignored when none is shown)."""
         if self.on_answer is None or not isinstance(step, int) or not isinstance(item, str):
             return
-        self.on_answer(step, item, value)
+        try:
+            self.on_answer(step, item, value)
+        except (HitlError, ValueError, OverflowError, UnicodeError) as err:  # a note, not 1011
+            self.note(f"questionnaire answer to {item[:40]!r} ignored: {err}", level="warning")
 
     def page_ready(self) -> None:
         """The participant pressed Start on the instructions."""

@@ -49,7 +49,9 @@ import numpy as np
 from pydantic import Field, ValidationError, create_model, field_validator, model_validator
 
 from hitl_app.config import (
+    MAX_DURATION_S,
     MAX_RATE_HZ,
+    MAX_SEED,
     MIN_RATE_HZ,
     ControllerConfig,
     ControllerMode,
@@ -63,6 +65,7 @@ from hitl_app.config import (
     ScenarioConfig,
     SessionConfig,
     StrictModel,
+    beyond_reason,
     load_preset,
     participant_model,
     participant_model_names,
@@ -74,6 +77,8 @@ from hitl_app.files import shown
 from hitl_app.study.questionnaire import QuestionnaireUse
 
 SAFE_ID = r"^[A-Za-z0-9_-]{1,64}$"
+#: A trial's length: what a session may last (hitl_app.config.MAX_DURATION_S).
+Duration = Annotated[float, Field(gt=0, le=MAX_DURATION_S)]
 STUDY_PRESET_DIR = "studies"
 
 # --------------------------------------------------------------------------- conditions
@@ -133,8 +138,8 @@ class Block(StrictModel):
     trials: Annotated[int, Field(ge=1)] = Field(
         default=1, description="trials of this block per condition (repetitions), 1"
     )
-    duration_s: PositiveFloat | None = Field(
-        default=None, description="trial length, s; null: the scenario's duration_s"
+    duration_s: Duration | None = Field(
+        default=None, description="trial length, s (at most 4 h); null: the scenario's duration_s"
     )
     laps: Annotated[int, Field(ge=1)] | None = Field(
         default=None, description="laps per trial (the lap is scaled), 1; null: the scenario's"
@@ -179,8 +184,8 @@ class PracticeConfig(StrictModel):
     scenario: str | ScenarioConfig | None = Field(
         default=None, description="scenario preset or table; null: the first block's"
     )
-    duration_s: PositiveFloat | None = Field(
-        default=None, description="practice trial length, s; null: the scenario's"
+    duration_s: Duration | None = Field(
+        default=None, description="practice trial length, s (at most 4 h); null: the scenario's"
     )
     laps: Annotated[int, Field(ge=1)] | None = Field(
         default=None, description="laps per practice trial, 1; null: the scenario's"
@@ -195,7 +200,9 @@ class PracticeConfig(StrictModel):
 class BreakConfig(StrictModel):
     """Rest periods in the sequence (the console shows a countdown)."""
 
-    duration_s: NonNegFloat = Field(default=60.0, description="length of a break, s")
+    duration_s: Annotated[float, Field(ge=0, le=MAX_DURATION_S)] = Field(
+        default=60.0, description="length of a break, s (at most 4 h)"
+    )
     between: Literal["conditions", "blocks", "trials", "none"] = Field(
         default="conditions", description="where breaks go (blocks: also between conditions)"
     )
@@ -298,7 +305,9 @@ class StudyConfig(StrictModel):
             " between paragraphs); null: the app's default text (gui/participant.py)"
         ),
     )
-    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of every draw, 1")
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] = Field(
+        default=0, description="seed of every draw (0 to 2**63 - 1)"
+    )
     rate_hz: Annotated[float, Field(ge=MIN_RATE_HZ, le=MAX_RATE_HZ)] = Field(
         default=25.0, description="loop rate of every trial, Hz (1 to 100)"
     )
@@ -500,6 +509,8 @@ def read_data(path: str | Path) -> dict[str, Any]:
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         kind = "JSON" if p.suffix == ".json" else "TOML"
         raise ConfigError(f"{shown(p)}: not valid {kind}: {err}") from None
+    except (RecursionError, ValueError, OverflowError) as err:  # deep nesting, long numbers
+        raise ConfigError(f"{shown(p)}: {beyond_reason(err)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{shown(p)}: expected a table at the top level")
     return data
@@ -511,6 +522,8 @@ def validate_study(data: dict[str, Any], *, source: str = "study") -> StudyConfi
         return StudyConfig.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format(err, source)) from None
+    except RecursionError as err:
+        raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 
 
 def is_study_data(data: dict[str, Any]) -> bool:

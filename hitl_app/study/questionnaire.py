@@ -83,13 +83,20 @@ class LikertItem(_ItemBase):
         return self
 
 
+#: A slider's ends: finite numbers within +-1e9 (a JSON ``true`` is not a number here).
+SliderEnd = Annotated[float, Field(ge=-1e9, le=1e9, strict=True, allow_inf_nan=False)]
+
+
 class SliderItem(_ItemBase):
     """A visual-analogue scale: a number in [min, max] on a grid of ``step``."""
 
     type: Literal["slider"]
-    min: float = Field(default=0.0, description="the left end's value")
-    max: float = Field(default=100.0, description="the right end's value")
-    step: Annotated[float, Field(gt=0)] = Field(default=1.0, description="grid of the answer")
+    # strict: ``"step": true`` is no step of 1; bounded: the grid's count stays computable
+    min: SliderEnd = Field(default=0.0, description="the left end's value")
+    max: SliderEnd = Field(default=100.0, description="the right end's value")
+    step: Annotated[float, Field(gt=0, strict=True, allow_inf_nan=False)] = Field(
+        default=1.0, description="grid of the answer"
+    )
     low_label: str = Field(default="", max_length=60, description="the left end's anchor")
     high_label: str = Field(default="", max_length=60, description="the right end's anchor")
     reverse: bool = Field(default=False, description="reverse-keyed: scored min + max - v")
@@ -99,7 +106,7 @@ class SliderItem(_ItemBase):
         if self.max <= self.min:
             raise ValueError(f"max ({self.max:g}) must be greater than min ({self.min:g})")
         n = (self.max - self.min) / self.step
-        if abs(n - round(n)) > 1e-9 or round(n) > 1000:
+        if not math.isfinite(n) or n > 1000 or abs(n - round(n)) > 1e-9:
             raise ValueError(
                 f"step ({self.step:g}) must divide max - min ({self.max - self.min:g})"
                 " into at most 1000 steps"
@@ -222,7 +229,10 @@ def check_answer(item: Item, value: Any) -> tuple[Any, str | None]:
     if isinstance(item, SliderItem):
         if isinstance(value, bool) or not isinstance(value, int | float):
             return None, f"{item.id}: expected a number, got {value!r}"
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer of 4000 digits
+            return None, f"{item.id}: expected {item.min:g} to {item.max:g}, got a number too long"
         if not math.isfinite(v) or not item.min - 1e-9 <= v <= item.max + 1e-9:
             return None, f"{item.id}: expected {item.min:g} to {item.max:g}, got {value!r}"
         k = round((v - item.min) / item.step)
@@ -233,7 +243,14 @@ def check_answer(item: Item, value: Any) -> tuple[Any, str | None]:
         return value, None
     if not isinstance(value, str) or len(value) > item.max_length:
         return None, f"{item.id}: expected text of at most {item.max_length} characters"
-    return value.strip() or None, None
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:  # a lone surrogate: it could not be written to the file
+        return None, f"{item.id}: the text is not valid Unicode (a lone surrogate)"
+    text = value.strip()
+    if not text and item.required:  # "   " is no answer
+        return None, f"{item.id}: an answer is required"
+    return text or None, None
 
 
 def score_answers(q: Questionnaire, answers: dict[str, Any]) -> float | None:

@@ -40,14 +40,17 @@ def check_address(address: str) -> tuple[str, int]:
 
 def connect(address: str, *, timeout_s: float = CONNECT_TIMEOUT_S):
     """A ``distributed.Client`` to the scheduler at ``address``, started within
-    ``timeout_s`` seconds; :class:`ConfigError` (one line) otherwise."""
-    host, port = check_address(address)
-    try:
-        socket.create_connection((host, port), timeout=min(timeout_s, 5.0)).close()
-    except OSError as err:
-        raise ConfigError(
-            f"--scheduler {address}: cannot connect: {err.strerror or err}"
-        ) from None
+    ``timeout_s`` seconds; :class:`ConfigError` (one line) otherwise. ``inproc://``
+    addresses (a ``LocalCluster(processes=False)`` of this process) skip the address check;
+    the command line accepts ``tcp://`` only."""
+    if not address.startswith("inproc://"):  # a scheduler of this process (tests) aside
+        host, port = check_address(address)
+        try:
+            socket.create_connection((host, port), timeout=min(timeout_s, 5.0)).close()
+        except OSError as err:
+            raise ConfigError(
+                f"--scheduler {address}: cannot connect: {err.strerror or err}"
+            ) from None
     box: dict = {}
 
     def start() -> None:

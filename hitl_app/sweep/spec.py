@@ -42,6 +42,7 @@ from hitl_app.config import (
     SessionConfig,
     StrictModel,
     apply_overrides,
+    beyond_reason,
     load_config,
     load_preset,
     participant_model_names,
@@ -54,7 +55,10 @@ SAFE_NAME = r"^[A-Za-z0-9_-]{1,64}$"
 MODES = ("adaptive", "fixed", "oracle")
 PARTICIPANT_MODEL = "participant_model"  # the axis key that swaps the participant model
 SWEEP_PRESET_DIR = "sweeps"
-MAX_TASKS = 200_000
+#: Tasks a sweep may have: each holds its validated configs in memory until it has run
+#: (about 21 kB a task, measured: 20,000 tasks took 0.5 GB and 21 s to plan), so the bound
+#: keeps a plan near 1 GB of a 24 GB machine, beside the workers, and its check under a minute.
+MAX_TASKS = 50_000
 
 
 class RandomAxis(StrictModel):
@@ -196,7 +200,9 @@ class SweepSpec(StrictModel):
         min_length=1,
         description="controller modes each cell runs (default: all three; not with a study)",
     )
-    seed: Annotated[int, Field(ge=0)] = Field(default=0, description="seed of the random axes")
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = Field(
+        default=0, description="seed of the random axes"
+    )
     figures: list[str] | None = Field(
         default=None,
         description=(
@@ -291,6 +297,8 @@ def validate_sweep(data: dict[str, Any], *, source: str = "sweep") -> SweepSpec:
         return SweepSpec.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format(err, source)) from None
+    except RecursionError as err:
+        raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 
 
 def is_sweep_data(data: dict[str, Any]) -> bool:
@@ -329,6 +337,8 @@ def load_sweep(name_or_path: str | Path) -> tuple[SweepSpec, Path]:
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         kind = "JSON" if p.suffix == ".json" else "TOML"
         raise ConfigError(f"{p}: not valid {kind}: {err}") from None
+    except (RecursionError, ValueError, OverflowError) as err:  # deep nesting, long numbers
+        raise ConfigError(f"{p}: {beyond_reason(err)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a table at the top level")
     return validate_sweep(data, source=str(p)), p.resolve().parent
