@@ -73,8 +73,8 @@ def _side_server(box: dict, ready: threading.Event) -> None:
     asyncio.run(main())
 
 
-def _frozen_socket(port: int) -> socket.socket:
-    """A websocket to ``/tok/ws`` that completes its handshake and then never reads."""
+def _frozen_socket(port: int, path: str = "/tok/ws", proto: str = "") -> socket.socket:
+    """A websocket to ``path`` that completes its handshake and then never reads."""
     import base64
     import os
 
@@ -85,8 +85,9 @@ def _frozen_socket(port: int) -> socket.socket:
     key = base64.b64encode(os.urandom(16)).decode()
     s.sendall(
         (
-            f"GET /tok/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+            f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
+            + (f"Sec-WebSocket-Protocol: {proto}\r\n" if proto else "")
+            + f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
             f"Sec-WebSocket-Version: 13\r\nOrigin: http://127.0.0.1:{port}\r\n\r\n"
         ).encode()
     )
@@ -445,3 +446,47 @@ def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
     assert "session stopped by SIGHUP" in out, out
     (log,) = tmp_path.glob("*.mcap")
     assert read_session(log).end["reason"] == "stopped by SIGHUP"
+
+
+def test_a_viser_watcher_that_never_reads_is_closed_and_the_others_go_on(app):
+    """viser sends to each client from its own task; one that takes nothing (its first
+    frame, the scene's backlog, never drains) is closed after VISER_SEND_TIMEOUT_S."""
+    import numpy as np
+
+    from hitl_app.gui.guard import VISER_SEND_TIMEOUT_S
+
+    before = set(app.conductor.state.notes)
+    port = app.participant.server.get_port()
+    frozen = _frozen_socket(port, f"/{app.tokens['view']}", PROTO[0])
+    cloud = np.random.default_rng(0).random((100_000, 3), dtype=np.float32)  # 1.2 MB a frame
+    scene = app.participant.server.scene
+
+    async def main():
+        url, origin = _view(app, "participant")
+        per_s = []
+        async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
+            await _first_frame(ws)
+            for _ in range(int(VISER_SEND_TIMEOUT_S) + 3):
+                n, end = 0, time.monotonic() + 1.0
+                while time.monotonic() < end:
+                    await asyncio.to_thread(
+                        scene.add_point_cloud, "/hardening/probe", cloud + n, (255, 0, 0)
+                    )
+                    try:
+                        await asyncio.wait_for(ws.recv(), 0.2)
+                        n += 1
+                    except TimeoutError:
+                        pass
+                per_s.append(n)
+        return per_s
+
+    try:
+        per_s = asyncio.run(main())
+        time.sleep(0.5)
+    finally:
+        frozen.close()
+    scene.remove_by_name("/hardening/probe")
+    notes = [n for n in app.conductor.state.notes if n not in before]
+    print(f"\nthe participant's frames per second beside a frozen watcher: {per_s}")
+    assert min(per_s) >= 3, per_s  # frames every second, none held up by the frozen one
+    assert any("viser socket (watcher) closed" in n for n in notes), notes

@@ -334,10 +334,6 @@ VISER_MAX_MESSAGE = 64 * 1024
 #: each costs a scene serialisation per tick on the participant's server (default of
 #: ``serve --max-watchers``).
 MAX_WATCHERS = 4
-#: A viser client whose unsent bytes exceed this is closed (1008, "too slow"): viser's
-#: scene updates are increments, so a frame cannot be dropped without breaking the client's
-#: scene; a reconnect replays the whole state. Checked before each send.
-VISER_MAX_BACKLOG = 4 * 1024 * 1024
 
 
 class RecvLimit:
@@ -414,27 +410,25 @@ def refuse_share_url(server) -> None:
     server.disconnect_share_url = lambda *_a, **_k: None
 
 
-#: A viser send (one window of scene updates to one client) that has not reached the
-#: socket's buffer within this many seconds closes that client (a frozen tab, a watcher that
-#: never reads); the others never wait on it (viser sends to each client from its own task).
-VISER_SEND_TIMEOUT_S = 2.0
+#: A viser send (one window of scene updates to one client) that has not drained within
+#: this many seconds closes that client (a frozen tab, a watcher that never reads): viser's
+#: updates are increments, none can be dropped without breaking the client's scene, and a
+#: reconnect replays the whole state. The others never wait on it (viser sends to each
+#: client from its own task); the bound is on the memory a stalled client holds.
+VISER_SEND_TIMEOUT_S = 5.0
 
 
 def _bounded_send(conn: ServerConnection, on_slow: Callable[[], None] | None):
     inner = conn.send
 
     async def send(message, *args, **kwargs):
-        transport = conn.transport
+        # websockets' send returns once the socket's buffer has drained below its
+        # low-water mark: a send that waits longer is a client that does not read
         try:
-            backlog = transport.get_write_buffer_size() if transport is not None else 0
-        except (AttributeError, RuntimeError):
-            backlog = 0
-        if backlog <= VISER_MAX_BACKLOG:
-            try:
-                return await asyncio.wait_for(inner(message, *args, **kwargs),
-                                              VISER_SEND_TIMEOUT_S)  # fmt: skip
-            except TimeoutError:
-                pass
+            return await asyncio.wait_for(inner(message, *args, **kwargs), VISER_SEND_TIMEOUT_S)
+        except TimeoutError:
+            pass
+        transport = conn.transport
         if on_slow is not None:  # too slow: this client is closed, nobody else waited
             try:
                 on_slow()
