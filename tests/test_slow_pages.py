@@ -490,3 +490,31 @@ def test_a_viser_watcher_that_never_reads_is_closed_and_the_others_go_on(app):
     print(f"\nthe participant's frames per second beside a frozen watcher: {per_s}")
     assert min(per_s) >= 3, per_s  # frames every second, none held up by the frozen one
     assert any("viser socket (watcher) closed" in n for n in notes), notes
+
+
+def test_a_displaced_viser_view_is_told_it_only_watches(app):
+    url, origin = _view(app, "participant")
+
+    async def main():
+        first = await websockets.connect(url, origin=origin, subprotocols=PROTO)
+        await _first_frame(first)
+        await first.send(_camera())
+        end = time.monotonic() + 5
+        while app.presence.view.participant is None and time.monotonic() < end:
+            await asyncio.sleep(0.05)
+        was = app.presence.view.participant
+        second = await websockets.connect(url, origin=origin, subprotocols=PROTO)
+        await _first_frame(second)
+        await second.send(_camera())
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not app.participant._client_gui.get(was):
+            await asyncio.sleep(0.05)
+        told = list(app.participant._client_gui.get(was, []))
+        now = app.presence.view.participant
+        await first.close()
+        await second.close()
+        return was, now, told
+
+    was, now, told = asyncio.run(main())
+    assert was is not None and now != was
+    assert len(told) == 1 and "watching now" in told[0].content
