@@ -20,6 +20,13 @@ request. viser has no hook for any of this, so :func:`guard_viser` wraps the
 its listening port) and then drops any connection made before the guard was in place;
 if viser's internals ever change so that the server cannot be found, serve refuses to start
 rather than run unguarded.
+
+Past the handshake, :func:`guard_viser` also takes viser's share-URL handlers off (no role can
+make serve open viser's outbound share tunnel), caps the watchers of the participant view
+(:data:`MAX_WATCHERS`, 503 beyond), closes a socket whose frame exceeds
+:data:`VISER_MAX_MESSAGE` before reading it, closes a client whose sends do not drain within
+:data:`VISER_SEND_TIMEOUT_S`, and folds the traceback websockets logs for each malformed
+frame into one line every :data:`HANDLER_ERROR_EVERY_S` seconds.
 """
 
 from __future__ import annotations
