@@ -518,3 +518,68 @@ def test_a_displaced_viser_view_is_told_it_only_watches(app):
     was, now, told = asyncio.run(main())
     assert was is not None and now != was
     assert len(told) == 1 and "watching now" in told[0].content
+
+
+def test_fifty_frozen_watchers_do_not_starve_the_participants_view(tmp_path):
+    """The finding: 50 watcher sockets that never read took the participant's view from 50
+    frames a second to 8-20. Now 4 are admitted (the default cap), 46 refused, and those 4
+    are closed once their sends stall; the view's frames per second are counted."""
+    import numpy as np
+
+    from hitl_app.gui.guard import MAX_WATCHERS
+
+    a = ServeApp(ServeOptions(port=0, console_port=0, page_port=0, sessions_dir=tmp_path,
+                              autostart=False, in_process=True))  # fmt: skip
+    th = a.run_in_thread()
+    port = a.participant.server.get_port()
+    scene = a.participant.server.scene
+    stop = threading.Event()
+    cloud = np.random.default_rng(0).random((20_000, 3), dtype=np.float32)
+
+    def updates():  # the scene changes 50 times a second (240 kB each)
+        k = 0
+        while not stop.is_set():
+            scene.add_point_cloud("/m/cloud", cloud + (k % 7), (255, 0, 0))
+            k += 1
+            time.sleep(0.02)
+
+    async def frames(seconds: int) -> list[int]:
+        url, origin = f"ws://127.0.0.1:{port}/{a.tokens['participant']}", f"http://127.0.0.1:{port}"
+        async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
+            await _first_frame(ws)
+            await ws.send(_camera())
+            out = []
+            for _ in range(seconds):
+                n, end = 0, time.monotonic() + 1
+                while time.monotonic() < end:
+                    try:
+                        await asyncio.wait_for(ws.recv(), 0.2)
+                        n += 1
+                    except TimeoutError:
+                        pass
+                out.append(n)
+            return out
+
+    held: list[socket.socket] = []
+    refused = 0
+    updater = threading.Thread(target=updates, daemon=True)
+    updater.start()
+    try:
+        alone = asyncio.run(frames(3))
+        for _ in range(50):
+            try:
+                held.append(_frozen_socket(port, f"/{a.tokens['view']}", PROTO[0]))
+            except AssertionError:  # 503: the cap
+                refused += 1
+        beside = asyncio.run(frames(8))
+    finally:
+        stop.set()
+        updater.join(5)
+        for s in held:
+            s.close()
+        a.stop_threadsafe("test done")
+        th.join(15)
+    print(f"\nparticipant view frames/s alone {alone}; beside {len(held)} frozen watchers"
+          f" ({refused} refused): {beside}")  # fmt: skip
+    assert len(held) == MAX_WATCHERS and refused == 50 - MAX_WATCHERS
+    assert min(beside) >= 20, (alone, beside)  # never the 0-6 of the finding

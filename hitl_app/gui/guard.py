@@ -425,10 +425,13 @@ def refuse_share_url(server) -> None:
 VISER_SEND_TIMEOUT_S = 5.0
 
 
-def _bounded_send(conn: ServerConnection, on_slow: Callable[[], None] | None):
+def _bounded_send(conn: ServerConnection, role: str, on_slow: Callable[[], None] | None):
     inner = conn.send
+    yields = role == "watcher"
 
     async def send(message, *args, **kwargs):
+        if yields:  # a watcher's window waits one turn: the participant's, ready too, goes first
+            await asyncio.sleep(0)
         # websockets' send returns once the socket's buffer has drained below its
         # low-water mark: a send that waits longer is a client that does not read
         try:
@@ -544,7 +547,7 @@ def guard_viser(
             connection.recv = RecvLimit(connection, verdict.role, on_flood)
             role = verdict.role
             connection.send = _bounded_send(
-                connection, (lambda: on_slow(role)) if on_slow is not None else None
+                connection, role, (lambda: on_slow(role)) if on_slow is not None else None
             )
             return None
         if inner is None:
