@@ -111,7 +111,7 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
         raise MalformedMessage(f"message longer than {MAX_MESSAGE} bytes")
     try:
         msg = json.loads(text)
-    except (json.JSONDecodeError, RecursionError):
+    except (ValueError, RecursionError):  # ValueError: JSONDecodeError, an integer too long
         raise MalformedMessage("not valid JSON") from None
     if not isinstance(msg, dict):
         raise MalformedMessage(f"a JSON object is expected, got {type(msg).__name__}")
