@@ -406,8 +406,15 @@ def refuse_share_url(server) -> None:
     replaced by one that raises, so no code path of this process opens the tunnel."""
     from viser import _messages
 
-    handlers = server._websock_server._incoming_handlers
-    for cls in (_messages.ShareUrlRequest, _messages.ShareUrlDisconnect):
+    try:
+        handlers = server._websock_server._incoming_handlers
+        kinds = (_messages.ShareUrlRequest, _messages.ShareUrlDisconnect)
+    except AttributeError:
+        raise HitlError(
+            "cannot take viser's share-URL handler off: this viser version is not supported;"
+            " serve does not run with it"
+        ) from None
+    for cls in kinds:
         handlers.pop(cls, None)
 
     def request_share_url(*_args, **_kwargs):
