@@ -120,3 +120,9 @@ def test_a_slider_with_a_step_of_true_is_refused():
         SliderItem(id="s", type="slider", text="x", step=True)
     with pytest.raises(ValueError):
         SliderItem(id="s", type="slider", text="x", max=1e300, step=1e-300)
+
+
+def test_a_sweep_seed_beyond_64_bits_is_one_line(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text(f'name = "s"\n[base]\npreset = "paper"\n[replicates]\nseeds = [{10**26}]\n')
+    assert "seeds" in _one_line(capsys, ["config", "check", str(p)])

@@ -161,7 +161,7 @@ class Base(StrictModel):
 class Replicates(StrictModel):
     """The replicates of every cell: seeds (a preset or config) or participants (a study)."""
 
-    seeds: list[Annotated[int, Field(ge=0)]] | None = Field(
+    seeds: list[Annotated[int, Field(ge=0, le=2**63 - 1)]] | None = Field(
         default=None, min_length=1, description="the seeds (a preset or config base)"
     )
     n: Annotated[int, Field(ge=1, le=100_000)] | None = Field(
