@@ -255,7 +255,6 @@ def cmd_replay(args) -> int:
 def _replay_folder(args) -> int:
     from hitl_app.sweep.batch import as_json, format_sessions, replay_folder
 
-    _check_workers(args)
     result = replay_folder(
         args.file,
         args.set or [],
@@ -320,20 +319,15 @@ def cmd_serve(args) -> int:
         autostart=not args.manual,
         simulated=args.pilot,
         in_process=args.in_process,
+        max_watchers=args.max_watchers,
     )
     return serve(opts, echo=lambda s: print(s, flush=True))
 
 
 # --------------------------------------------------------------------------- sweep
-def _check_workers(args) -> None:
-    if args.workers is not None and args.workers < 1:
-        raise HitlError(f"--workers {args.workers}: use 1 or more")
-
-
 def cmd_sweep(args) -> int:
     from hitl_app.sweep import load_sweep, run_sweep
 
-    _check_workers(args)
     spec, base_dir = load_sweep(args.sweep)
     result = run_sweep(
         spec,
@@ -513,6 +507,16 @@ def _register_session_commands(sub) -> None:
     p.set_defaults(func=cmd_export)
 
 
+#: The most worker processes ``--workers`` and ``--jobs`` start (each holds 0.1 to 0.3 GB:
+#: 64 fit a 24 GB machine with room for the data).
+MAX_PROCESSES = 64
+#: The most simulated participants ``study simulate --participants`` plans (each a full
+#: counterbalanced schedule of trials, each trial a log).
+MAX_PARTICIPANTS = 10_000
+#: The most watchers ``--max-watchers`` allows (each is a scene serialisation per tick).
+MAX_WATCHERS_LIMIT = 32
+
+
 def _register_serve(sub) -> None:
     from hitl_app.config import PERSON_DEVICES, PERSON_MODES
 
@@ -551,6 +555,14 @@ def _register_serve(sub) -> None:
             "run sessions in the server's process, not in a process of their own (debugging;"
             " ticks are late more often while a browser is connected)"
         ),
+    )
+    from hitl_app.gui.guard import MAX_WATCHERS
+
+    p.add_argument(
+        "--max-watchers",
+        type=int,
+        default=MAX_WATCHERS,
+        help=f"view-only links open at once (0 to {MAX_WATCHERS_LIMIT}; default {MAX_WATCHERS})",
     )
     p.set_defaults(func=cmd_serve)
 
@@ -618,6 +630,27 @@ def check_args(args) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and seed < 0:
         raise HitlError(f"--seed {seed} is negative: seeds are integers >= 0")
+    if seed is not None and seed > 2**63 - 1:
+        raise HitlError(f"--seed {str(seed)[:30]}...: seeds are at most 2**63 - 1")
+    for flag, most in (("workers", MAX_PROCESSES), ("jobs", MAX_PROCESSES),
+                       ("participants", MAX_PARTICIPANTS)):  # fmt: skip
+        n = getattr(args, flag, None)
+        if n is not None and not 1 <= n <= most:
+            raise HitlError(
+                f"--{flag} {n}: use 1 to {most}"
+                + (" (each is a process of its own)" if most == MAX_PROCESSES else "")
+            )
+    scheduler = getattr(args, "scheduler", None)
+    if scheduler is not None:  # "" too: refused, not silently run here
+        from hitl_app.study.scheduler import check_address as check_scheduler
+
+        check_scheduler(scheduler)
+    w = getattr(args, "max_watchers", None)
+    if w is not None and not 0 <= w <= MAX_WATCHERS_LIMIT:
+        raise HitlError(
+            f"--max-watchers {w}: use 0 to {MAX_WATCHERS_LIMIT} (each watcher costs the"
+            " participant's view a scene update a tick)"
+        )
     if hasattr(args, "console_host"):  # serve: its three servers
         from hitl_app.gui.guard import check_address
 
@@ -663,6 +696,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except BrokenPipeError:
         return 0
+    except (RecursionError, OverflowError, MemoryError) as err:  # a value beyond any limit
+        from hitl_app.config import beyond_reason
+
+        why = "out of memory" if isinstance(err, MemoryError) else beyond_reason(err)
+        print(f"hitl-app {args.command}: error: {why}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"hitl-app {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -46,6 +46,7 @@ from hitl_app.errors import HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole
 from hitl_app.gui.gamepad import SideServer, static_dir
 from hitl_app.gui.guard import (
+    MAX_WATCHERS,
     Guard,
     check_address,
     guard_viser,
@@ -91,6 +92,8 @@ class ServeOptions:
     in_process: bool = False  # run sessions in this process (baseline, debugging)
     # the instructions screen before the first practice (a study) or the first session
     instructions: bool = True
+    # view-only links open at once on the participant view (hitl_app.gui.guard.MAX_WATCHERS)
+    max_watchers: int = MAX_WATCHERS
 
 
 class ServeApp:
@@ -230,8 +233,7 @@ class ServeApp:
             tokens={tok["console"]: "console"},
             port=cserver.get_port,
         )
-        view_roles = guard_viser(pserver, self.guards["view"], on_flood=self.router.viser_flood)
-        guard_viser(cserver, self.guards["console"], on_flood=self.router.viser_flood)
+        view_roles = _guard_views(self, pserver, cserver)
         self.participant = ParticipantView(
             pserver,
             is_participant=self.presence.is_participant_view,
@@ -396,6 +398,25 @@ class ServeApp:
 LOCK_NAME = ".hitl-serve.lock"
 
 
+def _guard_views(app: ServeApp, pserver, cserver):
+    """Both viser servers behind their guards (the participant view's watchers capped);
+    returns the view's connection roles."""
+    r = app.router
+
+    def on_slow(role: str) -> None:
+        app.post(lambda: r.viser_slow(role))
+
+    view_roles = guard_viser(
+        pserver,
+        app.guards["view"],
+        on_flood=r.viser_flood,
+        max_watchers=app.opts.max_watchers,
+        on_slow=on_slow,
+    )
+    guard_viser(cserver, app.guards["console"], on_flood=r.viser_flood, on_slow=on_slow)
+    return view_roles
+
+
 def _hold_folder(folder: Path):
     """Take ``folder``'s serve lock (an advisory ``flock``, released when the process ends,
     even by kill -9). Returns (warning or None, the open lock file)."""
@@ -454,7 +475,9 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        # SIGHUP (the terminal closed, an ssh session dropped) ends serve as SIGTERM does:
+        # the running session's log and answers file get their end, the summary prints
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             try:
                 loop.add_signal_handler(sig, app.request_stop, f"stopped by {sig.name}")
             except (NotImplementedError, RuntimeError):
