@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -687,6 +688,11 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(err).strip().replace("\n", "; ")
         print(f"hitl-app {args.command}: error: {msg}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # `hitl-app ... | head`: the reader has what it wanted
+        # (before OSError, its base class); stdout to /dev/null so that the interpreter's
+        # final flush does not raise again (the recipe of Python's signal docs)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except FileNotFoundError as err:
         print(f"hitl-app {args.command}: error: {err.filename}: no such file", file=sys.stderr)
         return EXIT_USAGE
@@ -694,8 +700,6 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{err.filename}: " if err.filename else ""
         print(f"hitl-app {args.command}: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_USAGE
-    except BrokenPipeError:
-        return 0
     except (RecursionError, OverflowError, MemoryError) as err:  # a value beyond any limit
         from hitl_app.config import beyond_reason
 

@@ -296,3 +296,18 @@ def test_a_read_only_sessions_folder_is_one_line_and_exit_2(tmp_path, files):
         assert len(lines) == 1 and "Traceback" not in out.stderr, (args, out.stderr[-800:])
         assert words.format(ro=ro) in lines[0] and lines[0].startswith("hitl-app "), lines[0]
     assert sorted(p.name for p in ro.iterdir()) == ["crashed.mcap"]  # nothing written
+
+
+def test_a_reader_that_stops_early_is_no_error():
+    # `hitl-app config schema --study | head`: 70 kB into a pipe whose reader leaves after
+    # 5 bytes; the broken pipe ends the command quietly (exit 0), not with "error"
+    with subprocess.Popen(
+        [sys.executable, "-m", "hitl_app", "config", "schema", "--study"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    ) as proc:
+        assert len(proc.stdout.read(5)) == 5
+        proc.stdout.close()
+        err = proc.stderr.read().decode()
+        assert proc.wait(timeout=60) == 0, err
+    assert err == ""
