@@ -35,6 +35,7 @@ nav:
   - The model: model.md
   - The log format: log-format.md
   - Architecture: architecture.md
+  - Security and limits: security.md
   - Results:
       - The paper, reproduced: results/paper.md
       - Participants who are not ideal: results/robustness.md
