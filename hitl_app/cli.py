@@ -289,7 +289,7 @@ def cmd_export(args) -> int:
         fmt=args.format,
         topics=topics or None,
         out=args.out,
-        warn=lambda why: print(f"warning: skipped {why}", file=sys.stderr),
+        warn=lambda why: print(f"warning: {why}", file=sys.stderr),
     )
     print(
         f"{result.out}: {result.sessions} session(s), {len(result.files)} files,"

@@ -68,7 +68,9 @@ def test_parquet_tables_are_tidy_with_units_ids_and_nulls(logs, tmp_path):
         assert meta["topic"] == topic and meta["metadata"]["participant"] == "P01"
     state = pq.read_table(tmp_path / "out" / "plant_state" / f"{stem}.parquet")
     df = state.to_pandas()
-    assert list(df.columns[:6]) == ["study", "participant", "session", "condition", "t", "log_time"]
+    assert list(df.columns[:9]) == [
+        "study", "participant", "session", "condition", "kind", "attempt", "ended", "t", "log_time"
+    ]  # fmt: skip
     assert set(df["participant"]) == {"P01"} and set(df["condition"]) == {"adaptive"}
     arrays = ref.arrays("/plant/state")
     np.testing.assert_array_equal(df["t"], arrays["t"])

@@ -248,6 +248,8 @@ class Conductor:
         meta = {
             "pilot": "true" if st.simulated else "false",
             "block": st.block,
+            "kind": "practice" if st.block == "practice" else "trial",
+            "attempt": "1",  # an ad-hoc session is never a redo: the next one counts on
             "label": st.label,
             "trial": st.trial,
             "trials": st.trials,

@@ -5,6 +5,11 @@ columns are
 
 - ``study``, ``participant``, ``session``, ``condition``: the session's ids (the same in every
   row, so that the tables of many sessions concatenate; pandas reads them as categories);
+- ``kind``, ``attempt``, ``ended``: what the session is (:func:`row_meaning`): ``practice`` or
+  ``trial``; 1 for the first log of a study step, 2, 3, ... for its redo after an abort or a
+  crash (an aborted trial and its redo share ``session``, not ``attempt``); how it ended,
+  ``completed``, ``aborted`` or ``crashed``. The trials of a study are
+  ``df[(df.kind == "trial") & (df.ended == "completed")]``;
 - ``t``: session time, s (ticks times ``dt``, pauses not counted); ``log_time``: wall time of
   the message (UTC, ns; :mod:`hitl_app.session.log`);
 - the channel's fields, in its schema's order. A number, integer, boolean or string field is
@@ -53,11 +58,15 @@ import pyarrow.json as pajson
 import pyarrow.parquet as pq
 
 from hitl_app.errors import HitlError, LogFormatError
-from hitl_app.session.logfile import SessionPayloads, read_payloads
+from hitl_app.session.logfile import SessionPayloads, end_kind, read_payloads
 
 FORMATS = ("parquet", "csv")
 Format = Literal["parquet", "csv"]
 ID_COLUMNS = ("study", "participant", "session", "condition")
+MEANING_COLUMNS = ("kind", "attempt", "ended")
+KINDS = ("practice", "trial")
+ENDINGS = ("completed", "aborted", "crashed")
+_REDO_SUFFIX = re.compile(r"-(\d+)$")
 _UNIT = re.compile(r"\[([^\[\]]*)\]\s*$")
 _SLUG = re.compile(r"[^A-Za-z0-9_-]+")
 
@@ -128,12 +137,84 @@ class Column:
 
 
 # --------------------------------------------------------------------------- one table
+@dataclass(frozen=True)
+class RowMeaning:
+    """What every row of a session's tables is: ``kind`` (practice or trial), ``attempt``
+    (1, 2, ... for a redo), ``ended`` (completed, aborted, crashed) and, for a log older than
+    these metadata keys, ``notes`` saying what was inferred and from what."""
+
+    kind: str
+    attempt: int
+    ended: str
+    notes: tuple[str, ...] = ()
+
+
+def ended_of(end: Mapping[str, str] | None) -> str:
+    """``completed``, ``aborted`` or ``crashed`` from a log's end record
+    (:func:`~hitl_app.session.logfile.end_kind`): no end record, an error or a recovered copy
+    of a crashed log is ``crashed``; a session cut short by the experimenter, a Ctrl-C or the
+    server stopping is ``aborted`` (it ran, but not to its end)."""
+    kind = end_kind(dict(end) if end is not None else None)
+    if kind == "completed":
+        return "completed"
+    if kind in ("crashed", "error"):
+        return "crashed"
+    if kind == "recovered":
+        reason = (end or {}).get("reason", "")
+        return "crashed" if "crash" in reason or "(" not in reason else "aborted"
+    return "aborted"  # aborted, stopped, not started
+
+
+def row_meaning(path: Path, meta: Mapping[str, str], end: Mapping[str, str] | None) -> RowMeaning:
+    """The ``kind``, ``attempt`` and ``ended`` of a session log (see :class:`RowMeaning`).
+
+    The study runner and ``serve`` write ``kind`` and ``attempt`` into the log's metadata. An
+    older log has neither: ``kind`` is then read from its ``practice`` flag or ``block``
+    (else ``trial``), and ``attempt`` from the file name, which the app gives a redo's log
+    (``..._02_fixed-2.mcap`` is attempt 2; no suffix, attempt 1); ``notes`` says so."""
+    notes = []
+    kind = str(meta.get("kind", ""))
+    if kind not in KINDS:
+        if meta.get("practice") == "true" or meta.get("block") == "practice":
+            kind, why = "practice", "its practice flag"
+        else:
+            kind = "trial"
+            why = "its practice flag" if "practice" in meta or "block" in meta else "no metadata"
+        notes.append(f"kind {kind} inferred from {why}")
+    try:
+        attempt = int(meta["attempt"])
+    except (KeyError, ValueError):
+        stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.stem
+        m = _REDO_SUFFIX.search(stem)
+        attempt = int(m.group(1)) if m else 1
+        notes.append(f"attempt {attempt} inferred from the file name")
+    ended = ended_of(end)
+    if notes:
+        notes = [f"{path.name}: a log without kind/attempt metadata (older): " + "; ".join(notes)]
+    return RowMeaning(kind, attempt, ended, tuple(notes))
+
+
+def _constant(value: str, n: int) -> pa.Array:
+    return pa.DictionaryArray.from_arrays(pa.array([0] * n, pa.int32()), [value])
+
+
 def _ids(meta: Mapping[str, str], n: int) -> list[tuple[str, pa.Array]]:
-    out = []
-    for key in ID_COLUMNS:
-        value = str(meta.get(key, ""))
-        out.append((key, pa.DictionaryArray.from_arrays(pa.array([0] * n, pa.int32()), [value])))
-    return out
+    return [(key, _constant(str(meta.get(key, "")), n)) for key in ID_COLUMNS]
+
+
+_MEANING_TEXT = {
+    "kind": "practice or trial",
+    "attempt": "1 for a step's first log, 2, 3, ... for its redo",
+    "ended": "how the session ended: completed, aborted or crashed",
+}
+
+
+def _meaning(rm: RowMeaning, n: int) -> list[tuple[Column, pa.Array]]:
+    return [
+        (Column("kind", "", _MEANING_TEXT["kind"]), _constant(rm.kind, n)),
+        (Column("attempt", "1", _MEANING_TEXT["attempt"]), pa.array([rm.attempt] * n, pa.int64())),
+        (Column("ended", "", _MEANING_TEXT["ended"]), _constant(rm.ended, n)),
+    ]
 
 
 def _split_vector(
@@ -202,6 +283,8 @@ def topic_table(data: SessionPayloads, topic: str) -> pa.Table:
     columns: list[tuple[Column, pa.Array | pa.ChunkedArray]] = [
         (Column(k, "", f"session {k}"), v) for k, v in _ids(data.metadata, n)
     ]
+    rm = row_meaning(data.path, data.metadata, data.end)
+    columns += _meaning(rm, n)
     t_unit, t_text = _unit_and_text(props.get("t", {}))
     t_col = parsed.column("t") if "t" in parsed.column_names else pa.nulls(n, pa.float64())
     columns.append((Column("t", t_unit or "s", t_text or "session time"), t_col))
@@ -246,6 +329,10 @@ def topic_table(data: SessionPayloads, topic: str) -> pa.Table:
         "end": data.end,
         "crashed": data.end is None,
         "damaged": bool(data.damage),
+        "kind": rm.kind,
+        "attempt": rm.attempt,
+        "ended": rm.ended,
+        "notes": list(rm.notes),
     }
     return pa.Table.from_arrays(
         [v for _, v in columns],
@@ -305,6 +392,11 @@ class Session:
         """The end record (reason, ticks, ...); None: the session crashed."""
         return self.data.end
 
+    @property
+    def meaning(self) -> RowMeaning:
+        """What the session is: kind, attempt, ended (:func:`row_meaning`)."""
+        return row_meaning(self.data.path, self.data.metadata, self.data.end)
+
     def table(self, topic: str) -> pa.Table:
         """The channel's tidy table as Arrow (units in the field metadata)."""
         if topic not in self._tables:
@@ -321,6 +413,7 @@ class Session:
         df = self.table(topic).to_pandas()
         df.attrs["units"] = self.units(topic)
         df.attrs["topic"] = topic
+        df.attrs["notes"] = list(self.meaning.notes)  # an older log: what was inferred
         return df
 
 
@@ -350,6 +443,7 @@ class ExportResult:
     sessions: int = 0
     rows: int = 0
     skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # older logs: kind/attempt inferred
     seconds: float = 0.0
 
 
@@ -431,7 +525,8 @@ def export_sessions(
         The folder to write into (created); default ``export-<fmt>`` beside the log, or in
         the folder.
     warn
-        Called with one line per skipped file.
+        Called with one line per skipped file (``skipped ...``) and per older log whose
+        ``kind`` or ``attempt`` was inferred (:func:`row_meaning`).
 
     Raises
     ------
@@ -444,6 +539,7 @@ def export_sessions(
     source = Path(source)
     paths = _logs_of(source)
     skipped: list[str] = []
+    notes: list[str] = []
     base = source.parent if source.is_file() else source
     out_dir = Path(out) if out is not None else base / f"export-{fmt}"
     wanted = None if topics is None else list(dict.fromkeys(topics))
@@ -462,6 +558,7 @@ def export_sessions(
             skipped.append(f"{p}: a recovered copy (its original {end['source']} is exported)")
             continue
         loaded.append(session)
+        notes.extend(session.meaning.notes)  # an older log: one line on what was inferred
     if not loaded:
         raise ExportError(f"{source}: no session log to export")
     if wanted is not None:
@@ -488,10 +585,20 @@ def export_sessions(
     if taken:
         more = f" (and {len(taken) - 1} more)" if len(taken) > 1 else ""
         raise ExportError(f"{taken[0]} exists{more}: an export never overwrites; use another --out")
-    result = ExportResult(out_dir, skipped=skipped)
+    result = ExportResult(out_dir, skipped=skipped, notes=notes)
     for s, path in sidecars:
         path.parent.mkdir(parents=True, exist_ok=True)
-        info = {"source": str(s.path), "metadata": s.metadata, "end": s.end, "config": s.config}
+        rm = s.meaning
+        info = {
+            "source": str(s.path),
+            "kind": rm.kind,
+            "attempt": rm.attempt,
+            "ended": rm.ended,
+            "notes": list(rm.notes),
+            "metadata": s.metadata,
+            "end": s.end,
+            "config": s.config,
+        }
         body = json.dumps(info, indent=2, allow_nan=False).encode()
         _write_new(path, lambda f, body=body: f.write(body))
         result.files.append(path)
@@ -513,5 +620,7 @@ def export_sessions(
     result.seconds = time.perf_counter() - t0
     if warn is not None:
         for why in skipped:
+            warn(f"skipped {why}")
+        for why in notes:
             warn(why)
     return result

@@ -298,8 +298,12 @@ class ParticipantPlan:
             "mode": self.study.condition(step.condition).mode if step.condition else None,
         }
 
-    def metadata(self, step: Step) -> dict[str, str]:
-        """String metadata for the step's log (``extra_metadata`` of the writer)."""
+    def metadata(self, step: Step, *, attempt: int = 1) -> dict[str, str]:
+        """String metadata for the step's log (``extra_metadata`` of the writer).
+
+        ``kind`` (``practice`` or ``trial``) and ``attempt`` (1 for the first log of the step,
+        2, 3, ... for a redo after an abort or a crash: :meth:`StudyState.next_attempt`) say
+        what the log is, so that an export can tell a trial from its redo."""
         if not step.is_trial:
             raise ConfigError(f"step {step.index} is a {step.kind}: it has no session log")
         return {
@@ -314,6 +318,8 @@ class ParticipantPlan:
             "block_index": "" if step.block_index is None else str(step.block_index),
             "repetition": "" if step.repetition is None else str(step.repetition),
             "practice": "true" if step.kind == "practice" else "false",
+            "kind": "practice" if step.kind == "practice" else "trial",
+            "attempt": str(int(attempt)),
             "pilot": "true" if self.pilot else "false",
             "mode": self.study.condition(step.condition or "").mode,
         }
@@ -431,6 +437,11 @@ class StudyState:
     def answer_entries(self, participant: str) -> list[AnswerEntry]:
         """The answers files of one participant (completed or not)."""
         return [e for e in self.answers if e.participant == participant]
+
+    def next_attempt(self, participant: str, number: int) -> int:
+        """The ``attempt`` of the next log of trial ``number``: 1 + the logs it already has
+        (completed, stopped or crashed)."""
+        return 1 + sum(1 for e in self.entries(participant) if e.number == number)
 
     def tried_numbers(self, participant: str) -> set[int]:
         """Trial numbers with any log (completed, stopped or crashed)."""

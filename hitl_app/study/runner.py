@@ -187,7 +187,8 @@ class StudyRunner:
         ``ids`` (:meth:`ParticipantPlan.log_ids`) and ``extra_metadata``, as a session
         host's ``open`` takes them."""
         cfg = self.plan.session_config(step, simulated=self.simulated)
-        meta = dict(self.plan.metadata(step), label=self.label(step))
+        attempt = self.state.next_attempt(self.plan.participant, step.number)
+        meta = dict(self.plan.metadata(step, attempt=attempt), label=self.label(step))
         return cfg, {
             "sessions_dir": self.folder,
             "ids": self.plan.log_ids(step),
