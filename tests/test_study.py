@@ -427,6 +427,19 @@ def test_status_and_summary_agree_on_a_damaged_trial(simulated, study_file, tmp_
     assert 0 < int(row["missing_ticks"]) < 40 and row["end_reason"] == "completed"
 
 
+def test_status_takes_the_study_folder_and_counts_practice_apart(simulated, study_file):
+    """``study status DIR`` (the folder ``summary`` takes) says what ``study status STUDY``
+    says; the practice is not counted among the trials."""
+    by_folder = _run("study", "status", str(simulated))
+    by_file = _run("study", "status", str(study_file), "--sessions", str(simulated.parent))
+    assert by_folder.returncode == 0, by_folder.stderr
+    assert by_folder.stdout == by_file.stdout
+    lines = [x for x in by_folder.stdout.splitlines() if x.strip().startswith("SIM")]
+    assert lines and all("2/2 trials, 1/1 practice, complete" in x for x in lines), lines
+    gone = _run("study", "status", str(simulated / "nothing"))
+    assert gone.returncode != 0 and "no such study file" in gone.stderr
+
+
 def test_pilots_are_excluded_unless_asked(simulated):
     rows, _ = read_trials(simulated, jobs=1, progress=False)
     for r in rows:

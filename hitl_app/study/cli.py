@@ -3,7 +3,8 @@
 - ``hitl-app study list``: the built-in studies.
 - ``hitl-app study plan STUDY [--participant ID] [--pilot]``: the next (or a resumed)
   participant's order and steps; writes nothing.
-- ``hitl-app study status STUDY``: participants, progress, Latin-square balance.
+- ``hitl-app study status DIR_OR_STUDY``: participants, progress (trials and practice apart),
+  Latin-square balance.
 - ``hitl-app study simulate STUDY --participants N [--jobs J] [--sessions DIR] [--seed S]``.
 - ``hitl-app study summary DIR [--include-pilots] [--compare A,B]``.
 """
@@ -89,10 +90,14 @@ def cmd_study_plan(args) -> int:
 
 
 def cmd_study_status(args) -> int:
-    from hitl_app.study.protocol import scan_study, study_folder
+    from hitl_app.study.protocol import scan_study, study_folder, study_of_folder
 
-    study = _study(args)
-    folder = study_folder(study, args.sessions)
+    if Path(args.study).is_dir():  # a study folder, as `study summary` takes it
+        folder = Path(args.study)
+        study = study_of_folder(folder)
+    else:
+        study = _study(args)
+        folder = study_folder(study, args.sessions)
     state = scan_study(study, folder, warn=True, check=True)
     print(f"{study.id}: {folder}, {len(state.logs)} logs")
     for pid in state.participants():
@@ -103,9 +108,16 @@ def cmd_study_status(args) -> int:
         crashed = sum(e.crashed for e in state.entries(pid))
         damaged = [e for e in state.entries(pid) if e.damage]
         status = "complete" if plan.complete(state) else "in progress"
+        trials = [s for s in plan.trials if s.kind == "trial"]
+        practice = [s for s in plan.trials if s.kind == "practice"]
         print(
             f"  {pid:<10} row {plan.row} {' -> '.join(plan.order):<28}"
-            f" {len(done)}/{len(plan.trials)} trials"
+            f" {sum(s.number in done for s in trials)}/{len(trials)} trials"
+            + (
+                f", {sum(s.number in done for s in practice)}/{len(practice)} practice"
+                if practice
+                else ""
+            )
             + (f", {len(answered)}/{len(asks)} questionnaires" if asks else "")
             + f", {status}"
             f"{f', {crashed} crashed log(s)' if crashed else ''}"
@@ -199,7 +211,17 @@ def register_study_commands(sub) -> None:
     q.set_defaults(func=cmd_study_plan)
 
     q = ssub.add_parser("status", help="participants, progress and balance of a study folder")
-    study_args(q)
+    q.add_argument(
+        "study",
+        help="a study folder (sessions/<study id>, as `study summary` takes it), or a built-in"
+        " study name or study file (its folder under --sessions)",
+    )
+    q.add_argument(
+        "--sessions",
+        type=Path,
+        default=Path("sessions"),
+        help="root of the study folders, for a study name or file (default: sessions/)",
+    )
     q.set_defaults(func=cmd_study_status)
 
     q = ssub.add_parser("simulate", help="simulated participants through the study, in parallel")

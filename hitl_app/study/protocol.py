@@ -39,6 +39,7 @@ ended ``completed``; one left half answered is asked again, into a new file.
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +50,7 @@ from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.session.log import TICK_TOPIC, SessionIds, sanitize_id
 from hitl_app.session.logfile import describe_damage
 from hitl_app.study.answers import AnswerEntry, scan_answers
-from hitl_app.study.config import StudyConfig, trial_config
+from hitl_app.study.config import StudyConfig, load_study, study_names, trial_config
 from hitl_app.study.logscan import LogScan, scan_log
 from hitl_app.study.questionnaire import Questionnaire
 
@@ -320,6 +321,8 @@ class ParticipantPlan:
             "practice": "true" if step.kind == "practice" else "false",
             "kind": "practice" if step.kind == "practice" else "trial",
             "attempt": str(int(attempt)),
+            # the study file as validated: `study status DIR` rebuilds the plan from a folder
+            STUDY_DEFINITION_KEY: self.study.model_dump_json(),
             "pilot": "true" if self.pilot else "false",
             "mode": self.study.condition(step.condition or "").mode,
         }
@@ -486,6 +489,43 @@ class StudyState:
     def next_index(self) -> int:
         """The participant index a new participant gets."""
         return max((e.participant_index for e in self.logs), default=-1) + 1
+
+
+STUDY_DEFINITION_KEY = "study_definition"
+
+
+def study_of_folder(folder: str | Path) -> StudyConfig:
+    """The study whose logs ``folder`` holds (``study status DIR``): the study definition
+    its newest log carries (:data:`STUDY_DEFINITION_KEY`), or, for logs older than that key,
+    the built-in study of the logs' study id. :class:`ConfigError` in one line otherwise."""
+    from hitl_app.study.config import validate_study
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: no such folder")
+    ids: list[str] = []
+    for path in sorted(folder.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True):
+        try:
+            meta = scan_log(path, ()).metadata
+        except (LogFormatError, OSError):
+            continue
+        if "condition_order" not in meta:
+            continue
+        if text := meta.get(STUDY_DEFINITION_KEY):
+            try:
+                return validate_study(json.loads(text), source=f"{path.name}'s study definition")
+            except ValueError:
+                pass
+        ids.append(meta.get("study", ""))
+    if not ids:
+        raise ConfigError(f"{folder}: no session log of a study trial in the folder")
+    if ids[0] in study_names():
+        return load_study(ids[0])
+    raise ConfigError(
+        f"{folder}: its logs are of study {ids[0]!r}, which is no built-in study and the logs"
+        " are older than the study definition in their metadata: give the study file instead"
+        f" (hitl-app study status FILE --sessions {folder.parent})"
+    )
 
 
 def study_folder(study: StudyConfig, sessions_root: str | Path = "sessions") -> Path:
