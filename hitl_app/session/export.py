@@ -58,15 +58,32 @@ import pyarrow.json as pajson
 import pyarrow.parquet as pq
 
 from hitl_app.errors import HitlError, LogFormatError
-from hitl_app.session.logfile import SessionPayloads, end_kind, read_payloads
+from hitl_app.session.logfile import (
+    ENDINGS,
+    KINDS,
+    RowMeaning,
+    SessionPayloads,
+    ended_of,
+    read_payloads,
+    row_meaning,
+)
 
 FORMATS = ("parquet", "csv")
 Format = Literal["parquet", "csv"]
 ID_COLUMNS = ("study", "participant", "session", "condition")
 MEANING_COLUMNS = ("kind", "attempt", "ended")
-KINDS = ("practice", "trial")
-ENDINGS = ("completed", "aborted", "crashed")
-_REDO_SUFFIX = re.compile(r"-(\d+)$")
+__all__ = [
+    "ENDINGS",
+    "KINDS",
+    "ExportError",
+    "RowMeaning",
+    "Session",
+    "ended_of",
+    "export_sessions",
+    "read_session",
+    "row_meaning",
+    "topic_table",
+]
 _UNIT = re.compile(r"\[([^\[\]]*)\]\s*$")
 _SLUG = re.compile(r"[^A-Za-z0-9_-]+")
 
@@ -137,63 +154,6 @@ class Column:
 
 
 # --------------------------------------------------------------------------- one table
-@dataclass(frozen=True)
-class RowMeaning:
-    """What every row of a session's tables is: ``kind`` (practice or trial), ``attempt``
-    (1, 2, ... for a redo), ``ended`` (completed, aborted, crashed) and, for a log older than
-    these metadata keys, ``notes`` saying what was inferred and from what."""
-
-    kind: str
-    attempt: int
-    ended: str
-    notes: tuple[str, ...] = ()
-
-
-def ended_of(end: Mapping[str, str] | None) -> str:
-    """``completed``, ``aborted`` or ``crashed`` from a log's end record
-    (:func:`~hitl_app.session.logfile.end_kind`): no end record, an error or a recovered copy
-    of a crashed log is ``crashed``; a session cut short by the experimenter, a Ctrl-C or the
-    server stopping is ``aborted`` (it ran, but not to its end)."""
-    kind = end_kind(dict(end) if end is not None else None)
-    if kind == "completed":
-        return "completed"
-    if kind in ("crashed", "error"):
-        return "crashed"
-    if kind == "recovered":
-        reason = (end or {}).get("reason", "")
-        return "crashed" if "crash" in reason or "(" not in reason else "aborted"
-    return "aborted"  # aborted, stopped, not started
-
-
-def row_meaning(path: Path, meta: Mapping[str, str], end: Mapping[str, str] | None) -> RowMeaning:
-    """The ``kind``, ``attempt`` and ``ended`` of a session log (see :class:`RowMeaning`).
-
-    The study runner and ``serve`` write ``kind`` and ``attempt`` into the log's metadata. An
-    older log has neither: ``kind`` is then read from its ``practice`` flag or ``block``
-    (else ``trial``), and ``attempt`` from the file name, which the app gives a redo's log
-    (``..._02_fixed-2.mcap`` is attempt 2; no suffix, attempt 1); ``notes`` says so."""
-    notes = []
-    kind = str(meta.get("kind", ""))
-    if kind not in KINDS:
-        if meta.get("practice") == "true" or meta.get("block") == "practice":
-            kind, why = "practice", "its practice flag"
-        else:
-            kind = "trial"
-            why = "its practice flag" if "practice" in meta or "block" in meta else "no metadata"
-        notes.append(f"kind {kind} inferred from {why}")
-    try:
-        attempt = int(meta["attempt"])
-    except (KeyError, ValueError):
-        stem = path.name[: -len(".mcap")] if path.name.endswith(".mcap") else path.stem
-        m = _REDO_SUFFIX.search(stem)
-        attempt = int(m.group(1)) if m else 1
-        notes.append(f"attempt {attempt} inferred from the file name")
-    ended = ended_of(end)
-    if notes:
-        notes = [f"{path.name}: a log without kind/attempt metadata (older): " + "; ".join(notes)]
-    return RowMeaning(kind, attempt, ended, tuple(notes))
-
-
 def _constant(value: str, n: int) -> pa.Array:
     return pa.DictionaryArray.from_arrays(pa.array([0] * n, pa.int32()), [value])
 

@@ -66,6 +66,7 @@ import numpy as np
 
 from hitl_app.errors import LogFormatError, StudySummaryError
 from hitl_app.session.headless import Progress
+from hitl_app.session.logfile import row_meaning
 from hitl_app.sim.metrics import (
     incurred_global_cost,
     relative_gain_error,
@@ -76,7 +77,20 @@ from hitl_app.sim.metrics import (
 from hitl_app.study.answers import scan_answers
 from hitl_app.study.logscan import LogScan, scan_log
 
-TOPICS = ("/plant/state", "/control", "/design", "/estimate", "/sim/human", "/timing")
+TOPICS = (
+    "/plant/state",
+    "/control",
+    "/design",
+    "/estimate",
+    "/sim/human",
+    "/timing",
+    "/input/raw",
+    "/events",
+)
+
+#: A trial whose participant's input is above the dead zone on fewer ticks than this share
+#: is flagged (``data_quality`` in ``stats.json``): the participant did not steer.
+MIN_ACTIVE_SHARE = 0.05
 
 METRICS = {"rmse_m": "RMSE of d_m [m]", "J_g": "J_g incurred [1]"}
 
@@ -148,6 +162,33 @@ class _Trial:
         tick, jitter, compute = (_numbers(msgs, key) for key in ("tick", "jitter", "compute"))
         return timing_summary(tick, jitter, compute, self.dt)
 
+    @cached_property
+    def input_active_share(self) -> float | None:
+        """The share of ``/input/raw`` ticks whose ``u_h`` is not 0 (the device read above
+        its dead zone, and usable); None without that channel."""
+        msgs = self.msgs.get("/input/raw", [])
+        if not msgs:
+            return None
+        u = _numbers(msgs, "u_h")
+        return float(np.mean(np.nan_to_num(np.abs(u)) > 0.0))
+
+    @cached_property
+    def input_lost(self) -> int:
+        """``input lost`` events in the log (the device's input went stale or away)."""
+        return sum(
+            1 for m in self.msgs.get("/events", []) if str(m.get("message", "")).startswith(
+                "input lost"
+            )
+        )  # fmt: skip
+
+    @cached_property
+    def off_road_s(self) -> float | None:
+        """Time the vehicle's centre spent beyond a road edge (``|d_v| > width / 2``), s."""
+        if not self.ticks or self.x.shape[1] < 2:
+            return None
+        width = float(self.cfg.get("scenario", {}).get("road_width_m", 3.5))
+        return float(np.sum(np.abs(self.x[:, 1]) > 0.5 * width)) * self.dt
+
     def J_g(self) -> float | None:
         if not self.ticks or self.x.shape[1] != len(self.q_g):
             return None
@@ -186,6 +227,9 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
     "trial": _integer("trial_number"),
     "trial_index": _meta("trial_index"),
     "block": _meta("block"),
+    "kind": lambda tr: row_meaning(tr.scan.path, tr.meta, tr.scan.end).kind,
+    "attempt": lambda tr: row_meaning(tr.scan.path, tr.meta, tr.scan.end).attempt,
+    "ended": lambda tr: row_meaning(tr.scan.path, tr.meta, tr.scan.end).ended,
     "repetition": _meta("repetition"),
     "practice": _flag("practice"),
     "pilot": _flag("pilot"),
@@ -199,6 +243,9 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
     "adaptations_rejected": lambda tr: len(tr.msgs["/design"]) - tr.accepted,
     "change_s": lambda tr: tr.change_and_settle[0],
     "settle_s": lambda tr: tr.change_and_settle[1],
+    "input_active_share": lambda tr: tr.input_active_share,
+    "input_lost": lambda tr: tr.input_lost,
+    "off_road_s": lambda tr: tr.off_road_s,
     "jitter_p50_ms": _timed("jitter_p50_ms"),
     "jitter_p99_ms": _timed("jitter_p99_ms"),
     "compute_p99_ms": _timed("compute_p99_ms"),
@@ -609,6 +656,55 @@ def paired_stats(
     return out
 
 
+# --------------------------------------------------------------------------- data quality
+def quality_reasons(r: dict[str, Any]) -> list[str]:
+    """Why a trial's data are doubtful (empty: none): input on fewer than
+    :data:`MIN_ACTIVE_SHARE` of its ticks, input lost, a damaged log, time off the road."""
+    out = []
+    share = r.get("input_active_share")
+    if share is not None and share < MIN_ACTIVE_SHARE:
+        out.append(
+            f"input active on {100 * share:.1f} % of ticks (below {100 * MIN_ACTIVE_SHARE:g} %):"
+            " the participant hardly steered"
+        )
+    if r.get("input_lost"):
+        out.append(f"input lost {r['input_lost']} time(s)")
+    if r.get("damaged"):
+        out.append(f"damaged log ({r.get('missing_ticks', 0)} ticks missing)")
+    if r.get("off_road_s"):
+        out.append(f"{r['off_road_s']:.1f} s off the road")
+    return out
+
+
+def data_quality(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """``stats.json``'s ``data_quality``: the flagged trials with their reasons, and the
+    participants with a flagged measured trial (marked in ``comparison.png``). Flagged trials
+    stay in the statistics: the experimenter decides, the summary says."""
+    flagged = []
+    for r in rows:
+        why = quality_reasons(r)
+        if why:
+            flagged.append(
+                {
+                    "log": r["log"],
+                    "participant": r["participant"],
+                    "condition": r["condition"],
+                    "kind": r["kind"],
+                    "attempt": r["attempt"],
+                    "ended": r["ended"],
+                    "input_active_share": r.get("input_active_share"),
+                    "reasons": why,
+                }
+            )
+    return {
+        "min_input_active_share": MIN_ACTIVE_SHARE,
+        "flagged": flagged,
+        "participants": sorted({f["participant"] for f in flagged if f["kind"] == "trial"}),
+        "note": "flagged trials are kept in the statistics; exclude them by hand if the"
+        " protocol says so",
+    }
+
+
 # --------------------------------------------------------------------------- figure
 def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
     """``comparison.png``: per metric, box plots of the two conditions and one line per
@@ -620,14 +716,20 @@ def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
 
     a, b = stats_["compare"]
     metrics = list(stats_["metrics"])
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.2), squeeze=False)
+    doubtful = set(stats_.get("data_quality", {}).get("participants", []))
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 4.6), squeeze=False)
     for ax, m in zip(axes[0], metrics, strict=True):
         res = stats_["metrics"][m]
         vals = np.array(list(res["values"].values()), float).reshape(-1, 2)
         if len(vals):
             ax.boxplot([vals[:, 0], vals[:, 1]], positions=[0, 1], widths=0.35, showfliers=False)
-            for va, vb in vals:
-                ax.plot([0, 1], [va, vb], "-o", color="0.55", lw=0.8, ms=3, alpha=0.8)
+            for pid, (va, vb) in zip(res["values"], vals, strict=True):
+                if pid in doubtful:  # a flagged trial: red, crosses, named
+                    ax.plot([0, 1], [va, vb], "--x", color="tab:red", lw=1.2, ms=7, zorder=3)
+                    ax.annotate(pid, (1, vb), xytext=(4, 0), textcoords="offset points",
+                                color="tab:red", fontsize=7, va="center")  # fmt: skip
+                else:
+                    ax.plot([0, 1], [va, vb], "-o", color="0.55", lw=0.8, ms=3, alpha=0.8)
         ax.set_xticks([0, 1], [a, b])
         ax.set_xlim(-0.5, 1.5)
         ax.set_ylabel(res["label"])
@@ -644,7 +746,16 @@ def comparison_figure(stats_: dict[str, Any], path: Path) -> Path:
         ax.set_title(title, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Conditions paired by participant", fontsize=10)
-    fig.tight_layout()
+    if doubtful:
+        fig.text(
+            0.5, 0.01,
+            f"red, dashed: {len(doubtful)} participant(s) with a flagged trial"
+            f" ({', '.join(sorted(doubtful))}; stats.json data_quality)",
+            ha="center", color="tab:red", fontsize=8,
+        )  # fmt: skip
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
+    else:
+        fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -742,6 +853,14 @@ def summarize_study(
     st["crashed_logs"] = [r["log"] for r in rows if r["crashed"]]
     st["damaged_logs"] = [r["log"] for r in rows if r["damaged"]]
     st["skipped_files"] = skipped
+    st["data_quality"] = data_quality(rows)
+    if warn:
+        for f in st["data_quality"]["flagged"]:
+            print(
+                f"warning: data quality: {f['log']} ({f['participant']}, {f['condition']},"
+                f" {f['kind']}): {'; '.join(f['reasons'])}",
+                file=sys.stderr,
+            )
     summary = StudySummary(folder, rows, st, skipped)
     (folder / "trials.csv").write_text(trials_csv(rows, tuple(scores)))
     (folder / "participants.csv").write_text(participants_csv(rows, metrics, at_end))
@@ -750,6 +869,15 @@ def summarize_study(
     if figure and st["compare"] is not None:
         summary.files.append(comparison_figure(st, folder / "comparison.png"))
     return summary
+
+
+def _g(v: float | None, spec: str) -> str:
+    """A number as ``spec`` formats it, ``n/a`` when the fit gave none (too few trials)."""
+    return "n/a" if v is None else format(v, spec)
+
+
+def _ci(ci: list[float] | None) -> str:
+    return "n/a" if not ci else f"[{ci[0]:.4g}, {ci[1]:.4g}]"
 
 
 def format_stats(st: dict[str, Any]) -> str:
@@ -798,13 +926,13 @@ def format_stats(st: dict[str, Any]) -> str:
             c, per = mm["condition"], mm["period"]
             text = (
                 f"    mixed model ({mm['n_trials']} trials, {mm['n_participants']} participants):"
-                f" condition {c['difference']} = {c['effect']:.4g}"
-                f" (95 % CI [{c['ci95'][0]:.4g}, {c['ci95'][1]:.4g}], p = {c['p']:.3g})"
+                f" condition {c['difference']} = {_g(c['effect'], '.4g')}"
+                f" (95 % CI {_ci(c['ci95'])}, p = {_g(c['p'], '.3g')})"
             )
             if per is not None:
                 text += (
-                    f"; period {per['effect']:+.4g} per block"
-                    f" ([{per['ci95'][0]:.4g}, {per['ci95'][1]:.4g}], p = {per['p']:.3g})"
+                    f"; period {_g(per['effect'], '+.4g')} per block"
+                    f" ({_ci(per['ci95'])}, p = {_g(per['p'], '.3g')})"
                 )
             text += "; converged" if mm["converged"] else "; NOT converged"
             lines.append(text)
