@@ -318,6 +318,7 @@ def cmd_serve(args) -> int:
         device=args.device,
         duration_s=args.duration,
         autostart=not args.manual,
+        one_session=args.one_session,
         simulated=args.pilot,
         in_process=args.in_process,
     )
@@ -533,6 +534,13 @@ def _register_serve(sub) -> None:
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument(
         "--manual", action="store_true", help="start sessions from the console only (no autostart)"
+    )
+    p.add_argument(
+        "--one-session",
+        action="store_true",
+        help="autostart one session only: a page reopened after it shows 'wait for the"
+        " experimenter' (default: every later connection starts the next session, for the"
+        " next participant, after the instructions)",
     )
     p.add_argument("--pilot", action="store_true", help="autostart with the simulated participant")
     p.add_argument(

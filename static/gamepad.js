@@ -2,7 +2,8 @@
 // scene (hitl_app/gui/gamepad.py has the protocol). The scene is viser's canvas in a frame
 // that takes no clicks and no focus: every key and pointer event is this page's.
 // To the server: hello, gamepad {axes, buttons, id}, keys {value}, slider {value},
-// ready {}, visibility {hidden}. From it: device {device}, page {...}, dev {d_m, off_road}.
+// ready {}, visibility {hidden}. From it: device {device}, page {...}, dev {d_m, off_road},
+// hint {text} (another device than the session's was used).
 // "Right" is positive for every device; the server maps it to the model (session/hub.py).
 // The socket reconnects by itself (0.5 s, doubling to 5 s).
 (function () {
@@ -66,6 +67,7 @@
       if (msg.type === "device") setDevice(String(msg.device));
       else if (msg.type === "page") showPage(msg);
       else if (msg.type === "dev") showDeviation(msg);
+      else if (msg.type === "hint") showHint(String(msg.text || ""));
     };
   }
 
@@ -88,6 +90,25 @@
       hint.textContent = "";
     }
     setSlider(0, false);
+  }
+
+  // another device than the session's was used: the server says which one steers
+  let hintTimer = null;
+  function showHint(text) {
+    let node = el("wrong-device");
+    if (!node) {
+      node = document.createElement("div");
+      node.id = "wrong-device";
+      node.setAttribute("role", "alert");
+      node.style.cssText = "position:fixed;left:50%;bottom:96px;transform:translateX(-50%);" +
+        "background:#fff4d6;color:#4a3000;border:2px solid #c98a00;border-radius:8px;" +
+        "padding:10px 18px;font-size:20px;z-index:50;max-width:90vw;text-align:center";
+      document.body.appendChild(node);
+    }
+    node.textContent = text;
+    node.style.display = text ? "block" : "none";
+    clearTimeout(hintTimer);
+    hintTimer = setTimeout(() => { node.style.display = "none"; }, 4000);
   }
 
   function showPage(msg) {

@@ -78,6 +78,11 @@ CASES = [
     (["serve", "--host", "192.0.2.1"], "not an address of this machine"),
     (["serve", "--page-port", "70000"], "--page-port 70000 is not a port"),
     (["serve", "--duration", "-5"], "--duration -5 is not a duration"),
+    (
+        ["serve", "--study", "quick-study", "--device", "keyboard"],
+        "--device keyboard with --study quick-study: a study's device is its file's [input]"
+        " device (slider)",
+    ),
     (["run", "--duration", "nan"], "--duration nan is not a duration"),
     (["run", "--duration", "0"], "--duration 0 is not a duration"),
     (["run", "--duration", "-5"], "--duration -5 is not a duration"),

@@ -411,9 +411,81 @@ def test_a_later_connection_autostarts_the_next_session(tmp_path):
         await idle(c)
         c.participant_connected()
         second = await running(c, 2, host)
-        assert [h[:3] for h in host.calls if h[0] == "open"] == [("open", "P07", "trial1")] * 2
-        assert second.path != first.path
+        opens = [h[:3] for h in host.calls if h[0] == "open"]
+        assert opens == [("open", "P07", "trial1"), ("open", "P07", "trial2")]
+        assert second.path != first.path and c.state.label == "Session 2"
         second.finish()
+        await idle(c)
+
+    asyncio.run(day())
+
+
+def test_a_reopened_page_is_the_next_participant_instructions_again(tmp_path):
+    """After a session, a page that connects again gets the instructions (a new person may
+    sit there), naming the session's device; its session is "Session 2", logged as such."""
+    async def day() -> None:
+        c, host, _ = make(tmp_path, autostart=True, instructions=True)
+        c.participant_connected()
+        kind, _, text = c.state.screen
+        assert kind == "instructions" and "hold ← and →" not in text
+        assert "left stick of the gamepad" in text and c.state.device == "gamepad"
+        c.page_ready()
+        first = await running(c, 1, host)
+        assert c.state.label == "Session 1"
+        first.finish()
+        await idle(c)
+        c.participant_connected()
+        assert c.state.screen[0] == "instructions" and len(host.opened) == 1
+        c.page_ready()
+        second = await running(c, 2, host)
+        assert c.state.label == "Session 2"
+        assert second.kwargs["extra_metadata"]["label"] == "Session 2"
+        assert second.kwargs["extra_metadata"]["attempt"] == "1"
+        second.finish()
+        await idle(c)
+
+    asyncio.run(day())
+
+
+def test_one_session_serve_waits_for_the_experimenter_after_it(tmp_path):
+    async def day() -> None:
+        c, host, _ = make(tmp_path, autostart=True, one_session=True)
+        c.participant_connected()
+        (await running(c, 1, host)).finish()
+        await idle(c)
+        c.participant_connected()
+        assert len(host.opened) == 1 and c.state.screen[0] == "waiting"
+        assert "wait for the experimenter" in c.state.screen[1]
+
+    asyncio.run(day())
+
+
+def test_the_console_warns_after_10_s_without_input(tmp_path, monkeypatch):
+    """No input (u_h 0) for 10 s of session time: a console note, an event in the log, the
+    console's status; input again: a note, the warning gone. Pauses do not count."""
+    import hitl_app.serve.conductor as conductor
+
+    monkeypatch.setattr(conductor, "NO_INPUT_WARN_S", 0.2)
+
+    async def day() -> None:
+        c, host, _ = make(tmp_path)
+        c._watch_every_s = 0.01
+        c.start(ADHOC)
+        s = await running(c, 1, host)
+        for k in range(30):  # 40 ms ticks of session time, no input
+            s.snapshot = dataclasses.replace(s.snapshot, t=0.04 * k, k=k)
+            await asyncio.sleep(0.012)
+        events = [m for kind, m, *_ in s.calls if kind == "event"]
+        assert sum("no input from the participant for 0.2 s" in m for m in events) == 1
+        assert c.state.no_input_s >= 0.2
+        from hitl_app.serve.display import session_text
+
+        assert "No input from the participant" in session_text(c.state)
+        s.snapshot = dataclasses.replace(s.snapshot, u_h=0.3, t=1.3)
+        await until(lambda: c.state.no_input_s == 0.0, "the input again")
+        assert "No input" not in session_text(c.state)
+        assert any("participant input again" in m for kind, m, *_ in s.calls if kind == "event")
+        s.finish()
         await idle(c)
 
     asyncio.run(day())
@@ -423,16 +495,21 @@ def test_the_instructions_wait_for_the_page_then_start(tmp_path):
     async def day() -> None:
         c, host, _ = make(tmp_path, autostart=True, instructions=True)
         c.participant_connected()
-        assert host.opened == [] and c.state.screen == ("instructions", "", None)
+        assert host.opened == [] and c.state.screen[0] == "instructions"
         c.participant_connected()  # shown: a reload does not start anything
         assert host.opened == [] and c.on_ready is not None
         c.page_ready()
         (await running(c, 1, host)).finish()
         await idle(c)
-        c.participant_connected()  # read once: the next session starts at once
+        c.start(ADHOC)  # read once: the experimenter's next session starts at once
         (await running(c, 2, host)).finish()
         await idle(c)
-        assert any("pressed Start" in n for n in c.state.notes)
+        c.participant_connected()  # a reopened page: the next participant reads them again
+        assert len(host.opened) == 2 and c.state.screen[0] == "instructions"
+        c.page_ready()
+        (await running(c, 3, host)).finish()
+        await idle(c)
+        assert sum("pressed Start" in n for n in c.state.notes) == 2
 
     asyncio.run(day())
 
@@ -469,5 +546,46 @@ def test_the_session_device_is_the_one_the_pages_see(tmp_path, simulated):
         s.finish()
         await idle(c)
         assert seen == ["simulated" if simulated else "gamepad", "none"]
+
+    asyncio.run(day())
+
+
+def test_a_key_on_a_slider_session_shows_a_hint_and_logs_an_event(tmp_path):
+    """The arrow keys do nothing on a slider session: the page says which device steers and
+    the log gets an event (once per 5 s, not per key repeat); a released key says nothing."""
+    from hitl_app.serve.routing import Router
+
+    sent: list[tuple[int, dict]] = []
+
+    class Side:
+        async def send(self, cid: int, msg: dict) -> None:
+            sent.append((cid, msg))
+
+        async def send_all(self, msg: dict) -> None:
+            sent.append((-1, msg))
+
+    async def day() -> None:
+        c, host, presence = make(tmp_path)
+        presence.is_participant_socket = lambda cid: True
+        r = Router(c, presence, ui=lambda *a: None, post=lambda fn: fn(),
+                   spawn=lambda coro: asyncio.ensure_future(coro))  # fmt: skip
+        r.side = Side()
+        c.start(dataclasses.replace(ADHOC, device="slider"))
+        s = await running(c, 1, host)
+        for i in range(5):  # a held key, repeated every 0.1 s
+            r.socket_message(7, {"type": "keys", "value": 1}, 100.0 + 0.1 * i)
+        r.socket_message(7, {"type": "keys", "value": 0}, 100.6)
+        r.socket_message(7, {"type": "slider", "value": 0.4}, 100.7)  # the right device
+        await asyncio.sleep(0.01)
+        hints = [m for _, m in sent if m["type"] == "hint"]
+        assert hints == [{"type": "hint", "text": "This session uses the slider: drag the bar"
+                          " at the bottom of the page."}]  # fmt: skip
+        events = [m for kind, m, *_ in s.calls if kind == "event"]
+        assert sum("used an arrow key, not the session's slider" in m for m in events) == 1
+        r.socket_message(7, {"type": "keys", "value": -1}, 106.0)  # 5 s later: again
+        await asyncio.sleep(0.01)
+        assert len([m for _, m in sent if m["type"] == "hint"]) == 2
+        s.finish()
+        await idle(c)
 
     asyncio.run(day())

@@ -33,7 +33,8 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 From the server: ``{"type": "device", "device": str}``, the session's input device, on
 connect and whenever a session starts or ends; ``{"type": "page", ...}``, what the page
 shows (:meth:`hitl_app.gui.participant.ParticipantView.page_state`: label, screen, device,
-slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, the readout.
+slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, the readout;
+``{"type": "hint", "text": str}``, another device than the session's was used (shown 4 s).
 ``GET /view`` is the scene's frame: viser's client without its panel (:mod:`hitl_app.gui.
 viewer`); the page holds it with ``pointer-events: none``, so the keys and the pointer stay
 with the page.

@@ -41,6 +41,7 @@ from collections.abc import Callable
 import numpy as np
 import viser
 
+from hitl_app.gui.wording import instructions_text
 from hitl_app.session.runtime import Snapshot
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track
@@ -71,16 +72,7 @@ _NO_SHADOW = {"cast_shadow": False, "receive_shadow": False}
 _DEV_HEX = ("#0a6b1f", "#8a5a00", "#b3001b")
 
 WAITING = "Please wait: the experimenter starts the next trial."
-INSTRUCTIONS = (
-    "You steer the tip of a robot arm on a vehicle that drives along a road.\n\n"
-    "Keep your tip (the blue dot) on its target (the orange ring). The orange line shows"
-    " where the target goes next. The vehicle is steered by an automation that works with"
-    " you; the arm moves with it.\n\n"
-    "Steering: push your control to the right and the tip moves right; to the left, left."
-    " Let go and the tip stops moving.\n\n"
-    "The number at the top is how far your tip is from the target. Each trial starts after"
-    " a short countdown."
-)
+INSTRUCTIONS = instructions_text("slider")  # the conductor passes the session's own
 # kind -> (title, text, button); the app adds the details (time left, the block's name)
 SCREENS = {
     "instructions": ("How the task works", INSTRUCTIONS, "Start"),

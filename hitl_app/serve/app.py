@@ -42,7 +42,7 @@ from types import SimpleNamespace
 import viser
 
 from hitl_app.config import SessionConfig, load_preset
-from hitl_app.errors import HitlError
+from hitl_app.errors import ConfigError, HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole
 from hitl_app.gui.gamepad import SideServer, static_dir
 from hitl_app.gui.guard import (
@@ -55,6 +55,7 @@ from hitl_app.gui.guard import (
 )
 from hitl_app.gui.participant import ParticipantView
 from hitl_app.gui.presence import Presence
+from hitl_app.gui.wording import DEVICE_NAME
 from hitl_app.serve.conductor import Conductor, Session, settings_config
 from hitl_app.serve.display import Display
 from hitl_app.serve.routing import Router
@@ -91,6 +92,8 @@ class ServeOptions:
     in_process: bool = False  # run sessions in this process (baseline, debugging)
     # the instructions screen before the first practice (a study) or the first session
     instructions: bool = True
+    # autostart one session only: a page reopened after it waits for the experimenter
+    one_session: bool = False
 
 
 class ServeApp:
@@ -103,6 +106,16 @@ class ServeApp:
 
     def __init__(self, opts: ServeOptions) -> None:
         static_dir()  # fail early with a clear message
+        study = resolve_study(opts.study)  # --study NAME_OR_PATH
+        if study is not None and opts.device is not None:
+            # refused, not applied: the study file is the protocol (every participant on the
+            # same device, its logs and `study plan` say so); a serve-wide override would make
+            # the same study file mean two studies
+            raise ConfigError(
+                f"--device {opts.device} with --study {opts.study}: a study's device is its"
+                f" file's [input] device ({study.input.device}); set `device ="
+                f' "{opts.device}"` under [input] in the study file, or leave --device out'
+            )
         for host, port, flags in (
             (opts.host, opts.port, ("--host", "--port")),
             (opts.host, opts.page_port, ("--host", "--page-port")),
@@ -111,7 +124,7 @@ class ServeApp:
             check_address(host, port, host_flag=flags[0], port_flag=flags[1])
         self.opts = opts
         self.base = opts.config if opts.config is not None else load_preset(opts.preset)
-        self.study: StudyConfig | None = resolve_study(opts.study)  # --study NAME_OR_PATH
+        self.study: StudyConfig | None = study
         self.sessions_dir = Path(opts.sessions_dir)
         self.sessions_dir.mkdir(parents=True, exist_ok=True)
         # another serve on this folder: a warning (printed, and in the console's notes)
@@ -127,6 +140,7 @@ class ServeApp:
             default_settings=self.default_settings,
             autostart=opts.autostart and self.study is None,  # a study starts from the console
             instructions=opts.instructions,
+            one_session=opts.one_session,
         )
         if self.shared_folder:
             self.conductor.note("warning: " + self.shared_folder, log=False)
@@ -166,6 +180,14 @@ class ServeApp:
     @property
     def results(self) -> list[SessionResult]:
         return self.conductor.results
+
+    @property
+    def device(self) -> str:
+        """The device the participant steers with: the study file's, else ``--device`` or
+        the config's."""
+        if self.study is not None:
+            return self.study.input.device
+        return self.opts.device or self.base.input.device
 
     # ------------------------------------------------------------------ plumbing
     def post(self, fn: Callable[[], None]) -> None:
@@ -446,11 +468,17 @@ def exposure_warnings(opts: ServeOptions) -> list[str]:
     return out
 
 
-def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
+def _echo(text: str) -> None:
+    print(text, flush=True)
+
+
+def serve(opts: ServeOptions, *, echo: Callable[[str], None] = _echo) -> int:
     """Run ``hitl-app serve`` in the foreground until Ctrl-C or SIGTERM."""
     import signal
 
     app = ServeApp(opts)
+    # each session's line at its end, not at Ctrl-C (echo flushes: a redirected stdout too)
+    app.conductor.on_result = lambda r: echo(f"session {r.reason}: {r.ticks} ticks -> {r.path}")
 
     async def main() -> None:
         loop = asyncio.get_running_loop()
@@ -464,7 +492,8 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
             await asyncio.sleep(0.05)
         if not task.done():
             u = app.urls
-            echo(f"participant  {u['participant']}   (gamepad, arrow keys; view only: {u['view']})")
+            how = DEVICE_NAME.get(app.device, app.device)
+            echo(f"participant  {u['participant']}   (steers with {how}; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")
             for w in [
@@ -480,6 +509,4 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = print) -> int:
         await task
 
     asyncio.run(main())
-    for r in app.results:
-        echo(f"session {r.reason}: {r.ticks} ticks -> {r.path}")
     return 0

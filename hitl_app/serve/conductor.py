@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +25,7 @@ from typing import Any, Protocol
 
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
+from hitl_app.gui.wording import instructions_text
 from hitl_app.serve.state import WAITING_SCREEN, Phase, Said, ServeState
 from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
@@ -32,6 +34,7 @@ from hitl_app.study.runner import SessionSettings
 __all__ = ["AwayRule", "Conductor", "PresenceLike", "Session", "SessionHost", "settings_config"]
 
 NOTES_KEPT = 8
+NO_INPUT_WARN_S = 10.0  # the console warns after this long without the participant's input
 
 
 class Session(Protocol):
@@ -97,6 +100,29 @@ def settings_config(
     )
 
 
+ONE_SESSION_OVER = (
+    "waiting",
+    "This session is over. Please wait for the experimenter.",
+    None,
+)
+
+
+def next_adhoc_number(sessions_dir: Path, st: SessionSettings) -> int:
+    """The number of the next autostarted session of ``st``'s participant: 1 + the highest
+    ``trialN`` of their ad-hoc logs in ``sessions_dir`` (a restarted serve counts on too)."""
+    from hitl_app.session.log import sanitize_id
+
+    try:
+        study, who = sanitize_id(st.study, name="study"), sanitize_id(st.participant, name="p")
+        stem = f"{study}_{who}_trial"
+    except (HitlError, ValueError):  # an id no file name can hold: start says why
+        return 1
+    pattern = re.compile(re.escape(stem) + r"(\d+)_")
+    found = [int(m.group(1)) for p in Path(sessions_dir).glob(f"{stem}*.mcap")
+             if (m := pattern.match(p.name))]  # fmt: skip
+    return max(found, default=0) + 1
+
+
 class AwayRule:
     """Away: the input is neutral at once; past ``LiveConfig.pause_grace_s`` the running
     session pauses; back: it resumes (only a pause of this rule's own, never the
@@ -154,7 +180,11 @@ class Conductor:
         The session a connecting participant's page autostarts.
     autostart : bool
     instructions : bool
-        Show the instructions before a person's first session.
+        Show the instructions before a person's first session, and again before an
+        autostarted session of a reopened page (the next participant's).
+    one_session : bool
+        Serve one autostarted session: a page that connects after it waits for the
+        experimenter instead of starting another.
     """
 
     def __init__(
@@ -167,13 +197,16 @@ class Conductor:
         default_settings: Callable[[], SessionSettings],
         autostart: bool = False,
         instructions: bool = True,
+        one_session: bool = False,
     ) -> None:
         self.host, self.presence, self.sessions_dir = host, presence, Path(sessions_dir)
         self.make_config, self.default_settings = make_config, default_settings
         self.autostart, self.instructions = autostart, instructions
+        self.one_session = one_session  # serve for one session: a reopened page waits
         self.state = ServeState()
         self.watchers: list[Callable[[ServeState, ServeState], None]] = []
         self.results: list[SessionResult] = []
+        self.on_result: Callable[[SessionResult], None] | None = None  # serve prints it
         self.session: Session | None = None
         # what the study steps add: their own busy (an assignment, a break) and their step's end
         self.busy_elsewhere: Callable[[], bool] = lambda: False
@@ -184,6 +217,7 @@ class Conductor:
         self.on_ready: Callable[[], None] | None = None  # what the page's Start does
         self.stop_reason: str | None = None
         self._said = 0
+        self._watch_every_s = 0.5  # how often the no-input rule looks at the snapshot
         self._opening = False
         self._opening_task: asyncio.Task | None = None
         self._session_task: asyncio.Task | None = None
@@ -232,18 +266,20 @@ class Conductor:
         if (why := st.too_long()) is not None:
             self.update(console=self.said(f"Cannot start: {why}."))
             return
-        if not st.simulated and self.instruct(lambda: self.start(st), None):
+        try:
+            cfg = self.make_config(st)
+        except (HitlError, ValueError, OSError) as err:
+            self.update(console=self.said(f"Cannot start: {err}"))
+            return
+        if not st.simulated and self.instruct(
+            lambda: self.start(st), None, device=st.device, spring=cfg.input.slider_spring
+        ):
             self.update(
                 console=self.said(
                     "Instructions on the participant's page: waiting"
                     " for the participant to press Start (Start again skips them)."
                 )
             )
-            return
-        try:
-            cfg = self.make_config(st)
-        except (HitlError, ValueError, OSError) as err:
-            self.update(console=self.said(f"Cannot start: {err}"))
             return
         meta = {
             "pilot": "true" if st.simulated else "false",
@@ -316,6 +352,11 @@ class Conductor:
             await asyncio.sleep(1.0)
         self.update(phase=Phase.RUNNING, screen=None)
         run = asyncio.create_task(session.run(), name="hitl-session")
+        quiet = (
+            asyncio.create_task(self._watch_input(session, self._watch_every_s))
+            if session.person
+            else None
+        )
         await asyncio.sleep(0)
         if session.person and self.presence.away:
             self.away.changed(True, self.presence.reasons())
@@ -326,20 +367,58 @@ class Conductor:
             text, completed, what = f"Session failed: {why}", False, ""
         else:
             self.results.append(result)
+            if self.on_result is not None:
+                self.on_result(result)
             text = (
                 f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
             )
             completed, what = result.reason == "completed", f"{st.label}: {result.reason}"
         finally:
             self.away.cancel()
+            if quiet is not None:
+                quiet.cancel()
         self.update(
             phase=Phase.ENDED,
+            no_input_s=0.0,
             screen=("end", "", None),
             device="none",
             ended=self.state.ended + 1,
             console=self.said(text),
         )
         self.step_ended(completed, what)
+
+    async def _watch_input(self, session: Session, every_s: float = 0.5) -> None:
+        """Warn (a console note, an event in the log, ``no_input_s`` for the console's
+        status) when the running session has had no input from the participant (u_h 0) for
+        :data:`NO_INPUT_WARN_S` of session time (pauses do not count); once per quiet spell,
+        and a note when input is back."""
+        last_input_t: float | None = None
+        warned = False
+        while True:
+            await asyncio.sleep(every_s)
+            snap = session.snapshot
+            if snap.state != "running":
+                continue
+            if last_input_t is None:
+                last_input_t = snap.t
+            if snap.u_h != 0.0:
+                last_input_t = snap.t
+                if warned:
+                    warned = False
+                    self.note("participant input again")
+                    self.update(no_input_s=0.0)
+                continue
+            quiet = snap.t - last_input_t
+            limit = NO_INPUT_WARN_S
+            if quiet >= limit:
+                if not warned:
+                    warned = True
+                    self.note(
+                        f"no input from the participant for {limit:g} s"
+                        f" (device {self.state.device}): check the device and the participant",
+                        level="warning",
+                    )
+                self.update(no_input_s=quiet)
 
     def pause(self) -> None:
         if self.session is not None and self.active:
@@ -365,10 +444,13 @@ class Conductor:
         self.update(phase=Phase.BREAK, screen=("break", "", None))
 
     # ------------------------------------------------------------------ the participant
-    def instruct(self, then: Callable[[], None], text: str | None) -> bool:
+    def instruct(
+        self, then: Callable[[], None], text: str | None, *, device: str, spring: bool = True
+    ) -> bool:
         """Show the instructions first, unless read: True if ``then`` waits for the page's
         Start (:meth:`page_ready` runs it once). Asked again while they are shown: the
-        experimenter skips them."""
+        experimenter skips them. They name the session's ``device`` (the study's ``text``
+        gets its steering sentence after it), and the page shows that device's control."""
         if self.instructed:
             return False
         if self.on_ready is not None:
@@ -382,7 +464,10 @@ class Conductor:
             then()
 
         self.on_ready = go
-        self.update(screen=("instructions", "", text))
+        self.update(
+            screen=("instructions", "", instructions_text(device, text, spring=spring)),
+            device=device,
+        )
         return True
 
     def page_answer(self, step: object, item: object, value: Any) -> None:
@@ -402,8 +487,16 @@ class Conductor:
         (autostart) or the waiting screen."""
         if self.busy or self.on_ready is not None:
             return
-        if self.autostart:
-            self.start(self.default_settings())  # every later connection: the next one
+        if self.autostart and self.one_session and self.results:
+            self.update(screen=ONE_SESSION_OVER, label=None)  # served its one session
+        elif self.autostart:
+            # every later connection: the next session, for the next participant (a
+            # reopened page may be a new person): the instructions again, the label counts on
+            if self.state.phase == Phase.ENDED:
+                self.instructed = not self.instructions
+            st = self.default_settings()
+            n = next_adhoc_number(self.sessions_dir, st)
+            self.start(dataclasses.replace(st, trial=n, trials=0))
         elif self.state.phase != Phase.BREAK:
             self.update(screen=WAITING_SCREEN, label=None)
 

@@ -58,8 +58,14 @@ def session_text(state: ServeState) -> str | None:
     snap = s.snapshot
     what = "countdown" if state.phase == Phase.COUNTDOWN else snap.state
     who = "simulated participant (pilot)" if st and st.simulated else "person"
+    warn = (
+        f"⚠ **No input from the participant for {state.no_input_s:.0f} s** (device"
+        f" {st.device if st else '?'}): is the device working, is the participant steering?\n\n"
+        if state.no_input_s > 0
+        else ""
+    )
     return (
-        f"**{what}** · {st.label if st else ''} · {who} · condition"
+        f"{warn}**{what}** · {st.label if st else ''} · {who} · condition"
         f" {s.config.controller.mode} · device {st.device if st else ''}\n\n"
         f"t = {snap.t:6.1f} / {s.duration_s:g} s · tick {snap.k}\n\nLog: `{s.path}`"
     )

@@ -10,14 +10,18 @@ console's device test, and tells the pages the running session's device.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+from hitl_app.gui.wording import wrong_device_hint
 from hitl_app.serve.conductor import Conductor
 from hitl_app.serve.state import ServeState
 
-__all__ = ["Router"]
+__all__ = ["HINT_EVERY_S", "Router"]
+
+HINT_EVERY_S = 5.0  # the wrong device's hint and log event, at most this often per page
 
 
 class Router:
@@ -49,6 +53,7 @@ class Router:
         self.ui, self.post, self.spawn = ui, post, spawn
         self.sockets: dict[int, dict[str, Any]] = {}  # connection -> device-test state
         self._ignored: set[tuple[str, int]] = set()
+        self._hinted: dict[int, float] = {}  # socket -> when its wrong-device hint was shown
         self.side = None  # the SideServer and the ParticipantView, once they are up
         self.participant = None
         conductor.watchers.append(self._changed)
@@ -131,9 +136,28 @@ class Router:
             s = self.c.session
             if s is not None and s.person:
                 s.push(value, device, t_rx)
+            self._other_device(cid, device, value, t_rx)
         elif ("socket", cid) not in self._ignored:
             self._ignored.add(("socket", cid))
             self.c.note(f"{device} input from watcher socket {cid} ignored")
+
+    def _other_device(self, cid: int, device: str, value: object, t_rx: float) -> None:
+        """A key pressed (or a stick pushed) while the session steers with another device:
+        a hint on the page and an event in the log, at most every :data:`HINT_EVERY_S`."""
+        want = self.c.state.device
+        if device == want or want not in ("slider", "keyboard", "gamepad"):
+            return
+        if not isinstance(value, int | float) or isinstance(value, bool) or abs(value) < 0.5:
+            return  # a released key, a stick at rest or a pad's drift
+        if t_rx - self._hinted.get(cid, -math.inf) < HINT_EVERY_S:
+            return
+        self._hinted[cid] = t_rx
+        text = wrong_device_hint(want)
+        self.spawn(self.side.send(cid, {"type": "hint", "text": text}))
+        used = {"keyboard": "an arrow key", "gamepad": "the gamepad"}.get(device, device)
+        self.c.note(
+            f"the participant used {used}, not the session's {want}: hint shown", level="warning"
+        )
 
     def socket_flood(self, cid: int, dropped: int, received: int) -> None:
         role = "participant" if self.presence.is_participant_socket(cid) else "watcher"
@@ -145,8 +169,7 @@ class Router:
 
     def viser_flood(self, role: str, dropped: int, received: int) -> None:
         self.c.note(
-            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped"
-            " unread",
+            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped unread",
             level="warning",
         )
 

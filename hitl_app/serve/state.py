@@ -86,6 +86,9 @@ class ServeState:
     study_participant: str | None = None
     form: FormView | None = None
     notes: tuple[str, ...] = ()
+    # the running person's session has had no input (u_h 0) for this long, s (0: it has);
+    # set from NO_INPUT_WARN_S on, for the console's warning
+    no_input_s: float = 0.0
 
     @property
     def active(self) -> bool:

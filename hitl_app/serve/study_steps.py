@@ -139,7 +139,12 @@ class StudySteps:
         if (
             not r.simulated
             and step is first_practice
-            and self.c.instruct(lambda: self.next(auto=auto), r.study.instructions)
+            and self.c.instruct(
+                lambda: self.next(auto=auto),
+                r.study.instructions,
+                device=r.study.input.device,
+                spring=r.study.input.slider_spring,
+            )
         ):
             self._says(
                 f"Instructions on the participant's page before **{label}**:"

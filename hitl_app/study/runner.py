@@ -92,7 +92,13 @@ class SessionSettings:
 
     @property
     def label(self) -> str:
-        return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
+        """``Practice``, ``Trial n of N``, or ``Session n`` for an open-ended series of
+        ad-hoc sessions (``trials`` 0: serve's autostarted sessions count on)."""
+        if self.block == "practice":
+            return "Practice"
+        return (
+            f"Session {self.trial}" if self.trials == 0 else f"Trial {self.trial} of {self.trials}"
+        )
 
     @property
     def session_id(self) -> str:
