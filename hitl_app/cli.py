@@ -232,6 +232,16 @@ def cmd_replay(args) -> int:
             else ""
         )
     )
+    if summary.get("J_g") is not None:
+        print(f"  J_g incurred = {summary['J_g']:.4g}")
+    if (wi := summary.get("whatif")) is not None:
+        jg = f", J_g incurred = {wi['J_g']:.4g}" if wi["J_g"] is not None else ""
+        print(
+            f"  what-if ({' '.join(args.set)}): RMSE d_m = {wi['rmse']:.4g} m{jg}"
+            f" (logged: {summary['rmse']:.4g} m"
+            + (f", {summary['J_g']:.4g}" if summary.get("J_g") is not None else "")
+            + f"); the participant modelled as {wi['model']}"
+        )
     print(
         f"  adaptations: {summary['adaptations_accepted']} accepted,"
         f" {summary['adaptations_rejected']} rejected"
@@ -430,6 +440,13 @@ def cmd_config_schema(args) -> int:
 
 
 # --------------------------------------------------------------------------- the parser
+#: ``hitl-app bench``'s groups, for ``--help`` without importing the benchmarks (the same
+#: names as ``hitl_app.bench.GROUPS``; tests/test_cli_errors.py ties them)
+BENCH_GROUPS = (
+    "games", "sim", "replay", "session", "memory", "gui", "robust", "export", "rt", "sweep"
+)  # fmt: skip
+
+
 def _add_model_arg(p: argparse.ArgumentParser) -> None:
     from hitl_app.config import participant_model_names
 
@@ -491,13 +508,24 @@ def _register_session_commands(sub) -> None:
     _add_engine_args(p, out_help="a folder: where its table goes (default: DIR-replay)")
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser("recover", help="write a valid, indexed copy of a crashed log beside it")
-    p.add_argument("file", type=Path)
+    p = sub.add_parser(
+        "recover",
+        help="write a valid, indexed copy of a crashed or damaged log beside it",
+        description="Write a valid, indexed copy of a crashed (no end record) or damaged (a"
+        " chunk's CRC fails) session log beside it, NAME.recovered.mcap (-2, ... if"
+        " taken); the original is never changed. A complete log needs nothing: it says so.",
+    )
+    p.add_argument("file", type=Path, help="the session log (.mcap) to recover")
     p.set_defaults(func=cmd_recover)
 
     p = sub.add_parser("export", help="session logs as tidy tables, one per channel: Parquet, CSV")
     p.add_argument("source", type=Path, metavar="FILE_OR_DIR", help="a log or a folder of logs")
-    p.add_argument("--format", choices=["parquet", "csv"], default="parquet")
+    p.add_argument(
+        "--format",
+        choices=["parquet", "csv"],
+        default="parquet",
+        help="parquet or csv (default: parquet)",
+    )
     p.add_argument(
         "--topics", nargs="+", metavar="TOPIC", help="channels to export, e.g. /control (all)"
     )
@@ -529,8 +557,19 @@ def _register_serve(sub) -> None:
             " SESSIONS/<study id>/); anything else: the study id of ad-hoc sessions' logs"
         ),
     )
-    p.add_argument("--condition", choices=PERSON_MODES, help="controller mode")
-    p.add_argument("--device", choices=PERSON_DEVICES, help="input device")
+    p.add_argument(
+        "--condition",
+        choices=PERSON_MODES,
+        help=f"controller mode: {', '.join(PERSON_MODES)} (default: the preset's, adaptive for"
+        " paper)",
+    )
+    p.add_argument(
+        "--device",
+        choices=PERSON_DEVICES,
+        help=f"the participant's input device: {', '.join(PERSON_DEVICES)} (default: the"
+        " preset's input.device, slider for the built-in presets; refused with --study: a"
+        " study's device is its file's [input] device)",
+    )
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     p.add_argument(
         "--manual", action="store_true", help="start sessions from the console only (no autostart)"
@@ -584,7 +623,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_design)
 
     p = sub.add_parser("bench", help="benchmarks with baselines side by side")
-    p.add_argument("--only", help="comma-separated groups (default: all)")
+    p.add_argument(
+        "--only",
+        metavar="GROUP[,GROUP...]",
+        help=f"comma-separated groups, of {', '.join(BENCH_GROUPS)} (default: all of them)",
+    )
     p.add_argument("--quick", action="store_true", help="fewer repeats")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)

@@ -301,3 +301,22 @@ def test_a_read_only_sessions_folder_is_one_line_and_exit_2(tmp_path, files):
         assert len(lines) == 1 and "Traceback" not in out.stderr, (args, out.stderr[-800:])
         assert words.format(ro=ro) in lines[0] and lines[0].startswith("hitl-app "), lines[0]
     assert sorted(p.name for p in ro.iterdir()) == ["crashed.mcap"]  # nothing written
+
+
+def test_help_lists_choices_and_defaults():
+    """``--help`` says what ``--device`` and ``bench --only`` take and their defaults, and
+    ``recover`` has a help text; the groups named are the benchmark's own."""
+    from hitl_app.bench import GROUPS
+    from hitl_app.cli import BENCH_GROUPS
+
+    assert tuple(GROUPS) == BENCH_GROUPS
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "hitl_app", *a, "--help"], capture_output=True, text=True,
+        timeout=60, env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    serve = " ".join(run("serve").stdout.split())
+    assert "input device: slider, gamepad, keyboard (default: the preset's input.device" in serve
+    bench = " ".join(run("bench").stdout.split())
+    assert f"of {', '.join(BENCH_GROUPS)} (default: all of them)" in bench
+    rec = run("recover").stdout
+    assert "crashed (no end record) or damaged" in rec and "the session log (.mcap)" in rec

@@ -6,8 +6,18 @@ session ran. With the logged config, adaptations start at the logged ticks and t
 the logged ticks (``/design``: ``tick``, ``tick_applied``), so the re-run reproduces the online
 estimates exactly (``max_abs_diff == 0``). With overrides (``--set
 controller.forgetting=0.99``, another adaptation period, ...) it answers what-if questions on
-the same data: the adaptations then run when due and take effect at the next tick. The states
-stay the logged ones: a replay re-analyses the session, it does not re-simulate the participant.
+the same data: the adaptations then run when due and take effect at the next tick. The
+estimates are computed on the logged states: a replay re-analyses the session.
+
+A what-if also gets its own trajectory (:func:`whatif_trajectory`), so that its RMSE and
+J_g stand beside the logged ones: the plant is stepped from the logged first state with the
+logged disturbance ``w``, the automation's what-if gains ``u_a = -K_a x``, and the participant
+modelled as their logged input corrected by their logged estimated gain for the change of
+state, ``u_h = u_h,logged - K_h_hat,logged (x - x_logged)`` (a person who reacts to the
+error with the gain the session estimated; the part of their input the gain does not
+explain, remnant and intent, is kept as it was). A what-if that changes nothing gives the
+logged trajectory back (to rounding). The participant's answer to a new automation beyond
+their estimated gain cannot be known from a log: this is a model, said so in its output.
 
 A damaged log (:attr:`SessionData.damage <hitl_app.session.logfile.SessionData.damage>`)
 lacks the ticks of its damaged chunks, and a tick whose logged value was dropped as
@@ -65,6 +75,7 @@ class ReplayResult:
     end: dict | None = None  # the log's end record (None: crashed)
     ticks_logged: int = 0  # the end record's tick count, else the /plant/state messages read
     partial_ticks: list[int] = field(default_factory=list)  # logged, but a value is missing
+    whatif: dict | None = None  # the what-if's own trajectory (x, u_h, u_a), None: faithful
 
     @property
     def max_abs_diff(self) -> float:
@@ -105,10 +116,63 @@ class ReplayResult:
             "final_K_a": self.K_a[-1].tolist() if self.ticks else None,
             "timing": self.timing,
         }
+        q_g, r_g = np.asarray(cfg.game.Q_g, float), np.asarray(cfg.game.R_g, float)
+        out["J_g"] = self._J_g(self.x, self.u_h, self.u_a)
         if sim and t_change is not None:
             out["rmse_before"] = rmse(d_m[self.t < t_change])
             out["rmse_after"] = rmse(d_m[self.t >= t_change])
+        if self.whatif is not None:
+            w = self.whatif
+            out["whatif"] = {
+                "rmse": rmse(w["x"][:, 0]),
+                "J_g": self._J_g(w["x"], w["u_h"], w["u_a"]),
+                "model": "the logged participant input, corrected by their logged estimated"
+                " gain for the change of state; the automation's what-if gains",
+                "Q_g": q_g.tolist(),
+                "R_g": r_g.tolist(),
+            }
         return out
+
+    def _J_g(self, x: np.ndarray, u_h: np.ndarray, u_a: np.ndarray) -> float | None:
+        """J_g incurred with the replay's config's ``Q_g``, ``R_g`` (logged and what-if alike)."""
+        q_g = np.asarray(self.config.game.Q_g, float).ravel()
+        if not len(x) or x.shape[1] != len(q_g):
+            return None
+        return metrics.incurred_global_cost(
+            x, u_h, u_a, Q_g=q_g, R_g=self.config.game.R_g, dt=self.config.dt
+        )
+
+
+def whatif_trajectory(
+    config: SessionConfig,
+    ticks: np.ndarray,
+    x: np.ndarray,
+    u_h: np.ndarray,
+    w: np.ndarray,
+    K_h_logged: np.ndarray,
+    K_a: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The what-if's trajectory (module docstring): ``x`` (T, n), ``u_h``, ``u_a`` (T,).
+
+    ``x_wi[0] = x[0]``; ``u_a = -K_a[i] x_wi[i]``; ``u_h = u_h[i] - K_h_logged[i] (x_wi[i] -
+    x[i])``; ``x_wi[i+1] = Ad x_wi[i] + Bd_h u_h + Bd_a u_a + Ed w[i]``. After a gap in the
+    ticks (a damaged log) it starts again from the logged state."""
+    from hitl_app.sim.plant import continuous_matrices, discretize_zoh, step_state
+
+    model = discretize_zoh(continuous_matrices(config.game), config.dt)
+    n = len(ticks)
+    xw = np.empty_like(x)
+    uh = np.empty(n)
+    ua = np.empty(n)
+    for i in range(n):
+        if i == 0 or ticks[i] != ticks[i - 1] + 1 or not np.all(np.isfinite(w[i - 1])):
+            xw[i] = x[i]
+        else:
+            xw[i] = step_state(model, xw[i - 1], uh[i - 1], ua[i - 1], w[i - 1])
+        dx = xw[i] - x[i]
+        uh[i] = u_h[i] - float(K_h_logged[i] @ dx)
+        ua[i] = -float(K_a[i] @ xw[i])
+    return {"x": xw, "u_h": uh, "u_a": ua}
 
 
 def _ticks_of(msgs: list[dict]) -> dict[int, int]:
@@ -242,7 +306,16 @@ def replay_session(path: str | Path, overrides: list[str] | tuple = ()) -> Repla
             if step.adaptation is not None:
                 adaptations.append(step.adaptation)
         K_hat[i] = controller.rls.K[0]
+    whatif = None
+    if not faithful:
+        w = np.full((n_ticks, 2), np.nan)
+        for i, k in enumerate(ticks.tolist()):
+            wk = S[state_idx[k]].get("w")
+            if isinstance(wk, list) and len(wk) == 2:
+                w[i] = wk
+        whatif = whatif_trajectory(config, ticks, x, u_h, w, K_logged, K_a)
     return ReplayResult(
+        whatif=whatif,
         path=Path(path),
         config=config,
         faithful=faithful,
