@@ -100,7 +100,7 @@
       node = document.createElement("div");
       node.id = "wrong-device";
       node.setAttribute("role", "alert");
-      node.style.cssText = "position:fixed;left:50%;bottom:96px;transform:translateX(-50%);" +
+      node.style.cssText = "position:fixed;left:50%;top:64px;transform:translateX(-50%);" +
         "background:#fff4d6;color:#4a3000;border:2px solid #c98a00;border-radius:8px;" +
         "padding:10px 18px;font-size:20px;z-index:50;max-width:90vw;text-align:center";
       document.body.appendChild(node);

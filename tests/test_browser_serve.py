@@ -270,6 +270,60 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
     assert u[-1] == 0.0
 
 
+def test_a_key_on_a_slider_session_shows_a_hint_and_logs_it(app, browser):
+    """The issue's participant held the arrow keys on the default slider for 70 s: now the
+    page says at once which device steers, and the log has the event."""
+    ctx, page, _ = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        start(app, device="slider")
+        ticks(app, 5)
+        page.keyboard.down("ArrowRight")
+        held = time.monotonic()
+        hint = page.locator("#wrong-device")
+        hint.wait_for(state="visible", timeout=5_000)
+        assert hint.inner_text() == "This session uses the slider: drag the bar at the bottom"\
+            " of the page."
+        page.screenshot(path=str(ARTIFACTS / "participant-wrong-device.png"))
+        page.keyboard.up("ArrowRight")
+        held = time.monotonic() - held
+        assert app.session.snapshot.u_h == 0.0  # the keys still do nothing on a slider
+        ticks(app, 3)
+        path = finish(app)
+    finally:
+        ctx.close()
+    events = [m["message"] for m in read_session(path).messages["/events"]]
+    said = sum("used an arrow key, not the session's slider" in e for e in events)
+    assert 1 <= said <= 1 + held // 5.0, (held, events)  # once per 5 s of a held key
+
+
+def test_the_console_fills_1280_by_800(app, browser):
+    """The controls docked left with their tabs on one row, the live plots beside them:
+    nothing of the window is viser's empty canvas (at 1280 x 800)."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    try:
+        page.goto(app.urls["console"], timeout=15_000)
+        tabs = [page.get_by_role("tab", name=n, exact=True) for n in
+                ("Session", "Study", "Device test", "Recorded sessions")]  # fmt: skip
+        tabs[0].wait_for(timeout=20_000)
+        page.locator(".uplot").first.wait_for(timeout=20_000)
+        time.sleep(1.0)
+        ys = {round(t.bounding_box()["y"]) for t in tabs}
+        assert len(ys) == 1, ys  # one row
+        right = max(t.bounding_box()["x"] + t.bounding_box()["width"] for t in tabs)
+        plots = [b for b in (u.bounding_box() for u in page.locator(".uplot").all()) if b]
+        assert len(plots) == 5
+        left = min(b["x"] for b in plots)
+        assert right <= left  # beside the controls, not under them
+        assert all(b["width"] >= 0.6 * 1280 - 20 for b in plots), plots
+        assert max(b["x"] + b["width"] for b in plots) >= 1280 - 40
+        assert sum(b["y"] < 800 for b in plots) >= 3  # three in view, the rest scroll
+        page.screenshot(path=str(ARTIFACTS / "console-1280x800.png"))
+    finally:
+        ctx.close()
+
+
 def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
     ctx = browser.new_context(viewport={"width": 1200, "height": 900})
     page = ctx.new_page()

@@ -47,6 +47,10 @@ from hitl_app.study.runner import FILE_CHOICE, SessionSettings, StudyRequest
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]
 
 PLOT_WINDOW_S = 30.0
+CONTROLS_WIDTH_PX = 430  # the tabs Session, Study, Device test, Recorded sessions on one row
+PANEL_PAD_PX = 15  # viser's gap around a floating panel (client/src/dock/types.ts)
+PLOTS_DEFAULT_PX = (1280 - CONTROLS_WIDTH_PX, 800)  # the canvas of a 1280 x 800 window
+PLOTS_IN_VIEW = 3  # plots one above the other in the panel's height (the rest scroll)
 # every numeric field has bounds, checked here (a browser can send anything): viser keeps an
 # int field's value as a Python int and cannot serialise one beyond 64 bits, which locked
 # every console out ("Connecting…"); the fields hold floats, clamped when read
@@ -193,7 +197,10 @@ class ExperimenterConsole:
             control_width="large",
             dark_mode=False,
         )
-        gui.main_panel.dock_right()  # what control_layout="fixed" was (deprecated in viser 1.1)
+        # the window is the console's: the controls docked left, the live plots in a panel of
+        # their own filling the rest (the empty 3D canvas of viser's default is covered)
+        gui.main_panel.dock_left()
+        gui.main_panel.set_width(CONTROLS_WIDTH_PX)
         gui.set_panel_label("hitl_app console")
         names = preset_names()
         preset = defaults.get("preset", "paper")
@@ -252,22 +259,49 @@ class ExperimenterConsole:
             self.study_plan = gui.add_markdown("")
         with tabs.add_tab("Device test"):
             self.device_test = gui.add_markdown("No gamepad or key messages yet.")
-        with tabs.add_tab("Live plots"):
-            self.plots = {}
-            for title, (cols, labels) in PLOTS.items():
-                empty = tuple(np.zeros(0) for _ in range(len(cols) + 1))
-                self.plots[title] = gui.add_uplot(
-                    empty,
-                    _series(labels),
-                    title=title,
-                    scales={"x": {"time": False}},
-                    aspect=2.2,
-                )
         with tabs.add_tab("Recorded sessions"):
             self.refresh_btn = gui.add_button("Refresh list")
             self.sessions = gui.add_markdown("")
+        # floating over viser's (unused) 3D canvas, beside the docked controls: sized for a
+        # 1280 x 800 window (:data:`PLOTS_DEFAULT_PX`; a larger one can drag it wider). A
+        # browser's canvas size cannot size it: viser's camera messages report the whole
+        # window and the canvas by turns, and each resize redraws (and rescales) every plot.
+        # Placed before the plots are added: a plot created in a panel without a size draws
+        # no lines
+        self.plots_panel = gui.add_panel()
+        self.plots: dict[str, Any] = {}
+        self._plots_size: tuple[float, float] | None = None
+        self.fit_plots(*PLOTS_DEFAULT_PX)
+        with self.plots_panel.add_tab("Live plots"):
+            for title, (cols, labels) in PLOTS.items():
+                # two points, not none: viser keeps the x range relative to the data's, and
+                # an empty first data set leaves it NaN for good (no lines, no x axis)
+                start = (np.array([0.0, 1.0]), *(np.zeros(2) for _ in cols))
+                self.plots[title] = gui.add_uplot(
+                    start,
+                    _series(labels),
+                    title=title,
+                    scales={"x": {"time": False}},
+                    height=self._plot_height,
+                )
         self._wire()
         self.refresh_sessions()
+
+    # ------------------------------------------------------------------ layout
+    def fit_plots(self, canvas_w: float, canvas_h: float) -> None:
+        """Size the plots' panel to a canvas of ``canvas_w`` x ``canvas_h`` CSS pixels (the
+        window beside the docked controls) and each plot to show :data:`PLOTS_IN_VIEW` of
+        them at once; a change of less than 8 px is left alone."""
+        w = max(320.0, float(canvas_w) - 2 * PANEL_PAD_PX)
+        h = max(240.0, float(canvas_h) - 2 * PANEL_PAD_PX)
+        old = self._plots_size
+        if old is not None and abs(old[0] - w) < 8 and abs(old[1] - h) < 8:
+            return
+        self._plots_size = (w, h)
+        self.plots_panel.float(x=PANEL_PAD_PX, y=PANEL_PAD_PX, width=w, height=h)
+        self._plot_height = int(max(150.0, (h - 60.0) / PLOTS_IN_VIEW - 24.0))  # tabs, legends
+        for plot in self.plots.values():
+            plot.height = self._plot_height
 
     # ------------------------------------------------------------------ intents
     def settings(self) -> SessionSettings:
