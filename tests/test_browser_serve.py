@@ -591,6 +591,7 @@ def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser
             line = serve.stdout.readline()
             url = re.search(r"participant\s+(http://\S+)", line)
             assert url, line + serve.stderr.read() if serve.poll() is not None else line
+            assert "(steers with the slider at the bottom of the page;" in line, line
             ctxs.append(browser.new_context(viewport={"width": 800, "height": 520}))
             pages[sig] = ctxs[-1].new_page()
             pages[sig].goto(url.group(1) + DPR, timeout=15_000)

@@ -450,9 +450,12 @@ def test_a_reopened_page_is_the_next_participant_instructions_again(tmp_path):
 def test_one_session_serve_waits_for_the_experimenter_after_it(tmp_path):
     async def day() -> None:
         c, host, _ = make(tmp_path, autostart=True, one_session=True)
+        printed: list = []
+        c.on_result = printed.append  # serve prints each session's line at its end
         c.participant_connected()
         (await running(c, 1, host)).finish()
         await idle(c)
+        assert [r.reason for r in printed] == ["completed"]
         c.participant_connected()
         assert len(host.opened) == 1 and c.state.screen[0] == "waiting"
         assert "wait for the experimenter" in c.state.screen[1]

@@ -25,16 +25,16 @@ DEVICE_NAME = {
 
 _STEERING = {
     "slider": (
-        "Steering: steer with the slider at the bottom of the page. Drag it to the right and"
-        " the tip moves right; to the left, left. {release}"
+        "You steer with the slider at the bottom of the page: drag it to the right and the"
+        " tip moves right; to the left, left. {release}"
     ),
     "keyboard": (
-        "Steering: hold ← and → on the keyboard. Hold → and the tip moves right; hold ← and"
-        " it moves left. Release the key and the tip stops moving."
+        "You steer with the keyboard: hold ← and → (the arrow keys). Hold → and the tip moves"
+        " right; hold ← and it moves left. Release the key and the tip stops moving."
     ),
     "gamepad": (
-        "Steering: steer with the left stick of the gamepad. Push it to the right and the tip"
-        " moves right; to the left, left. Let go and the tip stops moving."
+        "You steer with the left stick of the gamepad: push it to the right and the tip moves"
+        " right; to the left, left. Let go and the tip stops moving."
     ),
 }
 
