@@ -472,7 +472,7 @@ def test_the_console_warns_after_10_s_without_input(tmp_path, monkeypatch):
 
     async def day() -> None:
         c, host, _ = make(tmp_path)
-        c._watch_every_s = 0.01
+        c.no_input.every_s = 0.01
         c.start(ADHOC)
         s = await running(c, 1, host)
         for k in range(30):  # 40 ms ticks of session time, no input

@@ -106,16 +106,7 @@ class ServeApp:
 
     def __init__(self, opts: ServeOptions) -> None:
         static_dir()  # fail early with a clear message
-        study = resolve_study(opts.study)  # --study NAME_OR_PATH
-        if study is not None and opts.device is not None:
-            # refused, not applied: the study file is the protocol (every participant on the
-            # same device, its logs and `study plan` say so); a serve-wide override would make
-            # the same study file mean two studies
-            raise ConfigError(
-                f"--device {opts.device} with --study {opts.study}: a study's device is its"
-                f" file's [input] device ({study.input.device}); set `device ="
-                f' "{opts.device}"` under [input] in the study file, or leave --device out'
-            )
+        study = study_of_options(opts)  # --study NAME_OR_PATH
         for host, port, flags in (
             (opts.host, opts.port, ("--host", "--port")),
             (opts.host, opts.page_port, ("--host", "--page-port")),
@@ -180,14 +171,6 @@ class ServeApp:
     @property
     def results(self) -> list[SessionResult]:
         return self.conductor.results
-
-    @property
-    def device(self) -> str:
-        """The device the participant steers with: the study file's, else ``--device`` or
-        the config's."""
-        if self.study is not None:
-            return self.study.input.device
-        return self.opts.device or self.base.input.device
 
     # ------------------------------------------------------------------ plumbing
     def post(self, fn: Callable[[], None]) -> None:
@@ -415,6 +398,21 @@ class ServeApp:
         return asyncio.run_coroutine_threadsafe(wrap(), self.loop).result(timeout)
 
 
+def study_of_options(opts: ServeOptions) -> StudyConfig | None:
+    """The study ``--study`` names (None: an id for ad-hoc sessions). ``--device`` with a
+    study is refused, not applied: the study file is the protocol (every participant on the
+    same device, as its logs and ``study plan`` say); a serve-wide override would make one
+    study file mean two studies."""
+    study = resolve_study(opts.study)
+    if study is not None and opts.device is not None:
+        raise ConfigError(
+            f"--device {opts.device} with --study {opts.study}: a study's device is its"
+            f" file's [input] device ({study.input.device}); set `device ="
+            f' "{opts.device}"` under [input] in the study file, or leave --device out'
+        )
+    return study
+
+
 LOCK_NAME = ".hitl-serve.lock"
 
 
@@ -492,7 +490,9 @@ def serve(opts: ServeOptions, *, echo: Callable[[str], None] = _echo) -> int:
             await asyncio.sleep(0.05)
         if not task.done():
             u = app.urls
-            how = DEVICE_NAME.get(app.device, app.device)
+            # the participant's device: the study file's, else --device or the config's
+            dev = app.study.input.device if app.study else opts.device or app.base.input.device
+            how = DEVICE_NAME.get(dev, dev)
             echo(f"participant  {u['participant']}   (steers with {how}; view only: {u['view']})")
             echo(f"console      {u['console']}")
             echo(f"sessions     {app.sessions_dir.resolve()}")

@@ -31,7 +31,15 @@ from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings
 
-__all__ = ["AwayRule", "Conductor", "PresenceLike", "Session", "SessionHost", "settings_config"]
+__all__ = [
+    "AwayRule",
+    "Conductor",
+    "NoInputRule",
+    "PresenceLike",
+    "Session",
+    "SessionHost",
+    "settings_config",
+]
 
 NOTES_KEPT = 8
 NO_INPUT_WARN_S = 10.0  # the console warns after this long without the participant's input
@@ -123,6 +131,20 @@ def next_adhoc_number(sessions_dir: Path, st: SessionSettings) -> int:
     return max(found, default=0) + 1
 
 
+def autostart_next(c: Conductor) -> None:
+    """A participant's page connected with nothing running, under autostart: the next
+    session, for the next participant (a reopened page may be a new person: the
+    instructions again; its label counts on, "Session 2"); with ``one_session``, after the
+    one session, the page waits for the experimenter instead."""
+    if c.one_session and c.results:
+        c.update(screen=ONE_SESSION_OVER, label=None)
+        return
+    if c.state.phase == Phase.ENDED:
+        c.instructed = not c.instructions
+    st = c.default_settings()
+    c.start(dataclasses.replace(st, trial=next_adhoc_number(c.sessions_dir, st), trials=0))
+
+
 class AwayRule:
     """Away: the input is neutral at once; past ``LiveConfig.pause_grace_s`` the running
     session pauses; back: it resumes (only a pause of this rule's own, never the
@@ -166,6 +188,47 @@ class AwayRule:
             self._grace = None
 
 
+class NoInputRule:
+    """The console's warning when a running person's session has had no input from the
+    participant (u_h 0) for :data:`NO_INPUT_WARN_S` of session time (pauses do not count):
+    a console note and an event in the log once per quiet spell, ``no_input_s`` in the
+    state for the console's status while it lasts, and a note when input is back."""
+
+    def __init__(self, conductor: Conductor) -> None:
+        self.c = conductor
+        self.every_s = 0.5  # how often it looks at the snapshot
+
+    async def watch(self, session: Session) -> None:
+        """Run for the life of ``session`` (cancelled at its end)."""
+        c = self.c
+        last_input_t: float | None = None
+        warned = False
+        while True:
+            await asyncio.sleep(self.every_s)
+            snap = session.snapshot
+            if snap.state != "running":
+                continue
+            if last_input_t is None:
+                last_input_t = snap.t
+            if snap.u_h != 0.0:
+                last_input_t = snap.t
+                if warned:
+                    warned = False
+                    c.note("participant input again")
+                    c.update(no_input_s=0.0)
+                continue
+            quiet, limit = snap.t - last_input_t, NO_INPUT_WARN_S
+            if quiet >= limit:
+                if not warned:
+                    warned = True
+                    c.note(
+                        f"no input from the participant for {limit:g} s"
+                        f" (device {c.state.device}): check the device and the participant",
+                        level="warning",
+                    )
+                c.update(no_input_s=quiet)
+
+
 class Conductor:
     """One session at a time (see the module docstring); every method runs on the loop.
 
@@ -178,13 +241,10 @@ class Conductor:
     make_config : callable (SessionSettings) -> SessionConfig
     default_settings : callable () -> SessionSettings
         The session a connecting participant's page autostarts.
-    autostart : bool
+    autostart, one_session : bool
+        A connecting page starts the next session; only the first (:func:`autostart_next`).
     instructions : bool
-        Show the instructions before a person's first session, and again before an
-        autostarted session of a reopened page (the next participant's).
-    one_session : bool
-        Serve one autostarted session: a page that connects after it waits for the
-        experimenter instead of starting another.
+        Show them before a person's first session (and a reopened page's next).
     """
 
     def __init__(
@@ -201,8 +261,7 @@ class Conductor:
     ) -> None:
         self.host, self.presence, self.sessions_dir = host, presence, Path(sessions_dir)
         self.make_config, self.default_settings = make_config, default_settings
-        self.autostart, self.instructions = autostart, instructions
-        self.one_session = one_session  # serve for one session: a reopened page waits
+        self.autostart, self.one_session, self.instructions = autostart, one_session, instructions
         self.state = ServeState()
         self.watchers: list[Callable[[ServeState, ServeState], None]] = []
         self.results: list[SessionResult] = []
@@ -217,11 +276,11 @@ class Conductor:
         self.on_ready: Callable[[], None] | None = None  # what the page's Start does
         self.stop_reason: str | None = None
         self._said = 0
-        self._watch_every_s = 0.5  # how often the no-input rule looks at the snapshot
         self._opening = False
         self._opening_task: asyncio.Task | None = None
         self._session_task: asyncio.Task | None = None
         self.away = AwayRule(self)  # the presence tells it: away.changed(away, reasons)
+        self.no_input = NoInputRule(self)
 
     # ------------------------------------------------------------------ state
     def update(self, **changes: Any) -> None:
@@ -281,16 +340,6 @@ class Conductor:
                 )
             )
             return
-        meta = {
-            "pilot": "true" if st.simulated else "false",
-            "block": st.block,
-            "kind": "practice" if st.block == "practice" else "trial",
-            "attempt": "1",  # an ad-hoc session is never a redo: the next one counts on
-            "label": st.label,
-            "trial": st.trial,
-            "trials": st.trials,
-            "served_by": "hitl-app serve",
-        }
         self.open_then(
             lambda session: self.launch(session, st),
             lambda err: self.update(console=self.said(f"Cannot start: {err}")),
@@ -299,7 +348,7 @@ class Conductor:
             ids=SessionIds(st.study, st.participant, st.session_id, st.condition),
             sessions_dir=self.sessions_dir,
             duration_s=st.duration_s,
-            extra_metadata=meta,
+            extra_metadata=st.metadata() | {"served_by": "hitl-app serve"},
         )
 
     def open_then(
@@ -352,11 +401,7 @@ class Conductor:
             await asyncio.sleep(1.0)
         self.update(phase=Phase.RUNNING, screen=None)
         run = asyncio.create_task(session.run(), name="hitl-session")
-        quiet = (
-            asyncio.create_task(self._watch_input(session, self._watch_every_s))
-            if session.person
-            else None
-        )
+        quiet = asyncio.create_task(self.no_input.watch(session)) if session.person else None
         await asyncio.sleep(0)
         if session.person and self.presence.away:
             self.away.changed(True, self.presence.reasons())
@@ -387,39 +432,6 @@ class Conductor:
         )
         self.step_ended(completed, what)
 
-    async def _watch_input(self, session: Session, every_s: float = 0.5) -> None:
-        """Warn (a console note, an event in the log, ``no_input_s`` for the console's
-        status) when the running session has had no input from the participant (u_h 0) for
-        :data:`NO_INPUT_WARN_S` of session time (pauses do not count); once per quiet spell,
-        and a note when input is back."""
-        last_input_t: float | None = None
-        warned = False
-        while True:
-            await asyncio.sleep(every_s)
-            snap = session.snapshot
-            if snap.state != "running":
-                continue
-            if last_input_t is None:
-                last_input_t = snap.t
-            if snap.u_h != 0.0:
-                last_input_t = snap.t
-                if warned:
-                    warned = False
-                    self.note("participant input again")
-                    self.update(no_input_s=0.0)
-                continue
-            quiet = snap.t - last_input_t
-            limit = NO_INPUT_WARN_S
-            if quiet >= limit:
-                if not warned:
-                    warned = True
-                    self.note(
-                        f"no input from the participant for {limit:g} s"
-                        f" (device {self.state.device}): check the device and the participant",
-                        level="warning",
-                    )
-                self.update(no_input_s=quiet)
-
     def pause(self) -> None:
         if self.session is not None and self.active:
             self.session.pause("paused by the experimenter")
@@ -447,10 +459,9 @@ class Conductor:
     def instruct(
         self, then: Callable[[], None], text: str | None, *, device: str, spring: bool = True
     ) -> bool:
-        """Show the instructions first, unless read: True if ``then`` waits for the page's
-        Start (:meth:`page_ready` runs it once). Asked again while they are shown: the
-        experimenter skips them. They name the session's ``device`` (the study's ``text``
-        gets its steering sentence after it), and the page shows that device's control."""
+        """Show the instructions (naming ``device``, whose control the page shows) first,
+        unless read: True if ``then`` waits for the page's Start (:meth:`page_ready` runs it
+        once). Asked again while they are shown: the experimenter skips them."""
         if self.instructed:
             return False
         if self.on_ready is not None:
@@ -487,16 +498,8 @@ class Conductor:
         (autostart) or the waiting screen."""
         if self.busy or self.on_ready is not None:
             return
-        if self.autostart and self.one_session and self.results:
-            self.update(screen=ONE_SESSION_OVER, label=None)  # served its one session
-        elif self.autostart:
-            # every later connection: the next session, for the next participant (a
-            # reopened page may be a new person): the instructions again, the label counts on
-            if self.state.phase == Phase.ENDED:
-                self.instructed = not self.instructions
-            st = self.default_settings()
-            n = next_adhoc_number(self.sessions_dir, st)
-            self.start(dataclasses.replace(st, trial=n, trials=0))
+        if self.autostart:
+            autostart_next(self)
         elif self.state.phase != Phase.BREAK:
             self.update(screen=WAITING_SCREEN, label=None)
 

@@ -104,6 +104,19 @@ class SessionSettings:
     def session_id(self) -> str:
         return "practice" if self.block == "practice" else f"trial{self.trial}"
 
+    def metadata(self) -> dict[str, object]:
+        """The ad-hoc session's log metadata: what it is (``kind``; ``attempt`` 1: an
+        ad-hoc session is never a redo, the next one counts on), its label and numbers."""
+        return {
+            "pilot": "true" if self.simulated else "false",
+            "block": self.block,
+            "kind": "practice" if self.block == "practice" else "trial",
+            "attempt": "1",
+            "label": self.label,
+            "trial": self.trial,
+            "trials": self.trials,
+        }
+
 
 @dataclass(frozen=True)
 class StudyRequest:
