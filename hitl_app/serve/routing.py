@@ -169,7 +169,8 @@ class Router:
 
     def viser_flood(self, role: str, dropped: int, received: int) -> None:
         self.c.note(
-            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped unread",
+            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped"
+            " unread",
             level="warning",
         )
 
