@@ -39,6 +39,7 @@ SHELL_LANGS = {"bash", "sh", "shell", "console"}
 COMMANDS = ("hitl-app", "pip", "python", "ruff")
 
 #: hitl-app subcommands (first words) that run here: quick, no browser, no earlier data
+#: (and any hitl-app command with --help)
 RUNS = {
     ("config", "check"),
     ("config", "schema"),
@@ -125,8 +126,8 @@ def _key(words: list[str]) -> tuple[str, ...]:
     return tuple(words[1:3]) if words[1:2] in (["config"], ["study"]) else (words[1],)
 
 
-def _kind(key: tuple[str, ...]) -> str:
-    if key in RUNS:
+def _kind(key: tuple[str, ...], words: list[str]) -> str:
+    if key in RUNS or (words[0] == "hitl-app" and "--help" in words):
         return "run"
     if key in SKIPPED:
         return "skip"
@@ -174,8 +175,8 @@ def test_toml_blocks_pass_config_check(where, text, tmp_path, capsys):
 def test_shell_commands_parse_and_the_safe_ones_run(where, cmd, tmp_path):
     words = shlex.split(cmd)
     key = _key(words)
-    kind = _kind(key)
-    if words[0] == "hitl-app":
+    kind = _kind(key, words)
+    if words[0] == "hitl-app" and "--help" not in words:  # --help: exits 0, run below
         try:
             build_parser().parse_args(words[1:])
         except SystemExit as err:
