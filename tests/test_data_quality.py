@@ -42,6 +42,8 @@ def _run_participant(study_file: Path, root: Path, pid: str, *, steers: bool, se
                 flags = [] if u else ["neutral", "no_input"]
                 w.log("/input/raw", t, {"tick": k, "device": "slider", "raw": -u, "u_h": u,
                       "flags": flags, "age": 0.01})  # fmt: skip
+            if steers and step.condition == "fixed" and step.kind == "trial":
+                w.log_event(1.0, "input lost: slider (neutral, stale)", level="warning")
         runner.refresh()
 
 
@@ -72,12 +74,16 @@ def test_summary_flags_a_participant_who_never_steered(folder):
     assert {r["off_road_s"] for r in rows if r["participant"] == "P01"} == {"0.4"}
     st = json.loads((folder / "stats.json").read_text())
     dq = st["data_quality"]
-    assert dq["min_input_active_share"] == 0.05 and dq["participants"] == ["P01"]
-    assert len(dq["flagged"]) == 3 and {f["participant"] for f in dq["flagged"]} == {"P01"}
-    assert all("input active on 0.0 % of ticks" in f["reasons"][0] for f in dq["flagged"])
-    assert all("0.4 s off the road" in f["reasons"] for f in dq["flagged"])
+    assert dq["min_input_active_share"] == 0.05 and dq["participants"] == ["P01", "P02"]
+    never = [f for f in dq["flagged"] if f["participant"] == "P01"]
+    assert len(never) == 3 and len(dq["flagged"]) == 4
+    assert all("input active on 0.0 % of ticks" in f["reasons"][0] for f in never)
+    assert all("0.4 s off the road" in f["reasons"] for f in never)
+    lost = next(f for f in dq["flagged"] if f["participant"] == "P02")
+    assert lost["condition"] == "fixed" and lost["reasons"] == ["input lost 1 time(s)"]
+    assert {r["input_lost"] for r in rows if r["participant"] == "P02"} == {"0", "1"}
     warned = [x for x in out.stderr.splitlines() if x.startswith("warning: data quality:")]
-    assert len(warned) == 3 and all("P01" in x for x in warned)
+    assert len(warned) == 4 and sum("P01" in x for x in warned) == 3
     assert (folder / "comparison.png").stat().st_size > 10_000
 
 
@@ -87,6 +93,7 @@ def test_the_figure_marks_the_flagged_participant(folder, tmp_path):
 
     s = summarize_study(folder, progress=False, warn=False, figure=False)
     marked = comparison_figure(s.stats, tmp_path / "marked.png")
+    assert s.stats["data_quality"]["participants"] == ["P01", "P02"]
     plain = comparison_figure(
         {**s.stats, "data_quality": {"participants": []}}, tmp_path / "plain.png"
     )
