@@ -347,7 +347,8 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
                 _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
                 console = browser.new_page(viewport={"width": 1200, "height": 800})
                 console.goto(app.urls["console"], timeout=20_000)
-                console.get_by_role("tab", name="Live plots").click(timeout=20_000)
+                # the plots are a panel of their own, always shown beside the controls
+                console.locator(".uplot").first.wait_for(timeout=20_000)
                 st = SessionSettings(
                     participant="BENCH",
                     study="bench",
