@@ -302,6 +302,8 @@ def test_an_abort_mid_study_is_redone_on_resume(tmp_path):
         redo = await running(c, 3, host)
         assert redo.kwargs["ids"].session == host.opened[1].kwargs["ids"].session == "02"
         assert redo.path != host.opened[1].path  # a new file: the aborted log is kept
+        metas = [s.kwargs["extra_metadata"] for s in host.opened[1:3]]
+        assert [(m["kind"], m["attempt"]) for m in metas] == [("trial", "1"), ("trial", "2")]
         opens = [h[1:3] for h in host.calls if h[0] == "open"]
         assert opens == [("P001", "01"), ("P001", "02"), ("P001", "02")]
 
