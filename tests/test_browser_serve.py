@@ -568,6 +568,40 @@ def _ticks_on_disk(path: Path) -> int:
         return 0
 
 
+def test_serve_with_stdout_in_a_file_says_session_completed_at_once(browser, tmp_path):
+    """stdout redirected to a file (no terminal: block-buffered by default): each session's
+    line is there when the session ends, while serve still runs."""
+    out_path = tmp_path / "serve.out"
+    argv = [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
+            "--page-port", "0", "--duration", "2", "--set", "live.countdown_s=0",
+            "--sessions", str(tmp_path / "s")]  # fmt: skip
+    with out_path.open("w") as out:
+        serve = subprocess.Popen(argv, stdout=out, stderr=subprocess.PIPE, text=True)
+    ctx = None
+    try:
+        wait_for(lambda: "participant" in out_path.read_text(), timeout=60, what="the URLs")
+        line = next(x for x in out_path.read_text().splitlines() if x.startswith("participant"))
+        url = re.search(r"participant\s+(http://\S+)", line).group(1)
+        ctx = browser.new_context(viewport={"width": 800, "height": 520})
+        page = ctx.new_page()
+        page.goto(url + DPR, timeout=15_000)
+        page.locator("#s-button").click(timeout=20_000)  # Start, under the instructions
+        wait_for(lambda: "session completed:" in out_path.read_text(), timeout=40,
+                 what="the session's line in the file")  # fmt: skip
+        assert serve.poll() is None  # still serving
+        done = next(x for x in out_path.read_text().splitlines() if "session completed" in x)
+        assert re.search(r"session completed: \d+ ticks -> .*adhoc_P01_trial1_\w+\.mcap", done)
+    finally:
+        if ctx is not None:
+            ctx.close()
+        serve.send_signal(signal.SIGINT)
+        try:
+            serve.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+            serve.wait()
+
+
 def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser, tmp_path):
     # the command as a person runs it: a session starts when the participant's page opens;
     # Ctrl-C (SIGINT) or SIGTERM ends it, and its log says so. One serve per signal, side by
