@@ -1,11 +1,14 @@
 """The experimenter's console: a second viser server (localhost only by default).
 
-Panels, top to bottom:
+The controls are docked left, their tabs (Session, Study, Device test, Recorded sessions)
+on one row at 1280 x 800; the live plots are a panel of their own beside them, over viser's
+3D canvas, which the console does not use. The tabs:
 
 - **Session**: participant id, study, preset, scenario, condition (adaptive | fixed), duration,
   input device, who steers (the person, or the simulated participant for a pilot), block
   (practice | trial n of N); Start, Pause, Resume, Abort, Break screen; the session's state
-  and log path.
+  and log path; a warning at the top of the state when the running session has had no
+  input from the participant for 10 s (:class:`hitl_app.serve.conductor.NoInputRule`).
 - **Study**: a study (built-in name or TOML file), the participant id (empty: the next one),
   pilot, simulated participant, auto-advance; "Assign / resume" shows the participant's plan
   (condition order, Latin-square row, every step done or pending), "Start next step" runs the
@@ -16,8 +19,9 @@ Panels, top to bottom:
   state, the input as the loop reads it (device, raw, u_h, flags, age), push counts.
 - **Device test**: the live gamepad axes and buttons and the arrow keys, whatever the active
   device.
-- **Live plots** (uPlot, refreshed a few times a second, not every tick): d_m, u_h, u_a;
-  K_h_hat against K_a; Q_h_hat; closed-loop eigenvalue real parts; loop jitter and compute.
+- **Live plots** (the panel beside them; uPlot, refreshed a few times a second, not every
+  tick): d_m, u_h, u_a; K_h_hat against K_a; Q_h_hat; closed-loop eigenvalue real parts;
+  loop jitter and compute.
 - **Recorded sessions**: the log files in the sessions folder, newest first: participant,
   condition, duration and end reason of each (:func:`~hitl_app.study.logscan.describe_log`),
   with paths.
