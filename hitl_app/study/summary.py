@@ -31,7 +31,16 @@ Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
   after the first change of the true ``Q_h`` (``/sim/human``), 10 % band; empty when there
   is no change, no truth, or it never settles;
 - ``jitter_p50_ms``, ``jitter_p99_ms``, ``compute_p99_ms``, ``overruns`` (ticks that ended
-  after their next deadline): ``/timing`` (live sessions), empty otherwise.
+  after their next deadline): ``/timing`` (live sessions), empty otherwise;
+- ``kind``, ``attempt``, ``ended``: what the log is (:func:`~hitl_app.session.logfile.
+  row_meaning`: practice or trial, 1, 2, ... for a redo, completed / aborted / crashed);
+- data quality: ``input_active_share`` (the share of ``/input/raw`` ticks with ``u_h`` not
+  0, the device above its dead zone), ``input_lost`` (``input lost`` events), ``off_road_s``
+  (time with ``|d_v|`` beyond the road's half-width, s). A trial below
+  :data:`MIN_ACTIVE_SHARE` (5 %), with input lost, a damaged log or time off the road is
+  flagged in ``stats.json`` under ``data_quality`` (:func:`data_quality`), with a warning
+  line each, and its participant is drawn red in ``comparison.png``; flagged trials stay in
+  the statistics.
 
 Each figure is defined once, in :mod:`hitl_app.sim.metrics`; :data:`TRIAL_COLUMNS` says
 how each column is read.
