@@ -44,6 +44,9 @@ REPLAY_METRICS: dict[str, str] = {
     "crashed": "bool",
     "damaged": "bool",
     "rmse": "float",
+    "J_g_incurred": "float",
+    "whatif_rmse": "float",
+    "whatif_J_g_incurred": "float",
     "logged_accepted": "int",
     "logged_rejected": "int",
     "logged_final_Q_a": "str",
@@ -127,6 +130,11 @@ def measure_replay(result, logged_designs: list[dict]) -> dict:
         "crashed": bool(s["crashed"]),
         "damaged": bool(s["damaged"]),
         "rmse": _f(s["rmse"]),
+        # the what-if's own trajectory (hitl_app.session.replay.whatif_trajectory); the
+        # logged figures again for a replay without overrides
+        "J_g_incurred": _f(s.get("J_g")),
+        "whatif_rmse": _f(s["whatif"]["rmse"]) if s.get("whatif") else _f(s["rmse"]),
+        "whatif_J_g_incurred": _f(s["whatif"]["J_g"]) if s.get("whatif") else _f(s.get("J_g")),
         "logged_accepted": len(acc),
         "logged_rejected": len(logged_designs) - len(acc),
         "logged_final_Q_a": _vec(last_logged.get("Q_a")),
