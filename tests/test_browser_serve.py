@@ -270,6 +270,60 @@ def test_arrow_keys_steer_even_after_a_click_on_the_scene(app, browser):
     assert u[-1] == 0.0
 
 
+def test_a_key_on_a_slider_session_shows_a_hint_and_logs_it(app, browser):
+    """The issue's participant held the arrow keys on the default slider for 70 s: now the
+    page says at once which device steers, and the log has the event."""
+    ctx, page, _ = open_participant(browser, app)
+    try:
+        wait_for(lambda: app.presence.socket.participant is not None, what="the wrapper socket")
+        start(app, device="slider")
+        ticks(app, 5)
+        page.keyboard.down("ArrowRight")
+        held = time.monotonic()
+        hint = page.locator("#wrong-device")
+        hint.wait_for(state="visible", timeout=5_000)
+        assert hint.inner_text() == "This session uses the slider: drag the bar at the bottom"\
+            " of the page."
+        page.screenshot(path=str(ARTIFACTS / "participant-wrong-device.png"))
+        page.keyboard.up("ArrowRight")
+        held = time.monotonic() - held
+        assert app.session.snapshot.u_h == 0.0  # the keys still do nothing on a slider
+        ticks(app, 3)
+        path = finish(app)
+    finally:
+        ctx.close()
+    events = [m["message"] for m in read_session(path).messages["/events"]]
+    said = sum("used an arrow key, not the session's slider" in e for e in events)
+    assert 1 <= said <= 1 + held // 5.0, (held, events)  # once per 5 s of a held key
+
+
+def test_the_console_fills_1280_by_800(app, browser):
+    """The controls docked left with their tabs on one row, the live plots beside them:
+    nothing of the window is viser's empty canvas (at 1280 x 800)."""
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    try:
+        page.goto(app.urls["console"], timeout=15_000)
+        tabs = [page.get_by_role("tab", name=n, exact=True) for n in
+                ("Session", "Study", "Device test", "Recorded sessions")]  # fmt: skip
+        tabs[0].wait_for(timeout=20_000)
+        page.locator(".uplot").first.wait_for(timeout=20_000)
+        time.sleep(1.0)
+        ys = {round(t.bounding_box()["y"]) for t in tabs}
+        assert len(ys) == 1, ys  # one row
+        right = max(t.bounding_box()["x"] + t.bounding_box()["width"] for t in tabs)
+        plots = [b for b in (u.bounding_box() for u in page.locator(".uplot").all()) if b]
+        assert len(plots) == 5
+        left = min(b["x"] for b in plots)
+        assert right <= left  # beside the controls, not under them
+        assert all(b["width"] >= 0.6 * 1280 - 20 for b in plots), plots
+        assert max(b["x"] + b["width"] for b in plots) >= 1280 - 40
+        assert sum(b["y"] < 800 for b in plots) >= 3  # three in view, the rest scroll
+        page.screenshot(path=str(ARTIFACTS / "console-1280x800.png"))
+    finally:
+        ctx.close()
+
+
 def test_console_starts_and_stops_a_session_that_replays_exactly(app, browser):
     ctx = browser.new_context(viewport={"width": 1200, "height": 900})
     page = ctx.new_page()
@@ -514,6 +568,40 @@ def _ticks_on_disk(path: Path) -> int:
         return 0
 
 
+def test_serve_with_stdout_in_a_file_says_session_completed_at_once(browser, tmp_path):
+    """stdout redirected to a file (no terminal: block-buffered by default): each session's
+    line is there when the session ends, while serve still runs."""
+    out_path = tmp_path / "serve.out"
+    argv = [sys.executable, "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
+            "--page-port", "0", "--duration", "2", "--set", "live.countdown_s=0",
+            "--sessions", str(tmp_path / "s")]  # fmt: skip
+    with out_path.open("w") as out:
+        serve = subprocess.Popen(argv, stdout=out, stderr=subprocess.PIPE, text=True)
+    ctx = None
+    try:
+        wait_for(lambda: "participant" in out_path.read_text(), timeout=60, what="the URLs")
+        line = next(x for x in out_path.read_text().splitlines() if x.startswith("participant"))
+        url = re.search(r"participant\s+(http://\S+)", line).group(1)
+        ctx = browser.new_context(viewport={"width": 800, "height": 520})
+        page = ctx.new_page()
+        page.goto(url + DPR, timeout=15_000)
+        page.locator("#s-button").click(timeout=20_000)  # Start, under the instructions
+        wait_for(lambda: "session completed:" in out_path.read_text(), timeout=40,
+                 what="the session's line in the file")  # fmt: skip
+        assert serve.poll() is None  # still serving
+        done = next(x for x in out_path.read_text().splitlines() if "session completed" in x)
+        assert re.search(r"session completed: \d+ ticks -> .*adhoc_P01_trial1_\w+\.mcap", done)
+    finally:
+        if ctx is not None:
+            ctx.close()
+        serve.send_signal(signal.SIGINT)
+        try:
+            serve.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+            serve.wait()
+
+
 def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser, tmp_path):
     # the command as a person runs it: a session starts when the participant's page opens;
     # Ctrl-C (SIGINT) or SIGTERM ends it, and its log says so. One serve per signal, side by
@@ -537,6 +625,7 @@ def test_the_serve_command_stopped_by_a_signal_finishes_the_log_with_why(browser
             line = serve.stdout.readline()
             url = re.search(r"participant\s+(http://\S+)", line)
             assert url, line + serve.stderr.read() if serve.poll() is not None else line
+            assert "(steers with the slider at the bottom of the page;" in line, line
             ctxs.append(browser.new_context(viewport={"width": 800, "height": 520}))
             pages[sig] = ctxs[-1].new_page()
             pages[sig].goto(url.group(1) + DPR, timeout=15_000)

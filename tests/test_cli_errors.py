@@ -78,6 +78,11 @@ CASES = [
     (["serve", "--host", "192.0.2.1"], "not an address of this machine"),
     (["serve", "--page-port", "70000"], "--page-port 70000 is not a port"),
     (["serve", "--duration", "-5"], "--duration -5 is not a duration"),
+    (
+        ["serve", "--study", "quick-study", "--device", "keyboard"],
+        "--device keyboard with --study quick-study: a study's device is its file's [input]"
+        " device (slider)",
+    ),
     (["run", "--duration", "nan"], "--duration nan is not a duration"),
     (["run", "--duration", "0"], "--duration 0 is not a duration"),
     (["run", "--duration", "-5"], "--duration -5 is not a duration"),
@@ -311,3 +316,22 @@ def test_a_reader_that_stops_early_is_no_error():
         err = proc.stderr.read().decode()
         assert proc.wait(timeout=60) == 0, err
     assert err == ""
+
+
+def test_help_lists_choices_and_defaults():
+    """``--help`` says what ``--device`` and ``bench --only`` take and their defaults, and
+    ``recover`` has a help text; the groups named are the benchmark's own."""
+    from hitl_app.bench import GROUPS
+    from hitl_app.cli import BENCH_GROUPS
+
+    assert tuple(GROUPS) == BENCH_GROUPS
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "hitl_app", *a, "--help"], capture_output=True, text=True,
+        timeout=60, env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    serve = " ".join(run("serve").stdout.split())
+    assert "input device: slider, gamepad, keyboard (default: the preset's input.device" in serve
+    bench = " ".join(run("bench").stdout.split())
+    assert f"of {', '.join(BENCH_GROUPS)} (default: all of them)" in bench
+    rec = run("recover").stdout
+    assert "crashed (no end record) or damaged" in rec and "the session log (.mcap)" in rec

@@ -38,6 +38,7 @@ slider settings); ``{"type": "dev", "d_m": number | null, "off_road": bool}``, t
 role, this one only watches. Each socket's messages wait in a bounded queue
 (:mod:`hitl_app.gui.sendqueue`): a page that does not read loses its oldest readouts and
 holds up nobody else.
+``{"type": "hint", "text": str}``, another device than the session's was used (shown 4 s).
 ``GET /view`` is the scene's frame: viser's client without its panel (:mod:`hitl_app.gui.
 viewer`); the page holds it with ``pointer-events: none``, so the keys and the pointer stay
 with the page.

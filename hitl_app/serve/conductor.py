@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import re
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,14 +25,24 @@ from typing import Any, Protocol
 
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
+from hitl_app.gui.wording import instructions_text
 from hitl_app.serve.state import WAITING_SCREEN, Phase, Said, ServeState
 from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings
 
-__all__ = ["AwayRule", "Conductor", "PresenceLike", "Session", "SessionHost", "settings_config"]
+__all__ = [
+    "AwayRule",
+    "Conductor",
+    "NoInputRule",
+    "PresenceLike",
+    "Session",
+    "SessionHost",
+    "settings_config",
+]
 
 NOTES_KEPT = 8
+NO_INPUT_WARN_S = 10.0  # the console warns after this long without the participant's input
 
 
 class Session(Protocol):
@@ -97,6 +108,43 @@ def settings_config(
     )
 
 
+ONE_SESSION_OVER = (
+    "waiting",
+    "This session is over. Please wait for the experimenter.",
+    None,
+)
+
+
+def next_adhoc_number(sessions_dir: Path, st: SessionSettings) -> int:
+    """The number of the next autostarted session of ``st``'s participant: 1 + the highest
+    ``trialN`` of their ad-hoc logs in ``sessions_dir`` (a restarted serve counts on too)."""
+    from hitl_app.session.log import sanitize_id
+
+    try:
+        study, who = sanitize_id(st.study, name="study"), sanitize_id(st.participant, name="p")
+        stem = f"{study}_{who}_trial"
+    except (HitlError, ValueError):  # an id no file name can hold: start says why
+        return 1
+    pattern = re.compile(re.escape(stem) + r"(\d+)_")
+    found = [int(m.group(1)) for p in Path(sessions_dir).glob(f"{stem}*.mcap")
+             if (m := pattern.match(p.name))]  # fmt: skip
+    return max(found, default=0) + 1
+
+
+def autostart_next(c: Conductor) -> None:
+    """A participant's page connected with nothing running, under autostart: the next
+    session, for the next participant (a reopened page may be a new person: the
+    instructions again; its label counts on, "Session 2"); with ``one_session``, after the
+    one session, the page waits for the experimenter instead."""
+    if c.one_session and c.results:
+        c.update(screen=ONE_SESSION_OVER, label=None)
+        return
+    if c.state.phase == Phase.ENDED:
+        c.instructed = not c.instructions
+    st = c.default_settings()
+    c.start(dataclasses.replace(st, trial=next_adhoc_number(c.sessions_dir, st), trials=0))
+
+
 class AwayRule:
     """Away: the input is neutral at once; past ``LiveConfig.pause_grace_s`` the running
     session pauses; back: it resumes (only a pause of this rule's own, never the
@@ -140,6 +188,47 @@ class AwayRule:
             self._grace = None
 
 
+class NoInputRule:
+    """The console's warning when a running person's session has had no input from the
+    participant (u_h 0) for :data:`NO_INPUT_WARN_S` of session time (pauses do not count):
+    a console note and an event in the log once per quiet spell, ``no_input_s`` in the
+    state for the console's status while it lasts, and a note when input is back."""
+
+    def __init__(self, conductor: Conductor) -> None:
+        self.c = conductor
+        self.every_s = 0.5  # how often it looks at the snapshot
+
+    async def watch(self, session: Session) -> None:
+        """Run for the life of ``session`` (cancelled at its end)."""
+        c = self.c
+        last_input_t: float | None = None
+        warned = False
+        while True:
+            await asyncio.sleep(self.every_s)
+            snap = session.snapshot
+            if snap.state != "running":
+                continue
+            if last_input_t is None:
+                last_input_t = snap.t
+            if snap.u_h != 0.0:
+                last_input_t = snap.t
+                if warned:
+                    warned = False
+                    c.note("participant input again")
+                    c.update(no_input_s=0.0)
+                continue
+            quiet, limit = snap.t - last_input_t, NO_INPUT_WARN_S
+            if quiet >= limit:
+                if not warned:
+                    warned = True
+                    c.note(
+                        f"no input from the participant for {limit:g} s"
+                        f" (device {c.state.device}): check the device and the participant",
+                        level="warning",
+                    )
+                c.update(no_input_s=quiet)
+
+
 class Conductor:
     """One session at a time (see the module docstring); every method runs on the loop.
 
@@ -152,9 +241,10 @@ class Conductor:
     make_config : callable (SessionSettings) -> SessionConfig
     default_settings : callable () -> SessionSettings
         The session a connecting participant's page autostarts.
-    autostart : bool
+    autostart, one_session : bool
+        A connecting page starts the next session; only the first (:func:`autostart_next`).
     instructions : bool
-        Show the instructions before a person's first session.
+        Show them before a person's first session (and a reopened page's next).
     """
 
     def __init__(
@@ -167,13 +257,15 @@ class Conductor:
         default_settings: Callable[[], SessionSettings],
         autostart: bool = False,
         instructions: bool = True,
+        one_session: bool = False,
     ) -> None:
         self.host, self.presence, self.sessions_dir = host, presence, Path(sessions_dir)
         self.make_config, self.default_settings = make_config, default_settings
-        self.autostart, self.instructions = autostart, instructions
+        self.autostart, self.one_session, self.instructions = autostart, one_session, instructions
         self.state = ServeState()
         self.watchers: list[Callable[[ServeState, ServeState], None]] = []
         self.results: list[SessionResult] = []
+        self.on_result: Callable[[SessionResult], None] | None = None  # serve prints it
         self.session: Session | None = None
         # what the study steps add: their own busy (an assignment, a break) and their step's end
         self.busy_elsewhere: Callable[[], bool] = lambda: False
@@ -188,6 +280,7 @@ class Conductor:
         self._opening_task: asyncio.Task | None = None
         self._session_task: asyncio.Task | None = None
         self.away = AwayRule(self)  # the presence tells it: away.changed(away, reasons)
+        self.no_input = NoInputRule(self)
 
     # ------------------------------------------------------------------ state
     def update(self, **changes: Any) -> None:
@@ -232,7 +325,14 @@ class Conductor:
         if (why := st.too_long()) is not None:
             self.update(console=self.said(f"Cannot start: {why}."))
             return
-        if not st.simulated and self.instruct(lambda: self.start(st), None):
+        try:
+            cfg = self.make_config(st)
+        except (HitlError, ValueError, OSError) as err:
+            self.update(console=self.said(f"Cannot start: {err}"))
+            return
+        if not st.simulated and self.instruct(
+            lambda: self.start(st), None, device=st.device, spring=cfg.input.slider_spring
+        ):
             self.update(
                 console=self.said(
                     "Instructions on the participant's page: waiting"
@@ -240,19 +340,6 @@ class Conductor:
                 )
             )
             return
-        try:
-            cfg = self.make_config(st)
-        except (HitlError, ValueError, OSError) as err:
-            self.update(console=self.said(f"Cannot start: {err}"))
-            return
-        meta = {
-            "pilot": "true" if st.simulated else "false",
-            "block": st.block,
-            "label": st.label,
-            "trial": st.trial,
-            "trials": st.trials,
-            "served_by": "hitl-app serve",
-        }
         self.open_then(
             lambda session: self.launch(session, st),
             lambda err: self.update(console=self.said(f"Cannot start: {err}")),
@@ -261,7 +348,7 @@ class Conductor:
             ids=SessionIds(st.study, st.participant, st.session_id, st.condition),
             sessions_dir=self.sessions_dir,
             duration_s=st.duration_s,
-            extra_metadata=meta,
+            extra_metadata=st.metadata() | {"served_by": "hitl-app serve"},
         )
 
     def open_then(
@@ -314,6 +401,7 @@ class Conductor:
             await asyncio.sleep(1.0)
         self.update(phase=Phase.RUNNING, screen=None)
         run = asyncio.create_task(session.run(), name="hitl-session")
+        quiet = asyncio.create_task(self.no_input.watch(session)) if session.person else None
         await asyncio.sleep(0)
         if session.person and self.presence.away:
             self.away.changed(True, self.presence.reasons())
@@ -324,14 +412,19 @@ class Conductor:
             text, completed, what = f"Session failed: {why}", False, ""
         else:
             self.results.append(result)
+            if self.on_result is not None:
+                self.on_result(result)
             text = (
                 f"**Ended** ({result.reason}) after {result.ticks} ticks.\n\nLog: `{result.path}`"
             )
             completed, what = result.reason == "completed", f"{st.label}: {result.reason}"
         finally:
             self.away.cancel()
+            if quiet is not None:
+                quiet.cancel()
         self.update(
             phase=Phase.ENDED,
+            no_input_s=0.0,
             screen=("end", "", None),
             device="none",
             ended=self.state.ended + 1,
@@ -363,10 +456,12 @@ class Conductor:
         self.update(phase=Phase.BREAK, screen=("break", "", None))
 
     # ------------------------------------------------------------------ the participant
-    def instruct(self, then: Callable[[], None], text: str | None) -> bool:
-        """Show the instructions first, unless read: True if ``then`` waits for the page's
-        Start (:meth:`page_ready` runs it once). Asked again while they are shown: the
-        experimenter skips them."""
+    def instruct(
+        self, then: Callable[[], None], text: str | None, *, device: str, spring: bool = True
+    ) -> bool:
+        """Show the instructions (naming ``device``, whose control the page shows) first,
+        unless read: True if ``then`` waits for the page's Start (:meth:`page_ready` runs it
+        once). Asked again while they are shown: the experimenter skips them."""
         if self.instructed:
             return False
         if self.on_ready is not None:
@@ -380,7 +475,10 @@ class Conductor:
             then()
 
         self.on_ready = go
-        self.update(screen=("instructions", "", text))
+        self.update(
+            screen=("instructions", "", instructions_text(device, text, spring=spring)),
+            device=device,
+        )
         return True
 
     def page_answer(self, step: object, item: object, value: Any) -> None:
@@ -404,7 +502,7 @@ class Conductor:
         if self.busy or self.on_ready is not None:
             return
         if self.autostart:
-            self.start(self.default_settings())  # every later connection: the next one
+            autostart_next(self)
         elif self.state.phase != Phase.BREAK:
             self.update(screen=WAITING_SCREEN, label=None)
 

@@ -5,6 +5,11 @@ columns are
 
 - ``study``, ``participant``, ``session``, ``condition``: the session's ids (the same in every
   row, so that the tables of many sessions concatenate; pandas reads them as categories);
+- ``kind``, ``attempt``, ``ended``: what the session is (:func:`row_meaning`): ``practice`` or
+  ``trial``; 1 for the first log of a study step, 2, 3, ... for its redo after an abort or a
+  crash (an aborted trial and its redo share ``session``, not ``attempt``); how it ended,
+  ``completed``, ``aborted`` or ``crashed``. The trials of a study are
+  ``df[(df.kind == "trial") & (df.ended == "completed")]``;
 - ``t``: session time, s (ticks times ``dt``, pauses not counted); ``log_time``: wall time of
   the message (UTC, ns; :mod:`hitl_app.session.log`);
 - the channel's fields, in its schema's order. A number, integer, boolean or string field is
@@ -53,11 +58,32 @@ import pyarrow.json as pajson
 import pyarrow.parquet as pq
 
 from hitl_app.errors import HitlError, LogFormatError
-from hitl_app.session.logfile import SessionPayloads, read_payloads
+from hitl_app.session.logfile import (
+    ENDINGS,
+    KINDS,
+    RowMeaning,
+    SessionPayloads,
+    ended_of,
+    read_payloads,
+    row_meaning,
+)
 
 FORMATS = ("parquet", "csv", "foxglove")
 Format = Literal["parquet", "csv", "foxglove"]
 ID_COLUMNS = ("study", "participant", "session", "condition")
+MEANING_COLUMNS = ("kind", "attempt", "ended")
+__all__ = [
+    "ENDINGS",
+    "KINDS",
+    "ExportError",
+    "RowMeaning",
+    "Session",
+    "ended_of",
+    "export_sessions",
+    "read_session",
+    "row_meaning",
+    "topic_table",
+]
 _UNIT = re.compile(r"\[([^\[\]]*)\]\s*$")
 _SLUG = re.compile(r"[^A-Za-z0-9_-]+")
 
@@ -128,12 +154,27 @@ class Column:
 
 
 # --------------------------------------------------------------------------- one table
+def _constant(value: str, n: int) -> pa.Array:
+    return pa.DictionaryArray.from_arrays(pa.array([0] * n, pa.int32()), [value])
+
+
 def _ids(meta: Mapping[str, str], n: int) -> list[tuple[str, pa.Array]]:
-    out = []
-    for key in ID_COLUMNS:
-        value = str(meta.get(key, ""))
-        out.append((key, pa.DictionaryArray.from_arrays(pa.array([0] * n, pa.int32()), [value])))
-    return out
+    return [(key, _constant(str(meta.get(key, "")), n)) for key in ID_COLUMNS]
+
+
+_MEANING_TEXT = {
+    "kind": "practice or trial",
+    "attempt": "1 for a step's first log, 2, 3, ... for its redo",
+    "ended": "how the session ended: completed, aborted or crashed",
+}
+
+
+def _meaning(rm: RowMeaning, n: int) -> list[tuple[Column, pa.Array]]:
+    return [
+        (Column("kind", "", _MEANING_TEXT["kind"]), _constant(rm.kind, n)),
+        (Column("attempt", "1", _MEANING_TEXT["attempt"]), pa.array([rm.attempt] * n, pa.int64())),
+        (Column("ended", "", _MEANING_TEXT["ended"]), _constant(rm.ended, n)),
+    ]
 
 
 def _split_vector(
@@ -202,6 +243,8 @@ def topic_table(data: SessionPayloads, topic: str) -> pa.Table:
     columns: list[tuple[Column, pa.Array | pa.ChunkedArray]] = [
         (Column(k, "", f"session {k}"), v) for k, v in _ids(data.metadata, n)
     ]
+    rm = row_meaning(data.path, data.metadata, data.end)
+    columns += _meaning(rm, n)
     t_unit, t_text = _unit_and_text(props.get("t", {}))
     t_col = parsed.column("t") if "t" in parsed.column_names else pa.nulls(n, pa.float64())
     columns.append((Column("t", t_unit or "s", t_text or "session time"), t_col))
@@ -246,6 +289,10 @@ def topic_table(data: SessionPayloads, topic: str) -> pa.Table:
         "end": data.end,
         "crashed": data.end is None,
         "damaged": bool(data.damage),
+        "kind": rm.kind,
+        "attempt": rm.attempt,
+        "ended": rm.ended,
+        "notes": list(rm.notes),
     }
     return pa.Table.from_arrays(
         [v for _, v in columns],
@@ -305,6 +352,11 @@ class Session:
         """The end record (reason, ticks, ...); None: the session crashed."""
         return self.data.end
 
+    @property
+    def meaning(self) -> RowMeaning:
+        """What the session is: kind, attempt, ended (:func:`row_meaning`)."""
+        return row_meaning(self.data.path, self.data.metadata, self.data.end)
+
     def table(self, topic: str) -> pa.Table:
         """The channel's tidy table as Arrow (units in the field metadata)."""
         if topic not in self._tables:
@@ -321,6 +373,7 @@ class Session:
         df = self.table(topic).to_pandas()
         df.attrs["units"] = self.units(topic)
         df.attrs["topic"] = topic
+        df.attrs["notes"] = list(self.meaning.notes)  # an older log: what was inferred
         return df
 
 
@@ -350,6 +403,7 @@ class ExportResult:
     sessions: int = 0
     rows: int = 0
     skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # older logs: kind/attempt inferred
     seconds: float = 0.0
 
 
@@ -424,14 +478,16 @@ def export_sessions(
         A session log, or a folder of them (a study folder): its ``*.mcap`` files. Files that
         are no session log, and recovered copies whose original is there, are skipped.
     fmt
-        ``"parquet"`` or ``"csv"``.
+        ``"parquet"`` or ``"csv"`` (tables), or ``"foxglove"`` (a copy of each log with the
+        scene: :func:`hitl_app.session.foxglove.write_foxglove_copy`).
     topics
         The channels to export (all by default); a name no log has is an error.
     out
         The folder to write into (created); default ``export-<fmt>`` beside the log, or in
         the folder.
     warn
-        Called with one line per skipped file.
+        Called with one line per skipped file (``skipped ...``) and per older log whose
+        ``kind`` or ``attempt`` was inferred (:func:`row_meaning`).
 
     Raises
     ------
@@ -444,6 +500,7 @@ def export_sessions(
     source = Path(source)
     paths = _logs_of(source)
     skipped: list[str] = []
+    notes: list[str] = []
     base = source.parent if source.is_file() else source
     out_dir = Path(out) if out is not None else base / f"export-{fmt}"
     wanted = None if topics is None else list(dict.fromkeys(topics))
@@ -462,6 +519,7 @@ def export_sessions(
             skipped.append(f"{p}: a recovered copy (its original {end['source']} is exported)")
             continue
         loaded.append(session)
+        notes.extend(session.meaning.notes)  # an older log: one line on what was inferred
     if not loaded:
         raise ExportError(f"{source}: no session log to export")
     if wanted is not None:
@@ -473,7 +531,8 @@ def export_sessions(
                 f" channels: {', '.join(sorted(have))}"
             )
     if fmt == "foxglove":
-        return _export_foxglove(loaded, out_dir, skipped, t0, warn)
+        result = ExportResult(out_dir, skipped=skipped, notes=notes)
+        return _export_foxglove(loaded, result, t0, warn)
     ext = "parquet" if fmt == "parquet" else "csv"
     plan: list[tuple[Session, str, Path]] = []
     sidecars: list[tuple[Session, Path]] = []
@@ -490,10 +549,20 @@ def export_sessions(
     if taken:
         more = f" (and {len(taken) - 1} more)" if len(taken) > 1 else ""
         raise ExportError(f"{taken[0]} exists{more}: an export never overwrites; use another --out")
-    result = ExportResult(out_dir, skipped=skipped)
+    result = ExportResult(out_dir, skipped=skipped, notes=notes)
     for s, path in sidecars:
         path.parent.mkdir(parents=True, exist_ok=True)
-        info = {"source": str(s.path), "metadata": s.metadata, "end": s.end, "config": s.config}
+        rm = s.meaning
+        info = {
+            "source": str(s.path),
+            "kind": rm.kind,
+            "attempt": rm.attempt,
+            "ended": rm.ended,
+            "notes": list(rm.notes),
+            "metadata": s.metadata,
+            "end": s.end,
+            "config": s.config,
+        }
         body = json.dumps(info, indent=2, allow_nan=False).encode()
         _write_new(path, lambda f, body=body: f.write(body))
         result.files.append(path)
@@ -512,10 +581,16 @@ def export_sessions(
         result.files.append(path)
         result.rows += table.num_rows
     result.files.append(_layout_beside(out_dir))
+    return _finish(result, loaded, t0, warn)
+
+
+def _finish(result: ExportResult, loaded, t0: float, warn) -> ExportResult:
     result.sessions = len(loaded)
     result.seconds = time.perf_counter() - t0
     if warn is not None:
-        for why in skipped:
+        for why in result.skipped:
+            warn(f"skipped {why}")
+        for why in result.notes:
             warn(why)
     return result
 
@@ -533,12 +608,12 @@ def _layout_beside(out_dir: Path) -> Path:
     return path
 
 
-def _export_foxglove(loaded, out_dir: Path, skipped, t0: float, warn) -> ExportResult:
+def _export_foxglove(loaded, result: ExportResult, t0: float, warn) -> ExportResult:
     """Each log as ``STEM.foxglove.mcap``: the log with the scene and the layout
     (:func:`hitl_app.session.foxglove.write_foxglove_copy`)."""
     from hitl_app.session.foxglove import write_foxglove_copy
 
-    result = ExportResult(out_dir, skipped=skipped)
+    out_dir = result.out
     for s in loaded:
         stem = s.path.name[: -len(".mcap")] if s.path.name.endswith(".mcap") else s.path.name
         if (out_dir / f"{stem}.foxglove.mcap").exists():
@@ -550,9 +625,4 @@ def _export_foxglove(loaded, out_dir: Path, skipped, t0: float, warn) -> ExportR
         result.files.append(write_foxglove_copy(s.path, out_dir))
         result.rows += len(s.data.messages.get("/plant/state", []))
     result.files.append(_layout_beside(out_dir))
-    result.sessions = len(loaded)
-    result.seconds = time.perf_counter() - t0
-    if warn is not None:
-        for why in skipped:
-            warn(why)
-    return result
+    return _finish(result, loaded, t0, warn)

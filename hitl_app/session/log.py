@@ -543,7 +543,9 @@ def session_metadata(
     extra: Mapping[str, str] | None = None,
 ) -> dict[str, str]:
     """The ``hitl_app.session`` record: layout, ids, seed, the open time (``origin_ns``, ns
-    since the epoch), package versions and ``extra`` key-values, all strings."""
+    since the epoch), package versions and ``extra`` key-values, all strings. ``kind`` and
+    ``attempt`` (what every exported row is) are ``trial`` and ``1`` unless ``extra`` says
+    otherwise (the study runner and serve do for a practice and a redo)."""
     return {
         "layout": LAYOUT_VERSION,
         "study": str(ids.study),
@@ -551,6 +553,8 @@ def session_metadata(
         "session": str(ids.session),
         "condition": str(ids.condition or ""),
         "seed": "" if seed is None else str(seed),
+        "kind": "trial",
+        "attempt": "1",
         "start_time": _iso(origin_ns),
         "log_time_origin_ns": str(origin_ns),
         **versions,

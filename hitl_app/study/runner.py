@@ -92,11 +92,30 @@ class SessionSettings:
 
     @property
     def label(self) -> str:
-        return "Practice" if self.block == "practice" else f"Trial {self.trial} of {self.trials}"
+        """``Practice``, ``Trial n of N``, or ``Session n`` for an open-ended series of
+        ad-hoc sessions (``trials`` 0: serve's autostarted sessions count on)."""
+        if self.block == "practice":
+            return "Practice"
+        return (
+            f"Session {self.trial}" if self.trials == 0 else f"Trial {self.trial} of {self.trials}"
+        )
 
     @property
     def session_id(self) -> str:
         return "practice" if self.block == "practice" else f"trial{self.trial}"
+
+    def metadata(self) -> dict[str, object]:
+        """The ad-hoc session's log metadata: what it is (``kind``; ``attempt`` 1: an
+        ad-hoc session is never a redo, the next one counts on), its label and numbers."""
+        return {
+            "pilot": "true" if self.simulated else "false",
+            "block": self.block,
+            "kind": "practice" if self.block == "practice" else "trial",
+            "attempt": "1",
+            "label": self.label,
+            "trial": self.trial,
+            "trials": self.trials,
+        }
 
 
 @dataclass(frozen=True)
@@ -187,7 +206,8 @@ class StudyRunner:
         ``ids`` (:meth:`ParticipantPlan.log_ids`) and ``extra_metadata``, as a session
         host's ``open`` takes them."""
         cfg = self.plan.session_config(step, simulated=self.simulated)
-        meta = dict(self.plan.metadata(step), label=self.label(step))
+        attempt = self.state.next_attempt(self.plan.participant, step.number)
+        meta = dict(self.plan.metadata(step, attempt=attempt), label=self.label(step))
         return cfg, {
             "sessions_dir": self.folder,
             "ids": self.plan.log_ids(step),
