@@ -27,6 +27,7 @@ nav:
       - Serving a session: guide/serve.md
       - The participant's page: guide/participant.md
       - Running a study: guide/studies.md
+      - Data quality: data-quality.md
       - Questionnaires: guide/questionnaires.md
       - The data in pandas or R: guide/export.md
       - Replay: guide/replay.md
