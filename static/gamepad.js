@@ -1,8 +1,12 @@
 // hitl_app participant page: the steering controls, the screens and the readout around the
 // scene (hitl_app/gui/gamepad.py has the protocol). The scene is viser's canvas in a frame
 // that takes no clicks and no focus: every key and pointer event is this page's.
-// To the server: hello, gamepad {axes, buttons, id}, keys {value}, slider {value},
-// ready {}, visibility {hidden}. From it: device {device}, page {...}, dev {d_m, off_road}.
+// To the server: hello, gamepad {axes, buttons, id, seq}, keys {value, seq}, slider {value,
+// seq}, ready {}, visibility {hidden}, display {samples, fps, renderer, rtt_ms}, ping {t}.
+// From it: device {device}, page {...}, dev {d_m, off_road, k}, pong {t}.
+// The display latency (hitl_app/session/display.py): each change of input gets a number
+// (seq) and a stamp; the scene's frame (static/view-probe.js) tells when the tick that took
+// it in arrived and was drawn; the readout of a tick is shown when its frame is drawn.
 // "Right" is positive for every device; the server maps it to the model (session/hub.py).
 // The socket reconnects by itself (0.5 s, doubling to 5 s).
 (function () {
@@ -20,6 +24,69 @@
   function send(obj) {
     if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
   }
+
+  // ------------------------------------------------------------------ display latency
+  let seq = 0;
+  const stamps = new Map(); // seq -> [t_in, t_sent] on this page's timeline (ms)
+  const samples = []; // [seq, tick, sent - in, received - in, drawn - in], to the server
+  window.__hitlSamples = []; // the same in wall time (timeOrigin + t), for the bench
+  const rtts = [];
+  let fps = null, renderer = null, lastDrawn = -1e9;
+  const devs = []; // readouts waiting for their tick's frame: [k, msg, t_arrived]
+
+  function newInput() {
+    seq += 1;
+    stamps.set(seq, [performance.now(), NaN]);
+    if (stamps.size > 500) stamps.delete(stamps.keys().next().value);
+    return seq;
+  }
+  function sendInput(obj) {
+    const st = stamps.get(obj.seq);
+    if (st && !(st[1] >= 0)) st[1] = performance.now();
+    send(obj);
+  }
+  function webglRenderer() {
+    try {
+      const gl = document.createElement("canvas").getContext("webgl");
+      const ext = gl && gl.getExtension("WEBGL_debug_renderer_info");
+      return String(gl.getParameter(ext ? ext.UNMASKED_RENDERER_WEBGL : gl.RENDERER)).slice(0, 200);
+    } catch (e) { return "unknown (no WebGL)"; }
+  }
+  function median(a) {
+    const b = a.slice().sort((x, y) => x - y);
+    return b.length ? b[Math.floor(b.length / 2)] : null;
+  }
+  function onDrawn(d) {
+    const shift = Number(d.origin) - performance.timeOrigin; // the frame's clock -> ours
+    const tRx = Number(d.t_rx) + shift, tDr = Number(d.t_drawn) + shift;
+    if (!Number.isFinite(tRx) || !Number.isFinite(tDr)) return;
+    lastDrawn = performance.now();
+    for (const [s, st] of stamps) {
+      if (s > d.seq) break;
+      stamps.delete(s);
+      const [tIn, tSent] = st;
+      if (!(tSent >= tIn) || tIn > tRx) continue;
+      samples.push([s, d.k, tSent - tIn, tRx - tIn, tDr - tIn]);
+      const o = performance.timeOrigin;
+      window.__hitlSamples.push([s, d.k, o + tIn, o + tSent, o + tRx, o + tDr]);
+    }
+    if (samples.length > 640) samples.splice(0, samples.length - 640);
+    if (window.__hitlSamples.length > 5000) window.__hitlSamples.splice(0, 1000);
+    showDrawnDeviation(d.k);
+  }
+  window.addEventListener("message", (ev) => {
+    const d = ev.data;
+    if (!d || d.hitl !== "frame" || ev.source !== el("view").contentWindow) return;
+    if (d.type === "drawn") onDrawn(d);
+    else if (d.type === "fps" && Number.isFinite(d.fps)) fps = d.fps;
+  });
+  setInterval(() => {
+    if (renderer === null) renderer = webglRenderer();
+    const batch = samples.splice(0, 64);
+    if (!batch.length && fps === null) return;
+    send({ type: "display", samples: batch, fps: fps, renderer: renderer, rtt_ms: median(rtts) });
+  }, 1000);
+  setInterval(() => send({ type: "ping", t: performance.now() }), 2000);
 
   // ------------------------------------------------------------------ the scene's frame
   fetch("/config.json", { cache: "no-store" })
@@ -65,7 +132,11 @@
       if (!msg || typeof msg !== "object") return;
       if (msg.type === "device") setDevice(String(msg.device));
       else if (msg.type === "page") showPage(msg);
-      else if (msg.type === "dev") showDeviation(msg);
+      else if (msg.type === "dev") queueDeviation(msg);
+      else if (msg.type === "pong" && Number.isFinite(msg.t)) {
+        rtts.push(performance.now() - msg.t);
+        if (rtts.length > 5) rtts.shift();
+      }
     };
   }
 
@@ -116,6 +187,20 @@
     if (s.button) b.focus();
   }
 
+  // the readout and the banner of tick k are shown when the frame draws tick k (the same
+  // state as the scene); without word from the frame for 0.5 s, at once
+  function queueDeviation(msg) {
+    if (!Number.isInteger(msg.k) || msg.k < 0) { devs.length = 0; showDeviation(msg); return; }
+    devs.push([msg.k, msg]);
+    if (devs.length > 100) devs.shift();
+    if (performance.now() - lastDrawn > 500) showDrawnDeviation(msg.k);
+  }
+  function showDrawnDeviation(k) {
+    let hit = null;
+    while (devs.length && devs[0][0] <= k) hit = devs.shift()[1];
+    if (hit !== null) showDeviation(hit);
+  }
+
   function showDeviation(msg) {
     const d = msg.d_m;
     const node = el("dev");
@@ -143,7 +228,9 @@
 
   function setSlider(v, emit) {
     const fs = Number(state.slider.full_scale) || 1;
+    const was = sliderValue;
     sliderValue = Math.max(-fs, Math.min(fs, v));
+    if (emit && sliderValue !== was) newInput();
     thumb.style.left = (50 + 50 * sliderValue / fs) + "%";
     steer.setAttribute("aria-valuenow", sliderValue.toFixed(3));
     if (emit) sendSlider();
@@ -153,7 +240,7 @@
     const now = performance.now();
     if (now - lastSent >= SLIDER_MIN_MS) {
       lastSent = now;
-      send({ type: "slider", value: sliderValue });
+      sendInput({ type: "slider", value: sliderValue, seq: seq });
     } else if (pendingSend === null) {
       pendingSend = setTimeout(() => { pendingSend = null; sendSlider(); },
                                SLIDER_MIN_MS - (now - lastSent));
@@ -201,8 +288,10 @@
     }
     if (ev.key !== "ArrowLeft" && ev.key !== "ArrowRight") return;
     ev.preventDefault();
+    const before = keyValue();
     if (ev.key === "ArrowLeft") keys.left = down; else keys.right = down;
-    send({ type: "keys", value: keyValue() });
+    if (keyValue() !== before) newInput(); // a press or a release; the OS's repeats are not
+    sendInput({ type: "keys", value: keyValue(), seq: seq });
     showKeys();
   }
 
@@ -211,15 +300,17 @@
   window.addEventListener("blur", () => {
     if (keys.left || keys.right) {
       keys.left = keys.right = false;
-      send({ type: "keys", value: 0 });
+      sendInput({ type: "keys", value: 0, seq: newInput() });
       showKeys();
     }
   });
-  setInterval(() => { if (keys.left || keys.right) send({ type: "keys", value: keyValue() }); },
-              KEY_REPEAT_MS);
+  setInterval(() => {
+    if (keys.left || keys.right) send({ type: "keys", value: keyValue(), seq: seq });
+  }, KEY_REPEAT_MS);
 
   // ------------------------------------------------------------------ gamepad
   function finite(v) { return typeof v === "number" && Number.isFinite(v) ? v : null; }
+  let lastAxis = null;
 
   function firstPad() {
     if (!navigator.getGamepads) return null;
@@ -237,8 +328,11 @@
         : "No gamepad found: connect it and press one of its buttons.";
     }
     if (!pad) return;
-    send({
+    const a0 = finite((pad.axes || [])[0]);
+    if (a0 !== lastAxis) { lastAxis = a0; newInput(); } // the stick moved: a new input
+    sendInput({
       type: "gamepad",
+      seq: seq,
       id: String(pad.id).slice(0, 64),
       axes: Array.from(pad.axes || []).slice(0, 8).map(finite),
       buttons: Array.from(pad.buttons || []).slice(0, 16)

@@ -391,3 +391,38 @@ def test_road_lines_are_bands_of_their_width():
     va, _ = _band(arc, 0.2, 0.0)
     r = np.hypot(va[:, 0], va[:, 1])
     assert np.allclose(np.sort(np.unique(np.round(r, 3)))[[0, -1]], [4.9, 5.1], atol=2e-3)
+
+
+def test_a_released_key_is_not_lost_input_but_a_held_key_that_goes_silent_is():
+    """The page sends a key's release at once and repeats only held keys: silence after a
+    release is the keys at rest (no ``stale``, no "input lost" event); a held key whose
+    repeats stop reads as stale, and the session logs "input lost" once, then "input back"."""
+    from hitl_app.session.runtime import SessionWatch
+
+    class Rec:
+        def __init__(self):
+            self.events = []
+
+        def event(self, t, message, level="info"):
+            self.events.append(message)
+
+    dt = 0.04
+    hub = InputHub(InputConfig(device="keyboard"), dt=dt, clock=lambda: 0.0)
+    rec = Rec()
+    watch = SessionWatch(rec, road_width=3.5)
+    flags = []
+    for k in range(200):  # press at 0, release at 0.4 s, 4 s of silence, press again
+        t = k * dt
+        if k < 10 and k % 3 == 0:
+            hub.push(1, "keyboard", t, seq=1)
+        elif k == 10:
+            hub.push(0, "keyboard", t, seq=2)
+        elif k == 110:
+            hub.push(1, "keyboard", t, seq=3)  # held, and its repeats never come
+        smp = hub.read(t)
+        watch.input(t, smp)
+        flags.append(smp.flags)
+    assert not any("stale" in f for f in flags[:110])  # 4 s of rest: never stale
+    assert "stale" in flags[110 + 13]  # a held key silent for 0.5 s
+    assert [e.split(":")[0] for e in rec.events] == ["input lost"]
+    assert hub.taken == (3, 0.0)  # the newest change taken in, and after how long

@@ -106,7 +106,7 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         view = ParticipantView(server, is_participant=lambda cid: True, on_page=sent.append)
-        assert view.page_state()["screen"]["title"] == "Please wait"  # nothing runs yet
+        assert view.page_state()["screen"]["title"] == "Welcome"  # nothing decided yet
         view.set_track(track, 300.0)  # longer than the track's 120 s: the road goes on
         start = world_pose(track, 0.0, np.zeros(3))
         # before the first tick the tip is drawn where it is (on its target), not at the car
@@ -127,7 +127,9 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
         for k in range(4):
             view.update(Snapshot(k=k, x=(0.2, 2.0, 0.0), off_road=True, tip=start.tip))
         dev = [m for m in sent if m["type"] == "dev"]
-        assert dev and dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True}
+        # every tick's readout, with its tick: the page shows it when the frame draws it
+        assert [m["k"] for m in dev] == [0, 1, 2, 3]
+        assert dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True, "k": 3}
     finally:
         server.stop()
 
@@ -153,3 +155,63 @@ def test_input_to_screen_latency_is_input_to_the_first_frame_drawing_its_effect(
     assert REST_TICKS <= 20
     with pytest.raises(HitlError, match="2 inputs but 1 onsets"):
         input_to_screen_ms(inputs, np.where(np.arange(n) < 50, u_h, 0.0), tip, frames)
+
+
+def test_a_tick_moves_fixed_geometry_only_and_the_arm_and_preview_touch_their_ends():
+    """Per tick only transforms (and a visibility when a count changes) leave for the
+    browser, in one flushed atomic block; the arm's pieces run from the tip back to the
+    vehicle, the preview's from the target ring's edge on."""
+    import viser
+
+    from hitl_app.gui import participant as pv
+    from hitl_app.session.runtime import Snapshot
+
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = pv.ParticipantView(server, is_participant=lambda cid: True)
+        view.set_track(track)
+        ws = server._websock_server
+        sent: list = []
+        queue = ws.queue_message
+        ws.queue_message = lambda m: (sent.append(m), queue(m))[1]
+        flushes: list = []
+        flush = server.flush
+        server.flush = lambda: (flushes.append(len(sent)), flush())[1]
+        x = np.array([0.4, 1.2, 0.1])
+        s = 5.0
+        pose = world_pose(track, s, x)
+        for k in range(3):
+            view.update(
+                Snapshot(
+                    k=k, s=s, x=tuple(x), vehicle=tuple(pose.vehicle), tip=tuple(pose.tip),
+                    heading=float(pose.vehicle_heading), reference=tuple(pose.reference),
+                    centre=tuple(pose.centre), road_heading=float(pose.road_heading),
+                    input_seq=7,
+                )
+            )  # fmt: skip
+        kinds = {type(m).__name__ for m in sent}
+        assert kinds <= {
+            "SetPositionMessage", "SetOrientationMessage", "SetSceneNodeVisibilityMessage",
+        }, kinds  # fmt: skip
+        assert len(flushes) == 3  # one explicit flush a tick
+        # the tick marker: (tick, input seq)
+        assert tuple(view.scene.marker.position[:2]) == (2.0, 7.0)
+        # the arm: from the tip back, the last piece starting at the vehicle
+        arm = [h for h in view.scene.arm if h.visible]
+        d = np.hypot(*(pose.tip - pose.vehicle))
+        assert len(arm) == int(np.ceil(d / pv.ARM_PIECE_M))
+        u = (pose.tip - pose.vehicle) / d
+        first = np.array(arm[0].position[:2])
+        np.testing.assert_allclose(first + pv.ARM_PIECE_M * u, pose.tip, atol=1e-6)
+        np.testing.assert_allclose(arm[-1].position[:2], pose.vehicle, atol=1e-6)
+        # the preview: starts on the target ring's edge, 3 s ahead at most
+        prev = [h for h in view.scene.preview if h.visible]
+        assert len(prev) >= 10
+        start = np.array(prev[0].position[:2])
+        assert np.hypot(*(start - pose.reference)) == pytest.approx(pv.REF_RING_M, abs=0.02)
+        end = np.array(prev[-1].position[:2])
+        assert np.hypot(*(end - pose.reference)) <= pv.PREVIEW_S * track.speed + 0.05
+    finally:
+        server.stop()

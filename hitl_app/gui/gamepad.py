@@ -21,14 +21,22 @@ Messages from the page, JSON objects of at most :data:`MAX_MESSAGE` bytes
 ``hello``       ``{"type": "hello", "page": str}``, on (re)connect
 ``gamepad``     ``{"type": "gamepad", "axes": [number...], "buttons": [number...], "id": str}``
 ``keys``        ``{"type": "keys", "value": -1 | 0 | 1}`` (arrow keys left / none / right,
-                repeated every 0.1 s while held)
+                sent at each press and release, repeated every 0.1 s while held)
 ``slider``      ``{"type": "slider", "value": number}`` (the page's slider, right positive,
                 device units ``[-full_scale, full_scale]``)
 ``ready``       ``{"type": "ready"}`` (the participant pressed Start on the instructions)
 ``visibility``  ``{"type": "visibility", "hidden": bool}`` (the page's visibilitychange)
 ``answer``      ``{"type": "answer", "step": int, "item": str, "value": ...}`` (a
                 questionnaire item answered; the value is checked against the item)
+``display``     ``{"type": "display", "samples": [[seq, tick, sent, received, drawn]...],
+                "fps": number, "renderer": str, "rtt_ms": number}``: the page's display
+                latency, once a second (:mod:`hitl_app.session.display`)
+``ping``        ``{"type": "ping", "t": number}``: answered at once with ``{"type": "pong",
+                "t": ...}`` (the page's round trip)
 ==============  ===========================================================================
+
+``gamepad``, ``keys`` and ``slider`` carry ``seq``, the page's number of the input change
+(a new one each time the value changes; repeats keep it).
 
 From the server: ``{"type": "device", "device": str}``, the session's input device, on
 connect and whenever a session starts or ends; ``{"type": "page", ...}``, what the page
@@ -77,7 +85,8 @@ WATCHER_CLOSE_PER_S = 10 * RATE_PER_S
 YIELD_EVERY = 8
 _MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
-TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility", "answer")
+TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility", "answer", "display", "ping")
+_MAX_SAMPLES = 64
 
 
 def static_dir() -> Path:
@@ -129,6 +138,18 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     elif kind == "visibility":
         if not isinstance(msg.get("hidden"), bool):
             raise MalformedMessage("'visibility' needs a boolean 'hidden'")
+    elif kind == "display":
+        smp = msg.get("samples", [])
+        if not isinstance(smp, list) or len(smp) > _MAX_SAMPLES:
+            raise MalformedMessage(f"'samples' must be a list of at most {_MAX_SAMPLES}")
+        if not all(isinstance(x, list) and len(x) == 5 for x in smp):
+            raise MalformedMessage("each display sample must be a list of 5 numbers")
+        if not isinstance(msg.get("renderer", ""), str):
+            raise MalformedMessage("'renderer' must be a string")
+    if kind in ("gamepad", "keys", "slider") and "seq" in msg:
+        seq = msg["seq"]
+        if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**53:
+            raise MalformedMessage("'seq' must be an integer >= 0")
     return msg
 
 
@@ -335,7 +356,8 @@ class SideServer:
             return self._response(http.HTTPStatus.OK, b"ok\n", "text/plain")
         if path == "/view":  # viser's client without its developer interface (gui/viewer.py)
             css = (self.root / "view.css").read_text(encoding="utf-8")
-            body = viewer_html(css)
+            probe = (self.root / "view-probe.js").read_text(encoding="utf-8")
+            body = viewer_html(css, probe)
             return self._response(http.HTTPStatus.OK, body, "text/html; charset=utf-8")
         name = "participant.html" if path in ("/", "/index.html") else None
         if name is None:

@@ -13,7 +13,7 @@ The scene, bright and high contrast for a projector:
 - the road to scale, top-down: a grey surface with white edges and a dashed centre line;
 - the vehicle (a dark box, red while it is off the road), the manipulator arm (a line from
   the vehicle to its tip), the tip (a blue disc ringed in black), the tip's target (an orange
-  ring) and the target's next :data:`PREVIEW_S` seconds (an orange line);
+  ring) and the target's next :data:`PREVIEW_S` seconds (an orange line from the ring's edge);
 - the ground is the page's own background (``static/view.css``).
 
 The camera is set from the server per client: straight down from :data:`CAMERA_HEIGHT_M`
@@ -21,9 +21,18 @@ with a narrow field of view, screen-up along the ROAD's heading, centred a littl
 the road's centre line: it follows the road, not the vehicle, so a vehicle that leaves the
 road is seen leaving it. The road's left normal is screen-left: ``d_m > 0`` is drawn left of
 the target (the sign convention, :mod:`hitl_app.sim.plant`). Orbit distance is pinned and
-any orbiting is undone by the next camera update. All scene updates of one frame go in one
-``server.atomic()`` block: :meth:`ParticipantView.update` makes 7 node updates plus 3 camera
-messages per follow.
+any orbiting is undone by the next camera update.
+
+One tick, one frame. All scene updates of a tick go in one ``server.atomic()`` block and are
+flushed at once (``server.flush()``): viser sends them as one websocket message, and the
+client applies a message's updates in one frame. Per tick only transforms change (the
+vehicle's pose, the tip, its ring, the target, the pieces of the arm and of the preview, the
+tick marker), plus 3 camera messages per client; no mesh or line set is rebuilt: the arm and
+the preview are laid from pieces of fixed geometry (:data:`ARM_PIECE_M`,
+:data:`PREVIEW_PIECE_M`). The tick marker (:data:`TICK_NODE`, an empty frame at
+``(tick, input seq, 0)``) lets the page's frame stamp the animation frame that draws a tick
+(:mod:`hitl_app.gui.viewer`). The readout and the off-road banner travel with the tick's
+number and the page shows them when its frame draws that tick.
 
 The direct viser URL (``view only``) still shows viser's panel with the label, the readout
 and the screens as modals, for an experimenter watching.
@@ -36,6 +45,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -51,12 +61,17 @@ __all__ = ["INSTRUCTIONS", "SCREENS", "ParticipantView", "TrackScene"]
 #: about half the frame rate in software WebGL; ``hitl-app bench --only gui`` measures both).
 ROAD_LINES_AS_MESHES = True
 PREVIEW_S = 3.0  # seconds of the reference ahead shown brightly
+PREVIEW_PIECE_M = 0.15  # the preview is drawn as pieces of this length (fixed geometry)
+PREVIEW_PIECES = 48  # enough for 3 s at 2.4 m/s; a faster track's preview is shorter
+ARM_PIECE_M = 0.3  # the arm is drawn as pieces of this length (fixed geometry)
+ARM_PIECES = 30  # up to 9 m from the tip back to the vehicle
+REF_RING_M = 0.3  # the target ring's radius
+TICK_NODE = "/hitl_tick"  # the tick marker (see TrackScene.build)
 CAMERA_HEIGHT_M = 30.0
 CAMERA_FOV = math.radians(16.0)  # vertical: about 8.4 m of road across the view height
 LOOK_AHEAD_M = 2.0  # the view centre lies this far ahead on the road's centre line
 DEV_OK_M = 0.1
 DEV_WARN_M = 0.3
-DEV_EVERY = 2  # the page's readout every this many frames (12.5 Hz at 25 Hz)
 _Z_ROAD, _Z_LINE, _Z_REF, _Z_CAR = 0.0, 0.01, 0.03, 0.06
 
 _COL_ROAD = (150, 156, 164)  # lit from above it shows as a mid grey
@@ -78,6 +93,8 @@ INSTRUCTIONS = (
     " you; the arm moves with it.\n\n"
     "Steering: push your control to the right and the tip moves right; to the left, left."
     " Let go and the tip stops moving.\n\n"
+    "If the vehicle leaves the road (it turns red), keep your tip on the target: the"
+    " automation brings the vehicle back.\n\n"
     "The number at the top is how far your tip is from the target. Each trial starts after"
     " a short countdown."
 )
@@ -95,6 +112,8 @@ SCREENS = {
     "end": ("Thank you", "This trial is over. Please wait for the experimenter.", None),
     "done": ("Thank you", "The study is over. Thank you for taking part.", None),
     "waiting": ("Please wait", "The experimenter starts the next part soon.", None),
+    # before the server has said anything (the page has just connected)
+    "welcome": ("Welcome", "The task appears in a moment.", None),
 }
 COUNTDOWN_HINT = "Get ready: keep the blue dot on the orange ring."
 _OVER = ("countdown", "paused", "away")  # screens that let the scene show through
@@ -169,8 +188,36 @@ def _lead_in(track: Track, samples, metres: float = 12.0):
     )
 
 
+def _pieces_back(tip, base, length: float, most: int) -> list[tuple[float, float, float]]:
+    """Pieces of ``length`` (each from its (x, y) along its angle) that cover the line from
+    ``base`` to ``tip`` exactly at the tip's end: laid from the tip back, the last one
+    ending at the base (overlapping the one before); at most ``most`` of them."""
+    dx, dy = tip[0] - base[0], tip[1] - base[1]
+    d = math.hypot(dx, dy)
+    if d < 1e-9:
+        return []
+    ux, uy = dx / d, dy / d
+    a = math.atan2(dy, dx)
+    n = min(max(1, math.ceil(d / length)), most)
+    out = []
+    for i in range(n):
+        back = min((i + 1) * length, max(d, length))  # the piece's start, from the tip
+        out.append((tip[0] - back * ux, tip[1] - back * uy, a))
+    return out
+
+
 def _yaw_wxyz(theta: float) -> tuple[float, float, float, float]:
     return (math.cos(0.5 * theta), 0.0, 0.0, math.sin(0.5 * theta))
+
+
+def shown_state(snap: Snapshot) -> tuple[float, bool, float]:
+    """What the participant sees of a snapshot: (d_m, off road, s) of the state it draws
+    (a live session's snapshot draws the state its tick produced, ``drawn_*``; one without
+    them, the tick's own)."""
+    d_m = snap.drawn_x[0] if snap.drawn_x else (snap.x[0] if snap.x else 0.0)
+    off = snap.off_road if snap.drawn_off_road is None else snap.drawn_off_road
+    s = snap.s if snap.drawn_s is None else snap.drawn_s
+    return float(d_m), bool(off), float(s)
 
 
 def deviation_level(d_m: float) -> int:
@@ -193,23 +240,33 @@ class TrackScene:
         self._static: list = []
         self._ref_s = np.zeros(0)
         self._ref_xy = np.zeros((0, 2))
+        self._ref_len = np.zeros(0)
+        self.sent_at: dict[int, float] = {}  # tick -> perf_counter after its update's flush
         self._off = False
         self.frames = 0
         self.build()
 
     def build(self) -> None:
-        """(Re)create the moving nodes: vehicle, arm, tip and its ring, target, preview."""
+        """(Re)create the moving nodes: vehicle, arm, tip and its ring, target, preview, and
+        the tick marker. Every one is fixed geometry: a tick moves them (positions and
+        orientations), it never rebuilds a mesh or a line set."""
         sc = self.server.scene
-        one = np.zeros((1, 2, 3), dtype=np.float32)
+        piece = np.zeros((1, 2, 3), dtype=np.float32)
         self.car = sc.add_box(
             "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR),
             **_NO_SHADOW,
         )  # fmt: skip
-        self.arm = sc.add_line_segments("/arm", one, _COL_ARM, thickness=0.07)
+        # the arm: pieces of ARM_PIECE_M along the x axis, laid end to end from the tip back
+        # to the vehicle each tick (hidden under the vehicle where they overlap it)
+        piece[0, 1, 0] = ARM_PIECE_M
+        self.arm = [
+            sc.add_line_segments(f"/arm/{i}", piece, _COL_ARM, thickness=0.07, visible=False)
+            for i in range(ARM_PIECES)
+        ]
         # the rings stay line segments (unlit: the colour the robot test reads is the
         # colour given; 28 segments each, a small part of a frame)
         self.ref_marker = sc.add_line_segments(
-            "/reference", _ring(0.3), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
+            "/reference", _ring(REF_RING_M), _COL_REF, thickness=0.09, position=(0, 0, _Z_REF)
         )
         self.tip = sc.add_icosphere(
             "/tip", radius=0.17, color=_COL_TIP, position=(0, 0, _Z_CAR + 0.05), **_NO_SHADOW
@@ -217,7 +274,18 @@ class TrackScene:
         self.tip_ring = sc.add_line_segments(
             "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
         )
-        self.preview = sc.add_line_segments("/preview", one, _COL_REF, thickness=0.1)
+        piece = np.zeros((1, 2, 3), dtype=np.float32)
+        piece[0, 1, 0] = PREVIEW_PIECE_M
+        self.preview = [
+            sc.add_line_segments(
+                f"/preview/{i}", piece, _COL_REF, thickness=0.1, visible=False
+            )
+            for i in range(PREVIEW_PIECES)
+        ]  # fmt: skip
+        self._shown = {"arm": 0, "preview": 0}
+        # the tick marker: an empty frame whose position is (tick, input seq, 0); the
+        # page's frame reads it to stamp the frame that draws the tick (static/view-probe.js)
+        self.marker = sc.add_frame(TICK_NODE, show_axes=False, position=(-1.0, -1.0, 0.0))
 
     def set_track(self, track: Track, duration_s: float | None = None) -> None:
         """Draw a track (once per session) for ``duration_s`` of driving (default the
@@ -241,6 +309,8 @@ class TrackScene:
                 ]  # fmt: skip
             self._ref_s = samples.s
             self._ref_xy = samples.reference
+            seg = np.hypot(*np.diff(samples.reference, axis=0).T)
+            self._ref_len = np.concatenate([[0.0], np.cumsum(seg)])  # along the polyline, m
             self.track = track
             self._length = length
         self.show_start(track)
@@ -300,31 +370,66 @@ class TrackScene:
         self.move(snap)
 
     def move(self, snap: Snapshot, *, follow_camera: bool = True) -> None:
-        """Move everything to the snapshot's tick: one atomic block (call on one thread)."""
+        """Move everything to the snapshot's tick: one atomic block for the scene, one per
+        client for its camera, then an explicit flush, so that the tick leaves at once and
+        its parts are applied together (call on one thread)."""
         vx, vy = snap.vehicle
         tx, ty = snap.tip
         rx, ry = snap.reference
-        i0 = int(np.searchsorted(self._ref_s, snap.s))
-        speed = self.track.speed if self.track is not None else 1.0
-        i1 = int(np.searchsorted(self._ref_s, snap.s + PREVIEW_S * speed))
-        pts = self._ref_xy[i0 : max(i1, i0 + 2)]
+        arm = _pieces_back((tx, ty), (vx, vy), ARM_PIECE_M, ARM_PIECES)
+        preview = self._preview_pieces(snap)
         with self.server.atomic():
             self.car.position = (vx, vy, _Z_CAR)
             self.car.wxyz = _yaw_wxyz(snap.heading)
-            self.arm.points = np.array(
-                [[[vx, vy, _Z_CAR + 0.04], [tx, ty, _Z_CAR + 0.04]]], dtype=np.float32
-            )
+            self._place(self.arm, arm, _Z_CAR + 0.04, "arm")
             self.tip.position = (tx, ty, _Z_CAR + 0.05)
             self.tip_ring.position = (tx, ty, _Z_CAR + 0.2)
             self.ref_marker.position = (rx, ry, _Z_REF)
-            if len(pts) >= 2:
-                self.preview.points = _segments(pts, _Z_REF - 0.01)
-            if snap.off_road != self._off:
-                self._off = snap.off_road
-                self.car.color = _COL_CAR_OFF if snap.off_road else _COL_CAR
+            self._place(self.preview, preview, _Z_REF - 0.01, "preview")
+            off = shown_state(snap)[1]
+            if off != self._off:
+                self._off = off
+                self.car.color = _COL_CAR_OFF if off else _COL_CAR
+            self.marker.position = (float(snap.k), float(snap.input_seq), 0.0)
         if follow_camera:
             self.follow(snap)
+        self.server.flush()
+        self.sent_at[snap.k] = time.perf_counter()
+        if len(self.sent_at) > 4096:
+            for k in list(self.sent_at)[:2048]:
+                del self.sent_at[k]
         self.frames += 1
+
+    def _place(self, handles: list, pieces: list, z: float, name: str) -> None:
+        """Lay pieces of fixed geometry: ``pieces`` is a list of (x, y, angle); the rest of
+        ``handles`` is hidden (a visibility message only when the count changes)."""
+        n = len(pieces)
+        for h, (x, y, a) in zip(handles, pieces, strict=False):
+            h.position = (x, y, z)
+            h.wxyz = _yaw_wxyz(a)
+        was = self._shown[name]
+        if n != was:
+            for i in range(min(n, was), max(n, was)):
+                handles[i].visible = i < n
+            self._shown[name] = n
+
+    def _preview_pieces(self, snap: Snapshot) -> list[tuple[float, float, float]]:
+        """The target's next :data:`PREVIEW_S` seconds as pieces of :data:`PREVIEW_PIECE_M`
+        along the reference polyline, from the target ring's edge on."""
+        if len(self._ref_len) < 2:
+            return []
+        speed = self.track.speed if self.track is not None else 1.0
+        s0 = shown_state(snap)[2]
+        l0, l1 = np.interp([s0, s0 + PREVIEW_S * speed], self._ref_s, self._ref_len)
+        l0 += REF_RING_M
+        n = min(int((l1 - l0) // PREVIEW_PIECE_M), PREVIEW_PIECES)
+        if n <= 0:
+            return []
+        ls = l0 + PREVIEW_PIECE_M * np.arange(n + 1)
+        xs = np.interp(ls, self._ref_len, self._ref_xy[:, 0])
+        ys = np.interp(ls, self._ref_len, self._ref_xy[:, 1])
+        ang = np.arctan2(np.diff(ys), np.diff(xs))
+        return [(float(xs[i]), float(ys[i]), float(ang[i])) for i in range(n)]
 
     def follow(self, snap: Snapshot, *, clients: list | None = None) -> None:
         """Point every client's camera straight down at the road ahead, road heading up."""
@@ -365,7 +470,7 @@ class ParticipantView:
     on_page : callable (message: dict) -> None, optional
         Sends a message to the wrapper pages (any thread: the app hands it to its loop):
         ``{"type": "page", ...}`` when what the page shows changes, ``{"type": "dev", ...}``
-        with the readout every :data:`DEV_EVERY` frames.
+        with the readout of every tick drawn (and its tick ``k``).
     full_scale : float, optional
         The slider's range ``[-full_scale, full_scale]`` in device units.
     slider_spring : bool, optional
@@ -405,7 +510,7 @@ class ParticipantView:
         self.state: dict = {
             "type": "page",
             "label": WAITING,
-            "screen": self._screen_msg("waiting", ""),
+            "screen": self._screen_msg("welcome", ""),
             "device": "none",
             "slider": {"full_scale": float(full_scale), "spring": bool(slider_spring)},
         }
@@ -423,12 +528,13 @@ class ParticipantView:
 
     def update(self, snap: Snapshot, *, follow_camera: bool = True, readout: bool = True) -> None:
         """Draw the snapshot's tick (:meth:`TrackScene.move`) and, with ``readout``, send the
-        page its deviation every :data:`DEV_EVERY` frames."""
+        page the deviation and the off-road state of the same state, with the tick: the
+        page shows them when its frame draws that tick (``static/gamepad.js``)."""
         self.scene.move(snap, follow_camera=follow_camera)
-        d_m = snap.x[0] if snap.x else 0.0
+        d_m, off, _ = shown_state(snap)
         frame = self.scene.frames
-        if readout and frame % DEV_EVERY == 0:
-            self.on_page({"type": "dev", "d_m": float(d_m), "off_road": bool(snap.off_road)})
+        if readout:
+            self.on_page({"type": "dev", "d_m": d_m, "off_road": off, "k": int(snap.k)})
         if readout and frame % 5 == 0:
             self.set_deviation(d_m)
 
@@ -485,7 +591,7 @@ class ParticipantView:
 
     def set_deviation(self, d_m: float | None) -> None:
         if d_m is None:
-            self.on_page({"type": "dev", "d_m": None, "off_road": False})
+            self.on_page({"type": "dev", "d_m": None, "off_road": False, "k": -1})
         text = self._dev_html(d_m)
         if text != self._last_dev_text:
             self._last_dev_text = text

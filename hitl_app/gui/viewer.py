@@ -9,7 +9,9 @@ is there before the first paint, so nothing flashes. It hides every element but 
 canvas (``visibility`` is inherited, the canvas opts back in), and the wrapper page holds
 the frame with ``pointer-events: none``, so nothing in it can be clicked, dragged or focused
 either. The client connects to the participant's viser server through viser's own
-``?websocket=`` URL parameter.
+``?websocket=`` URL parameter. ``static/view-probe.js`` runs first in the frame: it stamps
+the arrival and the drawing of each tick's scene update for the display latency
+(:mod:`hitl_app.session.display`).
 """
 
 from __future__ import annotations
@@ -33,11 +35,15 @@ def _client_html() -> str:
         raise HitlError(f"viser's client is missing ({path}): {err}") from None
 
 
-def viewer_html(css: str) -> bytes:
-    """viser's client page with ``css`` as the first stylesheet of its ``<head>``."""
+def viewer_html(css: str, script: str = "") -> bytes:
+    """viser's client page with ``css`` as the first stylesheet of its ``<head>`` and
+    ``script`` (``static/view-probe.js``: the display latency's stamps in the frame) as its
+    first script, before viser's own."""
     html = _client_html()
     i = html.find("<head>")
     if i < 0:
         raise HitlError("viser's client page has no <head>: cannot hide its panel")
     i += len("<head>")
-    return (html[:i] + f'<style id="hitl-view">{css}</style>' + html[i:]).encode("utf-8")
+    probe = f'<script id="hitl-probe">{script}</script>' if script else ""
+    head = f'<style id="hitl-view">{css}</style>{probe}'
+    return (html[:i] + head + html[i:]).encode("utf-8")

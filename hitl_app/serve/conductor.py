@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
-from hitl_app.serve.state import WAITING_SCREEN, Phase, Said, ServeState
+from hitl_app.serve.state import GET_READY_SCREEN, WAITING_SCREEN, Phase, Said, ServeState
 from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings
@@ -376,7 +376,8 @@ class Conductor:
 
         def go() -> None:
             self.instructed, self.on_ready = True, None
-            self.update(screen=WAITING_SCREEN)
+            # the countdown's card at once (no "Please wait" between Start and the countdown)
+            self.update(screen=GET_READY_SCREEN)
             then()
 
         self.on_ready = go

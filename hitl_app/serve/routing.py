@@ -48,6 +48,7 @@ class Router:
         self.c, self.presence = conductor, presence
         self.ui, self.post, self.spawn = ui, post, spawn
         self.sockets: dict[int, dict[str, Any]] = {}  # connection -> device-test state
+        self.arrivals: dict[int, float] = {}  # input seq -> its first arrival (perf_counter)
         self._ignored: set[tuple[str, int]] = set()
         self.side = None  # the SideServer and the ParticipantView, once they are up
         self.participant = None
@@ -106,6 +107,17 @@ class Router:
         if kind == "hello":
             info["page"] = str(msg.get("page", ""))[:32]
             return
+        if kind == "ping":
+            self.spawn(self.side.send(cid, {"type": "pong", "t": msg.get("t")}))
+            return
+        if kind == "display":
+            s = self.c.session
+            if self.presence.is_participant_socket(cid) and s is not None and s.person:
+                s.display_report(
+                    msg.get("samples", []), msg.get("fps"), str(msg.get("renderer", ""))[:200],
+                    msg.get("rtt_ms"),
+                )  # fmt: skip
+            return
         if kind == "ready":
             if self.presence.is_participant_socket(cid):
                 self.c.page_ready()
@@ -130,7 +142,13 @@ class Router:
         if self.presence.is_participant_socket(cid):
             s = self.c.session
             if s is not None and s.person:
-                s.push(value, device, t_rx)
+                seq = msg.get("seq", -1)
+                s.push(value, device, t_rx, seq)
+                if seq >= 0 and seq not in self.arrivals:  # the bench's stage budget
+                    self.arrivals[seq] = t_rx
+                    if len(self.arrivals) > 4096:
+                        for old in list(self.arrivals)[:2048]:
+                            del self.arrivals[old]
         elif ("socket", cid) not in self._ignored:
             self._ignored.add(("socket", cid))
             self.c.note(f"{device} input from watcher socket {cid} ignored")

@@ -15,7 +15,15 @@ from typing import Any
 
 from hitl_app.study.runner import SessionSettings
 
-__all__ = ["FormView", "Phase", "Said", "Screen", "ServeState", "WAITING_SCREEN"]
+__all__ = [
+    "GET_READY_SCREEN",
+    "FormView",
+    "Phase",
+    "Said",
+    "Screen",
+    "ServeState",
+    "WAITING_SCREEN",
+]
 
 
 class Phase(enum.StrEnum):
@@ -34,6 +42,7 @@ class Phase(enum.StrEnum):
 # shows the scene (no screen over it)
 Screen = tuple[str, str, str | None]
 WAITING_SCREEN: Screen = ("waiting", "", None)
+GET_READY_SCREEN: Screen = ("countdown", "", None)  # the countdown's card, before its number
 
 
 @dataclass(frozen=True)

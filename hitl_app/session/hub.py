@@ -28,8 +28,10 @@ slider        dead zone, gain, ``u_max`` and full scale from ``InputConfig``; he
 gamepad       the same, axis 0 (the left stick's horizontal axis in the browser's standard
               mapping; any other pad's first axis); stale after ``stale_after_s`` (0.25 s
               when unset)
-keyboard      the held direction -1, 0 or +1 (left, none, right; the page repeats a held key
-              every 100 ms, stale after ``stale_after_s``, 0.5 s when unset) RAMPS each tick
+keyboard      the held direction -1, 0 or +1 (left, none, right; the page sends a release
+              at once and repeats a held key every 100 ms: a HELD key is stale after
+              ``stale_after_s``, 0.5 s when unset, and silence after a release is not lost
+              input, only the keys at rest) RAMPS each tick
               (:func:`hitl_app.sim.devices.keyboard_ramp`) towards ``keyboard_step`` at
               ``keyboard_rise_per_s`` and back to 0 at ``keyboard_fall_per_s``; clamped to
               ``u_max``
@@ -69,7 +71,9 @@ def make_mailbox(cfg: InputConfig, clock: Callable[[], float]) -> LatestValueInp
     """The :class:`LatestValueInput` of the active device, shaped as the module table says."""
     if cfg.device == "keyboard":  # the held direction; InputHub.read ramps it
         stale_kb = cfg.stale_after_s if cfg.stale_after_s is not None else KEYBOARD_STALE_S
-        return LatestValueInput(stale_after_s=stale_kb, device="keyboard", clock=clock)
+        return LatestValueInput(
+            stale_after_s=stale_kb, device="keyboard", clock=clock, stale_at_rest=False
+        )
     stale = cfg.stale_after_s
     if cfg.device == "gamepad" and stale is None:
         stale = GAMEPAD_STALE_S
@@ -122,12 +126,19 @@ class InputHub:
         self.last_sample: InputSample | None = None
         self.latest_by_device: dict[str, tuple[object, float]] = {}
         self.dt = dt
+        self._rx_seq: tuple[int, float] = (-1, 0.0)  # newest input change: seq, first arrival
+        self.taken: tuple[int, float] | None = None
+        """(seq, arrival-to-read s) of the newest input change taken in so far, or None."""
         self._kb_u = 0.0  # the keyboard ramp's output, device units (right positive)
         self._t_read: float | None = None
 
     # ------------------------------------------------------------------ producers
-    def push(self, value: object, device: str, t_received: float | None = None) -> bool:
-        """Offer a value from ``device`` (any thread). Returns whether it reaches the plant."""
+    def push(
+        self, value: object, device: str, t_received: float | None = None, seq: int = -1
+    ) -> bool:
+        """Offer a value from ``device`` (any thread). Returns whether it reaches the plant.
+        ``seq``: the page's number of the input change it carries (-1: none), for the
+        display latency (:attr:`taken`)."""
         t = self._clock() if t_received is None else float(t_received)
         self.latest_by_device[device] = (value, t)
         if device != self.device:
@@ -136,6 +147,8 @@ class InputHub:
         if ok:
             with self._rx_lock:
                 self._last_rx = t
+                if seq > self._rx_seq[0]:  # the first arrival of a new change
+                    self._rx_seq = (int(seq), t)
         return ok
 
     def set_away(self, away: bool) -> None:
@@ -152,6 +165,9 @@ class InputHub:
             sample = InputSample(
                 U_H_PER_RIGHT * sample.u_h, sample.device, sample.raw, sample.flags, sample.age_s
             )
+        seq, t_seq = self._rx_seq
+        if seq >= 0 and (self.taken is None or seq > self.taken[0]):
+            self.taken = (seq, max(t - t_seq, 0.0))
         rx = self._last_rx
         self.last_latency_s = None
         if rx is not None and rx != self._seen_rx:

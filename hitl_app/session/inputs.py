@@ -14,7 +14,8 @@ Flags (strings in ``InputSample.flags``):
 =============  ===========================================================================
 ``neutral``    ``u_h`` is the neutral 0 because there is no usable value (see the others)
 ``no_input``   nothing usable has been received yet
-``stale``      the value in hand is older than ``stale_after_s``; treated as neutral
+``stale``      the value in hand is older than ``stale_after_s``; treated as neutral (a 0 of
+               a device that sends on change never goes stale: ``stale_at_rest``)
 ``nonfinite``  a NaN/inf (or overflowing) value arrived since the last read and was dropped
 ``invalid``    a non-numeric value (str, None, bool, ...) arrived since the last read and
                was dropped
@@ -315,6 +316,11 @@ class LatestValueInput:
         Stamps pushes given without ``t_received``. It must share the loop clock's time
         base (default :func:`time.perf_counter`, as :class:`~hitl_app.session.loop.
         MonotonicClock`).
+    stale_at_rest : bool, optional
+        Whether a value of 0 goes stale too (True: a streaming device, whose silence at rest
+        means it is gone). False for a device that sends on change and repeats only while
+        it steers (the arrow keys): silence after a release (a 0) is the device at rest, not
+        lost input; a non-zero value still goes stale.
     """
 
     def __init__(
@@ -327,8 +333,10 @@ class LatestValueInput:
         stale_after_s: float | None = None,
         device: str = "device",
         clock: Callable[[], float] = time.perf_counter,
+        stale_at_rest: bool = True,
     ) -> None:
         _check_shaping(dead_zone, gain, u_max, full_scale)
+        self.stale_at_rest = bool(stale_at_rest)
         if stale_after_s is not None and not (math.isfinite(stale_after_s) and stale_after_s > 0):
             raise ValueError(
                 f"stale_after_s must be a finite number > 0 or None, got {stale_after_s!r}"
@@ -396,7 +404,8 @@ class LatestValueInput:
             return InputSample(0.0, self.device, None, frozenset(flags), None)
         v, raw, t_rx, dev = latest
         age = max(t - t_rx, 0.0)
-        if self.stale_after_s is not None and age > self.stale_after_s:
+        stale = self.stale_after_s is not None and age > self.stale_after_s
+        if stale and (v != 0.0 or self.stale_at_rest):
             flags.update(("stale", "neutral"))
             return InputSample(0.0, dev, raw, frozenset(flags), age)
         u, shape_flags = shape_input(
@@ -425,6 +434,7 @@ class LatestValueInput:
             "u_max": self.u_max,
             "full_scale": self.full_scale,
             "stale_after_s": self.stale_after_s,
+            "stale_at_rest": self.stale_at_rest,
         }
 
 

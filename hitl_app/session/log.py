@@ -13,6 +13,12 @@ A session log is an MCAP file with JSON messages (``message_encoding="json"``), 
 - metadata ``hitl_app.session_start`` (live sessions): ``start_time`` (ISO) and
   ``log_time_origin_ns`` of the first tick, ``waited_s`` since the open (the countdown); written
   at the first tick;
+- metadata ``hitl_app.display`` (live sessions with a person): the page's display latency,
+  ``input_to_drawn_ms_p50``, ``input_to_drawn_ms_p95``, ``input_to_drawn_ms_max`` (ms, ``nan``
+  with no sample), ``samples``, ``frames_per_s`` (the scene's frames a second, median of the
+  page's reports), ``renderer`` (the page's WebGL renderer string: a software renderer shows
+  as SwiftShader or llvmpipe) and ``reports``; written at the end, before the end record.
+  The per-input records are on ``/display`` (:mod:`hitl_app.session.display`);
 - metadata ``hitl_app.session_end``: reason, ticks, messages, ``t_end_s``, end time; at close.
 
 Times. A message's payload has the session time ``t`` in seconds (ticks times ``dt``: pauses
@@ -368,6 +374,32 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 "time spent computing the previous tick; a tick overruns (ends after its next"
                 " deadline) when its jitter plus its compute exceed the period",
             ),
+        },
+    ),
+    "/display": channel_schema(
+        "hitl_app.Display",
+        "one input of the participant, from its change on the page to the frame that drew the"
+        " first state that took it in (hitl_app.session.display; live sessions with a person)",
+        {
+            "seq": integer("1", "the page's number of the input (a change of key, stick, slider)"),
+            "tick": integer("1", "session tick that first took the input in"),
+            "tick_drawn": integer("1", "tick whose scene update the frame drew (>= tick)"),
+            "input_to_tick": number(
+                "ms",
+                "input to the read of that tick: page delay + half the socket's round trip +"
+                " arrival_to_tick (the one part that spans both clocks)",
+            ),
+            "input_to_received": number(
+                "ms", "input to the scene update's arrival in the page (the page's clock)"
+            ),
+            "input_to_drawn": number(
+                "ms", "input to the animation frame that drew it (the page's clock)"
+            ),
+            "input_to_sent": number("ms", "input to the page's message leaving (the page's clock)"),
+            "arrival_to_tick": number(
+                "ms", "arrival of the input's message at the server to the tick's read (server)"
+            ),
+            "rtt": number("ms", "the page's socket round trip (median of its last pings)"),
         },
     ),
     EVENTS_TOPIC: FOXGLOVE_LOG_SCHEMA,
@@ -883,6 +915,11 @@ class SessionLogWriter:
         """The wall time of session time 0 in force (ns since the epoch): the open time until
         :meth:`set_clock` moves it."""
         return self._offset_ns
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        """One more metadata record (string values), written in order with the messages
+        (``hitl_app.display`` at a live session's end)."""
+        self._put_metadata(name, values)
 
     def _put_metadata(self, name: str, values: Mapping[str, str]) -> None:
         if self._error is not None:

@@ -67,6 +67,7 @@ from hitl_app.session.wire import (
     Away,
     Command,
     Died,
+    Display,
     Ended,
     Event,
     Failed,
@@ -168,6 +169,18 @@ class _Served:
         self.snapshot = Snapshot()
         self.input_status = None
         self._new_snapshot = threading.Event()
+        # the page's input-to-drawn latencies (ms) and its last frame rate and renderer, for
+        # the console (the session logs them: session/display.py)
+        self.display_ms: deque[float] = deque(maxlen=2000)
+        self.display_info: dict = {}
+
+    def _note_display(self, samples: list, fps, renderer) -> None:
+        for smp in samples:
+            if isinstance(smp, list | tuple) and len(smp) == 5:
+                v = smp[4]
+                if isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v < 60_000:
+                    self.display_ms.append(float(v))
+        self.display_info = {"fps": fps, "renderer": renderer}
 
     def wait_snapshot(self, timeout: float) -> bool:
         """Wait for the next snapshot (one reader: the display thread); False on timeout."""
@@ -217,9 +230,17 @@ class LocalSession(_Served):
     def reason(self) -> str:
         return self.live.reason
 
-    def push(self, value: object, device: str, t_received: float | None = None) -> None:
+    def push(
+        self, value: object, device: str, t_received: float | None = None, seq: int = -1
+    ) -> None:
         if self.hub is not None:
-            self.hub.push(value, device, t_received)
+            self.hub.push(value, device, t_received, seq)
+
+    def display_report(self, samples: list, fps=None, renderer="", rtt_ms=None) -> None:
+        """The page's display latency report (the loop's thread: the app's loop runs it)."""
+        self._note_display(samples, fps, renderer)
+        if self.person:
+            self.live.display_report(samples, fps, renderer, rtt_ms)
 
     def set_away(self, away: bool) -> None:
         if self.hub is not None:
@@ -294,12 +315,22 @@ class RemoteSession(_Served):
         return self._done is not None and self._outcome is None
 
     # -------------------------------------------------------------- from the server
-    def push(self, value: object, device: str, t_received: float | None = None) -> None:
+    def push(
+        self, value: object, device: str, t_received: float | None = None, seq: int = -1
+    ) -> None:
         """An input value (any thread), stamped with its arrival at the server. What is not
         a plain number goes on as a short placeholder the child counts as invalid, so no
         browser message can be too deep or too big to send."""
         t = time.perf_counter() if t_received is None else float(t_received)
-        self._link.send(Push(self.serial, _plain_value(value), str(device)[:32], t), push=True)
+        self._link.send(
+            Push(self.serial, _plain_value(value), str(device)[:32], t, int(seq)), push=True
+        )
+
+    def display_report(self, samples: list, fps=None, renderer="", rtt_ms=None) -> None:
+        """The page's display latency report, to the child's log (any thread)."""
+        self._note_display(samples, fps, renderer)
+        if self.person:
+            self._link.send(Display(self.serial, samples, fps, str(renderer)[:200], rtt_ms))
 
     def set_away(self, away: bool) -> None:
         self._link.send(Away(self.serial, bool(away)))
@@ -693,7 +724,7 @@ class _Child:
                 if isinstance(msg, Push | Away):
                     if msg.serial == self.serial and self.hub is not None:
                         if isinstance(msg, Push):
-                            self.hub.push(msg.value, msg.device, msg.t)
+                            self.hub.push(msg.value, msg.device, msg.t, msg.seq)
                         else:
                             self.hub.set_away(msg.away)
                 elif in_tick:
@@ -738,6 +769,8 @@ class _Child:
             s.stop(msg.reason)
         elif isinstance(msg, Event):
             s.event(msg.message, level=msg.level)
+        elif isinstance(msg, Display):
+            s.display_report(msg.samples, msg.fps, msg.renderer, msg.rtt_ms)
 
     def _open(self, msg: Open) -> None:
         if self.task is not None and not self.task.done():
@@ -830,3 +863,7 @@ class _DrainingInput:
     def read(self, t: float, x):
         self.child._drain(in_tick=True)
         return self.hub.read(t, x)
+
+    @property
+    def taken(self) -> tuple[int, float] | None:
+        return self.hub.taken

@@ -30,6 +30,7 @@ import numpy as np
 
 from hitl_app.config import LiveConfig, SessionConfig
 from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
+from hitl_app.session.display import DISPLAY_METADATA, DISPLAY_TOPIC, DisplayLatency
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.log import ADHOC_IDS, SessionIds, SessionLogWriter
@@ -110,6 +111,14 @@ class Snapshot:
     centre: tuple = (0.0, 0.0)  # the road's centre point at s (the participant's camera)
     road_heading: float = 0.0  # the road tangent's angle at s, rad
     off_road: bool = False  # the vehicle's centre is beyond a road edge (|d_v| > width / 2)
+    # what the participant's page draws: a live tick's snapshot leaves as soon as the state
+    # the tick produced exists, so its pose fields (vehicle, heading, tip, reference, centre,
+    # road_heading) are of that state, x_{k+1} at s_{k+1}, and these are its d's, off-road
+    # state and arc length (empty / None: the pose fields are of x above)
+    drawn_x: tuple = ()
+    drawn_off_road: bool | None = None
+    drawn_s: float | None = None
+    input_seq: int = -1  # the page's number of the newest input this tick took in (-1: none)
     jitter_ms: float = 0.0
     compute_ms: float = 0.0
     state: str = "created"  # created, running, paused, ended
@@ -436,6 +445,8 @@ class LiveSession:
         self._lock = threading.Lock()
         self._last_compute = 0.0
         self.watch = SessionWatch(self.recorder, self.track.road_width)
+        self.display = DisplayLatency()  # the page's display latency (session/display.py)
+        self._input_seq = -1
         # before the warm-up's first solves; a process-wide limit (threadpoolctl)
         self._blas = limit_blas_threads(config.live.blas_threads)
         self.placement = ThreadPlacement(
@@ -506,6 +517,16 @@ class LiveSession:
         self.recorder.event(0.0, f"end: {self.reason}")
         self.writer.close(reason=self.reason, ticks=0)
 
+    def display_report(self, samples: list, fps=None, renderer=None, rtt_ms=None) -> None:
+        """The page's display latency samples (:mod:`hitl_app.session.display`), one
+        ``/display`` message each, at the session time now (call on the loop's thread)."""
+        if self.snapshot.state == "ended":
+            return
+        self._sync_clock_while_idle()
+        t = self.k * self.dt
+        for fields in self.display.report(samples, fps=fps, renderer=renderer, rtt_ms=rtt_ms):
+            self.writer.log(DISPLAY_TOPIC, t, fields)
+
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
         self._sync_clock_while_idle()
@@ -548,7 +569,7 @@ class LiveSession:
         truth = None
         if self.human is not None:
             truth = (self.human.K, self.human.q)
-        pose = self.recorder.tick(
+        self.recorder.tick(
             k,
             t,
             s,
@@ -568,6 +589,13 @@ class LiveSession:
         off_road = self.watch.road(t, x)
         self.x = self.plant.step(u_h, step.u_a, w)
         self.k = k + 1
+        # the display draws the state this tick produced (the first that shows its input)
+        s_next = self.track.arc_length(t + dt)
+        shown = world_pose(self.track, s_next, self.x)
+        taken = getattr(self.source, "taken", None)
+        if taken is not None and taken[0] > self._input_seq:
+            self._input_seq = taken[0]
+            self.display.taken(taken[0], k, taken[1])
         self.snapshot = Snapshot(
             k=k,
             t=t,
@@ -582,13 +610,17 @@ class LiveSession:
             eig_real=tuple(step.eig_real),
             device=sample.device,
             flags=tuple(sample.flags),
-            vehicle=tuple(pose.vehicle),
-            heading=float(pose.vehicle_heading),
-            tip=tuple(pose.tip),
-            reference=tuple(pose.reference),
-            centre=tuple(pose.centre),
-            road_heading=float(pose.road_heading),
+            vehicle=tuple(shown.vehicle),
+            heading=float(shown.vehicle_heading),
+            tip=tuple(shown.tip),
+            reference=tuple(shown.reference),
+            centre=tuple(shown.centre),
+            road_heading=float(shown.road_heading),
             off_road=off_road,
+            drawn_x=tuple(self.x),
+            drawn_off_road=abs(float(self.x[1])) > 0.5 * self.track.road_width,
+            drawn_s=float(s_next),
+            input_seq=self._input_seq,
             jitter_ms=(wake - t_sched) * 1e3,
             compute_ms=self._last_compute * 1e3,
             state=self.snapshot.state,
@@ -628,6 +660,8 @@ class LiveSession:
                 self.reason = "stopped"
             self._sync_clock_while_idle()  # the end is now (also after a pause)
             self.recorder.event(self.k * self.dt, f"end: {self.reason}")
+            if self.human is None:  # a person's page measured its display latency
+                self.writer.add_metadata(DISPLAY_METADATA, self.display.metadata())
             self.writer.close(reason=self.reason, ticks=self.k)
         return SessionResult(
             path=self.path,

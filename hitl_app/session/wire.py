@@ -19,6 +19,7 @@ __all__ = [
     "Away",
     "Command",
     "Died",
+    "Display",
     "Ended",
     "Event",
     "Failed",
@@ -75,6 +76,17 @@ class Push(NamedTuple):
     value: object
     device: str
     t: float
+    seq: int = -1  # the page's number of the input change (display latency)
+
+
+class Display(NamedTuple):
+    """The page's display latency report (:mod:`hitl_app.session.display`), to be logged."""
+
+    serial: int
+    samples: list
+    fps: float | None
+    renderer: str
+    rtt_ms: float | None
 
 
 class Away(NamedTuple):
@@ -109,7 +121,7 @@ class Quit(NamedTuple):
     reason: str = "stopped"
 
 
-Command = Open | Run | Push | Away | Pause | Resume | Stop | Event | Quit
+Command = Open | Run | Push | Away | Display | Pause | Resume | Stop | Event | Quit
 
 
 # --------------------------------------------------------------------------- child -> server

@@ -1,0 +1,135 @@
+"""The participant's display latency, measured in every live session on the participant's machine.
+
+The chain of one input, and who stamps each link (``static/gamepad.js``, the wrapper page;
+``static/view-probe.js``, the scene's frame; :class:`~hitl_app.session.hub.InputHub`, the
+session):
+
+1. the page stamps each change of input (a key pressed or released, the stick or the slider
+   moved) with ``performance.now()`` and a sequence number ``seq``, and sends it at once
+   (``t_in``, ``t_sent``: the slider waits at most 20 ms between two messages);
+2. the server stamps its arrival (``time.perf_counter``); the session's tick that first
+   takes it in stamps its read: ``arrival_to_tick``;
+3. that tick's scene update carries ``(tick, seq)`` (the tick marker,
+   :data:`hitl_app.gui.participant.TICK_NODE`); the frame stamps the websocket message that
+   brings it (``t_received``: viser's worker hands the decoded message to the page) and the
+   animation frame whose callback applied it and drew the scene (``t_drawn``);
+4. the page sends the samples ``[seq, tick, t_sent - t_in, t_received - t_in,
+   t_drawn - t_in]`` once a second, with its frame rate, its WebGL renderer string and
+   the round trip of its socket.
+
+Clocks. Every page stamp is on the wrapper page's own timeline (``performance.now()``): the
+frame's stamps are moved onto it by the difference of the two documents'
+``performance.timeOrigin`` (one browser, one monotonic clock), so ``input_to_received`` and
+``input_to_drawn`` are differences on one clock and need no alignment with the server. Only
+``input_to_tick`` spans both machines: it is ``(t_sent - t_in) + rtt / 2 + arrival_to_tick``,
+the page's own delay, half the socket's round trip (the median of the page's last pings,
+an estimate of the one-way time) and the server's arrival-to-read on the server's clock.
+
+:class:`DisplayLatency` (one per session, on the loop's thread) keeps what the session knows
+(which tick took in which ``seq``, and after how long), turns each page sample into a
+``/display`` record and at the end the ``hitl_app.display`` metadata record.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+
+__all__ = ["DISPLAY_METADATA", "DISPLAY_TOPIC", "WARN_P95_MS", "DisplayLatency", "display_stats"]
+
+DISPLAY_TOPIC = "/display"
+DISPLAY_METADATA = "hitl_app.display"
+WARN_P95_MS = 100.0  # the console warns above this input-to-drawn p95
+_KEEP = 4096  # ticks remembered for the page's late reports
+
+
+def _finite(v: object) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def display_stats(input_to_drawn_ms) -> dict[str, float]:
+    """p50, p95 and max of input-to-drawn latencies (ms), and their count."""
+    a = np.asarray(input_to_drawn_ms, dtype=float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"samples": 0}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p95": float(np.percentile(a, 95)),
+        "max": float(a.max()),
+        "samples": int(len(a)),
+    }
+
+
+class DisplayLatency:
+    """A session's display latency (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._taken: OrderedDict[int, tuple[int, float]] = OrderedDict()  # seq -> tick, wait s
+        self.drawn_ms: list[float] = []
+        self.fps: list[float] = []
+        self.renderer = ""
+        self.reports = 0
+
+    def taken(self, seq: int, tick: int, wait_s: float | None) -> None:
+        """Tick ``tick`` first took in the input ``seq``, ``wait_s`` after its arrival."""
+        self._taken[int(seq)] = (int(tick), float("nan") if wait_s is None else float(wait_s))
+        while len(self._taken) > _KEEP:
+            self._taken.popitem(last=False)
+
+    def report(
+        self, samples: list, *, fps: object = None, renderer: object = None, rtt_ms: object = None
+    ) -> list[dict[str, Any]]:
+        """One report of the page: its samples as ``/display`` fields (those that fit)."""
+        self.reports += 1
+        if isinstance(renderer, str) and renderer:
+            self.renderer = renderer[:200]
+        f = _finite(fps)
+        if f is not None and f >= 0:
+            self.fps.append(f)
+        rtt = _finite(rtt_ms)
+        out = []
+        for smp in samples if isinstance(samples, list) else []:
+            if not isinstance(smp, list | tuple) or len(smp) != 5:
+                continue
+            vals = [_finite(v) for v in smp]
+            if any(v is None for v in vals):
+                continue
+            seq, tick, sent, received, drawn = vals
+            if not (0 <= sent <= received <= drawn < 60_000):
+                continue
+            known = self._taken.get(int(seq))
+            wait_ms = known[1] * 1e3 if known is not None else float("nan")
+            to_tick = sent + (rtt / 2.0 if rtt is not None else float("nan")) + wait_ms
+            self.drawn_ms.append(drawn)
+            out.append(
+                {
+                    "seq": int(seq),
+                    "tick": int(known[0]) if known is not None else int(tick),
+                    "tick_drawn": int(tick),
+                    "input_to_tick": to_tick,
+                    "input_to_received": received,
+                    "input_to_drawn": drawn,
+                    "input_to_sent": sent,
+                    "arrival_to_tick": wait_ms,
+                    "rtt": float("nan") if rtt is None else rtt,
+                }
+            )
+        return out
+
+    def metadata(self) -> dict[str, str]:
+        """The ``hitl_app.display`` record: input-to-drawn p50 / p95 / max (ms), samples,
+        the page's frames per second (median of its reports) and its WebGL renderer."""
+        st = display_stats(self.drawn_ms)
+        fps = float(np.median(self.fps)) if self.fps else float("nan")
+        out = {"samples": str(st["samples"]), "renderer": self.renderer or "unknown",
+               "frames_per_s": f"{fps:.1f}", "reports": str(self.reports)}  # fmt: skip
+        for key in ("p50", "p95", "max"):
+            out[f"input_to_drawn_ms_{key}"] = f"{st[key]:.1f}" if key in st else "nan"
+        return out
