@@ -22,8 +22,16 @@ import numpy as np
 from hitl_app.gui.participant import WAITING
 from hitl_app.gui.questionnaire import form_markdown, form_screen
 from hitl_app.serve.state import Phase, Screen, ServeState
+from hitl_app.session.display import WARN_P95_MS, display_stats
 
-__all__ = ["Display", "device_test_text", "presence_text", "session_text", "shown"]
+__all__ = [
+    "Display",
+    "device_test_text",
+    "display_lines",
+    "presence_text",
+    "session_text",
+    "shown",
+]
 
 PLOT_PERIOD_S = 0.25  # live plots 4 times a second
 STATUS_PERIOD_S = 0.5
@@ -94,9 +102,34 @@ def presence_text(p: dict, session, notes: tuple[str, ...]) -> str:
                 f"- input latency (arrival to tick): p50 {np.median(lat):.1f} ms,"
                 f" p99 {np.percentile(lat, 99):.1f} ms"
             )
+        lines += display_lines(session)
     if notes:
         lines += ["", "Recent:", *[f"- {n}" for n in notes[-6:]]]
     return "\n".join(lines)
+
+
+def display_lines(session) -> list[str]:
+    """The participant's display latency, live (the page's own measurement, on its machine:
+    :mod:`hitl_app.session.display`), with a warning when its p95 is above
+    :data:`~hitl_app.session.display.WARN_P95_MS`."""
+    shown = list(getattr(session, "display_ms", ()))[-500:]
+    info = getattr(session, "display_info", {}) or {}
+    if not shown:
+        return ["- display latency: no sample from the page yet"] if info else []
+    st = display_stats(shown)
+    fps = info.get("fps")
+    fps_text = f"{fps:.0f} fps" if isinstance(fps, int | float) else "fps -"
+    out = [
+        f"- display latency (input to drawn, the page's machine): p50 {st['p50']:.0f} ms,"
+        f" p95 {st['p95']:.0f} ms, max {st['max']:.0f} ms over {st['samples']} inputs;"
+        f" {fps_text}; renderer {str(info.get('renderer') or '?')[:60]}"
+    ]
+    if st["samples"] >= 10 and st["p95"] > WARN_P95_MS:
+        out.append(
+            f"- **warning: the page draws late (p95 {st['p95']:.0f} ms > {WARN_P95_MS:.0f} ms):"
+            " a faster machine or a GPU for the participant's browser**"
+        )
+    return out
 
 
 def device_test_text(sockets: dict[int, dict], now: float) -> str:

@@ -76,6 +76,22 @@ class DisplayLatency:
         self.fps: list[float] = []
         self.renderer = ""
         self.reports = 0
+        self.seq = -1  # the newest input taken in
+
+    def take(self, source, tick: int) -> int:
+        """After tick ``tick`` read ``source`` (an :class:`~hitl_app.session.hub.InputHub`,
+        or any source with a ``taken`` (seq, wait s)): the newest input seq taken in so far
+        (-1: none), noting the first tick of a new one."""
+        taken = getattr(source, "taken", None)
+        if taken is not None and taken[0] > self.seq:
+            self.seq = int(taken[0])
+            self.taken(self.seq, tick, taken[1])
+        return self.seq
+
+    def log(self, writer, t: float, samples: list, fps=None, renderer=None, rtt_ms=None) -> None:
+        """A page's report (:meth:`report`) on ``writer``'s ``/display`` at session time t."""
+        for fields in self.report(samples, fps=fps, renderer=renderer, rtt_ms=rtt_ms):
+            writer.log(DISPLAY_TOPIC, t, fields)
 
     def taken(self, seq: int, tick: int, wait_s: float | None) -> None:
         """Tick ``tick`` first took in the input ``seq``, ``wait_s`` after its arrival."""

@@ -27,6 +27,7 @@ from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import LogFormatError
+from hitl_app.session.display import DISPLAY_METADATA
 from hitl_app.session.log import (
     CONFIG_ATTACHMENT,
     END_METADATA,
@@ -719,6 +720,14 @@ def with_start(metadata: dict[str, str], start: dict[str, str]) -> dict[str, str
     return out
 
 
+def with_display(metadata: dict[str, str], display: dict[str, str] | None) -> dict[str, str]:
+    """The metadata with the ``hitl_app.display`` record folded in as ``display.<key>``
+    (``display.input_to_drawn_ms_p95``, ``display.renderer``, ...); unchanged without one."""
+    if not display:
+        return metadata
+    return {**metadata, **{f"display.{k}": v for k, v in display.items()}}
+
+
 @dataclass
 class SessionPayloads:
     """A session log read but not JSON-decoded: what :func:`read_session` decodes, and the
@@ -753,6 +762,8 @@ def read_payloads(path: str | Path, *, topics: Iterable[str] | None = None) -> S
     starts = [m for m in raw.metadata if m.name == START_METADATA]
     if starts:
         metadata = with_start(metadata, starts[0].metadata)
+    shown = [m for m in raw.metadata if m.name == DISPLAY_METADATA]
+    metadata = with_display(metadata, dict(shown[-1].metadata) if shown else None)
     ends = [m for m in raw.metadata if m.name == END_METADATA]
     config: dict[str, Any] = {}
     for attachment in raw.attachments:

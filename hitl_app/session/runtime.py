@@ -30,7 +30,7 @@ import numpy as np
 
 from hitl_app.config import LiveConfig, SessionConfig
 from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
-from hitl_app.session.display import DISPLAY_METADATA, DISPLAY_TOPIC, DisplayLatency
+from hitl_app.session.display import DISPLAY_METADATA, DisplayLatency
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.log import ADHOC_IDS, SessionIds, SessionLogWriter
@@ -446,7 +446,6 @@ class LiveSession:
         self._last_compute = 0.0
         self.watch = SessionWatch(self.recorder, self.track.road_width)
         self.display = DisplayLatency()  # the page's display latency (session/display.py)
-        self._input_seq = -1
         # before the warm-up's first solves; a process-wide limit (threadpoolctl)
         self._blas = limit_blas_threads(config.live.blas_threads)
         self.placement = ThreadPlacement(
@@ -518,14 +517,10 @@ class LiveSession:
         self.writer.close(reason=self.reason, ticks=0)
 
     def display_report(self, samples: list, fps=None, renderer=None, rtt_ms=None) -> None:
-        """The page's display latency samples (:mod:`hitl_app.session.display`), one
-        ``/display`` message each, at the session time now (call on the loop's thread)."""
-        if self.snapshot.state == "ended":
-            return
-        self._sync_clock_while_idle()
-        t = self.k * self.dt
-        for fields in self.display.report(samples, fps=fps, renderer=renderer, rtt_ms=rtt_ms):
-            self.writer.log(DISPLAY_TOPIC, t, fields)
+        """The page's display latency report: one ``/display`` message a sample, now."""
+        if self.snapshot.state != "ended":
+            self._sync_clock_while_idle()
+            self.display.log(self.writer, self.k * self.dt, samples, fps, renderer, rtt_ms)
 
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
@@ -589,13 +584,6 @@ class LiveSession:
         off_road = self.watch.road(t, x)
         self.x = self.plant.step(u_h, step.u_a, w)
         self.k = k + 1
-        # the display draws the state this tick produced (the first that shows its input)
-        s_next = self.track.arc_length(t + dt)
-        shown = world_pose(self.track, s_next, self.x)
-        taken = getattr(self.source, "taken", None)
-        if taken is not None and taken[0] > self._input_seq:
-            self._input_seq = taken[0]
-            self.display.taken(taken[0], k, taken[1])
         self.snapshot = Snapshot(
             k=k,
             t=t,
@@ -610,17 +598,9 @@ class LiveSession:
             eig_real=tuple(step.eig_real),
             device=sample.device,
             flags=tuple(sample.flags),
-            vehicle=tuple(shown.vehicle),
-            heading=float(shown.vehicle_heading),
-            tip=tuple(shown.tip),
-            reference=tuple(shown.reference),
-            centre=tuple(shown.centre),
-            road_heading=float(shown.road_heading),
             off_road=off_road,
-            drawn_x=tuple(self.x),
-            drawn_off_road=abs(float(self.x[1])) > 0.5 * self.track.road_width,
-            drawn_s=float(s_next),
-            input_seq=self._input_seq,
+            **_drawn(self.track, t + dt, self.x),  # the page draws the state the tick made
+            input_seq=self.display.take(self.source, k),
             jitter_ms=(wake - t_sched) * 1e3,
             compute_ms=self._last_compute * 1e3,
             state=self.snapshot.state,
@@ -672,6 +652,24 @@ class LiveSession:
             adaptations_rejected=self.controller.rejected,
             adaptation_compute_ms=self.adaptations.compute_ms(),
         )
+
+
+def _drawn(track, t_next: float, x_next: np.ndarray) -> dict:
+    """A live snapshot's pose fields and ``drawn_*``: the state the tick produced, at the
+    next tick's time ``t_next`` (what the participant's page draws)."""
+    s_next = track.arc_length(t_next)
+    pose = world_pose(track, s_next, x_next)
+    return {
+        "vehicle": tuple(pose.vehicle),
+        "heading": float(pose.vehicle_heading),
+        "tip": tuple(pose.tip),
+        "reference": tuple(pose.reference),
+        "centre": tuple(pose.centre),
+        "road_heading": float(pose.road_heading),
+        "drawn_x": tuple(x_next),
+        "drawn_off_road": abs(float(x_next[1])) > 0.5 * track.road_width,
+        "drawn_s": float(s_next),
+    }
 
 
 def _normal_priority(cpus: set[int] = frozenset()) -> None:

@@ -30,6 +30,7 @@ from typing import Any
 import zstandard
 
 from hitl_app.errors import LogFormatError
+from hitl_app.session.display import DISPLAY_METADATA
 from hitl_app.session.log import (
     CONFIG_ATTACHMENT,
     END_METADATA,
@@ -45,6 +46,7 @@ from hitl_app.session.logfile import (
     end_reason,
     missing_ranges,
     read_session,
+    with_display,
     with_start,
 )
 
@@ -175,6 +177,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
             raise LogFormatError(f"{path}: not an MCAP file (it does not start with MCAP magic)")
         meta: dict[str, str] | None = None
         start: dict[str, str] | None = None
+        display: dict[str, str] | None = None
         end: dict[str, str] | None = None
         config: dict[str, Any] = {}
         channels: dict[int, str] = {}
@@ -212,6 +215,8 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
                         meta = values
                     elif name == START_METADATA and start is None:
                         start = values
+                    elif name == DISPLAY_METADATA:
+                        display = values
                     elif name == END_METADATA:
                         end = values
                 else:
@@ -258,6 +263,7 @@ def _scan(path: Path, topics: frozenset[str], want_config: bool) -> LogScan:
         raise LogFormatError(f"{path}: unknown log layout {meta.get('layout', '')!r}")
     if start is not None:
         meta = with_start(meta, start)
+    meta = with_display(meta, display)
     return LogScan(path, meta, end, config, decoded)
 
 

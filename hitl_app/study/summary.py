@@ -172,6 +172,20 @@ def _timed(key: str) -> Callable[[_Trial], Any]:
     return lambda tr: tr.timing.get(key)
 
 
+def _shown(key: str) -> Callable[[_Trial], Any]:
+    """A number of the trial's ``hitl_app.display`` record (the page's display latency,
+    :mod:`hitl_app.session.display`); None without one or without samples."""
+
+    def get(tr: _Trial) -> float | None:
+        try:
+            v = float(tr.meta.get(f"display.{key}", "nan"))
+        except ValueError:
+            return None
+        return v if math.isfinite(v) else None
+
+    return get
+
+
 #: Each column of ``trials.csv`` and how a trial gives it (units: m, s, ms; flags
 #: true/false; None, an empty cell: not applicable).
 TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
@@ -203,6 +217,12 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
     "jitter_p99_ms": _timed("jitter_p99_ms"),
     "compute_p99_ms": _timed("compute_p99_ms"),
     "overruns": _timed("overruns"),
+    "display_p50_ms": _shown("input_to_drawn_ms_p50"),
+    "display_p95_ms": _shown("input_to_drawn_ms_p95"),
+    "display_max_ms": _shown("input_to_drawn_ms_max"),
+    "display_samples": _shown("samples"),
+    "display_fps": _shown("frames_per_s"),
+    "display_renderer": lambda tr: tr.meta.get("display.renderer", ""),
     "crashed": lambda tr: tr.scan.crashed,
     "damaged": lambda tr: tr.scan.damaged,
     "missing_ticks": lambda tr: sum(b - a + 1 for a, b in tr.scan.missing_ticks),
@@ -344,11 +364,14 @@ def participants_csv(
     rows: list[dict[str, Any]], metrics: tuple[str, ...], at_end: dict[str, dict[str, float]]
 ) -> str:
     """One row per participant and condition: measured trials completed, the mean of each
-    metric over them, and the participant's end-of-study scores."""
+    metric over them, the display latency on the participant's machine (the worst trial's
+    input-to-drawn p95 and max, ms; the samples; the renderer) and the participant's
+    end-of-study scores."""
     end_cols = tuple(sorted({m for v in at_end.values() for m in v}))
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
-    w.writerow(("participant", "pilot", "condition", "trials", *metrics, *end_cols))
+    shown = ("display_p95_ms", "display_max_ms", "display_samples", "display_renderer")
+    w.writerow(("participant", "pilot", "condition", "trials", *metrics, *shown, *end_cols))
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         if not r["practice"] and not r["crashed"] and r["end_reason"] == "completed":
@@ -359,7 +382,13 @@ def participants_csv(
             v = [t[m] for t in ts if t.get(m) is not None]
             means.append(_cell(float(np.mean(v))) if v else "")
         ends = [_cell(at_end.get(pid, {}).get(m)) for m in end_cols]
-        w.writerow((pid, _cell(ts[0]["pilot"]), cond, len(ts), *means, *ends))
+        disp = []
+        for key, pick in (("display_p95_ms", max), ("display_max_ms", max),
+                          ("display_samples", sum)):  # fmt: skip
+            v = [t[key] for t in ts if t.get(key) is not None]
+            disp.append(_cell(float(pick(v))) if v else "")
+        disp.append(next((t["display_renderer"] for t in ts if t.get("display_renderer")), ""))
+        w.writerow((pid, _cell(ts[0]["pilot"]), cond, len(ts), *means, *disp, *ends))
     return out.getvalue()
 
 
