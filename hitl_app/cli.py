@@ -98,7 +98,7 @@ def cmd_bench(args) -> int:
     try:
         # libraries print progress (viser: "Server stopped"): keep stdout for the report
         with contextlib.redirect_stdout(sys.stderr):
-            results = run_benchmarks(groups or None, quick=args.quick)
+            results = run_benchmarks(groups or None, quick=args.quick, renderer=args.renderer)
     except ValueError as err:
         raise HitlError(str(err)) from None
     if args.json:
@@ -578,6 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks with baselines side by side")
     p.add_argument("--only", help="comma-separated groups (default: all)")
     p.add_argument("--quick", action="store_true", help="fewer repeats")
+    p.add_argument(
+        "--renderer",
+        choices=("swiftshader", "llvmpipe"),  # hitl_app.bench.gui.RENDERERS (a test ties them)
+        help="how the gui group's headless Chromium draws WebGL without a GPU (default"
+        " swiftshader)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)
 

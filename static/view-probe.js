@@ -12,6 +12,9 @@
   const arrived = []; // [tick, seq, t_received], oldest first
   let drawnTick = -1;
   let frames = 0;
+  // counts, for tests and the bench: updates with a marker, frames that drew a new tick
+  const probe = { arrived: 0, drawn: 0, tick: -1 };
+  window.__hitlProbe = probe;
   const post = (msg) => {
     msg.hitl = "frame";
     msg.origin = performance.timeOrigin;
@@ -29,6 +32,7 @@
         for (const m of d.messages) {
           if (m && m.type === "SetPositionMessage" && m.name === NODE && m.position) {
             arrived.push([Math.round(m.position[0]), Math.round(m.position[1]), now]);
+            probe.arrived += 1;
           }
         }
         if (arrived.length > 200) arrived.splice(0, arrived.length - 200);
@@ -48,11 +52,13 @@
     const tick = Math.round(obj.position.x);
     if (tick === drawnTick) return;
     drawnTick = tick;
+    probe.tick = tick;
     const now = performance.now();
     // the update that brought this tick (older ones were drawn over, or with it)
     let hit = null;
     while (arrived.length && arrived[0][0] <= tick) hit = arrived.shift();
     if (hit === null || hit[0] !== tick) return;
+    probe.drawn += 1;
     post({ type: "drawn", k: tick, seq: hit[1], t_rx: hit[2], t_drawn: now });
   }
 
@@ -66,7 +72,8 @@
   let t0 = performance.now();
   setInterval(() => {
     const now = performance.now();
-    post({ type: "fps", fps: (1000 * frames) / Math.max(now - t0, 1) });
+    probe.fps = (1000 * frames) / Math.max(now - t0, 1);
+    post({ type: "fps", fps: probe.fps });
     frames = 0;
     t0 = now;
   }, 1000);

@@ -50,8 +50,11 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
 }
 
 
-def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:
-    """Run the named groups (all by default); returns {group: [Timing, ...]}.
+def run_benchmarks(
+    groups: list[str] | None = None, *, quick: bool = False, renderer: str | None = None
+) -> dict[str, list]:
+    """Run the named groups (all by default); returns {group: [Timing, ...]}. ``renderer``:
+    how the ``gui`` group's browser draws (:data:`hitl_app.bench.gui.RENDERERS`).
 
     BLAS runs on one thread, as in the live session's process and the simulation workers
     (``live.blas_threads``, :mod:`hitl_app.session.cpu`): for this package's small matrices
@@ -62,5 +65,13 @@ def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> d
     unknown = [g for g in names if g not in GROUPS]
     if unknown:
         raise ValueError(f"unknown benchmark group(s) {unknown}; known: {', '.join(GROUPS)}")
+    from hitl_app.bench.gui import renderer_args
+
+    renderer_args(renderer)  # an unknown renderer: one line before anything runs
     limit_blas_threads(1)
-    return {name: GROUPS[name](quick=quick) for name in names}
+    return {
+        name: GROUPS[name](quick=quick, renderer=renderer)
+        if name == "gui"
+        else GROUPS[name](quick=quick)
+        for name in names
+    }

@@ -4,7 +4,7 @@ A :class:`~hitl_app.serve.app.ServeApp` runs in the bench's process (free ports 
 with a headless Chromium on the participant's wrapper page, whose fake gamepad (an init
 script in place of ``navigator.getGamepads``) streams a changing axis over the websocket, and
 a second page on the console with the live plots open; the session logs as usual. Over 60 s
-(20 s with ``quick``) each run (:data:`RUNS`) reports
+(8 s with ``quick``) each run (:data:`RUNS`) reports
 
 - the loop's jitter (wake-up minus deadline) p50 / p99 of every tick, read from the session's
   log, and the overruns from the session's result;
@@ -15,7 +15,13 @@ a second page on the console with the live plots open; the session logs as usual
 Then, in one more run (the session in its own process, as ``serve`` runs it), the latency a
 participant sees (:func:`bench_input_to_screen`): from a key press or a change of the
 gamepad's axis in the wrapper page to the frame in which the drawn tip shows the first state
-that took the input in (target: p95 <= 100 ms).
+that took the input in (target: p95 <= 100 ms), and the same inputs' stage budget
+(:func:`stage_budget_ms`): input -> server, -> tick, -> update sent, -> update received by
+the page, -> drawn, p50 and p95 each (target: up to "received" p95 <= 60 ms on a quiet
+machine), beside the session's own measurement (``hitl_app.display`` in its log).
+
+The browser draws WebGL in software here (:data:`RENDERERS`: SwiftShader or Mesa's
+llvmpipe, ``--renderer``).
 """
 
 from __future__ import annotations
@@ -26,23 +32,33 @@ from tempfile import TemporaryDirectory
 
 import numpy as np
 
-from hitl_app.bench.timing import Timing, summarize
+from hitl_app.bench.timing import Timing, single, summarize
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
 
 __all__ = ["bench_gui"]
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
+_COMMON_ARGS = [
     "--headless",
     "--no-sandbox",
-    "--disable-gpu",
     "--disable-quic",
     "--no-first-run",
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
 ]
+#: How headless Chromium draws WebGL without a GPU: Google's SwiftShader (``--disable-gpu``:
+#: ANGLE on SwiftShader's Vulkan) or Mesa's llvmpipe (ANGLE on OpenGL ES through EGL, no X
+#: server needed; Debian's libgl1-mesa-dri and libegl-mesa0). ``hitl-app bench --only gui
+#: --renderer NAME`` picks one; the page reports the renderer string it got.
+RENDERERS: dict[str, list[str]] = {
+    "swiftshader": [*_COMMON_ARGS, "--disable-gpu"],
+    "llvmpipe": [*_COMMON_ARGS, "--use-gl=angle", "--use-angle=gl-egl", "--ignore-gpu-blocklist"],
+}
+DEFAULT_RENDERER = "swiftshader"
+#: The launch flags of the browser tests and of the bench by default.
+CHROMIUM_ARGS = RENDERERS[DEFAULT_RENDERER]
 MOVING_GAMEPAD = """
 navigator.getGamepads = () => [{id: "bench pad", index: 0, connected: true,
   axes: [0.8 * Math.sin(performance.now() / 700), 0, 0, 0], buttons: []}];
@@ -86,19 +102,30 @@ RUNS = (
 )
 
 
-def bench_gui(*, quick: bool = False) -> list[Timing]:
+def bench_gui(*, quick: bool = False, renderer: str | None = None) -> list[Timing]:
     """Loop jitter, overruns, compute and gamepad latency with a browser and the console on,
     in three runs: the session in the server's process (the baseline), the session in its own
     process (what ``hitl-app serve`` does) with the participant's and the experimenter's
     browser on this same 2-core machine rendering WebGL in software, and the same with the
     browsers at the lowest CPU priority, which stands for the lab's setup (the participant's
-    browser on its own machine, a GPU rendering the scene)."""
+    browser on its own machine, a GPU rendering the scene). Then the input-to-screen latency
+    and its stage budget (:func:`bench_input_to_screen`). ``renderer``: a key of
+    :data:`RENDERERS` (default :data:`DEFAULT_RENDERER`)."""
+    args = renderer_args(renderer)
     out: list[Timing] = []
     for own_process, niceness, label in RUNS:
         out += _bench_gui_once(quick=quick, niceness=niceness, in_process=not own_process,
-                               label=label)  # fmt: skip
-    out += bench_input_to_screen(quick=quick)
+                               label=label, args=args)  # fmt: skip
+    out += bench_input_to_screen(quick=quick, args=args)
     return out
+
+
+def renderer_args(renderer: str | None) -> list[str]:
+    """Chromium's flags for a renderer of :data:`RENDERERS`; a clear error for another."""
+    name = renderer or DEFAULT_RENDERER
+    if name not in RENDERERS:
+        raise HitlError(f"unknown renderer {name!r}; known: {', '.join(RENDERERS)}")
+    return RENDERERS[name]
 
 
 # In the scene's frame: every animation frame, the tip's pose as viser will draw it in that
@@ -173,7 +200,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             app.call(lambda st=st: app.start(st))
             _wait(lambda: app.active and app.session.snapshot.state == "running", 30,
                   "start")  # fmt: skip
-            page.evaluate("window.__hitlInputs.length = 0")
+            page.evaluate("window.__hitlInputs.length = 0; window.__hitlSamples.length = 0")
             frame.evaluate("() => { if (window.__hitlRec) window.__hitlRec.length = 0; }")
             if not frame.evaluate(FRAME_RECORDER):
                 raise HitlError("bench gui: viser's test hook is missing in the frame")
@@ -197,10 +224,14 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             inputs = np.array(page.evaluate("window.__hitlInputs"), dtype=float)
             frames = np.array(frame.evaluate("window.__hitlRec"), dtype=float)
             raf = np.diff(np.array(frame.evaluate("window.__hitlRaf"), dtype=float))
+            time.sleep(1.2)  # the page's last display report (once a second)
+            samples = np.array(page.evaluate("window.__hitlSamples"), dtype=float)
+            sent_at = _copy(app.participant.scene.sent_at)
+            arrivals = _copy(app.router.arrivals)
             session = app.session
             app.call(app.abort)
             _wait(lambda: not app.active, 20, "the end")
-            data = read_session(session.path, topics=["/input/raw", "/track/reference"])
+            data = read_session(session.path, topics=["/input/raw", "/track/reference", "/display"])
             u_h = np.asarray(data.arrays("/input/raw")["u_h"], dtype=float)
             tip = np.asarray(data.arrays("/track/reference")["tip"], dtype=float)
             lat = input_to_screen_ms(inputs, u_h, tip, frames)
@@ -213,6 +244,24 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             out.append(t)
             fps = 1e3 / float(np.median(raf)) if len(raf) else 0.0
             out.append(summarize(f"gui {label}: {device} run, frame interval ({fps:.1f} fps)", raf))
+            waits = {int(r["seq"]): r.get("arrival_to_tick") for r in data.messages["/display"]}
+            stages = stage_budget_ms(samples, arrivals, waits, sent_at, WALL_MINUS_PERF)
+            shown = data.metadata.get("display.renderer", "?")
+            for name, v in stages.items():
+                if not len(v):
+                    raise HitlError(f"bench gui: no input measured through {name!r}")
+                p95 = float(np.percentile(v, 95))
+                t = summarize(f"gui {label}: {device} input {name} (p95 {p95:.0f} ms)", v)
+                if name == "-> update received":
+                    t.target, t.met = "p95 <= 60 ms", p95 <= 60.0
+                out.append(t)
+            p95 = data.metadata.get("display.input_to_drawn_ms_p95", "nan")
+            out.append(
+                single(
+                    f"gui {label}: {device} the page's own p95 (log), {shown[:40]}",
+                    float(p95), target="the session's measurement",
+                )
+            )  # fmt: skip
         page.close()
         _wait(lambda: app.presence.socket.participant is None, 15, "the page to close")
     finally:
@@ -221,6 +270,60 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
 
 
 REST_TICKS = 15  # 0.6 s at 25 Hz: the bench rests 1.0-1.2 s between inputs
+
+#: The stages of one input's way to the screen, each from the input's change on the page.
+STAGES = ("-> server", "-> tick", "-> update sent", "-> update received", "-> drawn")
+#: time.time() - time.perf_counter(), s: the server's stamps on the wall clock (the page's
+#: stamps are wall times, performance.timeOrigin + now; one machine, one clock)
+WALL_MINUS_PERF = time.time() - time.perf_counter()
+
+
+def _copy(d: dict) -> dict:
+    """A copy of a dict another thread writes to."""
+    for _ in range(20):
+        try:
+            return dict(d)
+        except RuntimeError:  # it changed size meanwhile
+            time.sleep(0.001)
+    return dict(d)
+
+
+def stage_budget_ms(
+    samples: np.ndarray,
+    arrivals: dict[int, float],
+    waits: dict[int, float | None],
+    sent_at: dict[int, float],
+    wall_minus_perf: float,
+) -> dict[str, np.ndarray]:
+    """Each input's way to the screen in stages (:data:`STAGES`), ms from its change.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n, 6)
+        The page's records (``window.__hitlSamples``): seq, the tick drawn, and the wall
+        times (ms) of the input, its message leaving, the scene update's arrival in the page
+        and the frame that drew it.
+    arrivals : dict
+        seq -> the arrival of its first message at the server (``time.perf_counter``, s).
+    waits : dict
+        seq -> arrival to the read of the tick that took it in (ms; the ``/display`` log).
+    sent_at : dict
+        tick -> the end of its scene update's flush (``time.perf_counter``, s).
+    wall_minus_perf : float
+        ``time.time() - time.perf_counter()``, s.
+
+    An input without all its stamps (its message or its tick not seen) is left out.
+    """
+    rows = []
+    for seq, k, t_in, _sent, t_rx, t_dr in np.asarray(samples, dtype=float).reshape(-1, 6):
+        a, w, sent = arrivals.get(int(seq)), waits.get(int(seq)), sent_at.get(int(k))
+        if a is None or w is None or sent is None or not np.isfinite(w):
+            continue
+        a_ms = (a + wall_minus_perf) * 1e3
+        sent_ms = (sent + wall_minus_perf) * 1e3
+        rows.append([a_ms - t_in, a_ms + w - t_in, sent_ms - t_in, t_rx - t_in, t_dr - t_in])
+    arr = np.array(rows, dtype=float).reshape(-1, len(STAGES))
+    return {name: arr[:, i] for i, name in enumerate(STAGES)}
 
 
 def input_to_screen_ms(
@@ -272,15 +375,18 @@ def input_to_screen_ms(
     return np.array(out)
 
 
-def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
-    """Key press / gamepad change -> the drawn tip, p50 and p95, for both devices."""
+def bench_input_to_screen(*, quick: bool = False, args: list[str] | None = None) -> list[Timing]:
+    """Key press / gamepad change -> the drawn tip, p50 and p95, for both devices, and the
+    stage budget of the same inputs (:func:`stage_budget_ms`)."""
+    args = CHROMIUM_ARGS if args is None else args
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
     from hitl_app.serve.app import ServeApp, ServeOptions
 
-    presses = 10 if quick else 25
+    presses = 5 if quick else 25
+    variants = SCENE_VARIANTS[1:2] if quick else SCENE_VARIANTS  # quick: the meshes only
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
     rng = np.random.default_rng(0)
     out: list[Timing] = []
@@ -294,10 +400,10 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
         th = app.run_in_thread(timeout=60.0)
         try:
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
                 ctx = browser.new_context(viewport={"width": 800, "height": 520})
                 ctx.add_init_script(INPUT_STAMPS)
-                for vlabel, meshes, query in SCENE_VARIANTS:
+                for vlabel, meshes, query in variants:
                     out += _input_to_screen_variant(
                         app, ctx, presses, rng, label=vlabel, meshes=meshes, query=query
                     )
@@ -308,7 +414,9 @@ def bench_input_to_screen(*, quick: bool = False) -> list[Timing]:
     return out
 
 
-def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str) -> list[Timing]:
+def _bench_gui_once(
+    *, quick: bool, niceness: int, in_process: bool, label: str, args: list[str]
+) -> list[Timing]:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -319,7 +427,7 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
     from hitl_app.session.logfile import read_session
     from hitl_app.study.runner import SessionSettings
 
-    duration = 20.0 if quick else 60.0
+    duration = 8.0 if quick else 60.0
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
     with TemporaryDirectory(prefix="hitl-bench-gui-") as tmp:
         app = ServeApp(
@@ -331,12 +439,13 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
                 sessions_dir=Path(tmp),
                 autostart=False,
                 in_process=in_process,
+                instructions=False,  # the bench's sessions start at once (no Start to press)
             )
         )
         th = app.run_in_thread(timeout=60.0)
         try:
             with sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
                 if niceness:
                     _renice_browsers(niceness)
                 ctx = browser.new_context(viewport={"width": 800, "height": 520})
@@ -347,7 +456,8 @@ def _bench_gui_once(*, quick: bool, niceness: int, in_process: bool, label: str)
                 _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
                 console = browser.new_page(viewport={"width": 1200, "height": 800})
                 console.goto(app.urls["console"], timeout=20_000)
-                console.get_by_role("tab", name="Live plots").click(timeout=20_000)
+                # at nice 19 beside other work the page can take long to answer a click
+                console.get_by_role("tab", name="Live plots").click(timeout=90_000)
                 st = SessionSettings(
                     participant="BENCH",
                     study="bench",

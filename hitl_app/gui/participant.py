@@ -154,6 +154,14 @@ def _band(points: np.ndarray, width: float, z: float, *, every: int = 1, dash: b
     return v, faces
 
 
+def _quad(length: float, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """A flat piece from the origin along +x, ``length`` long and ``width`` wide (vertices,
+    faces): the fixed geometry of the arm and the preview, placed by transforms."""
+    h = 0.5 * width
+    v = np.array([[0, -h, 0], [length, -h, 0], [length, h, 0], [0, h, 0]], dtype=np.float32)
+    return v, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)
+
+
 def _ring(radius: float, n: int = 28) -> np.ndarray:
     """A circle around the origin as line segments (n, 2, 3)."""
     a = np.linspace(0.0, 2.0 * math.pi, n + 1)
@@ -251,18 +259,19 @@ class TrackScene:
         the tick marker. Every one is fixed geometry: a tick moves them (positions and
         orientations), it never rebuilds a mesh or a line set."""
         sc = self.server.scene
-        piece = np.zeros((1, 2, 3), dtype=np.float32)
         self.car = sc.add_box(
             "/car", color=_COL_CAR, dimensions=(1.2, 0.7, 0.1), position=(0, 0, _Z_CAR),
             **_NO_SHADOW,
         )  # fmt: skip
         # the arm: pieces of ARM_PIECE_M along the x axis, laid end to end from the tip back
-        # to the vehicle each tick (hidden under the vehicle where they overlap it)
-        piece[0, 1, 0] = ARM_PIECE_M
+        # to the vehicle each tick (hidden under the vehicle where they overlap it); thin
+        # quads, not line segments: a software renderer draws a mesh's few pixels cheaply
+        v, f = _quad(ARM_PIECE_M, 0.07)
         self.arm = [
-            sc.add_line_segments(f"/arm/{i}", piece, _COL_ARM, thickness=0.07, visible=False)
+            sc.add_mesh_simple(f"/arm/{i}", v, f, color=_COL_ARM, side="double",
+                               visible=False, **_NO_SHADOW)
             for i in range(ARM_PIECES)
-        ]
+        ]  # fmt: skip
         # the rings stay line segments (unlit: the colour the robot test reads is the
         # colour given; 28 segments each, a small part of a frame)
         self.ref_marker = sc.add_line_segments(
@@ -274,12 +283,10 @@ class TrackScene:
         self.tip_ring = sc.add_line_segments(
             "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
         )
-        piece = np.zeros((1, 2, 3), dtype=np.float32)
-        piece[0, 1, 0] = PREVIEW_PIECE_M
+        v, f = _quad(PREVIEW_PIECE_M, 0.1)
         self.preview = [
-            sc.add_line_segments(
-                f"/preview/{i}", piece, _COL_REF, thickness=0.1, visible=False
-            )
+            sc.add_mesh_simple(f"/preview/{i}", v, f, color=_COL_REF, side="double",
+                               visible=False, **_NO_SHADOW)
             for i in range(PREVIEW_PIECES)
         ]  # fmt: skip
         self._shown = {"arm": 0, "preview": 0}

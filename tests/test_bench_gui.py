@@ -1,0 +1,58 @@
+"""``hitl-app bench --only gui --quick`` runs to its end (the CLI as a subprocess, a real
+headless Chromium): the loop's runs, the input-to-screen latency and its stage budget.
+
+Its figures are not checked against targets here (the machine that runs the tests may be
+busy: timing targets are the bench's business); what is checked is that every part ran and
+measured something, and that the renderer option is the bench's own list."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hitl_app.bench.gui import CHROMIUM, RENDERERS, STAGES, renderer_args
+from hitl_app.cli import build_parser
+from hitl_app.errors import HitlError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_the_renderer_option_is_the_bench_s_list_and_an_unknown_one_is_one_line():
+    bench = build_parser()._subparsers._group_actions[0].choices["bench"]
+    choices = next(a.choices for a in bench._actions if a.dest == "renderer")
+    assert tuple(choices) == tuple(RENDERERS)
+    with pytest.raises(HitlError, match="unknown renderer 'opengl'; known: swiftshader"):
+        renderer_args("opengl")
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} missing")
+def test_the_gui_bench_runs_in_its_quick_form():
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hitl_app", "bench", "--only", "gui", "--quick", "--json"],
+        capture_output=True, text=True, timeout=1200, cwd=REPO, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads(proc.stdout)["gui"]
+    names = [r["name"] for r in rows]
+    for what in ("gui jitter, in-process", "gui jitter, own process", "at nice 19"):
+        assert any(what in n for n in names), what
+    for device in ("gamepad", "keyboard"):
+        assert any(f"{device} -> drawn tip" in n for n in names)
+        for stage in STAGES:  # every stage of the budget, for both devices
+            hits = [r for r in rows if f"{device} input {stage} (p95" in r["name"]]
+            assert len(hits) == 1, (device, stage, names)
+            assert hits[0]["repeats"] >= 3 and math.isfinite(hits[0]["p50_ms"])
+    # the stages add up in order: each median later than the one before
+    for device in ("gamepad", "keyboard"):
+        p50 = [next(r["p50_ms"] for r in rows if f"{device} input {s} (p95" in r["name"])
+               for s in STAGES]  # fmt: skip
+        assert p50 == sorted(p50), p50
+    own = [r for r in rows if "the page's own p95 (log)" in r["name"]]
+    assert len(own) == 2 and all(math.isfinite(r["p50_ms"]) for r in own)

@@ -1,0 +1,88 @@
+"""The display latency of a live session: the page's samples become ``/display`` records and
+the ``hitl_app.display`` metadata record, read back by the one reader and by the summary."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from hitl_app.config import InputConfig, load_preset
+from hitl_app.session.display import DisplayLatency
+from hitl_app.session.hub import InputHub
+from hitl_app.session.log import SessionIds
+from hitl_app.session.logfile import read_session
+from hitl_app.session.loop import FakeClock
+from hitl_app.session.runtime import LiveSession
+from hitl_app.study.logscan import scan_log
+
+
+def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():
+    d = DisplayLatency()
+    d.taken(5, 40, 0.012)  # tick 40 took input 5 in, 12 ms after its arrival
+    out = d.report(
+        [[5, 40, 1.0, 70.0, 95.0], [6, 41, 0.0, 50.0, 40.0], [7, 41, "x", 1, 2], [8, 1, 2]],
+        fps=31.5, renderer="ANGLE (SwiftShader)", rtt_ms=4.0,
+    )  # fmt: skip
+    assert len(out) == 1  # drawn before received, a string, a short list: dropped
+    r = out[0]
+    assert r["tick"] == 40 and r["tick_drawn"] == 40 and r["seq"] == 5
+    # page delay 1 ms + half the round trip 2 ms + arrival to tick 12 ms
+    assert r["input_to_tick"] == pytest.approx(15.0)
+    assert r["input_to_received"] == 70.0 and r["input_to_drawn"] == 95.0
+    unknown = d.report([[9, 44, 0.0, 60.0, 80.0]])[0]  # a seq the session never saw
+    assert np.isnan(unknown["input_to_tick"]) and unknown["tick"] == 44
+    meta = d.metadata()
+    assert meta["samples"] == "2" and meta["renderer"] == "ANGLE (SwiftShader)"
+    assert meta["input_to_drawn_ms_max"] == "95.0" and meta["frames_per_s"] == "31.5"
+    assert float(meta["input_to_drawn_ms_p50"]) == pytest.approx(87.5)
+    empty = DisplayLatency().metadata()
+    assert empty["samples"] == "0" and empty["input_to_drawn_ms_p95"] == "nan"
+
+
+def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
+    cfg = load_preset("paper")
+    clock = FakeClock()
+    hub = InputHub(InputConfig(device="keyboard"), clock=clock.now, dt=cfg.dt)
+    session = LiveSession(
+        cfg, source=hub, sessions_dir=tmp_path, ids=SessionIds(participant="P03"),
+        duration_s=2.0, clock=clock,
+    )  # fmt: skip
+    snaps = []
+    session.on_tick = snaps.append
+    # a press and its release (seq 1, 2), each arriving 10 ms before a tick
+    clock.call_at(0.51, lambda: hub.push(1, "keyboard", 0.51, seq=1))
+    clock.call_at(1.03, lambda: hub.push(0, "keyboard", 1.03, seq=2))
+    # the page's report at 1.5 s: both inputs drawn
+    clock.call_at(
+        1.5,
+        lambda: session.display_report(
+            [[1, 13, 0.2, 60.0, 75.0], [2, 25, 0.1, 58.0, 90.0]], 30.0, "llvmpipe", 3.0
+        ),
+    )
+    result = asyncio.run(session.run())
+    assert result.reason == "completed"
+    seqs = [s.input_seq for s in snaps]
+    first = {q: seqs.index(q) for q in (1, 2)}
+    assert seqs[: first[1]] == [-1] * first[1]  # the marker carries the newest input taken in
+    data = read_session(result.path)
+    rec = data.messages["/display"]
+    assert [r["seq"] for r in rec] == [1, 2]
+    assert [r["tick"] for r in rec] == [first[1], first[2]]
+    for r in rec:  # 10 ms from arrival to the tick's read
+        assert r["arrival_to_tick"] == pytest.approx(10.0, abs=1e-6)
+        assert r["input_to_tick"] == pytest.approx(r["input_to_sent"] + 1.5 + 10.0, abs=1e-6)
+    meta = data.metadata
+    assert meta["display.samples"] == "2" and meta["display.renderer"] == "llvmpipe"
+    assert meta["display.input_to_drawn_ms_max"] == "90.0"
+    assert scan_log(result.path).metadata["display.input_to_drawn_ms_max"] == "90.0"
+    # the standard mcap reader: the channel's schema and the record
+    with open(result.path, "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        names = [m.name for m in reader.iter_metadata()]
+    assert "/display" in topics and "hitl_app.display" in names
+    # the drawn state is the one the tick produced: the next tick's own x
+    assert snaps[10].drawn_x == pytest.approx(snaps[11].x)
