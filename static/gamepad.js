@@ -66,7 +66,8 @@
       stamps.delete(s);
       const [tIn, tSent] = st;
       if (!(tSent >= tIn) || tIn > tRx) continue;
-      samples.push([s, d.k, tSent - tIn, tRx - tIn, tDr - tIn]);
+      const r = (x) => Math.round(x * 10) / 10; // 0.1 ms: the message stays small
+      samples.push([s, d.k, r(tSent - tIn), r(tRx - tIn), r(tDr - tIn)]);
       const o = performance.timeOrigin;
       window.__hitlSamples.push([s, d.k, o + tIn, o + tSent, o + tRx, o + tDr]);
     }
@@ -82,9 +83,11 @@
   });
   setInterval(() => {
     if (renderer === null) renderer = webglRenderer();
-    const batch = samples.splice(0, 64);
+    const batch = samples.splice(0, 48); // at most 48 a second (MAX_MESSAGE: 4096 bytes)
     if (!batch.length && fps === null) return;
-    send({ type: "display", samples: batch, fps: fps, renderer: renderer, rtt_ms: median(rtts) });
+    const rtt = median(rtts);
+    send({ type: "display", samples: batch, fps: fps === null ? null : Math.round(fps * 10) / 10,
+           renderer: renderer, rtt_ms: rtt === null ? null : Math.round(rtt * 10) / 10 });
   }, 1000);
   setInterval(() => send({ type: "ping", t: performance.now() }), 2000);
 

@@ -86,3 +86,24 @@ def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
     assert "/display" in topics and "hitl_app.display" in names
     # the drawn state is the one the tick produced: the next tick's own x
     assert snaps[10].drawn_x == pytest.approx(snaps[11].x)
+
+
+def test_the_page_s_display_messages_are_checked_and_a_full_report_fits():
+    import json
+
+    from hitl_app.gui.gamepad import MAX_MESSAGE, MalformedMessage, parse_message
+
+    full = {"type": "display", "samples": [[123456, 123456, 12.3, 1234.5, 12345.6]] * 48,
+            "fps": 12.3, "renderer": "x" * 200, "rtt_ms": 12.3}  # fmt: skip
+    assert len(json.dumps(full)) < MAX_MESSAGE  # the page sends at most 48 a second
+    assert parse_message(json.dumps(full))["samples"][0][0] == 123456
+    assert parse_message('{"type": "keys", "value": 1, "seq": 7}')["seq"] == 7
+    for bad, why in (
+        ('{"type": "keys", "value": 1, "seq": -1}', "'seq' must be an integer"),
+        ('{"type": "gamepad", "axes": [0], "seq": true}', "'seq' must be an integer"),
+        ('{"type": "display", "samples": [[1, 2, 3]]}', "5 numbers"),
+        ('{"type": "display", "samples": {}}', "'samples' must be a list"),
+        ('{"type": "display", "samples": [], "renderer": 3}', "'renderer' must be a string"),
+    ):
+        with pytest.raises(MalformedMessage, match=why):
+            parse_message(bad)

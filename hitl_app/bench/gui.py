@@ -221,10 +221,13 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
                 else:
                     page.keyboard.up("ArrowRight")
                 time.sleep(1.0 + 0.2 * rng.random())  # u_h back to 0 (key ramp)
+            # a busy machine's page draws seconds late: wait until it drew what was sent
+            k_end = app.session.snapshot.k
+            _wait_drawn(frame, k_end, 20.0)
+            time.sleep(1.2)  # the page's last display report (once a second)
             inputs = np.array(page.evaluate("window.__hitlInputs"), dtype=float)
             frames = np.array(frame.evaluate("window.__hitlRec"), dtype=float)
             raf = np.diff(np.array(frame.evaluate("window.__hitlRaf"), dtype=float))
-            time.sleep(1.2)  # the page's last display report (once a second)
             samples = np.array(page.evaluate("window.__hitlSamples"), dtype=float)
             sent_at = _copy(app.participant.scene.sent_at)
             arrivals = _copy(app.router.arrivals)
@@ -276,6 +279,17 @@ STAGES = ("-> server", "-> tick", "-> update sent", "-> update received", "-> dr
 #: time.time() - time.perf_counter(), s: the server's stamps on the wall clock (the page's
 #: stamps are wall times, performance.timeOrigin + now; one machine, one clock)
 WALL_MINUS_PERF = time.time() - time.perf_counter()
+
+
+def _wait_drawn(frame, k: int, timeout: float) -> None:
+    """Until the scene's frame has drawn tick ``k`` (its probe, ``static/view-probe.js``),
+    or ``timeout`` s."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        drawn = frame.evaluate("() => (window.__hitlProbe || {tick: -1}).tick")
+        if isinstance(drawn, int | float) and drawn >= k:
+            return
+        time.sleep(0.1)
 
 
 def _copy(d: dict) -> dict:
