@@ -40,9 +40,12 @@
     if (stamps.size > 500) stamps.delete(stamps.keys().next().value);
     return seq;
   }
+  // only the first message of a change carries its number: a repeat (a held key, a pad that
+  // did not move) that reaches a session started later is no new input
   function sendInput(obj) {
     const st = stamps.get(obj.seq);
     if (st && !(st[1] >= 0)) st[1] = performance.now();
+    else delete obj.seq;
     send(obj);
   }
   function webglRenderer() {
@@ -308,7 +311,7 @@
     }
   });
   setInterval(() => {
-    if (keys.left || keys.right) send({ type: "keys", value: keyValue(), seq: seq });
+    if (keys.left || keys.right) send({ type: "keys", value: keyValue() });
   }, KEY_REPEAT_MS);
 
   // ------------------------------------------------------------------ gamepad

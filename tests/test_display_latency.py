@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 
-import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -32,8 +31,10 @@ def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():
     # page delay 1 ms + half the round trip 2 ms + arrival to tick 12 ms
     assert r["input_to_tick"] == pytest.approx(15.0)
     assert r["input_to_received"] == 70.0 and r["input_to_drawn"] == 95.0
-    unknown = d.report([[9, 44, 0.0, 60.0, 80.0]])[0]  # a seq the session never saw
-    assert np.isnan(unknown["input_to_tick"]) and unknown["tick"] == 44
+    # a seq no tick read (made before the start, or superseded within a tick): left out
+    assert d.report([[9, 44, 0.0, 60.0, 8000.0]]) == []
+    d.taken(10, 50, 0.004)
+    d.report([[10, 50, 0.0, 55.0, 80.0]])
     meta = d.metadata()
     assert meta["samples"] == "2" and meta["renderer"] == "ANGLE (SwiftShader)"
     assert meta["input_to_drawn_ms_max"] == "95.0" and meta["frames_per_s"] == "31.5"

@@ -17,6 +17,11 @@ session):
    t_drawn - t_in]`` once a second, with its frame rate, its WebGL renderer string and
    the round trip of its socket.
 
+Only the first message of a change carries its ``seq`` (a held key's repeats and a pad's
+unchanged polls do not), and a sample counts only if a tick of this session read its
+``seq``: an input made before the session started, or superseded by a newer one within the
+same tick (the tick read only the newer value), measures nothing and is left out.
+
 Clocks. Every page stamp is on the wrapper page's own timeline (``performance.now()``): the
 frame's stamps are moved onto it by the difference of the two documents'
 ``performance.timeOrigin`` (one browser, one monotonic clock), so ``input_to_received`` and
@@ -121,13 +126,15 @@ class DisplayLatency:
             if not (0 <= sent <= received <= drawn < 60_000):
                 continue
             known = self._taken.get(int(seq))
-            wait_ms = known[1] * 1e3 if known is not None else float("nan")
+            if known is None:  # no tick of this session read it (before the start, or
+                continue  # superseded within a tick): its stamp measures nothing
+            wait_ms = known[1] * 1e3
             to_tick = sent + (rtt / 2.0 if rtt is not None else float("nan")) + wait_ms
             self.drawn_ms.append(drawn)
             out.append(
                 {
                     "seq": int(seq),
-                    "tick": int(known[0]) if known is not None else int(tick),
+                    "tick": int(known[0]),
                     "tick_drawn": int(tick),
                     "input_to_tick": to_tick,
                     "input_to_received": received,
