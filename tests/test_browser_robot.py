@@ -115,6 +115,20 @@ def use_countdown(app, seconds: float) -> None:
     app.opts.config = apply_overrides(app.opts.config, [f"live.countdown_s={seconds:g}"])
 
 
+# every title the page's screen shows, in order (a MutationObserver on it)
+TITLES = """() => {
+  window.__titles = [];
+  const t = document.getElementById('s-title');
+  const note = () => {
+    const hidden = document.getElementById('screen').style.display === 'none';
+    const v = hidden ? '(scene)' : t.textContent;
+    if (window.__titles[window.__titles.length - 1] !== v) window.__titles.push(v);
+  };
+  new MutationObserver(note).observe(document.body, {subtree: true, childList: true,
+    characterData: true, attributes: true, attributeFilter: ['style']});
+}"""
+
+
 def open_page(browser, app, *, gamepad=False, viewport=VIEWPORT, dpr=0.75):
     ctx = browser.new_context(viewport=viewport)
     if gamepad:
@@ -377,7 +391,13 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
     try:
         shots["waiting"] = page.screenshot(path=str(SCREENS / "waiting.png"))
         assert page.locator("#s-title").inner_text() == "Please wait"
+        page.evaluate(TITLES)
         start(app, page, "gamepad", 40.0, shots=shots)
+        # the screens in the order the page showed them: none between Start and the countdown
+        seen = page.evaluate("window.__titles")
+        after = seen[seen.index("How the task works") + 1 :]
+        assert after and "Please wait" not in after, seen
+        assert after[0] == "Get ready", seen
         page.locator("#screen").wait_for(state="hidden", timeout=10_000)
         # the frame: viser's canvas and nothing else, and it takes no clicks
         visible = (
@@ -470,6 +490,20 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device):
     # a load of 3-8, 3 at 14; how often is the machine's business, not the page's)
     assert robot.looks >= 2 * RUN_S and robot.reads >= 0.9 * robot.looks, robot.looks
     assert passes(r), r
+    # the page measured its own display latency: each steering input, from its change to the
+    # frame that drew the first state that took it in (hitl_app/session/display.py)
+    data = read_session(app.session.path, topics=["/display"])
+    shown = data.messages["/display"]
+    meta = data.metadata
+    print(f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
+          f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs")
+    assert len(shown) >= 10 and int(meta["display.samples"]) == len(shown)
+    assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
+    for m in shown:  # the stages in order, on one clock (tick: both, see the module)
+        assert 0 <= m["input_to_sent"] <= m["input_to_received"] <= m["input_to_drawn"]
+        assert m["tick"] <= m["tick_drawn"] and m["arrival_to_tick"] >= 0
+    worst = max(m["input_to_drawn"] for m in shown)
+    assert float(meta["display.input_to_drawn_ms_max"]) == pytest.approx(worst, abs=0.05)
 
 
 def test_robot_with_the_sign_flipped_fails_the_same_check(app, track_page):
