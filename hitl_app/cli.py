@@ -582,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--renderer",
         choices=("swiftshader", "llvmpipe"),  # hitl_app.bench.gui.RENDERERS (a test ties them)
         help="how the gui group's headless Chromium draws WebGL without a GPU (default"
-        " swiftshader)",
+        " llvmpipe)",
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)

@@ -56,7 +56,10 @@ RENDERERS: dict[str, list[str]] = {
     "swiftshader": [*_COMMON_ARGS, "--disable-gpu"],
     "llvmpipe": [*_COMMON_ARGS, "--use-gl=angle", "--use-angle=gl-egl", "--ignore-gpu-blocklist"],
 }
-DEFAULT_RENDERER = "swiftshader"
+#: The faster of the two here: side by side under the same load (two pages drawing at
+#: once, three rounds) llvmpipe drew 1.5-7.7 frames a second where SwiftShader drew
+#: 0.2-1.5 (docs/results-display.md).
+DEFAULT_RENDERER = "llvmpipe"
 #: The launch flags of the browser tests and of the bench by default.
 CHROMIUM_ARGS = RENDERERS[DEFAULT_RENDERER]
 MOVING_GAMEPAD = """
