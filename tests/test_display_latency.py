@@ -108,3 +108,32 @@ def test_the_page_s_display_messages_are_checked_and_a_full_report_fits():
     ):
         with pytest.raises(MalformedMessage, match=why):
             parse_message(bad)
+
+
+def test_the_console_shows_it_live_and_warns_above_100_ms():
+    from types import SimpleNamespace
+
+    from hitl_app.serve.display import display_lines
+
+    quick = SimpleNamespace(display_ms=[40.0 + i for i in range(20)],
+                            display_info={"fps": 60.0, "renderer": "NVIDIA"})  # fmt: skip
+    lines = display_lines(quick)
+    assert len(lines) == 1 and "p50 50 ms" in lines[0] and "60 fps" in lines[0]
+    assert "NVIDIA" in lines[0]
+    slow = SimpleNamespace(display_ms=[80.0] * 10 + [300.0] * 10, display_info={"fps": 5.0})
+    assert "warning" in display_lines(slow)[-1] and "p95 300 ms > 100 ms" in display_lines(slow)[-1]
+    assert display_lines(SimpleNamespace()) == []  # nothing from the page: nothing to show
+
+
+def test_study_summary_reports_it_per_participant():
+    from hitl_app.study.summary import participants_csv
+
+    row = {"participant": "P01", "pilot": False, "condition": "adaptive", "practice": False,
+           "crashed": False, "end_reason": "completed", "rmse_m": 0.1, "display_p95_ms": 80.0,
+           "display_max_ms": 120.0, "display_samples": 300.0, "display_renderer": "Mesa"}
+    rows = [row, {**row, "display_p95_ms": 95.0, "display_max_ms": 110.0}]
+    text = participants_csv(rows, ("rmse_m",), {})
+    head, line = text.strip().splitlines()
+    cells = dict(zip(head.split(","), line.split(","), strict=True))
+    assert cells["display_p95_ms"] == "95.0" and cells["display_max_ms"] == "120.0"  # worst
+    assert cells["display_samples"] == "600" and cells["display_renderer"] == "Mesa"

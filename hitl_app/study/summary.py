@@ -384,9 +384,9 @@ def participants_csv(
         ends = [_cell(at_end.get(pid, {}).get(m)) for m in end_cols]
         disp = []
         for key, pick in (("display_p95_ms", max), ("display_max_ms", max),
-                          ("display_samples", sum)):  # fmt: skip
+                          ("display_samples", lambda v: int(sum(v)))):  # fmt: skip
             v = [t[key] for t in ts if t.get(key) is not None]
-            disp.append(_cell(float(pick(v))) if v else "")
+            disp.append(_cell(pick(v)) if v else "")
         disp.append(next((t["display_renderer"] for t in ts if t.get("display_renderer")), ""))
         w.writerow((pid, _cell(ts[0]["pilot"]), cond, len(ts), *means, *disp, *ends))
     return out.getvalue()
