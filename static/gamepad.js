@@ -26,7 +26,9 @@
   }
 
   // ------------------------------------------------------------------ display latency
-  let seq = 0;
+  // numbers go on rising across reloads (a page makes far fewer than one change a ms): a
+  // reloaded page's inputs are never older than the last page's in the session's eyes
+  let seq = Date.now();
   const stamps = new Map(); // seq -> [t_in, t_sent] on this page's timeline (ms)
   const samples = []; // [seq, tick, sent - in, received - in, drawn - in], to the server
   window.__hitlSamples = []; // the same in wall time (timeOrigin + t), for the bench

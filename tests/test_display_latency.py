@@ -94,10 +94,10 @@ def test_the_page_s_display_messages_are_checked_and_a_full_report_fits():
 
     from hitl_app.gui.gamepad import MAX_MESSAGE, MalformedMessage, parse_message
 
-    full = {"type": "display", "samples": [[123456, 123456, 12.3, 1234.5, 12345.6]] * 48,
+    full = {"type": "display", "samples": [[1797907757987, 123456, 12.3, 1234.5, 12345.6]] * 48,
             "fps": 12.3, "renderer": "x" * 200, "rtt_ms": 12.3}  # fmt: skip
     assert len(json.dumps(full)) < MAX_MESSAGE  # the page sends at most 48 a second
-    assert parse_message(json.dumps(full))["samples"][0][0] == 123456
+    assert parse_message(json.dumps(full))["samples"][0][0] == 1797907757987  # Date.now() on
     assert parse_message('{"type": "keys", "value": 1, "seq": 7}')["seq"] == 7
     for bad, why in (
         ('{"type": "keys", "value": 1, "seq": -1}', "'seq' must be an integer"),
