@@ -99,7 +99,7 @@ def cmd_bench(args) -> int:
     try:
         # libraries print progress (viser: "Server stopped"): keep stdout for the report
         with contextlib.redirect_stdout(sys.stderr):
-            results = run_benchmarks(groups or None, quick=args.quick)
+            results = run_benchmarks(groups or None, quick=args.quick, renderer=args.renderer)
     except ValueError as err:
         raise HitlError(str(err)) from None
     if args.json:
@@ -649,6 +649,12 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"comma-separated groups, of {', '.join(BENCH_GROUPS)} (default: all of them)",
     )
     p.add_argument("--quick", action="store_true", help="fewer repeats")
+    p.add_argument(
+        "--renderer",
+        choices=("swiftshader", "llvmpipe"),  # hitl_app.bench.gui.RENDERERS (a test ties them)
+        help="how the gui group's headless Chromium draws WebGL without a GPU (default"
+        " llvmpipe)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)
 

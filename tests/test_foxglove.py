@@ -16,7 +16,8 @@ from mcap.reader import make_reader
 
 from hitl_app.cli import main
 from hitl_app.config import load_preset
-from hitl_app.session.foxglove import LAYOUT_FILE, foxglove_schema, layout
+from hitl_app.session.foxglove import foxglove_schema
+from hitl_app.session.foxglove_layout import LAYOUT_FILE, layout
 from hitl_app.session.log import CHANNELS, SessionIds
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession

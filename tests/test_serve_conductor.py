@@ -82,7 +82,7 @@ class FakeSession:
     def _state(self, state: str) -> None:
         self.snapshot = dataclasses.replace(self.snapshot, state=state)
 
-    def push(self, value, device, t_received=None) -> None:
+    def push(self, value, device, t_received=None, seq=-1) -> None:
         self.calls.append(("push", value, device))
 
     def set_away(self, away: bool) -> None:

@@ -44,6 +44,8 @@ INSTRUCTIONS = (
     " where the target goes next. The vehicle is steered by an automation that works with"
     " you; the arm moves with it.\n\n"
     "{steering}\n\n"
+    "If the vehicle leaves the road (it turns red), keep your tip on the target: the"
+    " automation brings the vehicle back.\n\n"
     "The number at the top is how far your tip is from the target. Each trial starts after"
     " a short countdown."
 )

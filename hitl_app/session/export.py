@@ -598,7 +598,7 @@ def _finish(result: ExportResult, loaded, t0: float, warn) -> ExportResult:
 def _layout_beside(out_dir: Path) -> Path:
     """``foxglove-layout.json`` in the export's folder (kept if it is already there: it is
     the same file for every export)."""
-    from hitl_app.session.foxglove import LAYOUT_FILE, layout
+    from hitl_app.session.foxglove_layout import LAYOUT_FILE, layout
 
     path = out_dir / LAYOUT_FILE
     out_dir.mkdir(parents=True, exist_ok=True)

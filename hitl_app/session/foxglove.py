@@ -31,27 +31,16 @@ import json
 import math
 from collections.abc import Iterator
 from functools import cache
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import LogFormatError
+from hitl_app.session.foxglove_layout import LAYOUT_METADATA, layout_json, preset_text
 
-__all__ = [
-    "LAYOUT_METADATA",
-    "LAYOUT_FILE",
-    "ROAD_EVERY_S",
-    "foxglove_schema",
-    "layout",
-    "layout_json",
-    "scene_messages",
-    "write_foxglove_copy",
-]
+__all__ = ["ROAD_EVERY_S", "foxglove_schema", "scene_messages", "write_foxglove_copy"]
 
-LAYOUT_METADATA = "foxglove.layout"
-LAYOUT_FILE = "foxglove-layout.json"
 SCENE_TOPIC = "/scene"
 TF_TOPIC = "/tf"
 ROAD_EVERY_S = 10.0
@@ -65,24 +54,9 @@ _EDGE = {"r": 0.95, "g": 0.95, "b": 0.95, "a": 1.0}
 _GREY = {"r": 0.62, "g": 0.64, "b": 0.67, "a": 1.0}
 
 
-def _preset(name: str) -> str:
-    return (resources.files("hitl_app") / "presets" / "foxglove" / name).read_text("utf-8")
-
-
-@cache
-def layout_json() -> str:
-    """The layout as JSON text (the ``foxglove.layout`` record's value)."""
-    return json.dumps(json.loads(_preset("layout.json")), separators=(",", ":"))
-
-
-def layout() -> dict[str, Any]:
-    """The layout shipped with the package (module docstring), a fresh dict."""
-    return json.loads(layout_json())
-
-
 @cache
 def _schema_text(title: str) -> str:
-    return _preset(f"{title.removeprefix('foxglove.')}.json")
+    return preset_text(f"{title.removeprefix('foxglove.')}.json")
 
 
 def foxglove_schema(title: str) -> dict[str, Any]:

@@ -30,6 +30,7 @@ import numpy as np
 
 from hitl_app.config import LiveConfig, SessionConfig
 from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
+from hitl_app.session.display import DISPLAY_METADATA, DisplayLatency
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.log import ADHOC_IDS, SessionIds, SessionLogWriter
@@ -110,6 +111,14 @@ class Snapshot:
     centre: tuple = (0.0, 0.0)  # the road's centre point at s (the participant's camera)
     road_heading: float = 0.0  # the road tangent's angle at s, rad
     off_road: bool = False  # the vehicle's centre is beyond a road edge (|d_v| > width / 2)
+    # what the participant's page draws: a live tick's snapshot leaves as soon as the state
+    # the tick produced exists, so its pose fields (vehicle, heading, tip, reference, centre,
+    # road_heading) are of that state, x_{k+1} at s_{k+1}, and these are its d's, off-road
+    # state and arc length (empty / None: the pose fields are of x above)
+    drawn_x: tuple = ()
+    drawn_off_road: bool | None = None
+    drawn_s: float | None = None
+    input_seq: int = -1  # the page's number of the newest input this tick took in (-1: none)
     jitter_ms: float = 0.0
     compute_ms: float = 0.0
     state: str = "created"  # created, running, paused, ended
@@ -436,6 +445,7 @@ class LiveSession:
         self._lock = threading.Lock()
         self._last_compute = 0.0
         self.watch = SessionWatch(self.recorder, self.track.road_width)
+        self.display = DisplayLatency()  # the page's display latency (session/display.py)
         # before the warm-up's first solves; a process-wide limit (threadpoolctl)
         self._blas = limit_blas_threads(config.live.blas_threads)
         self.placement = ThreadPlacement(
@@ -506,6 +516,12 @@ class LiveSession:
         self.recorder.event(0.0, f"end: {self.reason}")
         self.writer.close(reason=self.reason, ticks=0)
 
+    def display_report(self, samples: list, fps=None, renderer=None, rtt_ms=None) -> None:
+        """The page's display latency report: one ``/display`` message a sample, now."""
+        if self.snapshot.state != "ended":
+            self._sync_clock_while_idle()
+            self.display.log(self.writer, self.k * self.dt, samples, fps, renderer, rtt_ms)
+
     def event(self, message: str, *, level: str = "info") -> None:
         """A session event on the log's ``/events`` channel (thread-safe)."""
         self._sync_clock_while_idle()
@@ -548,7 +564,7 @@ class LiveSession:
         truth = None
         if self.human is not None:
             truth = (self.human.K, self.human.q)
-        pose = self.recorder.tick(
+        self.recorder.tick(
             k,
             t,
             s,
@@ -582,13 +598,9 @@ class LiveSession:
             eig_real=tuple(step.eig_real),
             device=sample.device,
             flags=tuple(sample.flags),
-            vehicle=tuple(pose.vehicle),
-            heading=float(pose.vehicle_heading),
-            tip=tuple(pose.tip),
-            reference=tuple(pose.reference),
-            centre=tuple(pose.centre),
-            road_heading=float(pose.road_heading),
             off_road=off_road,
+            **_drawn(self.track, t + dt, self.x),  # the page draws the state the tick made
+            input_seq=self.display.take(self.source, k),
             jitter_ms=(wake - t_sched) * 1e3,
             compute_ms=self._last_compute * 1e3,
             state=self.snapshot.state,
@@ -628,6 +640,8 @@ class LiveSession:
                 self.reason = "stopped"
             self._sync_clock_while_idle()  # the end is now (also after a pause)
             self.recorder.event(self.k * self.dt, f"end: {self.reason}")
+            if self.human is None:  # a person's page measured its display latency
+                self.writer.add_metadata(DISPLAY_METADATA, self.display.metadata())
             self.writer.close(reason=self.reason, ticks=self.k)
         return SessionResult(
             path=self.path,
@@ -638,6 +652,24 @@ class LiveSession:
             adaptations_rejected=self.controller.rejected,
             adaptation_compute_ms=self.adaptations.compute_ms(),
         )
+
+
+def _drawn(track, t_next: float, x_next: np.ndarray) -> dict:
+    """A live snapshot's pose fields and ``drawn_*``: the state the tick produced, at the
+    next tick's time ``t_next`` (what the participant's page draws)."""
+    s_next = track.arc_length(t_next)
+    pose = world_pose(track, s_next, x_next)
+    return {
+        "vehicle": tuple(pose.vehicle),
+        "heading": float(pose.vehicle_heading),
+        "tip": tuple(pose.tip),
+        "reference": tuple(pose.reference),
+        "centre": tuple(pose.centre),
+        "road_heading": float(pose.road_heading),
+        "drawn_x": tuple(x_next),
+        "drawn_off_road": abs(float(x_next[1])) > 0.5 * track.road_width,
+        "drawn_s": float(s_next),
+    }
 
 
 def _normal_priority(cpus: set[int] = frozenset()) -> None:

@@ -1,0 +1,139 @@
+"""The display latency of a live session: the page's samples become ``/display`` records and
+the ``hitl_app.display`` metadata record, read back by the one reader and by the summary."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from mcap.reader import make_reader
+
+from hitl_app.config import InputConfig, load_preset
+from hitl_app.session.display import DisplayLatency
+from hitl_app.session.hub import InputHub
+from hitl_app.session.log import SessionIds
+from hitl_app.session.logfile import read_session
+from hitl_app.session.loop import FakeClock
+from hitl_app.session.runtime import LiveSession
+from hitl_app.study.logscan import scan_log
+
+
+def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():
+    d = DisplayLatency()
+    d.taken(5, 40, 0.012)  # tick 40 took input 5 in, 12 ms after its arrival
+    out = d.report(
+        [[5, 40, 1.0, 70.0, 95.0], [6, 41, 0.0, 50.0, 40.0], [7, 41, "x", 1, 2], [8, 1, 2]],
+        fps=31.5, renderer="ANGLE (SwiftShader)", rtt_ms=4.0,
+    )  # fmt: skip
+    assert len(out) == 1  # drawn before received, a string, a short list: dropped
+    r = out[0]
+    assert r["tick"] == 40 and r["tick_drawn"] == 40 and r["seq"] == 5
+    # page delay 1 ms + half the round trip 2 ms + arrival to tick 12 ms
+    assert r["input_to_tick"] == pytest.approx(15.0)
+    assert r["input_to_received"] == 70.0 and r["input_to_drawn"] == 95.0
+    # a seq no tick read (made before the start, or superseded within a tick): left out
+    assert d.report([[9, 44, 0.0, 60.0, 8000.0]]) == []
+    d.taken(10, 50, 0.004)
+    d.report([[10, 50, 0.0, 55.0, 80.0]])
+    meta = d.metadata()
+    assert meta["samples"] == "2" and meta["renderer"] == "ANGLE (SwiftShader)"
+    assert meta["input_to_drawn_ms_max"] == "95.0" and meta["frames_per_s"] == "31.5"
+    assert float(meta["input_to_drawn_ms_p50"]) == pytest.approx(87.5)
+    empty = DisplayLatency().metadata()
+    assert empty["samples"] == "0" and empty["input_to_drawn_ms_p95"] == "nan"
+
+
+def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
+    cfg = load_preset("paper")
+    clock = FakeClock()
+    hub = InputHub(InputConfig(device="keyboard"), clock=clock.now, dt=cfg.dt)
+    session = LiveSession(
+        cfg, source=hub, sessions_dir=tmp_path, ids=SessionIds(participant="P03"),
+        duration_s=2.0, clock=clock,
+    )  # fmt: skip
+    snaps = []
+    session.on_tick = snaps.append
+    # a press and its release (seq 1, 2), each arriving 10 ms before a tick
+    clock.call_at(0.51, lambda: hub.push(1, "keyboard", 0.51, seq=1))
+    clock.call_at(1.03, lambda: hub.push(0, "keyboard", 1.03, seq=2))
+    # the page's report at 1.5 s: both inputs drawn
+    clock.call_at(
+        1.5,
+        lambda: session.display_report(
+            [[1, 13, 0.2, 60.0, 75.0], [2, 25, 0.1, 58.0, 90.0]], 30.0, "llvmpipe", 3.0
+        ),
+    )
+    result = asyncio.run(session.run())
+    assert result.reason == "completed"
+    seqs = [s.input_seq for s in snaps]
+    first = {q: seqs.index(q) for q in (1, 2)}
+    assert seqs[: first[1]] == [-1] * first[1]  # the marker carries the newest input taken in
+    data = read_session(result.path)
+    rec = data.messages["/display"]
+    assert [r["seq"] for r in rec] == [1, 2]
+    assert [r["tick"] for r in rec] == [first[1], first[2]]
+    for r in rec:  # 10 ms from arrival to the tick's read
+        assert r["arrival_to_tick"] == pytest.approx(10.0, abs=1e-6)
+        assert r["input_to_tick"] == pytest.approx(r["input_to_sent"] + 1.5 + 10.0, abs=1e-6)
+    meta = data.metadata
+    assert meta["display.samples"] == "2" and meta["display.renderer"] == "llvmpipe"
+    assert meta["display.input_to_drawn_ms_max"] == "90.0"
+    assert scan_log(result.path).metadata["display.input_to_drawn_ms_max"] == "90.0"
+    # the standard mcap reader: the channel's schema and the record
+    with open(result.path, "rb") as f:
+        reader = make_reader(f)
+        topics = {c.topic for c in reader.get_summary().channels.values()}
+        names = [m.name for m in reader.iter_metadata()]
+    assert "/display" in topics and "hitl_app.display" in names
+    # the drawn state is the one the tick produced: the next tick's own x
+    assert snaps[10].drawn_x == pytest.approx(snaps[11].x)
+
+
+def test_the_page_s_display_messages_are_checked_and_a_full_report_fits():
+    import json
+
+    from hitl_app.gui.gamepad import MAX_MESSAGE, MalformedMessage, parse_message
+
+    full = {"type": "display", "samples": [[1797907757987, 123456, 12.3, 1234.5, 12345.6]] * 48,
+            "fps": 12.3, "renderer": "x" * 200, "rtt_ms": 12.3}  # fmt: skip
+    assert len(json.dumps(full)) < MAX_MESSAGE  # the page sends at most 48 a second
+    assert parse_message(json.dumps(full))["samples"][0][0] == 1797907757987  # Date.now() on
+    assert parse_message('{"type": "keys", "value": 1, "seq": 7}')["seq"] == 7
+    for bad, why in (
+        ('{"type": "keys", "value": 1, "seq": -1}', "'seq' must be an integer"),
+        ('{"type": "gamepad", "axes": [0], "seq": true}', "'seq' must be an integer"),
+        ('{"type": "display", "samples": [[1, 2, 3]]}', "5 numbers"),
+        ('{"type": "display", "samples": {}}', "'samples' must be a list"),
+        ('{"type": "display", "samples": [], "renderer": 3}', "'renderer' must be a string"),
+    ):
+        with pytest.raises(MalformedMessage, match=why):
+            parse_message(bad)
+
+
+def test_the_console_shows_it_live_and_warns_above_100_ms():
+    from types import SimpleNamespace
+
+    from hitl_app.serve.display import display_lines
+
+    quick = SimpleNamespace(display_ms=[40.0 + i for i in range(20)],
+                            display_info={"fps": 60.0, "renderer": "NVIDIA"})  # fmt: skip
+    lines = display_lines(quick)
+    assert len(lines) == 1 and "p50 50 ms" in lines[0] and "60 fps" in lines[0]
+    assert "NVIDIA" in lines[0]
+    slow = SimpleNamespace(display_ms=[80.0] * 10 + [300.0] * 10, display_info={"fps": 5.0})
+    assert "warning" in display_lines(slow)[-1] and "p95 300 ms > 100 ms" in display_lines(slow)[-1]
+    assert display_lines(SimpleNamespace()) == []  # nothing from the page: nothing to show
+
+
+def test_study_summary_reports_it_per_participant():
+    from hitl_app.study.summary import participants_csv
+
+    row = {"participant": "P01", "pilot": False, "condition": "adaptive", "practice": False,
+           "crashed": False, "end_reason": "completed", "rmse_m": 0.1, "display_p95_ms": 80.0,
+           "display_max_ms": 120.0, "display_samples": 300.0, "display_renderer": "Mesa"}
+    rows = [row, {**row, "display_p95_ms": 95.0, "display_max_ms": 110.0}]
+    text = participants_csv(rows, ("rmse_m",), {})
+    head, line = text.strip().splitlines()
+    cells = dict(zip(head.split(","), line.split(","), strict=True))
+    assert cells["display_p95_ms"] == "95.0" and cells["display_max_ms"] == "120.0"  # worst
+    assert cells["display_samples"] == "600" and cells["display_renderer"] == "Mesa"
