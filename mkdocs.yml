@@ -42,4 +42,5 @@ nav:
       - Participants who are not ideal: results/robustness.md
       - The choice of J_g: results/jg-choice.md
       - Speed: results/speed.md
+      - The display's latency: results/display.md
   - Development: development.md

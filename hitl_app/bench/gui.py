@@ -58,7 +58,7 @@ RENDERERS: dict[str, list[str]] = {
 }
 #: The faster of the two here: side by side under the same load (two pages drawing at
 #: once, three rounds) llvmpipe drew 1.5-7.7 frames a second where SwiftShader drew
-#: 0.2-1.5 (docs/results-display.md).
+#: 0.2-1.5 (docs/results/display.md).
 DEFAULT_RENDERER = "llvmpipe"
 #: The launch flags of the browser tests and of the bench by default.
 CHROMIUM_ARGS = RENDERERS[DEFAULT_RENDERER]
