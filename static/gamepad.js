@@ -200,6 +200,8 @@
     el("label").style.display = msg.label ? "inline-block" : "none";
     const s = msg.screen;
     const screen = el("screen");
+    // a card over the scene (countdown, pause) hides the off-road banner behind it
+    document.body.classList.toggle("screen-over", Boolean(s && s.over));
     if (!s) { screen.style.display = "none"; return; }
     screen.style.display = "flex";
     screen.className = s.over ? "over" : "";
