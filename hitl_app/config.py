@@ -378,6 +378,42 @@ class ControllerConfig(StrictModel):
             " takes a design for (smaller falls are no reason to change the automation)"
         ),
     )
+    law_route: bool = Field(
+        default=True,
+        description=(
+            "when no cost explains the participant (the identification fails, or the fit is"
+            " below min_fit but at least law_min_fit), design against the participant's"
+            " estimated law itself: the automation's best response, for some Q_a, to K_h_hat"
+            " held fixed with its estimated delay and lag, the one that minimises J_g on the"
+            " track, under the same guard; false: such a participant gets no adaptation"
+        ),
+    )
+    law_after_s: NonNegFloat = Field(
+        default=6.0,
+        description=(
+            "the law route is taken once no cost has explained the participant for this long,"
+            " s (an LQ player caught mid-change or between reference steps is unexplained"
+            " for a few seconds, and re-equilibrates against a new design instead of holding"
+            " its law: at 3 s the law route's designs moved the ideal player's gain and its"
+            " estimate settled 30 s after the change instead of 10-12 s)"
+        ),
+    )
+    law_min_fit: Annotated[float, Field(le=1.0)] = Field(
+        default=0.9,
+        description=(
+            "the law route's least sustained fit: below min_fit the estimated gain is the"
+            " participant's quasi-linear describing function (the least-squares linear law,"
+            " the rest remnant: on/off keys, a dead band), whose confidence set widens with"
+            " that remnant; below this the participant is not explained at all"
+        ),
+    )
+    law_max_iterations: Annotated[int, Field(ge=1)] = Field(
+        default=3,
+        description=(
+            "BFGS iterations of one law-route design (each four J_g evaluations on the track);"
+            " the next adaptation's search goes on from it"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

@@ -11,6 +11,9 @@
 - :func:`global_cost`, :func:`design_automation`: the automation's cost for a global objective
   (:class:`AutomationDesigner`: the same for one game, checked once);
   :class:`EquilibriumCost`: J_g of the equilibrium of given weights, validated once.
+- :func:`design_against_law`: the automation's design against the other player's linear
+  law held fixed (a participant no cost explains), minimising a cost of the loop such as
+  J_g on the track (:class:`LawDesign`; :func:`best_response_gain`, the family's LQR).
 - :class:`PeriodicLoopCost`: the cost the sampled loop (delays and lags too) incurs over one
   period of a known periodic input, such as a pass over the track.
 
@@ -33,6 +36,7 @@ from hitl_app.games.inverse import (
     identify_cost,
     nash_condition_matrix,
 )
+from hitl_app.games.law import LawDesign, best_response_gain, design_against_law
 from hitl_app.games.lyapunov import LyapunovOperator, solve_lyapunov
 from hitl_app.games.nash import (
     NashSolution,
@@ -52,12 +56,15 @@ __all__ = [
     "CostIdentifier",
     "DelayedGainEstimator",
     "DelayedLoop",
+    "LawDesign",
     "LyapunovOperator",
     "NashSolution",
     "PeriodicLoopCost",
     "RecursiveLeastSquares",
+    "best_response_gain",
     "closed_loop_eigenvalues",
     "delayed_loop_abscissa",
+    "design_against_law",
     "design_automation",
     "EquilibriumCost",
     "global_cost",

@@ -61,9 +61,11 @@ from hitl_app.games import (
     CostIdentifier,
     DelayedGainEstimator,
     EquilibriumCost,
+    LawDesign,
     RecursiveLeastSquares,
     zoh,
 )
+from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.prediction import ChangePrediction
 
 
@@ -87,6 +89,10 @@ class AdaptationJob:
     start: AutomationDesign | None = None
     # the offline design (the fixed mode's): what "no harm" compares with
     offline: AutomationDesign | None = None
+    # the law route's start: the last law design that passed the stability guard (None:
+    # the design in force), and how long no cost has explained the participant, s
+    law_start: LawDesign | None = None
+    unexplained_s: float = 0.0
 
 
 ADAPTATION_CODES = {
@@ -145,6 +151,10 @@ class Adaptation:
     error_spread: float = float("nan")
     J_g_rise: float = float("nan")
     J_g_above_offline: float = float("nan")  # relative, against the offline design's J_g
+    # which design it is: "cost" (for the identified cost, the participant re-equilibrating)
+    # or "law" (against the estimated law held fixed, when no cost explains it), and why
+    route: str = "cost"
+    route_why: str = ""
 
 
 @dataclass(frozen=True)
@@ -203,6 +213,8 @@ class AdaptationProblem:
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
         )
+        # the design against the participant's estimated law, when no cost explains it
+        self.law = LawRoute(self, config)
 
     def design(
         self,
@@ -212,14 +224,21 @@ class AdaptationProblem:
         online: bool = True,
         K_h: np.ndarray | None = None,
         bounded: bool = True,
+        offline: AutomationDesign | None = None,
     ) -> AutomationDesign:
         """The automation design for the human cost diag(q_h); online designs are warm and
         stop at ``design_tolerance`` (or, ``bounded``, after ``design_max_iterations``), the
         offline one converges tightly. ``K_h``, the human's estimated gain, is where the
-        first equilibrium's Newton starts."""
+        first equilibrium's Newton starts. A law design as ``warm`` (it has no equilibrium)
+        starts the search at its Q_a, from the equilibrium there, with the ``offline``
+        design's inverse Hessian."""
         kw = {"gtol": self.gtol, "max_iter": self.max_iter if bounded else 100} if online else {}
+        if isinstance(warm, LawDesign):
+            law, warm = warm, self._cost_start(q_h, warm, K_h, offline)
+            if warm is None:  # (no equilibrium there: a cold search from its Q_a)
+                kw["q0"] = law.q_a
         if K_h is not None and warm is not None:
-            kw["warm_gains"] = [K_h, warm.nash.K[1]]
+            kw["warm_gains"] = [K_h, warm.K_a]
         return self.designer(np.diag(q_h), warm_start=warm, **kw)
 
     def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
@@ -232,7 +251,7 @@ class AdaptationProblem:
         if float(np.max(np.abs(step))) <= self.max_log_step:
             return design, False
         q_a = np.exp(z_old + np.clip(step, -self.max_log_step, self.max_log_step))
-        J, nash = self.equilibrium_cost(q_h, q_a, warm=warm.nash)
+        J, nash = self.equilibrium_cost(q_h, q_a, warm=_nash(warm) or design.nash)
         bounded = replace(
             design,
             Q_a=np.diag(q_a),
@@ -271,6 +290,20 @@ class AdaptationProblem:
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
+    def _no_cost(self, job, rejected, code, reason, estimate=None) -> Adaptation:
+        """No cost explains the participant (``code``): the law route's adaptation, when it
+        applies (:meth:`LawRoute.applies`), else the rejection."""
+        if not self.law.applies(job):
+            return rejected(code, reason, estimate)
+
+        def outcome(accepted, code_, reason_, design, eig, **kw):
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, estimate, design, accepted, reason_, eig,
+                code=code_, **kw,
+            )  # fmt: skip
+
+        return self.law.run(job, outcome, f"{code}: {reason}")
+
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
         return rejected(
@@ -287,29 +320,41 @@ class AdaptationProblem:
         estimate = None
         known = job.q_h_known is not None
         if not known and not job.fit >= self.min_fit:
-            return rejected("poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}")
+            return self._no_cost(
+                job, rejected, "poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}"
+            )
         if not known:
             estimate = self.identify([job.K_h_hat, job.K_a])
             if not estimate.found:
-                return rejected(
-                    "identification_failed", f"identification failed: {estimate.status}", estimate
+                return self._no_cost(
+                    job,
+                    rejected,
+                    "identification_failed",
+                    f"identification failed: {estimate.status}",
+                    estimate,
                 )
             if estimate.identifiability < self.min_identifiability:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "not_identifiable",
                     f"identifiability {estimate.identifiability:.2g} below"
                     f" {self.min_identifiability:.2g}",
                     estimate,
                 )
             if not estimate.residual <= self.max_residual:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "inconsistent_gain",
                     f"the estimated gain is no Nash gain of an admissible cost (residual"
                     f" {estimate.residual:.2g} above {self.max_residual:g})",
                     estimate,
                 )
             if float(estimate.q.max()) > self.max_weight:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "implausible_cost",
                     f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
                     estimate,
@@ -320,7 +365,9 @@ class AdaptationProblem:
         try:
             start = job.start if job.start is not None else job.warm
             # (the oracle's design for the true cost converges: it bounds what adapting gains)
-            design = self.design(q_h, start, K_h=job.K_h_hat, bounded=not known)
+            design = self.design(
+                q_h, start, K_h=job.K_h_hat, bounded=not known, offline=job.offline
+            )
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
         # (an online search stopped by design_max_iterations descended all the way: it is
@@ -351,7 +398,10 @@ class AdaptationProblem:
             # gain in force, against the equilibrium of the new design
             # (Newton starts from the estimated gain: the identified participant's response)
             _, nash_before = self.predicted_equilibrium(
-                q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]], fallback=job.warm.nash
+                q_h,
+                job.warm.q_a,
+                warm=[job.K_h_hat, job.warm.K_a],
+                fallback=_nash(job.warm) or _nash(job.offline),
             )
             J_before, E_before = self.prediction.predicted(nash_before.K[0], job.K_a, job)
             J_after, E_after = self.prediction.predicted(design.K_h, design.K_a, job)
@@ -424,6 +474,29 @@ class AdaptationProblem:
         )
 
 
+def _cost_start(equilibrium_cost, q_h, law: LawDesign, K_h, offline) -> AutomationDesign | None:
+    """A cost design's start at a law design's Q_a: the equilibrium of the identified
+    cost there (None when it has none, or there is no offline design)."""
+    if offline is None:
+        return None
+    try:
+        J, nash = equilibrium_cost(
+            q_h, law.q_a, warm=[law.K_h if K_h is None else K_h, law.K_a],
+            fallback=offline.nash,
+        )  # fmt: skip
+    except NashError:
+        return None
+    return replace(
+        offline, Q_a=law.Q_a.copy(), K_a=nash.K[1].copy(), K_h=nash.K[0].copy(), J_g=J,
+        nash=nash, status="the law design's Q_a",
+    )  # fmt: skip
+
+
+def _nash(design):
+    """The equilibrium of a cost design (None for a law design or none)."""
+    return getattr(design, "nash", None)
+
+
 def _pole(T: float, dt: float) -> float:
     """The discrete pole e^(-dt/T) of a first-order filter with time constant T (0: none)."""
     return math.exp(-dt / T) if T > 0 else 0.0
@@ -489,7 +562,9 @@ class SharedController:
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         self._unexplained_since: float | None = None  # see apply()
+        self._no_cost_since: float | None = None  # since when no cost explains (apply())
         self._start: AutomationDesign | None = None  # the next design's start (job())
+        self._law_start: LawDesign | None = None  # the next law design's start
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -524,6 +599,8 @@ class SharedController:
             covariance=self.rls.covariance(),
             start=self._start,
             offline=self.initial,
+            law_start=self._law_start,
+            unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -535,6 +612,12 @@ class SharedController:
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
         design = result.design
+        # no cost explained the participant: the law route's design, or none
+        if result.route == "law" or code in UNEXPLAINED:
+            if self._no_cost_since is None:
+                self._no_cost_since = result.t
+        else:
+            self._no_cost_since = None
         if code in UNEXPLAINED:
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
@@ -554,7 +637,10 @@ class SharedController:
         # one, if it was a sound design (passed the stability guard); else from the design
         # in force (a design for a wild estimate is a poor start: Newton fails from it)
         sound = code in ("accepted", "trust_region", "no_improvement")
-        self._start = result.design if sound and result.design is not None else None
+        law = result.route == "law"
+        self._start = result.design if sound and not law and result.design is not None else None
+        if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
+            self._law_start = result.design if sound and law else None
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
