@@ -64,6 +64,8 @@ def cmd_design(args) -> int:
     }
     changes = []
     for ch in cfg.human.schedule:
+        if ch.Q_h is None:  # (a tracker's change of gain: no cost, no equilibrium)
+            continue
         sol = solve_nash(g["A"], g["B"], [np.diag(ch.Q_h), d.Q_a], [R_hh, np.eye(1)], K0=d.nash)
         changes.append({"t_s": ch.t_s, "Q_h": ch.Q_h, "K_h": sol.K[0].ravel().tolist()})
     out["after_changes_with_this_automation"] = changes

@@ -121,14 +121,67 @@ class GameConfig(StrictModel):
 
 # --------------------------------------------------------------------------- the human
 class CostChange(StrictModel):
-    """From ``t_s`` on, the simulated human's state weight is ``diag(Q_h)``."""
+    """From ``t_s`` on, the simulated participant's state weight is ``diag(Q_h)`` (an LQ
+    player) or its tracking gain is ``tracker_gain`` (a tracker); with ``ramp_s`` the change is
+    linear over that time (the cost's entries, or the gain) instead of a step."""
 
-    t_s: NonNegFloat = Field(description="time of the change, s")
-    Q_h: list[NonNegFloat] = Field(description="new diagonal of Q_h")
+    t_s: NonNegFloat = Field(description="time of the change (its start, with ramp_s), s")
+    Q_h: list[NonNegFloat] | None = Field(
+        default=None, description="new diagonal of Q_h (an LQ player's cost); null: unchanged"
+    )
+    tracker_gain: PositiveFloat | None = Field(
+        default=None, description="new gain of a tracker (human.law = 'tracker'); null: unchanged"
+    )
+    ramp_s: NonNegFloat = Field(
+        default=0.0,
+        description=(
+            "the change goes linearly from the value before to the new one over this time, s"
+            " (a drift); 0: a step at t_s"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _something(self) -> CostChange:
+        if self.Q_h is None and self.tracker_gain is None:
+            raise ValueError("a schedule entry changes Q_h or tracker_gain; it has neither")
+        return self
+
+
+HumanLaw = Literal["lq", "tracker"]
+HUMAN_LAWS: tuple[str, ...] = get_args(HumanLaw)
 
 
 class HumanConfig(StrictModel):
-    """The simulated participant: an optimal LQ player with a cost schedule and motor noise."""
+    """The simulated participant: an optimal LQ player with a cost schedule and motor noise,
+    or a tracker who corrects the tip's deviation through a gain, a lead-lag and a delay
+    (``law``); delay, neuromuscular lag, remnant, dead band and device apply to either."""
+
+    law: HumanLaw = Field(
+        default="lq",
+        description=(
+            "lq: the feedback Nash strategy of its cost Q_h against the automation's (the"
+            " paper's player); tracker: u_h = tracker_gain (1 + tracker_lead_s s) /"
+            " (1 + tracker_lag_s s) e^(-reaction_delay_s s) (-d_m), the manual-control"
+            " literature's compensatory operator (it has no cost: Q_h changes do not move it)"
+        ),
+    )
+    tracker_gain: PositiveFloat = Field(
+        default=2.0,
+        description="a tracker's gain on -d_m (input units per m; > 0 corrects towards the target)",
+    )
+    tracker_lead_s: NonNegFloat = Field(
+        default=0.0, description="a tracker's lead time constant T_L, s (0: none)"
+    )
+    tracker_lag_s: NonNegFloat = Field(
+        default=0.0, description="a tracker's lag time constant T_I, s (0: none)"
+    )
+    dead_band_m: NonNegFloat = Field(
+        default=0.0,
+        description=(
+            "no input (nor remnant) while the |d_m| the participant sees (reaction_delay_s"
+            " late) is below this, m; any law; 0: none"
+        ),
+    )
 
     Q_h: list[NonNegFloat] = Field(default=[50.0, 0.2, 0.2], description="diagonal of Q_h")
     R_hh: PositiveFloat = Field(default=1.0, description="weight of the human's own input")
@@ -187,7 +240,24 @@ class HumanConfig(StrictModel):
         times = [c.t_s for c in v]
         if times != sorted(times):
             raise ValueError(f"schedule must be sorted by t_s, got {times}")
+        for a, b in zip(v, v[1:], strict=False):
+            if a.t_s + a.ramp_s > b.t_s:
+                raise ValueError(
+                    f"schedule: the ramp from t_s = {a.t_s:g} s ends at {a.t_s + a.ramp_s:g} s,"
+                    f" after the next change starts ({b.t_s:g} s)"
+                )
         return v
+
+    @model_validator(mode="after")
+    def _law(self) -> HumanConfig:
+        if self.law != "tracker":
+            for i, c in enumerate(self.schedule):
+                if c.tracker_gain is not None:
+                    raise ValueError(
+                        f"schedule[{i}].tracker_gain: the participant's law is {self.law!r},"
+                        " not 'tracker' (an LQ player changes Q_h)"
+                    )
+        return self
 
 
 # --------------------------------------------------------------------------- the controller

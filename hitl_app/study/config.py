@@ -243,7 +243,8 @@ class SimulatedConfig(StrictModel):
     model: str = Field(
         default="typical",
         description=(
-            "participant model (hitl_app/presets/participants: ideal, typical, keyboard): delay,"
+            "participant model (hitl_app/presets/participants: ideal, typical, keyboard, tracker,"
+            " crossover): law, delay,"
             " lag, remnant and device of every simulated participant; the fields below"
             " override it"
         ),
