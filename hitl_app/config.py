@@ -478,7 +478,7 @@ class ControllerConfig(StrictModel):
         ),
     )
     law_max_iterations: Annotated[int, Field(ge=1)] = Field(
-        default=3,
+        default=2,
         description=(
             "BFGS iterations of one law-route design (each four J_g evaluations on the track);"
             " the next adaptation's search goes on from it"

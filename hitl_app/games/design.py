@@ -134,6 +134,12 @@ class AutomationDesign:
         """The diagonal of Q_a."""
         return np.diag(self.Q_a).copy()
 
+    @property
+    def route(self) -> str:
+        """"cost": designed for a cost's equilibrium (:class:`~hitl_app.games.LawDesign`'s
+        is "law")."""
+        return "cost"
+
 
 class _Objective:
     """J_g(z) and its gradient for z = log diag(Q_a), with the equilibrium warm-started."""

@@ -73,8 +73,8 @@ class LawDesign:
 def best_response_gain(A: np.ndarray, B: np.ndarray, q: np.ndarray, r: float = 1.0) -> np.ndarray:
     """The LQR gain ``K = B' P / r`` of ``x' = A x + B u`` for the cost
     ``∫ x' diag(q) x + r u^2``, from the stable invariant subspace of the Hamiltonian (a
-    3-state plant: 30 µs, scipy's CARE takes 2 ms). Raises NashError when the Hamiltonian has
-    no n stable eigenvalues or the loop ``A - B K`` is not stable."""
+    3-state plant: a tenth of scipy's CARE). Raises NashError when the Hamiltonian has no n
+    stable eigenvalues (then ``A - B K`` has the stable ones)."""
     n = A.shape[0]
     b = np.asarray(B, float).reshape(n, 1)
     H = np.block([[A, -(b @ b.T) / r], [-np.diag(q), -A.T]])
@@ -83,11 +83,11 @@ def best_response_gain(A: np.ndarray, B: np.ndarray, q: np.ndarray, r: float = 1
     if int(stable.sum()) != n:
         raise NashError("best response: the Hamiltonian has no n stable eigenvalues")
     X = V[:, stable]
-    P = np.linalg.solve(X[:n].T, X[n:].T).T.real  # X2 X1^-1
-    K = (b.T @ (0.5 * (P + P.T))) / r
-    if not float(np.linalg.eigvals(A - b @ K).real.max()) < 0:
-        raise NashError("best response: the loop is not stable")
-    return K
+    # P = X2 X1^-1, the stabilising solution: A - B K has the n stable eigenvalues
+    P = np.linalg.solve(X[:n].T, X[n:].T).T.real
+    if not np.isfinite(P).all():
+        raise NashError("best response: the stable subspace is not a graph (X1 singular)")
+    return (b.T @ (0.5 * (P + P.T))) / r
 
 
 def design_against_law(

@@ -288,8 +288,16 @@ CHANNELS: dict[str, dict[str, Any]] = {
             "tick_applied": integer("1", "tick at which the result was taken in"),
             "Q_a": vector("1", "diagonal of the automation's designed state weight Q_a"),
             "K_a": vector(GAIN_UNITS, "designed automation gain K_a"),
-            "K_h_pred": vector(GAIN_UNITS, "human gain predicted by the Nash equilibrium"),
-            "J_g": number("1", "global cost trace(P_g X0) of the design"),
+            "K_h_pred": vector(
+                GAIN_UNITS,
+                "human gain predicted by the Nash equilibrium (law route: the estimated law,"
+                " held fixed)",
+            ),
+            "J_g": number(
+                "1",
+                "global cost trace(P_g X0) of the design (law route: J_g incurred over one pass"
+                " of the track, what its search minimises)",
+            ),
             "accepted": boolean("the design passed the guard and is applied"),
             "code": string(
                 "accepted, trust_region, fallback, poor_fit, identification_failed,"
@@ -298,6 +306,16 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 " unstable, no_improvement, gain_step (hitl_app.sim.controller.ADAPTATION_CODES)"
             ),
             "reason": string("why the design was accepted or rejected"),
+            "route": string(
+                "which design it is: cost (for the identified cost: the participant"
+                " re-equilibrates against the new design) or law (against the participant's"
+                " estimated law K_h_hat, delay and lag held fixed, taken when no cost has"
+                " explained the participant for controller.law_after_s; hitl_app.sim.law_route)"
+            ),
+            "route_why": string(
+                "for the law route: the cost route's verdict that sent it there (its code and"
+                " reason: not_identifiable, inconsistent_gain, ...); empty for the cost route"
+            ),
             "max_eig_real": number(
                 "1/s",
                 "decay rate of the sampled loop with the participant's estimated delay and lag,"

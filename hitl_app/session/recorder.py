@@ -121,6 +121,8 @@ class SessionRecorder:
             "accepted": bool(a.accepted),
             "code": a.code,
             "reason": a.reason,
+            "route": a.route,
+            "route_why": a.route_why,
         }
         for key in (
             "max_eig_real", "J_g_before", "J_g_gain", "J_g_spread",

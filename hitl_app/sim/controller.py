@@ -234,7 +234,7 @@ class AdaptationProblem:
         design's inverse Hessian."""
         kw = {"gtol": self.gtol, "max_iter": self.max_iter if bounded else 100} if online else {}
         if isinstance(warm, LawDesign):
-            law, warm = warm, self._cost_start(q_h, warm, K_h, offline)
+            law, warm = warm, _cost_start(self.equilibrium_cost, q_h, warm, K_h, offline)
             if warm is None:  # (no equilibrium there: a cold search from its Q_a)
                 kw["q0"] = law.q_a
         if K_h is not None and warm is not None:
