@@ -448,6 +448,16 @@ class ControllerConfig(StrictModel):
             " takes a design for (smaller falls are no reason to change the automation)"
         ),
     )
+    follow_response: bool = Field(
+        default=True,
+        description=(
+            "when a cost-route design is taken in, move the estimate K_h_hat by the"
+            " participant's predicted change of gain (their equilibrium response to the new"
+            " design minus the one to the gain in force, for the identified cost): an LQ"
+            " player re-equilibrates at once, and the estimate would otherwise relearn each"
+            " accepted change from the samples, seconds late; false: it does"
+        ),
+    )
     law_route: bool = Field(
         default=True,
         description=(

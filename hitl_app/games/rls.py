@@ -505,6 +505,13 @@ class DelayedGainEstimator:
         self._where = (lag, delay, remnant)
         self.member = first + remnant
 
+    def shift(self, dK: np.ndarray) -> None:
+        """Move every member's gain by ``dK`` (m x n): the player's gain is known to have
+        changed by it (a model's prediction), the covariance and the fits stay."""
+        dK = np.asarray(dK, float).reshape(self.m, self.n)
+        if np.isfinite(dK).all():
+            self._K += dK[None]
+
     def restart(self) -> None:
         """Forget the past at once (the player changed): every member's covariance grows
         by the initial one, and the short windows of the fit and ``σ^2`` start empty."""

@@ -155,6 +155,10 @@ class Adaptation:
     # or "law" (against the estimated law held fixed, when no cost explains it), and why
     route: str = "cost"
     route_why: str = ""
+    # the cost route's predicted change of the participant's gain by the design (their new
+    # equilibrium response minus the one to the gain in force): the estimate moves by it
+    # when the design is taken in (SharedController.apply)
+    K_h_response: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -391,6 +395,7 @@ class AdaptationProblem:
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = gain = float("nan")
+        nash_before = None
         tracking: dict = {}  # the tracking error's test, when it ran (for the log)
         why = ""
         if not known and job.warm is not None and self.require_improvement:
@@ -471,6 +476,7 @@ class AdaptationProblem:
             J_g_spread=spread,
             J_g_gain=gain,
             **tracking.get("log", {}),
+            K_h_response=None if nash_before is None else design.K_h - nash_before.K[0],
         )
 
 
@@ -548,6 +554,7 @@ class SharedController:
             **kw,
         )
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
+        self.follow_response = c.follow_response
         # a change of the participant restarts the estimate (games/change.py)
         self.change = (
             None
@@ -645,6 +652,10 @@ class SharedController:
             self.design = design
             self.K_a = design.K_a.copy()
             self.accepted += 1
+            if code != "fallback" and result.K_h_response is not None and self.follow_response:
+                # the participant re-equilibrates against the new design: the estimate takes
+                # the predicted change at once instead of relearning it from the samples
+                self.rls.shift(result.K_h_response)
         else:
             self.rejected += 1
             self.reasons[code] = self.reasons.get(code, 0) + 1
