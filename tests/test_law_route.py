@@ -10,7 +10,7 @@ import pytest
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.games import best_response_gain, design_against_law, lqr_gain
 from hitl_app.session.log import SessionIds
-from hitl_app.sim.simulate import incurred_global_cost, run_headless
+from hitl_app.sim.simulate import incurred_global_cost, run_headless, settle_time
 
 A = np.array([[-0.1, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0, 0.0, 0.0]])
 B_H = np.array([[0.85], [0.0], [0.0]])
@@ -83,12 +83,32 @@ def test_without_the_law_route_the_tracker_is_the_fixed_session():
     assert {a.route for a in adaptive.adaptations} == {"cost"}
 
 
-def test_the_ideal_participant_never_takes_the_law_route_in_the_paper_study():
-    """The paper's LQ player is unexplained only in spells shorter than law_after_s (seed 1:
-    the gain settles as without the law route)."""
+def test_the_ideal_participant_never_takes_the_law_route_and_its_estimate_settles_fast():
+    """The paper's LQ player is unexplained only in spells shorter than law_after_s. Its
+    estimate settles within 10 % of its gain 3.8 s after the change at seed 1 (the change
+    shows at the next reference step, 3.4 s later): each taken design moves the estimate by
+    the participant's predicted change of gain (controller.follow_response). Without that,
+    11.9 s: the estimate relearnt each re-equilibration from the samples (measured
+    2026-12-22)."""
     cfg = apply_overrides(load_preset("paper"), ["seed=1"])
     run = run_headless(cfg, "adaptive")
     assert {a.route for a in run.adaptations} == {"cost"}
+    assert settle_time(run, 60.0) <= 6.0
+    late = run_headless(apply_overrides(cfg, ["controller.follow_response=false"]), "adaptive")
+    assert settle_time(late, 60.0) > 10.0
+
+
+def test_the_estimator_shifts_every_member_and_keeps_its_covariance():
+    from hitl_app.games import DelayedGainEstimator
+
+    est = DelayedGainEstimator(3, 1, max_delay=2, lags=[0.0, 0.5], K0=np.ones((1, 3)))
+    P = est.P
+    est.shift(np.array([[0.1, -0.2, 0.3]]))
+    np.testing.assert_allclose(est.K, [[1.1, 0.8, 1.3]])
+    np.testing.assert_allclose(est.K_at(2, 1), [[1.1, 0.8, 1.3]])
+    np.testing.assert_array_equal(est.P, P)
+    est.shift(np.array([[np.nan, 0.0, 0.0]]))  # (a failed prediction moves nothing)
+    np.testing.assert_allclose(est.K, [[1.1, 0.8, 1.3]])
 
 
 def test_the_design_log_names_the_route_and_replays(tmp_path):
