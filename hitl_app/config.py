@@ -458,6 +458,14 @@ class ControllerConfig(StrictModel):
             " accepted change from the samples, seconds late; false: it does"
         ),
     )
+    follow_response_max: PositiveFloat = Field(
+        default=0.15,
+        description=(
+            "follow_response moves the estimate only by a predicted change of at most this"
+            " share of |K_h_hat| (1): a larger one comes from a cost identified from an"
+            " estimate that is off, and would move it further off"
+        ),
+    )
     law_route: bool = Field(
         default=True,
         description=(

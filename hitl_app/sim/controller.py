@@ -554,7 +554,7 @@ class SharedController:
             **kw,
         )
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
-        self.follow_response = c.follow_response
+        self.follow_max = c.follow_response_max if c.follow_response else 0.0
         # a change of the participant restarts the estimate (games/change.py)
         self.change = (
             None
@@ -619,8 +619,10 @@ class SharedController:
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
         design = result.design
-        # no cost explained the participant: the law route's design, or none
-        if result.route == "law" or code in UNEXPLAINED:
+        # no cost explained the participant, but a linear law did (the fit): the law route's
+        # design, or none; a poor fit restarts the count (a dead band or keys fit a linear
+        # law only in short spells, and a design for such a spell's law did harm)
+        if code != "poor_fit" and (result.route == "law" or code in UNEXPLAINED):
             if self._no_cost_since is None:
                 self._no_cost_since = result.t
         else:
@@ -652,10 +654,8 @@ class SharedController:
             self.design = design
             self.K_a = design.K_a.copy()
             self.accepted += 1
-            if code != "fallback" and result.K_h_response is not None and self.follow_response:
-                # the participant re-equilibrates against the new design: the estimate takes
-                # the predicted change at once instead of relearning it from the samples
-                self.rls.shift(result.K_h_response)
+            if code != "fallback" and result.K_h_response is not None:
+                self._follow(result.K_h_response)
         else:
             self.rejected += 1
             self.reasons[code] = self.reasons.get(code, 0) + 1
@@ -668,6 +668,18 @@ class SharedController:
             tick_applied=k_applied,
             code=code,
         )
+
+    def _follow(self, dK: np.ndarray) -> None:
+        """The participant re-equilibrates against the design just taken in: the estimate
+        takes the predicted change ``dK`` at once instead of relearning it from the samples
+        (``follow_response``), unless the change is larger than ``follow_max`` of the
+        estimate: a large predicted change comes from a cost identified from an estimate
+        that is off, and would move it further off."""
+        if self.follow_max <= 0:
+            return
+        K = self.rls.K
+        if float(np.linalg.norm(dK)) <= self.follow_max * float(np.linalg.norm(K)):
+            self.rls.shift(dK)
 
     def observe(self, x: np.ndarray, u_h: float, u_a: float, *, end_stop: bool = False) -> bool:
         """Fold one tick's sample into the estimates (the part of :meth:`step` that replay
