@@ -29,6 +29,8 @@ def robustness_results(seeds: list[int], *, jobs: int = 2) -> list:
 
 
 PAPER_GUARD = [
+    "controller.law_route=false",
+    "controller.follow_response=false",
     "controller.max_delay_s=0",
     "controller.lag_candidates_s=[0]",
     "controller.remnant_corr_candidates_s=[0]",
@@ -80,8 +82,9 @@ def adaptation_times_ms(cfg, duration_s: float) -> np.ndarray:
 def bench_robust(*, quick: bool = False) -> list[Timing]:
     """One adaptation with the robust estimator and guard against the paper's (plain RLS,
     identify, design, stability at the point estimate), p99 <= 20 ms, both on the typical
-    participant; then the robustness grid (hitl_app.sim.robustness), adaptive / fixed and
-    the share of the oracle per cell (3 seeds; --quick: 1)."""
+    participant, and the law route's on the tracker; then the robustness grid
+    (hitl_app.sim.robustness), adaptive / fixed and the share of the oracle per cell (3 seeds;
+    --quick: 1)."""
     from hitl_app.config import apply_overrides, with_participant_model
     from hitl_app.sim.robustness import format_table, summarize_cells
 
@@ -98,6 +101,12 @@ def bench_robust(*, quick: bool = False) -> list[Timing]:
             adaptation_times_ms(cfg, duration),
             target_p99_ms=20.0,
             baseline=base,
+        ),
+        # a participant no cost explains: the law route's design and guard
+        _timing(
+            "one adaptation, law route (tracker)",
+            adaptation_times_ms(with_participant_model(load_preset("paper"), "tracker"), duration),
+            target_p99_ms=20.0,
         ),
     ]
     rows = summarize_cells(robustness_results([0] if quick else [0, 1, 2]))

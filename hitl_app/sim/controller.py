@@ -29,9 +29,18 @@ uses the gain it applies, which it knows exactly). Every adaptation period
    spread, with J_g at most ``tracking_tolerance`` higher at every vertex and against the
    offline design (:mod:`hitl_app.sim.prediction` holds these predictions).
 
-Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`). When the
+Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`).
+
+When no cost explains the participant (steps 1-2 fail) although a linear law does, for
+``law_after_s`` on end, the **law route** (:mod:`hitl_app.sim.law_route`) designs against
+the estimated law itself, held fixed with its delay and lag (a person who watches the tip
+does not re-equilibrate), for the least J_g on the track, under the same guard; each
+:class:`Adaptation` names its ``route`` ("cost" or "law") and, for the law route, the cost
+route's verdict that sent it there (``route_why``). A cost-route design taken in moves the
+estimate by the participant's predicted change of gain (``follow_response``: an LQ player
+re-equilibrates at once; the estimate would otherwise relearn it from the samples). When the
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
-its fit or its identification), the offline design is restored.
+its fit or its identification, the law route not taken), the offline design is restored.
 
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
@@ -713,6 +722,9 @@ class SharedController:
         K_a_used = self.K_a  # replaced, never mutated, by an adaptation below
         u_a = self.control(x)
         updated = self.observe(x, u_h, u_a, end_stop=end_stop)
+        # the estimate of this tick (a design taken in below moves it from the next tick on,
+        # as replay and the live session apply it: follow_response)
+        K_h_hat = self.rls.K
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
@@ -736,7 +748,7 @@ class SharedController:
         return ControlStep(
             u_a=u_a,
             K_a=K_a_used,
-            K_h_hat=self.rls.K.copy(),
+            K_h_hat=K_h_hat,
             rls_trace=self.rls.trace,
             rls_updated=updated,
             eig_real=eig_real,
