@@ -13,11 +13,12 @@ import pytest
 
 from hitl_app.config import HumanConfig, apply_overrides, load_preset, with_participant_model
 from hitl_app.errors import ConfigError
+from hitl_app.sim import metrics
 from hitl_app.sim.controller import SharedController
 from hitl_app.sim.crossover import fit_crossover, loop_margins
 from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator
-from hitl_app.sim.simulate import run_headless
+from hitl_app.sim.simulate import incurred_global_cost, run_headless, summarize
 
 
 def _paper(model: str, *overrides: str):
@@ -198,4 +199,67 @@ def test_the_new_participant_models_run_from_the_cli(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())
-    assert s["modes"]["fixed"]["final_K_h"] == [10.0, 0.0, 0.0]
+    fixed = s["modes"]["fixed"]
+    assert fixed["final_K_h"] == [10.0, 0.0, 0.0]
+    assert {"J_g_after", "max_abs_d_v", "off_road_s"} <= set(fixed)
+    assert fixed["J_g_after"] < fixed["J_g"] and fixed["off_road_s"] == 0.0
+
+
+# --------------------------------------------------------------------------- the oracle
+_SHORT = ("scenario.duration_s=40", 'human.schedule=[{"t_s": 20.0, "Q_h": [0.5, 0.2, 0.2]}]')
+
+
+def test_the_oracle_for_a_tracker_is_the_best_fixed_design_for_its_law_and_beats_fixed():
+    cfg = _paper("tracker", *_SHORT)
+    fixed = summarize(run_headless(cfg, "fixed"))
+    run = run_headless(cfg, "oracle")
+    oracle = summarize(run)
+    # measured: 15.42 against 23.70 (-35 %) over the 20 s after the change
+    assert oracle["J_g_after"] <= 0.75 * fixed["J_g_after"]
+    (a,) = run.adaptations
+    assert a.accepted and a.code == "accepted" and a.reason.startswith("oracle: best fixed")
+    assert a.t == pytest.approx(20.0 - cfg.dt) and a.tick_applied == 500  # in force at 20 s
+    # the search simulated this very stretch: its figure is what the run incurs
+    ctl = SharedController(apply_overrides(cfg, ["controller.mode=oracle"]), true_cost=abs)
+    (entry,) = ctl.oracle_plan
+    assert entry.variable == "K_a"
+    assert entry.J_g == pytest.approx(oracle["J_g_after"], rel=1e-9)
+    assert entry.J_g_offline == pytest.approx(fixed["J_g_after"], rel=1e-9)
+    np.testing.assert_array_equal(run.K_a[-1], entry.design.K_a[0])
+
+
+def test_the_oracle_for_a_dead_band_is_never_rejected_by_the_estimates_guard():
+    cfg = _paper("typical", "human.dead_band_m=0.05", *_SHORT)
+    fixed = summarize(run_headless(cfg, "fixed"))
+    run = run_headless(cfg, "oracle")
+    s = summarize(run)
+    assert s["adaptations_accepted"] == 1 and s["adaptations_rejected"] == 0
+    assert s["J_g_after"] < fixed["J_g_after"]
+
+
+def test_the_oracle_for_an_lq_player_with_steps_is_the_papers():
+    for model in ("ideal", "typical"):
+        cfg = apply_overrides(_paper(model, *_SHORT), ["controller.mode=oracle"])
+        ctl = SharedController(cfg, true_cost=lambda t: np.ones(3))
+        assert ctl.oracle_plan == []
+    for model, extra in (
+        ("keyboard", ()),
+        ("tracker", ()),
+        ("typical", ("human.dead_band_m=0.01",)),
+    ):
+        cfg = apply_overrides(_paper(model, *_SHORT, *extra), ["controller.mode=oracle"])
+        assert len(SharedController(cfg, true_cost=abs).oracle_plan) == 1
+
+
+def test_summary_has_J_g_after_the_change_and_the_vehicles_excursion():
+    cfg = _paper("typical", *_SHORT)
+    run = run_headless(cfg, "fixed")
+    s = summarize(run)
+    assert s["J_g_after"] == incurred_global_cost(run, since=20.0)
+    assert 0 < s["J_g_after"] < s["J_g"]
+    assert s["max_abs_d_v"] == float(np.max(np.abs(run.x[:, 1])))
+    assert s["off_road_s"] == 0.0  # (max |d_v| 0.4 m on a 3.5 m road)
+    # a vehicle 2 m off the centre of a 3.5 m road for 10 ticks: 0.4 s off the road
+    d_v = np.concatenate([np.zeros(20), np.full(10, -2.0), np.zeros(5)])
+    assert metrics.off_road_s(d_v, 3.5, 0.04) == pytest.approx(0.4)
+    assert metrics.max_abs(d_v) == 2.0

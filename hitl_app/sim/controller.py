@@ -64,6 +64,7 @@ from hitl_app.games import (
     RecursiveLeastSquares,
     zoh,
 )
+from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
 
 
@@ -442,6 +443,7 @@ class SharedController:
     def __init__(self, config: SessionConfig, *, true_cost=None) -> None:
         c = config.controller
         self.mode = c.mode
+        self._config = config
         self.fallback_after_s = c.fallback_after_s
         self.problem = AdaptationProblem(config)
         self.dt = config.dt
@@ -488,6 +490,15 @@ class SharedController:
         self.restarted = False  # the last sample restarted the estimate
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
+        # a participant the LQ game does not describe (a tracker, a dead band, the keys, a
+        # drift): the oracle is the best fixed design for its known law after each change,
+        # searched on the track before the run (hitl_app.sim.oracle), never guarded
+        self.oracle_plan: list[OracleDesign] = (
+            oracle_plan(config, self.initial)
+            if self.mode == "oracle" and needs_search(config)
+            else []
+        )
+        self._oracle_next = 0  # the plan's next design
         self._unexplained_since: float | None = None  # see apply()
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self.accepted = 0
@@ -572,6 +583,31 @@ class SharedController:
             code=code,
         )
 
+    def _planned_oracle(self, k: int, t: float) -> Adaptation | None:
+        """The searched oracle's design that is in force from tick k + 1 on (its change's
+        tick, as the search simulated it)."""
+        plan, i = self.oracle_plan, self._oracle_next
+        if i >= len(plan) or k + 1 < plan[i].tick:
+            return None
+        while i + 1 < len(plan) and k + 1 >= plan[i + 1].tick:
+            i += 1
+        self._oracle_next = i + 1
+        entry = plan[i]
+        self.design, self.K_a = entry.design, entry.design.K_a.copy()
+        self.accepted += 1
+        return Adaptation(
+            k,
+            t,
+            self.rls.K.copy(),
+            None,
+            entry.design,
+            True,
+            f"{entry.design.status}: J_g {entry.J_g:.4g} over its stretch in the search,"
+            f" against {entry.J_g_offline:.4g} with the design in force",
+            float("nan"),
+            tick_applied=k + 1,
+        )
+
     def observe(self, x: np.ndarray, u_h: float, u_a: float, *, end_stop: bool = False) -> bool:
         """Fold one tick's sample into the estimates (the part of :meth:`step` that replay
         re-runs); returns whether the human's estimate was updated. A sample at the device's
@@ -607,6 +643,8 @@ class SharedController:
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
+        elif self.mode == "oracle" and needs_search(self._config):
+            adaptation = self._planned_oracle(k, t)
         elif self.mode == "oracle":
             q_true = np.asarray(self.true_cost(t), float)
             if not np.array_equal(q_true, self._oracle_q):

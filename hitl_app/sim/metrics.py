@@ -13,6 +13,13 @@ Tracking and cost
       ``R_g`` (the rectangle rule of ``∫ x'Q_g x + u'R_g u dt``, as ``trace(P_g X0)`` without
       the paper's factor 1/2) (:func:`incurred_global_cost`).
 
+Staying on the road
+    - **max |d_v|**: the vehicle's largest lateral deviation from the road's centre line, m
+      (:func:`max_abs`).
+    - **Off-road time**: ``dt`` times the ticks with ``|d_v| > road_width / 2``, s: the
+      vehicle's centre beyond a road edge, as the session's off-road flag has it
+      (:func:`off_road_s`).
+
 Estimation
     - **Relative gain error** ``e_K = |K̂_h - K_h| / |K_h|`` per tick (:func:`relative_gain_error`).
     - **Settle time** after ``t0``: the seconds from ``t0`` to the first sample from which
@@ -48,6 +55,8 @@ __all__ = [
     "SETTLE_TOL",
     "count_overruns",
     "incurred_global_cost",
+    "max_abs",
+    "off_road_s",
     "relative_gain_error",
     "rmse",
     "settle_time",
@@ -96,6 +105,19 @@ def incurred_global_cost(
     u_h, u_a = np.asarray(u_h, float), np.asarray(u_a, float)
     integrand = (x**2) @ q + r[0] * u_h**2 + r[1] * u_a**2
     return float(np.sum(integrand) * dt)
+
+
+def max_abs(v: np.ndarray) -> float | None:
+    """``max |v|`` of a deviation, shape (T,); None when ``v`` is empty."""
+    v = np.asarray(v, float)
+    return float(np.max(np.abs(v))) if v.size else None
+
+
+def off_road_s(d_v: np.ndarray, road_width: float, dt: float) -> float:
+    """Seconds with the vehicle's centre beyond a road edge: ``dt`` times the samples with
+    ``|d_v| > road_width / 2`` (d_v shape (T,), m; road_width m; dt s)."""
+    d_v = np.asarray(d_v, float)
+    return float(np.count_nonzero(np.abs(d_v) > 0.5 * float(road_width)) * dt)
 
 
 def relative_gain_error(K_hat: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@
 returns every tick's values as arrays (:class:`Run`); an ``on_tick`` callback sees each
 :class:`TickRecord` as it happens (the session layer logs them). :func:`summarize` turns a run
 into the figures the paper compares: the RMSE of the manipulator deviation over the whole run
-and before and after the human's change, the global objective actually incurred, the
+and before and after the human's change, the global objective actually incurred (over the
+run and after the change), the vehicle's largest deviation and its time off the road, the
 adaptations, the time the estimate needs to settle, and the worst closed-loop eigenvalue.
 Same config and seed, bit-identical arrays.
 """
@@ -204,6 +205,11 @@ def summarize(run: Run) -> dict:
         "rmse_before": metrics.rmse(before),
         "rmse_after": metrics.rmse(after),
         "J_g": incurred_global_cost(run),
+        "J_g_after": incurred_global_cost(run, since=t_ch) if t_ch is not None else None,
+        "max_abs_d_v": metrics.max_abs(run.x[:, 1]),
+        "off_road_s": metrics.off_road_s(
+            run.x[:, 1], run.config.scenario.road_width_m, run.config.dt
+        ),
         "adaptations_accepted": sum(a.accepted for a in run.adaptations),
         "adaptations_rejected": sum(not a.accepted for a in run.adaptations),
         "estimate_restarts": [round(t, 2) for t in run.restarts],
