@@ -100,7 +100,12 @@ def cmd_bench(args) -> int:
     try:
         # libraries print progress (viser: "Server stopped"): keep stdout for the report
         with contextlib.redirect_stdout(sys.stderr):
-            results = run_benchmarks(groups or None, quick=args.quick)
+            results = run_benchmarks(
+                groups or None,
+                quick=args.quick,
+                robust_seeds=_seed_list(args.seeds) if args.seeds else None,
+                jobs=args.jobs,
+            )
     except ValueError as err:
         raise HitlError(str(err)) from None
     if args.json:
@@ -108,6 +113,20 @@ def cmd_bench(args) -> int:
     else:
         print(format_report(results))
     return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    """``"0-9"`` or ``"3,5,1000-1004"``: the seeds, in order; a one-line error otherwise."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            seeds += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise HitlError(f"--seeds {text!r}: expected seeds such as 0-9 or 3,5,1000-1004") from None
+    if not seeds or min(seeds) < 0:
+        raise HitlError(f"--seeds {text!r}: expected non-negative seeds")
+    return seeds
 
 
 # --------------------------------------------------------------------------- simulate
@@ -580,6 +599,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks with baselines side by side")
     p.add_argument("--only", help="comma-separated groups (default: all)")
     p.add_argument("--quick", action="store_true", help="fewer repeats")
+    p.add_argument(
+        "--seeds", help="seeds of the robustness grid (robust), e.g. 0-9 or 3,5,1000-1004"
+    )
+    p.add_argument(
+        "--jobs", type=int, default=2, help="worker processes of the robustness grid (default 2)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)
 

@@ -42,12 +42,12 @@ window.__axis = 0;
 navigator.getGamepads = () => [{id: "robot pad", index: 0, connected: true,
   axes: [window.__axis, 0, 0, 0], buttons: [{value: 0, pressed: false}]}];
 """
-# The automation is on, in the offline Nash design ("fixed"). In the adaptive condition the
-# robot tracks as well (tip RMS 0.04-0.08 m) but the vehicle's lateral swing depends on
-# what the automation adapts to: a participant who only tracks the tip (the robot; a person
-# sees nothing else to do) left the road once in three gamepad runs (max |d_v| 1.5-2.7 m),
-# which is the controller's business (issue 10), not the page's.
+# The automation is on, in the offline Nash design ("fixed"), for the screens and the
+# flipped robot; the robot also tracks in the adaptive condition, and the vehicle must stay on
+# the road there too. (Earlier, before the guard of issue 10, a participant who only tracks
+# the tip, the robot, left the road once in three adaptive gamepad runs, max |d_v| 1.5-2.7 m.)
 CONDITION = "fixed"
+CONDITIONS = ("fixed", "adaptive")
 # One robot run per device. 20 s holds the hardest part of the track for it: in 30 s runs
 # (keyboard, slider, gamepad, twice each) the tip's largest error came at 3.4 s (the first
 # reference step) and the vehicle's largest swing at 14.6-17.0 s (the first bend); the RMS
@@ -141,13 +141,13 @@ def track_page(app, browser):
     ctx.close()
 
 
-def settings(device: str, duration: float) -> SessionSettings:
+def settings(device: str, duration: float, condition: str = CONDITION) -> SessionSettings:
     return SessionSettings(
         participant="R01",
         study="robot",
         preset="paper",
         scenario="paper",
-        condition=CONDITION,
+        condition=condition,
         duration_s=duration,
         device=device,
         simulated=False,
@@ -157,9 +157,11 @@ def settings(device: str, duration: float) -> SessionSettings:
     )
 
 
-def start(app, page, device: str, duration: float, *, shots: dict | None = None) -> None:
+def start(
+    app, page, device: str, duration: float, *, shots: dict | None = None, condition=CONDITION
+) -> None:
     """Start a session as the experimenter does; press Start on the instructions if shown."""
-    app.call(lambda: app.start(settings(device, duration)))
+    app.call(lambda: app.start(settings(device, duration, condition)))
     wait_for(
         lambda: app.conductor.on_ready is not None or app.busy, what="the session or instructions"
     )
@@ -291,6 +293,8 @@ def tracking(path: Path) -> dict:
         "ticks": len(x),
         "device": sorted(set(data.arrays("/input/raw")["device"])),
         "reason": data.end["reason"],
+        "condition": data.config.get("controller", {}).get("mode"),
+        "designs": len(data.messages.get("/design", [])),
     }
 
 
@@ -452,9 +456,10 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
+@pytest.mark.parametrize("condition", CONDITIONS)
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
-def test_robot_participant_tracks_through_the_page(app, track_page, device):
-    start(app, track_page, device, RUN_S)
+def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
+    start(app, track_page, device, RUN_S, condition=condition)
     try:
         robot = Robot(track_page, device)
         robot.steer(app, RUN_S + 5)
@@ -463,8 +468,9 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device):
         if app.active:
             app.call(app.abort)
             wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
-    print(f"robot {device}: {r} ({robot.reads} of {robot.looks} looks read)")
+    print(f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read)")
     assert r["reason"] == "completed" and r["device"] == [device]
+    assert r["condition"] == condition
     assert r["ticks"] >= int(RUN_S * 25) - 1
     # the page said where the tip is when the robot looked (up to 25 looks a second: 16-19 at
     # a load of 3-8, 3 at 14; how often is the machine's business, not the page's)

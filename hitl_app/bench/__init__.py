@@ -50,12 +50,19 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
 }
 
 
-def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> dict[str, list]:
+def run_benchmarks(
+    groups: list[str] | None = None,
+    *,
+    quick: bool = False,
+    robust_seeds: list[int] | None = None,
+    jobs: int = 2,
+) -> dict[str, list]:
     """Run the named groups (all by default); returns {group: [Timing, ...]}.
 
     BLAS runs on one thread, as in the live session's process and the simulation workers
     (``live.blas_threads``, :mod:`hitl_app.session.cpu`): for this package's small matrices
-    more threads only add their hand-offs, and on a loaded machine their waits."""
+    more threads only add their hand-offs, and on a loaded machine their waits.
+    ``robust_seeds`` and ``jobs``: the robustness grid's seeds and worker processes."""
     from hitl_app.session.cpu import limit_blas_threads
 
     names = list(GROUPS) if not groups else groups
@@ -63,4 +70,7 @@ def run_benchmarks(groups: list[str] | None = None, *, quick: bool = False) -> d
     if unknown:
         raise ValueError(f"unknown benchmark group(s) {unknown}; known: {', '.join(GROUPS)}")
     limit_blas_threads(1)
-    return {name: GROUPS[name](quick=quick) for name in names}
+    robust = {"seeds": robust_seeds, "jobs": jobs}
+    return {
+        name: GROUPS[name](quick=quick, **(robust if name == "robust" else {})) for name in names
+    }

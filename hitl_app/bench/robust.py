@@ -15,17 +15,35 @@ from hitl_app.bench.timing import summarize as _timing
 from hitl_app.config import load_preset
 
 
-def robustness_results(seeds: list[int], *, jobs: int = 2) -> list:
-    """Every cell of :data:`hitl_app.sim.robustness.CELLS` for every seed, in processes."""
+def robustness_results(
+    seeds: list[int], *, jobs: int = 2, cells: list[str] | None = None, on_result=None
+) -> list:
+    """Every cell of :data:`hitl_app.sim.robustness.CELLS` (or those named in ``cells``) for
+    every seed, in ``jobs`` worker processes; ``on_result(result)`` sees each as it comes."""
     from concurrent.futures import ProcessPoolExecutor
 
     from hitl_app.sim.robustness import CELLS, run_cell
 
-    work = [(c, s) for c in CELLS for s in seeds]
+    chosen = [c for c in CELLS if cells is None or c.name in cells]
+    work = [(c, s) for c in chosen for s in seeds]
+    out = []
     if jobs <= 1:
-        return [run_cell(c, s) for c, s in work]
+        for c, s in work:
+            out.append(run_cell(c, s))
+            if on_result is not None:
+                on_result(out[-1])
+        return out
     with ProcessPoolExecutor(jobs) as ex:
-        return list(ex.map(run_cell, *zip(*work, strict=True)))
+        for r in ex.map(run_cell, *zip(*work, strict=True)):
+            out.append(r)
+            if on_result is not None:
+                on_result(r)
+    return out
+
+
+#: The grid's seeds: ten a cell (``--quick``: two). No test uses 0-9 beyond seed 0.
+GRID_SEEDS = list(range(10))
+QUICK_SEEDS = [0, 1]
 
 
 PAPER_GUARD = [
@@ -77,11 +95,15 @@ def adaptation_times_ms(cfg, duration_s: float) -> np.ndarray:
     return np.array(times)
 
 
-def bench_robust(*, quick: bool = False) -> list[Timing]:
+def bench_robust(
+    *, quick: bool = False, seeds: list[int] | None = None, jobs: int = 2
+) -> list[Timing]:
     """One adaptation with the robust estimator and guard against the paper's (plain RLS,
     identify, design, stability at the point estimate), p99 <= 20 ms, both on the typical
-    participant; then the robustness grid (hitl_app.sim.robustness), adaptive / fixed and
-    the share of the oracle per cell (3 seeds; --quick: 1)."""
+    participant; then the robustness grid (hitl_app.sim.robustness) over ``seeds`` (default
+    ten a cell; --quick: two) in ``jobs`` processes: J_g and RMSE after the change, adaptive
+    / fixed and the share of the oracle per cell, median, worst seed and bootstrap interval.
+    The table is printed (markdown, to stderr beside the report)."""
     from hitl_app.config import apply_overrides, with_participant_model
     from hitl_app.sim.robustness import format_table, summarize_cells
 
@@ -100,27 +122,32 @@ def bench_robust(*, quick: bool = False) -> list[Timing]:
             baseline=base,
         ),
     ]
-    rows = summarize_cells(robustness_results([0] if quick else [0, 1, 2]))
+    seeds = seeds if seeds is not None else (QUICK_SEEDS if quick else GRID_SEEDS)
+    rows = summarize_cells(robustness_results(seeds, jobs=jobs))
     for r in rows:
         out.append(
             _single(
-                f"robust: {r['cell']}, adaptive / fixed",
-                r["adaptive_over_fixed"],
+                f"robust: {r['cell']}, J_g adaptive / fixed, worst of {r['seeds']} seeds",
+                r["J_g_adaptive_over_fixed_worst"],
                 unit="x",
                 target="<= 1.02",
-                met=r["no_harm"],
+                met=r["no_harm_J_g"],
             )
         )
-        if "half_of_oracle" in r or "ninety_percent" in r:
-            need = 0.9 if "ninety_percent" in r else 0.5
-            out.append(
-                _single(
-                    f"robust: {r['cell']}, share of the oracle",
-                    r["share_of_oracle"],
-                    unit="1",
-                    target=f">= {need:g}",
-                    met=bool(r["share_of_oracle"] >= need),
+        for key, need, what in (
+            ("ninety_percent", 0.9, "share_of_oracle"),
+            ("half_of_oracle", 0.5, "share_of_oracle"),
+            ("half_of_oracle_J_g", 0.5, "J_g_share_of_oracle"),
+        ):
+            if key in r:
+                out.append(
+                    _single(
+                        f"robust: {r['cell']}, {what.replace('_', ' ')} (median)",
+                        r[what],
+                        unit="1",
+                        target=f">= {need:g}",
+                        met=bool(r[what] >= need),
+                    )
                 )
-            )
     print(format_table(rows))
     return out

@@ -99,6 +99,7 @@ class _Stretch:
         # ramp's ticks): elsewhere, with the automation's cost fixed, it keeps its gain
         t = np.arange(self.ticks) * self.dt
         self.moving = np.zeros(self.ticks, bool)
+        self._memo: dict[bytes, dict] = {}
         for c in config.human.schedule:
             self.moving |= (t >= c.t_s - self.dt) & (t <= c.t_s + c.ramp_s + self.dt)
 
@@ -110,9 +111,22 @@ class _Stretch:
         n = k1 - k0
         xs, uh, ua = np.empty((n, x.size)), np.empty(n), np.empty(n)
         moving = self.moving
+        # an LQ player's equilibria along a ramp, for one cost of the automation: the same in
+        # every simulation of a search over K_a (a Nash solve a tick otherwise)
+        memo = self._memo.setdefault(np.asarray(q_a, float).tobytes(), {})
+        if len(self._memo) > 4:  # (a search over ln q_a: a new cost each time)
+            self._memo.clear()
+            memo = self._memo.setdefault(np.asarray(q_a, float).tobytes(), {})
+        lq = not human.tracker
         for i, k in enumerate(range(k0, k1)):
             if i == 0 or moving[k]:
-                human.respond_to(k * self.dt, q_a)
+                hit = memo.get(k) if lq and i > 0 else None
+                if hit is None:
+                    human.respond_to(k * self.dt, q_a)
+                    if lq:
+                        memo[k] = (human._nash, human._Q_h, human._Q_a, human.K)
+                else:
+                    human._nash, human._Q_h, human._Q_a, human.K = hit
             u_h = human.act(x)
             u_a = -float(K @ x)
             if self.u_a_max is not None:
@@ -133,7 +147,7 @@ def oracle_plan(
     offline: AutomationDesign,
     *,
     track: Track | None = None,
-    max_evaluations: int = 80,
+    max_evaluations: int = 60,
     realisations: int = 0,
 ) -> list[OracleDesign]:
     """The oracle's designs, one per change of the schedule (module docstring); ``offline``
