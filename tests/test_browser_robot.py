@@ -295,6 +295,7 @@ def tracking(path: Path) -> dict:
         "reason": data.end["reason"],
         "condition": data.config.get("controller", {}).get("mode"),
         "designs": len(data.messages.get("/design", [])),
+        "accepted": sum(bool(m.get("accepted")) for m in data.messages.get("/design", [])),
     }
 
 
