@@ -107,7 +107,7 @@ def test_the_estimator_shifts_every_member_and_keeps_its_covariance():
     np.testing.assert_allclose(est.K, [[1.1, 0.8, 1.3]])
     np.testing.assert_allclose(est.K_at(2, 1), [[1.1, 0.8, 1.3]])
     np.testing.assert_array_equal(est.P, P)
-    est.shift(np.array([[np.nan, 0.0, 0.0]]))  # (a failed prediction moves nothing)
+    est.shift(np.array([[np.nan, 0.0, 0.0]]))  # (a non-finite entry moves nothing)
     np.testing.assert_allclose(est.K, [[1.1, 0.8, 1.3]])
 
 
