@@ -103,6 +103,8 @@ class AdaptationJob:
     # the design in force), and how long no cost has explained the participant, s
     law_start: LawDesign | None = None
     unexplained_s: float = 0.0
+    # the last cost the cost route identified and designed for this session (None: none)
+    last_q_h: np.ndarray | None = None
 
 
 ADAPTATION_CODES = {
@@ -592,6 +594,7 @@ class SharedController:
         self._no_cost_since: float | None = None  # since when no cost explains (apply())
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self._law_start: LawDesign | None = None  # the next law design's start
+        self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -628,6 +631,7 @@ class SharedController:
             offline=self.initial,
             law_start=self._law_start,
             unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
+            last_q_h=self._last_q_h,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -670,6 +674,8 @@ class SharedController:
         self._start = result.design if sound and not law and result.design is not None else None
         if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
             self._law_start = result.design if sound and law else None
+        if not law and sound and result.estimate is not None:
+            self._last_q_h = np.asarray(result.estimate.q, float).copy()
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
@@ -700,6 +706,7 @@ class SharedController:
         K = self.rls.K
         if float(np.linalg.norm(dK)) <= self.follow_max * float(np.linalg.norm(K)):
             self.rls.shift(dK)
+
     def _planned_oracle(self, k: int, t: float) -> Adaptation | None:
         """The searched oracle's design that is in force from tick k + 1 on (its change's
         tick, as the search simulated it)."""

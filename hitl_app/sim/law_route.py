@@ -22,7 +22,11 @@ confidence set:
 - J_g's predicted improvement on the track, ``J(K̂_h, K_a) - J(K̂_h, K_a,new)``, exceeds
   its largest change over the vertices (each vertex's own improvement, the participant at
   the vertex with the old gain and with the new): J_g improves at every vertex;
-- the trust region (``max_log_step`` in ln q_a) and ``max_gain_step``.
+- the trust region (``max_log_step`` in ln q_a) and ``max_gain_step``;
+- when the cost route has identified a cost earlier in the session, J_g must not rise for
+  that LQ player re-equilibrating against the design (an LQ player whose cost drifts is
+  unexplained for tens of seconds, and answers a law design instead of holding its law: a
+  drift of Q_h from 50 to 0.5 over 60 s ended 2.7 % above fixed without this check).
 """
 
 from __future__ import annotations
@@ -64,6 +68,25 @@ class LawRoute:
             and job.covariance is not None
             and bool(np.isfinite(job.covariance).all())
         )
+
+    def _as_lq_player(self, job, design) -> float | None:
+        """J_g's predicted rise on the track (None: none) if the participant is the LQ
+        player the cost route identified last (``job.last_q_h``) and re-equilibrates against
+        the law design, as an LQ player mid-change (a drift of its cost) would."""
+        if job.last_q_h is None:
+            return None
+        p = self.problem
+        eq, pred = p.predicted_equilibrium, p.prediction
+        d, lag = job.delay_ticks, job.lag
+        try:
+            _, before = eq(job.last_q_h, job.warm.q_a, warm=[job.K_h_hat, job.K_a])
+            _, after = eq(job.last_q_h, design.q_a, warm=[before.K[0], design.K_a], fallback=before)
+        except NashError:
+            return float("inf")
+        rise = pred.track_cost(after.K[0], design.K_a, d, lag) - pred.track_cost(
+            before.K[0], job.K_a, d, lag
+        )
+        return rise if not rise <= 0.0 else None
 
     def run(self, job, outcome, why: str):
         """The law route's adaptation for ``job``; ``why`` says why no cost explains the
@@ -131,6 +154,16 @@ class LawRoute:
                 "no_improvement",
                 f"law route: predicted improvement of J_g (track) {gain:.3g} not above its"
                 f" spread {spread:.3g}",
+                design,
+                eig,
+                **figures,
+            )
+        lq = self._as_lq_player(job, design)
+        if lq is not None:
+            return law(
+                "no_improvement",
+                f"law route: J_g {gain:.3g} better for the law held fixed, but {lq:.3g} worse"
+                f" if the participant is the LQ player identified last and re-equilibrates",
                 design,
                 eig,
                 **figures,
