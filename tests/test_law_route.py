@@ -58,15 +58,16 @@ def test_the_law_design_finds_the_minimum_of_a_cost_of_the_gain():
 def test_a_tracker_gets_the_law_route_and_beats_the_fixed_design():
     """A participant who only watches the tip (the tracker preset: u_h = -2 d_m(t - 0.25 s)
     through a 0.1 s lag, coloured remnant): no cost explains it (not_identifiable), the law
-    route designs against the estimated law and cuts J_g from 20 s on to 0.62 of the fixed
-    design's (measured 2026-12-22)."""
+    route designs against the estimated law (from 17 s on, once the fit has held for
+    law_after_s) and cuts J_g from 20 s on to 0.66 of the fixed design's (measured
+    2026-12-22)."""
     cfg = _tracker()
     adaptive, fixed = run_headless(cfg, "adaptive"), run_headless(cfg, "fixed")
     ratio = incurred_global_cost(adaptive, since=20.0) / incurred_global_cost(fixed, since=20.0)
     assert ratio < 0.75, ratio
     law = [a for a in adaptive.adaptations if a.route == "law"]
     accepted = [a for a in law if a.accepted]
-    assert len(law) >= 25 and len(accepted) >= 3
+    assert len(law) >= 20 and len(accepted) >= 3
     reasons = ("not_identifiable", "inconsistent_gain", "identification_failed")
     assert all(a.route_why.startswith(reasons) for a in law)
     for a in accepted:  # the guard's verdict: improvement above its spread, stable
@@ -159,3 +160,31 @@ def test_the_cost_route_starts_from_a_law_design_in_force():
     assert np.max(np.abs(np.log(result.design.q_a / initial.q_a))) < np.max(
         np.abs(np.log(law.q_a / initial.q_a))
     )
+
+
+def test_no_law_design_that_harms_the_lq_player_identified_last():
+    """A law design made for a tracker's law would raise J_g on the track for the paper's LQ
+    player answering it: with that player's cost identified earlier in the session
+    (``last_q_h``), the law route refuses it; with no cost ever identified it takes it."""
+    from dataclasses import replace
+
+    from hitl_app.sim.controller import AdaptationJob, SharedController
+
+    cfg = load_preset("paper")
+    ctl = SharedController(cfg)
+    p, initial = ctl.problem, ctl.initial
+    K_law = np.array([[2.0, 0.0, 0.0]])
+
+    def J(K_a):
+        return p.prediction.track_cost(K_law, K_a, 0, 0.0)
+
+    law = design_against_law(A, B_H, B_A, K_law, J, z0=np.log(initial.q_a), max_iter=20)
+    job = AdaptationJob(
+        100, 4.0, initial.K_h.copy(), initial.K_a.copy(), initial, offline=initial,
+        last_q_h=np.asarray(cfg.human.Q_h, float),
+    )  # fmt: skip
+    rise = p.law._as_lq_player(job, law)
+    J_before = p.prediction.track_cost(initial.K_h, initial.K_a, 0, 0.0)
+    # (measured 2026-12-22: J_g on the track 5.9 % up, 0.77 of 13.1)
+    assert rise is not None and rise > 0.03 * J_before, (rise, J_before)
+    assert p.law._as_lq_player(replace(job, last_q_h=None), law) is None
