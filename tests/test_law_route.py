@@ -162,29 +162,19 @@ def test_the_cost_route_starts_from_a_law_design_in_force():
     )
 
 
-def test_no_law_design_that_harms_the_lq_player_identified_last():
-    """A law design made for a tracker's law would raise J_g on the track for the paper's LQ
-    player answering it: with that player's cost identified earlier in the session
-    (``last_q_h``), the law route refuses it; with no cost ever identified it takes it."""
+def test_the_law_route_is_closed_for_a_participant_a_cost_has_explained():
+    """A participant whose cost was identified earlier in the session (``last_q_h``) is an
+    LQ player: the law route does not take it, however long no cost explains it now."""
     from dataclasses import replace
 
     from hitl_app.sim.controller import AdaptationJob, SharedController
 
     cfg = load_preset("paper")
     ctl = SharedController(cfg)
-    p, initial = ctl.problem, ctl.initial
-    K_law = np.array([[2.0, 0.0, 0.0]])
-
-    def J(K_a):
-        return p.prediction.track_cost(K_law, K_a, 0, 0.0)
-
-    law = design_against_law(A, B_H, B_A, K_law, J, z0=np.log(initial.q_a), max_iter=20)
+    initial = ctl.initial
     job = AdaptationJob(
-        100, 4.0, initial.K_h.copy(), initial.K_a.copy(), initial, offline=initial,
-        last_q_h=np.asarray(cfg.human.Q_h, float),
+        100, 40.0, initial.K_h.copy(), initial.K_a.copy(), initial, offline=initial,
+        covariance=1e-6 * np.eye(3), unexplained_s=30.0,
     )  # fmt: skip
-    rise = p.law._as_lq_player(job, law)
-    J_before = p.prediction.track_cost(initial.K_h, initial.K_a, 0, 0.0)
-    # (measured 2026-12-22: J_g on the track 5.9 % up, 0.77 of 13.1)
-    assert rise is not None and rise > 0.03 * J_before, (rise, J_before)
-    assert p.law._as_lq_player(replace(job, last_q_h=None), law) is None
+    assert ctl.problem.law.applies(job)
+    assert not ctl.problem.law.applies(replace(job, last_q_h=np.asarray(cfg.human.Q_h, float)))

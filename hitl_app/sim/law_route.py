@@ -23,10 +23,14 @@ confidence set:
   its largest change over the vertices (each vertex's own improvement, the participant at
   the vertex with the old gain and with the new): J_g improves at every vertex;
 - the trust region (``max_log_step`` in ln q_a) and ``max_gain_step``;
-- when the cost route has identified a cost earlier in the session, J_g must not rise for
-  that LQ player re-equilibrating against the design (an LQ player whose cost drifts is
-  unexplained for tens of seconds, and answers a law design instead of holding its law: a
-  drift of Q_h from 50 to 0.5 over 60 s ended 2.7 % above fixed without this check).
+
+The law route is closed for a participant whom a cost has explained earlier in the session
+(the cost route identified a cost and designed for it): that participant is an LQ player,
+and an LQ player whose cost drifts, or who is hard to identify (a heavy remnant and a 0.3 s
+delay), is unexplained for tens of seconds at a time and answers a law design instead of
+holding its law. Law designs for such players ended 2.7 % (a drift of Q_h from 50 to 0.5
+over 60 s) and 9.9 % (the heavy remnant) above fixed at their worst seeds; checking each
+law design against the cost identified last did not stop it (the cost had changed since).
 """
 
 from __future__ import annotations
@@ -63,30 +67,12 @@ class LawRoute:
             self.enabled
             and job.q_h_known is None
             and job.warm is not None
+            and job.last_q_h is None  # (no cost has explained the participant yet)
             and job.unexplained_s >= self.after_s
             and job.fit >= self.min_fit
             and job.covariance is not None
             and bool(np.isfinite(job.covariance).all())
         )
-
-    def _as_lq_player(self, job, design) -> float | None:
-        """J_g's predicted rise on the track (None: none) if the participant is the LQ
-        player the cost route identified last (``job.last_q_h``) and re-equilibrates against
-        the law design, as an LQ player mid-change (a drift of its cost) would."""
-        if job.last_q_h is None:
-            return None
-        p = self.problem
-        eq, pred = p.predicted_equilibrium, p.prediction
-        d, lag = job.delay_ticks, job.lag
-        try:
-            _, before = eq(job.last_q_h, job.warm.q_a, warm=[job.K_h_hat, job.K_a])
-            _, after = eq(job.last_q_h, design.q_a, warm=[before.K[0], design.K_a], fallback=before)
-        except NashError:
-            return float("inf")
-        rise = pred.track_cost(after.K[0], design.K_a, d, lag) - pred.track_cost(
-            before.K[0], job.K_a, d, lag
-        )
-        return rise if not rise <= 0.0 else None
 
     def run(self, job, outcome, why: str):
         """The law route's adaptation for ``job``; ``why`` says why no cost explains the
@@ -154,16 +140,6 @@ class LawRoute:
                 "no_improvement",
                 f"law route: predicted improvement of J_g (track) {gain:.3g} not above its"
                 f" spread {spread:.3g}",
-                design,
-                eig,
-                **figures,
-            )
-        lq = self._as_lq_player(job, design)
-        if lq is not None:
-            return law(
-                "no_improvement",
-                f"law route: J_g {gain:.3g} better for the law held fixed, but {lq:.3g} worse"
-                f" if the participant is the LQ player identified last and re-equilibrates",
                 design,
                 eig,
                 **figures,
