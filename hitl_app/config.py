@@ -486,6 +486,17 @@ class ControllerConfig(StrictModel):
             " estimate settled 30 s after the change instead of 10-12 s)"
         ),
     )
+    law_after_cost: bool = Field(
+        default=False,
+        description=(
+            "open the law route also for a participant a cost has explained earlier in the"
+            " session (false: such a participant is taken for an LQ player, who answers a law"
+            " design instead of holding its law: a drifting cost or a heavy remnant took"
+            " designs 2.7 % and 9.9 % above fixed at their worst seeds); true gives a"
+            " crossover operator, whom a cost explains now and then, 85 % of the oracle's"
+            " improvement instead of about 40 %"
+        ),
+    )
     law_min_fit: Annotated[float, Field(le=1.0)] = Field(
         default=0.9,
         description=(

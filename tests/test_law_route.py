@@ -177,4 +177,7 @@ def test_the_law_route_is_closed_for_a_participant_a_cost_has_explained():
         covariance=1e-6 * np.eye(3), unexplained_s=30.0,
     )  # fmt: skip
     assert ctl.problem.law.applies(job)
-    assert not ctl.problem.law.applies(replace(job, last_q_h=np.asarray(cfg.human.Q_h, float)))
+    explained = replace(job, last_q_h=np.asarray(cfg.human.Q_h, float))
+    assert not ctl.problem.law.applies(explained)
+    opened = SharedController(apply_overrides(cfg, ["controller.law_after_cost=true"]))
+    assert opened.problem.law.applies(explained)

@@ -58,6 +58,7 @@ class LawRoute:
         self.after_s = c.law_after_s
         self.min_fit = c.law_min_fit
         self.max_iter = c.law_max_iterations
+        self.after_cost = c.law_after_cost
         g = config.game.matrices()
         self.A, (self.B_h, self.B_a) = g["A"], g["B"]
 
@@ -67,7 +68,7 @@ class LawRoute:
             self.enabled
             and job.q_h_known is None
             and job.warm is not None
-            and job.last_q_h is None  # (no cost has explained the participant yet)
+            and (self.after_cost or job.last_q_h is None)  # (no cost has explained them)
             and job.unexplained_s >= self.after_s
             and job.fit >= self.min_fit
             and job.covariance is not None
