@@ -491,10 +491,10 @@ class ControllerConfig(StrictModel):
         description=(
             "open the law route also for a participant a cost has explained earlier in the"
             " session (false: such a participant is taken for an LQ player, who answers a law"
-            " design instead of holding its law: a drifting cost or a heavy remnant took"
-            " designs 2.7 % and 9.9 % above fixed at their worst seeds); true gives a"
-            " crossover operator, whom a cost explains now and then, 85 % of the oracle's"
-            " improvement instead of about 40 %"
+            " design instead of holding its law: with a drifting cost J_g after the change"
+            " ended 2.7 % above fixed at one of ten seeds); true gives a crossover operator,"
+            " whom a cost explains now and then, 84 % of the oracle's improvement instead of"
+            " 39 % (median of five seeds)"
         ),
     )
     law_min_fit: Annotated[float, Field(le=1.0)] = Field(

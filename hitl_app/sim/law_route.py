@@ -28,9 +28,10 @@ The law route is closed for a participant whom a cost has explained earlier in t
 (the cost route identified a cost and designed for it): that participant is an LQ player,
 and an LQ player whose cost drifts, or who is hard to identify (a heavy remnant and a 0.3 s
 delay), is unexplained for tens of seconds at a time and answers a law design instead of
-holding its law. Law designs for such players ended 2.7 % (a drift of Q_h from 50 to 0.5
-over 60 s) and 9.9 % (the heavy remnant) above fixed at their worst seeds; checking each
-law design against the cost identified last did not stop it (the cost had changed since).
+holding its law. Law designs for a drift of Q_h from 50 to 0.5 over 60 s ended 2.7 % above
+fixed at one of ten seeds; checking each law design against the cost identified last made
+the heavy remnant's worst seed 9.9 % above fixed (that cost was the one before the change).
+``controller.law_after_cost`` opens the route for them anyway.
 """
 
 from __future__ import annotations
