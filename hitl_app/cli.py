@@ -65,6 +65,8 @@ def cmd_design(args) -> int:
     }
     changes = []
     for ch in cfg.human.schedule:
+        if ch.Q_h is None:  # (a tracker's change of gain: no cost, no equilibrium)
+            continue
         sol = solve_nash(g["A"], g["B"], [np.diag(ch.Q_h), d.Q_a], [R_hh, np.eye(1)], K0=d.nash)
         changes.append({"t_s": ch.t_s, "Q_h": ch.Q_h, "K_h": sol.K[0].ravel().tolist()})
     out["after_changes_with_this_automation"] = changes
@@ -99,7 +101,13 @@ def cmd_bench(args) -> int:
     try:
         # libraries print progress (viser: "Server stopped"): keep stdout for the report
         with contextlib.redirect_stdout(sys.stderr):
-            results = run_benchmarks(groups or None, quick=args.quick, renderer=args.renderer)
+            results = run_benchmarks(
+                groups or None,
+                quick=args.quick,
+                renderer=args.renderer,
+                robust_seeds=_seed_list(args.seeds) if args.seeds else None,
+                jobs=args.jobs,
+            )
     except ValueError as err:
         raise HitlError(str(err)) from None
     if args.json:
@@ -107,6 +115,20 @@ def cmd_bench(args) -> int:
     else:
         print(format_report(results))
     return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    """``"0-9"`` or ``"3,5,1000-1004"``: the seeds, in order; a one-line error otherwise."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            seeds += list(range(int(a), int(b) + 1)) if b else [int(a)]
+    except ValueError:
+        raise HitlError(f"--seeds {text!r}: expected seeds such as 0-9 or 3,5,1000-1004") from None
+    if not seeds or min(seeds) < 0:
+        raise HitlError(f"--seeds {text!r}: expected non-negative seeds")
+    return seeds
 
 
 # --------------------------------------------------------------------------- simulate
@@ -654,6 +676,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("swiftshader", "llvmpipe"),  # hitl_app.bench.gui.RENDERERS (a test ties them)
         help="how the gui group's headless Chromium draws WebGL without a GPU (default"
         " llvmpipe)",
+    )
+    p.add_argument(
+        "--seeds", help="seeds of the robustness grid (robust), e.g. 0-9 or 3,5,1000-1004"
+    )
+    p.add_argument(
+        "--jobs", type=int, default=2, help="worker processes of the robustness grid (default 2)"
     )
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_bench)

@@ -124,14 +124,67 @@ class GameConfig(StrictModel):
 
 # --------------------------------------------------------------------------- the human
 class CostChange(StrictModel):
-    """From ``t_s`` on, the simulated human's state weight is ``diag(Q_h)``."""
+    """From ``t_s`` on, the simulated participant's state weight is ``diag(Q_h)`` (an LQ
+    player) or its tracking gain is ``tracker_gain`` (a tracker); with ``ramp_s`` the change is
+    linear over that time (the cost's entries, or the gain) instead of a step."""
 
-    t_s: NonNegFloat = Field(description="time of the change, s")
-    Q_h: list[NonNegFloat] = Field(description="new diagonal of Q_h")
+    t_s: NonNegFloat = Field(description="time of the change (its start, with ramp_s), s")
+    Q_h: list[NonNegFloat] | None = Field(
+        default=None, description="new diagonal of Q_h (an LQ player's cost); null: unchanged"
+    )
+    tracker_gain: PositiveFloat | None = Field(
+        default=None, description="new gain of a tracker (human.law = 'tracker'); null: unchanged"
+    )
+    ramp_s: NonNegFloat = Field(
+        default=0.0,
+        description=(
+            "the change goes linearly from the value before to the new one over this time, s"
+            " (a drift); 0: a step at t_s"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _something(self) -> CostChange:
+        if self.Q_h is None and self.tracker_gain is None:
+            raise ValueError("a schedule entry changes Q_h or tracker_gain; it has neither")
+        return self
+
+
+HumanLaw = Literal["lq", "tracker"]
+HUMAN_LAWS: tuple[str, ...] = get_args(HumanLaw)
 
 
 class HumanConfig(StrictModel):
-    """The simulated participant: an optimal LQ player with a cost schedule and motor noise."""
+    """The simulated participant: an optimal LQ player with a cost schedule and motor noise,
+    or a tracker who corrects the tip's deviation through a gain, a lead-lag and a delay
+    (``law``); delay, neuromuscular lag, remnant, dead band and device apply to either."""
+
+    law: HumanLaw = Field(
+        default="lq",
+        description=(
+            "lq: the feedback Nash strategy of its cost Q_h against the automation's (the"
+            " paper's player); tracker: u_h = tracker_gain (1 + tracker_lead_s s) /"
+            " (1 + tracker_lag_s s) e^(-reaction_delay_s s) (-d_m), the manual-control"
+            " literature's compensatory operator (it has no cost: Q_h changes do not move it)"
+        ),
+    )
+    tracker_gain: PositiveFloat = Field(
+        default=2.0,
+        description="a tracker's gain on -d_m (input units per m; > 0 corrects towards the target)",
+    )
+    tracker_lead_s: NonNegFloat = Field(
+        default=0.0, description="a tracker's lead time constant T_L, s (0: none)"
+    )
+    tracker_lag_s: NonNegFloat = Field(
+        default=0.0, description="a tracker's lag time constant T_I, s (0: none)"
+    )
+    dead_band_m: NonNegFloat = Field(
+        default=0.0,
+        description=(
+            "no input (nor remnant) while the |d_m| the participant sees (reaction_delay_s"
+            " late) is below this, m; any law; 0: none"
+        ),
+    )
 
     Q_h: list[NonNegFloat] = Field(default=[50.0, 0.2, 0.2], description="diagonal of Q_h")
     R_hh: PositiveFloat = Field(default=1.0, description="weight of the human's own input")
@@ -190,7 +243,24 @@ class HumanConfig(StrictModel):
         times = [c.t_s for c in v]
         if times != sorted(times):
             raise ValueError(f"schedule must be sorted by t_s, got {times}")
+        for a, b in zip(v, v[1:], strict=False):
+            if a.t_s + a.ramp_s > b.t_s:
+                raise ValueError(
+                    f"schedule: the ramp from t_s = {a.t_s:g} s ends at {a.t_s + a.ramp_s:g} s,"
+                    f" after the next change starts ({b.t_s:g} s)"
+                )
         return v
+
+    @model_validator(mode="after")
+    def _law(self) -> HumanConfig:
+        if self.law != "tracker":
+            for i, c in enumerate(self.schedule):
+                if c.tracker_gain is not None:
+                    raise ValueError(
+                        f"schedule[{i}].tracker_gain: the participant's law is {self.law!r},"
+                        " not 'tracker' (an LQ player changes Q_h)"
+                    )
+        return self
 
 
 # --------------------------------------------------------------------------- the controller
@@ -379,6 +449,71 @@ class ControllerConfig(StrictModel):
         description=(
             "the smallest relative fall of the tracking error that the tracking error's test"
             " takes a design for (smaller falls are no reason to change the automation)"
+        ),
+    )
+    follow_response: bool = Field(
+        default=True,
+        description=(
+            "when a cost-route design is taken in, move the estimate K_h_hat by the"
+            " participant's predicted change of gain (their equilibrium response to the new"
+            " design minus the one to the gain in force, for the identified cost): an LQ"
+            " player re-equilibrates at once, and the estimate would otherwise relearn each"
+            " accepted change from the samples, seconds late; false: it does"
+        ),
+    )
+    follow_response_max: PositiveFloat = Field(
+        default=0.15,
+        description=(
+            "follow_response moves the estimate only by a predicted change of at most this"
+            " share of |K_h_hat| (1): a larger one comes from a cost identified from an"
+            " estimate that is off, and would move it further off"
+        ),
+    )
+    law_route: bool = Field(
+        default=True,
+        description=(
+            "when no cost explains the participant (the identification fails, or the fit is"
+            " below min_fit but at least law_min_fit), design against the participant's"
+            " estimated law itself: the automation's best response, for some Q_a, to K_h_hat"
+            " held fixed with its estimated delay and lag, the one that minimises J_g on the"
+            " track, under the same guard; false: such a participant gets no adaptation"
+        ),
+    )
+    law_after_s: NonNegFloat = Field(
+        default=6.0,
+        description=(
+            "the law route is taken once no cost has explained the participant for this long,"
+            " s (an LQ player caught mid-change or between reference steps is unexplained"
+            " for a few seconds, and re-equilibrates against a new design instead of holding"
+            " its law: at 3 s the law route's designs moved the ideal player's gain and its"
+            " estimate settled 30 s after the change instead of 10-12 s)"
+        ),
+    )
+    law_after_cost: bool = Field(
+        default=False,
+        description=(
+            "open the law route also for a participant a cost has explained earlier in the"
+            " session (false: such a participant is taken for an LQ player, who answers a law"
+            " design instead of holding its law: with a drifting cost J_g after the change"
+            " ended 2.7 % above fixed at one of ten seeds); true gives a crossover operator,"
+            " whom a cost explains now and then, 84 % of the oracle's improvement instead of"
+            " 39 % (median of five seeds)"
+        ),
+    )
+    law_min_fit: Annotated[float, Field(le=1.0)] = Field(
+        default=0.9,
+        description=(
+            "the law route's least sustained fit: below min_fit the estimated gain is the"
+            " participant's quasi-linear describing function (the least-squares linear law,"
+            " the rest remnant: on/off keys, a dead band), whose confidence set widens with"
+            " that remnant; below this the participant is not explained at all"
+        ),
+    )
+    law_max_iterations: Annotated[int, Field(ge=1)] = Field(
+        default=2,
+        description=(
+            "BFGS iterations of one law-route design (each four J_g evaluations on the track);"
+            " the next adaptation's search goes on from it"
         ),
     )
     max_log_step: PositiveFloat | None = Field(

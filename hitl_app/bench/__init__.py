@@ -51,14 +51,21 @@ GROUPS: dict[str, Callable[..., list[Timing]]] = {
 
 
 def run_benchmarks(
-    groups: list[str] | None = None, *, quick: bool = False, renderer: str | None = None
+    groups: list[str] | None = None,
+    *,
+    quick: bool = False,
+    renderer: str | None = None,
+    robust_seeds: list[int] | None = None,
+    jobs: int = 2,
 ) -> dict[str, list]:
     """Run the named groups (all by default); returns {group: [Timing, ...]}. ``renderer``:
-    how the ``gui`` group's browser draws (:data:`hitl_app.bench.gui.RENDERERS`).
+    how the ``gui`` group's browser draws (:data:`hitl_app.bench.gui.RENDERERS`);
+    ``robust_seeds`` and ``jobs``: the robustness grid's seeds and worker processes.
 
     BLAS runs on one thread, as in the live session's process and the simulation workers
     (``live.blas_threads``, :mod:`hitl_app.session.cpu`): for this package's small matrices
-    more threads only add their hand-offs, and on a loaded machine their waits."""
+    more threads only add their hand-offs, and on a loaded machine their waits.
+    ``robust_seeds`` and ``jobs``: the robustness grid's seeds and worker processes."""
     from hitl_app.session.cpu import limit_blas_threads
 
     names = list(GROUPS) if not groups else groups
@@ -69,9 +76,8 @@ def run_benchmarks(
 
     renderer_args(renderer)  # an unknown renderer: one line before anything runs
     limit_blas_threads(1)
+    extra = {"gui": {"renderer": renderer}, "robust": {"seeds": robust_seeds, "jobs": jobs}}
     return {
-        name: GROUPS[name](quick=quick, renderer=renderer)
-        if name == "gui"
-        else GROUPS[name](quick=quick)
+        name: GROUPS[name](quick=quick, **extra.get(name, {}))
         for name in names
     }

@@ -505,9 +505,12 @@ class DelayedGainEstimator:
         self._where = (lag, delay, remnant)
         self.member = first + remnant
 
+    def shift(self, dK: np.ndarray) -> None:
+        """Move every member's gain by a predicted change ``dK`` (m x n; P and fits stay)."""
+        self._K += np.where(np.isfinite(dK), dK, 0.0).reshape(1, self.m, self.n)
+
     def restart(self) -> None:
-        """Forget the past at once (the player changed): every member's covariance grows
-        by the initial one, and the short windows of the fit and ``σ^2`` start empty."""
+        """Forget the past (the player changed): P += P0 for all, the fit's window empties."""
         self._P += self._p0 * np.eye(self.n)
         self._trace_bound = float(np.einsum("dii->d", self._P).max())
         self._short[:] = 0.0
@@ -534,8 +537,7 @@ class DelayedGainEstimator:
         return self._K[self.member].copy()
 
     def K_at(self, delay: int, lag_index: int = 0, remnant_index: int = 0) -> np.ndarray:
-        """The estimate of the member for ``delay`` ticks, ``lags[lag_index]`` and
-        ``remnant_poles[remnant_index]`` (m x n)."""
+        """The member's estimate for ``delay``, ``lags[lag_index]``, ``remnant_poles[...]``."""
         return self._K[np.ravel_multi_index((lag_index, delay, remnant_index), self._shape)].copy()
 
     @property

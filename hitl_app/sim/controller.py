@@ -29,9 +29,18 @@ uses the gain it applies, which it knows exactly). Every adaptation period
    spread, with J_g at most ``tracking_tolerance`` higher at every vertex and against the
    offline design (:mod:`hitl_app.sim.prediction` holds these predictions).
 
-Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`). When the
+Otherwise the gain in force stays and the code says why (:data:`ADAPTATION_CODES`).
+
+When no cost explains the participant (steps 1-2 fail) although a linear law does, for
+``law_after_s`` on end, the **law route** (:mod:`hitl_app.sim.law_route`) designs against
+the estimated law itself, held fixed with its delay and lag (a person who watches the tip
+does not re-equilibrate), for the least J_g on the track, under the same guard; each
+:class:`Adaptation` names its ``route`` ("cost" or "law") and, for the law route, the cost
+route's verdict that sent it there (``route_why``). A cost-route design taken in moves the
+estimate by the participant's predicted change of gain (``follow_response``: an LQ player
+re-equilibrates at once; the estimate would otherwise relearn it from the samples). When the
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
-its fit or its identification), the offline design is restored.
+its fit or its identification, the law route not taken), the offline design is restored.
 
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
@@ -61,9 +70,12 @@ from hitl_app.games import (
     CostIdentifier,
     DelayedGainEstimator,
     EquilibriumCost,
+    LawDesign,
     RecursiveLeastSquares,
     zoh,
 )
+from hitl_app.sim.law_route import LawRoute
+from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
 
 
@@ -87,6 +99,12 @@ class AdaptationJob:
     start: AutomationDesign | None = None
     # the offline design (the fixed mode's): what "no harm" compares with
     offline: AutomationDesign | None = None
+    # the law route's start: the last law design that passed the stability guard (None:
+    # the design in force), and how long no cost has explained the participant, s
+    law_start: LawDesign | None = None
+    unexplained_s: float = 0.0
+    # the last cost the cost route identified and designed for this session (None: none)
+    last_q_h: np.ndarray | None = None
 
 
 ADAPTATION_CODES = {
@@ -145,6 +163,14 @@ class Adaptation:
     error_spread: float = float("nan")
     J_g_rise: float = float("nan")
     J_g_above_offline: float = float("nan")  # relative, against the offline design's J_g
+    # which design it is: "cost" (for the identified cost, the participant re-equilibrating)
+    # or "law" (against the estimated law held fixed, when no cost explains it), and why
+    route: str = "cost"
+    route_why: str = ""
+    # the cost route's predicted change of the participant's gain by the design (their new
+    # equilibrium response minus the one to the gain in force): the estimate moves by it
+    # when the design is taken in (SharedController.apply)
+    K_h_response: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -203,6 +229,8 @@ class AdaptationProblem:
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
         )
+        # the design against the participant's estimated law, when no cost explains it
+        self.law = LawRoute(self, config)
 
     def design(
         self,
@@ -212,14 +240,21 @@ class AdaptationProblem:
         online: bool = True,
         K_h: np.ndarray | None = None,
         bounded: bool = True,
+        offline: AutomationDesign | None = None,
     ) -> AutomationDesign:
         """The automation design for the human cost diag(q_h); online designs are warm and
         stop at ``design_tolerance`` (or, ``bounded``, after ``design_max_iterations``), the
         offline one converges tightly. ``K_h``, the human's estimated gain, is where the
-        first equilibrium's Newton starts."""
+        first equilibrium's Newton starts. A law design as ``warm`` (it has no equilibrium)
+        starts the search at its Q_a, from the equilibrium there, with the ``offline``
+        design's inverse Hessian."""
         kw = {"gtol": self.gtol, "max_iter": self.max_iter if bounded else 100} if online else {}
+        if isinstance(warm, LawDesign):
+            law, warm = warm, _cost_start(self.equilibrium_cost, q_h, warm, K_h, offline)
+            if warm is None:  # (no equilibrium there: a cold search from its Q_a)
+                kw["q0"] = law.q_a
         if K_h is not None and warm is not None:
-            kw["warm_gains"] = [K_h, warm.nash.K[1]]
+            kw["warm_gains"] = [K_h, warm.K_a]
         return self.designer(np.diag(q_h), warm_start=warm, **kw)
 
     def _bounded(self, design: AutomationDesign, q_h, warm: AutomationDesign | None):
@@ -232,7 +267,7 @@ class AdaptationProblem:
         if float(np.max(np.abs(step))) <= self.max_log_step:
             return design, False
         q_a = np.exp(z_old + np.clip(step, -self.max_log_step, self.max_log_step))
-        J, nash = self.equilibrium_cost(q_h, q_a, warm=warm.nash)
+        J, nash = self.equilibrium_cost(q_h, q_a, warm=_nash(warm) or design.nash)
         bounded = replace(
             design,
             Q_a=np.diag(q_a),
@@ -271,6 +306,20 @@ class AdaptationProblem:
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
+    def _no_cost(self, job, rejected, code, reason, estimate=None) -> Adaptation:
+        """No cost explains the participant (``code``): the law route's adaptation, when it
+        applies (:meth:`LawRoute.applies`), else the rejection."""
+        if not self.law.applies(job):
+            return rejected(code, reason, estimate)
+
+        def outcome(accepted, code_, reason_, design, eig, **kw):
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, estimate, design, accepted, reason_, eig,
+                code=code_, **kw,
+            )  # fmt: skip
+
+        return self.law.run(job, outcome, f"{code}: {reason}")
+
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
         return rejected(
@@ -287,29 +336,41 @@ class AdaptationProblem:
         estimate = None
         known = job.q_h_known is not None
         if not known and not job.fit >= self.min_fit:
-            return rejected("poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}")
+            return self._no_cost(
+                job, rejected, "poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}"
+            )
         if not known:
             estimate = self.identify([job.K_h_hat, job.K_a])
             if not estimate.found:
-                return rejected(
-                    "identification_failed", f"identification failed: {estimate.status}", estimate
+                return self._no_cost(
+                    job,
+                    rejected,
+                    "identification_failed",
+                    f"identification failed: {estimate.status}",
+                    estimate,
                 )
             if estimate.identifiability < self.min_identifiability:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "not_identifiable",
                     f"identifiability {estimate.identifiability:.2g} below"
                     f" {self.min_identifiability:.2g}",
                     estimate,
                 )
             if not estimate.residual <= self.max_residual:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "inconsistent_gain",
                     f"the estimated gain is no Nash gain of an admissible cost (residual"
                     f" {estimate.residual:.2g} above {self.max_residual:g})",
                     estimate,
                 )
             if float(estimate.q.max()) > self.max_weight:
-                return rejected(
+                return self._no_cost(
+                    job,
+                    rejected,
                     "implausible_cost",
                     f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
                     estimate,
@@ -320,7 +381,9 @@ class AdaptationProblem:
         try:
             start = job.start if job.start is not None else job.warm
             # (the oracle's design for the true cost converges: it bounds what adapting gains)
-            design = self.design(q_h, start, K_h=job.K_h_hat, bounded=not known)
+            design = self.design(
+                q_h, start, K_h=job.K_h_hat, bounded=not known, offline=job.offline
+            )
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
         # (an online search stopped by design_max_iterations descended all the way: it is
@@ -344,6 +407,7 @@ class AdaptationProblem:
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = gain = float("nan")
+        nash_before = None
         tracking: dict = {}  # the tracking error's test, when it ran (for the log)
         why = ""
         if not known and job.warm is not None and self.require_improvement:
@@ -351,7 +415,10 @@ class AdaptationProblem:
             # gain in force, against the equilibrium of the new design
             # (Newton starts from the estimated gain: the identified participant's response)
             _, nash_before = self.predicted_equilibrium(
-                q_h, job.warm.q_a, warm=[job.K_h_hat, job.warm.nash.K[1]], fallback=job.warm.nash
+                q_h,
+                job.warm.q_a,
+                warm=[job.K_h_hat, job.warm.K_a],
+                fallback=_nash(job.warm) or _nash(job.offline),
             )
             J_before, E_before = self.prediction.predicted(nash_before.K[0], job.K_a, job)
             J_after, E_after = self.prediction.predicted(design.K_h, design.K_a, job)
@@ -421,7 +488,31 @@ class AdaptationProblem:
             J_g_spread=spread,
             J_g_gain=gain,
             **tracking.get("log", {}),
+            K_h_response=None if nash_before is None else design.K_h - nash_before.K[0],
         )
+
+
+def _cost_start(equilibrium_cost, q_h, law: LawDesign, K_h, offline) -> AutomationDesign | None:
+    """A cost design's start at a law design's Q_a: the equilibrium of the identified
+    cost there (None when it has none, or there is no offline design)."""
+    if offline is None:
+        return None
+    try:
+        J, nash = equilibrium_cost(
+            q_h, law.q_a, warm=[law.K_h if K_h is None else K_h, law.K_a],
+            fallback=offline.nash,
+        )  # fmt: skip
+    except NashError:
+        return None
+    return replace(
+        offline, Q_a=law.Q_a.copy(), K_a=nash.K[1].copy(), K_h=nash.K[0].copy(), J_g=J,
+        nash=nash, status="the law design's Q_a",
+    )  # fmt: skip
+
+
+def _nash(design):
+    """The equilibrium of a cost design (None for a law design or none)."""
+    return getattr(design, "nash", None)
 
 
 def _pole(T: float, dt: float) -> float:
@@ -442,6 +533,7 @@ class SharedController:
     def __init__(self, config: SessionConfig, *, true_cost=None) -> None:
         c = config.controller
         self.mode = c.mode
+        self._config = config
         self.fallback_after_s = c.fallback_after_s
         self.problem = AdaptationProblem(config)
         self.dt = config.dt
@@ -475,6 +567,7 @@ class SharedController:
             **kw,
         )
         self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
+        self.follow_max = c.follow_response_max if c.follow_response else 0.0
         # a change of the participant restarts the estimate (games/change.py)
         self.change = (
             None
@@ -488,8 +581,20 @@ class SharedController:
         self.restarted = False  # the last sample restarted the estimate
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
+        # a participant the LQ game does not describe (a tracker, a dead band, the keys, a
+        # drift): the oracle is the best fixed design for its known law after each change,
+        # searched on the track before the run (hitl_app.sim.oracle), never guarded
+        self.oracle_plan: list[OracleDesign] = (
+            oracle_plan(config, self.initial)
+            if self.mode == "oracle" and needs_search(config)
+            else []
+        )
+        self._oracle_next = 0  # the plan's next design
         self._unexplained_since: float | None = None  # see apply()
+        self._no_cost_since: float | None = None  # since when no cost explains (apply())
         self._start: AutomationDesign | None = None  # the next design's start (job())
+        self._law_start: LawDesign | None = None  # the next law design's start
+        self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -524,6 +629,9 @@ class SharedController:
             covariance=self.rls.covariance(),
             start=self._start,
             offline=self.initial,
+            law_start=self._law_start,
+            unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
+            last_q_h=self._last_q_h,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -535,6 +643,14 @@ class SharedController:
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
         design = result.design
+        # no cost explained the participant, but a linear law did (the fit): the law route's
+        # design, or none; a poor fit restarts the count (a dead band or keys fit a linear
+        # law only in short spells, and a design for such a spell's law did harm)
+        if code != "poor_fit" and (result.route == "law" or code in UNEXPLAINED):
+            if self._no_cost_since is None:
+                self._no_cost_since = result.t
+        else:
+            self._no_cost_since = None
         if code in UNEXPLAINED:
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
@@ -554,11 +670,18 @@ class SharedController:
         # one, if it was a sound design (passed the stability guard); else from the design
         # in force (a design for a wild estimate is a poor start: Newton fails from it)
         sound = code in ("accepted", "trust_region", "no_improvement")
-        self._start = result.design if sound and result.design is not None else None
+        law = result.route == "law"
+        self._start = result.design if sound and not law and result.design is not None else None
+        if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
+            self._law_start = result.design if sound and law else None
+        if not law and sound and result.estimate is not None:
+            self._last_q_h = np.asarray(result.estimate.q, float).copy()
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
             self.accepted += 1
+            if code != "fallback" and result.K_h_response is not None:
+                self._follow(result.K_h_response)
         else:
             self.rejected += 1
             self.reasons[code] = self.reasons.get(code, 0) + 1
@@ -570,6 +693,43 @@ class SharedController:
             max_eig_real=eig,
             tick_applied=k_applied,
             code=code,
+        )
+
+    def _follow(self, dK: np.ndarray) -> None:
+        """The participant re-equilibrates against the design just taken in: the estimate
+        takes the predicted change ``dK`` at once instead of relearning it from the samples
+        (``follow_response``), unless the change is larger than ``follow_max`` of the
+        estimate: a large predicted change comes from a cost identified from an estimate
+        that is off, and would move it further off."""
+        if self.follow_max <= 0:
+            return
+        K = self.rls.K
+        if float(np.linalg.norm(dK)) <= self.follow_max * float(np.linalg.norm(K)):
+            self.rls.shift(dK)
+
+    def _planned_oracle(self, k: int, t: float) -> Adaptation | None:
+        """The searched oracle's design that is in force from tick k + 1 on (its change's
+        tick, as the search simulated it)."""
+        plan, i = self.oracle_plan, self._oracle_next
+        if i >= len(plan) or k + 1 < plan[i].tick:
+            return None
+        while i + 1 < len(plan) and k + 1 >= plan[i + 1].tick:
+            i += 1
+        self._oracle_next = i + 1
+        entry = plan[i]
+        self.design, self.K_a = entry.design, entry.design.K_a.copy()
+        self.accepted += 1
+        return Adaptation(
+            k,
+            t,
+            self.rls.K.copy(),
+            None,
+            entry.design,
+            True,
+            f"{entry.design.status}: J_g {entry.J_g:.4g} over its stretch in the search,"
+            f" against {entry.J_g_offline:.4g} with the design in force",
+            float("nan"),
+            tick_applied=k + 1,
         )
 
     def observe(self, x: np.ndarray, u_h: float, u_a: float, *, end_stop: bool = False) -> bool:
@@ -604,9 +764,14 @@ class SharedController:
         K_a_used = self.K_a  # replaced, never mutated, by an adaptation below
         u_a = self.control(x)
         updated = self.observe(x, u_h, u_a, end_stop=end_stop)
+        # the estimate of this tick (a design taken in below moves it from the next tick on,
+        # as replay and the live session apply it: follow_response)
+        K_h_hat = self.rls.K
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
+        elif self.mode == "oracle" and needs_search(self._config):
+            adaptation = self._planned_oracle(k, t)
         elif self.mode == "oracle":
             q_true = np.asarray(self.true_cost(t), float)
             if not np.array_equal(q_true, self._oracle_q):
@@ -627,7 +792,7 @@ class SharedController:
         return ControlStep(
             u_a=u_a,
             K_a=K_a_used,
-            K_h_hat=self.rls.K.copy(),
+            K_h_hat=K_h_hat,
             rls_trace=self.rls.trace,
             rls_updated=updated,
             eig_real=eig_real,
