@@ -15,8 +15,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import need_browser
 
-from hitl_app.bench.gui import CHROMIUM, RENDERERS, STAGES, renderer_args
+from hitl_app.bench.gui import RENDERERS, STAGES, renderer_args
 from hitl_app.cli import build_parser
 from hitl_app.errors import HitlError
 
@@ -31,8 +32,9 @@ def test_the_renderer_option_is_the_bench_s_list_and_an_unknown_one_is_one_line(
         renderer_args("opengl")
 
 
-@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} missing")
+@pytest.mark.browser  # the bench starts Chromium itself
 def test_the_gui_bench_runs_in_its_quick_form():
+    need_browser()  # skips without Chromium, fails on CI
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.run(
         [sys.executable, "-m", "hitl_app", "bench", "--only", "gui", "--quick", "--json"],

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import time
 
-from test_browser_serve import ARTIFACTS, app, browser, open_participant, wait_for  # noqa: F401
+from conftest import wait_for
+from test_browser_serve import ARTIFACTS, app, open_participant  # noqa: F401
 
 from hitl_app.study.answers import read_answers
 from hitl_app.study.runner import StudyRequest

@@ -24,14 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import need_browser, wait_for
 
-from hitl_app.bench.gui import CHROMIUM_ARGS
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.logfile import read_session
 from hitl_app.study.runner import SessionSettings
 
-CHROMIUM = Path("/usr/bin/chromium")
 SCREENS = Path(__file__).parent / "artifacts" / "screens"
 VIEWPORT = {"width": 960, "height": 600}  # the screens: their pixels are read
 # the robot reads only the page's readout, never the scene's pixels: a small window at a low
@@ -58,22 +57,9 @@ RMS_BAR_M = 0.3  # the issue's bar; a good robot reaches 0.05-0.10 m (see test_r
 ROAD_HALF_M = 1.75  # the paper preset's road: 3.5 m wide
 
 
-def _need_browser():
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        pytest.skip("playwright is not installed (pip install playwright)")
-    if not CHROMIUM.exists():
-        import os
-
-        if os.environ.get("CI"):
-            pytest.fail(f"browser tests need {CHROMIUM} on CI")
-        pytest.skip(f"{CHROMIUM} missing (apt-get install chromium)")
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    _need_browser()
+    need_browser()
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=3", "live.pause_grace_s=5"])
     opts = ServeOptions(
         config=cfg,
@@ -88,25 +74,6 @@ def app(tmp_path_factory):
     yield a
     a.stop_threadsafe("tests done")
     th.join(15)
-
-
-@pytest.fixture(scope="module")
-def browser(app):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, timeout=30_000)
-        yield b
-        b.close()
-
-
-def wait_for(cond, timeout=20.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def use_countdown(app, seconds: float) -> None:

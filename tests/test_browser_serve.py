@@ -8,7 +8,6 @@ serve every test; sessions are short. Without /usr/bin/chromium the tests skip, 
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import subprocess
@@ -18,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import need_browser, wait_for
 from study_fixtures import TINY_STUDY
 
-from hitl_app.bench.gui import CHROMIUM_ARGS
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import LogFormatError
 from hitl_app.serve.app import ServeApp, ServeOptions
@@ -28,8 +27,6 @@ from hitl_app.session.logfile import read_session
 from hitl_app.study.logscan import scan_log
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARGS = CHROMIUM_ARGS  # the launch flags that work here, shared with the bench
 ARTIFACTS = Path(__file__).parent / "artifacts"
 # No test here reads the scene's pixels: drawn at half the pixel ratio the software renderer
 # (SwiftShader, a full core at 1) leaves the CPU to the server and the session under test
@@ -41,23 +38,9 @@ navigator.getGamepads = () => [{id: "fake pad", index: 0, connected: true,
 """
 
 
-def _need_browser():
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
-        why = "playwright is not installed (pip install playwright)"
-    else:
-        if CHROMIUM.exists():
-            return
-        why = f"{CHROMIUM} missing (apt-get install chromium)"
-    if os.environ.get("CI"):
-        pytest.fail(f"browser tests need a browser on CI: {why}")
-    pytest.skip(why)
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
-    _need_browser()
+    need_browser()
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0", "live.pause_grace_s=0.6"])
     opts = ServeOptions(
         config=cfg,
@@ -71,34 +54,9 @@ def app(tmp_path_factory):
     )
     a = ServeApp(opts)
     th = a.run_in_thread()
-    _APP[:] = [a]
     yield a
     a.stop_threadsafe("tests done")
     th.join(15)
-
-
-@pytest.fixture(scope="module")
-def browser(app):
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, timeout=30_000)
-        yield b
-        b.close()
-
-
-_APP: list[ServeApp] = []
-
-
-@pytest.fixture(autouse=True)
-def _no_session_left(request):
-    """A test that fails mid-session leaves no session running into the next one."""
-    yield
-    if "app" in request.fixturenames:
-        app = request.getfixturevalue("app")
-        if app.active:
-            app.call(app.abort)
-            wait_for(lambda: not app.active, what="the failed test's session to end")
 
 
 def _box(page, selector: str) -> dict:
@@ -111,22 +69,6 @@ def _box(page, selector: str) -> dict:
             return box
         page.wait_for_timeout(100)
     raise AssertionError(f"{selector} is shown but has no box after 10 s")
-
-
-def wait_for(cond, timeout=15.0, what="condition"):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if cond():
-            return
-        time.sleep(0.05)
-    state = ""
-    if _APP:
-        a = _APP[0]
-        snap = a.session.snapshot if a.session is not None else None
-        state = f"; phase {a.conductor.state.phase}, snapshot {snap}"
-        state += f", presence {a.presence.describe()}"
-        state += f", notes {list(a.conductor.state.notes)}"
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}{state}")
 
 
 def start(app: ServeApp, device="slider", duration=30.0, block="trial") -> None:
