@@ -33,7 +33,10 @@ nav:
       - Replay: guide/replay.md
       - Parameter sweeps: guide/sweeps.md
       - Every command: guide/commands.md
-  - The model: model.md
+  - The model:
+      - The plant and its signs: model.md
+      - Simulated participants: participants.md
+      - How the automation adapts: adaptation.md
   - The log format: log-format.md
   - Architecture: architecture.md
   - Security and limits: security.md
