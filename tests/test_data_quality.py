@@ -15,6 +15,8 @@ from hitl_app.session.log import SessionLogWriter
 from hitl_app.study.runner import StudyRequest, StudyRunner
 from tests.study_fixtures import TINY_STUDY
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 TICKS = 50
 
 

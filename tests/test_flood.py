@@ -17,11 +17,14 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import websockets
 
 from hitl_app.gui.gamepad import BURST, RATE_PER_S, WATCHER_CLOSE_PER_S, SideServer
 from hitl_app.gui.guard import Guard
 from hitl_app.session.hub import GAMEPAD_STALE_S
+
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 
 FLOODER = textwrap.dedent(
     """

@@ -18,6 +18,8 @@ import pytest
 from hitl_app.files import BadFile, open_regular, read_bytes, shown
 from hitl_app.study.answers import scan_answers
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 STUDY = "quick-study"
 TIMEOUT_S = 60
 

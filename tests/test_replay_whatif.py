@@ -11,6 +11,8 @@ from hitl_app.config import load_preset
 from hitl_app.session.headless import log_run
 from hitl_app.session.replay import replay_session
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):

@@ -16,6 +16,8 @@ from hitl_app.sim.controller import ADAPTATION_CODES, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config, run_cell
 from hitl_app.sim.simulate import run_headless, summarize
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 PINNED = (
     "ideal",
     "delay 0.3 s",

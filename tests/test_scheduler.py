@@ -20,6 +20,8 @@ import pytest
 from hitl_app.errors import ConfigError
 from hitl_app.study.scheduler import CONNECT_TIMEOUT_S, check_address, connect
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 
 @contextlib.contextmanager
 def listener(reply: bytes = b"", seconds: float = 60.0):

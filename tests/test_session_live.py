@@ -24,6 +24,8 @@ from hitl_app.session.loop import FakeClock
 from hitl_app.session.replay import replay_session
 from hitl_app.session.runtime import LiveSession
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 
 def short(preset="paper", *extra):
     # 12 s with the human's change at 6 s: both sides of the change in a short run

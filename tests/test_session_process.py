@@ -28,6 +28,8 @@ from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child,
 from hitl_app.session.replay import replay_session
 from hitl_app.session.wire import Away, Push
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 
 def person_cfg(device="slider"):
     return apply_overrides(load_preset("paper"), [f'input.device="{device}"'])

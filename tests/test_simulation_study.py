@@ -9,6 +9,8 @@ from hitl_app.sim.controller import ADAPTATION_CODES, AdaptationJob, SharedContr
 from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.simulate import run_headless, settle_time, summarize
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 
 @pytest.fixture(scope="module")
 def paper_runs():

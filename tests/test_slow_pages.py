@@ -29,6 +29,8 @@ from hitl_app.gui.guard import VISER_MAX_MESSAGE, Guard
 from hitl_app.gui.sendqueue import MAX_QUEUED, SendQueue
 from hitl_app.serve.app import ServeApp, ServeOptions
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 PROTO = [f"viser-v{viser.__version__}"]
 
 

@@ -39,6 +39,8 @@ from hitl_app.study.summary import (
     summarize_study,
 )
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 REPO = Path(__file__).resolve().parents[1]
 
 # 30 s trials on the paper track driven once, an 8 s practice, the cost change at 8-10 s.

@@ -27,6 +27,8 @@ from hitl_app.sweep.batch import replay_folder
 from hitl_app.sweep.spec import axis_values
 from hitl_app.sweep.store import ResultStore
 
+pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
+
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["scenario.duration_s=1.5", 'human.schedule=[{"t_s": 0.75, "Q_h": [0.5, 0.2, 0.2]}]']
 TINY = f"""
