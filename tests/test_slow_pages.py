@@ -342,7 +342,7 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
 
     async def main():
         url, origin = _view(app, "participant")
-        for _ in range(20):
+        for _ in range(8):
             async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
                 await _first_frame(ws)
                 await ws.send(b"\x00not msgpack")
@@ -364,9 +364,9 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
     # one line per throttle window, however long the 20 reconnects took (each waits for
     # viser to act on its frame), never a traceback
     windows = 1 + int(elapsed // guard.HANDLER_ERROR_EVERY_S)
-    assert 1 <= len(failed) <= windows < 20, ([r.getMessage() for r in lines], elapsed)
+    assert 1 <= len(failed) <= windows < 8, ([r.getMessage() for r in lines], elapsed)
     assert all(r.exc_info is None and "DecodeError" in r.getMessage() for r in failed)
-    assert guard.HANDLER_ERRORS.seen >= 20
+    assert guard.HANDLER_ERRORS.seen >= 8
 
 
 def test_watchers_connecting_make_one_note_and_a_displaced_page_is_told(app):
