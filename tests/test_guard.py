@@ -289,13 +289,16 @@ def test_a_flooding_viser_socket_is_rate_limited_then_closed(app):
         async with websockets.connect(url, origin=own, subprotocols=PROTO) as ws:
             await ws.send(msg)  # connected from the first camera message on
             await asyncio.sleep(0.4)
-            before = sum(handled.values())
+            # this socket's messages only: another page of an earlier test may still be
+            # connected and moving its camera
+            mine = max(handled)
+            before = handled[mine]
             t0 = time.perf_counter()
             for _ in range(600):  # a burst well beyond the bucket, in a fraction of a second
                 await ws.send(msg)
             burst_s = time.perf_counter() - t0
             await asyncio.sleep(0.6)
-            got = sum(handled.values()) - before
+            got = handled[mine] - before
             closed = None
             try:  # then more than VISER_CLOSE_PER_S in a second: the server closes it
                 end = time.monotonic() + 3.0
