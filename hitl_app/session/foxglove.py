@@ -236,25 +236,13 @@ def write_foxglove_copy(path: str | Path, out_dir: str | Path | None = None) -> 
 
 
 def _write(target: Path, raw, scene: list[tuple[str, int, dict]]) -> None:
+    from hitl_app.session.logfile import copy_records
+
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
-        writer.start(profile=raw.header.profile, library=raw.header.library)
-        for record in raw.metadata:
-            writer.add_metadata(record.name, dict(record.metadata))
-        if not any(r.name == LAYOUT_METADATA for r in raw.metadata):
-            writer.add_metadata(LAYOUT_METADATA, {"": layout_json()})
-        for a in raw.attachments:
-            writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        schema_ids = {
-            old: writer.register_schema(s.name, s.encoding, s.data)
-            for old, s in raw.schemas.items()
-        }
-        channel_ids = {
-            old: writer.register_channel(
-                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
-            )
-            for old, c in raw.channels.items()
-        }
+        has_layout = any(r.name == LAYOUT_METADATA for r in raw.metadata)
+        layout = () if has_layout else ((LAYOUT_METADATA, {"": layout_json()}),)
+        channel_ids = copy_records(writer, raw, extra_metadata=layout)
         new = {}
         for topic, title in (
             (SCENE_TOPIC, "foxglove.SceneUpdate"),

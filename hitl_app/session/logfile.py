@@ -975,26 +975,34 @@ def _last_session_time(messages: list[Message]) -> float:
     return t_end
 
 
+def copy_records(writer: Writer, raw: _RawLog, *, extra_metadata=(), skip=()) -> dict[int, int]:
+    """Start ``writer`` as a copy of a read log: its header, metadata (but the records named
+    in ``skip``; then ``extra_metadata``, ``(name, values)`` pairs), attachments, schemas
+    and channels. Returns the channel ids, old -> new, for the messages the caller adds."""
+    assert raw.header is not None  # checked by _read_raw
+    writer.start(profile=raw.header.profile, library=raw.header.library)
+    for record in raw.metadata:
+        if record.name not in skip:
+            writer.add_metadata(record.name, dict(record.metadata))
+    for name, values in extra_metadata:
+        writer.add_metadata(name, values)
+    for a in raw.attachments:
+        writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+    schema_ids = {
+        old: writer.register_schema(s.name, s.encoding, s.data) for old, s in raw.schemas.items()
+    }
+    return {
+        old: writer.register_channel(
+            c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
+        )
+        for old, c in raw.channels.items()
+    }
+
+
 def _write_copy(target: Path, path: Path, raw: _RawLog, ends: list[Metadata]) -> None:
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)
-        assert raw.header is not None  # checked by _read_raw
-        writer.start(profile=raw.header.profile, library=raw.header.library)
-        for record in raw.metadata:
-            if record.name != END_METADATA:
-                writer.add_metadata(record.name, dict(record.metadata))
-        for a in raw.attachments:
-            writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        schema_ids = {
-            old: writer.register_schema(s.name, s.encoding, s.data)
-            for old, s in raw.schemas.items()
-        }
-        channel_ids = {
-            old: writer.register_channel(
-                c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), dict(c.metadata)
-            )
-            for old, c in raw.channels.items()
-        }
+        channel_ids = copy_records(writer, raw, skip=(END_METADATA,))
         ticks = 0
         for m in raw.messages:
             channel_id = channel_ids[m.channel_id]
