@@ -256,12 +256,7 @@ class TrackScene:
         # the arm: pieces of ARM_PIECE_M along the x axis, laid end to end from the tip back
         # to the vehicle each tick (hidden under the vehicle where they overlap it); thin
         # quads, not line segments: a software renderer draws a mesh's few pixels cheaply
-        v, f = _quad(ARM_PIECE_M, 0.07)
-        self.arm = [
-            sc.add_mesh_simple(f"/arm/{i}", v, f, color=_COL_ARM, side="double",
-                               visible=False, **_NO_SHADOW)
-            for i in range(ARM_PIECES)
-        ]  # fmt: skip
+        self.arm = self._pieces("/arm", ARM_PIECE_M, 0.07, _COL_ARM, ARM_PIECES)
         # the rings stay line segments (unlit: the colour the robot test reads is the
         # colour given; 28 segments each, a small part of a frame)
         self.ref_marker = sc.add_line_segments(
@@ -273,12 +268,7 @@ class TrackScene:
         self.tip_ring = sc.add_line_segments(
             "/tip_ring", _ring(0.19), (0, 0, 0), thickness=0.05, position=(0, 0, _Z_CAR + 0.2)
         )
-        v, f = _quad(PREVIEW_PIECE_M, 0.1)
-        self.preview = [
-            sc.add_mesh_simple(f"/preview/{i}", v, f, color=_COL_REF, side="double",
-                               visible=False, **_NO_SHADOW)
-            for i in range(PREVIEW_PIECES)
-        ]  # fmt: skip
+        self.preview = self._pieces("/preview", PREVIEW_PIECE_M, 0.1, _COL_REF, PREVIEW_PIECES)
         self._shown = {"arm": 0, "preview": 0}
         # the tick marker: an empty frame whose position is (tick, input seq, 0); the
         # page's frame reads it to stamp the frame that draws the tick (static/view-probe.js)
@@ -396,6 +386,16 @@ class TrackScene:
             for k in list(self.sent_at)[:2048]:
                 del self.sent_at[k]
         self.frames += 1
+
+    def _pieces(self, name: str, length: float, width: float, color, n: int) -> list:
+        """``n`` hidden quads of ``length`` x ``width`` (``name/0``, ...), laid by
+        :meth:`_place` each tick."""
+        v, f = _quad(length, width)
+        return [
+            self.server.scene.add_mesh_simple(f"{name}/{i}", v, f, color=color, side="double",
+                                              visible=False, **_NO_SHADOW)
+            for i in range(n)
+        ]  # fmt: skip
 
     def _place(self, handles: list, pieces: list, z: float, name: str) -> None:
         """Lay pieces of fixed geometry: ``pieces`` is a list of (x, y, angle); the rest of
