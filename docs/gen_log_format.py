@@ -1,4 +1,4 @@
-"""Writes docs/log-format.md from the log's own definitions (hitl_app.session.log): the module's
+"""Writes docs/log-format.md from the log's own definitions (hitl_app.log.layout): the module's
 docstring and one table per channel from CHANNELS. `python docs/gen_log_format.py` rewrites
 the page; tests/test_docs.py fails when the page and the code disagree."""
 
@@ -8,15 +8,13 @@ import inspect
 import sys
 from pathlib import Path
 
-from hitl_app.session import log
+from hitl_app.log import layout as log
 
 PAGE = Path(__file__).with_name("log-format.md")
 
 
 def _rst_to_md(text: str) -> str:
-    return text.replace("``", "`").replace(":func:", "").replace(":meth:", "").replace(
-        ":data:", ""
-    )
+    return text.replace("``", "`").replace(":func:", "").replace(":meth:", "").replace(":data:", "")
 
 
 def _type(field: dict) -> str:
@@ -32,7 +30,7 @@ def render() -> str:
     out = [
         "# The session log",
         "",
-        "<!-- written by docs/gen_log_format.py from hitl_app/session/log.py: edit those -->",
+        "<!-- written by docs/gen_log_format.py from hitl_app/log/layout.py: edit those -->",
         "",
         _rst_to_md(title),
         "",

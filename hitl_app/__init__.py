@@ -2,14 +2,15 @@
 
 __version__ = "0.1.0"
 
-__all__ = ["open_session", "read_session"]
+__all__ = ["read_session"]
 
 
 def __getattr__(name: str):
-    """``hitl_app.read_session(path).to_pandas(topic)`` for notebooks (and its alias
-    ``open_session``), imported on first use: ``import hitl_app`` stays light (no pyarrow)."""
-    if name in ("read_session", "open_session"):
-        from hitl_app.session import export
+    """``hitl_app.read_session(path).to_pandas(topic)`` for notebooks
+    (:func:`hitl_app.log.reader.read_session`), imported on first use: ``import hitl_app``
+    stays light."""
+    if name == "read_session":
+        from hitl_app.log.reader import read_session
 
-        return getattr(export, name)
+        return read_session
     raise AttributeError(f"module 'hitl_app' has no attribute {name!r}")

@@ -133,19 +133,19 @@ def _seed_list(text: str) -> list[int]:
 
 # --------------------------------------------------------------------------- simulate
 def cmd_simulate(args) -> int:
-    from hitl_app.config import apply_overrides, load_preset
+    from hitl_app.config import CONTROLLER_MODES, apply_overrides, load_preset
     from hitl_app.report import write_summary_table
-    from hitl_app.session.headless import MODES, simulate_modes
+    from hitl_app.session.logged_run import simulate_modes
 
     cfg = _with_model(load_preset(args.scenario), args) if not args.config else _load(args)
     overrides = list(args.set or [])
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     cfg = apply_overrides(cfg, overrides)
-    modes = tuple(m for m in (args.modes or ",".join(MODES)).split(",") if m)
-    bad = [m for m in modes if m not in MODES]
+    modes = tuple(m for m in (args.modes or ",".join(CONTROLLER_MODES)).split(",") if m)
+    bad = [m for m in modes if m not in CONTROLLER_MODES]
     if bad:
-        raise HitlError(f"unknown mode(s) {bad}; known: {', '.join(MODES)}")
+        raise HitlError(f"unknown mode(s) {bad}; known: {', '.join(CONTROLLER_MODES)}")
     out, summary = simulate_modes(
         cfg, args.out, modes=modes, sessions_root=args.sessions, figures=not args.no_figures
     )
@@ -165,7 +165,7 @@ def cmd_simulate(args) -> int:
 
 # --------------------------------------------------------------------------- run
 def cmd_run(args) -> int:
-    from hitl_app.session.log import SessionIds
+    from hitl_app.log.paths import SessionIds
     from hitl_app.session.runtime import LiveSession, run_live
 
     cfg = _load(args)  # --participant has the one choice "sim": people steer through serve
@@ -305,7 +305,7 @@ def _replay_folder(args) -> int:
 
 
 def cmd_recover(args) -> int:
-    from hitl_app.session.logfile import recover_session
+    from hitl_app.log.recover import recover_session
 
     out = recover_session(args.file)
     print(f"{out}" if out != Path(args.file) else f"{args.file} is complete: nothing to recover")
@@ -313,7 +313,7 @@ def cmd_recover(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from hitl_app.session.export import export_sessions
+    from hitl_app.log.export import export_sessions
 
     topics = [t for arg in args.topics or [] for t in arg.split(",") if t]
     result = export_sessions(
@@ -674,8 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--renderer",
         choices=("swiftshader", "llvmpipe"),  # hitl_app.bench.gui.RENDERERS (a test ties them)
-        help="how the gui group's headless Chromium draws WebGL without a GPU (default"
-        " llvmpipe)",
+        help="how the gui group's headless Chromium draws WebGL without a GPU (default llvmpipe)",
     )
     p.add_argument(
         "--seeds", help="seeds of the robustness grid (robust), e.g. 0-9 or 3,5,1000-1004"

@@ -33,6 +33,8 @@ CONTROLLER_MODES: tuple[str, ...] = get_args(ControllerMode)
 NEEDS_TRUE_COST: frozenset[str] = frozenset({"oracle"})
 #: The modes a person can be served in (``serve --condition``, the console's dropdown).
 PERSON_MODES: tuple[str, ...] = tuple(m for m in CONTROLLER_MODES if m not in NEEDS_TRUE_COST)
+#: The order modes are shown in (tables, figures): the baseline first.
+MODE_ORDER: tuple[str, ...] = ("fixed", *(m for m in CONTROLLER_MODES if m != "fixed"))
 
 #: Where the participant's input comes from (``input.device``).
 InputDevice = Literal["slider", "gamepad", "keyboard", "simulated"]
@@ -704,11 +706,15 @@ class SessionConfig(StrictModel):
 
 
 # --------------------------------------------------------------------------- loading
-def _format_validation(err: ValidationError, source: str) -> str:
+def format_validation(err: ValidationError, source: str) -> str:
+    """A pydantic error as one line per bad field, ``SOURCE: a.b.c: what is wrong`` (the one
+    formatter of the session config, study files and sweep files; pydantic's own
+    ``Value error, `` prefix left out)."""
     lines = []
     for e in err.errors():
         path = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        lines.append(f"{source}: {path}: {e['msg']}")
+        msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"{source}: {path}: {msg}")
     return "\n".join(lines)
 
 
@@ -717,7 +723,7 @@ def validate_config(data: dict[str, Any], *, source: str = "config") -> SessionC
     try:
         return SessionConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_validation(err, source)) from None
+        raise ConfigError(format_validation(err, source)) from None
     except RecursionError as err:
         raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 

@@ -45,3 +45,7 @@ class StudySummaryError(HitlError, ValueError):
 
 class MalformedMessage(HitlError, ValueError):
     """A websocket message that does not follow the protocol (the message says how)."""
+
+
+class ExportError(HitlError, ValueError):
+    """An export that cannot be done as asked (the message says why, in one line)."""

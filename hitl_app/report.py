@@ -1,7 +1,7 @@
 r"""Figures and tables of headless runs: the paper's section 4, side by side per mode.
 
 :func:`write_paper_figures` draws the five figures the paper shows for its simulation study
-from runs of :func:`hitl_app.sim.simulate.run_headless` keyed by mode (``"adaptive"``,
+from runs of :func:`hitl_app.sim.run.run_headless` keyed by mode (``"adaptive"``,
 ``"fixed"``, ``"oracle"``; any may be missing) and writes them as PNG files:
 
 =======================  ====================================================================
@@ -26,7 +26,7 @@ layout engine, no ``loc="best"`` search): all five figures of three 3000-tick ru
 about 1.6 s.
 
 :func:`write_summary_table` formats the per-mode figures of ``summary.json`` (see
-:func:`hitl_app.sim.simulate.summarize`) as a plain-text table.
+:func:`hitl_app.sim.run.summarize`) as a plain-text table.
 
 Units: time s, ``d_m`` m, world coordinates m, gains ``K = [1/m, 1/m, 1/rad]`` (inputs are
 dimensionless commands, ``u = -K x``), ``Q_a = diag(1/m^2, 1/m^2, 1/rad^2)``, eigenvalues 1/s.
@@ -43,16 +43,16 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from hitl_app.config import CONTROLLER_MODES, MODE_ORDER
 from hitl_app.sim import metrics
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track, build_track
 
 if TYPE_CHECKING:
-    from hitl_app.sim.simulate import Run
+    from hitl_app.sim.run import Run
 
 __all__ = [
     "FIGURE_NAMES",
-    "MODE_ORDER",
     "plot_automation_cost",
     "plot_automation_gains",
     "plot_eigenvalues",
@@ -63,7 +63,6 @@ __all__ = [
 ]
 
 #: Modes in the order they are drawn and tabulated (others follow, sorted).
-MODE_ORDER: tuple[str, ...] = ("fixed", "adaptive", "oracle")
 
 #: File names written by :func:`write_paper_figures`, in order.
 FIGURE_NAMES: tuple[str, ...] = (
@@ -199,7 +198,7 @@ def plot_trajectories(
     matplotlib.figure.Figure
     """
     modes = _ordered(runs)
-    _, ref_run = _first(runs, ("adaptive", "fixed", "oracle"))
+    _, ref_run = _first(runs, CONTROLLER_MODES)
     cfg = ref_run.config
     if track is None:
         track = build_track(cfg.scenario, cfg.seed)
@@ -434,7 +433,7 @@ def plot_automation_gains(runs: Mapping[str, Run], *, max_points: int = MAX_POIN
     matplotlib.figure.Figure
     """
     modes = _ordered(runs)
-    _, ref_run = _first(runs, ("adaptive", "fixed", "oracle"))
+    _, ref_run = _first(runs, CONTROLLER_MODES)
     t_ch = _change_time(ref_run)
     fig = _new_figure(10.0, 7.5)
     axes = fig.subplots(3, 1, sharex=True)
@@ -530,7 +529,7 @@ def plot_eigenvalues(runs: Mapping[str, Run], *, max_points: int = MAX_POINTS) -
     matplotlib.figure.Figure
     """
     modes = _ordered(runs)
-    _, ref_run = _first(runs, ("adaptive", "fixed", "oracle"))
+    _, ref_run = _first(runs, CONTROLLER_MODES)
     t_ch = _change_time(ref_run)
     fig = _new_figure(10.0, 7.0)
     ax_all, ax_zoom = fig.subplots(2, 1, sharex=True, height_ratios=[1.0, 1.2])
@@ -579,7 +578,7 @@ def write_paper_figures(
     Parameters
     ----------
     runs : mapping of str to Run
-        Runs of :func:`~hitl_app.sim.simulate.run_headless` keyed by mode (``"adaptive"``,
+        Runs of :func:`~hitl_app.sim.run.run_headless` keyed by mode (``"adaptive"``,
         ``"fixed"``, ``"oracle"``; any may be missing, at least one must be present), all of
         the same scenario and seed.
     out_dir : str or Path

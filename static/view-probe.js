@@ -2,7 +2,7 @@
 // on this document's timeline (performance.now()), the arrival of each scene update that
 // carries the tick marker (hitl_app/gui/participant.py, TICK_NODE at (tick, input seq, 0)) and
 // the animation frame that applied it and drew the scene, and posts both to the wrapper page
-// (static/gamepad.js), which moves them onto its own timeline (performance.timeOrigin).
+// (static/page.js), which moves them onto its own timeline (performance.timeOrigin).
 // viser decodes its websocket in a worker and applies the queued updates in its render loop
 // (one requestAnimationFrame callback: apply, then draw); so: a listener on the worker's
 // messages (added before viser's own handler) and a check after every frame callback.

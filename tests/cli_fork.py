@@ -23,7 +23,7 @@ PRELOAD = (
     "hitl_app.cli",
     "hitl_app.config",
     "hitl_app.session.runtime",
-    "hitl_app.session.logfile",
+    "hitl_app.log.reader",
     "hitl_app.session.replay",
     "hitl_app.study.cli",
     "hitl_app.sweep.spec",

@@ -1,6 +1,6 @@
 """A robot participant in the browser, and every screen of the participant's page.
 
-The robot steers through the real page (the side server's wrapper page in Debian's Chromium)
+The robot steers through the real page (the page server's wrapper page in Debian's Chromium)
 with nothing but what the page shows a person: the readout "Tip to target: 0.23 m left of
 it". The only thing it assumes is the sign convention: a right input moves the tip right.
 It sends one device per run, as a person would: the arrow keys, a drag of the page's slider
@@ -27,8 +27,8 @@ import pytest
 from conftest import need_browser, wait_for
 
 from hitl_app.config import apply_overrides, load_preset
+from hitl_app.log.reader import read_session
 from hitl_app.serve.app import ServeApp, ServeOptions
-from hitl_app.session.logfile import read_session
 from hitl_app.study.runner import SessionSettings
 
 SCREENS = Path(__file__).parent / "artifacts" / "screens"
@@ -480,8 +480,10 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     data = read_session(app.session.path, topics=["/display"])
     shown = data.messages["/display"]
     meta = data.metadata
-    print(f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
-          f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs")
+    print(
+        f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
+        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs"
+    )
     assert len(shown) >= 10 and int(meta["display.samples"]) == len(shown)
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)

@@ -22,9 +22,8 @@ from study_fixtures import TINY_STUDY
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import LogFormatError
+from hitl_app.log.reader import read_session
 from hitl_app.serve.app import ServeApp, ServeOptions
-from hitl_app.session.logfile import read_session
-from hitl_app.study.logscan import scan_log
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -224,8 +223,10 @@ def test_a_key_on_a_slider_session_shows_a_hint_and_logs_it(app, browser):
         held = time.monotonic()
         hint = page.locator("#wrong-device")
         hint.wait_for(state="visible", timeout=5_000)
-        assert hint.inner_text() == "This session uses the slider: drag the bar at the bottom"\
+        assert (
+            hint.inner_text() == "This session uses the slider: drag the bar at the bottom"
             " of the page."
+        )
         page.screenshot(path=str(ARTIFACTS / "participant-wrong-device.png"))
         page.keyboard.up("ArrowRight")
         held = time.monotonic() - held
@@ -489,7 +490,7 @@ def test_console_runs_a_study_aborts_a_trial_and_resumes_it(app, browser, tmp_pa
         ]
     )
     assert {n: (folder / n).read_bytes() for n in before} == before  # byte-identical
-    scans = {p.name: scan_log(p) for p in logs}
+    scans = {p.name: read_session(p, metadata_only=True) for p in logs}
     for name, scan in scans.items():
         m = scan.metadata
         assert m["study"] == "tiny" and m["participant"] == "P001"

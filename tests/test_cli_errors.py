@@ -21,7 +21,7 @@ import pytest
 from cli_fork import run_many
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.session.headless import log_run
+from hitl_app.session.logged_run import log_run
 from hitl_app.session.loop import FixedRateLoop, MonotonicClock
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,8 +138,9 @@ def test_one_line_and_exit_2(files, outcomes, args, words):
 def test_a_log_whose_non_finite_u_h_was_dropped_replays(tmp_path, files):
     """The writer drops a non-finite field and names it in ``nonfinite``: replay goes on
     around that tick (it names it missing) instead of a KeyError."""
-    from hitl_app.session.log import SessionIds, SessionLogWriter
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.paths import SessionIds
+    from hitl_app.log.reader import read_session
+    from hitl_app.log.writer import SessionLogWriter
     from hitl_app.session.replay import replay_session
 
     src = read_session(files["log"])
@@ -248,7 +249,7 @@ def test_run_at_the_highest_rate_stops_on_a_signal_within_a_second(tmp_path, sig
             proc.kill()
     assert took < 1.0, took
     assert proc.returncode == 0, proc.stderr.read() if proc.stderr else ""
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
 
     (log,) = tmp_path.glob("*.mcap")
     assert read_session(log).end["reason"] == f"stopped by {sig.name}"

@@ -10,8 +10,8 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from hitl_app.config import apply_overrides, load_preset
+from hitl_app.log.reader import read_session
 from hitl_app.session.cpu import autogroup_nice, background_pool, split_cpus, worker_state
-from hitl_app.session.logfile import read_session
 from hitl_app.session.runtime import LiveSession
 
 MANY_CPUS = hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) >= 2
@@ -88,7 +88,7 @@ def test_background_workers_are_niced_pinned_and_single_threaded():
 
 def test_study_simulate_uses_the_background_pool(monkeypatch, tmp_path):
     # the pool simulate_study builds is the niced, single-threaded one, with its options
-    import hitl_app.study.simulate as sim
+    import hitl_app.study.simulated_study as sim
 
     made = {}
 

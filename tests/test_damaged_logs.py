@@ -3,7 +3,7 @@
 A real 20 s session log (headless), damaged the ways a disk or a copy damages files: a byte
 flipped inside a chunk's data (the CRC catches it), inside a chunk's length (the record
 boundary is broken), with the summary present and without it (a crashed file). Every reader
-(read_session, scan_log, replay, recover) skips the damaged chunk, says which ticks are
+(read_session, its filtered read, replay, recover) skips the damaged chunk, says which ticks are
 missing and reads the rest.
 """
 
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.session.headless import log_run
-from hitl_app.session.logfile import read_session, recover_session
+from hitl_app.log.reader import read_session
+from hitl_app.log.recover import recover_session
+from hitl_app.session.logged_run import log_run
 from hitl_app.session.replay import replay_session
-from hitl_app.study.logscan import scan_log
 
 SECONDS = 20
 
@@ -100,7 +100,7 @@ def test_a_flipped_byte_loses_one_chunk_and_the_rest_is_read(tmp_path, intact, w
     assert set(want) - set(got) == set(range(first, last + 1))
     assert all(got[k] == want[k] for k in got)
     # the fast scanner agrees
-    scan = scan_log(path, ["/plant/state"])
+    scan = read_session(path, topics=["/plant/state"])
     assert [m["tick"] for m in scan.messages["/plant/state"]] == sorted(got)
     assert scan.missing_ticks == missing and scan.damaged
 
@@ -109,11 +109,11 @@ def test_replay_goes_on_after_the_gap_and_says_so(tmp_path, intact):
     whole = replay_session(intact)
     path = damaged(tmp_path, intact, where="data", summary=True)
     r = replay_session(path)
-    (first, last), = r.missing
+    ((first, last),) = r.missing
     assert not r.crashed and r.ticks == whole.ticks - (last - first + 1)
     assert r.tick[-1] == whole.ticks - 1  # read to the end, not to the gap
     before = r.tick < first
-    np.testing.assert_array_equal(r.K_h_hat[before], whole.K_h_hat[: first])  # exact there
+    np.testing.assert_array_equal(r.K_h_hat[before], whole.K_h_hat[:first])  # exact there
     assert r.max_abs_diff == 0.0  # over the ticks before the gap
     s = r.summary()
     assert s["missing_ticks"] == [[first, last]] and s["damaged"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hitl_app.session.log import SessionLogWriter
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.study.runner import StudyRequest, StudyRunner
 from tests.study_fixtures import TINY_STUDY
 

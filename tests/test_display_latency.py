@@ -9,13 +9,12 @@ import pytest
 from mcap.reader import make_reader
 
 from hitl_app.config import InputConfig, load_preset
+from hitl_app.log.paths import SessionIds
+from hitl_app.log.reader import read_session
 from hitl_app.session.display import DisplayLatency
 from hitl_app.session.hub import InputHub
-from hitl_app.session.log import SessionIds
-from hitl_app.session.logfile import read_session
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
-from hitl_app.study.logscan import scan_log
 
 
 def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():
@@ -78,7 +77,10 @@ def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
     meta = data.metadata
     assert meta["display.samples"] == "2" and meta["display.renderer"] == "llvmpipe"
     assert meta["display.input_to_drawn_ms_max"] == "90.0"
-    assert scan_log(result.path).metadata["display.input_to_drawn_ms_max"] == "90.0"
+    assert (
+        read_session(result.path, metadata_only=True).metadata["display.input_to_drawn_ms_max"]
+        == "90.0"
+    )
     # the standard mcap reader: the channel's schema and the record
     with open(result.path, "rb") as f:
         reader = make_reader(f)
@@ -92,7 +94,7 @@ def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
 def test_the_page_s_display_messages_are_checked_and_a_full_report_fits():
     import json
 
-    from hitl_app.gui.gamepad import MAX_MESSAGE, MalformedMessage, parse_message
+    from hitl_app.gui.page_server import MAX_MESSAGE, MalformedMessage, parse_message
 
     full = {"type": "display", "samples": [[1797907757987, 123456, 12.3, 1234.5, 12345.6]] * 48,
             "fps": 12.3, "renderer": "x" * 200, "rtt_ms": 12.3}  # fmt: skip
@@ -128,9 +130,19 @@ def test_the_console_shows_it_live_and_warns_above_100_ms():
 def test_study_summary_reports_it_per_participant():
     from hitl_app.study.summary import participants_csv
 
-    row = {"participant": "P01", "pilot": False, "condition": "adaptive", "practice": False,
-           "crashed": False, "end_reason": "completed", "rmse_m": 0.1, "display_p95_ms": 80.0,
-           "display_max_ms": 120.0, "display_samples": 300.0, "display_renderer": "Mesa"}
+    row = {
+        "participant": "P01",
+        "pilot": False,
+        "condition": "adaptive",
+        "practice": False,
+        "crashed": False,
+        "end_reason": "completed",
+        "rmse_m": 0.1,
+        "display_p95_ms": 80.0,
+        "display_max_ms": 120.0,
+        "display_samples": 300.0,
+        "display_renderer": "Mesa",
+    }
     rows = [row, {**row, "display_p95_ms": 95.0, "display_max_ms": 110.0}]
     text = participants_csv(rows, ("rmse_m",), {})
     head, line = text.strip().splitlines()

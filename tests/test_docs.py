@@ -36,7 +36,7 @@ def test_the_log_format_page_is_written_from_the_code():
         [sys.executable, str(DOCS / "gen_log_format.py"), "--check"], capture_output=True, cwd=ROOT
     )
     assert out.returncode == 0, "docs/log-format.md is stale: run python docs/gen_log_format.py"
-    from hitl_app.session.log import CHANNELS
+    from hitl_app.log.layout import CHANNELS
 
     page = (DOCS / "log-format.md").read_text(encoding="utf-8")
     assert all(f"### `{topic}`" in page for topic in CHANNELS)

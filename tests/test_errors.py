@@ -28,15 +28,15 @@ def test_every_public_exception_is_a_hitl_error_and_what_it_was(name, also) -> N
 
 
 def test_the_modules_that_raise_them_name_the_same_classes() -> None:
-    from hitl_app.gui import gamepad
-    from hitl_app.session import log
+    from hitl_app.gui import page_server
+    from hitl_app.log import writer as log
     from hitl_app.study import summary
 
     assert log.SessionLogError is errors.SessionLogError
     assert summary.StudySummaryError is errors.StudySummaryError
-    assert gamepad.MalformedMessage is errors.MalformedMessage
+    assert page_server.MalformedMessage is errors.MalformedMessage
     with pytest.raises(errors.MalformedMessage):
-        gamepad.parse_message("not json")
+        page_server.parse_message("not json")
 
 
 def test_a_person_on_a_simulated_device_is_a_config_error() -> None:

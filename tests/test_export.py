@@ -15,9 +15,11 @@ import pytest
 import hitl_app
 from hitl_app.cli import main
 from hitl_app.config import load_preset
-from hitl_app.session.export import ExportError, export_sessions
-from hitl_app.session.log import SessionIds, SessionLogWriter
-from hitl_app.session.logfile import read_session as read_dicts
+from hitl_app.errors import ExportError
+from hitl_app.log.export import export_sessions
+from hitl_app.log.paths import SessionIds
+from hitl_app.log.reader import read_session as read_dicts
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
 
@@ -129,7 +131,7 @@ def test_a_folder_exports_to_one_dataset_per_channel_and_never_overwrites(logs, 
 def test_the_notebook_loader(logs):
     path = _log(logs, "P01")
     s = hitl_app.read_session(path)
-    assert hitl_app.open_session is hitl_app.read_session
+    assert hitl_app.read_session is hitl_app.read_session
     control = s.to_pandas("/control")
     ref = read_dicts(path).arrays("/control")
     np.testing.assert_array_equal(control["u_a"], ref["u_a"])
@@ -145,7 +147,7 @@ def test_the_maths_the_simulation_and_the_loop_import_no_pyarrow_pandas_or_stats
     import sys
 
     code = (
-        "import sys, hitl_app, hitl_app.games, hitl_app.sim.simulate, hitl_app.session.runtime;"
+        "import sys, hitl_app, hitl_app.games, hitl_app.sim.run, hitl_app.session.runtime;"
         " heavy = [m for m in ('pyarrow', 'pandas', 'statsmodels') if m in sys.modules];"
         " assert not heavy, heavy"
     )

@@ -1,6 +1,6 @@
 """A flood of websocket messages does not starve the participant's input (loopback only).
 
-A real side server; the participant's page sends a gamepad value every 20 ms (its send time
+A real page server; the participant's page sends a gamepad value every 20 ms (its send time
 in the message), while four watcher sockets from another process send as fast as they can
 for two seconds, and then the participant's own socket floods. Bounded: a few seconds,
 127.0.0.1 only.
@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 import websockets
 
-from hitl_app.gui.gamepad import BURST, RATE_PER_S, WATCHER_CLOSE_PER_S, SideServer
 from hitl_app.gui.guard import Guard
+from hitl_app.gui.page_server import BURST, RATE_PER_S, WATCHER_CLOSE_PER_S, PageServer
 from hitl_app.session.hub import GAMEPAD_STALE_S
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
@@ -61,7 +61,7 @@ def test_the_participant_stays_fresh_under_a_flood():
 
     def serve():
         async def main():
-            side: SideServer
+            side: PageServer
 
             def connect(cid, role):
                 if not participant:
@@ -73,13 +73,13 @@ def test_the_participant_stays_fresh_under_a_flood():
                     got.append((time.perf_counter(), float(msg["id"]), msg["axes"][0]))
 
             guard = Guard(
-                "side server",
+                "page server",
                 bind="127.0.0.1",
                 tokens={"tok": "participant"},
                 port=lambda: side.port,
                 cookie=True,
             )
-            side = SideServer(
+            side = PageServer(
                 viser_port=lambda: 1,
                 guard=guard,
                 on_connect=connect,

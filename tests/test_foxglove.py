@@ -16,9 +16,10 @@ from mcap.reader import make_reader
 
 from hitl_app.cli import main
 from hitl_app.config import load_preset
-from hitl_app.session.foxglove import foxglove_schema
-from hitl_app.session.foxglove_layout import LAYOUT_FILE, layout
-from hitl_app.session.log import CHANNELS, SessionIds
+from hitl_app.log.foxglove import foxglove_schema
+from hitl_app.log.foxglove_layout import LAYOUT_FILE, layout
+from hitl_app.log.layout import CHANNELS
+from hitl_app.log.paths import SessionIds
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
 
@@ -92,8 +93,10 @@ def test_the_foxglove_export_adds_the_scene_checked_against_foxglove_schemas(log
     assert schemas["/tf"].name == "foxglove.FrameTransforms"
     validators = {
         t: jsonschema.validators.validator_for(s)(s)
-        for t, s in (("/scene", foxglove_schema("foxglove.SceneUpdate")),
-                     ("/tf", foxglove_schema("foxglove.FrameTransforms")))  # fmt: skip
+        for t, s in (
+            ("/scene", foxglove_schema("foxglove.SceneUpdate")),
+            ("/tf", foxglove_schema("foxglove.FrameTransforms")),
+        )  # fmt: skip
     }
     for topic, _, msg in messages:
         if topic in validators:

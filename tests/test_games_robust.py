@@ -278,7 +278,7 @@ def test_the_track_cost_predicts_what_a_run_incurs():
     oracle's re-design at Q_g x 0.3 harmful (+1.3 %), at the paper's weights helpful (-4.3 %),
     as the runs do."""
     from hitl_app.config import apply_overrides
-    from hitl_app.sim.simulate import incurred_global_cost, run_headless
+    from hitl_app.sim.run import incurred_global_cost, run_headless
 
     for q_g, sign in (("[10.5,0.3,0.9]", 1.0), ("[35.0,1.0,3.0]", -1.0)):
         cfg = apply_overrides(load_preset("paper"), [f"game.Q_g={q_g}", "human.noise_std=0"])

@@ -1,4 +1,4 @@
-"""Only serve's own pages with their token reach the console, the view and the side server.
+"""Only serve's own pages with their token reach the console, the view and the page server.
 
 A real :class:`ServeApp` (in-process, free ports on 127.0.0.1) and raw websocket and HTTP
 clients that send what an attacker's page or script would: a foreign ``Origin``, no token,

@@ -1,4 +1,4 @@
-"""The GUI's logic without a browser: protocol, presence, input hub, side server, the
+"""The GUI's logic without a browser: protocol, presence, input hub, page server, the
 console's study runner (assign, steps, labels, resume after an abort or a restart)."""
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ from study_fixtures import TINY_STUDY
 
 from hitl_app.config import InputConfig
 from hitl_app.errors import ConfigError
-from hitl_app.gui.gamepad import MalformedMessage, SideServer, parse_message, static_dir
 from hitl_app.gui.guard import Guard
+from hitl_app.gui.page_server import MalformedMessage, PageServer, parse_message, static_dir
 from hitl_app.gui.presence import Presence
+from hitl_app.log.reader import read_session
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.serve.app import ServeApp, ServeOptions
 from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
-from hitl_app.session.log import SessionLogWriter
-from hitl_app.study.logscan import scan_log
 from hitl_app.study.runner import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
-from hitl_app.study.simulate import run_step
+from hitl_app.study.simulated_study import run_step
 
 
 # --------------------------------------------------------------------------- protocol
@@ -55,7 +55,7 @@ def test_bad_values_are_not_malformed():
 
 def test_static_files_are_found():
     d = static_dir()
-    assert (d / "gamepad.js").is_file()
+    assert (d / "page.js").is_file()
     assert 'allow="gamepad' in (d / "participant.html").read_text()
 
 
@@ -173,22 +173,22 @@ def test_a_key_held_at_full_scale_is_at_the_keyboards_end_stop():
     assert "clamped" not in flags[0] and "clamped" in flags[-1]
 
 
-# --------------------------------------------------------------------------- side server
+# --------------------------------------------------------------------------- page server
 def test_side_server_checks_origin_and_token_and_closes_only_the_malformed_socket():
     got, bad, roles = [], [], []
-    side: SideServer
+    side: PageServer
 
     async def main():
         nonlocal side
         guard = Guard(
-            "side server",
+            "page server",
             bind="127.0.0.1",
             tokens={"tok": "participant"},
             port=lambda: side.port,
             cookie=True,
-            public=SideServer.is_public,
+            public=PageServer.is_public,
         )
-        side = SideServer(
+        side = PageServer(
             viser_port=lambda: 1234,
             guard=guard,
             on_connect=lambda cid, role: roles.append(role) or "participant",
@@ -232,7 +232,7 @@ def test_side_server_checks_origin_and_token_and_closes_only_the_malformed_socke
             "config_no_token": await get("/config.json", here),
             "page": await get("/tok/", here),
             "page_no_token": await get("/", here),
-            "script": await get("/gamepad.js", here),
+            "script": await get("/page.js", here),
             "rebound": await get("/tok/", f"evil.example:{port}"),
         }
         await side.stop()
@@ -324,7 +324,9 @@ def test_study_runner_assigns_runs_and_resumes_without_overwriting(tmp_path):
     assert r2.next_step() is None and "complete" in r2.markdown()
     after = _digest(r2.folder)
     assert {k: after[k] for k in before} == before and len(after) == 4
-    ends = {p.name: scan_log(p).end["reason"] for p in r2.folder.glob("*.mcap")}
+    ends = {
+        p.name: read_session(p, metadata_only=True).end["reason"] for p in r2.folder.glob("*.mcap")
+    }
     assert ends[aborted.name] == "aborted by the experimenter"
     assert sorted(ends.values()).count("completed") == 3
     # the next participant is a person (the pilot left no mark on the balance): once they

@@ -9,8 +9,8 @@ import pytest
 
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.games import best_response_gain, design_against_law, lqr_gain
-from hitl_app.session.log import SessionIds
-from hitl_app.sim.simulate import incurred_global_cost, run_headless, settle_time
+from hitl_app.log.paths import SessionIds
+from hitl_app.sim.run import incurred_global_cost, run_headless, settle_time
 
 A = np.array([[-0.1, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0, 0.0, 0.0]])
 B_H = np.array([[0.85], [0.0], [0.0]])
@@ -114,7 +114,7 @@ def test_the_estimator_shifts_every_member_and_keeps_its_covariance():
 
 def test_the_design_log_names_the_route_and_replays(tmp_path):
     """/design says which route each design took and why; the log replays exactly."""
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
     from hitl_app.session.loop import FakeClock
     from hitl_app.session.replay import replay_session
     from hitl_app.session.runtime import LiveSession

@@ -2,11 +2,11 @@
 
 Layers, bottom to top (a module may import from its own layer and the ones below)::
 
-    errors < games < config < sim < report < session < study < gui < serve < bench < cli
+    errors < games < config < sim < log < report < session < study < gui < serve < bench < cli
 
 ``errors`` (the exception hierarchy, standard library only) is below everything, ``games``
 included: its shape checks raise :class:`~hitl_app.errors.ShapeError`. ``report`` draws sim
-runs (it reads ``sim/``; ``session/headless`` calls it to write the figures), so it sits
+runs (it reads ``sim/``; ``session/logged_run`` calls it to write the figures), so it sits
 between ``sim`` and ``session``; ``bench`` times every layer (its ``gui`` group runs the
 whole app), so it sits just below ``cli``. The imports are read with ``ast`` from every
 module under ``hitl_app/`` (``import`` and ``from`` forms, relative ones, inside functions
@@ -33,6 +33,7 @@ LAYERS = {
     "games": 1,
     "config": 2,
     "sim": 3,
+    "log": 3.5,  # the session log: layout, writer, reader, exports (the Foxglove scene reads sim)
     "report": 4,
     "session": 5,
     "study": 6,
@@ -100,10 +101,10 @@ def _layer(name: str) -> int | None:
 def test_the_import_reader_sees_every_form(tmp_path: Path) -> None:
     # relative, from-package-import-module, function-level and plain imports
     g = GRAPH
-    assert "hitl_app.sim.metrics" in g["hitl_app.sim.simulate"]  # from hitl_app.sim import metrics
+    assert "hitl_app.sim.metrics" in g["hitl_app.sim.run"]  # from hitl_app.sim import metrics
     assert "hitl_app.bench.gui" in g["hitl_app.bench"]
     assert "hitl_app.bench" in g["hitl_app.cli"]  # inside cmd_bench
-    assert "hitl_app.report" in g["hitl_app.session.headless"]  # inside a function
+    assert "hitl_app.report" in g["hitl_app.session.logged_run"]  # inside a function
     src = tmp_path / "mod.py"
     src.write_text("def f():\n    from .. import config\n    from .metrics import rmse\n")
     MODULES["hitl_app.sim._probe"] = src

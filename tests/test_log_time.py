@@ -10,8 +10,9 @@ import numpy as np
 from mcap.reader import make_reader
 
 from hitl_app.config import load_preset
-from hitl_app.session.log import START_METADATA
-from hitl_app.session.logfile import read_session, recover_session
+from hitl_app.log.layout import START_METADATA
+from hitl_app.log.reader import read_session
+from hitl_app.log.recover import recover_session
 from hitl_app.session.loop import FakeClock, MonotonicClock
 from hitl_app.session.runtime import LiveSession
 

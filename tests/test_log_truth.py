@@ -15,13 +15,16 @@ from mcap.writer import Writer
 
 from hitl_app.cli import main
 from hitl_app.config import load_preset
-from hitl_app.session.log import SessionIds, SessionLogWriter
-from hitl_app.session.logfile import END_KINDS, end_kind, read_session, recover_session
+from hitl_app.log.listing import describe_log
+from hitl_app.log.meaning import END_KINDS, end_kind
+from hitl_app.log.paths import SessionIds
+from hitl_app.log.reader import read_session
+from hitl_app.log.recover import recover_session
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
 from hitl_app.study import assign_participant, study_folder
 from hitl_app.study.config import validate_study
-from hitl_app.study.logscan import describe_log
 from hitl_app.study.summary import StudySummaryError, summarize_study
 
 

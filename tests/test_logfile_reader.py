@@ -5,8 +5,8 @@ import json
 from mcap.reader import make_reader
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.session.headless import log_run
-from hitl_app.session.logfile import read_session
+from hitl_app.log.reader import read_session
+from hitl_app.session.logged_run import log_run
 
 
 def test_fast_reader_matches_the_standard_reader(tmp_path):

@@ -10,7 +10,7 @@ import pytest
 
 from hitl_app.config import load_preset
 from hitl_app.sim import metrics
-from hitl_app.sim.simulate import incurred_global_cost, settle_time
+from hitl_app.sim.run import incurred_global_cost, settle_time
 
 
 def test_rmse_of_a_deviation() -> None:

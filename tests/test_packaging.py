@@ -61,8 +61,17 @@ def test_a_wheel_installed_elsewhere_serves_the_participant_page(tmp_path):
     venv.EnvBuilder(system_site_packages=True, with_pip=False).create(env_dir)
     py = env_dir / "bin" / "python"
     install = subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "-q",
-         str(wheel)],  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(py),
+            "install",
+            "--no-deps",
+            "-q",
+            str(wheel),
+        ],  # fmt: skip
         capture_output=True,
         text=True,
         timeout=300,
@@ -71,14 +80,28 @@ def test_a_wheel_installed_elsewhere_serves_the_participant_page(tmp_path):
     elsewhere = tmp_path / "lab"
     elsewhere.mkdir()
     where = subprocess.run(
-        [str(py), "-c", "import hitl_app.gui.gamepad as g; print(g.static_dir())"],
-        capture_output=True, text=True, cwd=elsewhere,  # fmt: skip
+        [str(py), "-c", "import hitl_app.gui.page_server as g; print(g.static_dir())"],
+        capture_output=True,
+        text=True,
+        cwd=elsewhere,  # fmt: skip
     )
     assert where.returncode == 0, where.stderr
     assert Path(where.stdout.strip()).is_relative_to(env_dir), where.stdout
     serve = subprocess.Popen(
-        [str(py), "-m", "hitl_app", "serve", "--port", "0", "--console-port", "0",
-         "--page-port", "0", "--duration", "5"],  # fmt: skip
+        [
+            str(py),
+            "-m",
+            "hitl_app",
+            "serve",
+            "--port",
+            "0",
+            "--console-port",
+            "0",
+            "--page-port",
+            "0",
+            "--duration",
+            "5",
+        ],  # fmt: skip
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -91,7 +114,7 @@ def test_a_wheel_installed_elsewhere_serves_the_participant_page(tmp_path):
         with urllib.request.urlopen(url.group(1), timeout=20) as reply:
             page = reply.read().decode("utf-8")
             assert reply.status == 200
-        assert "<html" in page.lower() and "gamepad.js" in page
+        assert "<html" in page.lower() and "page.js" in page
     finally:
         serve.terminate()
         serve.communicate(timeout=30)

@@ -18,7 +18,7 @@ from hitl_app.sim.controller import SharedController
 from hitl_app.sim.crossover import fit_crossover, loop_margins
 from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator
-from hitl_app.sim.simulate import incurred_global_cost, run_headless, summarize
+from hitl_app.sim.run import incurred_global_cost, run_headless, summarize
 
 
 def _paper(model: str, *overrides: str):

@@ -100,9 +100,7 @@ def test_bad_definitions_name_their_field(tmp_path, capsys):
     p.write_text(bad)
     assert main(["config", "check", str(p)]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert any(
-        "questionnaires.1.preset: Value error, unknown questionnaire preset" in e for e in err
-    )
+    assert any("questionnaires.1.preset: unknown questionnaire preset" in e for e in err)
     assert any("questionnaires.2.define.items.0.choice.options: List should have at least 2" in e
                for e in err)  # fmt: skip
     assert any("questionnaires.3.after: Input should be 'trial', 'condition' or 'end'" in e
@@ -248,7 +246,7 @@ after = "end"
 
 
 def _log(folder, plan, step, d_m):
-    from hitl_app.session.log import SessionLogWriter
+    from hitl_app.log.writer import SessionLogWriter
 
     cfg = plan.session_config(step, simulated=True)
     with SessionLogWriter.create(
@@ -317,7 +315,7 @@ def test_headless_participants_are_complete_without_answers(tmp_path):
     """No one answers the questionnaires of ``study simulate``'s headless participants: they
     are left out of what is pending and complete; on the page (a person, or serve's simulated
     pilot) they stay pending."""
-    from hitl_app.study.simulate import simulate_study
+    from hitl_app.study.simulated_study import simulate_study
 
     s = validate_study(tomllib.loads(STUDY.replace("trials = 2", "trials = 1")))
     result = simulate_study(s, 2, sessions_root=tmp_path, jobs=1, progress=False)

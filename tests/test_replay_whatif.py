@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from hitl_app.config import load_preset
-from hitl_app.session.headless import log_run
+from hitl_app.session.logged_run import log_run
 from hitl_app.session.replay import replay_session
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies

@@ -14,7 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.image import imread
 from matplotlib.lines import Line2D
 
-from hitl_app.config import apply_overrides, load_preset
+from hitl_app.config import CONTROLLER_MODES, apply_overrides, load_preset
 from hitl_app.report import (
     FIGURE_NAMES,
     plot_automation_cost,
@@ -26,10 +26,10 @@ from hitl_app.report import (
     write_summary_table,
 )
 from hitl_app.sim.plant import world_pose
-from hitl_app.sim.simulate import run_headless, settle_time, summarize
+from hitl_app.sim.run import run_headless, settle_time, summarize
 from hitl_app.sim.track import build_track
 
-MODES = ("adaptive", "fixed", "oracle")
+MODES = CONTROLLER_MODES
 T_CHANGE = 10.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -11,10 +11,10 @@ import pytest
 
 from hitl_app.bench.robust import PAPER_GUARD
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
-from hitl_app.session.log import SessionIds
+from hitl_app.log.paths import SessionIds
 from hitl_app.sim.controller import ADAPTATION_CODES, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config, run_cell
-from hitl_app.sim.simulate import run_headless, summarize
+from hitl_app.sim.run import run_headless, summarize
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 
@@ -153,7 +153,7 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     never explains the participant and never changes the gain; the log replays exactly."""
     import asyncio
 
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
     from hitl_app.session.loop import FakeClock
     from hitl_app.session.replay import replay_session
     from hitl_app.session.runtime import LiveSession

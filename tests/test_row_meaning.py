@@ -9,8 +9,11 @@ import pandas as pd
 import pytest
 
 import hitl_app
-from hitl_app.session.export import export_sessions, row_meaning
-from hitl_app.session.log import SessionLogWriter
+import hitl_app.log.paths
+import hitl_app.log.writer
+from hitl_app.log.export import export_sessions
+from hitl_app.log.meaning import row_meaning
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.study.runner import StudyRequest, StudyRunner
 from tests.study_fixtures import TINY_STUDY
 
@@ -98,7 +101,7 @@ def test_older_logs_fall_back_and_say_so(study_dir, tmp_path):
 def test_export_cli_warns_about_an_older_log(tmp_path, capsys, monkeypatch):
     folder = tmp_path / "old"
     folder.mkdir()
-    log = hitl_app.session.log
+    log = hitl_app.log.writer
     older = log.session_metadata  # the writer before kind and attempt were in every log
 
     def without_meaning(*args, **kw):
@@ -106,7 +109,7 @@ def test_export_cli_warns_about_an_older_log(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(log, "session_metadata", without_meaning)
     with SessionLogWriter.create(
-        folder, hitl_app.session.log.SessionIds("s", "P01", 2, "fixed"), config={}, fsync=False,
+        folder, hitl_app.log.paths.SessionIds("s", "P01", 2, "fixed"), config={}, fsync=False,
         extra_metadata={"practice": "false"},
     ) as w:  # fmt: skip
         w.log("/plant/state", 0.0, {"tick": 0, "x": [0.0, 0.0, 0.0], "s": 0.0, "w": [0, 0]})

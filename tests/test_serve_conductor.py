@@ -11,11 +11,11 @@ from pathlib import Path
 import pytest
 
 from hitl_app.config import load_preset
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.serve.conductor import Conductor, settings_config
 from hitl_app.serve.display import screen_of
 from hitl_app.serve.state import WAITING_SCREEN, Phase
 from hitl_app.serve.study_steps import StudySteps
-from hitl_app.session.log import SessionLogWriter
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings, StudyRequest
 
@@ -425,6 +425,7 @@ def test_a_later_connection_autostarts_the_next_session(tmp_path):
 def test_a_reopened_page_is_the_next_participant_instructions_again(tmp_path):
     """After a session, a page that connects again gets the instructions (a new person may
     sit there), naming the session's device; its session is "Session 2", logged as such."""
+
     async def day() -> None:
         c, host, _ = make(tmp_path, autostart=True, instructions=True)
         c.participant_connected()

@@ -17,9 +17,10 @@ from cli_fork import run_many
 from mcap.reader import make_reader
 
 from hitl_app.config import apply_overrides, load_preset
+from hitl_app.log.paths import SessionIds
+from hitl_app.log.reader import read_session
+from hitl_app.log.recover import recover_session
 from hitl_app.session.inputs import LatestValueInput
-from hitl_app.session.log import SessionIds
-from hitl_app.session.logfile import read_session, recover_session
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.replay import replay_session
 from hitl_app.session.runtime import LiveSession
@@ -315,7 +316,7 @@ def test_simulate_cli_writes_summary_figures_and_logs(tmp_path):
 
 @pytest.mark.parametrize("mode", ["adaptive", "fixed", "oracle"])
 def test_headless_logs_replay_exactly_in_every_mode(tmp_path, mode):
-    from hitl_app.session.headless import log_run
+    from hitl_app.session.logged_run import log_run
 
     # 30 s, not the scenario's 120 s: the adaptive run changes its gain (twice, seed 0), the
     # oracle's once (at the change), and the replay must follow each change to the tick

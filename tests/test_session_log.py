@@ -17,20 +17,19 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from hitl_app.errors import LogFormatError
-from hitl_app.session.log import (
+from hitl_app.errors import LogFormatError, SessionLogError
+from hitl_app.log.layout import (
     CHANNELS,
     CONFIG_ATTACHMENT,
     EVENTS_TOPIC,
     LAYOUT_VERSION,
-    SessionIds,
-    SessionLogError,
-    SessionLogWriter,
     channel_schema,
     number,
-    session_log_path,
 )
-from hitl_app.session.logfile import read_session, recover_session
+from hitl_app.log.paths import SessionIds, session_log_path
+from hitl_app.log.reader import read_session
+from hitl_app.log.recover import recover_session
+from hitl_app.log.writer import SessionLogWriter
 
 REPO = Path(__file__).resolve().parents[1]
 IDS = {"study": "pilot", "participant": "P01", "session": 3, "condition": "adaptive"}
@@ -172,6 +171,7 @@ def test_nonfinite_values_are_dropped_and_named(tmp_path: Path) -> None:
     with open(tmp_path / "s.mcap", "rb") as f:
         raw = [m.data for _, _, m in make_reader(f).iter_messages()]
     assert len(raw) == 4
+
     def no_constant(literal: str) -> None:
         pytest.fail(f"literal {literal} in a message")
 
@@ -255,7 +255,8 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from hitl_app.session.log import SessionIds, SessionLogWriter
+    from hitl_app.log.paths import SessionIds
+    from hitl_app.log.writer import SessionLogWriter
 
     ids = SessionIds(study="pilot", participant="P01", session=3, condition="adaptive")
     log = SessionLogWriter(sys.argv[1], ids=ids, config=sys.argv[2], seed=7)
@@ -288,7 +289,10 @@ def killed_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
         [sys.executable, "-u", "-c", CHILD, str(path), json.dumps(CONFIG)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     reported = 0
     deadline = time.monotonic() + 20.0

@@ -21,9 +21,9 @@ import pytest
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
+from hitl_app.log.paths import SessionIds
+from hitl_app.log.reader import read_session
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
-from hitl_app.session.log import SessionIds
-from hitl_app.session.logfile import read_session
 from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
 from hitl_app.session.replay import replay_session
 from hitl_app.session.wire import Away, Push
@@ -51,13 +51,13 @@ def host():
 @pytest.mark.parametrize("where", ["child", "here"])
 def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
     # the same interface whichever process runs the session (here: serve --in-process)
-    def open_session(**kw):
+    def read_session(**kw):
         if where == "child":
             return host.open(person_cfg(), person=True, **kw)
         return LocalSession(person_cfg(), person=True, **kw)
 
     async def main():
-        s = open_session(sessions_dir=tmp_path, ids=who("C01"))
+        s = read_session(sessions_dir=tmp_path, ids=who("C01"))
         assert s.path.parent == tmp_path and s.path.exists()
         run = asyncio.create_task(s.run())
         values = [0.1 * (i % 7) - 0.3 for i in range(30)] + [float("nan"), "oops"]
@@ -172,7 +172,7 @@ SERVER = textwrap.dedent(
     """
     import asyncio, sys
     from hitl_app.config import load_preset
-    from hitl_app.session.log import SessionIds
+    from hitl_app.log.paths import SessionIds
     from hitl_app.session.process import SessionProcess
     who = lambda pid: SessionIds(participant=pid)  # noqa: E731
 
@@ -345,7 +345,7 @@ def test_a_pause_at_once_after_run_and_a_resume_after_stop_are_as_in_process(hos
 
 def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
     deep: list = []
-    for _ in range(600):  # json.loads takes this (the side server's limit is 4 KiB); pickle not
+    for _ in range(600):  # json.loads takes this (the page server's limit is 4 KiB); pickle not
         deep = [deep]
 
     async def main():

@@ -7,7 +7,7 @@ from hitl_app.config import apply_overrides, load_preset
 from hitl_app.games import solve_nash
 from hitl_app.sim.controller import ADAPTATION_CODES, AdaptationJob, SharedController
 from hitl_app.sim.human import SimulatedHuman
-from hitl_app.sim.simulate import run_headless, settle_time, summarize
+from hitl_app.sim.run import run_headless, settle_time, summarize
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 

@@ -1,6 +1,6 @@
 """One slow page never holds another's updates; watchers are capped (loopback only).
 
-- the side server: an older participant-token socket that never reads (a frozen tab) beside
+- the page server: an older participant-token socket that never reads (a frozen tab) beside
   the real page, which counts its readouts per second while the server sends 50 a second;
 - the participant view (viser): watchers beyond ``--max-watchers`` are refused with 503, a
   watcher's share-URL request builds no tunnel, a frame above the size cap closes only that
@@ -24,8 +24,8 @@ import pytest
 import viser
 import websockets
 
-from hitl_app.gui.gamepad import SideServer
 from hitl_app.gui.guard import VISER_MAX_MESSAGE, Guard
+from hitl_app.gui.page_server import PageServer
 from hitl_app.gui.sendqueue import MAX_QUEUED, SendQueue
 from hitl_app.serve.app import ServeApp, ServeOptions
 
@@ -34,10 +34,10 @@ pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 PROTO = [f"viser-v{viser.__version__}"]
 
 
-# --------------------------------------------------------------------------- side server
+# --------------------------------------------------------------------------- page server
 def _side_server(box: dict, ready: threading.Event) -> None:
     async def main():
-        side: SideServer
+        side: PageServer
         order: list[int] = []
 
         def connect(cid, role):
@@ -45,10 +45,10 @@ def _side_server(box: dict, ready: threading.Event) -> None:
             return "participant"
 
         guard = Guard(
-            "side server", bind="127.0.0.1", tokens={"tok": "participant"},
+            "page server", bind="127.0.0.1", tokens={"tok": "participant"},
             port=lambda: side.port, cookie=True,
         )  # fmt: skip
-        side = SideServer(
+        side = PageServer(
             viser_port=lambda: 1,
             guard=guard,
             on_connect=connect,
@@ -300,9 +300,7 @@ def test_a_frame_over_the_size_cap_closes_only_that_socket(app):
         url, origin = _view(app, "view")
         async with websockets.connect(url, origin=origin, subprotocols=PROTO) as other:
             await _first_frame(other)
-            ws = await websockets.connect(
-                url, origin=origin, subprotocols=PROTO, max_size=None
-            )
+            ws = await websockets.connect(url, origin=origin, subprotocols=PROTO, max_size=None)
             await _first_frame(ws)
             t0 = time.perf_counter()
             try:
@@ -422,7 +420,7 @@ def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
     import sys
     from pathlib import Path
 
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
 
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen(

@@ -18,8 +18,8 @@ import pytest
 from hitl_app.cli import main
 from hitl_app.config import ScenarioConfig
 from hitl_app.errors import ConfigError
-from hitl_app.session.log import SessionLogWriter
-from hitl_app.session.logfile import read_session
+from hitl_app.log.reader import read_session
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.study import (
     assign_participant,
     latin_square,
@@ -29,8 +29,7 @@ from hitl_app.study import (
     trial_config,
 )
 from hitl_app.study.config import study_names, trial_seed, validate_study
-from hitl_app.study.logscan import scan_log
-from hitl_app.study.simulate import run_step, simulate_study
+from hitl_app.study.simulated_study import run_step, simulate_study
 from hitl_app.study.summary import (
     TOPICS,
     n_for_power,
@@ -265,7 +264,7 @@ def test_counterbalancing_is_balanced_over_completed_participants(tmp_path):
     assert sum(done) == 5 and max(done) - min(done) <= 1
     assert sum(scan_study(study, folder).row_counts(include_pilots=True)[0]) == 6
     # the order and position are in every log's metadata
-    meta = scan_log(next(folder.glob("*.mcap"))).metadata
+    meta = read_session(next(folder.glob("*.mcap")), metadata_only=True).metadata
     assert meta["condition_order"].count(",") == 2 and meta["order_position"] == "0"
 
 
@@ -357,19 +356,27 @@ def test_simulate_then_summary(simulated):
     assert (simulated / "comparison.png").stat().st_size > 10_000
 
 
-def test_fast_scan_equals_reference_reader(simulated, tmp_path):
+def test_filtered_and_metadata_only_reads_equal_the_whole_read(simulated, tmp_path):
     path = sorted(simulated.glob("*_02_adaptive.mcap"))[0]
     ref = read_session(path)
-    scan = scan_log(path, TOPICS, config=True)
-    assert scan.metadata == ref.metadata and scan.end == ref.end and scan.config == ref.config
+    some = read_session(path, topics=TOPICS)
+    meta = read_session(path, metadata_only=True)
+    for part in (some, meta):
+        assert part.metadata == ref.metadata and part.end == ref.end
+        assert part.config == ref.config and part.schemas == ref.schemas
     for topic in TOPICS:
-        assert scan.messages[topic] == ref.messages.get(topic, []), topic
+        assert some.messages[topic] == ref.messages.get(topic, []), topic
+    assert ref.ticks > 1000 and some.ticks == ref.ticks
+    assert not any(some.payloads[t] for t in some.topics if t not in TOPICS)
+    assert meta.ticks == 0 and not any(meta.payloads.values()) and meta.missing_ticks == []
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    ref, scan = read_session(cut), scan_log(cut, TOPICS, config=True)
-    assert scan.crashed and ref.crashed
-    assert scan.messages["/plant/state"] == ref.messages["/plant/state"]
-    assert 0 < len(scan.messages["/plant/state"]) < 500
+    ref, some = read_session(cut), read_session(cut, topics=TOPICS)
+    meta = read_session(cut, metadata_only=True)
+    assert ref.crashed and some.crashed and meta.crashed and meta.truncated
+    assert meta.metadata == ref.metadata and meta.config == ref.config
+    assert some.messages["/plant/state"] == ref.messages["/plant/state"]
+    assert 0 < len(some.messages["/plant/state"]) < 500
 
 
 def test_crashed_session_is_included_and_flagged(simulated, tmp_path):

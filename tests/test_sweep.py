@@ -21,7 +21,7 @@ from cli_fork import run_many
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import ConfigError
-from hitl_app.session.headless import log_run
+from hitl_app.session.logged_run import log_run
 from hitl_app.sweep import load_sweep, plan_sweep, run_sweep, validate_sweep
 from hitl_app.sweep.batch import replay_folder
 from hitl_app.sweep.spec import axis_values
@@ -356,7 +356,7 @@ def test_study_simulate_on_a_scheduler_matches_the_pool(tmp_path):
     from study_fixtures import TINY_STUDY
 
     from hitl_app.study.config import validate_study
-    from hitl_app.study.simulate import simulate_study
+    from hitl_app.study.simulated_study import simulate_study
     from hitl_app.study.summary import summarize_study
 
     study = validate_study(tomllib.loads(TINY_STUDY))

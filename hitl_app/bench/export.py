@@ -18,8 +18,8 @@ def bench_export(*, quick: bool = False) -> list[Timing]:
     import tempfile
     from pathlib import Path
 
-    from hitl_app.session.export import export_sessions
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.export import export_sessions
+    from hitl_app.log.reader import read_session
     from hitl_app.session.loop import FakeClock
     from hitl_app.session.runtime import LiveSession
 
@@ -35,7 +35,7 @@ def bench_export(*, quick: bool = False) -> list[Timing]:
         n = 3 if quick else 7
         out = Path(tmp) / "out"
         jobs = {
-            "read": lambda k: read_session(path),
+            "read": lambda k: read_session(path).decode(),
             "parquet": lambda k: export_sessions(path, fmt="parquet", out=out / f"p{k}"),
             "csv": lambda k: export_sessions(path, fmt="csv", out=out / f"c{k}"),
         }

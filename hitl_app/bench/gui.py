@@ -33,7 +33,7 @@ from tempfile import TemporaryDirectory
 import numpy as np
 
 from hitl_app.bench.timing import Timing, single, summarize
-from hitl_app.config import apply_overrides, load_preset
+from hitl_app.config import PERSON_DEVICES, apply_overrides, load_preset
 from hitl_app.errors import HitlError
 
 __all__ = ["bench_gui"]
@@ -180,7 +180,7 @@ RAF_RECORDER = """() => {
 def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) -> list[Timing]:
     """One scene variant: a fresh page, the gamepad and then the keyboard."""
     from hitl_app.gui import participant as pview
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
     from hitl_app.study.runner import SessionSettings
 
     pview.ROAD_LINES_AS_MESHES = meshes
@@ -194,7 +194,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
         _wait(lambda: app.presence.socket.participant is not None, 30, "the socket")
         page.screenshot()  # the scene's first frames (shader set-up) are slow
         frame = next(f for f in page.frames if "/view" in f.url)
-        for device in ("gamepad", "keyboard"):
+        for device in (d for d in PERSON_DEVICES if d != "slider"):
             st = SessionSettings(
                 participant="BENCH", study="bench", preset="paper", scenario="paper",
                 condition="fixed", duration_s=presses * 1.8 + 10.0, device=device,
@@ -440,8 +440,8 @@ def _bench_gui_once(
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
     if not Path(CHROMIUM).exists():
         raise HitlError(f"bench gui needs {CHROMIUM} (apt-get install chromium)")
+    from hitl_app.log.reader import read_session
     from hitl_app.serve.app import ServeApp, ServeOptions
-    from hitl_app.session.logfile import read_session
     from hitl_app.study.runner import SessionSettings
 
     duration = 8.0 if quick else 60.0

@@ -54,7 +54,7 @@ def rt_load_child(nice: int, blas, spare: bool) -> None:
     import signal
 
     from hitl_app.session.cpu import background_pool, stop_pool
-    from hitl_app.sim.simulate import run_headless
+    from hitl_app.sim.run import run_headless
 
     cfg = load_preset("paper")
     pool = background_pool(2, nice=nice, spare_loop_cpu=spare, blas_threads=blas)

@@ -70,21 +70,26 @@ def bench_replay(*, quick: bool = False) -> list[Timing]:
     import tempfile
     from pathlib import Path
 
-    from hitl_app.session.headless import log_run
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
+    from hitl_app.session.logged_run import log_run
     from hitl_app.session.replay import replay_session
+    from hitl_app.study.summary import TOPICS as SUMMARY_TOPICS
 
     cfg = load_preset("paper")
     with tempfile.TemporaryDirectory() as tmp:
         _, path = log_run(cfg, "adaptive", Path(tmp), study="bench")
         n = 2 if quick else 5
-        read = time_calls(lambda k: read_session(path), n, warmup=1)
+        read = time_calls(lambda k: read_session(path).decode(), n, warmup=1)
+        topics = time_calls(lambda k: read_session(path, topics=SUMMARY_TOPICS).decode(), n)
+        scan = time_calls(lambda k: read_session(path, metadata_only=True), 10 * n, warmup=1)
         rep = time_calls(lambda k: replay_session(path), n, warmup=1)
     t_read = summarize("read a 120 s session log (all channels)", read)
+    t_topics = summarize("read a 120 s log's summary channels (study summary)", topics)
+    t_scan = summarize("scan a 120 s log's metadata (study folder, console list)", scan)
     t_rep = summarize("replay a 120 s session (faithful)", rep, target_ms=600.0)
     t_rep.target = "p50 <= 600 ms (200x)"
     t_rep.ratio = 120.0 / (t_rep.p50_ms / 1e3)  # here: times real time
-    return [t_read, t_rep]
+    return [t_read, t_topics, t_scan, t_rep]
 
 
 def _rss_mb() -> float:

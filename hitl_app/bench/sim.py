@@ -12,7 +12,7 @@ def bench_sim(*, quick: bool = False) -> list[Timing]:
     """Headless runs of the 120 s paper scenario per mode, adapting every second and every
     tick; target: <= 2 s per mode (60x real time), <= 10 s adapting every tick."""
     from hitl_app.config import apply_overrides
-    from hitl_app.sim.simulate import run_headless
+    from hitl_app.sim.run import run_headless
 
     cfg = load_preset("paper")
     if quick:

@@ -212,6 +212,6 @@ def _pair_rows(label: str, what: str, pairs: list[dict]) -> list[Timing]:
 
 
 def _bench_log(cfg, folder, i: int) -> None:
-    from hitl_app.session.headless import log_run
+    from hitl_app.session.logged_run import log_run
 
     log_run(cfg, "adaptive", folder, study="bench", participant=f"P{i:03d}")

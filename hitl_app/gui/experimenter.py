@@ -23,7 +23,7 @@ on one row at 1280 x 800; the live plots are a panel of their own beside them, o
   tick): d_m, u_h, u_a; K_h_hat against K_a; Q_h_hat; closed-loop eigenvalue real parts;
   loop jitter and compute.
 - **Recorded sessions**: the log files in the sessions folder, newest first: participant,
-  condition, duration and end reason of each (:func:`~hitl_app.study.logscan.describe_log`),
+  condition, duration and end reason of each (:func:`~hitl_app.log.listing.describe_log`),
   with paths.
 
 Buttons only post intents to the app on its asyncio loop (``post``); the console computes
@@ -42,10 +42,10 @@ import numpy as np
 import viser
 
 from hitl_app.config import PERSON_DEVICES, PERSON_MODES, preset_names
+from hitl_app.log.listing import describe_log
 from hitl_app.session.runtime import Snapshot
 from hitl_app.study.config import study_names
 from hitl_app.study.fields import MAX_ID_CHARS, MAX_PATH_CHARS, too_long
-from hitl_app.study.logscan import describe_log
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings, StudyRequest
 
 __all__ = ["ConsoleActions", "ExperimenterConsole", "History", "SessionSettings"]

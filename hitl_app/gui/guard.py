@@ -2,7 +2,7 @@
 
 viser checks no ``Origin`` and has no credential, so any page open in the same browser (or any
 local process) could drive the console. Every websocket handshake and every HTTP request to
-the console, the participant view and the side server passes :class:`Guard` first:
+the console, the participant view and the page server passes :class:`Guard` first:
 
 - ``Host`` must be one of the names serve bound (:func:`allowed_hosts`) with the server's own
   port: a DNS-rebinding page (``Host: evil.example:8081``) is refused;
@@ -10,7 +10,7 @@ the console, the participant view and the side server passes :class:`Guard` firs
   another origin cannot even open the socket;
 - a secret token must come with it, either as the first path segment (``/<token>/``: the
   viser client opens its websocket at the page's path, so the printed URL carries it into
-  the socket) or, on the side server, as a cookie that the wrapper page's URL sets (the page
+  the socket) or, on the page server, as a cookie that the wrapper page's URL sets (the page
   then fetches ``/config.json`` and opens ``/ws`` with it). Each token names a role:
   the console's, the participant's, a watcher's (view only).
 
@@ -170,7 +170,7 @@ class Guard:
     Parameters
     ----------
     name : str
-        The server's name, for refusals ("console", "participant view", "side server").
+        The server's name, for refusals ("console", "participant view", "page server").
     bind : str
         The address the server was bound to (what Host may name, :func:`allowed_hosts`).
     tokens : dict of str to str
@@ -178,7 +178,7 @@ class Guard:
     port : callable () -> int
         The server's port (known once it is bound).
     cookie : bool, optional
-        Accept the token as a cookie too (the side server: the wrapper page's requests).
+        Accept the token as a cookie too (the page server: the wrapper page's requests).
     public : callable (path) -> bool, optional
         Paths served without a token (static code, a health check); Host is still checked.
     page_ports : callable () -> list of int, optional
@@ -532,9 +532,7 @@ def guard_viser(
     live: weakref.WeakSet[ServerConnection] = weakref.WeakSet()
 
     def watchers_open() -> int:
-        return sum(
-            1 for c in list(live) if roles.get(c) == "watcher" and c.state.name != "CLOSED"
-        )
+        return sum(1 for c in list(live) if roles.get(c) == "watcher" and c.state.name != "CLOSED")
 
     def process_request(connection: ServerConnection, request: Request):
         verdict = guard.check(request)

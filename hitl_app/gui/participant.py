@@ -1,6 +1,6 @@
 """The participant's view: a viser server showing the track from above, and the page around it.
 
-The participant's page is the side server's wrapper page (``static/participant.html``): the
+The participant's page is the page server's wrapper page (``static/participant.html``): the
 scene is viser's canvas alone in a frame (:mod:`hitl_app.gui.viewer`: no developer panel,
 settings or scene tree, nothing clickable), and the page draws the rest from the messages
 this class builds (:meth:`ParticipantView.page_state`, sent by the app): the block label,
@@ -526,7 +526,7 @@ class ParticipantView:
     def update(self, snap: Snapshot, *, follow_camera: bool = True, readout: bool = True) -> None:
         """Draw the snapshot's tick (:meth:`TrackScene.move`) and, with ``readout``, send the
         page the deviation and the off-road state of the same state, with the tick: the
-        page shows them when its frame draws that tick (``static/gamepad.js``)."""
+        page shows them when its frame draws that tick (``static/page.js``)."""
         self.scene.move(snap, follow_camera=follow_camera)
         d_m, off, _ = shown_state(snap)
         frame = self.scene.frames

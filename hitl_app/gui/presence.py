@@ -1,7 +1,7 @@
 """Who is the participant, and is the participant there: roles and presence of the browsers.
 
 Two kinds of connection come from the participant's page: the viser client (the view and the
-slider) and, through the wrapper page, the side server's websocket (gamepad, arrow keys and
+slider) and, through the wrapper page, the page server's websocket (gamepad, arrow keys and
 the tab's visibility). The participant's role goes with the participant's token (the link
 serve printed, :mod:`hitl_app.gui.guard`), not with who came first: a connection that bears
 it is the participant's, the newest one if there are several (a reload before the old socket

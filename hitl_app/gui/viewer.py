@@ -3,7 +3,7 @@
 The participant must see the scene and nothing else: no control panel, no settings
 (⚙, "Configuration & diagnostics"), no scene tree whose eye icons hide ``/road`` or ``/tip``,
 and no flash of them while the page loads. viser cannot hide its panel and serves no custom
-routes, so the side server serves viser's built client (one self-contained ``index.html``)
+routes, so the page server serves viser's built client (one self-contained ``index.html``)
 itself at ``/view``, with ``static/view.css`` injected into its ``<head>``: the stylesheet
 is there before the first paint, so nothing flashes. It hides every element but the WebGL
 canvas (``visibility`` is inherited, the canvas opts back in), and the wrapper page holds

@@ -1,11 +1,11 @@
-"""``hitl-app serve``: the participant view, the console and the side server on one asyncio loop.
+"""``hitl-app serve``: the participant view, the console and the page server on one asyncio loop.
 
 :class:`ServeApp` owns, for the life of the process,
 
 - the participant's viser server (:class:`~hitl_app.gui.participant.ParticipantView`),
 - the experimenter's viser server (:class:`~hitl_app.gui.experimenter.ExperimenterConsole`),
   bound to localhost unless told otherwise,
-- the side server (:class:`~hitl_app.gui.gamepad.SideServer`): the wrapper page and the
+- the page server (:class:`~hitl_app.gui.page_server.PageServer`): the wrapper page and the
   gamepad / keys / visibility websocket,
 - the session host: a :class:`~hitl_app.session.process.SessionProcess`, a child process
   that runs the session (plant, controller, loop, log), so that nothing here (viser, the
@@ -44,7 +44,6 @@ import viser
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import ConfigError, HitlError
 from hitl_app.gui.experimenter import ExperimenterConsole
-from hitl_app.gui.gamepad import SideServer, static_dir
 from hitl_app.gui.guard import (
     MAX_WATCHERS,
     Guard,
@@ -54,6 +53,7 @@ from hitl_app.gui.guard import (
     new_token,
     role_of_client,
 )
+from hitl_app.gui.page_server import PageServer, static_dir
 from hitl_app.gui.participant import ParticipantView
 from hitl_app.gui.presence import Presence
 from hitl_app.gui.wording import DEVICE_NAME
@@ -156,7 +156,7 @@ class ServeApp:
         self._stopped = asyncio.Event()
         self.participant: ParticipantView
         self.console: ExperimenterConsole
-        self.side: SideServer
+        self.side: PageServer
 
     # ------------------------------------------------------------------ what tests and bench read
     @property
@@ -229,7 +229,7 @@ class ServeApp:
             bind=o.host,
             tokens={tok["participant"]: "participant", tok["view"]: "watcher"},
             port=pserver.get_port,
-            # the wrapper page's scene frame (/view on the side server) opens this socket
+            # the wrapper page's scene frame (/view on the page server) opens this socket
             page_ports=lambda: [self.side.port] if getattr(self, "side", None) else [],
         )
         self.guards["console"] = Guard(
@@ -292,17 +292,17 @@ class ServeApp:
         )
 
     async def _start_side(self) -> None:
-        """The side server (the wrapper page and its socket), then the printed URLs."""
+        """The page server (the wrapper page and its socket), then the printed URLs."""
         o, tok, r = self.opts, self.tokens, self.router
         self.guards["side"] = Guard(
-            "side server",
+            "page server",
             bind=o.host,
             tokens={tok["participant"]: "participant"},
             port=lambda: self.side.port,
             cookie=True,
-            public=SideServer.is_public,
+            public=PageServer.is_public,
         )
-        self.side = SideServer(
+        self.side = PageServer(
             viser_port=self.participant.server.get_port,
             guard=self.guards["side"],
             view_path=f"/{tok['participant']}/",

@@ -26,8 +26,8 @@ from typing import Any, Protocol
 from hitl_app.config import SessionConfig, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.gui.wording import instructions_text
+from hitl_app.log.paths import SessionIds
 from hitl_app.serve.state import GET_READY_SCREEN, WAITING_SCREEN, Phase, Said, ServeState
-from hitl_app.session.log import SessionIds
 from hitl_app.session.runtime import SessionResult, Snapshot
 from hitl_app.study.runner import SessionSettings
 
@@ -118,7 +118,7 @@ ONE_SESSION_OVER = (
 def next_adhoc_number(sessions_dir: Path, st: SessionSettings) -> int:
     """The number of the next autostarted session of ``st``'s participant: 1 + the highest
     ``trialN`` of their ad-hoc logs in ``sessions_dir`` (a restarted serve counts on too)."""
-    from hitl_app.session.log import sanitize_id
+    from hitl_app.log.paths import sanitize_id
 
     try:
         study, who = sanitize_id(st.study, name="study"), sanitize_id(st.participant, name="p")

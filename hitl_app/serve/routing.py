@@ -1,6 +1,6 @@
 """Where the participant's pages' messages go: through the presence gate to the session.
 
-:class:`Router` takes the viser view's connects and disconnects and the side server's
+:class:`Router` takes the viser view's connects and disconnects and the page server's
 socket events (gamepad, keys, slider, visibility, the instructions' Start, questionnaire
 answers), on the app's
 loop. Input from the participant's socket goes straight to the session (stamped with its
@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+from hitl_app.config import PERSON_DEVICES
 from hitl_app.gui.wording import wrong_device_hint
 from hitl_app.serve.conductor import Conductor
 from hitl_app.serve.state import ServeState
@@ -58,7 +59,7 @@ class Router:
         self.arrivals: dict[int, float] = {}  # input seq -> its first arrival (perf_counter)
         self._ignored: set[tuple[str, int]] = set()
         self._hinted: dict[int, float] = {}  # socket -> when its wrong-device hint was shown
-        self.side = None  # the SideServer and the ParticipantView, once they are up
+        self.side = None  # the PageServer and the ParticipantView, once they are up
         self.participant = None
         self._watchers_joined = self._watchers_left = 0
         self._watcher_timer: asyncio.TimerHandle | None = None
@@ -121,11 +122,10 @@ class Router:
         if joined or left:
             n = len(self.presence.view.watchers)
             self.c.note(
-                f"participant view: watchers {joined} connected, {left} disconnected"
-                f" ({n} watching)"
+                f"participant view: watchers {joined} connected, {left} disconnected ({n} watching)"
             )
 
-    # ------------------------------------------------------------------ side server
+    # ------------------------------------------------------------------ page server
     def socket_connect(self, cid: int, token_role: str) -> str:
         was = self.presence.socket.participant
         role = self.presence.socket_connect(cid, claim=token_role == "participant")
@@ -205,7 +205,7 @@ class Router:
         """A key pressed (or a stick pushed) while the session steers with another device:
         a hint on the page and an event in the log, at most every :data:`HINT_EVERY_S`."""
         want = self.c.state.device
-        if device == want or want not in ("slider", "keyboard", "gamepad"):
+        if device == want or want not in PERSON_DEVICES:
             return
         if not isinstance(value, int | float) or isinstance(value, bool) or abs(value) < 0.5:
             return  # a released key, a stick at rest or a pad's drift
@@ -229,8 +229,7 @@ class Router:
 
     def viser_flood(self, role: str, dropped: int, received: int) -> None:
         self.c.note(
-            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped"
-            " unread",
+            f"viser socket ({role}) sent {received} messages in a second: {dropped} dropped unread",
             level="warning",
         )
 

@@ -1,6 +1,6 @@
 """The participant's display latency, measured in every live session on the participant's machine.
 
-The chain of one input, and who stamps each link (``static/gamepad.js``, the wrapper page;
+The chain of one input, and who stamps each link (``static/page.js``, the wrapper page;
 ``static/view-probe.js``, the scene's frame; :class:`~hitl_app.session.hub.InputHub`, the
 session):
 
@@ -43,10 +43,10 @@ from typing import Any
 
 import numpy as np
 
+from hitl_app.log.layout import DISPLAY_METADATA, DISPLAY_TOPIC
+
 __all__ = ["DISPLAY_METADATA", "DISPLAY_TOPIC", "WARN_P95_MS", "DisplayLatency", "display_stats"]
 
-DISPLAY_TOPIC = "/display"
-DISPLAY_METADATA = "hitl_app.display"
 WARN_P95_MS = 100.0  # the console warns above this input-to-drawn p95
 _KEEP = 4096  # ticks remembered for the page's late reports
 

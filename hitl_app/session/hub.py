@@ -1,6 +1,6 @@
 """The participant's input as the session reads it: one active device, neutral while away.
 
-Every device (the viser slider, a gamepad and the arrow keys over the side server's
+Every device (the viser slider, a gamepad and the arrow keys over the page server's
 websocket) pushes into one :class:`InputHub` from whatever thread it runs on. Only the
 session's active device (``InputConfig.device``) reaches the plant, through a
 :class:`~hitl_app.session.inputs.LatestValueInput` that validates, shapes and flags every

@@ -1,6 +1,6 @@
 """A live session for a server: in a process of its own (the default), or in the server's.
 
-``hitl-app serve`` runs viser's two servers, the side server and a display thread. In one
+``hitl-app serve`` runs viser's two servers, the page server and a display thread. In one
 Python process they share the GIL with the 25 Hz loop, and a scene update holding it for a
 few milliseconds makes a tick late (jitter p99 3-14 ms measured with a browser connected).
 So the server hands each session to a :class:`SessionProcess`: a child process (a fresh
@@ -60,8 +60,8 @@ import numpy as np
 
 from hitl_app.config import SessionConfig
 from hitl_app.errors import HitlError
+from hitl_app.log.paths import ADHOC_IDS, SessionIds
 from hitl_app.session.hub import InputHub
-from hitl_app.session.log import ADHOC_IDS, SessionIds
 from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
 from hitl_app.session.wire import (
     Away,

@@ -1,5 +1,5 @@
 """What a tick puts into the session log: one function per kind of record, shared by live
-sessions and headless runs, so both write the same layout (``hitl_app.session.log.CHANNELS``).
+sessions and headless runs, so both write the same layout (``hitl_app.log.layout.CHANNELS``).
 
 The recorder only builds plain dicts and hands them to the writer's queue; it does no I/O.
 """
@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from hitl_app.session.log import SessionLogWriter
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.sim.controller import Adaptation, ControlStep
 from hitl_app.sim.plant import WorldPose, world_pose
 from hitl_app.sim.track import Track

@@ -19,7 +19,7 @@ explain, remnant and intent, is kept as it was). A what-if that changes nothing 
 logged trajectory back (to rounding). The participant's answer to a new automation beyond
 their estimated gain cannot be known from a log: this is a model, said so in its output.
 
-A damaged log (:attr:`SessionData.damage <hitl_app.session.logfile.SessionData.damage>`)
+A damaged log (:attr:`SessionData.damage <hitl_app.log.reader.SessionData.damage>`)
 lacks the ticks of its damaged chunks, and a tick whose logged value was dropped as
 non-finite lacks that value: the replay goes on after each gap with the ticks that follow
 (``missing`` names the gaps; an adaptation due in a gap takes effect at the first tick after
@@ -37,13 +37,8 @@ import numpy as np
 from hitl_app.config import SessionConfig, apply_overrides, validate_config
 from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.files import shown
-from hitl_app.session.logfile import (
-    SessionData,
-    end_kind,
-    end_reason,
-    missing_ranges,
-    read_session,
-)
+from hitl_app.log.meaning import end_kind, end_reason, missing_ranges
+from hitl_app.log.reader import SessionData, read_session
 from hitl_app.sim import metrics
 from hitl_app.sim.controller import Adaptation, SharedController
 

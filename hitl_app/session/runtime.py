@@ -29,11 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from hitl_app.config import LiveConfig, SessionConfig
+from hitl_app.log.paths import ADHOC_IDS, SessionIds
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
 from hitl_app.session.display import DISPLAY_METADATA, DisplayLatency
 from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
-from hitl_app.session.log import ADHOC_IDS, SessionIds, SessionLogWriter
 from hitl_app.session.loop import Clock, FixedRateLoop, MonotonicClock
 from hitl_app.session.recorder import SessionRecorder
 from hitl_app.sim.controller import Adaptation, SharedController

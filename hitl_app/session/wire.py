@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from hitl_app.config import SessionConfig
-from hitl_app.session.log import SessionIds
+from hitl_app.log.paths import SessionIds
 from hitl_app.session.runtime import Snapshot
 
 __all__ = [

@@ -1,7 +1,7 @@
 """The figures a run is judged by, each defined once, on plain arrays.
 
 Everything that reports one of these figures calls this module: the headless summary
-(:func:`hitl_app.sim.simulate.summarize`), the replay of a log
+(:func:`hitl_app.sim.run.summarize`), the replay of a log
 (:meth:`hitl_app.session.replay.ReplayResult.summary`), the study's ``trials.csv``
 (:mod:`hitl_app.study.summary`), the figures (:mod:`hitl_app.report`) and the console.
 

@@ -34,11 +34,9 @@ from hitl_app.config import (
     load_preset,
     with_participant_model,
 )
-from hitl_app.sim.simulate import run_headless, summarize
+from hitl_app.sim.run import run_headless, summarize
 
 __all__ = ["CELLS", "Cell", "CellResult", "format_table", "run_cell", "summarize_cells"]
-
-MODES = CONTROLLER_MODES
 
 
 @dataclass(frozen=True)
@@ -215,7 +213,7 @@ def run_cell(cell: Cell, seed: int) -> CellResult:
     rmse, J_g, d_v, off = {}, {}, {}, {}
     accepted = rejected = 0
     reasons: dict[str, int] = {}
-    for mode in MODES:
+    for mode in CONTROLLER_MODES:
         run = run_headless(cfg, mode)
         s = summarize(run)
         rmse[mode] = float(s["rmse_after"] if s["rmse_after"] is not None else s["rmse"])

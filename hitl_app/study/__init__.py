@@ -5,9 +5,9 @@ breaks, resume), simulated participants in parallel and the cross-session analys
   :func:`trial_config` (the :class:`~hitl_app.config.SessionConfig` of one trial);
 - :mod:`hitl_app.study.protocol`: Latin squares, the participant's plan of steps, the state
   of a study folder, assignment and resume;
-- :mod:`hitl_app.study.logscan`: fast reading of only the channels a summary needs;
+- :mod:`hitl_app.log.reader`: fast reading of only the channels a summary needs;
 - :mod:`hitl_app.study.summary`: ``trials.csv``, ``stats.json``, ``comparison.png``;
-- :mod:`hitl_app.study.simulate`: many simulated participants on all cores;
+- :mod:`hitl_app.study.simulated_study`: many simulated participants on all cores;
 - :mod:`hitl_app.study.cli`: the ``study`` subcommands.
 """
 

@@ -32,7 +32,7 @@ from typing import Any
 
 from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.files import MAX_ANSWERS_BYTES, read_text, shown
-from hitl_app.session.log import sanitize_id
+from hitl_app.log.paths import sanitize_id
 from hitl_app.study.questionnaire import Questionnaire, check_answer, score_answers
 
 __all__ = ["ANSWERS_SUFFIX", "AnswerEntry", "AnswerLog", "FormRun", "answers_path", "scan_answers"]

@@ -132,7 +132,7 @@ def cmd_study_status(args) -> int:
 
 
 def cmd_study_simulate(args) -> int:
-    from hitl_app.study.simulate import simulate_study
+    from hitl_app.study.simulated_study import simulate_study
     from hitl_app.study.summary import format_stats, summarize_study
 
     if args.participants < 1:

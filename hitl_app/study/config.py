@@ -66,6 +66,7 @@ from hitl_app.config import (
     SessionConfig,
     StrictModel,
     beyond_reason,
+    format_validation,
     load_preset,
     participant_model,
     participant_model_names,
@@ -491,14 +492,6 @@ def trial_config(
 
 
 # --------------------------------------------------------------------------- loading
-def _format(err: ValidationError, source: str) -> str:
-    lines = []
-    for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        lines.append(f"{source}: {path}: {e['msg']}")
-    return "\n".join(lines)
-
-
 def read_data(path: str | Path) -> dict[str, Any]:
     """The plain data of a TOML or JSON file; :class:`ConfigError` with one line if unreadable."""
     p = Path(path)
@@ -522,7 +515,7 @@ def validate_study(data: dict[str, Any], *, source: str = "study") -> StudyConfi
     try:
         return StudyConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format(err, source)) from None
+        raise ConfigError(format_validation(err, source)) from None
     except RecursionError as err:
         raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 

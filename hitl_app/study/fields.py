@@ -1,7 +1,7 @@
 """Bounds of the console's text fields: what a browser may put into the server's state.
 
 A participant or study id becomes part of a file name (at most 64 characters, as
-:func:`hitl_app.session.log.sanitize_id` keeps), a study file is a path (at most 1024
+:func:`hitl_app.log.paths.sanitize_id` keeps), a study file is a path (at most 1024
 characters, well below Linux's PATH_MAX of 4096). A longer value is refused with one line
 naming the field; the field keeps its last accepted value.
 """

@@ -2,7 +2,7 @@
 
 This is the logic the experimenter console drives; it never opens a window and never writes a
 log itself. A study's logs live in one folder, ``sessions/<study-id>/`` (:func:`study_folder`),
-one MCAP file per trial, named by :func:`hitl_app.session.log.session_log_path`
+one MCAP file per trial, named by :func:`hitl_app.log.paths.session_log_path`
 (``STUDY_PARTICIPANT_NN_CONDITION[-k].mcap``, ``NN`` the trial's number in the participant's
 sequence; a redone trial gets the next free ``-k``; nothing is ever overwritten).
 
@@ -48,11 +48,12 @@ from typing import Literal
 from hitl_app.config import ScenarioConfig, SessionConfig
 from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.files import shown
-from hitl_app.session.log import TICK_TOPIC, SessionIds, sanitize_id
-from hitl_app.session.logfile import describe_damage
+from hitl_app.log.layout import TICK_TOPIC
+from hitl_app.log.meaning import describe_damage
+from hitl_app.log.paths import SessionIds, sanitize_id
+from hitl_app.log.reader import SessionData, read_session
 from hitl_app.study.answers import AnswerEntry, scan_answers
 from hitl_app.study.config import StudyConfig, load_study, study_names, trial_config
-from hitl_app.study.logscan import LogScan, scan_log
 from hitl_app.study.questionnaire import Questionnaire
 
 StepKind = Literal["practice", "trial", "break", "questionnaire"]
@@ -507,7 +508,7 @@ def study_of_folder(folder: str | Path) -> StudyConfig:
     ids: list[str] = []
     for path in sorted(folder.glob("*.mcap"), key=lambda p: p.stat().st_mtime, reverse=True):
         try:
-            meta = scan_log(path, ()).metadata
+            meta = read_session(path, metadata_only=True).metadata
         except (LogFormatError, OSError):
             continue
         if "condition_order" not in meta:
@@ -541,7 +542,7 @@ def _int(meta: dict[str, str], key: str) -> int | None:
         return None
 
 
-def entry_of(scan: LogScan) -> LogEntry:
+def entry_of(scan: SessionData) -> LogEntry:
     """The protocol's view of one scanned log."""
     m = scan.metadata
     order = [c for c in m.get("condition_order", "").split(",") if c]
@@ -580,7 +581,11 @@ def scan_study(
         return state
     for path in sorted(folder.glob("*.mcap")):
         try:
-            scan = scan_log(path, [TICK_TOPIC] if check else ())
+            scan = (
+                read_session(path, topics=[TICK_TOPIC])
+                if check
+                else read_session(path, metadata_only=True)
+            )
         except (LogFormatError, OSError) as err:
             state.foreign.append((path, str(err)))
             continue

@@ -34,7 +34,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from hitl_app.config import StrictModel
+from hitl_app.config import StrictModel, format_validation
 from hitl_app.errors import ConfigError
 
 QUESTIONNAIRE_PRESET_DIR = "questionnaires"
@@ -280,13 +280,6 @@ def questionnaire_names() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
-def _format(err: ValidationError, source: str) -> str:
-    return "\n".join(
-        f"{source}: {'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
-        for e in err.errors()
-    )
-
-
 _CACHE: dict[str, Questionnaire] = {}
 
 
@@ -304,6 +297,6 @@ def load_questionnaire(name: str) -> Questionnaire:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"questionnaire preset {name}: not valid TOML: {err}") from None
     except ValidationError as err:
-        raise ConfigError(_format(err, f"questionnaire preset {name}")) from None
+        raise ConfigError(format_validation(err, f"questionnaire preset {name}")) from None
     _CACHE[name] = q
     return q

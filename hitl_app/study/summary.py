@@ -21,7 +21,7 @@ study in progress (measured trials of fewer than two conditions, or none yet of 
 named in ``compare``) gets that table, ``trials.csv`` and a ``note`` saying why the comparison
 (and ``comparison.png``) is skipped (:func:`why_no_comparison`).
 
-Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
+Per trial, from the logged channels only (:mod:`hitl_app.log.reader`):
 
 - ``rmse_m``: RMSE of the manipulator deviation ``d_m = x[0]`` over the trial, m;
 - ``J_g``: the global objective incurred from ``/plant/state`` and ``/control`` with the
@@ -32,7 +32,7 @@ Per trial, from the logged channels only (:mod:`hitl_app.study.logscan`):
   is no change, no truth, or it never settles;
 - ``jitter_p50_ms``, ``jitter_p99_ms``, ``compute_p99_ms``, ``overruns`` (ticks that ended
   after their next deadline): ``/timing`` (live sessions), empty otherwise;
-- ``kind``, ``attempt``, ``ended``: what the log is (:func:`~hitl_app.session.logfile.
+- ``kind``, ``attempt``, ``ended``: what the log is (:func:`~hitl_app.log.reader.
   row_meaning`: practice or trial, 1, 2, ... for a redo, completed / aborted / crashed);
 - data quality: ``input_active_share`` (the share of ``/input/raw`` ticks with ``u_h`` not
   0, the device above its dead zone), ``input_lost`` (``input lost`` events), ``off_road_s``
@@ -73,10 +73,12 @@ from typing import Any
 
 import numpy as np
 
+from hitl_app.config import GameConfig
 from hitl_app.errors import LogFormatError, StudySummaryError
 from hitl_app.files import shown
-from hitl_app.session.headless import Progress
-from hitl_app.session.logfile import row_meaning
+from hitl_app.log.meaning import row_meaning
+from hitl_app.log.reader import SessionData, read_session
+from hitl_app.session.logged_run import Progress
 from hitl_app.sim.metrics import (
     incurred_global_cost,
     relative_gain_error,
@@ -85,7 +87,6 @@ from hitl_app.sim.metrics import (
     timing_summary,
 )
 from hitl_app.study.answers import scan_answers
-from hitl_app.study.logscan import LogScan, scan_log
 
 TOPICS = (
     "/plant/state",
@@ -124,12 +125,14 @@ class _Trial:
     """One scanned trial log as the columns read it: its ids, config and the arrays of the
     ticks that have a state and both inputs."""
 
-    def __init__(self, scan: LogScan) -> None:
+    def __init__(self, scan: SessionData) -> None:
         self.scan, self.meta, self.cfg, self.msgs = scan, scan.metadata, scan.config, scan.messages
         self.dt = 1.0 / float(self.cfg.get("rate_hz", 25.0))
         self.game = self.cfg.get("game", {})
-        self.q_g = np.asarray(self.game.get("Q_g", [35.0, 1.0, 3.0]), float)
-        self.r_g = np.asarray(self.game.get("R_g", [1.0, 1.0]), float)
+        # a key the logged config lacks (an older log): the config's own default
+        defaults = GameConfig.model_fields
+        self.q_g = np.asarray(self.game.get("Q_g", defaults["Q_g"].default), float)
+        self.r_g = np.asarray(self.game.get("R_g", defaults["R_g"].default), float)
         x_by = _by_tick(self.msgs["/plant/state"], "x")
         uh_by = _by_tick(self.msgs["/control"], "u_h")
         ua_by = _by_tick(self.msgs["/control"], "u_a")
@@ -291,7 +294,7 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
 COLUMNS = tuple(TRIAL_COLUMNS)
 
 
-def trial_row(scan: LogScan) -> dict[str, Any]:
+def trial_row(scan: SessionData) -> dict[str, Any]:
     """One ``trials.csv`` row (:data:`COLUMNS`) from a log scanned with :data:`TOPICS`."""
     trial = _Trial(scan)
     return {column: value(trial) for column, value in TRIAL_COLUMNS.items()}
@@ -300,7 +303,7 @@ def trial_row(scan: LogScan) -> dict[str, Any]:
 def read_trial(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     """(row, None) for a log of a study trial, (None, reason) for anything else."""
     try:
-        scan = scan_log(path, TOPICS, config=True)
+        scan = read_session(path, topics=TOPICS)
     except (LogFormatError, OSError) as err:
         return None, str(err)
     if "trial_number" not in scan.metadata or "condition_order" not in scan.metadata:

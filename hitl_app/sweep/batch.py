@@ -18,7 +18,7 @@ from hitl_app.sweep.spec import validate_sweep
 
 
 def default_out(folder: Path) -> Path:
-    from hitl_app.session.log import free_path
+    from hitl_app.log.paths import free_path
 
     folder = Path(folder).resolve()
     return free_path(folder.parent, f"{folder.name}-replay", "")

@@ -2,7 +2,7 @@
 
 :func:`measure_run` and :func:`measure_replay` turn a headless run (or a replay) into the flat
 row the sweep's table holds. They call the metric functions where they live today
-(:func:`hitl_app.sim.simulate.summarize`, :func:`~hitl_app.sim.simulate.incurred_global_cost`)
+(:func:`hitl_app.sim.run.summarize`, :func:`~hitl_app.sim.run.incurred_global_cost`)
 so that pointing the sweep at another metrics module is a change of this file only. Every value
 is deterministic (no wall time): the adaptation's computational cost is counted in Nash solves
 and BFGS iterations of the online designs; wall times go to the timing table.
@@ -15,7 +15,8 @@ import math
 
 import numpy as np
 
-from hitl_app.sim.simulate import change_time, incurred_global_cost, summarize
+from hitl_app.config import MODE_ORDER
+from hitl_app.sim.run import change_time, incurred_global_cost, summarize
 
 #: Columns of a simulate row after the cell's settings, with their types (the table's schema).
 SIM_METRICS: dict[str, str] = {
@@ -73,7 +74,7 @@ def _vec(v) -> str | None:
 
 
 def measure_run(run) -> dict:
-    """The row of one headless run (:class:`hitl_app.sim.simulate.Run`) without the share of
+    """The row of one headless run (:class:`hitl_app.sim.run.Run`) without the share of
     the oracle, which needs the three modes (:func:`share_of_oracle`)."""
     s = summarize(run)
     t_ch = change_time(run.config)
@@ -102,7 +103,7 @@ def share_of_oracle(rows: dict[str, dict]) -> float | None:
     nothing."""
     if not {"fixed", "adaptive", "oracle"} <= set(rows):
         return None
-    f, a, o = (rows[m]["rmse_after"] or rows[m]["rmse"] for m in ("fixed", "adaptive", "oracle"))
+    f, a, o = (rows[m]["rmse_after"] or rows[m]["rmse"] for m in MODE_ORDER)
     gain = f - o
     if gain <= 1e-6 * f:
         return None

@@ -39,10 +39,13 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from hitl_app.config import (
+    CONTROLLER_MODES,
+    ControllerMode,
     SessionConfig,
     StrictModel,
     apply_overrides,
     beyond_reason,
+    format_validation,
     load_config,
     load_preset,
     participant_model_names,
@@ -52,7 +55,6 @@ from hitl_app.config import (
 from hitl_app.errors import ConfigError
 
 SAFE_NAME = r"^[A-Za-z0-9_-]{1,64}$"
-MODES = ("adaptive", "fixed", "oracle")
 PARTICIPANT_MODEL = "participant_model"  # the axis key that swaps the participant model
 SWEEP_PRESET_DIR = "sweeps"
 #: Tasks a sweep may have: each holds its validated configs in memory until it has run
@@ -195,7 +197,7 @@ class SweepSpec(StrictModel):
     base: Base = Base()
     axes: list[Axis] = Field(default=[], description="the axes; cells are their product")
     replicates: Replicates = Replicates()
-    modes: list[Literal["adaptive", "fixed", "oracle"]] | None = Field(
+    modes: list[ControllerMode] | None = Field(
         default=None,
         min_length=1,
         description="controller modes each cell runs (default: all three; not with a study)",
@@ -282,21 +284,12 @@ FIGURE_METRICS = {
 
 
 # --------------------------------------------------------------------------- loading
-def _format(err: ValidationError, source: str) -> str:
-    lines = []
-    for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"])
-        msg = e["msg"].removeprefix("Value error, ")
-        lines.append(f"{source}: {path}: {msg}" if path else f"{source}: {msg}")
-    return "\n".join(lines)
-
-
 def validate_sweep(data: dict[str, Any], *, source: str = "sweep") -> SweepSpec:
     """Validate plain data; :class:`ConfigError` naming every bad field, one line each."""
     try:
         return SweepSpec.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format(err, source)) from None
+        raise ConfigError(format_validation(err, source)) from None
     except RecursionError as err:
         raise ConfigError(f"{source}: {beyond_reason(err)}") from None
 
@@ -500,7 +493,7 @@ def plan_sweep(spec: SweepSpec, base_dir: Path | str = ".", *, source: str = "sw
     base = _apply(base, list(b.set), f"{source}: base.set")
     seeds = spec.replicates.seeds or list(range(spec.replicates.n or 1))
     plan.replicates = [f"seed {s}" for s in seeds]
-    modes = tuple(spec.modes or MODES)
+    modes = tuple(spec.modes or CONTROLLER_MODES)
     if len(seeds) * len(cells) > MAX_TASKS:  # before building every config
         raise ConfigError(f"{source}: {len(seeds) * len(cells)} tasks; at most {MAX_TASKS}")
     for cell in cells:

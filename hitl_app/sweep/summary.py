@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from hitl_app.config import MODE_ORDER
 from hitl_app.sweep.spec import SweepSpec
 
 
@@ -48,7 +49,7 @@ def cell_rows(table, spec: SweepSpec) -> list[dict]:
                 "cell": cell,
                 "labels": [str(d[c][idx[0]]) for c in label_cols],
                 "replicates": len(reps),
-                "rmse": {m: _mean(col("rmse_after", m)) for m in ("fixed", "adaptive", "oracle")},
+                "rmse": {m: _mean(col("rmse_after", m)) for m in MODE_ORDER},
                 "J_g_ratio": _mean([a / f for a, f in zip(fa, fx, strict=True) if a and f]),
                 "share": _mean(col("share_of_oracle", "adaptive")),
                 "accepted": acc,

@@ -30,7 +30,7 @@ def run_task(task: SimTask | ReplayTask) -> dict:
 
 
 def _simulate(task: SimTask) -> tuple[list[dict], dict]:
-    from hitl_app.sim.simulate import run_headless
+    from hitl_app.sim.run import run_headless
 
     by_mode: dict[str, dict] = {}
     timing: dict = {}
@@ -47,7 +47,7 @@ def _simulate(task: SimTask) -> tuple[list[dict], dict]:
 
 def _replay(task: ReplayTask) -> tuple[list[dict], dict]:
     from hitl_app.errors import HitlError
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
     from hitl_app.session.replay import replay_session
 
     t0 = time.perf_counter()

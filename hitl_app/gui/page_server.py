@@ -1,11 +1,11 @@
-"""The side server: the participant's wrapper page, its static files and the gamepad websocket.
+"""The page server: the participant's wrapper page, its static files and the page's websocket.
 
 viser serves no custom routes and runs no ``<script>`` from ``add_html``, and the Gamepad API
 needs a page of our own. So a small :mod:`websockets` server on the session's asyncio loop
 serves ``static/`` over plain HTTP (``process_request``) and one websocket at ``/ws``:
 
 - ``GET /<token>/`` is ``static/participant.html``: it holds the viser participant view in an
-  ``<iframe allow="gamepad">`` and loads ``static/gamepad.js``; the response sets the
+  ``<iframe allow="gamepad">`` and loads ``static/page.js``; the response sets the
   participant's token as a cookie, which the page's later requests carry;
 - ``GET /config.json`` tells the page the viser port and the view's path (with the token);
 - ``/ws`` is the page's websocket.
@@ -80,7 +80,7 @@ from hitl_app.gui.guard import Guard
 from hitl_app.gui.sendqueue import SendQueue
 from hitl_app.gui.viewer import viewer_html
 
-__all__ = ["MAX_MESSAGE", "MalformedMessage", "SideServer", "parse_message", "static_dir"]
+__all__ = ["MAX_MESSAGE", "MalformedMessage", "PageServer", "parse_message", "static_dir"]
 
 MAX_MESSAGE = 4096
 #: Messages a socket may send per second (the page sends about 50: a gamepad poll every
@@ -169,7 +169,7 @@ class _Inbox:
     message waits (unparsed) for the next token and older ones are dropped, so a flood costs
     one parse per token, never a queue. A watcher's messages are counted, not parsed."""
 
-    def __init__(self, side: SideServer, cid: int, conn: ServerConnection) -> None:
+    def __init__(self, side: PageServer, cid: int, conn: ServerConnection) -> None:
         self.side, self.cid, self.conn = side, cid, conn
         self.tokens = float(BURST)
         self.t_fill = time.perf_counter()
@@ -229,7 +229,7 @@ class _Inbox:
         self._account(float("inf"))
 
 
-class SideServer:
+class PageServer:
     """HTTP for ``static/`` plus the ``/ws`` websocket, on the running asyncio loop.
 
     Parameters
@@ -316,7 +316,7 @@ class SideServer:
             self.host = host
             self.port = self._server.sockets[0].getsockname()[1]
             return self.port
-        raise HitlError(f"side server: no free port from {port} on {host}: {last}")
+        raise HitlError(f"page server: no free port from {port} on {host}: {last}")
 
     async def stop(self) -> None:
         if self._server is not None:

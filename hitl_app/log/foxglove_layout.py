@@ -1,4 +1,4 @@
-"""The Foxglove layout a session log opens with (:mod:`hitl_app.session.foxglove` has the
+"""The Foxglove layout a session log opens with (:mod:`hitl_app.log.foxglove` has the
 rest): ``hitl_app/presets/foxglove/layout.json``, stored in every log as the
 ``foxglove.layout`` metadata record and beside every export as ``foxglove-layout.json``."""
 
@@ -11,7 +11,8 @@ from typing import Any
 
 __all__ = ["LAYOUT_FILE", "LAYOUT_METADATA", "layout", "layout_json", "preset_text"]
 
-LAYOUT_METADATA = "foxglove.layout"
+from hitl_app.log.layout import LAYOUT_METADATA
+
 LAYOUT_FILE = "foxglove-layout.json"
 
 

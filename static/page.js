@@ -1,5 +1,5 @@
 // hitl_app participant page: the steering controls, the screens and the readout around the
-// scene (hitl_app/gui/gamepad.py has the protocol). The scene is viser's canvas in a frame
+// scene (hitl_app/gui/page_server.py has the protocol). The scene is viser's canvas in a frame
 // that takes no clicks and no focus: every key and pointer event is this page's.
 // To the server: hello, gamepad {axes, buttons, id, seq}, keys {value, seq}, slider {value,
 // seq}, ready {}, visibility {hidden}, display {samples, fps, renderer, rtt_ms}, ping {t}.

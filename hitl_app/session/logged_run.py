@@ -1,4 +1,5 @@
-"""``hitl-app simulate``: the paper's study, adaptive against fixed against oracle, headless.
+"""Simulated runs logged as a live session is: :func:`log_run` one mode; :func:`simulate_modes`
+``hitl-app simulate``, the paper's study, adaptive against fixed against oracle.
 
 Each mode runs the same scenario and seed with the simulated participant, faster than real
 time, and is logged exactly like a live session (one MCAP per mode, the same channels), so
@@ -14,12 +15,11 @@ import time
 from pathlib import Path
 
 from hitl_app.config import CONTROLLER_MODES, SessionConfig
-from hitl_app.session.log import SessionIds, SessionLogWriter, free_path
+from hitl_app.log.paths import SessionIds, free_path
+from hitl_app.log.writer import SessionLogWriter
 from hitl_app.session.recorder import SessionRecorder
-from hitl_app.sim.simulate import TickRecord, run_headless, summarize
+from hitl_app.sim.run import TickRecord, run_headless, summarize
 from hitl_app.sim.track import build_track
-
-MODES = CONTROLLER_MODES
 
 
 class Progress:
@@ -115,7 +115,7 @@ def simulate_modes(
     config: SessionConfig,
     out_dir: Path | None = None,
     *,
-    modes: tuple[str, ...] = MODES,
+    modes: tuple[str, ...] = CONTROLLER_MODES,
     sessions_root: Path = Path("sessions"),
     figures: bool = True,
 ) -> tuple[Path, dict]:

@@ -1,4 +1,4 @@
-"""Headless runs: plant, track, simulated participant and controller, tick by tick, no clock.
+"""One simulated run: plant, track, simulated participant and controller, tick by tick, no clock.
 
 :func:`run_headless` steps one mode over a scenario as fast as the arithmetic allows and
 returns every tick's values as arrays (:class:`Run`); an ``on_tick`` callback sees each

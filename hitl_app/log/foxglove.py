@@ -37,7 +37,11 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.errors import LogFormatError
-from hitl_app.session.foxglove_layout import LAYOUT_METADATA, layout_json, preset_text
+from hitl_app.log.foxglove_layout import LAYOUT_METADATA, layout_json, preset_text
+from hitl_app.log.layout import CONFIG_ATTACHMENT
+from hitl_app.log.paths import free_path
+from hitl_app.log.records import read_raw
+from hitl_app.log.recover import copy_records
 
 __all__ = ["ROAD_EVERY_S", "foxglove_schema", "scene_messages", "write_foxglove_copy"]
 
@@ -138,8 +142,9 @@ def bodies_update(ref: dict[str, Any], ns: int, *, off_road: bool) -> dict[str, 
     tip = _entity(
         ns,
         "tip",
-        spheres=[{"pose": _pose(tx, ty, 0.2), "size": {"x": 0.3, "y": 0.3, "z": 0.3},
-                  "color": _BLUE}],  # fmt: skip
+        spheres=[
+            {"pose": _pose(tx, ty, 0.2), "size": {"x": 0.3, "y": 0.3, "z": 0.3}, "color": _BLUE}
+        ],  # fmt: skip
     )
     ring = [(mx + 0.28 * math.cos(a), my + 0.28 * math.sin(a)) for a in _ANGLES]
     target = _entity(ns, "target", lines=[_line(ring, _ORANGE, thickness=0.07)])
@@ -203,12 +208,10 @@ def write_foxglove_copy(path: str | Path, out_dir: str | Path | None = None) -> 
     """
     from hitl_app.config import validate_config
     from hitl_app.errors import ConfigError
-    from hitl_app.session.log import CONFIG_ATTACHMENT, free_path
-    from hitl_app.session.logfile import _read_raw  # the one reader of a log's records
     from hitl_app.sim.track import build_track
 
     path = Path(path)
-    raw = _read_raw(path)
+    raw = read_raw(path)
     logged = [a.data for a in raw.attachments if a.name == CONFIG_ATTACHMENT]
     try:
         if not logged:
@@ -236,7 +239,6 @@ def write_foxglove_copy(path: str | Path, out_dir: str | Path | None = None) -> 
 
 
 def _write(target: Path, raw, scene: list[tuple[str, int, dict]]) -> None:
-    from hitl_app.session.logfile import copy_records
 
     with open(target, "xb") as f:
         writer = Writer(f, compression=CompressionType.ZSTD)

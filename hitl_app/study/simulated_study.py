@@ -3,7 +3,7 @@
 :func:`simulate_study` plans ``N`` new participants in the study folder (condition orders
 assigned by the protocol's balance rule, as if each completed before the next started, so the
 plan does not depend on timing), then runs every practice and trial step as one headless run
-(:func:`hitl_app.session.headless.log_run`) on a :class:`ProcessPoolExecutor`; each writes the
+(:func:`hitl_app.session.logged_run.log_run`) on a :class:`ProcessPoolExecutor`; each writes the
 same session log a live trial would, with the protocol's metadata. Every trial's seed depends
 only on the study seed, the participant index and the trial index, so the logs' content (and
 the summary's numbers) are the same whatever the number of jobs.
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hitl_app.session.cpu import background_pool, stop_pool
-from hitl_app.session.headless import Progress, log_run
+from hitl_app.session.logged_run import Progress, log_run
 from hitl_app.study.config import StudyConfig
 from hitl_app.study.protocol import (
     ParticipantPlan,
