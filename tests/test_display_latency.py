@@ -12,9 +12,9 @@ from hitl_app.config import InputConfig, load_preset
 from hitl_app.log.paths import SessionIds
 from hitl_app.log.reader import read_session
 from hitl_app.session.display import DisplayLatency
-from hitl_app.session.hub import InputHub
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
+from hitl_app.session.steering import InputHub
 
 
 def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():

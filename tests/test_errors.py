@@ -6,7 +6,7 @@ import pytest
 
 from hitl_app import errors
 from hitl_app.config import InputConfig
-from hitl_app.session.hub import InputHub
+from hitl_app.session.steering import InputHub
 
 
 @pytest.mark.parametrize(

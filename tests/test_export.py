@@ -18,7 +18,7 @@ from hitl_app.config import load_preset
 from hitl_app.errors import ExportError
 from hitl_app.log.export import export_sessions
 from hitl_app.log.paths import SessionIds
-from hitl_app.log.reader import read_session as read_dicts
+from hitl_app.log.reader import read_session
 from hitl_app.log.writer import SessionLogWriter
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.runtime import LiveSession
@@ -56,7 +56,7 @@ def _log(folder: Path, participant: str) -> Path:
 def test_parquet_tables_are_tidy_with_units_ids_and_nulls(logs, tmp_path):
     path = _log(logs, "P01")
     res = export_sessions(path, fmt="parquet", out=tmp_path / "out")
-    ref = read_dicts(path)
+    ref = read_session(path)
     stem = path.name[: -len(".mcap")]
     assert res.sessions == 1 and (tmp_path / "out" / f"{stem}.session.json").exists()
     for topic, msgs in ref.messages.items():
@@ -131,9 +131,9 @@ def test_a_folder_exports_to_one_dataset_per_channel_and_never_overwrites(logs, 
 def test_the_notebook_loader(logs):
     path = _log(logs, "P01")
     s = hitl_app.read_session(path)
-    assert hitl_app.read_session is hitl_app.read_session
+    assert hitl_app.read_session is read_session  # one reader: the notebook's is the app's
     control = s.to_pandas("/control")
-    ref = read_dicts(path).arrays("/control")
+    ref = read_session(path).arrays("/control")
     np.testing.assert_array_equal(control["u_a"], ref["u_a"])
     np.testing.assert_array_equal(control[["K_a.0", "K_a.1", "K_a.2"]].to_numpy(), ref["K_a"])
     assert control.attrs["units"]["u_h"] == "input units"

@@ -22,7 +22,7 @@ import websockets
 
 from hitl_app.gui.guard import Guard
 from hitl_app.gui.page_server import BURST, RATE_PER_S, WATCHER_CLOSE_PER_S, PageServer
-from hitl_app.session.hub import GAMEPAD_STALE_S
+from hitl_app.session.steering import GAMEPAD_STALE_S
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 

@@ -22,7 +22,7 @@ from hitl_app.gui.presence import Presence
 from hitl_app.log.reader import read_session
 from hitl_app.log.writer import SessionLogWriter
 from hitl_app.serve.app import ServeApp, ServeOptions
-from hitl_app.session.hub import GAMEPAD_STALE_S, InputHub
+from hitl_app.session.steering import GAMEPAD_STALE_S, InputHub
 from hitl_app.study.runner import FILE_CHOICE, StudyRequest, StudyRunner, format_left, resolve_study
 from hitl_app.study.simulated_study import run_step
 

@@ -11,12 +11,11 @@ import pytest
 from hitl_app.session.inputs import (
     InputSample,
     InputSource,
-    LatestValueInput,
     PolicyInput,
     ScriptedInput,
     coerce_value,
-    shape_input,
 )
+from hitl_app.session.steering import LatestValueInput, shape_input
 
 X = np.zeros(3)
 

@@ -16,7 +16,7 @@ import pytest
 
 from hitl_app.config import InputConfig, load_preset
 from hitl_app.gui.participant import ParticipantView
-from hitl_app.session.hub import InputHub
+from hitl_app.session.steering import InputHub
 from hitl_app.sim.plant import VehicleManipulator, world_pose
 from hitl_app.sim.track import build_track
 
@@ -98,7 +98,7 @@ def test_positive_d_m_is_drawn_left_of_the_reference():
 def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
     import viser
 
-    from hitl_app.session.runtime import Snapshot
+    from hitl_app.session.snapshot import Snapshot
 
     cfg = load_preset("paper")
     track = build_track(cfg.scenario, cfg.seed)
@@ -164,7 +164,7 @@ def test_a_tick_moves_fixed_geometry_only_and_the_arm_and_preview_touch_their_en
     import viser
 
     from hitl_app.gui import participant as pv
-    from hitl_app.session.runtime import Snapshot
+    from hitl_app.session.snapshot import Snapshot
 
     cfg = load_preset("paper")
     track = build_track(cfg.scenario, cfg.seed)

@@ -16,7 +16,8 @@ from hitl_app.serve.conductor import Conductor, settings_config
 from hitl_app.serve.display import screen_of
 from hitl_app.serve.state import WAITING_SCREEN, Phase
 from hitl_app.serve.study_steps import StudySteps
-from hitl_app.session.runtime import SessionResult, Snapshot
+from hitl_app.session.runtime import SessionResult
+from hitl_app.session.snapshot import Snapshot
 from hitl_app.study.runner import SessionSettings, StudyRequest
 
 GRACE_S = 0.05
@@ -82,8 +83,8 @@ class FakeSession:
     def _state(self, state: str) -> None:
         self.snapshot = dataclasses.replace(self.snapshot, state=state)
 
-    def push(self, value, device, t_received=None, seq=-1) -> None:
-        self.calls.append(("push", value, device))
+    def steer(self, event) -> None:
+        self.calls.append(("push", event.value, event.device))
 
     def set_away(self, away: bool) -> None:
         self.calls.append(("away", away))

@@ -20,10 +20,10 @@ from hitl_app.config import apply_overrides, load_preset
 from hitl_app.log.paths import SessionIds
 from hitl_app.log.reader import read_session
 from hitl_app.log.recover import recover_session
-from hitl_app.session.inputs import LatestValueInput
 from hitl_app.session.loop import FakeClock
 from hitl_app.session.replay import replay_session
 from hitl_app.session.runtime import LiveSession
+from hitl_app.session.steering import LatestValueInput
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 

@@ -23,9 +23,9 @@ from hitl_app.config import apply_overrides, load_preset
 from hitl_app.errors import HitlError
 from hitl_app.log.paths import SessionIds
 from hitl_app.log.reader import read_session
-from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
-from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child, _DrainingInput
+from hitl_app.session.process import GONE, LocalSession, SessionProcess, _Child
 from hitl_app.session.replay import replay_session
+from hitl_app.session.steering import U_H_PER_RIGHT, InputHub, steering
 from hitl_app.session.wire import Away, Push
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
@@ -51,19 +51,19 @@ def host():
 @pytest.mark.parametrize("where", ["child", "here"])
 def test_a_person_session_runs_with_input_pause_and_stop(host, tmp_path, where):
     # the same interface whichever process runs the session (here: serve --in-process)
-    def read_session(**kw):
+    def open_session(**kw):
         if where == "child":
             return host.open(person_cfg(), person=True, **kw)
         return LocalSession(person_cfg(), person=True, **kw)
 
     async def main():
-        s = read_session(sessions_dir=tmp_path, ids=who("C01"))
+        s = open_session(sessions_dir=tmp_path, ids=who("C01"))
         assert s.path.parent == tmp_path and s.path.exists()
         run = asyncio.create_task(s.run())
         values = [0.1 * (i % 7) - 0.3 for i in range(30)] + [float("nan"), "oops"]
         for v in values:
-            s.push(v, "slider")
-            s.push(5.0, "gamepad")  # not the session's device: never reaches the plant
+            s.steer(steering(v, "slider"))
+            s.steer(steering(5.0, "gamepad"))  # not the session's device: never reaches the plant
             await asyncio.sleep(0.03)
         s.pause("test pause")
         await asyncio.sleep(0.3)
@@ -247,15 +247,19 @@ def test_a_value_that_arrived_before_the_tick_is_in_that_tick():
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
     child = _Child(child_end, b)
     child.hub, child.serial = InputHub(person_cfg().input), 7
-    source = _DrainingInput(child.hub, child)
-    assert source.read(0.0, None).u_h == 0.0  # nothing yet
-    server.send(Push(7, 0.4, "slider", 0.0))
-    server.send(Push(6, -0.9, "slider", 0.0))  # an older session's: ignored
+
+    def tick_read(t: float):  # a tick: its own drain, then the hub's read
+        child._drain_in_tick()
+        return child.hub.read(t, None)
+
+    assert tick_read(0.0).u_h == 0.0  # nothing yet
+    server.send(Push(7, steering(0.4, "slider", 0.0)))
+    server.send(Push(6, steering(-0.9, "slider", 0.0)))  # an older session's: ignored
     server.send(Away(7, False))
-    assert source.read(0.01, None).u_h == U_H_PER_RIGHT * 0.4
-    server.send(Push(7, 0.25, "slider", 0.02))
+    assert tick_read(0.01).u_h == U_H_PER_RIGHT * 0.4
+    server.send(Push(7, steering(0.25, "slider", 0.02)))
     server.send(Away(7, True))
-    sample = source.read(0.03, None)
+    sample = tick_read(0.03)
     assert sample.u_h == 0.0 and "away" in sample.flags and sample.raw == 0.25
     for c in (server, child_end, a, b):
         c.close()
@@ -312,7 +316,7 @@ def test_a_hung_child_never_blocks_the_server(host, tmp_path):
     try:
         t0 = time.monotonic()
         for i in range(5000):  # far more than a socket buffer holds
-            s.push(0.001 * i, "slider")
+            s.steer(steering(0.001 * i, "slider"))
         pushing = time.monotonic() - t0
         t0 = time.monotonic()
         host.close(timeout=0.5, grace_s=0.5)  # quit, then SIGTERM, then SIGKILL
@@ -351,11 +355,11 @@ def test_no_browser_value_can_break_the_command_channel(host, tmp_path):
     async def main():
         s = host.open(person_cfg(), person=True, sessions_dir=tmp_path, ids=who("C17"))
         run = asyncio.create_task(s.run())
-        s.push(deep, "slider")
-        s.push(10**400, "slider")  # an int too big for a float
-        s.push({"x": 1}, "slider")
+        s.steer(steering(deep, "slider"))
+        s.steer(steering(10**400, "slider"))  # an int too big for a float
+        s.steer(steering({"x": 1}, "slider"))
         await asyncio.sleep(0.2)
-        s.push(0.5, "slider")
+        s.steer(steering(0.5, "slider"))
         await asyncio.sleep(0.2)
         s.stop("stopped by the test")
         return s, await asyncio.wait_for(run, 10)
@@ -376,7 +380,7 @@ def test_commands_are_never_dropped_even_when_input_is(host, tmp_path):
             await asyncio.sleep(0.02)
         os.kill(host.pid, signal.SIGSTOP)
         for i in range(5000):
-            s.push(0.0001 * i, "slider")
+            s.steer(steering(0.0001 * i, "slider"))
         s.stop("stopped while the child was frozen")
         os.kill(host.pid, signal.SIGCONT)
         return await asyncio.wait_for(run, 20)

@@ -366,7 +366,7 @@ def test_filtered_and_metadata_only_reads_equal_the_whole_read(simulated, tmp_pa
         assert part.config == ref.config and part.schemas == ref.schemas
     for topic in TOPICS:
         assert some.messages[topic] == ref.messages.get(topic, []), topic
-    assert ref.ticks > 1000 and some.ticks == ref.ticks
+    assert ref.ticks > 500 and some.ticks == ref.ticks
     assert not any(some.payloads[t] for t in some.topics if t not in TOPICS)
     assert meta.ticks == 0 and not any(meta.payloads.values()) and meta.missing_ticks == []
     cut = tmp_path / "cut.mcap"

@@ -27,7 +27,7 @@ on one row at 1280 x 800; the live plots are a panel of their own beside them, o
   with paths.
 
 Buttons only post intents to the app on its asyncio loop (``post``); the console computes
-nothing of the controller, it plots :class:`~hitl_app.session.runtime.Snapshot` values.
+nothing of the controller, it plots :class:`~hitl_app.session.snapshot.Snapshot` values.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ import viser
 
 from hitl_app.config import PERSON_DEVICES, PERSON_MODES, preset_names
 from hitl_app.log.listing import describe_log
-from hitl_app.session.runtime import Snapshot
+from hitl_app.session.snapshot import Snapshot
 from hitl_app.study.config import study_names
 from hitl_app.study.fields import MAX_ID_CHARS, MAX_PATH_CHARS, too_long
 from hitl_app.study.runner import FILE_CHOICE, SessionSettings, StudyRequest

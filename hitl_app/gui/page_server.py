@@ -79,6 +79,7 @@ from hitl_app.errors import HitlError, MalformedMessage
 from hitl_app.gui.guard import Guard
 from hitl_app.gui.sendqueue import SendQueue
 from hitl_app.gui.viewer import viewer_html
+from hitl_app.session.steering import STEERING_TYPES, check_message
 
 __all__ = ["MAX_MESSAGE", "MalformedMessage", "PageServer", "parse_message", "static_dir"]
 
@@ -90,9 +91,8 @@ BURST = 50
 #: A watcher's socket that sends more than this many messages in a second is closed.
 WATCHER_CLOSE_PER_S = 10 * RATE_PER_S
 YIELD_EVERY = 8
-_MAX_LIST = 32
 _STATIC_NAME = re.compile(r"^/([A-Za-z0-9_.-]+)$")
-TYPES = ("hello", "gamepad", "keys", "slider", "ready", "visibility", "answer", "display", "ping")
+TYPES = ("hello", *STEERING_TYPES, "ready", "visibility", "answer", "display", "ping")
 _MAX_SAMPLES = 64
 
 
@@ -111,13 +111,6 @@ def static_dir() -> Path:
     )
 
 
-def _numbers(msg: dict, key: str) -> list:
-    v = msg.get(key, [])
-    if not isinstance(v, list) or len(v) > _MAX_LIST:
-        raise MalformedMessage(f"{key!r} must be a list of at most {_MAX_LIST} values")
-    return v
-
-
 def parse_message(text: str | bytes) -> dict[str, Any]:
     """One message from the page as a dict, or :class:`MalformedMessage` saying why not."""
     if isinstance(text, bytes):
@@ -133,14 +126,8 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     kind = msg.get("type")
     if kind not in TYPES:
         raise MalformedMessage(f"unknown message type {kind!r}; known: {', '.join(TYPES)}")
-    if kind == "gamepad":
-        _numbers(msg, "axes")
-        _numbers(msg, "buttons")
-        if not isinstance(msg.get("id", ""), str):
-            raise MalformedMessage("'id' must be a string")
-    elif kind in ("keys", "slider"):
-        if "value" not in msg:
-            raise MalformedMessage(f"{kind!r} needs a 'value'")
+    if kind in STEERING_TYPES:
+        check_message(msg)  # the steering's own checks (hitl_app.session.steering)
     elif kind == "answer":
         if not isinstance(msg.get("step"), int) or not isinstance(msg.get("item"), str):
             raise MalformedMessage("'answer' needs an integer 'step' and a string 'item'")
@@ -157,10 +144,6 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
             raise MalformedMessage("each display sample must be a list of 5 numbers")
         if not isinstance(msg.get("renderer", ""), str):
             raise MalformedMessage("'renderer' must be a string")
-    if kind in ("gamepad", "keys", "slider") and "seq" in msg:
-        seq = msg["seq"]
-        if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**53:
-            raise MalformedMessage("'seq' must be an integer >= 0")
     return msg
 
 

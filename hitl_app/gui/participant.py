@@ -37,7 +37,7 @@ number and the page shows them when its frame draws that tick.
 The direct viser URL (``view only``) still shows viser's panel with the label, the readout
 and the screens as modals, for an experimenter watching.
 
-Nothing here computes the controller: it draws :class:`~hitl_app.session.runtime.Snapshot`
+Nothing here computes the controller: it draws :class:`~hitl_app.session.snapshot.Snapshot`
 and the :class:`~hitl_app.sim.track.Track`'s polylines.
 """
 
@@ -52,7 +52,7 @@ import numpy as np
 import viser
 
 from hitl_app.gui.wording import instructions_text
-from hitl_app.session.runtime import Snapshot
+from hitl_app.session.snapshot import Snapshot
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track
 

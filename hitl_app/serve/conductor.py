@@ -28,7 +28,8 @@ from hitl_app.errors import HitlError
 from hitl_app.gui.wording import instructions_text
 from hitl_app.log.paths import SessionIds
 from hitl_app.serve.state import GET_READY_SCREEN, WAITING_SCREEN, Phase, Said, ServeState
-from hitl_app.session.runtime import SessionResult, Snapshot
+from hitl_app.session.runtime import SessionResult
+from hitl_app.session.snapshot import Snapshot
 from hitl_app.study.runner import SessionSettings
 
 __all__ = [

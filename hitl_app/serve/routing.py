@@ -20,6 +20,7 @@ from hitl_app.config import PERSON_DEVICES
 from hitl_app.gui.wording import wrong_device_hint
 from hitl_app.serve.conductor import Conductor
 from hitl_app.serve.state import ServeState
+from hitl_app.session.steering import steering_of
 
 __all__ = ["HINT_EVERY_S", "Router", "WATCHER_NOTE_EVERY_S"]
 
@@ -176,21 +177,17 @@ class Router:
                 self._ignored.add(("answer", cid))
                 self.c.note(f"questionnaire answer from watcher socket {cid} ignored")
             return
-        if kind == "gamepad":
-            axes = msg.get("axes", [])
-            info.update(pad=str(msg.get("id", ""))[:40], axes=axes, buttons=msg.get("buttons"))
-            value, device = (axes[0] if axes else None), "gamepad"
-        elif kind == "slider":
-            value, device = msg.get("value"), "slider"
-            info["slider"] = value
-        else:  # keys
-            value, device = msg.get("value"), "keyboard"
-            info["keys"] = value
+        event = steering_of(msg, t_rx)  # gamepad, keys or slider: the one input event
+        value, device, seq = event.value, event.device, event.seq
+        if kind == "gamepad":  # the console's device test shows the pad
+            info.update(pad=str(msg.get("id", ""))[:40], axes=msg.get("axes", []))
+            info["buttons"] = msg.get("buttons")
+        else:
+            info["slider" if kind == "slider" else "keys"] = msg.get("value")
         if self.presence.is_participant_socket(cid):
             s = self.c.session
             if s is not None and s.person:
-                seq = msg.get("seq", -1)
-                s.push(value, device, t_rx, seq)
+                s.steer(event)
                 if seq >= 0 and seq not in self.arrivals:  # the bench's stage budget
                     self.arrivals[seq] = t_rx
                     if len(self.arrivals) > 4096:

@@ -3,7 +3,7 @@
 The conductor (:mod:`hitl_app.serve.conductor`) and the study steps decide; they write a new
 state with :func:`dataclasses.replace`. The display thread (:mod:`hitl_app.serve.display`)
 reads the latest one, compares it with the one it drew last and draws what changed, as the
-session loop publishes its :class:`~hitl_app.session.runtime.Snapshot`. Nothing here imports
+session loop publishes its :class:`~hitl_app.session.snapshot.Snapshot`. Nothing here imports
 viser or the widgets.
 """
 

@@ -27,6 +27,12 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from hitl_app.config import LiveConfig
+    from hitl_app.log.writer import SessionLogWriter
+    from hitl_app.session.recorder import SessionRecorder
 
 __all__ = [
     "background_pool",
@@ -216,3 +222,96 @@ def worker_state() -> dict:
         "affinity": affinity,
         "blas_threads": sorted({int(p["num_threads"]) for p in pools}),
     }
+
+
+class ThreadPlacement:
+    """Where and how urgently a live session's threads run, each step undone at the end.
+
+    With ``live.cpu_split`` and two CPUs or more, :meth:`split_cpus` keeps the last CPU for
+    the loop's thread and puts the log writer on the others (:attr:`other_cpus`, where the
+    adaptation worker goes too). With ``live.realtime_priority``, :meth:`ask_realtime_priority`
+    asks SCHED_FIFO for the loop's thread and one level below for the writer. Each says in
+    the log what it did (or why not) and returns its undo, or None when it did nothing. A
+    fake clock (tests) never sleeps: with one, nothing is moved.
+    """
+
+    def __init__(
+        self,
+        live: LiveConfig,
+        writer: SessionLogWriter,
+        recorder: SessionRecorder,
+        *,
+        real_clock: bool,
+    ) -> None:
+        self.live = live
+        self.writer = writer
+        self.recorder = recorder
+        self.real_clock = real_clock
+        self.other_cpus: set[int] = set()
+        """The CPUs of the split other than the loop's (empty without a split)."""
+
+    def ask_realtime_priority(self):
+        """SCHED_FIFO for this thread (the loop's) and, one level below, for the log's writer
+        thread, if the OS grants it; returns the undo.
+
+        The writer shares the GIL with the loop: at normal priority, a browser on the same
+        cores can preempt it while it holds the GIL, and the loop then waits for the whole
+        time slice (tick compute max 18 ms measured with Chromium rendering beside it)."""
+        prio = self.live.realtime_priority
+        if (
+            prio is None
+            or not hasattr(os, "sched_setscheduler")
+            or not self.real_clock  # a fake clock never sleeps
+        ):
+            return None
+        try:
+            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (PermissionError, OSError) as err:
+            self.recorder.event(
+                0.0,
+                f"real-time priority {prio} not granted ({err.strerror or err}):"
+                " ticks may be late when the CPUs are busy",
+                level="warning",
+            )
+            return None
+        writer, also = self.writer.thread_id, ""
+        if writer is not None:
+            wprio = max(prio - 1, 1)
+            try:
+                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(wprio))
+                also = f", {wprio} for the log writer"
+            except OSError:  # the loop's priority alone still helps
+                pass
+        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
+
+        def restore() -> None:
+            try:
+                os.sched_setscheduler(0, old_policy, old_param)
+            except OSError:
+                pass
+
+        return restore
+
+    def split_cpus(self):
+        """With ``live.cpu_split`` and two or more CPUs: this thread (the loop's) on the last
+        CPU, the log writer (and later the adaptation worker) on the others; returns the undo.
+        No privilege is needed; a fake clock (tests) is left alone."""
+        if not self.live.cpu_split or not self.real_clock:
+            return None
+        if not hasattr(os, "sched_getaffinity"):
+            return None
+        before = set(os.sched_getaffinity(0))
+        loop_cpu, others = split_cpus(before)
+        if loop_cpu is None or not pin_thread({loop_cpu}):
+            return None
+        self.other_cpus |= others
+        writer = self.writer.thread_id
+        if writer is not None:
+            pin_thread(others, writer)
+        self.recorder.event(
+            0.0,
+            f"CPU split: the loop on CPU {loop_cpu}, the writer and adaptation worker on"
+            f" {','.join(map(str, sorted(others)))}",
+        )
+        return lambda: pin_thread(before)

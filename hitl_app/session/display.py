@@ -1,7 +1,7 @@
 """The participant's display latency, measured in every live session on the participant's machine.
 
 The chain of one input, and who stamps each link (``static/page.js``, the wrapper page;
-``static/view-probe.js``, the scene's frame; :class:`~hitl_app.session.hub.InputHub`, the
+``static/view-probe.js``, the scene's frame; :class:`~hitl_app.session.steering.InputHub`, the
 session):
 
 1. the page stamps each change of input (a key pressed or released, the stick or the slider
@@ -84,7 +84,7 @@ class DisplayLatency:
         self.seq = -1  # the newest input taken in
 
     def take(self, source, tick: int) -> int:
-        """After tick ``tick`` read ``source`` (an :class:`~hitl_app.session.hub.InputHub`,
+        """After tick ``tick`` read ``source`` (an :class:`~hitl_app.session.steering.InputHub`,
         or any source with a ``taken`` (seq, wait s)): the newest input seq taken in so far
         (-1: none), noting the first tick of a new one."""
         taken = getattr(source, "taken", None)

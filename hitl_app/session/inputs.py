@@ -26,22 +26,14 @@ Flags (strings in ``InputSample.flags``):
 ``before``     a scripted sequence has not started yet (neutral)
 =============  ===========================================================================
 
-Shaping of a raw device value :math:`v` (:func:`shape_input`), dead zone :math:`d`,
-full scale :math:`F`, gain :math:`g`:
-
-.. math:: u = \\operatorname{clip}\\Big(g\\,\\operatorname{sign}(v)\\,
-          \\max(\\min(|v|, F) - d, 0)\\,\\frac{F}{F - d},\\ -u_{max},\\ u_{max}\\Big)
-
-so the dead zone has no step at its edge, :math:`\\pm F` still maps to :math:`\\pm g F`, and
-nothing beyond the device's full scale (a browser can send ``1e308``) gives more.
+Shaping, the latest value of a pushed device and the participant's hub are in
+:mod:`hitl_app.session.steering`.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
-import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -51,11 +43,9 @@ import numpy as np
 __all__ = [
     "InputSample",
     "InputSource",
-    "LatestValueInput",
     "PolicyInput",
     "ScriptedInput",
     "coerce_value",
-    "shape_input",
 ]
 
 _EMPTY: frozenset[str] = frozenset()
@@ -119,61 +109,6 @@ def coerce_value(value: object) -> tuple[float | None, str | None]:
     if not math.isfinite(v):
         return None, "nonfinite"
     return v, None
-
-
-def _check_shaping(dead_zone: float, gain: float, u_max: float | None, full_scale: float) -> None:
-    if not (math.isfinite(full_scale) and full_scale > 0):
-        raise ValueError(f"full_scale must be a finite number > 0, got {full_scale!r}")
-    if not (math.isfinite(dead_zone) and 0.0 <= dead_zone < full_scale):
-        raise ValueError(f"dead_zone must be in [0, full_scale={full_scale}), got {dead_zone!r}")
-    if not math.isfinite(gain):
-        raise ValueError(f"gain must be finite, got {gain!r}")
-    if u_max is not None and not (math.isfinite(u_max) and u_max > 0):
-        raise ValueError(f"u_max must be a finite number > 0 or None, got {u_max!r}")
-
-
-def shape_input(
-    v: float,
-    *,
-    dead_zone: float = 0.0,
-    gain: float = 1.0,
-    u_max: float | None = None,
-    full_scale: float = 1.0,
-) -> tuple[float, frozenset[str]]:
-    """Dead zone, gain and clamp of one finite raw value (formula in the module docstring).
-
-    Parameters
-    ----------
-    v : float
-        Finite raw device value (device units).
-    dead_zone : float, optional
-        Half-width :math:`d` of the dead zone, device units, ``0 <= d < full_scale``.
-    gain : float, optional
-        Scale :math:`g` from device units to input units (negative flips the sign).
-    u_max : float, optional
-        Clamp bound, input units; None for none.
-    full_scale : float, optional
-        Device value :math:`F` that keeps its size through the dead zone (1 for a
-        normalised gamepad axis).
-
-    Returns
-    -------
-    (float, frozenset of str)
-        The shaped value and its flags (``deadzone``, ``clamped``).
-    """
-    a = abs(v)
-    beyond = a > full_scale
-    if beyond:  # no real device reads more than its full scale
-        a = full_scale
-    if a <= dead_zone:
-        if dead_zone > 0.0:
-            return 0.0, frozenset({"deadzone"})
-        return 0.0, _EMPTY
-    mag = (a - dead_zone) * (full_scale / (full_scale - dead_zone)) if dead_zone else a
-    u = gain * math.copysign(mag, v)
-    if u_max is not None and abs(u) > u_max:
-        return math.copysign(u_max, u), frozenset({"clamped"})
-    return u, frozenset({"clamped"}) if beyond else _EMPTY
 
 
 # --------------------------------------------------------------------------- scripted
@@ -287,154 +222,6 @@ class ScriptedInput:
             "t_end": self.t_end,
             "after_end": self.after_end,
             "u_max": self.u_max,
-        }
-
-
-# --------------------------------------------------------------------------- pushed devices
-class LatestValueInput:
-    """Latest-value mailbox for devices that push from other threads (slider, gamepad, keys).
-
-    :meth:`push` may be called from any thread (viser's callback pool, a gamepad server);
-    it validates the value and stores one immutable tuple under a tiny lock. :meth:`read`
-    (the loop, one thread) takes that tuple with a single attribute load, no lock, and
-    shapes the newest accepted value. Rejected pushes (non-numeric, non-finite) never reach
-    the plant: the previously accepted value stays in hand, ageing as before, and the next
-    read carries ``invalid`` / ``nonfinite``.
-
-    Parameters
-    ----------
-    dead_zone, gain, u_max, full_scale : float
-        Shaping, see :func:`shape_input`. Applied at read time.
-    stale_after_s : float or None, optional
-        A value older than this (s) is flagged ``stale`` and replaced by the neutral 0.
-        Use it for streaming devices (gamepad polled at 60 Hz: about 0.2 s). Keep it None
-        for devices that only send on change, such as viser's slider (it sends at most
-        every 50 ms and only while dragged), or a held slider would read as neutral.
-    device : str, optional
-        Device name reported before the first push.
-    clock : callable () -> float, optional
-        Stamps pushes given without ``t_received``. It must share the loop clock's time
-        base (default :func:`time.perf_counter`, as :class:`~hitl_app.session.loop.
-        MonotonicClock`).
-    stale_at_rest : bool, optional
-        Whether a value of 0 goes stale too (True: a streaming device, whose silence at rest
-        means it is gone). False for a device that sends on change and repeats only while
-        it steers (the arrow keys): silence after a release (a 0) is the device at rest, not
-        lost input; a non-zero value still goes stale.
-    """
-
-    def __init__(
-        self,
-        *,
-        dead_zone: float = 0.0,
-        gain: float = 1.0,
-        u_max: float | None = None,
-        full_scale: float = 1.0,
-        stale_after_s: float | None = None,
-        device: str = "device",
-        clock: Callable[[], float] = time.perf_counter,
-        stale_at_rest: bool = True,
-    ) -> None:
-        _check_shaping(dead_zone, gain, u_max, full_scale)
-        self.stale_at_rest = bool(stale_at_rest)
-        if stale_after_s is not None and not (math.isfinite(stale_after_s) and stale_after_s > 0):
-            raise ValueError(
-                f"stale_after_s must be a finite number > 0 or None, got {stale_after_s!r}"
-            )
-        self.dead_zone = float(dead_zone)
-        self.gain = float(gain)
-        self.u_max = None if u_max is None else float(u_max)
-        self.full_scale = float(full_scale)
-        self.stale_after_s = stale_after_s
-        self.device = device
-        self._clock = clock
-        self._lock = threading.Lock()
-        # (accepted: (value, raw, t_received, device) | None, n_accepted, n_invalid,
-        #  n_nonfinite): replaced as a whole, so read() sees a consistent snapshot.
-        self._state: tuple[tuple[float, object, float, str] | None, int, int, int] = (None, 0, 0, 0)
-        self._seen_invalid = 0
-        self._seen_nonfinite = 0
-
-    def push(
-        self, value: object, device: str | None = None, t_received: float | None = None
-    ) -> bool:
-        """Offer a new device value; safe from any thread.
-
-        Parameters
-        ----------
-        value : object
-            Raw device value (device units). Non-numeric or non-finite values are dropped.
-        device : str, optional
-            Device name (default the source's ``device``).
-        t_received : float, optional
-            Receive time on the loop clock's time base, s (default ``clock()`` now).
-
-        Returns
-        -------
-        bool
-            Whether the value was accepted.
-        """
-        v, why = coerce_value(value)
-        t = self._clock() if t_received is None else float(t_received)
-        dev = self.device if device is None else device
-        with self._lock:
-            latest, n_ok, n_inv, n_nf = self._state
-            if v is None:
-                if why == "invalid":
-                    n_inv += 1
-                else:
-                    n_nf += 1
-                self._state = (latest, n_ok, n_inv, n_nf)
-                return False
-            self._state = ((v, value, t, dev), n_ok + 1, n_inv, n_nf)
-            return True
-
-    def read(self, t: float, x: np.ndarray | None = None) -> InputSample:
-        """Shaped latest value at loop time ``t`` (s); ``x`` is ignored. Lock-free."""
-        latest, _, n_inv, n_nf = self._state
-        flags: set[str] = set()
-        if n_inv != self._seen_invalid:
-            flags.add("invalid")
-            self._seen_invalid = n_inv
-        if n_nf != self._seen_nonfinite:
-            flags.add("nonfinite")
-            self._seen_nonfinite = n_nf
-        if latest is None:
-            flags.update(("no_input", "neutral"))
-            return InputSample(0.0, self.device, None, frozenset(flags), None)
-        v, raw, t_rx, dev = latest
-        age = max(t - t_rx, 0.0)
-        stale = self.stale_after_s is not None and age > self.stale_after_s
-        if stale and (v != 0.0 or self.stale_at_rest):
-            flags.update(("stale", "neutral"))
-            return InputSample(0.0, dev, raw, frozenset(flags), age)
-        u, shape_flags = shape_input(
-            v,
-            dead_zone=self.dead_zone,
-            gain=self.gain,
-            u_max=self.u_max,
-            full_scale=self.full_scale,
-        )
-        if shape_flags:
-            flags.update(shape_flags)
-        return InputSample(u, dev, raw, frozenset(flags) if flags else _EMPTY, age)
-
-    def counts(self) -> dict[str, int]:
-        """Pushes so far: ``accepted``, ``invalid``, ``nonfinite``."""
-        _, n_ok, n_inv, n_nf = self._state
-        return {"accepted": n_ok, "invalid": n_inv, "nonfinite": n_nf}
-
-    def describe(self) -> dict[str, Any]:
-        """Settings for the session log (device, dead zone, calibration)."""
-        return {
-            "kind": "latest_value",
-            "device": self.device,
-            "dead_zone": self.dead_zone,
-            "gain": self.gain,
-            "u_max": self.u_max,
-            "full_scale": self.full_scale,
-            "stale_after_s": self.stale_after_s,
-            "stale_at_rest": self.stale_at_rest,
         }
 
 

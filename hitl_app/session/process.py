@@ -15,7 +15,7 @@ writes its log. The server holds a :class:`RemoteSession` with what it needs:
   that arrives before a tick's deadline is in that tick (the latency target: within one
   tick);
 - **snapshots** (child to server, a datagram socket, non-blocking on the child's side): the
-  :class:`~hitl_app.session.runtime.Snapshot` of every tick and of every change of state,
+  :class:`~hitl_app.session.snapshot.Snapshot` of every tick and of every change of state,
   with the input's status (raw value, age, counts, latency). When the server falls behind,
   the socket's queue fills and the child drops snapshots (the display only needs the latest)
   instead of waiting: the loop never waits for the server;
@@ -49,7 +49,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 import traceback
 from collections import deque
 from multiprocessing.connection import Connection
@@ -61,8 +60,9 @@ import numpy as np
 from hitl_app.config import SessionConfig
 from hitl_app.errors import HitlError
 from hitl_app.log.paths import ADHOC_IDS, SessionIds
-from hitl_app.session.hub import InputHub
-from hitl_app.session.runtime import LiveSession, SessionResult, Snapshot
+from hitl_app.session.runtime import LiveSession, SessionResult
+from hitl_app.session.snapshot import Snapshot
+from hitl_app.session.steering import InputHub, Steering
 from hitl_app.session.wire import (
     Away,
     Command,
@@ -110,7 +110,7 @@ def build_session(
     extra_metadata: dict | None = None,
 ) -> tuple[LiveSession, InputHub | None]:
     """The LiveSession of a served session: a person's input through an
-    :class:`~hitl_app.session.hub.InputHub` (``person``) or the simulated participant; the
+    :class:`~hitl_app.session.steering.InputHub` (``person``) or the simulated participant; the
     input's settings go into the log's metadata. The rest as :class:`LiveSession` takes it."""
     hub = InputHub(config.input, dt=config.dt) if person else None
     meta = dict(extra_metadata or {})
@@ -230,11 +230,10 @@ class LocalSession(_Served):
     def reason(self) -> str:
         return self.live.reason
 
-    def push(
-        self, value: object, device: str, t_received: float | None = None, seq: int = -1
-    ) -> None:
+    def steer(self, event: Steering) -> None:
+        """The participant's steering, to the hub in this process (any thread)."""
         if self.hub is not None:
-            self.hub.push(value, device, t_received, seq)
+            self.hub.take(event)
 
     def display_report(self, samples: list, fps=None, renderer="", rtt_ms=None) -> None:
         """The page's display latency report (the loop's thread: the app's loop runs it)."""
@@ -315,16 +314,11 @@ class RemoteSession(_Served):
         return self._done is not None and self._outcome is None
 
     # -------------------------------------------------------------- from the server
-    def push(
-        self, value: object, device: str, t_received: float | None = None, seq: int = -1
-    ) -> None:
-        """An input value (any thread), stamped with its arrival at the server. What is not
-        a plain number goes on as a short placeholder the child counts as invalid, so no
-        browser message can be too deep or too big to send."""
-        t = time.perf_counter() if t_received is None else float(t_received)
-        self._link.send(
-            Push(self.serial, _plain_value(value), str(device)[:32], t, int(seq)), push=True
-        )
+    def steer(self, event: Steering) -> None:
+        """The participant's steering, down the socket to the session's process (any thread;
+        the event's value is plain by construction: no browser message can be too deep or
+        too big to send)."""
+        self._link.send(Push(self.serial, event), push=True)
 
     def display_report(self, samples: list, fps=None, renderer="", rtt_ms=None) -> None:
         """The page's display latency report, to the child's log (any thread)."""
@@ -424,16 +418,6 @@ class RemoteSession(_Served):
                 aloop.call_soon_threadsafe(_settle, done, outcome)
             except RuntimeError:  # that event loop is closed: nobody waits any more
                 pass
-
-
-def _plain_value(value: object) -> object:
-    """A browser's value as it may cross to the child: numbers as they are (a huge int
-    included: the child flags it), a short string, or the placeholder ``<type>``."""
-    if value is None or isinstance(value, int | float):
-        return value
-    if isinstance(value, str):
-        return value[:32]
-    return f"<{type(value).__name__}>"
 
 
 def _settle(fut: asyncio.Future, value) -> None:
@@ -724,7 +708,7 @@ class _Child:
                 if isinstance(msg, Push | Away):
                     if msg.serial == self.serial and self.hub is not None:
                         if isinstance(msg, Push):
-                            self.hub.push(msg.value, msg.device, msg.t, msg.seq)
+                            self.hub.take(msg.steering)
                         else:
                             self.hub.set_away(msg.away)
                 elif in_tick:
@@ -735,6 +719,10 @@ class _Child:
             self.gone = True
             self.loop.remove_reader(self.conn.fileno())
             self._quit(GONE)
+
+    def _drain_in_tick(self) -> None:
+        """The tick's own drain: input applied now, other commands right after the tick."""
+        self._drain(in_tick=True)
 
     def _command(self, msg: Command) -> None:
         try:
@@ -793,8 +781,8 @@ class _Child:
             self._reply(OpenFailed(msg.serial, _one_line(err)))
             return
         self.session, self.hub, self.serial, self.task = session, hub, msg.serial, None
-        if hub is not None:
-            session.source = _DrainingInput(hub, self)
+        if hub is not None:  # each tick takes the waiting input in before it reads the hub
+            session.before_input = self._drain_in_tick
         session.on_tick = self._publish
         self._reply(Opened(msg.serial, str(session.path), session.duration_s))
 
@@ -851,19 +839,3 @@ def _one_line(err: BaseException | str) -> str:
         known = isinstance(err, HitlError | ValueError | OSError)
         err = str(err) if known and str(err) else f"{type(err).__name__}: {err}"
     return " ".join(err.split())
-
-
-class _DrainingInput:
-    """The hub as the session's input source, taking the waiting commands first."""
-
-    def __init__(self, hub: InputHub, child: _Child) -> None:
-        self.hub, self.child = hub, child
-        self.device = hub.device
-
-    def read(self, t: float, x):
-        self.child._drain(in_tick=True)
-        return self.hub.read(t, x)
-
-    @property
-    def taken(self) -> tuple[int, float] | None:
-        return self.hub.taken

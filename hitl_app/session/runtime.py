@@ -23,106 +23,31 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from hitl_app.config import LiveConfig, SessionConfig
+from hitl_app.config import SessionConfig
 from hitl_app.log.paths import ADHOC_IDS, SessionIds
 from hitl_app.log.writer import SessionLogWriter
-from hitl_app.session.cpu import limit_blas_threads, pin_thread, split_cpus
+from hitl_app.session.cpu import ThreadPlacement, limit_blas_threads, pin_thread
 from hitl_app.session.display import DISPLAY_METADATA, DisplayLatency
-from hitl_app.session.hub import U_H_PER_RIGHT, InputHub
 from hitl_app.session.inputs import InputSample, InputSource
 from hitl_app.session.loop import Clock, FixedRateLoop, MonotonicClock
 from hitl_app.session.recorder import SessionRecorder
+from hitl_app.session.simulated_participants import (
+    SimulatedKeyboardParticipant,
+    SimulatedParticipant,
+)
+from hitl_app.session.snapshot import Snapshot, drawn_pose
 from hitl_app.sim.controller import Adaptation, SharedController
 from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator, world_pose
 from hitl_app.sim.track import build_track
 
 _LOST_FLAGS = frozenset({"stale", "no_input"})
-_CLAMPED = frozenset({"clamped"})
-
-
-class SimulatedParticipant:
-    """The optimal LQ participant as an input source of a live session."""
-
-    device = "simulated"
-
-    def __init__(self, human: SimulatedHuman, controller: SharedController, session_time) -> None:
-        self.human = human
-        self.controller = controller
-        self.session_time = session_time  # the participant lives in session time, not clock time
-
-    def read(self, t: float, x: np.ndarray | None) -> InputSample:
-        self.human.respond_to(self.session_time(), self.controller.q_a)
-        u = self.human.act(x)
-        flags = _CLAMPED if self.human.saturated else frozenset()
-        return InputSample(u_h=u, device=self.device, raw=u, flags=flags)
-
-
-class SimulatedKeyboardParticipant(SimulatedParticipant):
-    """A simulated keyboard participant (``human.device = "keyboard"``) pressing the arrow
-    keys of the live session's keyboard input: the held key goes into an
-    :class:`~hitl_app.session.hub.InputHub`, which ramps, signs and flags it exactly as it
-    does a person's keys from the page."""
-
-    device = "keyboard"
-
-    def __init__(self, human, controller, session_time, config: SessionConfig) -> None:
-        super().__init__(human, controller, session_time)
-        self.hub = InputHub(
-            config.input.model_copy(update={"device": "keyboard"}),
-            clock=session_time,
-            dt=config.dt,
-        )
-        self._right = 1.0 if U_H_PER_RIGHT > 0 else -1.0  # the key for u_h > 0
-
-    def read(self, t: float, x: np.ndarray | None) -> InputSample:
-        now = self.session_time()
-        self.human.respond_to(now, self.controller.q_a)
-        key = self.human.key(self.human.wanted(x))  # in u_h's direction
-        self.hub.push(self._right * key, "keyboard", now)
-        return self.hub.read(now, x)
-
-
-@dataclass
-class Snapshot:
-    """The latest tick, for display: plain values, replaced whole each tick."""
-
-    k: int = 0
-    t: float = 0.0
-    s: float = 0.0
-    x: tuple = (0.0, 0.0, 0.0)
-    u_h: float = 0.0
-    u_a: float = 0.0
-    K_h_hat: tuple = ()
-    K_a: tuple = ()
-    q_a: tuple = ()
-    q_h_hat: tuple = ()
-    eig_real: tuple = ()
-    device: str = ""
-    flags: tuple = ()
-    vehicle: tuple = (0.0, 0.0)
-    heading: float = 0.0
-    tip: tuple = (0.0, 0.0)
-    reference: tuple = (0.0, 0.0)
-    centre: tuple = (0.0, 0.0)  # the road's centre point at s (the participant's camera)
-    road_heading: float = 0.0  # the road tangent's angle at s, rad
-    off_road: bool = False  # the vehicle's centre is beyond a road edge (|d_v| > width / 2)
-    # what the participant's page draws: a live tick's snapshot leaves as soon as the state
-    # the tick produced exists, so its pose fields (vehicle, heading, tip, reference, centre,
-    # road_heading) are of that state, x_{k+1} at s_{k+1}, and these are its d's, off-road
-    # state and arc length (empty / None: the pose fields are of x above)
-    drawn_x: tuple = ()
-    drawn_off_road: bool | None = None
-    drawn_s: float | None = None
-    input_seq: int = -1  # the page's number of the newest input this tick took in (-1: none)
-    jitter_ms: float = 0.0
-    compute_ms: float = 0.0
-    state: str = "created"  # created, running, paused, ended
 
 
 @dataclass
@@ -136,99 +61,6 @@ class SessionResult:
     adaptations_accepted: int
     adaptations_rejected: int
     adaptation_compute_ms: dict = field(default_factory=dict)
-
-
-class ThreadPlacement:
-    """Where and how urgently a live session's threads run, each step undone at the end.
-
-    With ``live.cpu_split`` and two CPUs or more, :meth:`split_cpus` keeps the last CPU for
-    the loop's thread and puts the log writer on the others (:attr:`other_cpus`, where the
-    adaptation worker goes too). With ``live.realtime_priority``, :meth:`ask_realtime_priority`
-    asks SCHED_FIFO for the loop's thread and one level below for the writer. Each says in
-    the log what it did (or why not) and returns its undo, or None when it did nothing. A
-    fake clock (tests) never sleeps: with one, nothing is moved.
-    """
-
-    def __init__(
-        self,
-        live: LiveConfig,
-        writer: SessionLogWriter,
-        recorder: SessionRecorder,
-        *,
-        real_clock: bool,
-    ) -> None:
-        self.live = live
-        self.writer = writer
-        self.recorder = recorder
-        self.real_clock = real_clock
-        self.other_cpus: set[int] = set()
-        """The CPUs of the split other than the loop's (empty without a split)."""
-
-    def ask_realtime_priority(self):
-        """SCHED_FIFO for this thread (the loop's) and, one level below, for the log's writer
-        thread, if the OS grants it; returns the undo.
-
-        The writer shares the GIL with the loop: at normal priority, a browser on the same
-        cores can preempt it while it holds the GIL, and the loop then waits for the whole
-        time slice (tick compute max 18 ms measured with Chromium rendering beside it)."""
-        prio = self.live.realtime_priority
-        if (
-            prio is None
-            or not hasattr(os, "sched_setscheduler")
-            or not self.real_clock  # a fake clock never sleeps
-        ):
-            return None
-        try:
-            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (PermissionError, OSError) as err:
-            self.recorder.event(
-                0.0,
-                f"real-time priority {prio} not granted ({err.strerror or err}):"
-                " ticks may be late when the CPUs are busy",
-                level="warning",
-            )
-            return None
-        writer, also = self.writer.thread_id, ""
-        if writer is not None:
-            wprio = max(prio - 1, 1)
-            try:
-                os.sched_setscheduler(writer, os.SCHED_FIFO, os.sched_param(wprio))
-                also = f", {wprio} for the log writer"
-            except OSError:  # the loop's priority alone still helps
-                pass
-        self.recorder.event(0.0, f"real-time priority: SCHED_FIFO {prio} for the loop{also}")
-
-        def restore() -> None:
-            try:
-                os.sched_setscheduler(0, old_policy, old_param)
-            except OSError:
-                pass
-
-        return restore
-
-    def split_cpus(self):
-        """With ``live.cpu_split`` and two or more CPUs: this thread (the loop's) on the last
-        CPU, the log writer (and later the adaptation worker) on the others; returns the undo.
-        No privilege is needed; a fake clock (tests) is left alone."""
-        if not self.live.cpu_split or not self.real_clock:
-            return None
-        if not hasattr(os, "sched_getaffinity"):
-            return None
-        before = set(os.sched_getaffinity(0))
-        loop_cpu, others = split_cpus(before)
-        if loop_cpu is None or not pin_thread({loop_cpu}):
-            return None
-        self.other_cpus |= others
-        writer = self.writer.thread_id
-        if writer is not None:
-            pin_thread(others, writer)
-        self.recorder.event(
-            0.0,
-            f"CPU split: the loop on CPU {loop_cpu}, the writer and adaptation worker on"
-            f" {','.join(map(str, sorted(others)))}",
-        )
-        return lambda: pin_thread(before)
 
 
 class SessionWatch:
@@ -409,6 +241,9 @@ class LiveSession:
             config, true_cost=self.human.cost_at if self.human is not None else None
         )
         self.source: InputSource = source
+        #: Called at the start of each tick, before the input is read (a session process
+        #: drains its socket there: hitl_app.session.process).
+        self.before_input: Callable[[], None] | None = None
         if source == "sim":
             now = lambda: self.k * self.dt  # noqa: E731 - session time, not clock time
             self.source = (
@@ -546,6 +381,8 @@ class LiveSession:
         self._grid_next = loop_k + 1
         if (done := self.adaptations.finished()) is not None:
             self._take_in(*done, k)
+        if self.before_input is not None:  # a session process takes its waiting input in
+            self.before_input()
         sample = self.source.read(self.clock.now(), x)
         u_h = sample.u_h
         self.watch.input(t, sample)
@@ -600,7 +437,7 @@ class LiveSession:
             device=sample.device,
             flags=tuple(sample.flags),
             off_road=off_road,
-            **_drawn(self.track, t + dt, self.x),  # the page draws the state the tick made
+            **drawn_pose(self.track, t + dt, self.x),  # the page draws the state the tick made
             input_seq=self.display.take(self.source, k),
             jitter_ms=(wake - t_sched) * 1e3,
             compute_ms=self._last_compute * 1e3,
@@ -653,24 +490,6 @@ class LiveSession:
             adaptations_rejected=self.controller.rejected,
             adaptation_compute_ms=self.adaptations.compute_ms(),
         )
-
-
-def _drawn(track, t_next: float, x_next: np.ndarray) -> dict:
-    """A live snapshot's pose fields and ``drawn_*``: the state the tick produced, at the
-    next tick's time ``t_next`` (what the participant's page draws)."""
-    s_next = track.arc_length(t_next)
-    pose = world_pose(track, s_next, x_next)
-    return {
-        "vehicle": tuple(pose.vehicle),
-        "heading": float(pose.vehicle_heading),
-        "tip": tuple(pose.tip),
-        "reference": tuple(pose.reference),
-        "centre": tuple(pose.centre),
-        "road_heading": float(pose.road_heading),
-        "drawn_x": tuple(x_next),
-        "drawn_off_road": abs(float(x_next[1])) > 0.5 * track.road_width,
-        "drawn_s": float(s_next),
-    }
 
 
 def _normal_priority(cpus: set[int] = frozenset()) -> None:

@@ -13,7 +13,8 @@ from typing import Any, NamedTuple
 
 from hitl_app.config import SessionConfig
 from hitl_app.log.paths import SessionIds
-from hitl_app.session.runtime import Snapshot
+from hitl_app.session.snapshot import Snapshot
+from hitl_app.session.steering import Steering
 
 __all__ = [
     "Away",
@@ -70,13 +71,11 @@ class Run(NamedTuple):
 
 
 class Push(NamedTuple):
-    """An input value, as it arrived at the server at ``t`` (``time.perf_counter``)."""
+    """The participant's steering for session ``serial``
+    (:class:`~hitl_app.session.steering.Steering`: value, device, arrival, seq)."""
 
     serial: int
-    value: object
-    device: str
-    t: float
-    seq: int = -1  # the page's number of the input change (display latency)
+    steering: Steering
 
 
 class Display(NamedTuple):

@@ -1,6 +1,6 @@
 """What an input device does to a participant's intent, as pure arithmetic.
 
-The same rules shape the real devices in a live session (``hitl_app.session.hub``) and the
+The same rules shape the real devices in a live session (``hitl_app.session.steering``) and the
 simulated participant's devices (``hitl_app.sim.human``), so a simulated keyboard participant
 meets exactly the keyboard a person meets.
 

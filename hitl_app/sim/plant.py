@@ -35,7 +35,7 @@ Sign convention, screen and devices
 The participant's view looks straight down with the road's heading up the screen, so the
 road's left normal, along which ``d_m``, ``d_v`` and ``r_m`` are measured, points to the
 screen's LEFT: ``d_m > 0`` is drawn left of the reference and ``u_h > 0`` moves the tip left.
-A person's device is mapped the other way round, once, in :mod:`hitl_app.session.hub`
+A person's device is mapped the other way round, once, in :mod:`hitl_app.session.steering`
 (``U_H_PER_RIGHT = -1``): the slider pushed right, the → key or the stick pushed right give
 ``u_h < 0`` and move the tip to the RIGHT on the screen. The model, the simulated participant
 and the paper's maths work in ``u_h`` as defined here and never see the device's sign.
