@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.records import Message
 
 from hitl_app.errors import LogFormatError
 from hitl_app.files import shown
@@ -37,7 +36,7 @@ from hitl_app.log.layout import (
     TICK_TOPIC,
 )
 from hitl_app.log.meaning import RowMeaning, describe_damage, missing_ranges, row_meaning
-from hitl_app.log.records import Damage, read_raw
+from hitl_app.log.records import Damage, Message, read_raw
 
 __all__ = ["SessionData", "read_session", "with_display", "with_start"]
 
@@ -391,22 +390,27 @@ def read_session(
                 raise LogFormatError(
                     f"{shown(path)}: schema of {channel.topic} is not JSON"
                 ) from None
+    into = {  # channel id -> its topic's list, for the channels read
+        cid: per_topic[ch.topic]
+        for cid, ch in raw.channels.items()
+        if wanted is None or ch.topic in wanted
+    }
     for message in raw.messages:
-        channel = raw.channels.get(message.channel_id)
-        if wanted is not None and channel is not None and channel.topic not in wanted:
-            continue
-        if channel is None:
-            if raw.damage:  # its channel record was in a damaged part: the message is lost
-                continue
+        kept = into.get(message.channel_id)
+        if kept is not None:
+            kept.append(message)
+        elif message.channel_id not in raw.channels and not raw.damage:
+            # (with damage, its channel record was in a damaged part: the message is lost)
             raise LogFormatError(
                 f"{shown(path)}: message on unknown channel id {message.channel_id}"
             )
-        if channel.message_encoding != "json":
+    for cid, kept in into.items():
+        channel = raw.channels[cid]
+        if kept and channel.message_encoding != "json":
             raise LogFormatError(
                 f"{shown(path)}: channel {channel.topic} has encoding {channel.message_encoding!r},"
                 " expected 'json'"
             )
-        per_topic[channel.topic].append(message)
     return SessionData(
         path=path,
         metadata=metadata,

@@ -14,12 +14,14 @@ one line. The records are mcap's own types (:mod:`mcap.records`).
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import zstandard
-from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Header, Metadata, Schema
 
 from hitl_app.errors import LogFormatError
 from hitl_app.files import MAX_LOG_BYTES, open_regular, shown
@@ -47,6 +49,18 @@ class Damage:
     reason: str
     log_start_ns: int | None = None
     log_end_ns: int | None = None
+
+
+class Message(NamedTuple):
+    """One message record (the fields of :class:`mcap.records.Message`). A plain tuple of
+    numbers and bytes, which the garbage collector stops tracking: a log's 27,000 of them
+    do not slow every collection while their JSON is decoded."""
+
+    channel_id: int
+    log_time: int
+    data: bytes
+    publish_time: int
+    sequence: int
 
 
 @dataclass
@@ -140,6 +154,18 @@ def _record(buf, op: int, o: int, end: int):
     return None
 
 
+_LOCAL = threading.local()
+
+
+def _zstd() -> zstandard.ZstdDecompressor:
+    """This thread's decompressor (one per chunk costs more than the chunk; one object may not
+    serve two threads at once)."""
+    d = getattr(_LOCAL, "zstd", None)
+    if d is None:
+        d = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return d
+
+
 def _chunk_records(data: bytes, o: int, end: int) -> tuple[bytes, int, int]:
     """A chunk's records, decompressed and CRC-checked; with its log-time range."""
     start_t, end_t, usize, crc = struct.unpack_from("<QQQI", data, o)
@@ -150,7 +176,7 @@ def _chunk_records(data: bytes, o: int, end: int) -> tuple[bytes, int, int]:
     records = data[p + 8 : end]
     try:
         if compression == "zstd":
-            records = zstandard.ZstdDecompressor().decompress(records, max_output_size=usize)
+            records = _zstd().decompress(records, max_output_size=usize)
         elif compression == "lz4":
             import lz4.frame
 
@@ -195,6 +221,7 @@ def _repaired(raw: RawLog, data: bytes, pos: int, length: int) -> int:
 
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
+_CHANNEL_ID = struct.Struct("<H")
 
 
 def _read_chunk(raw: RawLog, data: bytes, pos: int, length: int, wanted) -> None:
@@ -211,6 +238,7 @@ def _read_chunk(raw: RawLog, data: bytes, pos: int, length: int, wanted) -> None
         messages: list[Message] = []
         q, stop = 0, len(records)
         head, message_head = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        channel_id = _CHANNEL_ID.unpack_from
         while q < stop:
             if q + 9 > stop:
                 raise _Bad("record past the end of its chunk")
@@ -219,8 +247,8 @@ def _read_chunk(raw: RawLog, data: bytes, pos: int, length: int, wanted) -> None
             if q > stop:
                 raise _Bad("record past the end of its chunk")
             if op == _OP_MESSAGE:
-                cid, sequence, log_time, publish_time = message_head(records, body)
-                if wanted is None or wanted(cid):
+                if wanted is None or wanted(channel_id(records, body)[0]):
+                    cid, sequence, log_time, publish_time = message_head(records, body)
                     messages.append(
                         Message(cid, log_time, records[body + 22 : q], publish_time, sequence)
                     )
@@ -527,25 +555,29 @@ def _read_metadata(f, size: int) -> RawLog | None:
                     return None
                 _keep(raw, _record(rec[1], rec[0], 0, len(rec[1])), _no_message)
             return raw
+        # a crashed file: its records in memory (one read; a seek per record costs more),
+        # walked by their boundaries without opening a chunk
         raw.truncated = True
+        f.seek(0)
+        data = f.read(size)
+        size = len(data)
+        head = _RECORD_HEAD.unpack_from
         pos = len(MCAP_MAGIC)
+        keep = (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_ATTACHMENT)
         while pos + 9 <= size:
-            f.seek(pos)
-            op, n = struct.unpack("<BQ", f.read(9))
+            op, n = head(data, pos)
             if not 1 <= op <= 0x0F:
                 return None  # damage: the full read resynchronises
-            if pos + 9 + n > size:
+            end = pos + 9 + n
+            if end > size:
                 break  # the incomplete last record of a crash
-            if op in (_OP_DATA_END, _OP_FOOTER):
-                f.seek(size - len(MCAP_MAGIC))
-                raw.truncated = f.read(len(MCAP_MAGIC)) != MCAP_MAGIC
+            if op == _OP_DATA_END or op == _OP_FOOTER:
+                raw.truncated = data[-len(MCAP_MAGIC) :] != MCAP_MAGIC
                 return raw
-            if op in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_ATTACHMENT):
-                body = f.read(n)
-                _keep(raw, _record(body, op, 0, n), _no_message)
-            pos += 9 + n
-        f.seek(max(0, size - len(MCAP_MAGIC)))
-        if f.read(len(MCAP_MAGIC)) == MCAP_MAGIC:
+            if op in keep:
+                _keep(raw, _record(data, op, pos + 9, end), _no_message)
+            pos = end
+        if data[-len(MCAP_MAGIC) :] == MCAP_MAGIC:
             return None  # ends as a finished file but the walk did not reach its end
         return raw
     except (_Bad, struct.error, UnicodeDecodeError):

@@ -8,13 +8,13 @@ import json
 import math
 from pathlib import Path
 
-from mcap.records import Message, Metadata
+from mcap.records import Metadata
 from mcap.writer import CompressionType, Writer
 
 from hitl_app.log.layout import END_METADATA, TICK_TOPIC
 from hitl_app.log.meaning import describe_damage, format_ranges, missing_ranges
 from hitl_app.log.paths import free_path
-from hitl_app.log.records import RawLog, read_raw
+from hitl_app.log.records import Message, RawLog, read_raw
 
 
 def recover_session(path: str | Path) -> Path:
