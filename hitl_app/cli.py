@@ -223,6 +223,14 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from hitl_app.session.replay import replay_session
 
+    if args.view:  # watch it: the participant's scene and the console's plots, in a page
+        from hitl_app.gui.replay_view import watch
+
+        if Path(args.file).is_dir():
+            raise HitlError(f"--view shows one session log, not a folder: {args.file}")
+        return watch(
+            args.file, args.set or [], host=args.host, port=args.port, page_port=args.page_port
+        )
     if Path(args.file).is_dir():  # a whole folder (a study): the batch replay
         return _replay_folder(args)
     result = replay_session(args.file, args.set or [])
@@ -522,6 +530,16 @@ def _register_session_commands(sub) -> None:
     p.add_argument("file", type=Path, help="a session log, or a folder: every log in it")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="what-if override")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="watch the log: the participant's scene and the console's plots in a browser, with"
+        " play/pause, speed, a timeline and the events (prints the URL; with --set, the"
+        " what-if's gains and tip beside the logged ones)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="--view: the address it serves on")
+    p.add_argument("--port", type=int, default=0, help="--view: the scene's port (0: any free)")
+    p.add_argument("--page-port", type=int, default=0, help="--view: the page's port (0: any)")
     _add_engine_args(p, out_help="a folder: where its table goes (default: DIR-replay)")
     p.set_defaults(func=cmd_replay)
 

@@ -256,6 +256,13 @@ class PageServer:
     on_flood : callable (cid, dropped, received) -> None, optional
         Once a second while socket ``cid`` sends more than :data:`RATE_PER_S` messages a
         second: how many it sent and how many were dropped (the latest is kept).
+    index : str, optional
+        The page served at ``/`` (another page of the same folder: the replay view's).
+    routes : dict of path to (body, content type), optional
+        More documents behind the guard (the replay view's ``/replay.json``).
+    parse : callable (text) -> dict, optional
+        The check of the page's messages (default :func:`parse_message`; it raises
+        :class:`MalformedMessage`).
     """
 
     def __init__(
@@ -271,8 +278,14 @@ class PageServer:
         view_path: str = "/",
         listens: Callable[[int], bool] = lambda cid: True,
         on_flood: Callable[[int, int, int], None] = lambda cid, dropped, received: None,
+        index: str = "participant.html",
+        routes: dict[str, tuple[bytes, str]] | None = None,
+        parse: Callable[[str | bytes], dict[str, Any]] | None = None,
     ) -> None:
         self.root = root if root is not None else static_dir()
+        self.index = index
+        self.routes = dict(routes or {})
+        self._parse = parse or parse_message
         self._viser_port = viser_port
         self.guard = guard
         self.view_path = view_path
@@ -371,7 +384,10 @@ class PageServer:
             probe = (self.root / "view-probe.js").read_text(encoding="utf-8")
             body = viewer_html(css, probe)
             return self._response(http.HTTPStatus.OK, body, "text/html; charset=utf-8")
-        name = "participant.html" if path in ("/", "/index.html") else None
+        if path in self.routes:
+            body, ctype = self.routes[path]
+            return self._response(http.HTTPStatus.OK, body, ctype)
+        name = self.index if path in ("/", "/index.html") else None
         if name is None:
             m = _STATIC_NAME.match(path)
             name = m.group(1) if m and not m.group(1).startswith(".") else None
@@ -419,7 +435,7 @@ class PageServer:
     def _deliver(self, cid: int, text: str | bytes, t_rx: float) -> str | None:
         """Parse and hand on one message; the reason to close the socket if malformed."""
         try:
-            msg = parse_message(text)
+            msg = self._parse(text)
         except MalformedMessage as err:
             self.malformed += 1
             self.on_malformed(cid, str(err))

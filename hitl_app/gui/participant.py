@@ -225,14 +225,21 @@ def deviation_level(d_m: float) -> int:
 
 
 class TrackScene:
-    """The participant's viser scene (the module's *scene* and *camera*): the road, drawn
-    once per session by :meth:`set_track`; the vehicle, arm, tip, target ring and preview,
-    moved every tick in one atomic block by :meth:`move`; and each client's camera, straight
-    down at the road ahead (:meth:`follow`, :meth:`aim`). :attr:`frames` counts the frames
-    drawn."""
+    """The participant's viser scene (the module's *scene* and *camera*), its one definition
+    (the replay view draws a log with it, :mod:`hitl_app.gui.replay_view`): the server's
+    lights and axes, set here; the road, drawn once per session by :meth:`set_track`; the
+    vehicle, arm, tip, target ring and preview, moved every tick in one atomic block by
+    :meth:`move`; and each client's camera, straight down at the road ahead
+    (:meth:`follow`, :meth:`aim`). :attr:`frames` counts the frames drawn."""
 
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
+        server.scene.set_up_direction("+z")
+        server.scene.world_axes.visible = False
+        # a flat top-down view needs no shadows and no image-based lighting; without them
+        # a software renderer (no GPU) draws several times more frames a second
+        server.scene.configure_default_lights(True, cast_shadow=False)
+        server.scene.configure_environment_map(None)
         self.track: Track | None = None
         self._length: float | None = None
         self._static: list = []
@@ -492,12 +499,6 @@ class ParticipantView:
             show_share_button=False, show_logo=False, dark_mode=False, control_width="medium"
         )
         server.gui.set_panel_label("Participant view (experimenter)")
-        server.scene.set_up_direction("+z")
-        server.scene.world_axes.visible = False
-        # a flat top-down view needs no shadows and no image-based lighting; without them
-        # a software renderer (no GPU) draws several times more frames a second
-        server.scene.configure_default_lights(True, cast_shadow=False)
-        server.scene.configure_environment_map(None)
         self.label = server.gui.add_markdown(f"**{WAITING}**")
         self.deviation = server.gui.add_html(self._dev_html(None))
         self._modal = None
