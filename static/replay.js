@@ -80,7 +80,10 @@
     // seconds
     ctx.fillStyle = "#333"; ctx.font = "11px system-ui"; ctx.textAlign = "center";
     const step = niceStep(D.t_end / 10);
-    for (let s = 0; s <= D.t_end + 1e-9; s += step) ctx.fillText(s.toFixed(0) + " s", x(s), h - 2);
+    for (let s = 0; s <= D.t_end + 1e-9; s += step) {
+      ctx.textAlign = s === 0 ? "left" : x(s) > w - 30 ? "right" : "center";
+      ctx.fillText(s.toFixed(0) + " s", s === 0 ? 8 : Math.min(x(s), w - 8), h - 2);
+    }
     if (S) {
       const px = x(S.t);
       ctx.strokeStyle = "#111"; ctx.lineWidth = 2;
@@ -107,7 +110,10 @@
   function drawPlot(canvas, p) {
     const [ctx, w, h] = fit(canvas);
     ctx.clearRect(0, 0, w, h);
-    const t0 = (S ? S.t : 0) - WINDOW_BEFORE_S, t1 = (S ? S.t : 0) + WINDOW_AFTER_S;
+    // the window around the tick shown, kept within the session (at its start the tick
+    // moves from the left edge, at its end to the right one)
+    const span = Math.min(WINDOW_BEFORE_S + WINDOW_AFTER_S, D.t_end), now = S ? S.t : 0;
+    const t0 = Math.max(0, Math.min(now - WINDOW_BEFORE_S, D.t_end - span)), t1 = t0 + span;
     const L = 48, R = 8, T = 34, B = 18;
     const x = (t) => L + (w - L - R) * ((t - t0) / (t1 - t0));
     const t = D.columns.t;
@@ -138,6 +144,7 @@
       const c = D.columns[s.key];
       for (let j = a; j <= b; j++) if (c[j] !== null) { lo = Math.min(lo, c[j]); hi = Math.max(hi, c[j]); }
     }
+    if (p.edges) { lo = Math.min(lo, -1.15 * p.edges); hi = Math.max(hi, 1.15 * p.edges); }
     if (!(hi >= lo)) { lo = -1; hi = 1; }
     if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
     const pad = 0.08 * (hi - lo); lo -= pad; hi += pad;
@@ -163,6 +170,16 @@
     if (lo < 0 && hi > 0) {
       ctx.strokeStyle = "#999";
       ctx.beginPath(); ctx.moveTo(L, y(0)); ctx.lineTo(w - R, y(0)); ctx.stroke();
+    }
+    if (p.edges) { // the road's edges: beyond them the vehicle is off the road
+      ctx.strokeStyle = "#c8102e"; ctx.lineWidth = 1.5; ctx.setLineDash([6, 4]);
+      for (const v of [p.edges, -p.edges]) {
+        ctx.beginPath(); ctx.moveTo(L, y(v)); ctx.lineTo(w - R, y(v)); ctx.stroke();
+      }
+      ctx.setLineDash([]); ctx.fillStyle = "#c8102e"; ctx.textAlign = "right";
+      ctx.fillText("road edge (left)", w - R - 4, y(p.edges) - 3);
+      ctx.fillText("road edge (right)", w - R - 4, y(-p.edges) + 12);
+      ctx.lineWidth = 1;
     }
     for (const e of D.events) {
       if (e.t < t0 || e.t > t1) continue;
@@ -200,13 +217,17 @@
     const rows = [
       ["d_m: tip to target", fmt(r.d_m) + " m" + side(r.d_m), wi ? fmt(wi.d_m) + " m" + side(wi.d_m) : ""],
       ["d_v: vehicle to road centre", fmt(r.d_v) + " m" + side(r.d_v) +
-        (r.off_road ? ' <span class="bad">off road</span>' : ""), ""],
-      ["psi: heading to road", fmt(r.psi) + " rad", ""],
+        (r.off_road ? ' <span class="bad">off road</span>' : ""),
+        wi ? fmt(wi.d_v) + " m" + side(wi.d_v) +
+          (wi.d_v !== null && Math.abs(wi.d_v) > D.road_half ? " off road" : "") : ""],
+      ["psi: heading to road", fmt(r.psi) + " rad", wi ? fmt(wi.psi) + " rad" : ""],
       ["u_h: participant's input", sgn(r.u_h), wi ? sgn(wi.u_h) : ""],
       ["u_a: automation's input", sgn(r.u_a), wi ? sgn(wi.u_a) : ""],
-      ["K\u0302_h: estimated gain", vec(r.K_h_hat), ""],
+      ["K\u0302_h: estimated gain", vec(r.K_h_hat), wi ? vec(wi.K_h_hat) : ""],
       ["K_a: automation's gain", vec(r.K_a), wi ? vec(wi.K_a) : ""],
     ];
+    if (D.whatif) rows.push(["RMSE of d_m, whole session", fmt(D.whatif.rmse_logged) + " m",
+                             fmt(D.whatif.rmse) + " m"]);
     el("readout").innerHTML = "<table>" +
       '<tr class="h"><td>at tick ' + r.k + ", t = " + fmt(r.t, 2) + ' s</td><td class="n">logged</td>' +
       W("what-if") + "</tr>" +
@@ -245,12 +266,19 @@
     if (!D.events.length) list.textContent = "No events in this log.";
   }
 
+  // one render per animation frame, however many states came (8x sends 25 a second)
+  let pending = false;
+  function schedule() {
+    if (pending) return;
+    pending = true;
+    requestAnimationFrame(() => { pending = false; render(); });
+  }
   function render() {
     if (!D || !S) return;
     el("tick").textContent = S.k + " / " + D.last_tick;
     el("time").textContent = S.t.toFixed(2) + " s / " + D.t_end.toFixed(1) + " s";
     el("play").innerHTML = S.playing ? "&#x275A;&#x275A; Pause" : "&#x25B6; Play";
-    el("paused").textContent = S.playing ? S.speed + "\u00d7" : "paused";
+    el("paused").textContent = S.playing ? "playing at " + S.speed + "\u00d7" : "paused";
     el("offroad").style.display = S.readout.off_road ? "block" : "none";
     for (const b of el("speeds").querySelectorAll("button"))
       b.classList.toggle("on", Number(b.dataset.v) === S.speed);
@@ -258,7 +286,7 @@
     drawTimeline();
     drawPlots();
     markEvent();
-    window.__replayState = S; // for tests
+    window.__replayDrawn = S; // for tests: the state the page shows
   }
 
   // ------------------------------------------------------------------ controls
@@ -269,10 +297,8 @@
     if (D.whatif) {
       const w = el("whatif");
       w.style.display = "inline";
-      w.textContent = "what-if " + D.whatif.set.join(" ") + ": RMSE d_m " +
-        D.whatif.rmse.toPrecision(3) + " m (logged " + D.whatif.rmse_logged.toPrecision(3) +
-        " m); dotted, magenta";
-      w.title = "the participant modelled as " + D.whatif.model;
+      w.textContent = "what-if: " + D.whatif.set.join(" ") + " (dotted lines, magenta tip)";
+      w.title = "the re-run with these settings; the participant modelled as " + D.whatif.model;
       document.querySelector("#legend .wi").style.display = "block";
     }
     for (const v of D.speeds) {
@@ -305,7 +331,7 @@
       else if (ev.key === "ArrowLeft") send({ type: "step", n: ev.shiftKey ? -25 : -1 });
       else if (ev.key === "Home") send({ type: "seek", tick: D.first_tick });
     });
-    window.addEventListener("resize", render);
+    window.addEventListener("resize", schedule);
   }
 
   function connect() {
@@ -316,7 +342,7 @@
     sock.onmessage = (ev) => {
       let msg;
       try { msg = JSON.parse(ev.data); } catch (e) { return; }
-      if (msg.type === "state") { S = msg; render(); }
+      if (msg.type === "state") { S = msg; window.__replayState = S; schedule(); }
     };
     sock.onclose = () => {
       if (ws !== sock) return;

@@ -97,7 +97,8 @@ def test_the_recording_draws_the_logged_poses_and_marks_the_off_road_moments(log
     t0, t1 = d["off_road"][0]
     assert t0 == pytest.approx(first * 0.04) and t1 > t0
     assert d["columns"]["d_m"][first] == pytest.approx(S[first]["x"][0], rel=1e-4)
-    assert [p["title"] for p in d["plots"]][:2] == [
+    assert [p["title"] for p in d["plots"]][:3] == [
+        "vehicle to road centre d_v [m]",
         "deviation and inputs", "K_h_hat (solid) vs K_a (dashed)",
     ]  # fmt: skip
     # a headless log has no eigenvalues or timing: those plots say so (no series)

@@ -348,16 +348,20 @@ class Recording:
             w = self.whatif
             out["whatif"] = {
                 "d_m": f(w["x"][i, 0]),
+                "d_v": f(w["x"][i, 1]),
+                "psi": f(w["x"][i, 2]),
                 "u_h": f(w["u_h"][i]),
                 "u_a": f(w["u_a"][i]),
                 "K_a": [f(v) for v in w["K_a"][i]],
+                "K_h_hat": [f(v) for v in w["K_h_hat"][i]],
             }
         return out
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The console's plot columns (:class:`~hitl_app.gui.experimenter.History`'s names),
-        and with a what-if its columns as ``NAME~``."""
-        cols = {"t": self.t, "d_m": self.x[:, 0], "u_h": self.u_h, "u_a": self.u_a}
+        """The console's plot columns (:class:`~hitl_app.gui.experimenter.History`'s names)
+        and ``d_v``; with a what-if, its columns as ``NAME~``."""
+        cols = {"t": self.t, "d_m": self.x[:, 0], "d_v": self.x[:, 1]}
+        cols |= {"u_h": self.u_h, "u_a": self.u_a}
         for j in range(3):
             cols[f"K_h_hat{j}"] = self.K_h_hat[:, j]
             cols[f"K_a{j}"] = self.K_a[:, j]
@@ -366,7 +370,8 @@ class Recording:
         cols["jitter_ms"], cols["compute_ms"] = self.jitter_ms, self.compute_ms
         if self.whatif is not None:
             w = self.whatif
-            cols["d_m~"], cols["u_h~"], cols["u_a~"] = w["x"][:, 0], w["u_h"], w["u_a"]
+            cols["d_m~"], cols["d_v~"] = w["x"][:, 0], w["x"][:, 1]
+            cols["u_h~"], cols["u_a~"] = w["u_h"], w["u_a"]
             for j in range(3):
                 cols[f"K_a{j}~"] = w["K_a"][:, j]
                 cols[f"K_h_hat{j}~"] = w["K_h_hat"][:, j]

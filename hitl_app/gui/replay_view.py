@@ -30,6 +30,7 @@ import contextlib
 import io
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -48,6 +49,7 @@ from hitl_app.session.runtime import Snapshot
 __all__ = ["FRAME_HZ", "ReplayScene", "ReplayView", "page_data", "parse_command", "watch"]
 
 FRAME_HZ = 25.0  # the scene's frames a second at most, whatever the speed
+MAX_FRAME_S = 0.2  # the most wall time one frame moves the clock by
 MAX_POINTS = 6000  # a plot's points at most (a longer session is thinned for the plots)
 MAX_STEP = 10_000
 COMMANDS = ("hello", "play", "pause", "toggle", "speed", "seek", "step")
@@ -103,8 +105,10 @@ def page_data(rec: Recording, *, max_points: int = MAX_POINTS) -> dict[str, Any]
     data = {name: _rounded(v[::stride]) for name, v in cols.items()}
     data["i"] = list(range(0, n, stride))
     wi = rec.whatif is not None
+    # the vehicle against the road's edges first (why it left the road), then the console's
+    road = {"vehicle to road centre d_v [m]": (["d_v"], ["d_v [m]"])}
     plots = []
-    for title, (names, labels) in PLOTS.items():
+    for title, (names, labels) in (road | PLOTS).items():
         series = []
         for name, s in zip(names, _series(labels)[1:], strict=True):
             if not np.any(np.isfinite(cols[name])):
@@ -115,7 +119,9 @@ def page_data(rec: Recording, *, max_points: int = MAX_POINTS) -> dict[str, Any]
                 if s["key"] + "~" in cols:
                     series.append({**s, "key": s["key"] + "~", "label": s["label"] + " what-if",
                                    "dash": [2, 3], "width": 2.5})  # fmt: skip
-        plots.append({"title": title, "series": series})
+        plots.append(
+            {"title": title, "series": series, "edges": rec.road_half if "d_v" in names else None}
+        )
     t = rec.t
 
     def spans(pairs):
@@ -201,7 +207,10 @@ class ReplayView:
         self.server: viser.ViserServer | None = None
         self.side: PageServer | None = None
         self.scene: ReplayScene | None = None
-        self._task: asyncio.Task | None = None
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()  # the player (the page's commands, the drawing thread)
+        self._dirty = threading.Event()  # a command: draw now
+        self._stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._spawned: set[asyncio.Future] = set()
         self.frames = 0
@@ -256,16 +265,18 @@ class ReplayView:
             raise
         shown = "localhost" if self.host in ("127.0.0.1", "localhost", "::1") else self.host
         self.url = f"http://{shown}:{page_port}/{self.token}/"
-        self._show()
-        self._task = asyncio.create_task(self._drive())
+        self._stop.clear()
+        self._dirty.set()
+        self._thread = threading.Thread(target=self._drive, name="hitl-replay", daemon=True)
+        self._thread.start()
         return self.url
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
+        self._stop.set()
+        self._dirty.set()
+        if self._thread is not None:
+            await asyncio.to_thread(self._thread.join, 5.0)
+            self._thread = None
         if self.side is not None:
             await self.side.stop()
         if self.server is not None:
@@ -277,29 +288,43 @@ class ReplayView:
     def _client(self, client) -> None:  # viser's thread pool: a new browser's camera
         assert self.scene is not None
         self.scene.add_client(client)
-        self.scene.follow(self.rec.snapshot(self.player.i), clients=[client])
-
-    def _show(self) -> None:
-        """Draw the player's row and tell every page."""
-        i = self.player.i
-        assert self.scene is not None
-        self.scene.show(self.rec.snapshot(i), self.rec.whatif_tip(i))
-        self.frames += 1
-        self._send_all(self.state())
+        with self._lock:
+            i = self.player.i
+        self.scene.follow(self.rec.snapshot(i), clients=[client])
 
     def state(self) -> dict[str, Any]:
-        return {"type": "state", **self.player.state(), "readout": self.rec.readout(self.player.i)}
+        with self._lock:
+            st = self.player.state()
+        return {"type": "state", **st, "readout": self.rec.readout(st["i"])}
 
-    async def _drive(self) -> None:
+    def _drive(self) -> None:
+        """The player's clock and the scene, on a thread of their own (viser's calls can
+        wait on a slow browser; the page server's loop never does): at most
+        :data:`FRAME_HZ` frames a second, each the row the clock has reached; a frame late
+        by more than :data:`MAX_FRAME_S` moves the clock by that much only (a stalled
+        machine slows the replay down, it never skips ahead)."""
         period = 1.0 / FRAME_HZ
         last = time.perf_counter()
-        while True:
-            await asyncio.sleep(period)
+        assert self.scene is not None and self._loop is not None
+        while not self._stop.is_set():
+            woken = self._dirty.wait(period)
             now = time.perf_counter()
-            was_playing = self.player.playing
-            if self.player.advance(now - last) or was_playing != self.player.playing:
-                self._show()
+            with self._lock:
+                was = self.player.playing
+                moved = self.player.advance(min(now - last, MAX_FRAME_S))
+                draw = moved or woken or was != self.player.playing
+                self._dirty.clear()
+                i = self.player.i
             last = now
+            if not draw or self._stop.is_set():
+                continue
+            self.scene.show(self.rec.snapshot(i), self.rec.whatif_tip(i))
+            self.frames += 1
+            msg = self.state()
+            try:
+                self._loop.call_soon_threadsafe(self._send_all, msg)
+            except RuntimeError:  # the loop has closed: the view is stopping
+                return
 
     # ------------------------------------------------------------------ pages
     def _spawn(self, coro) -> None:
@@ -307,7 +332,7 @@ class ReplayView:
         self._spawned.add(task)
         task.add_done_callback(self._spawned.discard)
 
-    def _send_all(self, msg: dict) -> None:
+    def _send_all(self, msg: dict) -> None:  # on the loop
         if self.side is not None:
             self._spawn(self.side.send_all(msg))
 
@@ -320,23 +345,27 @@ class ReplayView:
         self.command(msg)
 
     def command(self, msg: dict) -> None:
-        """Apply one page command (:func:`parse_command`'s) and draw the row it leaves."""
-        p, kind = self.player, msg["type"]
+        """Apply one page command (:func:`parse_command`'s); the drawing thread draws the
+        row it leaves at once (any thread)."""
+        kind = msg["type"]
         if kind == "hello":
-            return self._send_all(self.state())
-        if kind == "play":
-            p.play()
-        elif kind == "pause":
-            p.pause()
-        elif kind == "toggle":
-            p.pause() if p.playing else p.play()
-        elif kind == "speed":
-            p.set_speed(msg["value"])
-        elif kind == "seek":
-            p.seek_time(msg["t"]) if "t" in msg else p.seek_tick(int(msg["tick"]))
-        elif kind == "step":
-            p.step(int(msg["n"]))
-        self._show()
+            self._dirty.set()
+            return
+        with self._lock:
+            p = self.player
+            if kind == "play":
+                p.play()
+            elif kind == "pause":
+                p.pause()
+            elif kind == "toggle":
+                p.pause() if p.playing else p.play()
+            elif kind == "speed":
+                p.set_speed(msg["value"])
+            elif kind == "seek":
+                p.seek_time(msg["t"]) if "t" in msg else p.seek_tick(int(msg["tick"]))
+            elif kind == "step":
+                p.step(int(msg["n"]))
+        self._dirty.set()
 
 
 def watch(
