@@ -199,3 +199,35 @@ def test_view_of_a_file_that_is_no_log_is_one_line(tmp_path):
     )  # fmt: skip
     assert out.returncode == 2 and out.stdout == ""
     assert out.stderr.count("\n") == 1 and "not an MCAP file" in out.stderr
+
+
+@pytest.mark.slow  # serve's servers start: 2 to 4 s
+def test_the_consoles_watch_serves_the_chosen_log(log, tmp_path):
+    from conftest import wait_for
+
+    from hitl_app.serve.app import ServeApp, ServeOptions
+
+    folder = tmp_path / "sessions"
+    (folder / "replay").mkdir(parents=True)
+    (folder / "replay" / log.name).write_bytes(log.read_bytes())
+    opts = ServeOptions(port=0, console_port=0, page_port=0, sessions_dir=folder,
+                        autostart=False, in_process=True)  # fmt: skip
+    app = ServeApp(opts)
+    th = app.run_in_thread()
+    try:
+        w = app.console.watching
+        assert w.choice.options == (f"replay/{log.name}",)
+        w.choice.value = f"replay/{log.name}"
+        w.clicked()
+        wait_for(lambda: app.watching.view is not None, what="the replay view")
+        view = app.watching.view
+        wait_for(lambda: view.url in w.link.content, what="the link in the console")
+        assert 'target="_blank"' in w.link.content and "participant P07" in w.link.content
+        port, tok = view.side.port, view.token
+        assert _get(port, f"/{tok}/")[0] == 200 and _get(port, "/")[0] == 403
+        assert tok not in app.tokens.values()  # a token of its own
+        app.call(app.console.actions.unwatch)
+        wait_for(lambda: app.watching.view is None and "closed" in w.link.content, what="closed")
+    finally:
+        app.stop_threadsafe("test done")
+        th.join(15)

@@ -24,7 +24,8 @@ on one row at 1280 x 800; the live plots are a panel of their own beside them, o
   loop jitter and compute.
 - **Recorded sessions**: the log files in the sessions folder, newest first: participant,
   condition, duration and end reason of each (:func:`~hitl_app.log.listing.describe_log`),
-  with paths.
+  with paths; "Watch it" serves the chosen one's replay view (the participant's scene and
+  these plots, played back: :mod:`hitl_app.gui.replay_view`) and shows its link.
 
 Buttons only post intents to the app on its asyncio loop (``post``); the console computes
 nothing of the controller, it plots :class:`~hitl_app.session.runtime.Snapshot` values.
@@ -32,6 +33,7 @@ nothing of the controller, it plots :class:`~hitl_app.session.runtime.Snapshot` 
 
 from __future__ import annotations
 
+import html
 import math
 import time
 from collections.abc import Callable
@@ -60,6 +62,7 @@ PLOTS_IN_VIEW = 3  # plots one above the other in the panel's height (the rest s
 # every console out ("Connecting…"); the fields hold floats, clamped when read
 MAX_DURATION_S = 4 * 3600.0
 MAX_TRIALS = 1000
+NO_LOGS = "(no logs yet)"
 _COLOURS = ("#4c9be8", "#e8834c", "#5ac86e", "#c85ab4", "#e8d44c", "#8c8c8c")
 
 
@@ -75,6 +78,8 @@ class ConsoleActions(Protocol):
     def study_next(self, *, auto: bool) -> None: ...
     def study_abort(self) -> None: ...
     def study_auto(self, on: bool) -> None: ...
+    def watch(self, path: Path) -> None: ...
+    def unwatch(self) -> None: ...
 
 
 class History:
@@ -265,6 +270,7 @@ class ExperimenterConsole:
             self.device_test = gui.add_markdown("No gamepad or key messages yet.")
         with tabs.add_tab("Recorded sessions"):
             self.refresh_btn = gui.add_button("Refresh list")
+            self.watching = WatchControls(gui, actions, post)
             self.sessions = gui.add_markdown("")
         # floating over viser's (unused) 3D canvas, beside the docked controls: sized for a
         # 1280 x 800 window (:data:`PLOTS_DEFAULT_PX`; a larger one can drag it wider). A
@@ -438,23 +444,77 @@ class ExperimenterConsole:
         d = self.sessions_dir
         found = [*d.glob("*.mcap"), *d.glob("*/*.mcap")]
         files = sorted(found, key=lambda p: p.stat().st_mtime, reverse=True)
-        if not files:
-            self.sessions.content = f"No session logs in `{d.resolve()}` yet."
+        self.sessions.content = (
+            _log_rows(d, files) if files else f"No session logs in `{d.resolve()}` yet."
+        )
+        if getattr(self, "watching", None) is not None:
+            self.watching.set_logs(d, files[:40])
+
+
+def _log_rows(d: Path, files: list[Path]) -> str:
+    """The recorded sessions' list (markdown), newest first, 40 at most."""
+    rows = [f"{len(files)} log(s) in `{d.resolve()}`:", ""]
+    for p in files[:40]:
+        st = p.stat()
+        when = time.strftime("%Y-%m-%d %H:%M", time.localtime(st.st_mtime))
+        info = describe_log(p)
+        if "error" in info:
+            what = f"not a readable session log ({info['error'].rsplit(': ', 1)[-1]})"
+        else:
+            dur = info["duration_s"]
+            what = (
+                f"**{info['participant']}**, {info['condition']},"
+                f" {'?' if dur is None else f'{dur:.1f} s'}, {info['end_reason']}"
+            )
+        rows.append(f"- {what}: `{p.resolve()}` ({st.st_size / 1024:.0f} KiB, {when})")
+    if len(files) > 40:
+        rows.append(f"- ... and {len(files) - 40} older")
+    return "\n".join(rows)
+
+
+class WatchControls:
+    """The Recorded sessions tab's Watch: a log to choose (the listed ones), "Watch it"
+    (the app serves its replay view, :class:`hitl_app.gui.replay_view.ReplayHost`) and
+    "Stop watching", and a line saying what happened, with the view's link."""
+
+    def __init__(self, gui, actions: ConsoleActions, post) -> None:
+        self.actions, self.post = actions, post
+        self.choice = gui.add_dropdown("Log to watch", (NO_LOGS,))
+        self.button = gui.add_button("Watch it (replay view)", color="blue")
+        self.stop_button = gui.add_button("Stop watching")
+        self.link = gui.add_html("")
+        self.paths: dict[str, Path] = {}
+        self.button.on_click(lambda _: self.clicked())
+        self.stop_button.on_click(lambda _: post(actions.unwatch))
+
+    def set_logs(self, folder: Path, files: list[Path]) -> None:
+        """The logs to choose from (newest first), named from ``folder``."""
+        self.paths = {str(p.relative_to(folder)): p for p in files}
+        names = tuple(self.paths) or (NO_LOGS,)
+        if tuple(self.choice.options) != names:
+            keep = self.choice.value if self.choice.value in names else names[0]
+            self.choice.options = names
+            self.choice.value = keep
+
+    def clicked(self) -> None:
+        """Watch it: the chosen log to the app (which serves its replay view)."""
+        path = self.paths.get(str(self.choice.value))
+        if path is None:
+            self.say("Choose a log first (Refresh list when it is not there).")
             return
-        rows = [f"{len(files)} log(s) in `{d.resolve()}`:", ""]
-        for p in files[:40]:
-            st = p.stat()
-            when = time.strftime("%Y-%m-%d %H:%M", time.localtime(st.st_mtime))
-            info = describe_log(p)
-            if "error" in info:
-                what = f"not a readable session log ({info['error'].rsplit(': ', 1)[-1]})"
-            else:
-                dur = info["duration_s"]
-                what = (
-                    f"**{info['participant']}**, {info['condition']},"
-                    f" {'?' if dur is None else f'{dur:.1f} s'}, {info['end_reason']}"
-                )
-            rows.append(f"- {what}: `{p.resolve()}` ({st.st_size / 1024:.0f} KiB, {when})")
-        if len(files) > 40:
-            rows.append(f"- ... and {len(files) - 40} older")
-        self.sessions.content = "\n".join(rows)
+        self.say(f"Opening <code>{html.escape(path.name)}</code> &hellip;")
+        self.post(lambda: self.actions.watch(path))
+
+    def say(self, text: str, url: str | None = None) -> None:
+        """What Watch did: a line of HTML and the replay view's link (a tab of its own)."""
+        link = ""
+        if url is not None:
+            u = html.escape(url, quote=True)
+            link = (
+                f'<p style="margin:4px 0"><a href="{u}" target="_blank" rel="noopener"'
+                f' style="font-weight:700">Open the replay view</a><br>'
+                f'<span style="font-size:12px;word-break:break-all">{html.escape(url)}</span></p>'
+            )
+        content = f'<div style="font-size:14px;padding:0 8px">{text}{link}</div>'
+        if self.link.content != content:
+            self.link.content = content

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import html
 import io
 import json
 import math
@@ -46,7 +47,15 @@ from hitl_app.gui.participant import _NO_SHADOW, _Z_CAR, TrackScene, _ring
 from hitl_app.gui.playback import SPEEDS, Player, Recording, _spans
 from hitl_app.session.runtime import Snapshot
 
-__all__ = ["FRAME_HZ", "ReplayScene", "ReplayView", "page_data", "parse_command", "watch"]
+__all__ = [
+    "FRAME_HZ",
+    "ReplayHost",
+    "ReplayScene",
+    "ReplayView",
+    "page_data",
+    "parse_command",
+    "watch",
+]
 
 FRAME_HZ = 25.0  # the scene's frames a second at most, whatever the speed
 MAX_FRAME_S = 0.2  # the most wall time one frame moves the clock by
@@ -366,6 +375,36 @@ class ReplayView:
             elif kind == "step":
                 p.step(int(msg["n"]))
         self._dirty.set()
+
+
+class ReplayHost:
+    """One replay view at a time for ``hitl-app serve``'s console (its Watch): :meth:`open`
+    serves a log's view on ``host`` (a token of its own; the previous view is closed first)
+    and ``say(text, url)`` tells the console; :meth:`close` ends it. Call on the app's loop."""
+
+    def __init__(self, host: str, say: Callable[..., None]) -> None:
+        self.host, self.say = host, say
+        self.view: ReplayView | None = None
+
+    async def open(self, path) -> None:
+        await self.close()
+        try:
+            rec = await asyncio.to_thread(Recording.read, path)
+            view = ReplayView(rec, host=self.host)
+            url = await view.start()
+        except (HitlError, OSError) as err:
+            why = html.escape(str(err).strip().replace("\n", "; "))
+            self.say(f"Cannot watch it: {why}")
+            return
+        self.view = view
+        self.say(html.escape(f"{rec.title()}: {len(rec)} ticks ({rec.duration_s:.1f} s)"), url)
+
+    async def close(self, *, say: bool = False) -> None:
+        view, self.view = self.view, None
+        if view is not None:
+            await view.stop()
+            if say:
+                self.say("The replay view is closed.")
 
 
 def watch(

@@ -56,6 +56,7 @@ from hitl_app.gui.guard import (
 from hitl_app.gui.page_server import PageServer, static_dir
 from hitl_app.gui.participant import ParticipantView
 from hitl_app.gui.presence import Presence
+from hitl_app.gui.replay_view import ReplayHost
 from hitl_app.gui.wording import DEVICE_NAME
 from hitl_app.serve.conductor import Conductor, Session, settings_config
 from hitl_app.serve.display import Display
@@ -154,6 +155,10 @@ class ServeApp:
         self.ready = threading.Event()
         self._tasks: set[asyncio.Task] = set()
         self._stopped = asyncio.Event()
+        # the console's Watch: one replay view at a time, on the console's address
+        self.watching = ReplayHost(
+            opts.console_host, lambda *a: self.ui(self.console.watching.say, *a)
+        )
         self.participant: ParticipantView
         self.console: ExperimenterConsole
         self.side: PageServer
@@ -255,20 +260,10 @@ class ServeApp:
 
         pserver.on_client_connect(view_connect)
         pserver.on_client_disconnect(lambda c: self.post(lambda: self.router.view_disconnect(c)))
-        d, c, st = self.default_settings(), self.conductor, self.steps
+        d = self.default_settings()
         self.console = ExperimenterConsole(
             cserver,
-            actions=SimpleNamespace(  # hitl_app.gui.experimenter.ConsoleActions
-                start=c.start,
-                pause=c.pause,
-                resume=c.resume,
-                abort=c.abort,
-                show_break=c.show_break,
-                study_assign=st.assign,
-                study_next=st.next,
-                study_abort=st.abort,
-                study_auto=st.set_auto,
-            ),
+            actions=_console_actions(self),
             post=self.post,
             sessions_dir=self.sessions_dir,
             defaults={
@@ -323,6 +318,7 @@ class ServeApp:
         }
 
     async def _stop_servers(self) -> None:
+        await self.watching.close()
         if getattr(self, "side", None) is not None:
             await self.side.stop()
         for name in ("participant", "console"):
@@ -416,6 +412,25 @@ def study_of_options(opts: ServeOptions) -> StudyConfig | None:
 
 
 LOCK_NAME = ".hitl-serve.lock"
+
+
+def _console_actions(app: ServeApp) -> SimpleNamespace:
+    """What the console's buttons ask of the app
+    (:class:`hitl_app.gui.experimenter.ConsoleActions`)."""
+    c, st = app.conductor, app.steps
+    return SimpleNamespace(
+        start=c.start,
+        pause=c.pause,
+        resume=c.resume,
+        abort=c.abort,
+        show_break=c.show_break,
+        study_assign=st.assign,
+        study_next=st.next,
+        study_abort=st.abort,
+        study_auto=st.set_auto,
+        watch=lambda path: app._spawn(app.watching.open(path)),
+        unwatch=lambda: app._spawn(app.watching.close(say=True)),
+    )
 
 
 def _guard_views(app: ServeApp, pserver, cserver):
