@@ -228,6 +228,8 @@ def cmd_replay(args) -> int:
 
         if Path(args.file).is_dir():
             raise HitlError(f"--view shows one session log, not a folder: {args.file}")
+        if args.json:
+            raise HitlError("--view serves a page and --json prints a report: choose one")
         return watch(
             args.file, args.set or [], host=args.host, port=args.port, page_port=args.page_port
         )

@@ -71,6 +71,8 @@
       pen = true;
     }
     ctx.stroke();
+    ctx.fillStyle = "#777"; ctx.font = "10px system-ui"; ctx.textAlign = "left";
+    ctx.fillText("d_m", 11, top + 10);
     // events: a mark on top
     for (const e of D.events) {
       ctx.fillStyle = eventColour(e);
