@@ -34,7 +34,7 @@ from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.files import shown
 from hitl_app.log.meaning import end_reason
 from hitl_app.log.reader import read_session
-from hitl_app.session.runtime import Snapshot
+from hitl_app.session.snapshot import Snapshot
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track, build_track
 

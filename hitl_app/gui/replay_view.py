@@ -45,7 +45,7 @@ from hitl_app.gui.guard import Guard, check_address, guard_viser, new_token
 from hitl_app.gui.page_server import MAX_MESSAGE, PageServer
 from hitl_app.gui.participant import _NO_SHADOW, _Z_CAR, TrackScene, _ring
 from hitl_app.gui.playback import SPEEDS, Player, Recording, _spans
-from hitl_app.session.runtime import Snapshot
+from hitl_app.session.snapshot import Snapshot
 
 __all__ = [
     "FRAME_HZ",
