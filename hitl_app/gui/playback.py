@@ -47,7 +47,6 @@ TOPICS = (
     "/plant/state", "/control", "/estimate", "/identification", "/design", "/eigenvalues",
     "/timing", "/events", "/input/raw",
 )  # fmt: skip
-_LEVELS = {0: "unknown", 1: "debug", 2: "info", 3: "warning", 4: "error", 5: "fatal"}
 
 
 def _by_tick(msgs: list[dict], key: str = "tick") -> dict[int, dict]:
@@ -233,10 +232,9 @@ class Recording:
             if m.get("restarted") is True and isinstance(m.get("tick"), int):
                 add(m["tick"], 3, "estimate", "the estimate restarted: the participant changed")
         if not any(e["kind"] == "off road" for e in out):
-            dt_s = self.config.dt
             for a, b in _spans(self.off_road):
                 side = "left" if self.x[a, 1] > 0 else "right"
-                dur = (b - a + 1) * dt_s
+                dur = (b - a + 1) * dt
                 add(int(self.ticks[a]), 3, "off road",
                     f"off road on the {side} for {dur:.2f} s (|d_v| > {self.road_half:g} m;"
                     " from the states: this log has no off-road events)")  # fmt: skip

@@ -7,7 +7,8 @@ serves one :class:`ReplayView`:
   :class:`~hitl_app.gui.participant.TrackScene` (:class:`ReplayScene` adds the what-if's tip,
   hidden without one), driven from the log's states (:class:`~hitl_app.gui.playback.Recording`)
   instead of a session's snapshots, one row at a time by the player's clock
-  (:class:`~hitl_app.gui.playback.Player`, at most :data:`FRAME_HZ` frames a second: at 8x
+  (:class:`~hitl_app.gui.playback.Player`, at the session's tick rate, at most :data:`FRAME_HZ`
+  frames a second: at 8x
   ticks are skipped, never queued);
 - a page server (:class:`~hitl_app.gui.page_server.PageServer`, the participant page's): the
   replay page (``static/replay.html``, ``static/replay.js``) holds the scene's frame (``/view``:
@@ -57,7 +58,7 @@ __all__ = [
     "watch",
 ]
 
-FRAME_HZ = 25.0  # the scene's frames a second at most, whatever the speed
+FRAME_HZ = 30.0  # the scene's frames a second at most (the session's rate, if lower)
 MAX_FRAME_S = 0.2  # the most wall time one frame moves the clock by
 MAX_POINTS = 6000  # a plot's points at most (a longer session is thinned for the plots)
 MAX_STEP = 10_000
@@ -96,6 +97,11 @@ class ReplayScene(TrackScene):
                 self.whatif_ring.visible = self.whatif_tip.visible = shown
                 self._whatif_shown = shown
         self.move(snap)
+
+
+def frame_hz(rec: Recording) -> float:
+    """The scene's frames a second: the session's tick rate, at most :data:`FRAME_HZ`."""
+    return min(float(rec.config.rate_hz), FRAME_HZ)
 
 
 # ---------------------------------------------------------------------- the page's data
@@ -149,7 +155,7 @@ def page_data(rec: Recording, *, max_points: int = MAX_POINTS) -> dict[str, Any]
         "t_end": rec.duration_s,
         "road_half": rec.road_half,
         "speeds": list(SPEEDS),
-        "frame_hz": FRAME_HZ,
+        "frame_hz": frame_hz(rec),
         "columns": data,
         "plots": plots,
         "off_road": spans(_spans(rec.off_road)),
@@ -309,10 +315,10 @@ class ReplayView:
     def _drive(self) -> None:
         """The player's clock and the scene, on a thread of their own (viser's calls can
         wait on a slow browser; the page server's loop never does): at most
-        :data:`FRAME_HZ` frames a second, each the row the clock has reached; a frame late
+        :func:`frame_hz` frames a second, each the row the clock has reached; a frame late
         by more than :data:`MAX_FRAME_S` moves the clock by that much only (a stalled
         machine slows the replay down, it never skips ahead)."""
-        period = 1.0 / FRAME_HZ
+        period = 1.0 / frame_hz(self.rec)
         last = time.perf_counter()
         assert self.scene is not None and self._loop is not None
         while not self._stop.is_set():
