@@ -22,6 +22,7 @@
   const fmt = (v, d = 3) => (v === null || v === undefined ? "\u2013" : Number(v).toFixed(d));
   const sgn = (v, d = 3) => (v === null || v === undefined ? "\u2013" : (v > 0 ? "+" : "") + Number(v).toFixed(d));
   const vec = (a, d = 2) => (a ? "[" + a.map((v) => fmt(v, d)).join(", ") + "]" : "\u2013");
+  const esc = (t) => String(t).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
   function side(d) { return d === null ? "" : d > 0 ? " left" : d < 0 ? " right" : ""; }
 
   // ------------------------------------------------------------------ canvases
@@ -223,7 +224,8 @@
         wi ? fmt(wi.d_v) + " m" + side(wi.d_v) +
           (wi.d_v !== null && Math.abs(wi.d_v) > D.road_half ? " off road" : "") : ""],
       ["psi: heading to road", fmt(r.psi) + " rad", wi ? fmt(wi.psi) + " rad" : ""],
-      ["u_h: participant's input", sgn(r.u_h), wi ? sgn(wi.u_h) : ""],
+      ["u_h: participant's input", sgn(r.u_h) + (r.input ? ' <span class="dev">' +
+        esc(r.input) + "</span>" : ""), wi ? sgn(wi.u_h) : ""],
       ["u_a: automation's input", sgn(r.u_a), wi ? sgn(wi.u_a) : ""],
       ["K\u0302_h: estimated gain", vec(r.K_h_hat), wi ? vec(wi.K_h_hat) : ""],
       ["K_a: automation's gain", vec(r.K_a), wi ? vec(wi.K_a) : ""],

@@ -66,6 +66,19 @@ def _car_colour(page) -> str:
     return ""
 
 
+def _frames_pass(page, n: int = 3) -> None:
+    """Let the scene's frame draw ``n`` more animation frames (a software renderer on a busy
+    machine draws a few a second: a screenshot right after a change can show the last one)."""
+    frame = next(f for f in page.frames if "/view" in f.url)
+    frame.evaluate(
+        "() => { if (window.__shots === undefined) { window.__shots = 0;"
+        " const f = () => { window.__shots += 1; requestAnimationFrame(f); };"
+        " requestAnimationFrame(f); } }"
+    )
+    n0 = frame.evaluate("window.__shots")
+    wait_for(lambda: frame.evaluate("window.__shots") >= n0 + n, what=f"{n} frames drawn")
+
+
 def test_replay_page_plays_seeks_and_shows_the_off_road_moment(view, browser):
     SCREENS.mkdir(parents=True, exist_ok=True)
     rec = view.rec
@@ -78,7 +91,7 @@ def test_replay_page_plays_seeks_and_shows_the_off_road_moment(view, browser):
         wait_for(lambda: _scene_tick(page) == 0, what="the scene drawing tick 0")
         assert "what-if: game.Q_g=[200, 1, 3]" in page.locator("#whatif").inner_text()
         assert page.locator(".ev").count() == len(rec.events) >= 4
-        page.wait_for_timeout(400)
+        _frames_pass(page)
         page.screenshot(path=str(SCREENS / "replay_1_start.png"))
 
         page.locator(".speeds button", has_text="0.5\u00d7").click()
@@ -108,7 +121,7 @@ def test_replay_page_plays_seeks_and_shows_the_off_road_moment(view, browser):
         assert page.locator("#offroad").is_visible()
         assert "off road" in page.locator("#readout").inner_text()
         assert page.locator(".ev.now").inner_text().find("off road") >= 0  # the event at hand
-        page.wait_for_timeout(300)
+        _frames_pass(page)
         page.screenshot(path=str(SCREENS / "replay_3_offroad.png"))
 
         # an event in the list seeks to its tick

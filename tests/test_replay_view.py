@@ -83,6 +83,7 @@ def test_the_recording_draws_the_logged_poses_and_marks_the_off_road_moments(log
         assert list(snap.reference) == R[i]["manipulator_ref"]
         r = rec.readout(i)
         assert (r["d_m"], r["u_h"], r["u_a"]) == (S[i]["x"][0], C[i]["u_h"], C[i]["u_a"])
+        assert r["input"] == data.messages["/input/raw"][i]["device"] == "simulated"
     off = np.abs(np.array([m["x"][1] for m in S])) > 0.5  # half the 1 m road
     assert rec.off_road.tolist() == off.tolist() and 20 < off.sum() < 60
     first = int(np.argmax(off))

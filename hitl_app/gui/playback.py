@@ -72,6 +72,17 @@ def _num(m: dict | None, key: str) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
+def _input_text(m: dict | None) -> str:
+    """The tick's input device and what happened to its value (``/input/raw``): "slider",
+    "gamepad: stale, neutral"."""
+    if m is None:
+        return ""
+    flags = m.get("flags")
+    flags = [str(f) for f in flags] if isinstance(flags, list) else []
+    device = str(m.get("device", "?"))
+    return f"{device}: {', '.join(flags)}" if flags else device
+
+
 def _spans(flags: np.ndarray) -> list[tuple[int, int]]:
     """Index ranges ``(first, last)`` where ``flags`` is true."""
     out, start = [], None
@@ -111,6 +122,7 @@ class Recording:
     events: list[dict] = field(default_factory=list)  # {i, tick, t, level, kind, text}
     end_reason: str = ""
     whatif: dict | None = None  # {set, K_a, K_h_hat, x, u_h, u_a, tip, summary} (rows as above)
+    inputs: list[str] = field(default_factory=list)  # the device and its flags (/input/raw)
 
     # ------------------------------------------------------------------ reading
     @classmethod
@@ -151,6 +163,7 @@ class Recording:
         est = _by_tick(data.messages.get("/estimate", []))
         eig = _by_tick(data.messages.get("/eigenvalues", []))
         timing = _by_tick(data.messages.get("/timing", []))
+        raw = _by_tick(data.messages.get("/input/raw", []))
         C = [control.get(k) for k in ticks.tolist()]
         E = [est.get(k) for k in ticks.tolist()]
         T = [timing.get(k) for k in ticks.tolist()]
@@ -175,6 +188,7 @@ class Recording:
             compute_ms=np.array([_num(m, "compute") for m in T]) * 1e3,
             off_road=np.abs(x[:, 1]) > road_half,
             end_reason=end_reason(data.end),
+            inputs=[_input_text(raw.get(k)) for k in ticks.tolist()],
         )
         rec.events = rec._events(data.messages)
         if overrides:
@@ -341,6 +355,7 @@ class Recording:
             "K_h_hat": [f(v) for v in self.K_h_hat[i]],
             "K_a": [f(v) for v in self.K_a[i]],
             "off_road": bool(self.off_road[i]),
+            "input": self.inputs[i] if i < len(self.inputs) else "",
         }
         if self.whatif is not None:
             w = self.whatif
