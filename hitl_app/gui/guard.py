@@ -185,6 +185,8 @@ class Guard:
         Other ports of this host whose pages may open this server's websocket (the side
         server's ``/view`` frame opens the participant view's): their origin, with a name
         that Host may name, counts as this server's own.
+    hint : str, optional
+        Where the links are, for a refusal of the token (default: the ones serve printed).
     """
 
     def __init__(
@@ -197,8 +199,10 @@ class Guard:
         cookie: bool = False,
         public: Callable[[str], bool] | None = None,
         page_ports: Callable[[], list[int]] | None = None,
+        hint: str = "use the link serve printed",
     ) -> None:
         self.name = name
+        self.hint = hint
         self._page_ports = page_ports or (lambda: [])
         self._host_ok = allowed_hosts(bind)
         self.tokens = dict(tokens)
@@ -263,7 +267,7 @@ class Guard:
                 return Verdict(role=role, rest=path)
         if not upgrade and self._public(path):
             return Verdict(role="public", rest=path)
-        return self._refuse("the token is missing or wrong: use the link serve printed")
+        return self._refuse(f"the token is missing or wrong: {self.hint}")
 
     def _origin_ok(self, origin: str, host: str) -> bool:
         """The server's own origin, or a page port's of this host (``page_ports``)."""

@@ -248,6 +248,7 @@ class ReplayView:
             tokens={self.token: "watcher"},
             port=server.get_port,
             page_ports=lambda: [self.side.port] if self.side is not None else [],
+            hint="use the link replay --view printed (or the console's Watch showed)",
         )
         try:
             guard_viser(server, self.guards["view"])
@@ -261,6 +262,7 @@ class ReplayView:
                 port=lambda: self.side.port if self.side is not None else None,
                 cookie=True,
                 public=PageServer.is_public,
+                hint="use the link replay --view printed (or the console's Watch showed)",
             )
             self.side = PageServer(
                 viser_port=server.get_port,
