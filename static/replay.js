@@ -38,6 +38,7 @@
   const LEVEL_COL = { warning: "#d46a00", error: "#b3001b", fatal: "#b3001b" };
   function eventColour(e) {
     if (e.kind === "design") return "#1746d1";
+    if (e.kind === "estimate") return "#0a8a3a";
     if (e.kind === "off road") return "#d46a00";
     return LEVEL_COL[e.level_name] || "#666";
   }
