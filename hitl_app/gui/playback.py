@@ -190,9 +190,9 @@ class Recording:
             end_reason=end_reason(data.end),
             inputs=[_input_text(raw.get(k)) for k in ticks.tolist()],
         )
-        rec.events = rec._events(data.messages)
+        rec.events = recorded_events(rec, data.messages)
         if overrides:
-            rec.whatif = rec._whatif(list(overrides))
+            rec.whatif = whatif_rows(rec, list(overrides))
         return rec
 
     @staticmethod
@@ -218,86 +218,9 @@ class Recording:
         """The row of the last logged tick at or before ``tick`` (the first row before it)."""
         return max(0, int(np.searchsorted(self.ticks, int(tick), side="right")) - 1)
 
-    def _events(self, messages) -> list[dict]:
-        """The session's events, the designs taken in, the estimate's restarts and (for a log
-        without off-road events: a headless run) the off-road spans, in time order."""
-        dt = self.config.dt
-        out = []
-
-        def add(tick: int, level: int, kind: str, text: str) -> None:
-            i = self.index_of(tick)
-            out.append({"i": i, "tick": int(tick), "t": tick * dt, "level": level,
-                        "kind": kind, "text": text})  # fmt: skip
-
-        for m in messages.get("/events", []):
-            t = _num(m, "t")
-            if not math.isfinite(t):
-                continue
-            level = m.get("level") if isinstance(m.get("level"), int) else 2
-            text = str(m.get("message", ""))
-            kind = "off road" if text.startswith("off road") else "event"
-            add(int(round(t / dt)), level, kind, text)
-        for m in messages.get("/design", []):
-            if m.get("accepted") is True and isinstance(m.get("tick_applied"), int):
-                K = ", ".join(f"{v:.3g}" for v in _vec(m, "K_a", len(self.config.game.A)))
-                route = m.get("route", "cost")
-                add(m["tick_applied"], 2, "design", f"automation changed: K_a = [{K}] ({route})")
-        for m in messages.get("/estimate", []):
-            if m.get("restarted") is True and isinstance(m.get("tick"), int):
-                add(m["tick"], 3, "estimate", "the estimate restarted: the participant changed")
-        if not any(e["kind"] == "off road" for e in out):
-            for a, b in _spans(self.off_road):
-                side = "left" if self.x[a, 1] > 0 else "right"
-                dur = (b - a + 1) * dt
-                add(int(self.ticks[a]), 3, "off road",
-                    f"off road on the {side} for {dur:.2f} s (|d_v| > {self.road_half:g} m;"
-                    " from the states: this log has no off-road events)")  # fmt: skip
-        out.sort(key=lambda e: (e["tick"], e["kind"] != "event"))
-        return out
-
     @property
     def road_half(self) -> float:
         return 0.5 * float(self.config.scenario.road_width_m)
-
-    def _whatif(self, overrides: list[str]) -> dict:
-        """The what-if's re-run on the recording's rows (NaN where it has no tick)."""
-        from hitl_app.session.replay import replay_session
-
-        r = replay_session(self.path, overrides)
-        n, n_x = len(self.ticks), self.x.shape[1]
-        rows = np.searchsorted(self.ticks, r.tick)
-        ok = (rows < n) & (self.ticks[np.minimum(rows, n - 1)] == r.tick)
-        rows, src = rows[ok], np.flatnonzero(ok)
-
-        def put(a: np.ndarray, width: int | None) -> np.ndarray:
-            out = np.full((n,) if width is None else (n, width), np.nan)
-            out[rows] = a[src]
-            return out
-
-        w = r.whatif or {"x": r.x, "u_h": r.u_h, "u_a": r.u_a}
-        x = put(w["x"], n_x)
-        tip = np.full((n, 2), np.nan)
-        for i in rows.tolist():
-            tip[i] = world_pose(self.track, float(self.s[i]), x[i]).tip
-        summary = r.summary()
-        return {
-            "set": overrides,
-            "K_a": put(r.K_a, n_x),
-            "K_h_hat": put(r.K_h_hat, n_x),
-            "x": x,
-            "u_h": put(w["u_h"], None),
-            "u_a": put(w["u_a"], None),
-            "tip": tip,
-            "summary": {
-                "rmse": summary.get("whatif", {}).get("rmse", summary["rmse"]),
-                "rmse_logged": summary["rmse"],
-                "J_g": summary.get("whatif", {}).get("J_g"),
-                "J_g_logged": summary.get("J_g"),
-                "accepted": summary["adaptations_accepted"],
-                "rejected": summary["adaptations_rejected"],
-                "model": summary.get("whatif", {}).get("model", ""),
-            },
-        }
 
     # ------------------------------------------------------------------ what the view draws
     def __len__(self) -> int:
@@ -401,6 +324,85 @@ class Recording:
         if m.get("participant_kind") == "simulated":
             parts.append("simulated participant")
         return ", ".join(p for p in parts if p)
+
+
+def recorded_events(rec: Recording, messages) -> list[dict]:
+    """The session's events, the designs taken in, the estimate's restarts and (for a log
+    without off-road events: a headless run) the off-road spans, in time order."""
+    dt = rec.config.dt
+    out = []
+
+    def add(tick: int, level: int, kind: str, text: str) -> None:
+        i = rec.index_of(tick)
+        out.append({"i": i, "tick": int(tick), "t": tick * dt, "level": level,
+                    "kind": kind, "text": text})  # fmt: skip
+
+    for m in messages.get("/events", []):
+        t = _num(m, "t")
+        if not math.isfinite(t):
+            continue
+        level = m.get("level") if isinstance(m.get("level"), int) else 2
+        text = str(m.get("message", ""))
+        kind = "off road" if text.startswith("off road") else "event"
+        add(int(round(t / dt)), level, kind, text)
+    for m in messages.get("/design", []):
+        if m.get("accepted") is True and isinstance(m.get("tick_applied"), int):
+            K = ", ".join(f"{v:.3g}" for v in _vec(m, "K_a", len(rec.config.game.A)))
+            route = m.get("route", "cost")
+            add(m["tick_applied"], 2, "design", f"automation changed: K_a = [{K}] ({route})")
+    for m in messages.get("/estimate", []):
+        if m.get("restarted") is True and isinstance(m.get("tick"), int):
+            add(m["tick"], 3, "estimate", "the estimate restarted: the participant changed")
+    if not any(e["kind"] == "off road" for e in out):
+        for a, b in _spans(rec.off_road):
+            side = "left" if rec.x[a, 1] > 0 else "right"
+            dur = (b - a + 1) * dt
+            add(int(rec.ticks[a]), 3, "off road",
+                f"off road on the {side} for {dur:.2f} s (|d_v| > {rec.road_half:g} m;"
+                " from the states: this log has no off-road events)")  # fmt: skip
+    out.sort(key=lambda e: (e["tick"], e["kind"] != "event"))
+    return out
+
+
+def whatif_rows(rec: Recording, overrides: list[str]) -> dict:
+    """The what-if's re-run on the recording's rows (NaN where it has no tick)."""
+    from hitl_app.session.replay import replay_session
+
+    r = replay_session(rec.path, overrides)
+    n, n_x = len(rec.ticks), rec.x.shape[1]
+    rows = np.searchsorted(rec.ticks, r.tick)
+    ok = (rows < n) & (rec.ticks[np.minimum(rows, n - 1)] == r.tick)
+    rows, src = rows[ok], np.flatnonzero(ok)
+
+    def put(a: np.ndarray, width: int | None) -> np.ndarray:
+        out = np.full((n,) if width is None else (n, width), np.nan)
+        out[rows] = a[src]
+        return out
+
+    w = r.whatif or {"x": r.x, "u_h": r.u_h, "u_a": r.u_a}
+    x = put(w["x"], n_x)
+    tip = np.full((n, 2), np.nan)
+    for i in rows.tolist():
+        tip[i] = world_pose(rec.track, float(rec.s[i]), x[i]).tip
+    summary = r.summary()
+    return {
+        "set": overrides,
+        "K_a": put(r.K_a, n_x),
+        "K_h_hat": put(r.K_h_hat, n_x),
+        "x": x,
+        "u_h": put(w["u_h"], None),
+        "u_a": put(w["u_a"], None),
+        "tip": tip,
+        "summary": {
+            "rmse": summary.get("whatif", {}).get("rmse", summary["rmse"]),
+            "rmse_logged": summary["rmse"],
+            "J_g": summary.get("whatif", {}).get("J_g"),
+            "J_g_logged": summary.get("J_g"),
+            "accepted": summary["adaptations_accepted"],
+            "rejected": summary["adaptations_rejected"],
+            "model": summary.get("whatif", {}).get("model", ""),
+        },
+    }
 
 
 class Player:
