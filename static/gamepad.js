@@ -3,7 +3,7 @@
 // that takes no clicks and no focus: every key and pointer event is this page's.
 // To the server: hello, gamepad {axes, buttons, id, seq}, keys {value, seq}, slider {value,
 // seq}, ready {}, visibility {hidden}, display {samples, fps, renderer, rtt_ms}, ping {t}.
-// From it: device {device}, page {...}, dev {d_m, off_road, k}, pong {t}, hint {text}
+// From it: device {device}, page {...}, dev {d_m, off_road, k, run}, pong {t}, hint {text}
 // (another device than the session's was used), role {role} (a newer page took over).
 // The display latency (hitl_app/session/display.py): each change of input gets a number
 // (seq) and a stamp; the scene's frame (static/view-probe.js) tells when the tick that took
@@ -35,7 +35,7 @@
   window.__hitlSamples = []; // the same in wall time (timeOrigin + t), for the bench
   const rtts = [];
   let fps = null, renderer = null, lastDrawn = -1e9;
-  const devs = []; // readouts waiting for their tick's frame: [k, msg, t_arrived]
+  const devs = []; // readouts waiting for their tick's frame: [k, msg], all of one run
 
   function newInput() {
     seq += 1;
@@ -79,7 +79,7 @@
     }
     if (samples.length > 640) samples.splice(0, samples.length - 640);
     if (window.__hitlSamples.length > 5000) window.__hitlSamples.splice(0, 1000);
-    showDrawnDeviation(d.k);
+    showDrawnDeviation(d.k, d.run);
   }
   window.addEventListener("message", (ev) => {
     const d = ev.data;
@@ -222,14 +222,18 @@
   }
 
   // the readout and the banner of tick k are shown when the frame draws tick k (the same
-  // state as the scene); without word from the frame for 0.5 s, at once
+  // state as the scene); without word from the frame for 0.5 s, at once. A session's ticks
+  // start again at 0: "run" (the scene's count of sessions, as on the frame's tick marker)
+  // tells a new session's readouts from the last one's, which are dropped, not waited for.
   function queueDeviation(msg) {
     if (!Number.isInteger(msg.k) || msg.k < 0) { devs.length = 0; showDeviation(msg); return; }
+    if (devs.length && devs[devs.length - 1][1].run !== msg.run) devs.length = 0;
     devs.push([msg.k, msg]);
     if (devs.length > 100) devs.shift();
-    if (performance.now() - lastDrawn > 500) showDrawnDeviation(msg.k);
+    if (performance.now() - lastDrawn > 500) { devs.length = 0; showDeviation(msg); }
   }
-  function showDrawnDeviation(k) {
+  function showDrawnDeviation(k, run) {
+    if (!devs.length || devs[0][1].run !== run) return; // the frame drew another session's
     let hit = null;
     while (devs.length && devs[0][0] <= k) hit = devs.shift()[1];
     if (hit !== null) showDeviation(hit);

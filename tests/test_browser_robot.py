@@ -444,19 +444,8 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
-# An open bug (the display latency's issue): a slider session after another session of the
-# same serve logs no /display samples or a p95 of seconds (also on a fresh page), and once
-# tracked at 0.17 m RMS after two keyboard sessions; alone each slider run passes.
-_SLIDER_AFTER_OTHERS = pytest.mark.xfail(
-    reason="slider after other sessions of the same serve: /display samples missing (open)",
-    strict=False,
-)
-
-
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize(
-    "device", ["keyboard", pytest.param("slider", marks=_SLIDER_AFTER_OTHERS), "gamepad"]
-)
+@pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
     start(app, track_page, device, RUN_S, condition=condition)
     try:
@@ -480,8 +469,10 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     data = read_session(app.session.path, topics=["/display"])
     shown = data.messages["/display"]
     meta = data.metadata
-    print(f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
-          f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs")
+    print(
+        f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
+        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs"
+    )
     assert len(shown) >= 10 and int(meta["display.samples"]) == len(shown)
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)
@@ -500,3 +491,37 @@ def test_robot_with_the_sign_flipped_fails_the_same_check(app, track_page):
     assert r["reason"] == "completed"
     assert not passes(r), r
     assert r["rms_d_m"] > RMS_BAR_M  # it fails on the tip alone, not only on the road
+
+
+def test_a_session_after_one_whose_end_the_frame_did_not_draw_is_measured(app, track_page):
+    """The scene's frame stops drawing while a session ends (here its main thread is held
+    for 3 s; a hidden tab or a stalled renderer does the same) and takes the next session's
+    first ticks in with the last one's. The next session's ticks start again at 0: the page
+    must drop the old ones, not wait for them (it did: no /display sample for 200 ticks and a
+    readout frozen for 100, the robot's slider runs after other sessions)."""
+    first_s, second_s = 10.0, 8.0
+    frame = next(f for f in track_page.frames if f is not track_page.main_frame)
+    start(app, track_page, "gamepad", first_s)
+    wait_for(lambda: app.session.snapshot.k >= int(first_s * 25) - 10, timeout=first_s + 10,
+             what="the first session's last ticks")  # fmt: skip
+    frame.evaluate("() => { setTimeout(() => { const t = performance.now();"
+                   " while (performance.now() - t < 3000) {} }, 0); }")  # fmt: skip
+    end(app)
+    start(app, track_page, "gamepad", second_s)
+    robot = Robot(track_page, "gamepad")
+    robot.steer(app, second_s + 5)
+    path = end(app)
+    r = tracking(path)
+    data = read_session(path, topics=["/display"])
+    meta, shown = data.metadata, data.messages["/display"]
+    print(
+        f"after a missed end: {r}, display {len(shown)} of {meta['display.inputs']} inputs,"
+        f" p95 {meta['display.input_to_drawn_ms_p95']} ms, {robot.reads} of {robot.looks} read"
+    )
+    assert r["reason"] == "completed" and passes(r), r
+    assert meta["display.status"] == "ok", meta["display.status"]
+    assert len(shown) >= 5 and int(meta["display.samples"]) == len(shown)
+    probe = frame.evaluate("() => { const p = window.__hitlProbe;"
+                           " return {run: p.run, queued: p.queued()}; }")  # fmt: skip
+    # the frame's last drawn tick is of this session's run, and it holds nothing of the last
+    assert probe["run"] == app.participant.scene.run and probe["queued"] <= 5, probe

@@ -39,8 +39,45 @@ def test_a_sample_becomes_its_stages_and_input_to_tick_spans_the_two_clocks():
     assert meta["samples"] == "2" and meta["renderer"] == "ANGLE (SwiftShader)"
     assert meta["input_to_drawn_ms_max"] == "95.0" and meta["frames_per_s"] == "31.5"
     assert float(meta["input_to_drawn_ms_p50"]) == pytest.approx(87.5)
+    assert meta["inputs"] == "2" and meta["status"] == "ok"
+
+
+def test_a_failed_measurement_says_so_in_the_record():
+    # no report from the page at all (no page, no probe, its socket down)
     empty = DisplayLatency().metadata()
     assert empty["samples"] == "0" and empty["input_to_drawn_ms_p95"] == "nan"
+    assert empty["status"].startswith("failed: the page sent no display report")
+    # the page reported, the session took 12 inputs in, none came back drawn
+    d = DisplayLatency()
+    for i in range(12):
+        d.taken(100 + i, 10 * i, 0.01)
+    d.report([], fps=8.0, renderer="llvmpipe")
+    meta = d.metadata()
+    assert meta["samples"] == "0" and meta["inputs"] == "12" and meta["reports"] == "1"
+    assert (
+        meta["status"] == "failed: none of the 12 inputs the session took in came back"
+        " drawn (1 reports from the page)"
+    )
+    d.report([[100 + i, 10 * i, 0.1, 40.0, 60.0] for i in range(5)])  # 5 of 12
+    assert d.metadata()["status"].startswith("partial: 5 of the 12 inputs")
+    d.report([[106, 60, 0.1, 40.0, 60.0]])  # 6 of 12: half
+    assert d.metadata()["status"] == "ok"
+    # a page that reported while the participant made no input: nothing to measure
+    idle = DisplayLatency()
+    idle.report([], fps=30.0)
+    assert idle.metadata()["status"].startswith("no input")
+
+
+def test_the_input_the_first_tick_finds_waiting_is_carried_not_measured():
+    from types import SimpleNamespace
+
+    d = DisplayLatency()
+    src = SimpleNamespace(taken=(7, 3.0))  # arrived 3 s before the first read: the countdown
+    assert d.take(src, 0) == 7  # the marker carries it: the page learns it was taken in
+    assert d.report([[7, 0, 0.1, 3100.0, 3120.0]]) == [] and d.inputs == 0
+    src.taken = (8, 0.02)
+    assert d.take(src, 1) == 8 and d.take(src, 2) == 8
+    assert [r["seq"] for r in d.report([[8, 1, 0.1, 40.0, 60.0]])] == [8] and d.inputs == 1
 
 
 def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
@@ -77,6 +114,7 @@ def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
         assert r["input_to_tick"] == pytest.approx(r["input_to_sent"] + 1.5 + 10.0, abs=1e-6)
     meta = data.metadata
     assert meta["display.samples"] == "2" and meta["display.renderer"] == "llvmpipe"
+    assert meta["display.inputs"] == "2" and meta["display.status"] == "ok"
     assert meta["display.input_to_drawn_ms_max"] == "90.0"
     assert scan_log(result.path).metadata["display.input_to_drawn_ms_max"] == "90.0"
     # the standard mcap reader: the channel's schema and the record
@@ -128,12 +166,26 @@ def test_the_console_shows_it_live_and_warns_above_100_ms():
 def test_study_summary_reports_it_per_participant():
     from hitl_app.study.summary import participants_csv
 
-    row = {"participant": "P01", "pilot": False, "condition": "adaptive", "practice": False,
-           "crashed": False, "end_reason": "completed", "rmse_m": 0.1, "display_p95_ms": 80.0,
-           "display_max_ms": 120.0, "display_samples": 300.0, "display_renderer": "Mesa"}
-    rows = [row, {**row, "display_p95_ms": 95.0, "display_max_ms": 110.0}]
+    row = {
+        "participant": "P01",
+        "pilot": False,
+        "condition": "adaptive",
+        "practice": False,
+        "crashed": False,
+        "end_reason": "completed",
+        "rmse_m": 0.1,
+        "display_p95_ms": 80.0,
+        "display_max_ms": 120.0,
+        "display_samples": 300.0,
+        "display_renderer": "Mesa",
+        "display_status": "ok",
+    }
+    rows = [row, {**row, "display_p95_ms": 95.0, "display_max_ms": 110.0},
+            {**row, "display_p95_ms": None, "display_max_ms": None, "display_samples": 0.0,
+             "display_status": "failed: none of the 40 inputs ..."}]  # fmt: skip
     text = participants_csv(rows, ("rmse_m",), {})
     head, line = text.strip().splitlines()
     cells = dict(zip(head.split(","), line.split(","), strict=True))
     assert cells["display_p95_ms"] == "95.0" and cells["display_max_ms"] == "120.0"  # worst
     assert cells["display_samples"] == "600" and cells["display_renderer"] == "Mesa"
+    assert cells["display_failed"] == "1" and cells["trials"] == "3"

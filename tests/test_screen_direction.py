@@ -129,7 +129,14 @@ def test_the_view_draws_the_start_pose_and_tells_the_page_what_to_show():
         dev = [m for m in sent if m["type"] == "dev"]
         # every tick's readout, with its tick: the page shows it when the frame draws it
         assert [m["k"] for m in dev] == [0, 1, 2, 3]
-        assert dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True, "k": 3}
+        assert dev[-1] == {"type": "dev", "d_m": 0.2, "off_road": True, "k": 3, "run": 1}
+        # the next session's track is a new run: its ticks, numbered from 0 again, are told
+        # apart from this one's on the frame's tick marker and in the readouts
+        view.set_track(track, 300.0)
+        assert view.scene.marker.position[0] == -1.0 and view.scene.marker.position[2] == 2.0
+        view.update(Snapshot(k=0, x=(0.1, 0.0, 0.0), input_seq=7, tip=start.tip))
+        assert tuple(view.scene.marker.position) == (0.0, 7.0, 2.0)
+        assert sent[-1]["run"] == 2 and sent[-1]["k"] == 0
     finally:
         server.stop()
 

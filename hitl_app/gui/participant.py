@@ -30,9 +30,12 @@ vehicle's pose, the tip, its ring, the target, the pieces of the arm and of the 
 tick marker), plus 3 camera messages per client; no mesh or line set is rebuilt: the arm and
 the preview are laid from pieces of fixed geometry (:data:`ARM_PIECE_M`,
 :data:`PREVIEW_PIECE_M`). The tick marker (:data:`TICK_NODE`, an empty frame at
-``(tick, input seq, 0)``) lets the page's frame stamp the animation frame that draws a tick
+``(tick, input seq, run)``) lets the page's frame stamp the animation frame that draws a tick
 (:mod:`hitl_app.gui.viewer`). The readout and the off-road banner travel with the tick's
-number and the page shows them when its frame draws that tick.
+number and the page shows them when its frame draws that tick. ``run`` counts the tracks
+shown (:attr:`TrackScene.run`, one per session): a session's ticks start again at 0, and the
+page drops what it still held of the session before (ticks that arrived but were never drawn)
+instead of waiting for ticks that never come.
 
 The direct viser URL (``view only``) still shows viser's panel with the label, the readout
 and the screens as modals, for an experimenter watching.
@@ -240,6 +243,7 @@ class TrackScene:
         self._ref_xy = np.zeros((0, 2))
         self._ref_len = np.zeros(0)
         self.sent_at: dict[int, float] = {}  # tick -> perf_counter after its update's flush
+        self.run = 0  # tracks shown (set_track): the tick marker's third coordinate
         self._off = False
         self.frames = 0
         self.build()
@@ -270,13 +274,18 @@ class TrackScene:
         )
         self.preview = self._pieces("/preview", PREVIEW_PIECE_M, 0.1, _COL_REF, PREVIEW_PIECES)
         self._shown = {"arm": 0, "preview": 0}
-        # the tick marker: an empty frame whose position is (tick, input seq, 0); the
+        # the tick marker: an empty frame whose position is (tick, input seq, run); the
         # page's frame reads it to stamp the frame that draws the tick (static/view-probe.js)
-        self.marker = sc.add_frame(TICK_NODE, show_axes=False, position=(-1.0, -1.0, 0.0))
+        self.marker = sc.add_frame(
+            TICK_NODE, show_axes=False, position=(-1.0, -1.0, float(self.run))
+        )
 
     def set_track(self, track: Track, duration_s: float | None = None) -> None:
         """Draw a track (once per session) for ``duration_s`` of driving (default the
-        track's own; a longer session drives on, lap after lap), and the start pose."""
+        track's own; a longer session drives on, lap after lap), and the start pose, as a
+        new :attr:`run` (its ticks are numbered from 0 again)."""
+        self.run += 1
+        self.sent_at = {}
         length = track.total_length if duration_s is None else track.speed * duration_s
         length = max(length, track.total_length)
         if self.track is not track or self._length != length:
@@ -346,6 +355,7 @@ class TrackScene:
         its target, the vehicle on the centre line)."""
         pose = world_pose(track, 0.0, np.zeros(3) if x0 is None else np.asarray(x0, float))
         snap = Snapshot(
+            k=-1,  # before the first tick
             x=tuple(np.zeros(3) if x0 is None else x0),
             vehicle=tuple(pose.vehicle),
             heading=float(pose.vehicle_heading),
@@ -377,7 +387,7 @@ class TrackScene:
             if off != self._off:
                 self._off = off
                 self.car.color = _COL_CAR_OFF if off else _COL_CAR
-            self.marker.position = (float(snap.k), float(snap.input_seq), 0.0)
+            self.marker.position = (float(snap.k), float(snap.input_seq), float(self.run))
         if follow_camera:
             self.follow(snap)
         self.server.flush()
@@ -531,7 +541,10 @@ class ParticipantView:
         d_m, off, _ = shown_state(snap)
         frame = self.scene.frames
         if readout:
-            self.on_page({"type": "dev", "d_m": d_m, "off_road": off, "k": int(snap.k)})
+            self.on_page(
+                {"type": "dev", "d_m": d_m, "off_road": off, "k": int(snap.k),
+                 "run": self.scene.run}
+            )  # fmt: skip
         if readout and frame % 5 == 0:
             self.set_deviation(d_m)
 

@@ -243,6 +243,7 @@ class Display:
         if new.session is not old.session and new.session is not None:
             s = new.session
             c.history.clear()
+            self._last_k = -1  # the new session's ticks count from 0 again
             p.set_track(s.track, s.duration_s)
             p.set_slider(s.config.input.full_scale, s.config.input.slider_spring)
         if new.device != old.device:

@@ -19,8 +19,14 @@ session):
 
 Only the first message of a change carries its ``seq`` (a held key's repeats and a pad's
 unchanged polls do not), and a sample counts only if a tick of this session read its
-``seq``: an input made before the session started, or superseded by a newer one within the
-same tick (the tick read only the newer value), measures nothing and is left out.
+``seq``: an input made before the session started (the one the first tick finds waiting:
+it waited for the start, not for the screen), or superseded by a newer one within the same
+tick (the tick read only the newer value), measures nothing and is left out.
+
+A session whose measurement failed says so: ``hitl_app.display`` always has ``status``
+(:func:`display_status`) and ``inputs``, the input changes the session took in, beside
+``samples``, those that came back drawn; ``failed: ...`` when the session took inputs in and
+none came back (or the page never reported), ``partial: ...`` when fewer than half did.
 
 Clocks. Every page stamp is on the wrapper page's own timeline (``performance.now()``): the
 frame's stamps are moved onto it by the difference of the two documents'
@@ -43,7 +49,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DISPLAY_METADATA", "DISPLAY_TOPIC", "WARN_P95_MS", "DisplayLatency", "display_stats"]
+__all__ = [
+    "DISPLAY_METADATA",
+    "DISPLAY_TOPIC",
+    "WARN_P95_MS",
+    "DisplayLatency",
+    "display_stats",
+    "display_status",
+]
 
 DISPLAY_TOPIC = "/display"
 DISPLAY_METADATA = "hitl_app.display"
@@ -72,6 +85,27 @@ def display_stats(input_to_drawn_ms) -> dict[str, float]:
     }
 
 
+def display_status(inputs: int, samples: int, reports: int) -> str:
+    """What a session's display measurement came to, in words for its log: ``ok``, ``no
+    input`` (nothing to measure), ``partial: ...`` (fewer than half of the inputs taken in
+    came back drawn) or ``failed: ...`` (none did, or the page never reported)."""
+    if reports == 0:
+        return (
+            "failed: the page sent no display report (no participant page, a page without"
+            " the display probe, or its socket was down)"
+        )
+    if inputs == 0:
+        return "no input: the session took in no input change to measure"
+    if samples == 0:
+        return (
+            f"failed: none of the {inputs} inputs the session took in came back drawn"
+            f" ({reports} reports from the page)"
+        )
+    if 2 * samples < inputs:
+        return f"partial: {samples} of the {inputs} inputs the session took in came back drawn"
+    return "ok"
+
+
 class DisplayLatency:
     """A session's display latency (see the module docstring)."""
 
@@ -82,15 +116,21 @@ class DisplayLatency:
         self.renderer = ""
         self.reports = 0
         self.seq = -1  # the newest input taken in
+        self._first = True  # the next take is the session's first tick
+        self.inputs = 0  # input changes taken in (measurable ones)
 
     def take(self, source, tick: int) -> int:
         """After tick ``tick`` read ``source`` (an :class:`~hitl_app.session.hub.InputHub`,
         or any source with a ``taken`` (seq, wait s)): the newest input seq taken in so far
-        (-1: none), noting the first tick of a new one."""
+        (-1: none), noting the first tick of a new one. What the session's first tick finds
+        arrived before the start: it is carried (the page learns it was taken in) but not
+        measured."""
         taken = getattr(source, "taken", None)
+        first, self._first = self._first, False
         if taken is not None and taken[0] > self.seq:
             self.seq = int(taken[0])
-            self.taken(self.seq, tick, taken[1])
+            if not first:
+                self.taken(self.seq, tick, taken[1])
         return self.seq
 
     def log(self, writer, t: float, samples: list, fps=None, renderer=None, rtt_ms=None) -> None:
@@ -100,6 +140,8 @@ class DisplayLatency:
 
     def taken(self, seq: int, tick: int, wait_s: float | None) -> None:
         """Tick ``tick`` first took in the input ``seq``, ``wait_s`` after its arrival."""
+        if int(seq) not in self._taken:
+            self.inputs += 1
         self._taken[int(seq)] = (int(tick), float("nan") if wait_s is None else float(wait_s))
         while len(self._taken) > _KEEP:
             self._taken.popitem(last=False)
@@ -148,11 +190,14 @@ class DisplayLatency:
 
     def metadata(self) -> dict[str, str]:
         """The ``hitl_app.display`` record: input-to-drawn p50 / p95 / max (ms), samples,
-        the page's frames per second (median of its reports) and its WebGL renderer."""
+        the inputs taken in, the page's frames per second (median of its reports), its
+        WebGL renderer and the measurement's :func:`display_status`."""
         st = display_stats(self.drawn_ms)
         fps = float(np.median(self.fps)) if self.fps else float("nan")
         out = {"samples": str(st["samples"]), "renderer": self.renderer or "unknown",
-               "frames_per_s": f"{fps:.1f}", "reports": str(self.reports)}  # fmt: skip
+               "frames_per_s": f"{fps:.1f}", "reports": str(self.reports),
+               "inputs": str(self.inputs),
+               "status": display_status(self.inputs, st["samples"], self.reports)}  # fmt: skip
         for key in ("p50", "p95", "max"):
             out[f"input_to_drawn_ms_{key}"] = f"{st[key]:.1f}" if key in st else "nan"
         return out

@@ -280,6 +280,8 @@ TRIAL_COLUMNS: dict[str, Callable[[_Trial], Any]] = {
     "display_samples": _shown("samples"),
     "display_fps": _shown("frames_per_s"),
     "display_renderer": lambda tr: tr.meta.get("display.renderer", ""),
+    "display_inputs": _shown("inputs"),
+    "display_status": lambda tr: tr.meta.get("display.status", ""),
     "crashed": lambda tr: tr.scan.crashed,
     "damaged": lambda tr: tr.scan.damaged,
     "missing_ticks": lambda tr: sum(b - a + 1 for a, b in tr.scan.missing_ticks),
@@ -423,12 +425,13 @@ def participants_csv(
 ) -> str:
     """One row per participant and condition: measured trials completed, the mean of each
     metric over them, the display latency on the participant's machine (the worst trial's
-    input-to-drawn p95 and max, ms; the samples; the renderer) and the participant's
-    end-of-study scores."""
+    input-to-drawn p95 and max, ms; the samples; the renderer; the trials whose measurement
+    failed) and the participant's end-of-study scores."""
     end_cols = tuple(sorted({m for v in at_end.values() for m in v}))
     out = io.StringIO()
     w = csv.writer(out, lineterminator="\n")
-    shown = ("display_p95_ms", "display_max_ms", "display_samples", "display_renderer")
+    shown = ("display_p95_ms", "display_max_ms", "display_samples", "display_renderer",
+             "display_failed")  # fmt: skip
     w.writerow(("participant", "pilot", "condition", "trials", *metrics, *shown, *end_cols))
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
@@ -446,6 +449,7 @@ def participants_csv(
             v = [t[key] for t in ts if t.get(key) is not None]
             disp.append(_cell(pick(v)) if v else "")
         disp.append(next((t["display_renderer"] for t in ts if t.get("display_renderer")), ""))
+        disp.append(sum(str(t.get("display_status", "")).startswith("failed") for t in ts))
         w.writerow((pid, _cell(ts[0]["pilot"]), cond, len(ts), *means, *disp, *ends))
     return out.getvalue()
 
