@@ -471,9 +471,14 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     meta = data.metadata
     print(
         f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
-        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs"
+        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} of"
+        f" {meta.get('display.inputs')} inputs taken in: {meta.get('display.status')}"
     )
-    assert len(shown) >= 10 and int(meta["display.samples"]) == len(shown)
+    # most inputs taken in come back drawn (the last second's report can miss the end; a
+    # key robot makes 8-24 changes in a run: how many is the robot's business)
+    taken = int(meta["display.inputs"])
+    assert taken >= 5 and len(shown) >= max(5, 0.75 * taken), (len(shown), taken)
+    assert meta["display.status"] == "ok" and int(meta["display.samples"]) == len(shown)
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)
         assert 0 <= m["input_to_sent"] <= m["input_to_received"] <= m["input_to_drawn"]

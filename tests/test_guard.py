@@ -349,3 +349,36 @@ def test_console_text_fields_refuse_a_value_too_long(app):
     with pytest.raises(Exception, match="Participant id: at most 64 characters") as err:
         StudyRunner.assign(StudyRequest("quick-study", "Q" * 70), app.sessions_dir)
     assert "\n" not in str(err.value)
+
+
+def test_a_cancelled_viser_send_is_cancelled_even_when_the_send_has_just_finished():
+    """viser's handler cancels a client's producers when its frame is malformed and waits for
+    them; a send whose cancel was lost (Python 3.11's wait_for returns the finished inner
+    send instead) left the producer parked for the next scene update: the malformed-frame
+    socket closed seconds later, or never on a quiet server."""
+    from types import SimpleNamespace
+
+    from hitl_app.gui.guard import _bounded_send
+
+    async def main():
+        lost = 0
+        for yields in range(4):  # the cancel lands at each step of a short send
+
+            async def inner(message, n=yields):
+                for _ in range(n):
+                    await asyncio.sleep(0)
+
+            conn = SimpleNamespace(send=inner, transport=None)
+            send = _bounded_send(conn, "participant", None)
+            task = asyncio.create_task(send(b"x"))
+            for _ in range(yields + 1):
+                await asyncio.sleep(0)
+            asked = task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+            lost += asked and not task.cancelled()
+        return lost
+
+    assert asyncio.run(main()) == 0

@@ -320,12 +320,6 @@ def test_a_frame_over_the_size_cap_closes_only_that_socket(app):
     assert other == "OPEN"
 
 
-@pytest.mark.xfail(
-    reason="since the display-latency work (one flushed update per tick) viser acts on a"
-    " new connection's malformed frame only after 1-5 s, and 3 of 20 not within 5 s: the"
-    " lines stay throttled (one per 10 s window, no traceback), the slowness is open",
-    strict=False,
-)
 def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog):
     from hitl_app.gui import guard
 
@@ -342,6 +336,7 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
 
     async def main():
         url, origin = _view(app, "participant")
+        codes = []
         for _ in range(8):
             async with websockets.connect(url, origin=origin, subprotocols=PROTO) as ws:
                 await _first_frame(ws)
@@ -352,10 +347,12 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
                     await asyncio.wait_for(_read_until_closed(ws), 5)
                 except TimeoutError:
                     pass
+                codes.append(ws.close_code)
+        return codes
 
     t0 = time.monotonic()
     try:
-        asyncio.run(main())
+        codes = asyncio.run(main())
         time.sleep(0.3)
     finally:
         log.removeHandler(keep)
@@ -367,6 +364,9 @@ def test_malformed_viser_frames_print_one_line_not_a_traceback_each(app, caplog)
     assert 1 <= len(failed) <= windows < 8, ([r.getMessage() for r in lines], elapsed)
     assert all(r.exc_info is None and "DecodeError" in r.getMessage() for r in failed)
     assert guard.HANDLER_ERRORS.seen >= 8
+    # each socket was closed by viser's handler on its frame (1011), none left for our 5 s:
+    # a producer whose cancel was lost (the send bound's wait_for) held 3 of 20 past it
+    assert codes == [1011] * 8, codes
 
 
 def test_watchers_connecting_make_one_note_and_a_displaced_page_is_told(app):

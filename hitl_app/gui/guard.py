@@ -440,9 +440,15 @@ def _bounded_send(conn: ServerConnection, role: str, on_slow: Callable[[], None]
         if yields:  # a watcher's window waits one turn: the participant's, ready too, goes first
             await asyncio.sleep(0)
         # websockets' send returns once the socket's buffer has drained below its
-        # low-water mark: a send that waits longer is a client that does not read
+        # low-water mark: a send that waits longer is a client that does not read.
+        # asyncio.timeout, not wait_for: Python 3.11's wait_for returns the inner result
+        # when a cancel meets a send that has just finished, so the cancel is lost; viser's
+        # handler, which cancels the producers when a client's frame is malformed, then
+        # waited on a broadcast producer parked for the next scene update (seconds, or for
+        # ever on a quiet server). It also runs the send in this task, with no task a send.
         try:
-            return await asyncio.wait_for(inner(message, *args, **kwargs), VISER_SEND_TIMEOUT_S)
+            async with asyncio.timeout(VISER_SEND_TIMEOUT_S):
+                return await inner(message, *args, **kwargs)
         except TimeoutError:
             pass
         transport = conn.transport
