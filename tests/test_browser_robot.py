@@ -530,3 +530,59 @@ def test_a_session_after_one_whose_end_the_frame_did_not_draw_is_measured(app, t
                            " return {run: p.run, queued: p.queued()}; }")  # fmt: skip
     # the frame's last drawn tick is of this session's run, and it holds nothing of the last
     assert probe["run"] == app.participant.scene.run and probe["queued"] <= 5, probe
+
+
+# every animation frame in which the tick marker changed: the marker's run and tick and the
+# tip, the target ring and the vehicle as the frame's scene holds them (viser's test hook)
+PARTS_RECORDER = """() => {
+  const rec = []; window.__hitlParts = rec;
+  const names = ["/hitl_tick", "/tip", "/reference", "/car"];
+  let last = null;
+  const f = () => {
+    const m = window.__viserMutable;
+    const o = m && m.nodeRefFromName && names.map((n) => m.nodeRefFromName[n]);
+    if (o && o.every(Boolean)) {
+      const key = o[0].position.z + ":" + o[0].position.x;
+      if (key !== last) {
+        last = key;
+        rec.push([o[0].position.z, o[0].position.x,
+                  ...o.slice(1).flatMap((n) => [n.position.x, n.position.y, +n.visible])]);
+      }
+    }
+    requestAnimationFrame(f);
+  };
+  requestAnimationFrame(f);
+  return true;
+}"""
+
+
+def test_the_first_running_frame_and_every_other_draws_one_tick_whole(app, track_page):
+    """The tip, the target ring and the vehicle of every frame the scene draws are those of
+    one tick: the first frame of a session (the start pose, before its first tick) has the
+    tip on its ring and off the vehicle, all shown (once it drew the tip on the vehicle with
+    no ring), and each later frame the state its tick produced (the log's next tick)."""
+    frame = next(f for f in track_page.frames if f is not track_page.main_frame)
+    assert frame.evaluate(PARTS_RECORDER)
+    start(app, track_page, "gamepad", 4.0)
+    path = end(app)
+    run = app.participant.scene.run
+    rec = np.array(frame.evaluate("window.__hitlParts"), dtype=float).reshape(-1, 11)
+    rec = rec[rec[:, 0] == run]
+    ref = read_session(path, topics=["/track/reference"]).arrays("/track/reference")
+    want = {n: np.asarray(ref[n], dtype=float) for n in ("tip", "manipulator_ref", "vehicle")}
+    ticks = rec[:, 1].astype(int)
+    print(f"frames of the run: {len(rec)}, first tick {ticks[0]}, ticks {len(want['tip'])}")
+    assert len(rec) >= 10 and ticks[0] <= 1  # the page drew the session from its start
+    first = rec[0]
+    assert first[[4, 7, 10]].tolist() == [1.0, 1.0, 1.0]  # tip, ring and vehicle shown
+    assert np.hypot(*(first[2:4] - first[8:10])) > 1.0  # the tip is not on the vehicle
+    assert np.hypot(*(first[2:4] - first[5:7])) < 0.05  # it starts on its ring
+    n = 0
+    for row, k in zip(rec, ticks, strict=True):
+        if k + 1 >= len(want["tip"]):
+            continue
+        for col, name in ((2, "tip"), (5, "manipulator_ref"), (8, "vehicle")):
+            got, exp = row[col : col + 2], want[name][k + 1]  # the state tick k produced
+            assert np.allclose(got, exp, atol=2e-3), (k, name, got, exp)
+        n += 1
+    assert n >= 10
