@@ -210,6 +210,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             frame.evaluate(RAF_RECORDER)
             time.sleep(1.5)
             for _ in range(presses):
+                _take_events(page)
                 if device == "gamepad":
                     page.evaluate(
                         "window.__axis = 0.8;"
@@ -219,6 +220,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
                 else:
                     page.keyboard.down("ArrowRight")
                 time.sleep(0.5)
+                _take_events(page)
                 if device == "gamepad":
                     page.evaluate("window.__axis = 0")
                 else:
@@ -273,6 +275,19 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
     finally:
         pview.ROAD_LINES_AS_MESHES = True
     return out
+
+
+def _take_events(page) -> None:
+    """Let Playwright take in what its driver sent while the bench slept, before an input.
+
+    The driver reports every websocket frame of the page (the scene's updates and the side
+    socket's messages, 70 a second here) to this process, where the serve app under test
+    runs too; the sync API reads them during the next call. A key press made by that call
+    (``keyboard.down``) then happened while this process parsed a second of them, holding
+    the GIL the side server and the display thread need: the keys' input reached the server
+    and its tick's update left later than the stick's, whose value the page's poll reads
+    after the call has returned. A no-op call takes them in first, for both devices."""
+    page.evaluate("0")
 
 
 REST_TICKS = 15  # 0.6 s at 25 Hz: the bench rests 1.0-1.2 s between inputs
