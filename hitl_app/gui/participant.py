@@ -390,7 +390,7 @@ class TrackScene:
             self.marker.position = (float(snap.k), float(snap.input_seq), float(self.run))
         if follow_camera:
             self.follow(snap)
-        self.server.flush()
+        self.server.flush()  # the scene's block: viser's broadcast buffer only
         self.sent_at[snap.k] = time.perf_counter()
         if len(self.sent_at) > 4096:
             for k in list(self.sent_at)[:2048]:
@@ -445,6 +445,10 @@ class TrackScene:
         cx, cy = snap.centre
         for client in clients if clients is not None else self.server.get_clients().values():
             self.aim(client, (cx + LOOK_AHEAD_M * c, cy + LOOK_AHEAD_M * s), (c, s))
+            # the camera goes in the client's own buffer, which server.flush() leaves to
+            # viser's window (up to 1/60 s after the client's last message: two ticks drawn
+            # close together, as on a busy machine, sent the second's camera after its scene)
+            client.flush()
 
     @staticmethod
     def follow_pose(client, pose) -> None:
