@@ -209,8 +209,9 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
                 raise HitlError("bench gui: viser's test hook is missing in the frame")
             frame.evaluate(RAF_RECORDER)
             time.sleep(1.5)
+            taken_ms: list[float] = []  # this process's CPU time taking the backlog in
             for _ in range(presses):
-                _take_events(page)
+                taken_ms.append(_take_events(page))
                 if device == "gamepad":
                     page.evaluate(
                         "window.__axis = 0.8;"
@@ -220,7 +221,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
                 else:
                     page.keyboard.down("ArrowRight")
                 time.sleep(0.5)
-                _take_events(page)
+                taken_ms.append(_take_events(page))
                 if device == "gamepad":
                     page.evaluate("window.__axis = 0")
                 else:
@@ -252,6 +253,13 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             out.append(t)
             fps = 1e3 / float(np.median(raf)) if len(raf) else 0.0
             out.append(summarize(f"gui {label}: {device} run, frame interval ({fps:.1f} fps)", raf))
+            out.append(
+                summarize(
+                    f"gui {label}: {device} the bench's Playwright backlog before each input"
+                    " (CPU ms in this process)",
+                    np.array(taken_ms),
+                )
+            )
             waits = {int(r["seq"]): r.get("arrival_to_tick") for r in data.messages["/display"]}
             stages = stage_budget_ms(samples, arrivals, waits, sent_at, WALL_MINUS_PERF)
             shown = data.metadata.get("display.renderer", "?")
@@ -277,7 +285,7 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
     return out
 
 
-def _take_events(page) -> None:
+def _take_events(page) -> float:
     """Let Playwright take in what its driver sent while the bench slept, before an input.
 
     The driver reports every websocket frame of the page (the scene's updates and the side
@@ -286,8 +294,11 @@ def _take_events(page) -> None:
     (``keyboard.down``) then happened while this process parsed a second of them, holding
     the GIL the side server and the display thread need: the keys' input reached the server
     and its tick's update left later than the stick's, whose value the page's poll reads
-    after the call has returned. A no-op call takes them in first, for both devices."""
+    after the call has returned. A no-op call takes them in first, for both devices.
+    Returns the CPU time it took this thread, ms."""
+    t0 = time.thread_time()
     page.evaluate("0")
+    return (time.thread_time() - t0) * 1e3
 
 
 REST_TICKS = 15  # 0.6 s at 25 Hz: the bench rests 1.0-1.2 s between inputs
