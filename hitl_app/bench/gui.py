@@ -289,8 +289,8 @@ def _take_events(page) -> float:
     """Let Playwright take in what its driver sent while the bench slept, before an input.
 
     The driver reports every websocket frame of the page (the scene's updates and the side
-    socket's messages, 70 a second here) to this process, where the serve app under test
-    runs too; the sync API reads them during the next call. A key press made by that call
+    socket's messages, about 115 a second here) to this process, where the serve app under
+    test runs too; the sync API reads them during the next call. A key press made by that call
     (``keyboard.down``) then happened while this process parsed a second of them, holding
     the GIL the side server and the display thread need: the keys' input reached the server
     and its tick's update left later than the stick's, whose value the page's poll reads
