@@ -444,19 +444,8 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
-# An open bug (the display latency's issue): a slider session after another session of the
-# same serve logs no /display samples or a p95 of seconds (also on a fresh page), and once
-# tracked at 0.17 m RMS after two keyboard sessions; alone each slider run passes.
-_SLIDER_AFTER_OTHERS = pytest.mark.xfail(
-    reason="slider after other sessions of the same serve: /display samples missing (open)",
-    strict=False,
-)
-
-
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize(
-    "device", ["keyboard", pytest.param("slider", marks=_SLIDER_AFTER_OTHERS), "gamepad"]
-)
+@pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
     start(app, track_page, device, RUN_S, condition=condition)
     try:
@@ -482,9 +471,14 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     meta = data.metadata
     print(
         f"robot {device}: display {meta.get('display.input_to_drawn_ms_p50')} /"
-        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} inputs"
+        f" {meta.get('display.input_to_drawn_ms_p95')} ms over {len(shown)} of"
+        f" {meta.get('display.inputs')} inputs taken in: {meta.get('display.status')}"
     )
-    assert len(shown) >= 10 and int(meta["display.samples"]) == len(shown)
+    # most inputs taken in come back drawn (the last second's report can miss the end; a
+    # key robot makes 8-24 changes in a run: how many is the robot's business)
+    taken = int(meta["display.inputs"])
+    assert taken >= 5 and len(shown) >= max(5, 0.75 * taken), (len(shown), taken)
+    assert meta["display.status"] == "ok" and int(meta["display.samples"]) == len(shown)
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)
         assert 0 <= m["input_to_sent"] <= m["input_to_received"] <= m["input_to_drawn"]
@@ -502,3 +496,96 @@ def test_robot_with_the_sign_flipped_fails_the_same_check(app, track_page):
     assert r["reason"] == "completed"
     assert not passes(r), r
     assert r["rms_d_m"] > RMS_BAR_M  # it fails on the tip alone, not only on the road
+
+
+def test_a_session_after_one_whose_end_the_frame_did_not_draw_is_measured(app, track_page):
+    """The scene's frame stops drawing while a session ends (here its main thread is held
+    for 3 s; a hidden tab or a stalled renderer does the same) and takes the next session's
+    first ticks in with the last one's. The next session's ticks start again at 0: the page
+    must drop the old ones, not wait for them (it did: no /display sample for 200 ticks and a
+    readout frozen for 100, the robot's slider runs after other sessions)."""
+    first_s, second_s = 10.0, 8.0
+    frame = next(f for f in track_page.frames if f is not track_page.main_frame)
+    start(app, track_page, "gamepad", first_s)
+    wait_for(lambda: app.session.snapshot.k >= int(first_s * 25) - 10, timeout=first_s + 10,
+             what="the first session's last ticks")  # fmt: skip
+    frame.evaluate("() => { setTimeout(() => { const t = performance.now();"
+                   " while (performance.now() - t < 3000) {} }, 0); }")  # fmt: skip
+    end(app)
+    start(app, track_page, "gamepad", second_s)
+    robot = Robot(track_page, "gamepad")
+    robot.steer(app, second_s + 5)
+    path = end(app)
+    r = tracking(path)
+    data = read_session(path, topics=["/display"])
+    meta, shown = data.metadata, data.messages["/display"]
+    print(
+        f"after a missed end: {r}, display {len(shown)} of {meta['display.inputs']} inputs,"
+        f" p95 {meta['display.input_to_drawn_ms_p95']} ms, {robot.reads} of {robot.looks} read"
+    )
+    assert r["reason"] == "completed" and passes(r), r
+    assert meta["display.status"] == "ok", meta["display.status"]
+    assert len(shown) >= 5 and int(meta["display.samples"]) == len(shown)
+    probe = frame.evaluate("() => { const p = window.__hitlProbe;"
+                           " return {run: p.run, queued: p.queued()}; }")  # fmt: skip
+    # the frame's last drawn tick is of this session's run, and it holds nothing of the last
+    assert probe["run"] == app.participant.scene.run and probe["queued"] <= 5, probe
+
+
+# every animation frame in which the tick marker changed: the marker's run and tick and the
+# tip, the target ring and the vehicle as the frame's scene holds them (viser's test hook)
+PARTS_RECORDER = """() => {
+  const rec = []; window.__hitlParts = rec;
+  const names = ["/hitl_tick", "/tip", "/reference", "/car"];
+  let last = null;
+  const f = () => {
+    const m = window.__viserMutable;
+    const o = m && m.nodeRefFromName && names.map((n) => m.nodeRefFromName[n]);
+    if (o && o.every(Boolean)) {
+      const key = o[0].position.z + ":" + o[0].position.x;
+      if (key !== last) {
+        last = key;
+        rec.push([o[0].position.z, o[0].position.x,
+                  ...o.slice(1).flatMap((n) => [n.position.x, n.position.y, +n.visible])]);
+      }
+    }
+    requestAnimationFrame(f);
+  };
+  requestAnimationFrame(f);
+  return true;
+}"""
+
+
+def test_the_first_running_frame_and_every_other_draws_one_tick_whole(app, track_page):
+    """The tip, the target ring and the vehicle of every frame the scene draws are those of
+    one tick: the first frame of a session (the start pose, before its first tick, or one of
+    the first ticks) has the tip on its ring and off the vehicle, all shown (once it drew the
+    tip on the vehicle with no ring), and each frame the state its tick produced (the log's
+    next tick; the start pose: the log's first)."""
+    frame = next(f for f in track_page.frames if f is not track_page.main_frame)
+    assert frame.evaluate(PARTS_RECORDER)
+    start(app, track_page, "gamepad", 6.0)  # >= 10 frames at 2 a second
+    path = end(app)
+    run = app.participant.scene.run
+    rec = np.array(frame.evaluate("window.__hitlParts"), dtype=float).reshape(-1, 11)
+    rec = rec[rec[:, 0] == run]
+    ref = read_session(path, topics=["/track/reference"]).arrays("/track/reference")
+    want = {n: np.asarray(ref[n], dtype=float) for n in ("tip", "manipulator_ref", "vehicle")}
+    ticks = rec[:, 1].astype(int)
+    print(f"frames of the run: {len(rec)}, first tick {ticks[0]}, ticks {len(want['tip'])}")
+    # the page drew the session from its start: the start pose, or on a busy machine (3-8
+    # frames a second) one of the first ticks, before the first reference step at 3.4 s
+    assert len(rec) >= 10 and ticks[0] < 25, ticks[:5]
+    first = rec[0]
+    assert first[[4, 7, 10]].tolist() == [1.0, 1.0, 1.0]  # tip, ring and vehicle shown
+    assert np.hypot(*(first[2:4] - first[8:10])) > 1.0  # the tip is not on the vehicle
+    assert np.hypot(*(first[2:4] - first[5:7])) < 0.05  # it starts on its ring
+    n = 0
+    for row, k in zip(rec, ticks, strict=True):
+        if k + 1 >= len(want["tip"]):
+            continue
+        for col, name in ((2, "tip"), (5, "manipulator_ref"), (8, "vehicle")):
+            got, exp = row[col : col + 2], want[name][k + 1]  # the state tick k produced
+            assert np.allclose(got, exp, atol=2e-3), (k, name, got, exp)
+        n += 1
+    assert n >= 9
