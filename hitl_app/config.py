@@ -516,6 +516,40 @@ class ControllerConfig(StrictModel):
             " the next adaptation's search goes on from it"
         ),
     )
+    model_route: bool = Field(
+        default=True,
+        description=(
+            "when no linear law explains the participant (poor_fit), estimate a law with a"
+            " dead band (gain, band, delay, lag) from the last model_window_s of samples and,"
+            " where it explains them, step the automation's gain along J_g of a simulated"
+            " pass of the track with that participant, under its own guard"
+            " (hitl_app.sim.model_route); false: such a participant gets no adaptation"
+        ),
+    )
+    model_window_s: PositiveFloat = Field(
+        default=20.0, description="the samples the model route's estimate is fitted on, s"
+    )
+    model_min_fit: Annotated[float, Field(le=1.0)] = Field(
+        default=0.85,
+        description=(
+            "the model route designs only when the law with a dead band explains at least"
+            " this share of the mean square of u_h (and clearly more than a linear law)"
+        ),
+    )
+    model_max_step: PositiveFloat = Field(
+        default=0.3,
+        description=(
+            "the model route's largest change of an entry of K_a at one adaptation, relative"
+            " to the entry (at least 0.2)"
+        ),
+    )
+    model_realisations: Annotated[int, Field(ge=1)] = Field(
+        default=4,
+        description=(
+            "realisations of the participant's estimated remnant the model route's guard"
+            " simulates: the predicted fall of J_g must exceed its spread over them"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

@@ -102,7 +102,8 @@ def bench_robust(
 ) -> list[Timing]:
     """One adaptation with the robust estimator and guard against the paper's (plain RLS,
     identify, design, stability at the point estimate), p99 <= 20 ms, both on the typical
-    participant, and the law route's on the tracker; then the robustness grid
+    participant, the law route's on the tracker and the model route's on the typical
+    participant with a dead band; then the robustness grid
     (hitl_app.sim.robustness) over ``seeds`` (default ten a cell; --quick: two) in ``jobs``
     processes: J_g and RMSE after the change, adaptive / fixed and the share of the oracle
     per cell, median, worst seed and bootstrap interval.
@@ -128,6 +129,13 @@ def bench_robust(
         _timing(
             "one adaptation, law route (tracker)",
             adaptation_times_ms(with_participant_model(load_preset("paper"), "tracker"), duration),
+            target_p99_ms=20.0,
+        ),
+        # a participant with a dead band (no linear law fits): the model route's estimate,
+        # simulated passes and guard
+        _timing(
+            "one adaptation, model route (dead band 0.05 m)",
+            adaptation_times_ms(apply_overrides(cfg, ["human.dead_band_m=0.05"]), duration),
             target_p99_ms=20.0,
         ),
     ]
