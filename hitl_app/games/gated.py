@@ -86,31 +86,33 @@ def fit_gated_law(
     use = np.ones(T, bool) if use is None else np.asarray(use, bool)
     qs = np.arange(0.0, 0.81, 0.05) if band_quantiles is None else np.asarray(band_quantiles)
     bands = np.unique(np.concatenate([[0.0], np.quantile(np.abs(x[:, 0]), qs)]))
+    B = len(bands)
+    gate = np.abs(x[:, 0])[:, None] >= bands[None, :]  # (T, B)
+    gx = (gate[:, :, None] * x[:, None, :]).reshape(T, B * n)
+    # the gated state through each lag, once: the delay is a shift of it (zero start)
+    filtered = [lfilter([1.0 - a], [1.0, -a], gx, axis=0) if a > 0 else gx for a in lags]
     best = None
     lin_best = -np.inf
+    eye = 1e-12 * np.eye(n)[None]
     for d in delays:
         if T - d - warmup < 10 * n:
             continue
-        seen = x[: T - d]  # the state the participant sees at ticks d .. T-1
-        target = u[d:]
-        ok = use[d:].copy()
+        ok = use[d:].copy()  # (the target u_k, k = d .. T-1, sees x_{k-d})
         ok[:warmup] = False
-        y = target[ok]
+        y = u[d:][ok]
         ss = float(y @ y)
         if not ss > 0:
             continue
-        gate = np.abs(seen[:, 0])[:, None] >= bands[None, :]  # (T-d, B)
-        gx = (gate[:, :, None] * seen[:, None, :]).reshape(T - d, -1)
-        for a in lags:
-            z = lfilter([1.0 - a], [1.0, -a], gx, axis=0) if a > 0 else gx
-            Z = z[ok].reshape(-1, len(bands), n)  # (S, B, n)
-            G = np.einsum("sbi,sbj->bij", Z, Z)
-            h = np.einsum("sbi,s->bi", Z, y)
+        for a, z in zip(lags, filtered, strict=True):
+            Z = z[: T - d][ok].reshape(-1, B, n).transpose(1, 0, 2)  # (B, S, n)
+            Zt = Z.transpose(0, 2, 1)
+            G = Zt @ Z
+            h = (Zt @ y[None, :, None])[..., 0]
             try:
-                theta = np.linalg.solve(G + 1e-12 * np.eye(n)[None], h[..., None])[..., 0]
+                theta = np.linalg.solve(G + eye, h[..., None])[..., 0]
             except np.linalg.LinAlgError:
                 continue
-            rss = ss - np.einsum("bi,bi->b", theta, h)
+            rss = ss - (theta * h).sum(1)
             fit = 1.0 - rss / ss
             lin_best = max(lin_best, float(fit[0]))
             i = int(np.argmax(fit))

@@ -75,7 +75,7 @@ from hitl_app.games import (
     zoh,
 )
 from hitl_app.sim.law_route import LawRoute
-from hitl_app.sim.model_route import ModelRoute
+from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
 
@@ -238,8 +238,7 @@ class AdaptationProblem:
         )
         # the design against the participant's estimated law, when no cost explains it
         self.law = LawRoute(self, config)
-        # a participant with a dead band, whom no linear law explains (poor_fit)
-        self.model = ModelRoute(self, config)
+        self.model = ModelRoute(self, config)  # (a dead band: no linear law explains them)
 
     def design(
         self,
@@ -317,8 +316,7 @@ class AdaptationProblem:
 
     def _no_cost(self, job, rejected, code, reason, estimate=None) -> Adaptation:
         """No cost explains the participant (``code``): the law route's adaptation, when it
-        applies (:meth:`LawRoute.applies`), the model route's for a poor fit
-        (:meth:`ModelRoute.applies`), else the rejection."""
+        applies, the model route's for a poor fit, else the rejection."""
 
         def outcome(accepted, code_, reason_, design, eig, **kw):
             return Adaptation(
@@ -326,12 +324,9 @@ class AdaptationProblem:
                 code=code_, **kw,
             )  # fmt: skip
 
-        if self.law.applies(job):
-            return self.law.run(job, outcome, f"{code}: {reason}")
-        if code == "poor_fit" and self.model.applies(job):  # (and the model route's closure)
-            return self.model.run(
-                job, outcome, lambda: rejected(code, reason, estimate), f"{code}: {reason}"
-            )
+        if self.law.applies(job) or code == "poor_fit" and self.model.applies(job):
+            route, why = (self.law if self.law.applies(job) else self.model), f"{code}: {reason}"
+            return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
@@ -349,18 +344,10 @@ class AdaptationProblem:
     def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
         known = job.q_h_known is not None
-        if not known and job.gated_since is not None and self.model.applies(job):
-            # (a linear fit of a gated participant, good for a spell, is no LQ player's)
-            return self._no_cost(
-                job, rejected, "poor_fit",
-                f"a law with a dead band has explained the participant since"
-                f" {job.gated_since:.0f} s (the cost and law routes are closed); linear fit"
-                f" {job.fit:.2f}",
-            )  # fmt: skip
-        if not known and not job.fit >= self.min_fit:
-            return self._no_cost(
-                job, rejected, "poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}"
-            )
+        closed = "" if known else self.model.closed(job)  # (a gated law explained them)
+        if closed or not known and not job.fit >= self.min_fit:
+            why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
+            return self._no_cost(job, rejected, "poor_fit", why)
         if not known:
             estimate = self.identify([job.K_h_hat, job.K_a])
             if not estimate.found:
@@ -617,11 +604,9 @@ class SharedController:
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self._law_start: LawDesign | None = None  # the next law design's start
         self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
-        # the model route's window of samples (x, u_h, end stop), a ring
-        self._window = self.problem.model.window if c.model_route and self.mode == "adaptive" else 0
-        self._samples = np.zeros((self._window, n + 2))
-        self._n_samples = 0
-        self._gated_since: float | None = None  # see AdaptationJob.gated_since
+        # the model route's window of samples, and since when a gated law explains
+        self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
+        self._gated_since: float | None = None
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -659,17 +644,9 @@ class SharedController:
             law_start=self._law_start,
             unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
             last_q_h=self._last_q_h,
-            samples=self._window_samples(),
+            samples=self._window.array(),
             gated_since=self._gated_since,
         )
-
-    def _window_samples(self) -> np.ndarray | None:
-        """The model route's window, oldest first (None: not kept or not full yet)."""
-        W, m = self._window, self._n_samples
-        if W == 0 or m < W:
-            return None
-        i = m % W
-        return np.concatenate([self._samples[i:], self._samples[:i]])
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
         """Put an adaptation's gain in force from tick ``k_applied`` on (if accepted).
@@ -709,11 +686,9 @@ class SharedController:
         sound = code in ("accepted", "trust_region", "no_improvement")
         law = result.route == "law"
         model = result.route == "model"  # (a gain step: no start for the other routes)
-        if model and self._gated_since is None:
-            self._gated_since = result.t
-        self._start = (
-            result.design if sound and not law and not model and result.design is not None else None
-        )
+        self._gated_since = result.t if model and self._gated_since is None else self._gated_since
+        cost = result.route == "cost" and result.design is not None
+        self._start = result.design if sound and cost else None
         if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
             self._law_start = result.design if sound and law else None
         if not law and sound and result.estimate is not None:
@@ -780,10 +755,7 @@ class SharedController:
         end stop (``end_stop``) tells the stop, not the participant's intent: it is left out
         of the human's estimate."""
         updated = self.rls.update(x, u_h, use=not end_stop)
-        if self._window:
-            row = self._samples[self._n_samples % self._window]
-            row[:-2], row[-2], row[-1] = x, u_h, float(end_stop)
-            self._n_samples += 1
+        self._window.add(x, u_h, end_stop)
         self.restarted = bool(
             updated and self.change is not None and self.change.update(self.rls.unexplained)
         )

@@ -76,10 +76,11 @@ class LawRoute:
             and bool(np.isfinite(job.covariance).all())
         )
 
-    def run(self, job, outcome, why: str):
+    def run(self, job, outcome, rejected, why: str):
         """The law route's adaptation for ``job``; ``why`` says why no cost explains the
         participant (the cost route's verdict); ``outcome(accepted, code, reason, design,
-        eig, **figures)`` builds the controller's :class:`Adaptation`."""
+        eig, **figures)`` builds the controller's :class:`Adaptation` (``rejected()``, the
+        cost route's verdict, is not needed here: the law route always designs)."""
         p = self.problem
         pred = p.prediction
         K_h, d, lag = job.K_h_hat, job.delay_ticks, job.lag

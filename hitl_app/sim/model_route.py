@@ -48,7 +48,7 @@ from hitl_app.games.gated import GatedLaw, GatedLoopCost, fit_gated_law
 from hitl_app.sim.plant import continuous_matrices, discretize_zoh
 from hitl_app.sim.track import build_track, tick_disturbances
 
-__all__ = ["ModelRoute"]
+__all__ = ["ModelRoute", "SampleWindow"]
 
 MAX_DEPARTURE = 0.5  # the largest change of a K_a entry from the offline design's (relative)
 MIN_FIT_GAIN = 0.05  # the band must explain this much more of u than the linear law
@@ -93,6 +93,17 @@ class ModelRoute:
             and job.warm is not None
             and job.samples is not None
             and len(job.samples) >= self.window
+        )
+
+    def closed(self, job) -> str:
+        """Why the cost and law routes are closed for the job ("" when they are not): a gated
+        law has explained the participant earlier in the session (a gated participant's
+        linear fit is good in spells, and a design for one such spell's cost did harm)."""
+        if job.gated_since is None or not self.applies(job):
+            return ""
+        return (
+            f"a law with a dead band has explained the participant since {job.gated_since:.0f}"
+            f" s (the cost and law routes are closed); linear fit {job.fit:.2f}"
         )
 
     def cost(self) -> GatedLoopCost:
@@ -236,3 +247,26 @@ class ModelRoute:
             eig,
             **figures,
         )
+
+
+class SampleWindow:
+    """The last ``size`` samples (x, u_h, end stop), a ring (size 0: none kept)."""
+
+    def __init__(self, size: int, n: int) -> None:
+        self.size = size
+        self._rows = np.zeros((size, n + 2))
+        self._count = 0
+
+    def add(self, x, u_h: float, end_stop: bool) -> None:
+        if self.size:
+            row = self._rows[self._count % self.size]
+            row[:-2], row[-2], row[-1] = x, u_h, float(end_stop)
+            self._count += 1
+
+    def array(self) -> np.ndarray | None:
+        """The window, oldest first (None: not kept or not full yet)."""
+        W, m = self.size, self._count
+        if W == 0 or m < W:
+            return None
+        i = m % W
+        return np.concatenate([self._rows[i:], self._rows[:i]])
