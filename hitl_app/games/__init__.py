@@ -16,6 +16,9 @@
   J_g on the track (:class:`LawDesign`; :func:`best_response_gain`, the family's LQR).
 - :class:`PeriodicLoopCost`: the cost the sampled loop (delays and lags too) incurs over one
   period of a known periodic input, such as a pass over the track.
+- :mod:`hitl_app.games.gated`: a participant with a dead band, its gated law fitted to samples
+  (:func:`~hitl_app.games.gated.fit_gated_law`) and its loop's J_g over a known input
+  (:class:`~hitl_app.games.gated.GatedLoopCost`).
 
 Conventions: player order (human, automation); ``u_i = -K_i x``; ``R[i][j]`` weighs player
 j's input in player i's cost.
