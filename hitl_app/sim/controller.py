@@ -75,6 +75,7 @@ from hitl_app.games import (
     zoh,
 )
 from hitl_app.sim.law_route import LawRoute
+from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
 
@@ -105,6 +106,12 @@ class AdaptationJob:
     unexplained_s: float = 0.0
     # the last cost the cost route identified and designed for this session (None: none)
     last_q_h: np.ndarray | None = None
+    # the last model_window_s of samples, one row a tick: x, u_h, end stop (1) (the model
+    # route's estimate; None: not kept)
+    samples: np.ndarray | None = None
+    # when a law with a dead band explained the participant (the model route designed), s:
+    # the cost and law routes are closed from then on (None: never)
+    gated_since: float | None = None
 
 
 ADAPTATION_CODES = {
@@ -231,6 +238,7 @@ class AdaptationProblem:
         )
         # the design against the participant's estimated law, when no cost explains it
         self.law = LawRoute(self, config)
+        self.model = ModelRoute(self, config)  # (a dead band: no linear law explains them)
 
     def design(
         self,
@@ -308,9 +316,7 @@ class AdaptationProblem:
 
     def _no_cost(self, job, rejected, code, reason, estimate=None) -> Adaptation:
         """No cost explains the participant (``code``): the law route's adaptation, when it
-        applies (:meth:`LawRoute.applies`), else the rejection."""
-        if not self.law.applies(job):
-            return rejected(code, reason, estimate)
+        applies, the model route's for a poor fit, else the rejection."""
 
         def outcome(accepted, code_, reason_, design, eig, **kw):
             return Adaptation(
@@ -318,7 +324,10 @@ class AdaptationProblem:
                 code=code_, **kw,
             )  # fmt: skip
 
-        return self.law.run(job, outcome, f"{code}: {reason}")
+        if self.law.applies(job) or code == "poor_fit" and self.model.applies(job):
+            route, why = (self.law if self.law.applies(job) else self.model), f"{code}: {reason}"
+            return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
+        return rejected(code, reason, estimate)
 
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
@@ -335,10 +344,10 @@ class AdaptationProblem:
     def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
         known = job.q_h_known is not None
-        if not known and not job.fit >= self.min_fit:
-            return self._no_cost(
-                job, rejected, "poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}"
-            )
+        closed = "" if known else self.model.closed(job)  # (a gated law explained them)
+        if closed or not known and not job.fit >= self.min_fit:
+            why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
+            return self._no_cost(job, rejected, "poor_fit", why)
         if not known:
             estimate = self.identify([job.K_h_hat, job.K_a])
             if not estimate.found:
@@ -595,6 +604,9 @@ class SharedController:
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self._law_start: LawDesign | None = None  # the next law design's start
         self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
+        # the model route's window of samples, and since when a gated law explains
+        self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
+        self._gated_since: float | None = None
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -632,6 +644,8 @@ class SharedController:
             law_start=self._law_start,
             unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
             last_q_h=self._last_q_h,
+            samples=self._window.array(),
+            gated_since=self._gated_since,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -659,7 +673,7 @@ class SharedController:
                 reason = f"{reason}, for {result.t - since:.0f} s: the offline design"
         else:
             self._unexplained_since = None
-        if accepted and code != "fallback":
+        if accepted and code != "fallback" and result.route != "model":
             eig = self.problem.prediction.abscissa(
                 self.rls.K, design.K_a, self.rls.delay, self.rls.lag
             )
@@ -671,7 +685,10 @@ class SharedController:
         # in force (a design for a wild estimate is a poor start: Newton fails from it)
         sound = code in ("accepted", "trust_region", "no_improvement")
         law = result.route == "law"
-        self._start = result.design if sound and not law and result.design is not None else None
+        model = result.route == "model"  # (a gain step: no start for the other routes)
+        self._gated_since = result.t if model and self._gated_since is None else self._gated_since
+        cost = result.route == "cost" and result.design is not None
+        self._start = result.design if sound and cost else None
         if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
             self._law_start = result.design if sound and law else None
         if not law and sound and result.estimate is not None:
@@ -738,6 +755,7 @@ class SharedController:
         end stop (``end_stop``) tells the stop, not the participant's intent: it is left out
         of the human's estimate."""
         updated = self.rls.update(x, u_h, use=not end_stop)
+        self._window.add(x, u_h, end_stop)
         self.restarted = bool(
             updated and self.change is not None and self.change.update(self.rls.unexplained)
         )
