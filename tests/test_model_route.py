@@ -10,9 +10,9 @@ import pytest
 
 from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.games.gated import GatedLoopCost, fit_gated_law
-from hitl_app.session.log import SessionIds
+from hitl_app.log.paths import SessionIds
 from hitl_app.sim.human import SimulatedHuman
-from hitl_app.sim.simulate import incurred_global_cost, run_headless
+from hitl_app.sim.run import incurred_global_cost, run_headless
 
 DT = 0.04
 
@@ -138,7 +138,7 @@ def test_keys_and_an_lq_player_never_take_the_model_route():
 
 @pytest.mark.slow
 def test_a_model_route_log_replays_exactly(tmp_path):
-    from hitl_app.session.logfile import read_session
+    from hitl_app.log.reader import read_session
     from hitl_app.session.loop import FakeClock
     from hitl_app.session.replay import replay_session
     from hitl_app.session.runtime import LiveSession
