@@ -451,6 +451,20 @@ class ControllerConfig(StrictModel):
             " takes a design for (smaller falls are no reason to change the automation)"
         ),
     )
+    rival_tolerance: NonNegFloat | None = Field(
+        default=0.05,
+        description=(
+            "the guard's rival models of the participant: the estimator's other delays and"
+            " lags whose prediction error over the selection's window is within this share of"
+            " the least (1: twice as large), and whose gain lies outside the estimate's"
+            " confidence set; a cost-route design is taken only if, for each rival as well,"
+            " J_g on the track does not rise (its gain moved by the predicted response, with"
+            " its delay and lag); null: the selected model alone"
+        ),
+    )
+    max_rivals: Annotated[int, Field(ge=0)] = Field(
+        default=2, description="the most rival models the guard checks, the closest first"
+    )
     follow_response: bool = Field(
         default=True,
         description=(

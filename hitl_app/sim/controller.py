@@ -105,6 +105,9 @@ class AdaptationJob:
     unexplained_s: float = 0.0
     # the last cost the cost route identified and designed for this session (None: none)
     last_q_h: np.ndarray | None = None
+    # the estimator's rival models of the participant, (K_h_hat, delay ticks, lag pole) each:
+    # other delays and lags that explain u_h almost as well (rival_tolerance)
+    rivals: tuple = ()
 
 
 ADAPTATION_CODES = {
@@ -123,7 +126,8 @@ ADAPTATION_CODES = {
     "unstable": "the loop with the participant's delay is not stable by the margin, at the"
     " estimate or somewhere in its confidence set",
     "no_improvement": "the predicted improvement of J_g does not exceed its spread (nor,"
-    " within tracking_tolerance of J_g, the tracking error's)",
+    " within tracking_tolerance of J_g, the tracking error's), or J_g would rise for a rival"
+    " model of the participant (rival_tolerance)",
     "gain_step": "the gain moved by more than max_gain_step",
 }
 # the codes that mean the participant is not explained (by a linear law, or by a cost)
@@ -225,6 +229,9 @@ class AdaptationProblem:
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
+        # the participant's true delay and lag pole (the oracle's stability check only)
+        h = config.human
+        self.true_loop = (int(round(h.reaction_delay_s / self.dt)), _pole(h.lag_s, self.dt))
         # the loops' costs and stability, and what a change is predicted to do
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
@@ -381,9 +388,12 @@ class AdaptationProblem:
         try:
             start = job.start if job.start is not None else job.warm
             # (the oracle's design for the true cost converges: it bounds what adapting gains)
+            # (and starts from the design in force, not from the estimate: the oracle does
+            # not use it)
             design = self.design(
-                q_h, start, K_h=job.K_h_hat, bounded=not known, offline=job.offline
-            )
+                q_h, start, K_h=None if known else job.K_h_hat, bounded=not known,
+                offline=job.offline,
+            )  # fmt: skip
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
         # (an online search stopped by design_max_iterations descended all the way: it is
@@ -395,15 +405,30 @@ class AdaptationProblem:
                 estimate,
                 design,
             )
-        design, bounded = self._bounded(design, q_h, job.warm) if not known else (design, False)
         # the guard's checks, cheapest first: stability at the estimate, the improvement, then
-        # stability over the confidence set (six more loops)
+        # stability over the confidence set (six more loops); the oracle's check first
         if known:
-            eig = float(self.prediction.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
-            points = []
-        else:
-            eig = self.prediction.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
-            points = self._vertices(job)
+            # the oracle knows the participant: its design is checked against the
+            # participant's own answer to it (the true cost's equilibrium gain) with their
+            # true delay and lag, never against the estimate (which may lag or be off: a
+            # heavy remnant)
+            eig = self.prediction.abscissa(design.K_h, design.K_a, *self.true_loop)
+            if not eig <= -self.margin:
+                return rejected(
+                    "unstable",
+                    f"the participant's own loop (their delay {self.true_loop[0] * self.dt:.2f}"
+                    f" s) would decay at {eig:.3g} > -{self.margin:g}",
+                    None,
+                    design,
+                    eig,
+                )
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, None, design, True,
+                "oracle: the design for the participant's true cost", eig,
+            )  # fmt: skip
+        design, bounded = self._bounded(design, q_h, job.warm)
+        eig = self.prediction.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
+        points = self._vertices(job)
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = gain = float("nan")
@@ -459,6 +484,23 @@ class AdaptationProblem:
                         **tracking.get("log", {}),
                     )
                 why = tracking["why"]
+            # the other models of the participant the samples cannot tell from this one
+            # (rival_tolerance): the design must not harm any of them either
+            harm = self.prediction.rival_harm(
+                job, design, (self.prediction.tracking_tolerance or 0.0) if why else 0.0
+            )
+            if harm:
+                return rejected(
+                    "no_improvement",
+                    f"predicted improvement of J_g ({self.improvement_measure}) {gain:.3g}{harm}",
+                    estimate,
+                    design,
+                    eig,
+                    J_g_before=J_before,
+                    J_g_spread=spread,
+                    J_g_gain=gain,
+                    **tracking.get("log", {}),
+                )
         for K in points:
             eig = max(eig, self.prediction.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
@@ -632,7 +674,34 @@ class SharedController:
             law_start=self._law_start,
             unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
             last_q_h=self._last_q_h,
+            rivals=self._rivals(),
         )
+
+    def _rivals(self) -> tuple:
+        """The rival models of the participant for the guard (``rival_tolerance``): the
+        estimator's other delays and lags within the tolerance, those whose gain lies outside
+        the confidence set (inside it the vertices already speak for them), the closest
+        first, at most ``max_rivals``."""
+        c = self._config.controller
+        if self.mode != "adaptive" or c.rival_tolerance is None or c.max_rivals <= 0:
+            return ()
+        cov = self.rls.covariance()
+        if not np.isfinite(cov).all():
+            return ()
+        sigma = max(c.confidence_sigma, 1e-9)
+        K = self.rls.K
+        out = []
+        for K_r, delay, lag, _ in self.rls.rivals(c.rival_tolerance):
+            dK = (K_r - K).reshape(-1)
+            try:
+                far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
+            except np.linalg.LinAlgError:
+                far = True
+            if far:
+                out.append((K_r, delay, lag))
+                if len(out) >= c.max_rivals:
+                    break
+        return tuple(out)
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
         """Put an adaptation's gain in force from tick ``k_applied`` on (if accepted).

@@ -53,6 +53,7 @@ class ChangePrediction:
         self.Phi, self.Gamma = Phi, Gamma
         self.identify, self.predicted_equilibrium = identify, equilibrium
         self.max_weight = c.max_weight
+        self.max_residual = c.max_identification_residual
         self.improvement_measure = c.improvement_measure
         self.tracking_tolerance = c.tracking_tolerance
         self.tracking_min_fall = c.tracking_min_fall
@@ -137,6 +138,58 @@ class ChangePrediction:
         J_1, E_1 = self.predicted(*after.K, job)
         # (both loops unstable: inf - inf, no verdict either way)
         return None if math.isnan(J_0 - J_1) else (J_0 - J_1, E_0 - E_1)
+
+    def rival_harm(self, job, design, tolerance: float = 0.0) -> str:
+        """Why the design would harm the participant as one of the job's rival models sees
+        them ('' when none does). A rival is another delay and lag of the estimator that
+        explains u_h almost as well, with its own gain K_r: the participant as the samples
+        may as well be. Its J_g over one pass of the track (with its delay and lag) with the
+        gain in force, against the new design with its response: the equilibrium answer of
+        the cost that K_r identifies, when one does, else K_r held (the law route's view).
+        Harm is a rise above ``tolerance`` (of J_g before), or a loop that is not stable. A
+        rival for which the loop in force is not stable is not the participant (who is
+        being watched in that loop) and has no say."""
+        if self.improvement_measure != "track" or not job.rivals:
+            return ""
+        for K_r, delay, lag in job.rivals:
+            K_0, K_1 = self.rival_response(job, design, K_r)
+            J_0, _ = self.track_costs(K_0, job.K_a, delay, lag)
+            if not math.isfinite(J_0):
+                continue
+            J_1, _ = self.track_costs(K_1, design.K_a, delay, lag)
+            if not J_1 <= J_0 * (1.0 + tolerance):
+                T = -self.dt / math.log(lag) if lag > 0 else 0.0
+                rise = (
+                    "its loop would not be stable"
+                    if not math.isfinite(J_1)
+                    else f"J_g would rise by {J_1 / J_0 - 1.0:.2%}"
+                )
+                return (
+                    f"; for a rival model of the participant (delay {delay * self.dt:.2f} s,"
+                    f" lag {T:.2f} s, gain {np.array2string(K_r.reshape(-1), precision=2)})"
+                    f" {rise}"
+                )
+        return ""
+
+    def rival_response(self, job, design, K_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A rival model's gain with the gain in force and against the new design: the
+        equilibrium answers of the cost its gain identifies (found, plausible and
+        consistent), else its gain held in both."""
+        e = self.identify([K_r, job.K_a])
+        if not (
+            e.found and float(e.q.max()) <= self.max_weight and e.residual <= self.max_residual
+        ):
+            return K_r, K_r
+        try:
+            _, before = self.predicted_equilibrium(
+                e.q, job.warm.q_a, warm=[K_r, job.K_a], fallback=design.nash, cold=False
+            )
+            _, after = self.predicted_equilibrium(
+                e.q, design.q_a, warm=[before.K[0], design.K_a], fallback=design.nash, cold=False
+            )
+        except NashError:
+            return K_r, K_r
+        return before.K[0], after.K[0]
 
     def tracking_test(self, job, q_h, J_before, gain, E_before, e_gain, widest, vertex) -> dict:
         """A design that does not improve J_g beyond its spread, taken when it lowers the
