@@ -452,14 +452,15 @@ class ControllerConfig(StrictModel):
         ),
     )
     rival_tolerance: NonNegFloat | None = Field(
-        default=0.05,
+        default=0.1,
         description=(
             "the guard's rival models of the participant: the estimator's other delays and"
             " lags whose prediction error over the selection's window is within this share of"
             " the least (1: twice as large), and whose gain lies outside the estimate's"
-            " confidence set; a cost-route design is taken only if, for each rival as well,"
-            " J_g on the track does not rise (its gain moved by the predicted response, with"
-            " its delay and lag); null: the selected model alone"
+            " confidence set; a cost-route design is taken only if J_g on the track does not"
+            " rise for any rival either (the rival's equilibrium answer, with its delay and"
+            " lag); null: the selected model alone. (A heavy coloured remnant left the true"
+            " lag 7 % behind a wrong one; a clean linear player's rivals lie 400 times off)"
         ),
     )
     max_rivals: Annotated[int, Field(ge=0)] = Field(

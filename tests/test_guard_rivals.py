@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.games import DelayedGainEstimator, solve_nash
+from hitl_app.games import DelayedGainEstimator, rivals, solve_nash
 from hitl_app.sim.controller import AdaptationJob, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config
 from hitl_app.sim.simulate import run_headless
@@ -38,12 +38,12 @@ def test_rivals_are_the_other_delays_and_lags_within_the_tolerance():
     for k in range(len(U)):
         bank.update(X[k], U[k])
     assert (bank.delay, bank.lag) == (5, pytest.approx(a))
-    # a clean linear player: no other delay or lag comes within 5 % of its prediction error
-    assert bank.rivals(0.05) == []
-    every = bank.rivals(1e12)
+    # a clean linear player: no other delay or lag comes within 10 % of its prediction error
+    assert rivals(bank, 0.1) == []
+    every = rivals(bank, 1e12)
     assert len(every) == 3 * 11 - 1  # every other (lag, delay), the one in force left out
     ratios = [r for *_, r in every]
-    assert ratios == sorted(ratios) and ratios[0] > 1.05
+    assert ratios == sorted(ratios) and ratios[0] > 100.0
     assert all((d, lag) != (5, pytest.approx(a)) for _, d, lag, _ in every)
     K_r, d, lag, _ = every[0]
     li = lags.index(lag)

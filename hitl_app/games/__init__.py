@@ -46,7 +46,7 @@ from hitl_app.games.nash import (
     solve_nash,
 )
 from hitl_app.games.periodic import PeriodicLoopCost
-from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rls_update
+from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rivals, rls_update
 
 __all__ = [
     "AutomationDesign",
@@ -55,6 +55,7 @@ __all__ = [
     "CostEstimate",
     "CostIdentifier",
     "DelayedGainEstimator",
+    "rivals",
     "DelayedLoop",
     "LawDesign",
     "LyapunovOperator",

@@ -505,38 +505,6 @@ class DelayedGainEstimator:
         self._where = (lag, delay, remnant)
         self.member = first + remnant
 
-    def rivals(self, tolerance: float) -> list[tuple[np.ndarray, int, float, float]]:
-        """The other models of the player that explain ``u`` almost as well as the one in
-        force: for each other (delay, lag) whose least ``S`` is within ``1 + tolerance`` of the
-        least of all, its member (the remnant pole chosen as in :meth:`_select`), as
-        ``(K, delay, lag pole, S / S_least)``, the closest first. The selection takes the
-        least ``S``, but ``S`` is a sum over seconds of correlated samples, and two lags a few
-        per cent apart in ``S`` can differ by a factor of two in the gain (a lag of 0.1 s or
-        0.2 s for a participant with an end stop and a coloured remnant): both are the
-        participant, as far as the samples tell."""
-        L, D1, C = self._shape
-        started = self.updates > 0
-        if not started.any():
-            return []
-        S = np.where(started, self._long[:, 1], np.inf).reshape(L * D1, C)
-        inn = np.where(started, self._long[:, 0], np.inf).reshape(L * D1, C)
-        group_S = S.min(axis=1)
-        least = float(group_S.min())
-        if not least > 0.0 or not math.isfinite(least):
-            return []
-        selected = self.member // C
-        out = []
-        for g in np.argsort(group_S, kind="stable"):
-            ratio = float(group_S[g]) / least
-            if not ratio <= 1.0 + tolerance:
-                break
-            if g == selected:
-                continue
-            lag, delay = divmod(int(g), D1)
-            member = int(g) * C + int(np.argmin(inn[g] / self._remnant_margins))
-            out.append((self._K[member].copy(), delay, float(self.lags[lag]), ratio))
-        return out
-
     def shift(self, dK: np.ndarray) -> None:
         """Move every member's gain by a predicted change ``dK`` (m x n; P and fits stay)."""
         self._K += np.where(np.isfinite(dK), dK, 0.0).reshape(1, self.m, self.n)
@@ -607,3 +575,36 @@ class DelayedGainEstimator:
         if self._w <= 0:
             return np.full((self.n, self.n), np.inf)
         return self.residual_variance * self._P[self.member]
+
+
+def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
+    """The other models of the player that explain ``u`` almost as well as the bank's
+    member in force: for each other (delay, lag) whose least ``S`` is within
+    ``1 + tolerance`` of the least of all, its member (the remnant pole chosen as the bank
+    chooses it), as ``(K, delay, lag pole, S / S_least)``, the closest first. The
+    selection takes the least ``S``, but ``S`` is a sum over seconds of correlated
+    samples, and two lags a few per cent apart in ``S`` can differ by a factor of two in
+    the gain (a lag of 0.1 s or 0.2 s for a participant with an end stop and a coloured
+    remnant): both are the participant, as far as the samples tell."""
+    L, D1, C = bank._shape
+    started = bank.updates > 0
+    if not started.any():
+        return []
+    S = np.where(started, bank._long[:, 1], np.inf).reshape(L * D1, C)
+    inn = np.where(started, bank._long[:, 0], np.inf).reshape(L * D1, C)
+    group_S = S.min(axis=1)
+    least = float(group_S.min())
+    if not least > 0.0 or not math.isfinite(least):
+        return []
+    selected = bank.member // C
+    out = []
+    for g in np.argsort(group_S, kind="stable"):
+        ratio = float(group_S[g]) / least
+        if not ratio <= 1.0 + tolerance:
+            break
+        if g == selected:
+            continue
+        lag, delay = divmod(int(g), D1)
+        member = int(g) * C + int(np.argmin(inn[g] / bank._remnant_margins))
+        out.append((bank._K[member].copy(), delay, float(bank.lags[lag]), ratio))
+    return out

@@ -72,6 +72,7 @@ from hitl_app.games import (
     EquilibriumCost,
     LawDesign,
     RecursiveLeastSquares,
+    rivals,
     zoh,
 )
 from hitl_app.sim.law_route import LawRoute
@@ -229,9 +230,6 @@ class AdaptationProblem:
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
-        # the participant's true delay and lag pole (the oracle's stability check only)
-        h = config.human
-        self.true_loop = (int(round(h.reaction_delay_s / self.dt)), _pole(h.lag_s, self.dt))
         # the loops' costs and stability, and what a change is predicted to do
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
@@ -342,6 +340,7 @@ class AdaptationProblem:
     def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
         known = job.q_h_known is not None
+        q_h = job.q_h_known
         if not known and not job.fit >= self.min_fit:
             return self._no_cost(
                 job, rejected, "poor_fit", f"fit {job.fit:.2f} below {self.min_fit:g}"
@@ -376,20 +375,14 @@ class AdaptationProblem:
                 )
             if float(estimate.q.max()) > self.max_weight:
                 return self._no_cost(
-                    job,
-                    rejected,
-                    "implausible_cost",
+                    job, rejected, "implausible_cost",
                     f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
                     estimate,
-                )
+                )  # fmt: skip
             q_h = estimate.q
-        else:
-            q_h = job.q_h_known
         try:
             start = job.start if job.start is not None else job.warm
-            # (the oracle's design for the true cost converges: it bounds what adapting gains)
-            # (and starts from the design in force, not from the estimate: the oracle does
-            # not use it)
+            # (the oracle's design for the true cost converges, from the design in force)
             design = self.design(
                 q_h, start, K_h=None if known else job.K_h_hat, bounded=not known,
                 offline=job.offline,
@@ -399,33 +392,12 @@ class AdaptationProblem:
         # (an online search stopped by design_max_iterations descended all the way: it is
         # checked as it stands and the next adaptation's search goes on from it)
         if not design.converged and design.status != "iteration limit":
-            return rejected(
-                "design_not_converged",
-                f"design did not converge ({design.status})",
-                estimate,
-                design,
-            )
+            why = f"design did not converge ({design.status})"
+            return rejected("design_not_converged", why, estimate, design)
         # the guard's checks, cheapest first: stability at the estimate, the improvement, then
         # stability over the confidence set (six more loops); the oracle's check first
         if known:
-            # the oracle knows the participant: its design is checked against the
-            # participant's own answer to it (the true cost's equilibrium gain) with their
-            # true delay and lag, never against the estimate (which may lag or be off: a
-            # heavy remnant)
-            eig = self.prediction.abscissa(design.K_h, design.K_a, *self.true_loop)
-            if not eig <= -self.margin:
-                return rejected(
-                    "unstable",
-                    f"the participant's own loop (their delay {self.true_loop[0] * self.dt:.2f}"
-                    f" s) would decay at {eig:.3g} > -{self.margin:g}",
-                    None,
-                    design,
-                    eig,
-                )
-            return Adaptation(
-                job.tick, job.t, job.K_h_hat, None, design, True,
-                "oracle: the design for the participant's true cost", eig,
-            )  # fmt: skip
+            return _oracle_check(self, job, design, rejected)
         design, bounded = self._bounded(design, q_h, job.warm)
         eig = self.prediction.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
         points = self._vertices(job)
@@ -486,21 +458,13 @@ class AdaptationProblem:
                 why = tracking["why"]
             # the other models of the participant the samples cannot tell from this one
             # (rival_tolerance): the design must not harm any of them either
-            harm = self.prediction.rival_harm(
-                job, design, (self.prediction.tracking_tolerance or 0.0) if why else 0.0
-            )
-            if harm:
+            tol = (self.prediction.tracking_tolerance or 0.0) if why else 0.0
+            if harm := self.prediction.rival_harm(job, design, tol):  # (it names the rival)
                 return rejected(
-                    "no_improvement",
-                    f"predicted improvement of J_g ({self.improvement_measure}) {gain:.3g}{harm}",
-                    estimate,
-                    design,
-                    eig,
-                    J_g_before=J_before,
-                    J_g_spread=spread,
-                    J_g_gain=gain,
-                    **tracking.get("log", {}),
-                )
+                    "no_improvement", f"predicted improvement of J_g {gain:.3g}{harm}",
+                    estimate, design, eig, J_g_before=J_before, J_g_spread=spread,
+                    J_g_gain=gain, **tracking.get("log", {}),
+                )  # fmt: skip
         for K in points:
             eig = max(eig, self.prediction.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
@@ -550,6 +514,55 @@ def _cost_start(equilibrium_cost, q_h, law: LawDesign, K_h, offline) -> Automati
         offline, Q_a=law.Q_a.copy(), K_a=nash.K[1].copy(), K_h=nash.K[0].copy(), J_g=J,
         nash=nash, status="the law design's Q_a",
     )  # fmt: skip
+
+
+def _oracle_check(problem: AdaptationProblem, job: AdaptationJob, design, rejected):
+    """The oracle's verdict on its design for the true cost: it knows the participant, so
+    the design is checked against the participant's own answer to it (the true cost's
+    equilibrium gain) with their true delay and lag, never against the estimate (which
+    may lag or be off: a heavy remnant)."""
+    delay, lag = problem.prediction.true_loop
+    eig = problem.prediction.abscissa(design.K_h, design.K_a, delay, lag)
+    if not eig <= -problem.margin:
+        return rejected(
+            "unstable",
+            f"the participant's own loop (their delay {delay * problem.dt:.2f} s) would decay"
+            f" at {eig:.3g} > -{problem.margin:g}",
+            None,
+            design,
+            eig,
+        )
+    return Adaptation(
+        job.tick, job.t, job.K_h_hat, None, design, True,
+        "oracle: the design for the participant's true cost", eig,
+    )  # fmt: skip
+
+
+def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
+    """The rival models of the participant for the guard (``rival_tolerance``): the
+    estimator's other delays and lags within the tolerance whose gain lies outside the
+    confidence set (inside it the vertices already speak for them), the closest first, at
+    most ``max_rivals``, as (K, delay ticks, lag pole)."""
+    c = config.controller
+    if c.rival_tolerance is None or c.max_rivals <= 0:
+        return ()
+    cov = rls.covariance()
+    if not np.isfinite(cov).all():
+        return ()
+    sigma = max(c.confidence_sigma, 1e-9)
+    K = rls.K
+    out = []
+    for K_r, delay, lag, _ in rivals(rls, c.rival_tolerance):
+        dK = (K_r - K).reshape(-1)
+        try:
+            far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
+        except np.linalg.LinAlgError:
+            far = True
+        if far:
+            out.append((K_r, delay, lag))
+            if len(out) >= c.max_rivals:
+                break
+    return tuple(out)
 
 
 def _nash(design):
@@ -674,34 +687,8 @@ class SharedController:
             law_start=self._law_start,
             unexplained_s=0.0 if self._no_cost_since is None else t - self._no_cost_since,
             last_q_h=self._last_q_h,
-            rivals=self._rivals(),
+            rivals=_rivals(self.rls, self._config) if self.mode == "adaptive" else (),
         )
-
-    def _rivals(self) -> tuple:
-        """The rival models of the participant for the guard (``rival_tolerance``): the
-        estimator's other delays and lags within the tolerance, those whose gain lies outside
-        the confidence set (inside it the vertices already speak for them), the closest
-        first, at most ``max_rivals``."""
-        c = self._config.controller
-        if self.mode != "adaptive" or c.rival_tolerance is None or c.max_rivals <= 0:
-            return ()
-        cov = self.rls.covariance()
-        if not np.isfinite(cov).all():
-            return ()
-        sigma = max(c.confidence_sigma, 1e-9)
-        K = self.rls.K
-        out = []
-        for K_r, delay, lag, _ in self.rls.rivals(c.rival_tolerance):
-            dK = (K_r - K).reshape(-1)
-            try:
-                far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
-            except np.linalg.LinAlgError:
-                far = True
-            if far:
-                out.append((K_r, delay, lag))
-                if len(out) >= c.max_rivals:
-                    break
-        return tuple(out)
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
         """Put an adaptation's gain in force from tick ``k_applied`` on (if accepted).

@@ -58,6 +58,10 @@ class ChangePrediction:
         self.tracking_tolerance = c.tracking_tolerance
         self.tracking_min_fall = c.tracking_min_fall
         self._config = config
+        # the participant's true delay and lag pole (the oracle's stability check only)
+        h = config.human
+        lag = math.exp(-self.dt / h.lag_s) if h.lag_s > 0 else 0.0
+        self.true_loop = (int(round(h.reaction_delay_s / self.dt)), lag)
         self._loops: dict[tuple[int, float], DelayedLoop] = {}  # the sampled loops, by delay, lag
         self._track_weights: list | None = None  # J_g's weights and the tracking error's
         self._track_cost: PeriodicLoopCost | None = None  # built at its first use, or now:
