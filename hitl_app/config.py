@@ -460,7 +460,7 @@ class ControllerConfig(StrictModel):
             " confidence set; a cost-route design is taken only if J_g on the track does not"
             " rise for any rival either (the rival's equilibrium answer, with its delay and"
             " lag); null: the selected model alone. (A heavy coloured remnant left the true"
-            " lag 7 % behind a wrong one; a clean linear player's rivals lie 400 times off)"
+            " lag 7 % behind a wrong one; a clean linear player's lie 100 times off and more)"
         ),
     )
     max_rivals: Annotated[int, Field(ge=0)] = Field(
