@@ -72,6 +72,7 @@ from hitl_app.games import (
     EquilibriumCost,
     LawDesign,
     RecursiveLeastSquares,
+    rivals,
     zoh,
 )
 from hitl_app.sim.law_route import LawRoute
@@ -112,6 +113,9 @@ class AdaptationJob:
     # when a law with a dead band explained the participant (the model route designed), s:
     # the cost and law routes are closed from then on (None: never)
     gated_since: float | None = None
+    # the estimator's rival models of the participant, (K_h_hat, delay ticks, lag pole) each:
+    # other delays and lags that explain u_h almost as well (rival_tolerance)
+    rivals: tuple = ()
 
 
 ADAPTATION_CODES = {
@@ -130,7 +134,8 @@ ADAPTATION_CODES = {
     "unstable": "the loop with the participant's delay is not stable by the margin, at the"
     " estimate or somewhere in its confidence set",
     "no_improvement": "the predicted improvement of J_g does not exceed its spread (nor,"
-    " within tracking_tolerance of J_g, the tracking error's)",
+    " within tracking_tolerance of J_g, the tracking error's), or J_g would rise for a rival"
+    " model of the participant (rival_tolerance)",
     "gain_step": "the gain moved by more than max_gain_step",
 }
 # the codes that mean the participant is not explained (by a linear law, or by a cost)
@@ -344,6 +349,7 @@ class AdaptationProblem:
     def _run(self, job: AdaptationJob, rejected) -> Adaptation:
         estimate = None
         known = job.q_h_known is not None
+        q_h = job.q_h_known
         closed = "" if known else self.model.closed(job)  # (a gated law explained them)
         if closed or not known and not job.fit >= self.min_fit:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
@@ -378,41 +384,32 @@ class AdaptationProblem:
                 )
             if float(estimate.q.max()) > self.max_weight:
                 return self._no_cost(
-                    job,
-                    rejected,
-                    "implausible_cost",
+                    job, rejected, "implausible_cost",
                     f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
                     estimate,
-                )
+                )  # fmt: skip
             q_h = estimate.q
-        else:
-            q_h = job.q_h_known
         try:
             start = job.start if job.start is not None else job.warm
-            # (the oracle's design for the true cost converges: it bounds what adapting gains)
+            # (the oracle's design for the true cost converges, from the design in force)
             design = self.design(
-                q_h, start, K_h=job.K_h_hat, bounded=not known, offline=job.offline
-            )
+                q_h, start, K_h=None if known else job.K_h_hat, bounded=not known,
+                offline=job.offline,
+            )  # fmt: skip
         except (NashError, np.linalg.LinAlgError) as err:
             return rejected("design_failed", f"design failed: {err}", estimate)
         # (an online search stopped by design_max_iterations descended all the way: it is
         # checked as it stands and the next adaptation's search goes on from it)
         if not design.converged and design.status != "iteration limit":
-            return rejected(
-                "design_not_converged",
-                f"design did not converge ({design.status})",
-                estimate,
-                design,
-            )
-        design, bounded = self._bounded(design, q_h, job.warm) if not known else (design, False)
+            why = f"design did not converge ({design.status})"
+            return rejected("design_not_converged", why, estimate, design)
         # the guard's checks, cheapest first: stability at the estimate, the improvement, then
-        # stability over the confidence set (six more loops)
+        # stability over the confidence set (six more loops); the oracle's check first
         if known:
-            eig = float(self.prediction.closed_loop_eig_real(job.K_h_hat, design.K_a).max())
-            points = []
-        else:
-            eig = self.prediction.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
-            points = self._vertices(job)
+            return _oracle_check(self, job, design, rejected)
+        design, bounded = self._bounded(design, q_h, job.warm)
+        eig = self.prediction.abscissa(job.K_h_hat, design.K_a, job.delay_ticks, job.lag)
+        points = self._vertices(job)
         if not eig <= -self.margin:
             return self._unstable(rejected, job, eig, "at the estimate", estimate, design)
         J_before = spread = gain = float("nan")
@@ -468,6 +465,15 @@ class AdaptationProblem:
                         **tracking.get("log", {}),
                     )
                 why = tracking["why"]
+            # the other models of the participant the samples cannot tell from this one
+            # (rival_tolerance): the design must not harm any of them either
+            tol = (self.prediction.tracking_tolerance or 0.0) if why else 0.0
+            if harm := self.prediction.rival_harm(job, design, tol):  # (it names the rival)
+                return rejected(
+                    "no_improvement", f"predicted improvement of J_g {gain:.3g}{harm}",
+                    estimate, design, eig, J_g_before=J_before, J_g_spread=spread,
+                    J_g_gain=gain, **tracking.get("log", {}),
+                )  # fmt: skip
         for K in points:
             eig = max(eig, self.prediction.abscissa(K, design.K_a, job.delay_ticks, job.lag))
         if not eig <= -self.margin:
@@ -517,6 +523,55 @@ def _cost_start(equilibrium_cost, q_h, law: LawDesign, K_h, offline) -> Automati
         offline, Q_a=law.Q_a.copy(), K_a=nash.K[1].copy(), K_h=nash.K[0].copy(), J_g=J,
         nash=nash, status="the law design's Q_a",
     )  # fmt: skip
+
+
+def _oracle_check(problem: AdaptationProblem, job: AdaptationJob, design, rejected):
+    """The oracle's verdict on its design for the true cost: it knows the participant, so
+    the design is checked against the participant's own answer to it (the true cost's
+    equilibrium gain) with their true delay and lag, never against the estimate (which
+    may lag or be off: a heavy remnant)."""
+    delay, lag = problem.prediction.true_loop
+    eig = problem.prediction.abscissa(design.K_h, design.K_a, delay, lag)
+    if not eig <= -problem.margin:
+        return rejected(
+            "unstable",
+            f"the participant's own loop (their delay {delay * problem.dt:.2f} s) would decay"
+            f" at {eig:.3g} > -{problem.margin:g}",
+            None,
+            design,
+            eig,
+        )
+    return Adaptation(
+        job.tick, job.t, job.K_h_hat, None, design, True,
+        "oracle: the design for the participant's true cost", eig,
+    )  # fmt: skip
+
+
+def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
+    """The rival models of the participant for the guard (``rival_tolerance``): the
+    estimator's other delays and lags within the tolerance whose gain lies outside the
+    confidence set (inside it the vertices already speak for them), the closest first, at
+    most ``max_rivals``, as (K, delay ticks, lag pole)."""
+    c = config.controller
+    if c.rival_tolerance is None or c.max_rivals <= 0:
+        return ()
+    cov = rls.covariance()
+    if not np.isfinite(cov).all():
+        return ()
+    sigma = max(c.confidence_sigma, 1e-9)
+    K = rls.K
+    out = []
+    for K_r, delay, lag, _ in rivals(rls, c.rival_tolerance):
+        dK = (K_r - K).reshape(-1)
+        try:
+            far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
+        except np.linalg.LinAlgError:
+            far = True
+        if far:
+            out.append((K_r, delay, lag))
+            if len(out) >= c.max_rivals:
+                break
+    return tuple(out)
 
 
 def _nash(design):
@@ -646,6 +701,7 @@ class SharedController:
             last_q_h=self._last_q_h,
             samples=self._window.array(),
             gated_since=self._gated_since,
+            rivals=_rivals(self.rls, self._config) if self.mode == "adaptive" else (),
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
