@@ -12,7 +12,7 @@ from hitl_app.config import apply_overrides, load_preset
 from hitl_app.games import DelayedGainEstimator, rivals, solve_nash
 from hitl_app.sim.controller import AdaptationJob, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config
-from hitl_app.sim.simulate import run_headless
+from hitl_app.sim.run import run_headless
 
 DT = 0.04
 
