@@ -166,6 +166,16 @@ MAX_CLASS_LINES = 300
 MAX_CLASS_METHODS = 20
 
 
+def _only_fields(node: ast.ClassDef) -> bool:
+    """The class body declares fields only (a docstring, annotated names, plain assignments):
+    a config model's list of settings with their descriptions."""
+    return all(
+        isinstance(b, ast.AnnAssign | ast.Assign)
+        or isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+        for b in node.body
+    )
+
+
 def _class_sizes() -> list[tuple[str, int, int]]:
     """(module.Class, lines from ``class`` to its last line, methods defined in its body)."""
     out = []
@@ -175,6 +185,8 @@ def _class_sizes() -> list[tuple[str, int, int]]:
                 methods = sum(
                     isinstance(b, ast.FunctionDef | ast.AsyncFunctionDef) for b in node.body
                 )
+                if _only_fields(node):  # a settings schema is a list, not logic: not counted
+                    continue
                 lines = node.end_lineno - node.lineno + 1
                 out.append((f"{name}.{node.name}", lines, methods))
     return out
