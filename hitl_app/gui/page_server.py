@@ -111,8 +111,10 @@ def static_dir() -> Path:
     )
 
 
-def parse_message(text: str | bytes) -> dict[str, Any]:
-    """One message from the page as a dict, or :class:`MalformedMessage` saying why not."""
+def typed_message(text: str | bytes, types) -> dict[str, Any]:
+    """A page's message as a dict with a ``type`` of ``types``, or :class:`MalformedMessage`
+    saying why not (binary, too long, not JSON, not an object, an unknown type): the
+    protocol's frame, for the participant's page and the replay page alike."""
     if isinstance(text, bytes):
         raise MalformedMessage("binary message; the protocol is JSON text")
     if len(text) > MAX_MESSAGE:
@@ -124,8 +126,15 @@ def parse_message(text: str | bytes) -> dict[str, Any]:
     if not isinstance(msg, dict):
         raise MalformedMessage(f"a JSON object is expected, got {type(msg).__name__}")
     kind = msg.get("type")
-    if kind not in TYPES:
-        raise MalformedMessage(f"unknown message type {kind!r}; known: {', '.join(TYPES)}")
+    if kind not in types:
+        raise MalformedMessage(f"unknown message type {kind!r}; known: {', '.join(types)}")
+    return msg
+
+
+def parse_message(text: str | bytes) -> dict[str, Any]:
+    """One message from the page as a dict, or :class:`MalformedMessage` saying why not."""
+    msg = typed_message(text, TYPES)
+    kind = msg["type"]
     if kind in STEERING_TYPES:
         check_message(msg)  # the steering's own checks (hitl_app.session.steering)
     elif kind == "answer":

@@ -43,7 +43,7 @@ import viser
 from hitl_app.errors import HitlError, MalformedMessage
 from hitl_app.gui.experimenter import PLOTS, _series
 from hitl_app.gui.guard import Guard, check_address, guard_viser, new_token
-from hitl_app.gui.page_server import MAX_MESSAGE, PageServer
+from hitl_app.gui.page_server import PageServer, typed_message
 from hitl_app.gui.participant import _NO_SHADOW, _Z_CAR, TrackScene, _ring
 from hitl_app.gui.playback import SPEEDS, Player, Recording, _spans
 from hitl_app.session.snapshot import Snapshot
@@ -171,19 +171,8 @@ def parse_command(text: str | bytes) -> dict[str, Any]:
     """One command from the replay page, or :class:`MalformedMessage` saying why not:
     ``hello``, ``play``, ``pause``, ``toggle``, ``speed {value}``, ``seek {t}`` or ``seek
     {tick}``, ``step {n}`` (logged ticks, ``|n| <=`` :data:`MAX_STEP`)."""
-    if isinstance(text, bytes):
-        raise MalformedMessage("binary message; the protocol is JSON text")
-    if len(text) > MAX_MESSAGE:
-        raise MalformedMessage(f"message longer than {MAX_MESSAGE} bytes")
-    try:
-        msg = json.loads(text)
-    except (ValueError, RecursionError):
-        raise MalformedMessage("not valid JSON") from None
-    if not isinstance(msg, dict):
-        raise MalformedMessage(f"a JSON object is expected, got {type(msg).__name__}")
-    kind = msg.get("type")
-    if kind not in COMMANDS:
-        raise MalformedMessage(f"unknown message type {kind!r}; known: {', '.join(COMMANDS)}")
+    msg = typed_message(text, COMMANDS)
+    kind = msg["type"]
 
     def number(key: str) -> float:
         v = msg.get(key)
