@@ -55,7 +55,7 @@ import numpy as np
 import viser
 
 from hitl_app.gui.wording import instructions_text
-from hitl_app.session.snapshot import Snapshot
+from hitl_app.session.snapshot import Snapshot, pose_fields
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track
 
@@ -364,12 +364,7 @@ class TrackScene:
         snap = Snapshot(
             k=-1,  # before the first tick
             x=tuple(np.zeros(3) if x0 is None else x0),
-            vehicle=tuple(pose.vehicle),
-            heading=float(pose.vehicle_heading),
-            tip=tuple(pose.tip),
-            reference=tuple(pose.reference),
-            centre=tuple(pose.centre),
-            road_heading=float(pose.road_heading),
+            **pose_fields(pose),
         )
         self.move(snap)
 

@@ -34,7 +34,7 @@ from hitl_app.errors import ConfigError, LogFormatError
 from hitl_app.files import shown
 from hitl_app.log.meaning import end_reason
 from hitl_app.log.reader import read_session
-from hitl_app.session.snapshot import Snapshot
+from hitl_app.session.snapshot import Snapshot, pose_fields
 from hitl_app.sim.plant import world_pose
 from hitl_app.sim.track import Track, build_track
 
@@ -244,12 +244,7 @@ class Recording:
             u_a=float(self.u_a[i]),
             K_h_hat=tuple(self.K_h_hat[i].tolist()),
             K_a=tuple(self.K_a[i].tolist()),
-            vehicle=tuple(pose.vehicle),
-            heading=float(pose.vehicle_heading),
-            tip=tuple(pose.tip),
-            reference=tuple(pose.reference),
-            centre=tuple(pose.centre),
-            road_heading=float(pose.road_heading),
+            **pose_fields(pose),
             off_road=bool(self.off_road[i]),
             state="replay",
         )

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hitl_app.sim.plant import world_pose
+from hitl_app.sim.plant import WorldPose, world_pose
 
-__all__ = ["Snapshot", "drawn_pose"]
+__all__ = ["Snapshot", "drawn_pose", "pose_fields"]
 
 
 @dataclass
@@ -48,11 +48,9 @@ class Snapshot:
     state: str = "created"  # created, running, paused, ended
 
 
-def drawn_pose(track, t_next: float, x_next: np.ndarray) -> dict:
-    """A live snapshot's pose fields and ``drawn_*``: the state the tick produced, at the
-    next tick's time ``t_next`` (what the participant's page draws)."""
-    s_next = track.arc_length(t_next)
-    pose = world_pose(track, s_next, x_next)
+def pose_fields(pose: WorldPose) -> dict:
+    """A :class:`~hitl_app.sim.plant.WorldPose` as the snapshot's pose fields (vehicle,
+    heading, tip, reference, centre, road_heading)."""
     return {
         "vehicle": tuple(pose.vehicle),
         "heading": float(pose.vehicle_heading),
@@ -60,6 +58,15 @@ def drawn_pose(track, t_next: float, x_next: np.ndarray) -> dict:
         "reference": tuple(pose.reference),
         "centre": tuple(pose.centre),
         "road_heading": float(pose.road_heading),
+    }
+
+
+def drawn_pose(track, t_next: float, x_next: np.ndarray) -> dict:
+    """A live snapshot's pose fields and ``drawn_*``: the state the tick produced, at the
+    next tick's time ``t_next`` (what the participant's page draws)."""
+    s_next = track.arc_length(t_next)
+    return {
+        **pose_fields(world_pose(track, s_next, x_next)),
         "drawn_x": tuple(x_next),
         "drawn_off_road": abs(float(x_next[1])) > 0.5 * track.road_width,
         "drawn_s": float(s_next),
