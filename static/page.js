@@ -29,26 +29,31 @@
   // ------------------------------------------------------------------ display latency
   // numbers go on rising across reloads (a page makes far fewer than one change a ms): a
   // reloaded page's inputs are never older than the last page's in the session's eyes
+  // Each device has its own latest number (lastSeq): a message carries its own device's,
+  // never another's (the pad's poll, every 20 ms, sent the slider's number while the
+  // slider's message waited out its 20 ms, and the slider's then went without one).
   let seq = Date.now();
-  const stamps = new Map(); // seq -> [t_in, t_sent] on this page's timeline (ms)
+  const lastSeq = { keys: -1, slider: -1, gamepad: -1 };
+  const stamps = new Map(); // seq -> [t_in, t_sent, kind] on this page's timeline (ms)
   const samples = []; // [seq, tick, sent - in, received - in, drawn - in], to the server
   window.__hitlSamples = []; // the same in wall time (timeOrigin + t), for the bench
   const rtts = [];
   let fps = null, renderer = null, lastDrawn = -1e9;
   const devs = []; // readouts waiting for their tick's frame: [k, msg], all of one run
 
-  function newInput() {
+  function newInput(kind) {
     seq += 1;
-    stamps.set(seq, [performance.now(), NaN]);
+    lastSeq[kind] = seq;
+    stamps.set(seq, [performance.now(), NaN, kind]);
     if (stamps.size > 500) stamps.delete(stamps.keys().next().value);
     return seq;
   }
   // only the first message of a change carries its number: a repeat (a held key, a pad that
   // did not move) that reaches a session started later is no new input
   function sendInput(obj) {
-    const st = stamps.get(obj.seq);
-    if (st && !(st[1] >= 0)) st[1] = performance.now();
-    else delete obj.seq;
+    const s = lastSeq[obj.type];
+    const st = stamps.get(s);
+    if (st && st[2] === obj.type && !(st[1] >= 0)) { st[1] = performance.now(); obj.seq = s; }
     send(obj);
   }
   function webglRenderer() {
@@ -139,7 +144,7 @@
       let msg = null;
       try { msg = JSON.parse(ev.data); } catch (e) { return; }
       if (!msg || typeof msg !== "object") return;
-      if (msg.type === "device") setDevice(String(msg.device));
+      if (msg.type === "device") { if (String(msg.device) !== device) setDevice(String(msg.device)); }
       else if (msg.type === "page") showPage(msg);
       else if (msg.type === "dev") queueDeviation(msg);
       else if (msg.type === "pong" && Number.isFinite(msg.t)) {
@@ -156,6 +161,7 @@
   // ------------------------------------------------------------------ what is shown
   function setDevice(d) {
     device = d;
+    dragging = dragging && d === "slider"; // a drag ends with its control
     const steer = el("steer"), hint = el("hint");
     steer.style.display = d === "slider" ? "block" : "none";
     hint.style.display = d === "slider" ? "none" : "block";
@@ -195,7 +201,10 @@
 
   function showPage(msg) {
     if (msg.slider && typeof msg.slider === "object") state.slider = msg.slider;
-    if (typeof msg.device === "string" && msg.device !== device) setDevice(msg.device);
+    // the device comes only in "device" messages (the server's state, in order): a page
+    // message's own copy could be older (a session's start drew the slider's range while its
+    // device still read the last session's: the slider, shown, was hidden and shown again
+    // under the participant's press, and the drag was dead for the whole session)
     el("label").textContent = typeof msg.label === "string" ? msg.label : "";
     el("label").style.display = msg.label ? "inline-block" : "none";
     const s = msg.screen;
@@ -268,7 +277,7 @@
     const fs = Number(state.slider.full_scale) || 1;
     const was = sliderValue;
     sliderValue = Math.max(-fs, Math.min(fs, v));
-    if (emit && sliderValue !== was) newInput();
+    if (emit && sliderValue !== was) newInput("slider");
     thumb.style.left = (50 + 50 * sliderValue / fs) + "%";
     steer.setAttribute("aria-valuenow", sliderValue.toFixed(3));
     if (emit) sendSlider();
@@ -278,7 +287,7 @@
     const now = performance.now();
     if (now - lastSent >= SLIDER_MIN_MS) {
       lastSent = now;
-      sendInput({ type: "slider", value: sliderValue, seq: seq });
+      sendInput({ type: "slider", value: sliderValue });
     } else if (pendingSend === null) {
       pendingSend = setTimeout(() => { pendingSend = null; sendSlider(); },
                                SLIDER_MIN_MS - (now - lastSent));
@@ -287,6 +296,7 @@
 
   function sliderAt(ev) {
     const r = steer.getBoundingClientRect();
+    if (!(r.width > 48)) return; // hidden: a width of 0 read as full deflection
     const fs = Number(state.slider.full_scale) || 1;
     const half = Math.max(r.width / 2 - 24, 1); // the thumb's centre reaches the ends
     setSlider(fs * (ev.clientX - (r.left + r.width / 2)) / half, true);
@@ -328,8 +338,8 @@
     ev.preventDefault();
     const before = keyValue();
     if (ev.key === "ArrowLeft") keys.left = down; else keys.right = down;
-    if (keyValue() !== before) newInput(); // a press or a release; the OS's repeats are not
-    sendInput({ type: "keys", value: keyValue(), seq: seq });
+    if (keyValue() !== before) newInput("keys"); // a press or a release; the OS's repeats are not
+    sendInput({ type: "keys", value: keyValue() });
     showKeys();
   }
 
@@ -338,7 +348,8 @@
   window.addEventListener("blur", () => {
     if (keys.left || keys.right) {
       keys.left = keys.right = false;
-      sendInput({ type: "keys", value: 0, seq: newInput() });
+      newInput("keys");
+      sendInput({ type: "keys", value: 0 });
       showKeys();
     }
   });
@@ -367,10 +378,9 @@
     }
     if (!pad) return;
     const a0 = finite((pad.axes || [])[0]);
-    if (a0 !== lastAxis) { lastAxis = a0; newInput(); } // the stick moved: a new input
+    if (a0 !== lastAxis) { lastAxis = a0; newInput("gamepad"); } // the stick moved: a new input
     sendInput({
       type: "gamepad",
-      seq: seq,
       id: String(pad.id).slice(0, 64),
       axes: Array.from(pad.axes || []).slice(0, 8).map(finite),
       buttons: Array.from(pad.buttons || []).slice(0, 16)

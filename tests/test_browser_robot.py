@@ -273,6 +273,7 @@ def tracking(path: Path) -> dict:
         "off_road": [e for e in events if e.startswith("off road")],
         "ticks": len(x),
         "device": sorted(set(data.arrays("/input/raw")["device"])),
+        "steered": float(np.mean(np.abs(np.asarray(data.arrays("/input/raw")["u_h"])) > 1e-3)),
         "reason": data.end["reason"],
         "condition": data.config.get("controller", {}).get("mode"),
         "designs": len(data.messages.get("/design", [])),
@@ -444,26 +445,18 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
-# An open bug (the display latency's issue): in the whole robot file, a slider session after
-# the keyboard's sessions sometimes takes in no numbered input (every slider message reaches
-# the server without its seq, though the slider steers: tracking passes), so its display
-# status reads "no input". Alone, or in a pair after one keyboard run, it passes (41-45 of
-# 42-46 inputs drawn). Seen twice in two whole-file runs after the redesign's merge, not in
-# one run of the display branch alone.
-_SLIDER_AFTER_KEYS = pytest.mark.xfail(
-    reason="slider after keyboard sessions: its inputs arrive without their seq (open)",
-    strict=False,
-)
-
-
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize(
-    "device", ["keyboard", pytest.param("slider", marks=_SLIDER_AFTER_KEYS), "gamepad"]
-)
+@pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
     start(app, track_page, device, RUN_S, condition=condition)
     try:
         robot = Robot(track_page, device)
+        if device == "slider":
+            # under the press, a page message whose copy of the device is older (as the
+            # display thread once sent at a session's start, before the new device): the
+            # page takes its device from the "device" messages alone, and the drag lives on
+            stale = dict(app.participant.page_state(), device="none")
+            app.call(lambda: app.router.page_send(stale))
         robot.steer(app, RUN_S + 5)
         r = tracking(end(app))
     finally:  # a failed run must not leave its session to the next device's run on this page
@@ -478,6 +471,12 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     # a load of 3-8, 3 at 14; how often is the machine's business, not the page's)
     assert robot.looks >= 2 * RUN_S and robot.reads >= 0.9 * robot.looks, robot.looks
     assert passes(r), r
+    # the device steered: with no input at all the tracking check passes too (tip RMS
+    # 0.17 m, vehicle 1.74 m off centre, on the road: the automation), so it proves nothing
+    # alone; a dead slider drag (the page's controls switched under the press at a session's
+    # start) passed it. u_h is not 0 in 17-19 % of the ticks with the keys (held only for a
+    # push over a quarter), 78-80 % with the slider and the stick; none without input.
+    assert r["steered"] >= 0.1, r
     # the page measured its own display latency: each steering input, from its change to the
     # frame that drew the first state that took it in (hitl_app/session/display.py)
     data = read_session(app.session.path, topics=["/display"])
@@ -493,6 +492,7 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     taken = int(meta["display.inputs"])
     assert taken >= 5 and len(shown) >= max(5, 0.75 * taken), (len(shown), taken)
     assert meta["display.status"] == "ok" and int(meta["display.samples"]) == len(shown)
+    assert meta["display.unstamped"] == "0"  # every change of the device came numbered
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)
         assert 0 <= m["input_to_sent"] <= m["input_to_received"] <= m["input_to_drawn"]

@@ -79,6 +79,90 @@ def test_the_input_the_first_tick_finds_waiting_is_carried_not_measured():
     assert [r["seq"] for r in d.report([[8, 1, 0.1, 40.0, 60.0]])] == [8] and d.inputs == 1
 
 
+def test_input_that_arrived_without_its_stamp_is_not_called_no_input():
+    """A slider session whose changes all reached the hub without their seq (the page lost
+    the numbers) steered: its status says the changes were unstamped, never "no input"."""
+    hub = InputHub(InputConfig(device="slider"), clock=lambda: 0.0)
+    d = DisplayLatency()
+    hub.push(0.0, "slider", 0.0)  # the value there before the start: no change
+    hub.push(0.0, "slider", 0.01)  # a repeat: no change
+    d.take(hub, 0)
+    for i in range(1, 31):  # 30 changes, none numbered, and a pad's polls (not the device)
+        hub.push(0.02 * i, "slider", 0.02 * i)
+        hub.push(0.5 * (i % 2), "gamepad", 0.02 * i)
+        hub.read(0.02 * i + 0.005)
+        d.take(hub, i)
+    d.report([], fps=30.0)
+    meta = d.metadata()
+    assert hub.unstamped == 30 and meta["unstamped"] == "30" and meta["inputs"] == "0"
+    assert meta["status"] == (
+        "failed: the session took in no stamped input change; 30 input changes arrived"
+        " without their display stamp (seq), not measured"
+    )
+    # numbered changes measured, a few without: partial, not ok
+    hub.push(0.9, "slider", 0.7, seq=41)
+    hub.read(0.71)
+    d.take(hub, 40)
+    d.report([[41, 40, 0.1, 30.0, 50.0]])
+    assert d.metadata()["status"].startswith("partial: 1 of the 1 stamped inputs came back")
+    # only numbered changes: ok; a session with no change at all: no input
+    hub2, d2 = InputHub(InputConfig(device="slider"), clock=lambda: 0.0), DisplayLatency()
+    d2.take(hub2, 0)
+    for i in range(1, 4):
+        hub2.push(0.1 * i, "slider", 0.02 * i, seq=i)
+        hub2.read(0.02 * i + 0.005)
+        d2.take(hub2, i)
+    d2.report([[i, i, 0.1, 30.0, 50.0] for i in range(1, 4)])
+    assert hub2.unstamped == 0 and d2.metadata()["status"] == "ok"
+
+
+def test_a_session_s_start_never_tells_the_page_the_last_session_s_device():
+    """Every page message carries the page's whole state, the device with it. At a session's
+    start the display drew the new slider range before the new device, so the page got the
+    last session's device ("none") between two "slider"s: the slider, shown and pressed,
+    was hidden under the press and the drag was dead for the whole session (no slider input,
+    display status "no input"; the robot's slider runs after other sessions)."""
+    from types import SimpleNamespace
+
+    import viser
+
+    from hitl_app.gui.participant import ParticipantView
+    from hitl_app.serve.display import Display
+    from hitl_app.serve.state import Phase, ServeState
+    from hitl_app.sim.track import build_track
+
+    cfg = load_preset("paper")
+    track = build_track(cfg.scenario, cfg.seed)
+    sent: list[dict] = []
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        view = ParticipantView(server, is_participant=lambda cid: True, on_page=sent.append)
+        console = SimpleNamespace(
+            history=SimpleNamespace(clear=lambda: None),
+            refresh_sessions=lambda: None,
+            set_state=lambda t: None,
+        )
+        disp = Display(
+            ServeState, participant=view, console=console, presence=None, sockets={},
+            report=lambda t: None,
+        )  # fmt: skip
+
+        def session():
+            return SimpleNamespace(track=track, duration_s=20.0, config=cfg,
+                                   snapshot=SimpleNamespace(state="running"))  # fmt: skip
+
+        runs = [("keyboard", session()), ("slider", session()), ("gamepad", session())]
+        for n, (device, s) in enumerate(runs):
+            disp._draw_state(ServeState(phase=Phase.ENDED, device="none", ended=n))
+            del sent[:]
+            disp._draw_state(ServeState(phase=Phase.RUNNING, session=s, device=device,
+                                        label=f"Trial {n + 1}", ended=n))  # fmt: skip
+            pages = [m for m in sent if m.get("type") == "page"]
+            assert pages and [m["device"] for m in pages] == [device] * len(pages), pages
+    finally:
+        server.stop()
+
+
 def test_a_live_session_logs_display_records_and_its_summary(tmp_path):
     cfg = load_preset("paper")
     clock = FakeClock()

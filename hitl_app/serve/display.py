@@ -240,14 +240,17 @@ class Display:
         """Draw what changed since the state drawn last."""
         old, p, c = self._drawn, self.participant, self.console
         self._drawn = new
+        # the device first: every page message carries the page's whole state, the device
+        # with it, and one sent before it (the new session's slider range) with the last
+        # session's device would switch the page's controls back for a moment
+        if new.device != old.device:
+            p.set_device(new.device)
         if new.session is not old.session and new.session is not None:
             s = new.session
             c.history.clear()
             self._last_k = -1  # the new session's ticks count from 0 again
             p.set_track(s.track, s.duration_s)
             p.set_slider(s.config.input.full_scale, s.config.input.slider_spring)
-        if new.device != old.device:
-            p.set_device(new.device)
         if new.label != old.label:
             p.set_label(WAITING if new.label is None else new.label)
         if new.ended != old.ended:

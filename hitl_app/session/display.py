@@ -25,8 +25,12 @@ tick (the tick read only the newer value), measures nothing and is left out.
 
 A session whose measurement failed says so: ``hitl_app.display`` always has ``status``
 (:func:`display_status`) and ``inputs``, the input changes the session took in, beside
-``samples``, those that came back drawn; ``failed: ...`` when the session took inputs in and
-none came back (or the page never reported), ``partial: ...`` when fewer than half did.
+``samples``, those that came back drawn, and ``unstamped``, the changes of the session's
+device that arrived without a ``seq`` (:attr:`~hitl_app.session.steering.InputHub.unstamped`:
+the page lost their number, so they cannot be measured); ``failed: ...`` when the session
+took inputs in and none came back (or the page never reported, or every change came
+unstamped), ``partial: ...`` when fewer than half did or some came unstamped; ``no input``
+only when no change of the device arrived at all.
 
 Clocks. Every page stamp is on the wrapper page's own timeline (``performance.now()``): the
 frame's stamps are moved onto it by the difference of the two documents'
@@ -85,24 +89,33 @@ def display_stats(input_to_drawn_ms) -> dict[str, float]:
     }
 
 
-def display_status(inputs: int, samples: int, reports: int) -> str:
+def display_status(inputs: int, samples: int, reports: int, unstamped: int = 0) -> str:
     """What a session's display measurement came to, in words for its log: ``ok``, ``no
-    input`` (nothing to measure), ``partial: ...`` (fewer than half of the inputs taken in
-    came back drawn) or ``failed: ...`` (none did, or the page never reported)."""
+    input`` (nothing to measure: no input change arrived at all), ``partial: ...`` (fewer
+    than half of the inputs taken in came back drawn, or some input changes arrived without
+    their display stamp, ``unstamped``) or ``failed: ...`` (none came back drawn, every
+    change arrived unstamped, or the page never reported)."""
     if reports == 0:
         return (
             "failed: the page sent no display report (no participant page, a page without"
             " the display probe, or its socket was down)"
         )
+    bare = f"{unstamped} input changes arrived without their display stamp (seq), not measured"
     if inputs == 0:
+        if unstamped:
+            return f"failed: the session took in no stamped input change; {bare}"
         return "no input: the session took in no input change to measure"
     if samples == 0:
         return (
             f"failed: none of the {inputs} inputs the session took in came back drawn"
-            f" ({reports} reports from the page)"
+            f" ({reports} reports from the page)" + (f"; {bare}" if unstamped else "")
         )
     if 2 * samples < inputs:
-        return f"partial: {samples} of the {inputs} inputs the session took in came back drawn"
+        return f"partial: {samples} of the {inputs} inputs the session took in came back drawn" + (
+            f"; {bare}" if unstamped else ""
+        )
+    if unstamped:
+        return f"partial: {samples} of the {inputs} stamped inputs came back drawn; {bare}"
     return "ok"
 
 
@@ -118,6 +131,7 @@ class DisplayLatency:
         self.seq = -1  # the newest input taken in
         self._first = True  # the next take is the session's first tick
         self.inputs = 0  # input changes taken in (measurable ones)
+        self.unstamped = 0  # input changes that arrived without their seq (the source's)
 
     def take(self, source, tick: int) -> int:
         """After tick ``tick`` read ``source`` (an :class:`~hitl_app.session.steering.InputHub`,
@@ -126,6 +140,7 @@ class DisplayLatency:
         arrived before the start: it is carried (the page learns it was taken in) but not
         measured."""
         taken = getattr(source, "taken", None)
+        self.unstamped = int(getattr(source, "unstamped", 0) or 0)
         first, self._first = self._first, False
         if taken is not None and taken[0] > self.seq:
             self.seq = int(taken[0])
@@ -196,8 +211,9 @@ class DisplayLatency:
         fps = float(np.median(self.fps)) if self.fps else float("nan")
         out = {"samples": str(st["samples"]), "renderer": self.renderer or "unknown",
                "frames_per_s": f"{fps:.1f}", "reports": str(self.reports),
-               "inputs": str(self.inputs),
-               "status": display_status(self.inputs, st["samples"], self.reports)}  # fmt: skip
+               "inputs": str(self.inputs), "unstamped": str(self.unstamped),
+               "status": display_status(self.inputs, st["samples"], self.reports,
+                                        self.unstamped)}  # fmt: skip
         for key in ("p50", "p95", "max"):
             out[f"input_to_drawn_ms_{key}"] = f"{st[key]:.1f}" if key in st else "nan"
         return out

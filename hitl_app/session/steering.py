@@ -401,6 +401,7 @@ DEVICES = PERSON_DEVICES
 U_H_PER_RIGHT = -1.0
 GAMEPAD_STALE_S = 0.25  # a streaming gamepad that stops sending reads as neutral after this
 KEYBOARD_STALE_S = 0.5  # a held key is repeated every 0.1 s: silence this long is a release
+_NO_VALUE = object()  # InputHub: no value of the session's device yet
 
 
 def make_mailbox(cfg: InputConfig, clock: Callable[[], float]) -> LatestValueInput:
@@ -465,6 +466,11 @@ class InputHub:
         self._rx_seq: tuple[int, float] = (-1, 0.0)  # newest input change: seq, first arrival
         self.taken: tuple[int, float] | None = None
         """(seq, arrival-to-read s) of the newest input change taken in so far, or None."""
+        self.unstamped = 0
+        """Values of the session's device that changed it without a ``seq`` (the page numbers
+        every change: one without is a change the display latency cannot measure). The
+        session's first value is no change (it was there before the start)."""
+        self._value: object = _NO_VALUE  # the device's last accepted raw value
         self._kb_u = 0.0  # the keyboard ramp's output, device units (right positive)
         self._t_read: float | None = None
 
@@ -491,6 +497,9 @@ class InputHub:
                 self._last_rx = t
                 if seq > self._rx_seq[0]:  # the first arrival of a new change
                     self._rx_seq = (int(seq), t)
+                elif seq < 0 and self._value is not _NO_VALUE and value != self._value:
+                    self.unstamped += 1
+                self._value = value
         return ok
 
     def set_away(self, away: bool) -> None:
