@@ -30,8 +30,8 @@
   // numbers go on rising across reloads (a page makes far fewer than one change a ms): a
   // reloaded page's inputs are never older than the last page's in the session's eyes
   // Each device has its own latest number (lastSeq): a message carries its own device's,
-  // never another's (the pad's poll, every 20 ms, sent the slider's number while the
-  // slider's message waited out its 20 ms, and the slider's then went without one).
+  // never another's (with one number for all, the pad's poll, every 20 ms, could send the
+  // slider's while the slider's message waited out its 20 ms: the slider's then went without).
   let seq = Date.now();
   const lastSeq = { keys: -1, slider: -1, gamepad: -1 };
   const stamps = new Map(); // seq -> [t_in, t_sent, kind] on this page's timeline (ms)

@@ -271,6 +271,7 @@ def tracking(path: Path) -> dict:
         "rms_d_m": float(np.sqrt(np.mean(x[:, 0] ** 2))),
         "max_d_v": float(np.max(np.abs(x[:, 1]))),
         "off_road": [e for e in events if e.startswith("off road")],
+        "input_lost": [e for e in events if e.startswith("input lost")],
         "ticks": len(x),
         "device": sorted(set(data.arrays("/input/raw")["device"])),
         "steered": float(np.mean(np.abs(np.asarray(data.arrays("/input/raw")["u_h"])) > 1e-3)),
@@ -353,6 +354,7 @@ def _side_on_screen(page, robot, clip, name: str) -> tuple[float, float] | None:
 
 TIP_RGB = (23, 70, 209)  # participant.py _COL_TIP, as drawn (lit from above: within tol)
 TARGET_RGB = (240, 90, 0)  # _COL_REF
+ROAD_RGB, CAR_RGB = (160, 165, 172), (33, 33, 33)  # as drawn
 
 
 # --------------------------------------------------------------------------- the tests
@@ -368,6 +370,8 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         start(app, page, "gamepad", 40.0, shots=shots)
         # the screens in the order the page showed them: none between Start and the countdown
         seen = page.evaluate("window.__titles")
+        # one "Please wait" at most before the instructions (the page opened on it)
+        assert seen[: seen.index("How the task works")].count("Please wait") <= 1, seen
         after = seen[seen.index("How the task works") + 1 :]
         assert after and "Please wait" not in after, seen
         assert after[0] == "Get ready", seen
@@ -392,6 +396,15 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         shots["running"] = png = page.screenshot(path=str(SCREENS / "running.png"))
         clip = _view_clip(page)
         assert _drawn_dx(png, clip) is not None, "the tip or its target is not on the screen"
+        # the legend leaves the road and the vehicle free: beside it and below it, the road's
+        # and the vehicle's pixels all lie right of its box
+        lg = page.locator("#legend").bounding_box()
+        x1, y1 = int(lg["x"] + lg["width"]) + 2, int(lg["y"] + lg["height"]) + 2
+        own = np.zeros((VIEWPORT["height"], VIEWPORT["width"]), dtype=bool)
+        own[: y1, : x1] = True  # the legend's own swatches and words
+        for rgb in (ROAD_RGB, CAR_RGB):
+            spot = _colour_xy(png, rgb, 12, mask=own, box=(0, int(lg["y"]), x1 + 40, y1 + 60))
+            assert spot is None, f"{rgb} at {spot}: under or against the legend {lg}"
         robot = Robot(page, "gamepad")
         for push in (0.8, -0.8):
             # right on the stick moves the tip right at once (the automation then answers).
@@ -451,6 +464,9 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     start(app, track_page, device, RUN_S, condition=condition)
     try:
         robot = Robot(track_page, device)
+        if device == "slider" and condition == CONDITION:  # the knob, pressed (not tip blue)
+            SCREENS.mkdir(parents=True, exist_ok=True)
+            track_page.screenshot(path=str(SCREENS / "slider.png"))
         if device == "slider":
             # under the press, a page message whose copy of the device is older (as the
             # display thread once sent at a session's start, before the new device): the
@@ -477,6 +493,8 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     # start) passed it. u_h is not 0 in 17-19 % of the ticks with the keys (held only for a
     # push over a quarter), 78-80 % with the slider and the stick; none without input.
     assert r["steered"] >= 0.1, r
+    if device == "keyboard":  # 8-12 releases a run: each is sent, none reads as lost input
+        assert r["input_lost"] == [], r["input_lost"]
     # the page measured its own display latency: each steering input, from its change to the
     # frame that drew the first state that took it in (hitl_app/session/display.py)
     data = read_session(app.session.path, topics=["/display"])
