@@ -359,7 +359,8 @@
 
   // ------------------------------------------------------------------ gamepad
   function finite(v) { return typeof v === "number" && Number.isFinite(v) ? v : null; }
-  let lastAxis = null;
+  let lastAxis = null, padSentAt = -1e9;
+  const PAD_IDLE_MS = 500;
 
   function firstPad() {
     if (!navigator.getGamepads) return null;
@@ -378,7 +379,15 @@
     }
     if (!pad) return;
     const a0 = finite((pad.axes || [])[0]);
-    if (a0 !== lastAxis) { lastAxis = a0; newInput("gamepad"); } // the stick moved: a new input
+    const moved = a0 !== lastAxis;
+    if (moved) { lastAxis = a0; newInput("gamepad"); } // the stick moved: a new input
+    // a pad that does not steer this session (the console's device test, the wrong-device
+    // hint) is sent when its stick moves and twice a second: at 50 a second beside a dragged
+    // slider (up to 50) the socket was past its 100 a second, and the page server keeps only
+    // the newest of what comes faster (a slider's change could give way to a pad's poll)
+    const now = performance.now();
+    if (device !== "gamepad" && !moved && now - padSentAt < PAD_IDLE_MS) return;
+    padSentAt = now;
     sendInput({
       type: "gamepad",
       id: String(pad.id).slice(0, 64),
