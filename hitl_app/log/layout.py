@@ -20,9 +20,11 @@ is an MCAP file with JSON messages (``message_encoding="json"``), one
   ``input_to_drawn_ms_p50``, ``input_to_drawn_ms_p95``, ``input_to_drawn_ms_max`` (ms, ``nan``
   with no sample), ``samples``, ``frames_per_s`` (the scene's frames a second, median of the
   page's reports), ``renderer`` (the page's WebGL renderer string: a software renderer shows
-  as SwiftShader or llvmpipe), ``reports``, ``inputs`` (the input changes the session took in)
-  and ``status`` (``ok``, ``no input``, ``partial: ...`` or ``failed: ...``: a failed
-  measurement says so); written at the end, before the end record.
+  as SwiftShader or llvmpipe), ``reports``, ``inputs`` (the input changes the session took in),
+  ``unstamped`` (changes of the session's device that arrived without the page's number: not
+  measurable) and ``status`` (``ok``, ``no input`` (no change arrived at all), ``partial: ...``
+  or ``failed: ...``: a failed measurement, or one with unstamped changes, says so); written
+  at the end, before the end record.
   The per-input records are on ``/display`` (:mod:`hitl_app.session.display`);
 - metadata ``hitl_app.session_end``: reason, ticks, messages, ``t_end_s``, end time; at close.
 
