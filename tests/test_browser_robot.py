@@ -490,10 +490,10 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     # the device steered: with no input at all the tracking check passes too (tip RMS
     # 0.17 m, vehicle 1.74 m off centre, on the road: the automation), so it proves nothing
     # alone; a dead slider drag (the page's controls switched under the press at a session's
-    # start) passed it. u_h is not 0 in 17-19 % of the ticks with the keys (held only for a
-    # push over a quarter), 78-80 % with the slider and the stick; none without input.
+    # start) passed it. u_h is not 0 in 17-21 % of the ticks with the keys (held only for a
+    # push over a quarter), 78-81 % with the slider and the stick; none without input.
     assert r["steered"] >= 0.1, r
-    if device == "keyboard":  # 8-12 releases a run: each is sent, none reads as lost input
+    if device == "keyboard":  # 8-14 presses and releases a run: none reads as lost input
         assert r["input_lost"] == [], r["input_lost"]
     # the page measured its own display latency: each steering input, from its change to the
     # frame that drew the first state that took it in (hitl_app/session/display.py)
