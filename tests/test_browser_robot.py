@@ -271,8 +271,10 @@ def tracking(path: Path) -> dict:
         "rms_d_m": float(np.sqrt(np.mean(x[:, 0] ** 2))),
         "max_d_v": float(np.max(np.abs(x[:, 1]))),
         "off_road": [e for e in events if e.startswith("off road")],
+        "input_lost": [e for e in events if e.startswith("input lost")],
         "ticks": len(x),
         "device": sorted(set(data.arrays("/input/raw")["device"])),
+        "steered": float(np.mean(np.abs(np.asarray(data.arrays("/input/raw")["u_h"])) > 1e-3)),
         "reason": data.end["reason"],
         "condition": data.config.get("controller", {}).get("mode"),
         "designs": len(data.messages.get("/design", [])),
@@ -352,6 +354,7 @@ def _side_on_screen(page, robot, clip, name: str) -> tuple[float, float] | None:
 
 TIP_RGB = (23, 70, 209)  # participant.py _COL_TIP, as drawn (lit from above: within tol)
 TARGET_RGB = (240, 90, 0)  # _COL_REF
+ROAD_RGB, CAR_RGB = (160, 165, 172), (33, 33, 33)  # as drawn
 
 
 # --------------------------------------------------------------------------- the tests
@@ -367,6 +370,8 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         start(app, page, "gamepad", 40.0, shots=shots)
         # the screens in the order the page showed them: none between Start and the countdown
         seen = page.evaluate("window.__titles")
+        # one "Please wait" at most before the instructions (the page opened on it)
+        assert seen[: seen.index("How the task works")].count("Please wait") <= 1, seen
         after = seen[seen.index("How the task works") + 1 :]
         assert after and "Please wait" not in after, seen
         assert after[0] == "Get ready", seen
@@ -391,6 +396,15 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         shots["running"] = png = page.screenshot(path=str(SCREENS / "running.png"))
         clip = _view_clip(page)
         assert _drawn_dx(png, clip) is not None, "the tip or its target is not on the screen"
+        # the legend leaves the road and the vehicle free: beside it and below it, the road's
+        # and the vehicle's pixels all lie right of its box
+        lg = page.locator("#legend").bounding_box()
+        x1, y1 = int(lg["x"] + lg["width"]) + 2, int(lg["y"] + lg["height"]) + 2
+        own = np.zeros((VIEWPORT["height"], VIEWPORT["width"]), dtype=bool)
+        own[: y1, : x1] = True  # the legend's own swatches and words
+        for rgb in (ROAD_RGB, CAR_RGB):
+            spot = _colour_xy(png, rgb, 12, mask=own, box=(0, int(lg["y"]), x1 + 40, y1 + 60))
+            assert spot is None, f"{rgb} at {spot}: under or against the legend {lg}"
         robot = Robot(page, "gamepad")
         for push in (0.8, -0.8):
             # right on the stick moves the tip right at once (the automation then answers).
@@ -444,26 +458,21 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
-# An open bug (the display latency's issue): in the whole robot file, a slider session after
-# the keyboard's sessions sometimes takes in no numbered input (every slider message reaches
-# the server without its seq, though the slider steers: tracking passes), so its display
-# status reads "no input". Alone, or in a pair after one keyboard run, it passes (41-45 of
-# 42-46 inputs drawn). Seen twice in two whole-file runs after the redesign's merge, not in
-# one run of the display branch alone.
-_SLIDER_AFTER_KEYS = pytest.mark.xfail(
-    reason="slider after keyboard sessions: its inputs arrive without their seq (open)",
-    strict=False,
-)
-
-
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize(
-    "device", ["keyboard", pytest.param("slider", marks=_SLIDER_AFTER_KEYS), "gamepad"]
-)
+@pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
     start(app, track_page, device, RUN_S, condition=condition)
     try:
         robot = Robot(track_page, device)
+        if device == "slider" and condition == CONDITION:  # the knob, pressed (not tip blue)
+            SCREENS.mkdir(parents=True, exist_ok=True)
+            track_page.screenshot(path=str(SCREENS / "slider.png"))
+        if device == "slider":
+            # under the press, a page message whose copy of the device is older (as the
+            # display thread once sent at a session's start, before the new device): the
+            # page takes its device from the "device" messages alone, and the drag lives on
+            stale = dict(app.participant.page_state(), device="none")
+            app.call(lambda: app.router.page_send(stale))
         robot.steer(app, RUN_S + 5)
         r = tracking(end(app))
     finally:  # a failed run must not leave its session to the next device's run on this page
@@ -478,6 +487,14 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     # a load of 3-8, 3 at 14; how often is the machine's business, not the page's)
     assert robot.looks >= 2 * RUN_S and robot.reads >= 0.9 * robot.looks, robot.looks
     assert passes(r), r
+    # the device steered: with no input at all the tracking check passes too (tip RMS
+    # 0.17 m, vehicle 1.74 m off centre, on the road: the automation), so it proves nothing
+    # alone; a dead slider drag (the page's controls switched under the press at a session's
+    # start) passed it. u_h is not 0 in 17-21 % of the ticks with the keys (held only for a
+    # push over a quarter), 78-81 % with the slider and the stick; none without input.
+    assert r["steered"] >= 0.1, r
+    if device == "keyboard":  # 8-14 presses and releases a run: none reads as lost input
+        assert r["input_lost"] == [], r["input_lost"]
     # the page measured its own display latency: each steering input, from its change to the
     # frame that drew the first state that took it in (hitl_app/session/display.py)
     data = read_session(app.session.path, topics=["/display"])
@@ -493,6 +510,7 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
     taken = int(meta["display.inputs"])
     assert taken >= 5 and len(shown) >= max(5, 0.75 * taken), (len(shown), taken)
     assert meta["display.status"] == "ok" and int(meta["display.samples"]) == len(shown)
+    assert meta["display.unstamped"] == "0"  # every change of the device came numbered
     assert re.search("SwiftShader|llvmpipe", meta["display.renderer"]), meta["display.renderer"]
     for m in shown:  # the stages in order, on one clock (tick: both, see the module)
         assert 0 <= m["input_to_sent"] <= m["input_to_received"] <= m["input_to_drawn"]
