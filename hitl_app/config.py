@@ -567,6 +567,21 @@ class ControllerConfig(StrictModel):
             " simulates: the predicted fall of J_g must exceed its spread over them"
         ),
     )
+    keys_period_s: PositiveFloat = Field(
+        default=10.0,
+        description=(
+            "on the arrow keys (a poor fit), the model route fits a relay law through the"
+            " keyboard's ramp and tries a design against it this often, s"
+            " (hitl_app.sim.key_route)"
+        ),
+    )
+    keys_realisations: Annotated[int, Field(ge=2)] = Field(
+        default=8,
+        description=(
+            "realisations of the key-presser's estimated remnant the keys' design averages"
+            " over and its guard checks: the predicted fall of J_g must exceed its spread"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

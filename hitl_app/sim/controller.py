@@ -75,6 +75,7 @@ from hitl_app.games import (
     rivals,
     zoh,
 )
+from hitl_app.sim.key_route import KeyRoute
 from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
@@ -244,6 +245,7 @@ class AdaptationProblem:
         # the design against the participant's estimated law, when no cost explains it
         self.law = LawRoute(self, config)
         self.model = ModelRoute(self, config)  # (a dead band: no linear law explains them)
+        self.keys = KeyRoute(self, config)  # (the arrow keys: a relay law through the ramp)
 
     def design(
         self,
@@ -332,6 +334,9 @@ class AdaptationProblem:
         if self.law.applies(job) or code == "poor_fit" and self.model.applies(job):
             route, why = (self.law if self.law.applies(job) else self.model), f"{code}: {reason}"
             return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
+        if code == "poor_fit" and self.keys.applies(job):
+            why = f"{code}: {reason}"
+            return self.keys.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
@@ -662,6 +667,7 @@ class SharedController:
         # the model route's window of samples, and since when a gated law explains
         self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
         self._gated_since: float | None = None
+        self._keys_explained: float | None = None  # the keys' relay law's last verdict, s
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -721,7 +727,14 @@ class SharedController:
                 self._no_cost_since = result.t
         else:
             self._no_cost_since = None
-        if code in UNEXPLAINED:
+        # the keys: the relay law explained them at the route's last tick (its verdicts come
+        # every keys_period_s; the poor fits between them are no sign of a lost participant)
+        if result.route == "model" and self.problem.keys.enabled:
+            self._keys_explained = result.t
+        relay = self._keys_explained is not None and (
+            result.t - self._keys_explained <= self.problem.keys.period * self.dt
+        )
+        if code in UNEXPLAINED and not relay:
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
             if result.t - since >= self.fallback_after_s and self.design is not self.initial:

@@ -1,0 +1,261 @@
+"""The model route for the arrow keys: a design against the participant's relay law.
+
+A person on the arrow keys (``input.device`` or the simulated participant's ``human.device``
+"keyboard") gives ramps, not a linear law nor a gated one: the estimate's fit is poor
+(``poor_fit``) and the cost, law and gated-law routes have nothing to design against. This
+route estimates the model that does explain them, a relay on a linear law of the state
+through the keyboard's own ramp (:func:`hitl_app.games.relay.fit_relay_law`, from the last
+``model_window_s`` of samples; the ramp's rates are the app's device, known), and, when it
+explains the participant (the keys it predicts from the logged states, through the ramp,
+explain at least ``model_min_fit`` of the mean square of u_h), tries a step of the
+automation's gain against it (:class:`hitl_app.games.relay.RelayLoopCost`: J_g over one pass
+of the track with that participant in the loop), at most every ``keys_period_s``:
+
+- the step: the Newton step per entry of J_g's mean over ``keys_realisations`` realisations
+  of the estimated remnant (central differences, common realisations), at most
+  ``model_max_step`` of each entry (and of 0.2) and ``MAX_DEPARTURE`` from the offline
+  design's, the best of three lengths along it (a trust region: a partial step);
+- the participant's law is held fixed (a relay is no cost it could re-equilibrate for): the
+  design names the cost in force, only the gain moves;
+- the guard: the automation alone keeps the loop stable by ``stability_margin`` (the keys'
+  input is bounded by the full scale, so the loop is then bounded whatever they do); J_g's
+  predicted fall is positive for the relay law at its estimate and one standard deviation of
+  its uncertainty (gain and remnant) either way, for each realisation of the remnant by more
+  than the realisations' spread (``MIN_Z`` standard deviations): a design must improve the
+  run it is in, not the average of runs.
+
+What it finds (docs/results/robustness.md): the relay explains the keyboard participant's
+input (about 0.9-0.97 of it), and no step passes the guard. The keys make J_g over a pass a
+matter of the remnant's realisation: for the participant's *true* law the best fixed gains
+in expectation lower J_g by 3-5 % with a spread of 5-8 % between realisations, and a partial
+step does not shrink that spread (the keys' timing decorrelates). The hindsight oracle's
+18 % is that spread, picked in hindsight. The route's verdicts (``no_improvement`` with the
+predicted fall and its spread, in ``/design``) say so in every session.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hitl_app.games import LawDesign
+from hitl_app.games.relay import Ramp, RelayLaw, RelayLoopCost, fit_relay_law
+from hitl_app.sim.plant import continuous_matrices, discretize_zoh
+from hitl_app.sim.track import build_track, tick_disturbances
+
+__all__ = ["KeyRoute"]
+
+MAX_DEPARTURE = 0.5  # the largest change of a K_a entry from the offline design's (relative)
+MIN_Z = 3.0  # the improvement must exceed this many standard deviations over realisations
+MIN_REL_GAIN = 0.002  # and be at least this share of J_g at the estimate
+LENGTHS = np.array([1.0 / 3.0, 2.0 / 3.0, 1.0])  # the lengths tried along the step
+_NOISE_STREAM = 0x4B455953  # "KEYS": the route's own realisations of the remnant
+
+
+class KeyRoute:
+    """The keys' relay-law estimate, design and guard for one session (module docstring).
+
+    Parameters
+    ----------
+    problem : AdaptationProblem, whose prediction and margins it shares
+    """
+
+    def __init__(self, problem, config) -> None:
+        c = config.controller
+        self.problem = problem
+        self.keys = config.input.device == "keyboard" or config.human.device == "keyboard"
+        self.enabled = c.model_route and self.keys
+        self.window = max(1, int(round(c.model_window_s / config.dt)))
+        self.period = max(1, int(round(c.keys_period_s / config.dt)))
+        self.min_fit = c.model_min_fit
+        self.max_step = c.model_max_step
+        self.R = c.keys_realisations
+        self.dt = config.dt
+        self.delays = range(0, int(round(c.max_delay_s / config.dt)) + 1)
+        self.lags = [float(np.exp(-config.dt / T)) if T > 0 else 0.0 for T in c.lag_candidates_s]
+        i = config.input
+        self.ramp = Ramp(i.keyboard_step, i.keyboard_rise_per_s, i.keyboard_fall_per_s, config.dt)
+        self._config = config
+        self._cost: RelayLoopCost | None = None
+        self._white: np.ndarray | None = None
+
+    def applies(self, job) -> bool:
+        """Whether the route takes a poor_fit job: the keys, a full window of samples, and a
+        tick of the route's period (its design is a few hundred simulated passes)."""
+        return (
+            self.enabled
+            and job.q_h_known is None
+            and job.warm is not None
+            and job.samples is not None
+            and len(job.samples) >= self.window
+            and job.tick % self.period == 0
+        )
+
+    def cost(self) -> RelayLoopCost:
+        """J_g over one pass of the track with a key-presser (built at first use)."""
+        if self._cost is None:
+            cfg = self._config
+            laps = max(1, int(cfg.scenario.laps))
+            N = max(2, int(round(cfg.scenario.duration_s / cfg.dt / laps)))
+            w = tick_disturbances(build_track(cfg.scenario, cfg.seed), N, cfg.dt)
+            d = discretize_zoh(continuous_matrices(cfg.game), cfg.dt)
+            g = cfg.game.matrices()
+            r = [float(R[0, 0]) for R in g["R_g"]]
+            self._cost = RelayLoopCost(d.Ad, d.Bd_h, d.Bd_a, d.Ed, w, g["Q_g"], r, self.ramp)
+            rng = np.random.default_rng(np.random.SeedSequence([_NOISE_STREAM]))
+            self._white = rng.standard_normal((self.R, N))
+        return self._cost
+
+    def estimate(self, job) -> RelayLaw | None:
+        """The relay law of the job's window of samples (columns x, u_h, end stop)."""
+        s = job.samples
+        n = s.shape[1] - 2
+        return fit_relay_law(s[:, :n], s[:, n], self.ramp, delays=self.delays, lags=self.lags)
+
+    def _noise(self, s: float, lag: float) -> np.ndarray:
+        """The remnant before the lag whose lagged std is ``s``, per realisation (R, N)."""
+        k = np.sqrt((1.0 + lag) / (1.0 - lag)) if lag > 0 else 1.0
+        return max(s, 0.0) * k * self._white
+
+    def run(self, job, outcome, rejected, why: str):
+        """The route's adaptation for ``job``; ``rejected()`` is the poor_fit verdict the job
+        had (returned when the relay does not explain the participant either),
+        ``outcome(accepted, code, reason, design, eig, **figures)`` builds the rest."""
+        law = self.estimate(job)
+        if law is None or not law.fit >= self.min_fit:
+            return rejected()
+        p = self.problem
+        route = {"route": "model", "route_why": why}
+        d, a = law.delay, law.lag
+        said = (
+            f"relay law for the keys: explains {law.fit:.2f} of u_h, delay {d * self.dt:.2f} s,"
+            f" keys held {law.pressed:.0%} of the time"
+        )
+
+        def verdict(accepted, code, reason, design=None, eig=float("nan"), **kw):
+            return outcome(
+                accepted, code, f"{reason} (model route: {said})", design, eig, **route, **kw
+            )
+
+        cost = self.cost()
+        R = self.R
+        noise = self._noise(law.noise, a)
+        K0 = np.asarray(job.K_a, float).reshape(1, -1)
+        n = K0.shape[1]
+        scale = np.maximum(np.abs(K0[0]), 0.2)
+        off = np.asarray(job.offline.K_a if job.offline is not None else K0, float).reshape(-1)
+
+        def mean_J(K_a, beta=law.beta, nz=noise):
+            """J_g per gain and realisation at (beta, remnant): (len(K_a), R)."""
+            m = len(K_a)
+            J = cost(beta, np.repeat(K_a, R, 0), d, a, np.tile(nz, (m, 1)))
+            return J.reshape(m, R)
+
+        if not np.array_equal(K0, off[None, :]):
+            # the gain in force (an earlier step) against the offline design, for the relay law
+            # of now: back to the offline design unless it is still better by its spread
+            Jo = mean_J(np.vstack([off[None, :], K0]))
+            G0 = Jo[0] - Jo[1]
+            if not float(G0.mean() - MIN_Z * G0.std()) > 0:
+                return verdict(
+                    True, "fallback",
+                    f"the gain in force is no longer better than the offline design by its"
+                    f" spread: predicted fall of J_g {G0.mean():.3g}, sd {G0.std():.3g} over"
+                    f" {R} realisations; the offline design",
+                    job.offline, float("nan"),
+                    J_g_before=float(Jo[1].mean()), J_g_gain=float(G0.mean()),
+                )  # fmt: skip
+        # central differences of J_g's mean at the gain in force, common realisations
+        h = 0.1 * scale
+        J = mean_J(np.vstack([K0, K0 + np.diag(h), K0 - np.diag(h)]))
+        if not np.isfinite(J).all():
+            return verdict(
+                False, "design_failed", "the simulated loop diverged at the gain in force"
+            )
+        Jm = J.mean(1)
+        J0 = float(Jm[0])
+        g = (Jm[1 : n + 1] - Jm[n + 1 :]) / (2 * h)
+        curv = (Jm[1 : n + 1] + Jm[n + 1 :] - 2 * J0) / h**2
+        limit = self.max_step * scale
+        step = np.where(curv > 0, -g / np.where(curv > 0, curv, 1.0), -np.sign(g) * limit)
+        step = np.clip(step, -limit, limit)
+        span = MAX_DEPARTURE * np.maximum(np.abs(off), 0.2)
+        steps = np.clip(K0 + LENGTHS[:, None] * step[None, :], off - span, off + span)
+        Js = mean_J(steps).mean(1)
+        j = int(np.argmin(Js))
+        if not Js[j] < J0:
+            return verdict(
+                False, "no_improvement",
+                f"model route: no step along the Newton direction of J_g's mean over {R}"
+                f" realisations lowers it ({J0:.4g})",
+            )  # fmt: skip
+        K1 = steps[j : j + 1]
+        bounded = bool(np.any(np.abs(K1[0] - K0[0]) >= limit - 1e-12))
+        design = LawDesign(
+            Q_a=np.array(job.warm.Q_a, float),
+            R_aa=np.eye(1),
+            K_a=K1,
+            K_h=np.zeros_like(K1),
+            J_g=float(Js[j]),
+            iterations=1,
+            evaluations=(2 * n + 1 + len(steps)) * R,
+            converged=False,
+            gradient=g.copy(),
+            status=f"model route: a Newton step on J_g's mean of the simulated pass ({said})",
+            hess_inv=np.diag(1.0 / np.maximum(np.abs(curv), 1e-12)),
+            route="model",
+        )
+        # stability: the automation alone (the keys' input is bounded), by the margin or, where
+        # the gain in force falls short of it, at least as fast as that
+        eig = p.prediction.abscissa(np.zeros_like(K1), K1, 0, 0.0)
+        limit_eig = max(-p.margin, p.prediction.abscissa(np.zeros_like(K0), K0, 0, 0.0))
+        if not eig <= limit_eig:
+            return verdict(
+                False, "unstable",
+                f"model route, stability guard (the automation alone): decay rate {eig:.3g} >"
+                f" {limit_eig:.3g}",
+                design, eig,
+            )  # fmt: skip
+        # the guard: the relay law at the estimate and one standard deviation either way
+        # along its largest uncertainty (gain and remnant together), each realisation
+        lam, V = np.linalg.eigh(0.5 * (law.covariance + law.covariance.T))
+        i = int(np.argmax(lam))
+        dz = np.sqrt(max(lam[i], 0.0)) * V[:, i]
+        theta = np.concatenate([law.beta[0], [law.noise]])
+        gains, J_before = [], float("nan")
+        for sign in (0.0, 1.0, -1.0):
+            th = theta + sign * dz
+            beta, nz = th[None, :n], self._noise(float(th[n]), a)
+            Jp = mean_J(np.vstack([K0, K1]), beta, nz)
+            gains.append(Jp[0] - Jp[1])
+            if sign == 0.0:
+                J_before = float(Jp[0].mean())
+        G = np.array(gains)  # (models, realisations)
+        if not np.array_equal(K0, off[None, :]):
+            # and against the offline design (what "no harm" compares with), at the estimate
+            Jo = mean_J(np.vstack([off[None, :], K1]))
+            G = np.vstack([G, Jo[0] - Jo[1]])
+        mean, sd = G.mean(1), G.std(1)
+        worst = float(np.min(mean - MIN_Z * sd)) if np.isfinite(G).all() else float("-inf")
+        figures = {
+            "J_g_before": J_before,
+            "J_g_gain": float(mean[0]),
+            "J_g_spread": float(mean[0]) - worst,
+        }
+        if not (worst > 0 and mean[0] >= MIN_REL_GAIN * J_before):
+            return verdict(
+                False, "no_improvement",
+                f"model route: predicted fall of J_g (simulated pass, {R} realisations of the"
+                f" remnant) {mean[0]:.3g} ({mean[0] / J_before:.1%}), below its spread: worst"
+                f" {worst:.3g} over the relay law's uncertainty and the remnant (means"
+                f" {np.array2string(mean, precision=3)}, sd {np.array2string(sd, precision=3)})",
+                design, eig, **figures,
+            )  # fmt: skip
+        return verdict(
+            True,
+            "trust_region" if bounded else "accepted",
+            ("accepted, step bounded by model_max_step" if bounded else "accepted")
+            + f" ({why}; J_g's mean on the simulated pass {J_before:.4g} -> {design.J_g:.4g})",
+            design,
+            eig,
+            **figures,
+        )
