@@ -242,10 +242,8 @@ class AdaptationProblem:
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
         )
-        # the design against the participant's estimated law, when no cost explains it
-        self.law = LawRoute(self, config)
-        self.model = ModelRoute(self, config)  # (a dead band: no linear law explains them)
-        self.keys = KeyRoute(self, config)  # (the arrow keys: a relay law through the ramp)
+        # the designs against the participant's law, when no cost explains it (_routes)
+        self.law, self.model, self.keys = _routes(self, config)
 
     def design(
         self,
@@ -331,12 +329,9 @@ class AdaptationProblem:
                 code=code_, **kw,
             )  # fmt: skip
 
-        if self.law.applies(job) or code == "poor_fit" and self.model.applies(job):
-            route, why = (self.law if self.law.applies(job) else self.model), f"{code}: {reason}"
+        route, why = _route(self, job, code), f"{code}: {reason}"
+        if route is not None:
             return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
-        if code == "poor_fit" and self.keys.applies(job):
-            why = f"{code}: {reason}"
-            return self.keys.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
@@ -589,6 +584,21 @@ def _pole(T: float, dt: float) -> float:
     return math.exp(-dt / T) if T > 0 else 0.0
 
 
+def _routes(problem, config) -> tuple:
+    """The routes that design against the participant's law when no cost explains it: the
+    estimated linear law, a law with a dead band, a relay law for the keys."""
+    return LawRoute(problem, config), ModelRoute(problem, config), KeyRoute(problem, config)
+
+
+def _route(problem, job, code: str):
+    """The route that takes a job no cost explains (``code``): the law route when it applies,
+    else for a poor fit the dead band's model route or the keys'; None: none."""
+    if problem.law.applies(job):
+        return problem.law
+    poor = code == "poor_fit"
+    return next((r for r in (problem.model, problem.keys) if poor and r.applies(job)), None)
+
+
 class SharedController:
     """The automation's side of the shared control, one tick at a time.
 
@@ -667,7 +677,7 @@ class SharedController:
         # the model route's window of samples, and since when a gated law explains
         self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
         self._gated_since: float | None = None
-        self._keys_explained: float | None = None  # the keys' relay law's last verdict, s
+        self._keys_explained = -math.inf  # the keys' relay law's last verdict, s
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -727,13 +737,11 @@ class SharedController:
                 self._no_cost_since = result.t
         else:
             self._no_cost_since = None
-        # the keys: the relay law explained them at the route's last tick (its verdicts come
-        # every keys_period_s; the poor fits between them are no sign of a lost participant)
+        # the keys: poor fits between the relay law's verdicts (every keys_period_s) are no
+        # sign of a lost participant
         if result.route == "model" and self.problem.keys.enabled:
             self._keys_explained = result.t
-        relay = self._keys_explained is not None and (
-            result.t - self._keys_explained <= self.problem.keys.period * self.dt
-        )
+        relay = result.t - self._keys_explained <= self.problem.keys.period * self.dt
         if code in UNEXPLAINED and not relay:
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
