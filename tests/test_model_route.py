@@ -123,14 +123,17 @@ def test_the_dead_band_participant_gets_the_model_route_and_beats_the_fixed_desi
 
 
 def test_keys_and_an_lq_player_never_take_the_model_route():
-    """The arrow keys are no gated law (hitl_app.sim.model_route): the route is closed for
-    them; the typical LQ player is explained by a linear law and never reaches it."""
+    """The arrow keys are no gated law (hitl_app.sim.model_route): the gated law's route is
+    closed for them (their model route is the relay law's, hitl_app.sim.key_route); the
+    typical LQ player is explained by a linear law and never reaches it."""
     keys = with_participant_model(load_preset("paper"), "keyboard")
     from hitl_app.sim.controller import SharedController
 
     assert SharedController(keys).problem.model.keys
     run = run_headless(apply_overrides(keys, ["scenario.duration_s=24"]), "adaptive")
-    assert {a.route for a in run.adaptations} == {"cost"}
+    model = [a for a in run.adaptations if a.route == "model"]
+    assert {a.route for a in run.adaptations} <= {"cost", "model"}
+    assert all("relay law for the keys" in a.reason for a in model)
     typical = with_participant_model(load_preset("paper"), "typical")
     run = run_headless(apply_overrides(typical, ["scenario.duration_s=24"]), "adaptive")
     assert {a.route for a in run.adaptations} == {"cost"}

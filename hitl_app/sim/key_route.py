@@ -158,11 +158,11 @@ class KeyRoute:
             if not float(G0.mean() - MIN_Z * G0.std()) > 0:
                 return verdict(
                     True, "fallback",
-                    f"the gain in force is no longer better than the offline design by its"
-                    f" spread: predicted fall of J_g {G0.mean():.3g}, sd {G0.std():.3g} over"
-                    f" {R} realisations; the offline design",
+                    f"the gain in force is no longer better than the offline design by"
+                    f" {MIN_Z:g} spreads: it lowers J_g by {G0.mean():.3g} (sd {G0.std():.3g}"
+                    f" over {R} realisations); the offline design",
                     job.offline, float("nan"),
-                    J_g_before=float(Jo[1].mean()), J_g_gain=float(G0.mean()),
+                    J_g_before=float(Jo[1].mean()), J_g_gain=float(-G0.mean()),
                 )  # fmt: skip
         # central differences of J_g's mean at the gain in force, common realisations
         h = 0.1 * scale
