@@ -309,7 +309,8 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 " estimated law K_h_hat, delay and lag held fixed, taken when no cost has"
                 " explained the participant for controller.law_after_s; hitl_app.sim.law_route)"
                 " or model (a gain step against the participant's law with a dead band, when no"
-                " linear law fits; hitl_app.sim.model_route)"
+                " linear law fits, hitl_app.sim.model_route; or, on the arrow keys, against a"
+                " relay law through the keyboard's ramp, hitl_app.sim.key_route)"
             ),
             "route_why": string(
                 "for the law route: the cost route's verdict that sent it there (its code and"

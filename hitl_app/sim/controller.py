@@ -42,6 +42,17 @@ re-equilibrates at once; the estimate would otherwise relearn it from the sample
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
 its fit or its identification, the law route not taken), the offline design is restored.
 
+When no linear law fits (``poor_fit``), the **model route** estimates the model that does
+explain the participant and steps the automation's gain against it on a simulated pass of
+the track, under a guard of its own (route "model"; its reason names the model): a law with
+a dead band (:mod:`hitl_app.sim.model_route`), or for the arrow keys a relay on a linear
+law through the keyboard's known ramp (:mod:`hitl_app.sim.key_route`, every
+``keys_period_s``; the poor fits between its verdicts do not count towards the fallback).
+For the keys the guard asks the predicted fall of J_g to exceed three of its standard
+deviations over realisations of the remnant, and none does: the keys make a run's J_g after
+the change a matter of the remnant's realisation (docs/results/robustness.md), so the keys'
+sessions keep the offline design, and the log says why.
+
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
 ``oracle`` (simulation only: re-designs at once with the true human cost whenever it changes,
