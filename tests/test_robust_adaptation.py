@@ -150,7 +150,9 @@ def test_participant_models_are_data_with_their_settings():
 def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     """The typical person on the arrow keys, through the live keyboard input (the hub's ramp,
     sign and end-stop flag), in a real-time session on a fake clock: as headless, the guard
-    never explains the participant and never changes the gain; the log replays exactly."""
+    never changes the gain (the keys' relay-law route, every 10 s, finds no safe step); the
+    adaptations due while that route computes (about a second) are skipped, and the log
+    says so; the log replays exactly."""
     import asyncio
 
     from hitl_app.log.reader import read_session
@@ -168,8 +170,10 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     )  # fmt: skip
     result = asyncio.run(session.run())
     assert result.reason == "completed" and result.ticks == 1000
-    assert result.adaptations_accepted == 0 and result.adaptations_rejected == 39
+    assert result.adaptations_accepted == 0
     data = read_session(result.path)
+    skipped = sum("adaptation skipped" in m["message"] for m in data.messages["/events"])
+    assert result.adaptations_rejected + skipped == 39 and result.adaptations_rejected >= 20
     inp = data.arrays("/input/raw")
     assert set(data.messages["/input/raw"][0]) >= {"device", "u_h"}
     assert {m["device"] for m in data.messages["/input/raw"]} == {"keyboard"}
@@ -178,6 +182,8 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     assert np.max(np.abs(np.diff(u))) <= cfg.input.keyboard_fall_per_s * cfg.dt + 1e-12
     assert np.max(np.abs(u)) == pytest.approx(cfg.input.keyboard_step)
     codes = {m["code"] for m in data.messages["/design"]}
-    assert codes <= {"poor_fit", "no_improvement", "inconsistent_gain"}
+    assert codes <= {"poor_fit", "no_improvement", "inconsistent_gain", "unstable"}
+    keys = [m for m in data.messages["/design"] if m.get("route") == "model"]
+    assert keys and all("relay law for the keys" in m["reason"] for m in keys)
     assert sum(m.get("end_stop", False) for m in data.messages["/control"]) > 10
     assert replay_session(result.path).max_abs_diff == 0.0

@@ -221,19 +221,22 @@ class KeyRoute:
         i = int(np.argmax(lam))
         dz = np.sqrt(max(lam[i], 0.0)) * V[:, i]
         theta = np.concatenate([law.beta[0], [law.noise]])
-        gains, J_before = [], float("nan")
-        for sign in (0.0, 1.0, -1.0):
-            th = theta + sign * dz
-            beta, nz = th[None, :n], self._noise(float(th[n]), a)
-            Jp = mean_J(np.vstack([K0, K1]), beta, nz)
-            gains.append(Jp[0] - Jp[1])
-            if sign == 0.0:
-                J_before = float(Jp[0].mean())
-        G = np.array(gains)  # (models, realisations)
-        if not np.array_equal(K0, off[None, :]):
+        models = [theta + sign * dz for sign in (0.0, 1.0, -1.0)]
+        # one batch: each model with the gain in force and the step, and (when the gain in
+        # force is not the offline design's) the estimate with the offline design
+        rows = [(m, K0) for m in models] + [(m, K1) for m in models]
+        versus_offline = not np.array_equal(K0, off[None, :])
+        if versus_offline:
+            rows.append((theta, off[None, :]))
+        beta = np.vstack([np.repeat(m[None, :n], R, 0) for m, _ in rows])
+        nz = np.vstack([self._noise(float(m[n]), a) for m, _ in rows])
+        K_a = np.vstack([np.repeat(K, R, 0) for _, K in rows])
+        Jb = cost(beta, K_a, d, a, nz).reshape(len(rows), R)
+        G = Jb[:3] - Jb[3:6]  # (models, realisations)
+        J_before = float(Jb[0].mean())
+        if versus_offline:
             # and against the offline design (what "no harm" compares with), at the estimate
-            Jo = mean_J(np.vstack([off[None, :], K1]))
-            G = np.vstack([G, Jo[0] - Jo[1]])
+            G = np.vstack([G, Jb[6] - Jb[3]])
         mean, sd = G.mean(1), G.std(1)
         worst = float(np.min(mean - MIN_Z * sd)) if np.isfinite(G).all() else float("-inf")
         figures = {
