@@ -575,6 +575,15 @@ class ControllerConfig(StrictModel):
             " (hitl_app.sim.key_route)"
         ),
     )
+    keys_design: bool = Field(
+        default=False,
+        description=(
+            "on the arrow keys, the model route may change the gain when its guard passes"
+            " (true), or only fits the relay law and logs its prediction (false: a change of"
+            " the gain, even one undone before the participant's change, moves J_g after it"
+            " by -8 % to +13 % at a seed; docs/results/robustness.md)"
+        ),
+    )
     keys_realisations: Annotated[int, Field(ge=2)] = Field(
         default=8,
         description=(

@@ -123,22 +123,32 @@ def _outcome(accepted, code, reason, design, eig, **kw):
     return {"accepted": accepted, "code": code, "reason": reason, "design": design, **kw}
 
 
-def test_the_keys_route_takes_no_step_whose_fall_is_within_the_remnants_spread():
-    """The keyboard participant at the offline gain: the relay law explains its keys, and the
-    route's guard refuses the step (the predicted fall of J_g, if any, is below three of its
-    standard deviations over the realisations of the remnant, or the step slows the loop)."""
+def test_the_keys_route_takes_no_step_whose_fall_is_within_the_remnants_spread(monkeypatch):
+    """The keyboard participant at the offline gain, 50 s in: the relay law explains its
+    keys, and the route's guard refuses the step, its predicted fall of J_g below three of
+    its standard deviations over the remnant's realisations (measured: 1.0 % of J_g, worst
+    -2.4 at three spreads). With the guard waved through, the step is still not taken while
+    the keys' designs are off (the default); with ``keys_design`` on it is, within
+    ``model_max_step``."""
     cfg = _keys()
-    ctl, job = _job(cfg, SharedController(cfg).initial.K_a)
+    ctl, job = _job(cfg, SharedController(cfg).initial.K_a, tick=1250)
     route = ctl.problem.keys
     assert route.applies(job) and not ctl.problem.model.applies(job)
-    law = route.estimate(job)
-    assert law.fit >= 0.85
+    assert route.estimate(job).fit >= 0.85
     out = route.run(job, _outcome, lambda: None, "poor_fit: fit 0.50")
-    assert out is not None and out["route"] == "model" and not out["accepted"], out
-    assert out["code"] in ("no_improvement", "unstable")
-    assert "relay law for the keys" in out["reason"]
-    if out["code"] == "no_improvement" and "J_g_spread" in out:
-        assert out["J_g_gain"] <= out["J_g_spread"]  # (the fall is within its spread)
+    assert out["route"] == "model" and not out["accepted"] and out["code"] == "no_improvement"
+    assert "relay law for the keys" in out["reason"] and "below its spread" in out["reason"]
+    assert 0 < out["J_g_gain"] <= out["J_g_spread"], out  # (the fall is within its spread)
+    # the guard waved through: off by default, taken with keys_design
+    monkeypatch.setattr("hitl_app.sim.key_route.MIN_Z", -100.0)
+    monkeypatch.setattr("hitl_app.sim.key_route.MIN_REL_GAIN", -np.inf)
+    out = route.run(job, _outcome, lambda: None, "poor_fit")
+    assert not out["accepted"] and "designs are off" in out["reason"], out
+    on = SharedController(apply_overrides(cfg, ["controller.keys_design=true"])).problem.keys
+    out = on.run(job, _outcome, lambda: None, "poor_fit")
+    assert out["accepted"] and out["code"] in ("accepted", "trust_region"), out
+    step = np.abs(out["design"].K_a - job.K_a)[0]
+    assert 0 < step.max() and np.all(step <= 0.3 * np.maximum(np.abs(job.K_a[0]), 0.2) + 1e-12)
     # the route is off for a participant on a slider, and between its periods
     typical = with_participant_model(load_preset("paper"), "typical")
     assert not SharedController(typical).problem.keys.enabled

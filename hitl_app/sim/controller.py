@@ -49,9 +49,10 @@ a dead band (:mod:`hitl_app.sim.model_route`), or for the arrow keys a relay on 
 law through the keyboard's known ramp (:mod:`hitl_app.sim.key_route`, every
 ``keys_period_s``; the poor fits between its verdicts do not count towards the fallback).
 For the keys the guard asks the predicted fall of J_g to exceed three of its standard
-deviations over realisations of the remnant, and none does: the keys make a run's J_g after
-the change a matter of the remnant's realisation (docs/results/robustness.md), so the keys'
-sessions keep the offline design, and the log says why.
+deviations over realisations of the remnant, and by default (``keys_design`` false) no step
+is taken even then: the keys make a run's J_g after the change a matter of the remnant's
+realisation (docs/results/robustness.md), so the keys' sessions keep the offline design,
+and the log says why.
 
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);

@@ -24,13 +24,19 @@ of the track with that participant in the loop), at most every ``keys_period_s``
   than the realisations' spread (``MIN_Z`` standard deviations): a design must improve the
   run it is in, not the average of runs.
 
-What it finds (docs/results/robustness.md): the relay explains the keyboard participant's
-input (about 0.9-0.97 of it), and no step passes the guard. The keys make J_g over a pass a
-matter of the remnant's realisation: for the participant's *true* law the best fixed gains
-in expectation lower J_g by 3-5 % with a spread of 5-8 % between realisations, and a partial
-step does not shrink that spread (the keys' timing decorrelates). The hindsight oracle's
-18 % is that spread, picked in hindsight. The route's verdicts (``no_improvement`` with the
-predicted fall and its spread, in ``/design``) say so in every session.
+By default (``keys_design`` false) the route fits, predicts and logs, and never changes the
+gain: the keys make J_g after the participant's change a matter of the remnant's
+realisation and of the keys' timing (docs/results/robustness.md, seeds 8000-8009). The
+relay explains the keyboard participant's input (0.85-0.99 of it, median 0.95, where the
+linear law explains 0.79), but raising the fixed gain by 10 % for ten seconds, twenty
+seconds before the change, moves J_g after it by -8 % to +13 % at a seed; the best fixed
+gain *in expectation* for the participant's true law lowers it by 6.5 % in median and
+raises it by 7-15 % at three seeds of ten; and with ``keys_design`` on this guard (three
+standard deviations, chosen on seeds 0-9 where it took no step) took two steps of a
+predicted 33 % fall before the change at seeds 8003 and 8004 and ended at 1.044 and 0.983
+of fixed. The hindsight oracle's 18 % is the realisation, picked in hindsight. The route's
+verdicts (``no_improvement`` with the predicted fall and its spread, in ``/design``) say so
+in every session.
 """
 
 from __future__ import annotations
@@ -69,6 +75,7 @@ class KeyRoute:
         self.min_fit = c.model_min_fit
         self.max_step = c.model_max_step
         self.R = c.keys_realisations
+        self.may_design = c.keys_design  # (false: the route fits and predicts, never changes)
         self.dt = config.dt
         self.delays = range(0, int(round(c.max_delay_s / config.dt)) + 1)
         self.lags = [float(np.exp(-config.dt / T)) if T > 0 else 0.0 for T in c.lag_candidates_s]
@@ -251,6 +258,15 @@ class KeyRoute:
                 f" remnant) {mean[0]:.3g} ({mean[0] / J_before:.1%}), below its spread: worst"
                 f" {worst:.3g} over the relay law's uncertainty and the remnant (means"
                 f" {np.array2string(mean, precision=3)}, sd {np.array2string(sd, precision=3)})",
+                design, eig, **figures,
+            )  # fmt: skip
+        if not self.may_design:
+            return verdict(
+                False, "no_improvement",
+                f"model route: the guard passes (predicted fall of J_g {mean[0]:.3g}, worst"
+                f" {worst:.3g} at {MIN_Z:g} spreads) but the keys' designs are off"
+                f" (controller.keys_design): a change of the gain moves J_g after the"
+                f" participant's change by some 10 % at a seed whatever its predicted fall",
                 design, eig, **figures,
             )  # fmt: skip
         return verdict(
