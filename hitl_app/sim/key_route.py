@@ -27,16 +27,16 @@ of the track with that participant in the loop), at most every ``keys_period_s``
 By default (``keys_design`` false) the route fits, predicts and logs, and never changes the
 gain: the keys make J_g after the participant's change a matter of the remnant's
 realisation and of the keys' timing (docs/results/robustness.md, seeds 8000-8009). The
-relay explains the keyboard participant's input (0.85-0.99 of it, median 0.95, where the
-linear law explains 0.79), but raising the fixed gain by 10 % for ten seconds, twenty
-seconds before the change, moves J_g after it by -8 % to +13 % at a seed; the best fixed
-gain *in expectation* for the participant's true law lowers it by 6.5 % in median and
-raises it by 7-15 % at three seeds of ten; and with ``keys_design`` on this guard (three
-standard deviations, chosen on seeds 0-9 where it took no step) took two steps of a
-predicted 33 % fall before the change at seeds 8003 and 8004 and ended at 1.044 and 0.983
-of fixed. The hindsight oracle's 18 % is the realisation, picked in hindsight. The route's
-verdicts (``no_improvement`` with the predicted fall and its spread, in ``/design``) say so
-in every session.
+relay explains the keyboard participant's input (at least 0.85 of it in 77 of 100 fits,
+median 0.95, where the linear law explains 0.79). But raising the fixed gain by 10 % for
+ten seconds, twenty seconds before the change, moves J_g after it by -8 % to +13 % at a
+seed; the best fixed gain *in expectation* for the participant's true law lowers it by
+6.5 % in median and raises it by 7-15 % at three seeds of ten; and with ``keys_design`` on,
+this guard (three standard deviations, chosen on seeds 0-9 where it took no step) took two
+steps of a predicted 33 % fall before the change at seeds 8003 and 8004, which ended at
+1.044 and 0.983 of fixed. The hindsight oracle's 18 % is the realisation, picked in
+hindsight. The route's verdicts (``no_improvement`` with the predicted fall and its spread,
+in ``/design``) say so in every session.
 """
 
 from __future__ import annotations
