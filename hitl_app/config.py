@@ -567,6 +567,30 @@ class ControllerConfig(StrictModel):
             " simulates: the predicted fall of J_g must exceed its spread over them"
         ),
     )
+    keys_period_s: PositiveFloat = Field(
+        default=10.0,
+        description=(
+            "on the arrow keys (a poor fit), the model route fits a relay law through the"
+            " keyboard's ramp and tries a design against it this often, s"
+            " (hitl_app.sim.key_route)"
+        ),
+    )
+    keys_design: bool = Field(
+        default=False,
+        description=(
+            "on the arrow keys, the model route may change the gain when its guard passes"
+            " (true), or only fits the relay law and logs its prediction (false: a change of"
+            " the gain, even one undone before the participant's change, moves J_g after it"
+            " by -8 % to +13 % at a seed; docs/results/robustness.md)"
+        ),
+    )
+    keys_realisations: Annotated[int, Field(ge=2)] = Field(
+        default=8,
+        description=(
+            "realisations of the key-presser's estimated remnant the keys' design averages"
+            " over and its guard checks: the predicted fall of J_g must exceed its spread"
+        ),
+    )
     max_log_step: PositiveFloat | None = Field(
         default=1.0,
         description=(

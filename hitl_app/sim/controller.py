@@ -42,6 +42,18 @@ re-equilibrates at once; the estimate would otherwise relearn it from the sample
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
 its fit or its identification, the law route not taken), the offline design is restored.
 
+When no linear law fits (``poor_fit``), the **model route** estimates the model that does
+explain the participant and steps the automation's gain against it on a simulated pass of
+the track, under a guard of its own (route "model"; its reason names the model): a law with
+a dead band (:mod:`hitl_app.sim.model_route`), or for the arrow keys a relay on a linear
+law through the keyboard's known ramp (:mod:`hitl_app.sim.key_route`, every
+``keys_period_s``; the poor fits between its verdicts do not count towards the fallback).
+For the keys the guard asks the predicted fall of J_g to exceed three of its standard
+deviations over realisations of the remnant, and by default (``keys_design`` false) no step
+is taken even then: the keys make a run's J_g after the change a matter of the remnant's
+realisation (docs/results/robustness.md), so the keys' sessions keep the offline design,
+and the log says why.
+
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
 ``oracle`` (simulation only: re-designs at once with the true human cost whenever it changes,
@@ -75,6 +87,7 @@ from hitl_app.games import (
     rivals,
     zoh,
 )
+from hitl_app.sim.key_route import KeyRoute
 from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
@@ -241,9 +254,8 @@ class AdaptationProblem:
         self.prediction = ChangePrediction(
             config, self.Phi, self.Gamma, self.identify, self.predicted_equilibrium
         )
-        # the design against the participant's estimated law, when no cost explains it
-        self.law = LawRoute(self, config)
-        self.model = ModelRoute(self, config)  # (a dead band: no linear law explains them)
+        # the designs against the participant's law, when no cost explains it (_routes)
+        self.law, self.model, self.keys = _routes(self, config)
 
     def design(
         self,
@@ -329,8 +341,8 @@ class AdaptationProblem:
                 code=code_, **kw,
             )  # fmt: skip
 
-        if self.law.applies(job) or code == "poor_fit" and self.model.applies(job):
-            route, why = (self.law if self.law.applies(job) else self.model), f"{code}: {reason}"
+        route, why = _route(self, job, code), f"{code}: {reason}"
+        if route is not None:
             return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
@@ -584,6 +596,21 @@ def _pole(T: float, dt: float) -> float:
     return math.exp(-dt / T) if T > 0 else 0.0
 
 
+def _routes(problem, config) -> tuple:
+    """The routes that design against the participant's law when no cost explains it: the
+    estimated linear law, a law with a dead band, a relay law for the keys."""
+    return LawRoute(problem, config), ModelRoute(problem, config), KeyRoute(problem, config)
+
+
+def _route(problem, job, code: str):
+    """The route that takes a job no cost explains (``code``): the law route when it applies,
+    else for a poor fit the dead band's model route or the keys'; None: none."""
+    if problem.law.applies(job):
+        return problem.law
+    poor = code == "poor_fit"
+    return next((r for r in (problem.model, problem.keys) if poor and r.applies(job)), None)
+
+
 class SharedController:
     """The automation's side of the shared control, one tick at a time.
 
@@ -662,6 +689,7 @@ class SharedController:
         # the model route's window of samples, and since when a gated law explains
         self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
         self._gated_since: float | None = None
+        self._keys_explained = -math.inf  # the keys' relay law's last verdict, s
         self.accepted = 0
         self.rejected = 0
         self.reasons: dict[str, int] = {}
@@ -721,7 +749,12 @@ class SharedController:
                 self._no_cost_since = result.t
         else:
             self._no_cost_since = None
-        if code in UNEXPLAINED:
+        # the keys: poor fits between the relay law's verdicts (every keys_period_s) are no
+        # sign of a lost participant
+        if result.route == "model" and self.problem.keys.enabled:
+            self._keys_explained = result.t
+        relay = result.t - self._keys_explained <= self.problem.keys.period * self.dt
+        if code in UNEXPLAINED and not relay:
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
             if result.t - since >= self.fallback_after_s and self.design is not self.initial:
