@@ -86,38 +86,62 @@ def fit_gated_law(
     use = np.ones(T, bool) if use is None else np.asarray(use, bool)
     qs = np.arange(0.0, 0.81, 0.05) if band_quantiles is None else np.asarray(band_quantiles)
     bands = np.unique(np.concatenate([[0.0], np.quantile(np.abs(x[:, 0]), qs)]))
-    B = len(bands)
-    gate = np.abs(x[:, 0])[:, None] >= bands[None, :]  # (T, B)
-    gx = (gate[:, :, None] * x[:, None, :]).reshape(T, B * n)
+    # bands that gate the same samples (0 and the smallest |x|, say) are one regressor: it
+    # is fitted once, so their fits tie exactly and the first (smallest) band wins (the
+    # gates are nested: two are the same when they let as many samples through)
+    gate = np.abs(x[:, 0])[:, None] >= bands[None, :]  # (T, bands)
+    count = gate.sum(0)
+    keep = np.concatenate([[True], count[1:] != count[:-1]])
+    inv = np.cumsum(keep) - 1  # each band's regressor
+    gate = gate[:, keep]
+    B = gate.shape[1]
+    gx = x.T[:, :, None] * gate[None, :, :]  # (n, T, B)
     # the gated state through each lag, once: the delay is a shift of it (zero start)
-    filtered = [lfilter([1.0 - a], [1.0, -a], gx, axis=0) if a > 0 else gx for a in lags]
+    z = np.stack([lfilter([1.0 - a], [1.0, -a], gx, axis=1) if a > 0 else gx for a in lags])
+    # the samples each delay fits: the target u_k, k = d .. T-1, sees x_{k-d} (row j = k - d)
+    ds = [d for d in delays if T - d - warmup >= 10 * n]
+    if not ds:
+        return None
+    w = np.zeros((len(ds), T))  # 1 where row j of the regressor is fitted at delay d
+    uw = np.zeros((len(ds), T))  # the target there
+    for r, d in enumerate(ds):
+        ok = use[d:].copy()
+        ok[:warmup] = False
+        w[r, : T - d] = ok
+        uw[r, : T - d] = np.where(ok, u[d:], 0.0)
+    ss = (uw * uw).sum(1)
+    # the normal equations of every lag, delay and band at once: sums over each delay's
+    # samples of the products of the regressor's entries (i <= j) and with u
+    iu, ju = np.triu_indices(n)
+    prod = np.empty((len(lags), len(iu), T, B))
+    for p, (i, j) in enumerate(zip(iu, ju, strict=True)):
+        np.multiply(z[:, i], z[:, j], out=prod[:, p])
+    Gu = np.matmul(w, prod)  # (lags, pairs, delays, B)
+    G = np.empty((len(lags), len(ds), B, n, n))
+    G[..., iu, ju] = G[..., ju, iu] = np.moveaxis(Gu, 1, -1)
+    h = np.ascontiguousarray(np.moveaxis(np.matmul(uw, z), 1, -1))  # (lags, delays, B, n)
+    theta = _solve(G + 1e-12 * np.eye(n), h)  # (nan where singular: that fit is left out)
+    rss = ss[None, :, None] - (theta * h).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fits = (1.0 - rss / ss[None, :, None])[..., inv]  # (lags, delays, bands)
+    top = np.argmax(fits, axis=-1)
+    ok = np.isfinite(theta).all((-1, -2))
     best = None
     lin_best = -np.inf
-    eye = 1e-12 * np.eye(n)[None]
-    for d in delays:
-        if T - d - warmup < 10 * n:
+    for r, d in enumerate(ds):
+        if not ss[r] > 0:
             continue
-        ok = use[d:].copy()  # (the target u_k, k = d .. T-1, sees x_{k-d})
-        ok[:warmup] = False
-        y = u[d:][ok]
-        ss = float(y @ y)
-        if not ss > 0:
-            continue
-        for a, z in zip(lags, filtered, strict=True):
-            Z = z[: T - d][ok].reshape(-1, B, n).transpose(1, 0, 2)  # (B, S, n)
-            Zt = Z.transpose(0, 2, 1)
-            G = Zt @ Z
-            h = (Zt @ y[None, :, None])[..., 0]
-            try:
-                theta = np.linalg.solve(G + eye, h[..., None])[..., 0]
-            except np.linalg.LinAlgError:
+        for li, a in enumerate(lags):
+            if not ok[li, r]:
                 continue
-            rss = ss - (theta * h).sum(1)
-            fit = 1.0 - rss / ss
-            lin_best = max(lin_best, float(fit[0]))
-            i = int(np.argmax(fit))
-            if best is None or fit[i] > best[0]:
-                best = (float(fit[i]), d, a, float(bands[i]), theta[i], float(rss[i]), G[i], y.size)
+            lin_best = max(lin_best, float(fits[li, r, 0]))
+            i = int(top[li, r])
+            if best is None or fits[li, r, i] > best[0]:
+                c = inv[i]
+                best = (
+                    float(fits[li, r, i]), d, a, float(bands[i]), theta[li, r, c],
+                    float(rss[li, r, c]), G[li, r, c], int(w[r].sum()),
+                )  # fmt: skip
     if best is None:
         return None
     fit, d, a, b, theta, rss, G, S = best
@@ -178,80 +202,113 @@ class GatedLoopCost:
     ) -> np.ndarray:
         """J for each of M loops: ``K_h`` and ``K_a`` (M, n) or (1, n), ``band`` (M,) or a
         float, the participant's ``delay`` (ticks) and ``lag`` pole common to all, ``noise``
-        (M, N) the command noise n_k (None: none). A loop that diverges gets inf."""
+        (M, N) the command noise n_k (None: none). A loop that diverges gets inf.
+
+        A block of L = max(d, 1) ticks from tick k is one linear map per loop of
+        ``z = [x_k, u_{k-1}, c_k .. c_{k+L-1}]`` (the participant's commands over the block
+        depend on states before it) to everything the next block and J need: the linear
+        part ``-K_h x`` and the gate's ``x_0`` of the states the next block's commands see,
+        the next block's ``x_{k+L}, u_{k+L-1}``, and the block's states and inputs. So a
+        block costs one batched vector-matrix product and a few small element-wise
+        operations, whatever M."""
         n, N, dt = self.n, self.N, self.dt
         K_h = np.atleast_2d(np.asarray(K_h, float))
         K_a = np.atleast_2d(np.asarray(K_a, float))
         M = max(K_h.shape[0], K_a.shape[0], 1 if noise is None else noise.shape[0])
         K_h = np.ascontiguousarray(np.broadcast_to(K_h, (M, n)))
         K_a = np.ascontiguousarray(np.broadcast_to(K_a, (M, n)))
-        band = np.broadcast_to(np.asarray(band, float), (M,))
+        band = np.broadcast_to(np.asarray(band, float), (M,))[:, None]
         d = int(delay)
-        L = max(d, 1)  # the block: the participant's inputs over it depend on earlier states
+        L = max(d, 1)
         nb = -(-N // L)
-        a = float(lag)
-        # the automation's closed loop and its powers, per loop
-        Acl = self.Phi[None] - self.ba[None, :, None] * K_a[:, None, :]  # (M, n, n)
-        P = np.empty((L + 1, M, n, n))
-        P[0] = np.eye(n)
-        for i in range(1, L + 1):
-            P[i] = Acl @ P[i - 1]
-        PT = np.swapaxes(P, -1, -2)  # (A^i)' for row vectors
-        # x_{k+1+i} = x_k A^{i+1}' + sum_{j<=i} (Γ_h u_{k+j} + f_{k+j}) A^{i-j}'
-        Px = np.concatenate([PT[i + 1] for i in range(L)], axis=2)  # (M, n, L n)
-        Pf = np.zeros((M, L * n, L * n))
-        for i in range(L):
-            for j in range(i + 1):
-                Pf[:, j * n : (j + 1) * n, i * n : (i + 1) * n] = PT[i - j]
-        Pu = _pu(self.bh, Pf, M, L, n)  # (M, L, L n)
-        f = np.zeros((nb * L, n))
-        f[:N] = self.f
-        Ff = np.matmul(f.reshape(nb, L * n)[None], Pf)  # (M, nb, L n)
-        lmat = np.zeros((L, L))
-        for i in range(L):
-            for j in range(i + 1):
-                lmat[j, i] = (1.0 - a) * a ** (i - j)
-        apow = a ** np.arange(1, L + 1)
-        S = np.zeros((M, nb * L + d + 1, n))  # S[:, t + d] = x_t (x_t = 0 for t < 0)
-        U = np.zeros((M, nb * L))
-        nz = None
+        P, Y = self._block_maps(K_h, K_a, d, L, nb, float(lag))  # Y: (nb, M, W), the input's
+        z = np.zeros((M, n + 1 + L))
+        zc = z[:, n + 1 :]  # the block's commands c (gated, before the lag)
         if noise is not None:
-            nz = np.zeros((M, nb * L))
+            nz = np.zeros((M, (nb + 1) * L))
             nz[:, :N] = np.broadcast_to(noise, (M, N))
-        x = np.zeros((M, n))
-        v = np.zeros(M)
-        Kb = -K_h[:, None, :]
-        # [x_k, u_k .. u_{k+L-1}] -> x_{k+1} .. x_{k+L}: one map per loop
-        Pxu = np.concatenate([Px, Pu], axis=1)  # (M, n + L, L n)
-        xu = np.zeros((M, n + L, 1))
+            nz = nz.reshape(M, nb + 1, L)
+            zc[:] = nz[:, 0] * (0.0 >= band)  # (the states seen before the start are 0)
+            Y[:, :, :L] += nz[:, 1:].transpose(1, 0, 2)  # (the next block's command noise)
+        z3 = z[:, None, :]
+        buf = np.empty((M, 1, Y.shape[2]))
+        zy = buf[:, 0]
+        seen = np.empty((M, L))
+        gate = np.empty((M, L), bool)
+        g0, g1, s1 = L, 2 * L, 2 * L + n + 1
         with np.errstate(over="ignore", invalid="ignore"):
-            for blk in range(nb):
-                k = blk * L
-                seen = S[:, k : k + L]  # x_{k-d} .. x_{k-d+L-1}
-                c = (seen * Kb).sum(2)
-                if nz is not None:
-                    c += nz[:, k : k + L]
-                c *= np.abs(seen[:, :, 0]) >= band[:, None]
-                vb = c @ lmat
-                vb += v[:, None] * apow
-                U[:, k : k + L] = vb
-                xu[:, :n, 0] = x
-                xu[:, n:, 0] = vb
-                xb = (xu * Pxu).sum(1) + Ff[:, blk]
-                xb = xb.reshape(M, L, n)
-                S[:, k + d + 1 : k + d + 1 + L] = xb
-                x, v = xb[:, -1], vb[:, -1]
-        X = S[:, d : d + N]
-        Ua = X @ K_a[:, :, None]
-        Uh = U[:, :N]
-        J = ((X @ self.Q) * X).sum((1, 2)) + self.r_h * (Uh * Uh).sum(1)
-        J = (J + self.r_a * (Ua * Ua).sum((1, 2))) * dt
+            for y in Y:
+                np.matmul(z3, P, out=buf)
+                y += zy
+                np.abs(y[:, g0:g1], out=seen)
+                np.greater_equal(seen, band, out=gate)
+                np.multiply(y[:, :L], gate, out=zc)
+                z[:, : n + 1] = y[:, g1:s1]
+            X = Y[:, :, s1 : s1 + L * n].reshape(nb, M, L, n).transpose(1, 0, 2, 3)
+            X = X.reshape(M, nb * L, n)[:, :N]
+            Uh = Y[:, :, s1 + L * n :].transpose(1, 0, 2).reshape(M, nb * L)[:, :N]
+            Ua = X @ K_a[:, :, None]
+            J = ((X @ self.Q) * X).sum((1, 2)) + self.r_h * (Uh * Uh).sum(1)
+            J = (J + self.r_a * (Ua * Ua).sum((1, 2))) * dt
         return np.where(np.isfinite(J), J, np.inf)
 
+    def _block_maps(self, K_h, K_a, d: int, L: int, nb: int, a: float):
+        """The block's map P (M, n + 1 + L, W) of ``z`` and the input's part F (nb, M, W)
+        of every block (from rest), W = 2 L + n + 1 + L n + L, the columns: ``-K_h x`` and
+        ``x_0`` of the states the next block sees (x_{k+L-d} .. x_{k+2L-d-1}), ``x_{k+L}``,
+        ``u_{k+L-1}``, the block's states x_k .. x_{k+L-1} and its inputs u_k .. u_{k+L-1}::
 
-def _pu(bh, Pf, M, L, n):
-    """The input's block map: row j, block i: Γ_h' (A^{i-j})' for j <= i."""
-    Pu = np.zeros((M, L, L * n))
-    for j in range(L):
-        Pu[:, j] = np.einsum("k,mkl->ml", bh, Pf[:, j * n : (j + 1) * n])
-    return Pu
+            u_{k+i} = a^{i+1} u_{k-1} + sum_{j<=i} (1 - a) a^{i-j} c_{k+j}
+            x_{k+i} = x_k A^i' + sum_{j<i} (Γ_h u_{k+j} + f_{k+j}) A^{i-1-j}'   (row vectors)
+        """
+        n, M = self.n, K_h.shape[0]
+        Acl = self.Phi[None] - self.ba[None, :, None] * K_a[:, None, :]  # (M, n, n)
+        PT = np.empty((L + 1, M, n, n))  # (A^i)', i = 0 .. L
+        PT[0] = np.eye(n)
+        for i in range(1, L + 1):
+            PT[i] = PT[i - 1] @ np.swapaxes(Acl, -1, -2)
+        # the inputs u_k .. u_{k+L-1} as rows of z: u_{k-1} and the commands c
+        nzr = n + 1 + L
+        Mu = np.zeros((nzr, L))
+        Mu[n] = a ** np.arange(1, L + 1)
+        for i in range(L):
+            for j in range(i + 1):
+                Mu[n + 1 + j, i] = (1.0 - a) * a ** (i - j)
+        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block f_k .. f_{k+L-1}
+        bhA = np.einsum("k,imkl->iml", self.bh, PT)  # Γ_h' (A^i)' (L + 1, M, n)
+        Xz = np.zeros((M, nzr, L + 1, n))
+        Xf = np.zeros((M, L * n, L + 1, n))
+        for i in range(L + 1):
+            Xz[:, :n, i] = PT[i]
+            for j in range(i):
+                Xz[:, :, i] += Mu[None, :, j, None] * bhA[i - 1 - j][:, None, :]
+                Xf[:, j * n : (j + 1) * n, i] = PT[i - 1 - j]
+        f = np.zeros((nb * L, n))
+        f[: self.N] = self.f
+        seen = L - d + np.arange(L)  # the states the next block's commands see
+        W = 2 * L + n + 1 + L * n + L
+        P = np.empty((M, nzr, W))
+        F = np.zeros((M, L * n, W))
+        for out, X in ((P, Xz), (F, Xf)):
+            out[:, :, :L] = -np.einsum("mzin,mn->mzi", X[:, :, seen], K_h)
+            out[:, :, L : 2 * L] = X[:, :, seen, 0]
+            out[:, :, 2 * L : 2 * L + n] = X[:, :, L]
+            out[:, :, 2 * L + n + 1 : 2 * L + n + 1 + L * n] = X[:, :, :L].reshape(M, -1, L * n)
+        P[:, :, 2 * L + n] = Mu[:, L - 1]
+        P[:, :, 2 * L + n + 1 + L * n :] = Mu
+        F = np.matmul(f.reshape(nb, L * n)[None], F)  # (M, nb, W)
+        return P, np.ascontiguousarray(F.transpose(1, 0, 2))
+
+
+def _solve(G, h):
+    """theta with G theta = h for each of a stack of systems; nan where G is singular."""
+    try:
+        return np.linalg.solve(G, h[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(h.shape, np.nan)
+        for idx in np.ndindex(h.shape[:-1]):
+            try:
+                out[idx] = np.linalg.solve(G[idx], h[idx])
+            except np.linalg.LinAlgError:
+                pass
+        return out
