@@ -33,6 +33,8 @@ from scipy.signal import lfilter
 
 __all__ = ["GatedLaw", "GatedLoopCost", "fit_gated_law"]
 
+_CHUNK = 32  # blocks a chunk of the simulation (its buffer stays small: no page faults)
+
 
 @dataclass(frozen=True)
 class GatedLaw:
@@ -113,12 +115,11 @@ def fit_gated_law(
     # the normal equations of every lag, delay and band at once: sums over each delay's
     # samples of the products of the regressor's entries (i <= j) and with u
     iu, ju = np.triu_indices(n)
-    prod = np.empty((len(lags), len(iu), T, B))
-    for p, (i, j) in enumerate(zip(iu, ju, strict=True)):
-        np.multiply(z[:, i], z[:, j], out=prod[:, p])
-    Gu = np.matmul(w, prod)  # (lags, pairs, delays, B)
     G = np.empty((len(lags), len(ds), B, n, n))
-    G[..., iu, ju] = G[..., ju, iu] = np.moveaxis(Gu, 1, -1)
+    prod = np.empty((len(lags), T, B))
+    for i, j in zip(iu, ju, strict=True):
+        np.multiply(z[:, i], z[:, j], out=prod)
+        G[..., i, j] = G[..., j, i] = np.matmul(w, prod)
     h = np.ascontiguousarray(np.moveaxis(np.matmul(uw, z), 1, -1))  # (lags, delays, B, n)
     theta = _solve(G + 1e-12 * np.eye(n), h)  # (nan where singular: that fit is left out)
     rss = ss[None, :, None] - (theta * h).sum(-1)
@@ -206,11 +207,11 @@ class GatedLoopCost:
 
         A block of L = max(d, 1) ticks from tick k is one linear map per loop of
         ``z = [x_k, u_{k-1}, c_k .. c_{k+L-1}]`` (the participant's commands over the block
-        depend on states before it) to everything the next block and J need: the linear
-        part ``-K_h x`` and the gate's ``x_0`` of the states the next block's commands see,
-        the next block's ``x_{k+L}, u_{k+L-1}``, and the block's states and inputs. So a
-        block costs one batched vector-matrix product and a few small element-wise
-        operations, whatever M."""
+        depend on states before it) to everything the next block and J need
+        (:meth:`_block_maps`), so a block costs one batched vector-matrix product and four
+        small element-wise operations, whatever M: the next block's commands are gated
+        from its outputs and written beside its ``x_{k+L}, u_{k+L-1}``, which makes the
+        next block's z."""
         n, N, dt = self.n, self.N, self.dt
         K_h = np.atleast_2d(np.asarray(K_h, float))
         K_a = np.atleast_2d(np.asarray(K_a, float))
@@ -221,42 +222,57 @@ class GatedLoopCost:
         d = int(delay)
         L = max(d, 1)
         nb = -(-N // L)
-        P, Y = self._block_maps(K_h, K_a, d, L, nb, float(lag))  # Y: (nb, M, W), the input's
-        z = np.zeros((M, n + 1 + L))
-        zc = z[:, n + 1 :]  # the block's commands c (gated, before the lag)
+        P, Fmap, fb = self._block_maps(K_h, K_a, d, L, nb, float(lag))
+        W = P.shape[2]
+        s, e = 2 * L, 2 * L + L * n  # the block's states, then its inputs (module layout)
+        z = np.zeros((M, n + 1 + L))  # the first block's: from rest
         if noise is not None:
             nz = np.zeros((M, (nb + 1) * L))
             nz[:, :N] = np.broadcast_to(noise, (M, N))
             nz = nz.reshape(M, nb + 1, L)
-            zc[:] = nz[:, 0] * (0.0 >= band)  # (the states seen before the start are 0)
-            Y[:, :, :L] += nz[:, 1:].transpose(1, 0, 2)  # (the next block's command noise)
-        z3 = z[:, None, :]
-        buf = np.empty((M, 1, Y.shape[2]))
-        zy = buf[:, 0]
+            z[:, n + 1 :] = nz[:, 0] * (0.0 >= band)  # (the states seen before the start: 0)
+        # a chunk of blocks at a time (a small buffer, reused): the input's part of each
+        # block's outputs, then the blocks, then the sums of products of the states and
+        # inputs stored (each loop's Gram matrix, for J)
+        chunk = np.empty((min(nb, _CHUNK), M, W))
+        gram = np.zeros((M, e + L - s, e + L - s))
+        buf = np.empty((M, 1, W))
+        out = buf[:, 0]
         seen = np.empty((M, L))
         gate = np.empty((M, L), bool)
-        g0, g1, s1 = L, 2 * L, 2 * L + n + 1
         with np.errstate(over="ignore", invalid="ignore"):
-            for y in Y:
-                np.matmul(z3, P, out=buf)
-                y += zy
-                np.abs(y[:, g0:g1], out=seen)
-                np.greater_equal(seen, band, out=gate)
-                np.multiply(y[:, :L], gate, out=zc)
-                z[:, : n + 1] = y[:, g1:s1]
-            X = Y[:, :, s1 : s1 + L * n].reshape(nb, M, L, n).transpose(1, 0, 2, 3)
-            X = X.reshape(M, nb * L, n)[:, :N]
-            Uh = Y[:, :, s1 + L * n :].transpose(1, 0, 2).reshape(M, nb * L)[:, :N]
-            Ua = X @ K_a[:, :, None]
-            J = ((X @ self.Q) * X).sum((1, 2)) + self.r_h * (Uh * Uh).sum(1)
-            J = (J + self.r_a * (Ua * Ua).sum((1, 2))) * dt
+            for b0 in range(0, nb, _CHUNK):
+                b1 = min(nb, b0 + _CHUNK)
+                z = z.copy()  # (a view of the last chunk's last block)
+                Y = chunk[: b1 - b0]
+                np.matmul(fb[b0:b1][None], Fmap, out=Y.transpose(1, 0, 2))
+                if noise is not None:
+                    Y[:, :, :L] += nz[:, b0 + 1 : b1 + 1].transpose(1, 0, 2)  # (the next's)
+                for y in Y:
+                    np.matmul(z[:, None, :], P, out=buf)
+                    y += out
+                    np.abs(y[:, L : 2 * L], out=seen)
+                    np.greater_equal(seen, band, out=gate)
+                    np.multiply(y[:, :L], gate, out=y[:, W - L :])
+                    z = y[:, W - n - 1 - L :]
+                if b1 == nb:  # (the ticks past N in the last block left out)
+                    rem = N - (nb - 1) * L
+                    Y[-1, :, s + rem * n : e] = 0.0
+                    Y[-1, :, e + rem : e + L] = 0.0
+                Z = Y[:, :, s : e + L]
+                gram += np.matmul(Z.transpose(1, 2, 0), Z.transpose(1, 0, 2))
+            Sx = gram[:, : L * n, : L * n].reshape(M, L, n, L, n).diagonal(0, 1, 3).sum(-1)
+            Su = np.trace(gram[:, L * n :, L * n :], axis1=1, axis2=2)
+            Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
+            J = ((Qm * Sx).sum((1, 2)) + self.r_h * Su) * dt
         return np.where(np.isfinite(J), J, np.inf)
 
     def _block_maps(self, K_h, K_a, d: int, L: int, nb: int, a: float):
-        """The block's map P (M, n + 1 + L, W) of ``z`` and the input's part F (nb, M, W)
-        of every block (from rest), W = 2 L + n + 1 + L n + L, the columns: ``-K_h x`` and
-        ``x_0`` of the states the next block sees (x_{k+L-d} .. x_{k+2L-d-1}), ``x_{k+L}``,
-        ``u_{k+L-1}``, the block's states x_k .. x_{k+L-1} and its inputs u_k .. u_{k+L-1}::
+        """The block's map P (M, n + 1 + L, W) of ``z``, the map F (M, L n, W) of the
+        block's input f_k .. f_{k+L-1} (nb, L n, the third) to the same outputs, W = 4 L + L n + n + 1, the columns: ``-K_h
+        x`` and ``x_0`` of the states the next block sees (x_{k+L-d} .. x_{k+2L-d-1}), the
+        block's states x_k .. x_{k+L-1} and inputs u_k .. u_{k+L-1}, then the next block's
+        z: ``x_{k+L}``, ``u_{k+L-1}`` and L zero columns for its commands::
 
             u_{k+i} = a^{i+1} u_{k-1} + sum_{j<=i} (1 - a) a^{i-j} c_{k+j}
             x_{k+i} = x_k A^i' + sum_{j<i} (Γ_h u_{k+j} + f_{k+j}) A^{i-1-j}'   (row vectors)
@@ -286,18 +302,18 @@ class GatedLoopCost:
         f = np.zeros((nb * L, n))
         f[: self.N] = self.f
         seen = L - d + np.arange(L)  # the states the next block's commands see
-        W = 2 * L + n + 1 + L * n + L
-        P = np.empty((M, nzr, W))
+        s, e = 2 * L, 2 * L + L * n  # the block's states, then its inputs, then the next z
+        W = e + L + nzr
+        P = np.zeros((M, nzr, W))
         F = np.zeros((M, L * n, W))
         for out, X in ((P, Xz), (F, Xf)):
             out[:, :, :L] = -np.einsum("mzin,mn->mzi", X[:, :, seen], K_h)
-            out[:, :, L : 2 * L] = X[:, :, seen, 0]
-            out[:, :, 2 * L : 2 * L + n] = X[:, :, L]
-            out[:, :, 2 * L + n + 1 : 2 * L + n + 1 + L * n] = X[:, :, :L].reshape(M, -1, L * n)
-        P[:, :, 2 * L + n] = Mu[:, L - 1]
-        P[:, :, 2 * L + n + 1 + L * n :] = Mu
-        F = np.matmul(f.reshape(nb, L * n)[None], F)  # (M, nb, W)
-        return P, np.ascontiguousarray(F.transpose(1, 0, 2))
+            out[:, :, L:s] = X[:, :, seen, 0]
+            out[:, :, s:e] = X[:, :, :L].reshape(M, -1, L * n)
+            out[:, :, e + L : e + L + n] = X[:, :, L]
+        P[:, :, e : e + L] = Mu
+        P[:, :, e + L + n] = Mu[:, L - 1]
+        return P, F, f.reshape(nb, L * n)
 
 
 def _solve(G, h):
