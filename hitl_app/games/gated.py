@@ -231,36 +231,44 @@ class GatedLoopCost:
             nz[:, :N] = np.broadcast_to(noise, (M, N))
             nz = nz.reshape(M, nb + 1, L)
             z[:, n + 1 :] = nz[:, 0] * (0.0 >= band)  # (the states seen before the start: 0)
-        # a chunk of blocks at a time (a small buffer, reused): the input's part of each
+        # a chunk of blocks at a time in a small buffer, reused (its row i + 1 the outputs of
+        # the chunk's block i, whose z is the end of row i): the input's part of each
         # block's outputs, then the blocks, then the sums of products of the states and
-        # inputs stored (each loop's Gram matrix, for J)
-        chunk = np.empty((min(nb, _CHUNK), M, W))
+        # inputs stored (each loop's Gram matrix, for J); the views of each row made once
+        C = min(nb, _CHUNK)
+        K = n + 1 + L
+        chunk = np.empty((C + 1, M, W))
+        chunk[0, :, W - K :] = z
+        rows = [
+            (chunk[i][:, None, W - K :], chunk[i + 1], chunk[i + 1][:, L : 2 * L],
+             chunk[i + 1][:, :L], chunk[i + 1][:, W - L :])
+            for i in range(C)
+        ]  # fmt: skip
         gram = np.zeros((M, e + L - s, e + L - s))
         buf = np.empty((M, 1, W))
         out = buf[:, 0]
         seen = np.empty((M, L))
         gate = np.empty((M, L), bool)
         with np.errstate(over="ignore", invalid="ignore"):
-            for b0 in range(0, nb, _CHUNK):
-                b1 = min(nb, b0 + _CHUNK)
-                z = z.copy()  # (a view of the last chunk's last block)
-                Y = chunk[: b1 - b0]
-                np.matmul(fb[b0:b1][None], Fmap, out=Y.transpose(1, 0, 2))
+            for b0 in range(0, nb, C):
+                m = min(nb, b0 + C) - b0
+                Y = chunk[1 : m + 1]
+                np.matmul(fb[b0 : b0 + m][None], Fmap, out=Y.transpose(1, 0, 2))
                 if noise is not None:
-                    Y[:, :, :L] += nz[:, b0 + 1 : b1 + 1].transpose(1, 0, 2)  # (the next's)
-                for y in Y:
-                    np.matmul(z[:, None, :], P, out=buf)
+                    Y[:, :, :L] += nz[:, b0 + 1 : b0 + m + 1].transpose(1, 0, 2)  # (the next's)
+                for zi, y, g, lin, c in rows[:m]:
+                    np.matmul(zi, P, out=buf)
                     y += out
-                    np.abs(y[:, L : 2 * L], out=seen)
+                    np.abs(g, out=seen)
                     np.greater_equal(seen, band, out=gate)
-                    np.multiply(y[:, :L], gate, out=y[:, W - L :])
-                    z = y[:, W - n - 1 - L :]
-                if b1 == nb:  # (the ticks past N in the last block left out)
+                    np.multiply(lin, gate, out=c)
+                if b0 + m == nb:  # (the ticks past N in the last block left out)
                     rem = N - (nb - 1) * L
                     Y[-1, :, s + rem * n : e] = 0.0
                     Y[-1, :, e + rem : e + L] = 0.0
                 Z = Y[:, :, s : e + L]
                 gram += np.matmul(Z.transpose(1, 2, 0), Z.transpose(1, 0, 2))
+                chunk[0, :, W - K :] = chunk[m, :, W - K :]  # (the next chunk's first z)
             Sx = gram[:, : L * n, : L * n].reshape(M, L, n, L, n).diagonal(0, 1, 3).sum(-1)
             Su = np.trace(gram[:, L * n :, L * n :], axis1=1, axis2=2)
             Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
