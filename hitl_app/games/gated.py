@@ -186,7 +186,9 @@ class GatedLoopCost:
         self.bh = np.asarray(Gamma_h, float).reshape(self.n)
         self.ba = np.asarray(Gamma_a, float).reshape(self.n)
         w = np.asarray(w, float)
-        self.f = w @ np.asarray(Gamma_w, float).reshape(self.n, -1).T  # (N, n)
+        self.Gw = np.asarray(Gamma_w, float).reshape(self.n, -1)  # (n, q)
+        self.w = w.reshape(w.shape[0], -1)  # (N, q)
+        self.f = self.w @ self.Gw.T  # (N, n)
         self.N = self.f.shape[0]
         self.Q = np.asarray(Q, float)
         self.r_h, self.r_a = float(R[0]), float(R[1])
@@ -207,11 +209,12 @@ class GatedLoopCost:
 
         A block of L = max(d, 1) ticks from tick k is one linear map per loop of
         ``z = [x_k, u_{k-1}, c_k .. c_{k+L-1}]`` (the participant's commands over the block
-        depend on states before it) to everything the next block and J need
-        (:meth:`_block_maps`), so a block costs one batched vector-matrix product and four
-        small element-wise operations, whatever M: the next block's commands are gated
-        from its outputs and written beside its ``x_{k+L}, u_{k+L-1}``, which makes the
-        next block's z."""
+        depend on states before it), and of the block's input, to everything the next block
+        and J need (:meth:`_block_maps`), so a block costs one batched vector-matrix
+        product and four small element-wise operations, whatever M: the next block's
+        commands are gated from its outputs and written beside its ``x_{k+L}, u_{k+L-1}``,
+        which makes the next block's z. Loops with the same K_h and K_a (realisations of
+        the remnant, bands) share the maps and the input's part."""
         n, N, dt = self.n, self.N, self.dt
         K_h = np.atleast_2d(np.asarray(K_h, float))
         K_a = np.atleast_2d(np.asarray(K_a, float))
@@ -222,40 +225,61 @@ class GatedLoopCost:
         d = int(delay)
         L = max(d, 1)
         nb = -(-N // L)
-        P, Fmap, fb = self._block_maps(K_h, K_a, d, L, nb, float(lag))
-        W = P.shape[2]
-        s, e = 2 * L, 2 * L + L * n  # the block's states, then its inputs (module layout)
-        z = np.zeros((M, n + 1 + L))  # the first block's: from rest
-        if noise is not None:
+        K = n + 1 + L  # z
+        # the layout of a block's outputs (columns): -K_h x and x_0 of the states the next
+        # block sees, the block's states (through the root of J's weight), the next block's
+        # z (x, u, the commands: gated from the first two), the block's inputs (weighted)
+        o_s, o_z = 2 * L, 2 * L + L * n
+        o_u = o_z + K
+        W = o_u + L
+        Wf = o_z + n  # (the input's part is 0 from there on, but for u_{k-1})
+        # loops with the same K_h and K_a share the maps and the input's part; runs of r
+        # consecutive such loops (r the same for all) are one product a block
+        keys = np.concatenate([K_h, K_a], 1)
+        groups: dict[bytes, int] = {}
+        inv = np.array([groups.setdefault(row.tobytes(), len(groups)) for row in keys])
+        lead = np.unique(inv, return_index=True)[1]
+        Pg, Fg = self._block_maps(K_h[lead], K_a[lead], d, L, float(lag), W)
+        starts = np.flatnonzero(np.concatenate([[True], inv[1:] != inv[:-1], [True]]))
+        r = int(np.gcd.reduce(np.diff(starts)))
+        P = Pg[inv[::r]]  # (M / r, K, W)
+        wb = np.zeros((nb * L, self.w.shape[1]))
+        wb[:N] = self.w
+        wb = wb.reshape(nb, -1)  # each block's input
+        nz = None
+        if noise is not None:  # (nb + 1, M, L): each block's command noise
             nz = np.zeros((M, (nb + 1) * L))
             nz[:, :N] = np.broadcast_to(noise, (M, N))
-            nz = nz.reshape(M, nb + 1, L)
-            z[:, n + 1 :] = nz[:, 0] * (0.0 >= band)  # (the states seen before the start: 0)
+            nz = np.ascontiguousarray(nz.reshape(M, nb + 1, L).transpose(1, 0, 2))
         # a chunk of blocks at a time in a small buffer, reused (its row i + 1 the outputs of
-        # the chunk's block i, whose z is the end of row i): the input's part of each
-        # block's outputs, then the blocks, then the sums of products of the states and
-        # inputs stored (each loop's Gram matrix, for J); the views of each row made once
+        # the chunk's block i, whose z is in row i): the input's part of each block's
+        # outputs, then the blocks, then the sums of squares J is; each row's views made once
         C = min(nb, _CHUNK)
-        K = n + 1 + L
-        chunk = np.empty((C + 1, M, W))
-        chunk[0, :, W - K :] = z
+        chunk = np.zeros((C + 1, M, W))
+        if nz is not None:  # (the states seen before the start are 0)
+            chunk[0, :, o_u - L : o_u] = nz[0] * (0.0 >= band)
         rows = [
-            (chunk[i][:, None, W - K :], chunk[i + 1], chunk[i + 1][:, L : 2 * L],
-             chunk[i + 1][:, :L], chunk[i + 1][:, W - L :])
+            (chunk[i].reshape(M // r, r, W)[:, :, o_z:o_u], chunk[i + 1], chunk[i + 1][:, L : 2 * L],
+             chunk[i + 1][:, :L], chunk[i + 1][:, o_u - L : o_u])
             for i in range(C)
         ]  # fmt: skip
-        gram = np.zeros((M, e + L - s, e + L - s))
-        buf = np.empty((M, 1, W))
-        out = buf[:, 0]
+        sq = np.zeros((M, W))  # the sums of squares of each output (J: some of them)
+        buf = np.empty((M // r, r, W))
+        out = buf.reshape(M, W)
         seen = np.empty((M, L))
         gate = np.empty((M, L), bool)
         with np.errstate(over="ignore", invalid="ignore"):
             for b0 in range(0, nb, C):
                 m = min(nb, b0 + C) - b0
                 Y = chunk[1 : m + 1]
-                np.matmul(fb[b0 : b0 + m][None], Fmap, out=Y.transpose(1, 0, 2))
-                if noise is not None:
-                    Y[:, :, :L] += nz[:, b0 + 1 : b0 + m + 1].transpose(1, 0, 2)  # (the next's)
+                if len(lead) < M:
+                    Y[:, :, :Wf] = np.matmul(wb[b0 : b0 + m][None], Fg).transpose(1, 0, 2)[:, inv]
+                else:
+                    np.matmul(wb[b0 : b0 + m][None], Fg, out=Y[:, :, :Wf].transpose(1, 0, 2))
+                Y[:, :, o_z + n] = 0.0
+                Y[:, :, o_u:] = 0.0
+                if nz is not None:
+                    Y[:, :, :L] += nz[b0 + 1 : b0 + m + 1]  # (the next block's)
                 for zi, y, g, lin, c in rows[:m]:
                     np.matmul(zi, P, out=buf)
                     y += out
@@ -264,65 +288,64 @@ class GatedLoopCost:
                     np.multiply(lin, gate, out=c)
                 if b0 + m == nb:  # (the ticks past N in the last block left out)
                     rem = N - (nb - 1) * L
-                    Y[-1, :, s + rem * n : e] = 0.0
-                    Y[-1, :, e + rem : e + L] = 0.0
-                Z = Y[:, :, s : e + L]
-                gram += np.matmul(Z.transpose(1, 2, 0), Z.transpose(1, 0, 2))
-                chunk[0, :, W - K :] = chunk[m, :, W - K :]  # (the next chunk's first z)
-            Sx = gram[:, : L * n, : L * n].reshape(M, L, n, L, n).diagonal(0, 1, 3).sum(-1)
-            Su = np.trace(gram[:, L * n :, L * n :], axis1=1, axis2=2)
-            Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
-            J = ((Qm * Sx).sum((1, 2)) + self.r_h * Su) * dt
+                    Y[-1, :, o_s + rem * n : o_z] = 0.0
+                    Y[-1, :, o_u + rem :] = 0.0
+                sq += np.einsum("bmw,bmw->mw", Y, Y)
+                chunk[0, :, o_z:o_u] = chunk[m, :, o_z:o_u]  # (the next chunk's first z)
+            J = (sq[:, o_s:o_z].sum(1) + sq[:, o_u:].sum(1)) * dt
         return np.where(np.isfinite(J), J, np.inf)
 
-    def _block_maps(self, K_h, K_a, d: int, L: int, nb: int, a: float):
-        """The block's map P (M, n + 1 + L, W) of ``z``, the map F (M, L n, W) of the
-        block's input f_k .. f_{k+L-1} (nb, L n, the third) to the same outputs, W = 4 L + L n + n + 1, the columns: ``-K_h
-        x`` and ``x_0`` of the states the next block sees (x_{k+L-d} .. x_{k+2L-d-1}), the
-        block's states x_k .. x_{k+L-1} and inputs u_k .. u_{k+L-1}, then the next block's
-        z: ``x_{k+L}``, ``u_{k+L-1}`` and L zero columns for its commands::
+    def _block_maps(self, K_h, K_a, d: int, L: int, a: float, W: int):
+        """The block's map P (M, n + 1 + L, W) of ``z`` and the map F (M, L q, W') of its
+        input w_k .. w_{k+L-1} to the outputs (:meth:`__call__`'s layout; W' the columns up
+        to u_{k+L-1}, where F is 0 on)::
 
             u_{k+i} = a^{i+1} u_{k-1} + sum_{j<=i} (1 - a) a^{i-j} c_{k+j}
-            x_{k+i} = x_k A^i' + sum_{j<i} (Γ_h u_{k+j} + f_{k+j}) A^{i-1-j}'   (row vectors)
-        """
+            x_{k+i} = x_k A^i' + sum_{j<i} (Γ_h u_{k+j} + Γ_w w_{k+j}) A^{i-1-j}'  (row vectors)
+
+        J's terms x' (Q + r_a K_a' K_a) x and r_h u^2 are the squares of the states through
+        the root of the weight (V sqrt(λ) of its eigenpairs) and of sqrt(r_h) u."""
         n, M = self.n, K_h.shape[0]
+        q = self.Gw.shape[1]
         Acl = self.Phi[None] - self.ba[None, :, None] * K_a[:, None, :]  # (M, n, n)
         PT = np.empty((L + 1, M, n, n))  # (A^i)', i = 0 .. L
         PT[0] = np.eye(n)
         for i in range(1, L + 1):
             PT[i] = PT[i - 1] @ np.swapaxes(Acl, -1, -2)
         # the inputs u_k .. u_{k+L-1} as rows of z: u_{k-1} and the commands c
-        nzr = n + 1 + L
-        Mu = np.zeros((nzr, L))
+        K = n + 1 + L
+        Mu = np.zeros((K, L))
         Mu[n] = a ** np.arange(1, L + 1)
         for i in range(L):
             for j in range(i + 1):
                 Mu[n + 1 + j, i] = (1.0 - a) * a ** (i - j)
-        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block f_k .. f_{k+L-1}
+        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block
         bhA = np.einsum("k,imkl->iml", self.bh, PT)  # Γ_h' (A^i)' (L + 1, M, n)
-        Xz = np.zeros((M, nzr, L + 1, n))
-        Xf = np.zeros((M, L * n, L + 1, n))
+        GwA = np.einsum("kq,imkl->imql", self.Gw, PT)  # Γ_w' (A^i)' (L + 1, M, q, n)
+        Xz = np.zeros((M, K, L + 1, n))
+        Xw = np.zeros((M, L * q, L + 1, n))
         for i in range(L + 1):
             Xz[:, :n, i] = PT[i]
             for j in range(i):
                 Xz[:, :, i] += Mu[None, :, j, None] * bhA[i - 1 - j][:, None, :]
-                Xf[:, j * n : (j + 1) * n, i] = PT[i - 1 - j]
-        f = np.zeros((nb * L, n))
-        f[: self.N] = self.f
+                Xw[:, j * q : (j + 1) * q, i] = GwA[i - 1 - j]
+        Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
+        lam, V = np.linalg.eigh(0.5 * (Qm + np.swapaxes(Qm, -1, -2)))
+        root = V * np.sqrt(np.maximum(lam, 0.0))[:, None, :]  # x' Qm x = |x root|^2
         seen = L - d + np.arange(L)  # the states the next block's commands see
-        s, e = 2 * L, 2 * L + L * n  # the block's states, then its inputs, then the next z
-        W = e + L + nzr
-        P = np.zeros((M, nzr, W))
-        F = np.zeros((M, L * n, W))
-        for out, X in ((P, Xz), (F, Xf)):
+        o_s, o_z = 2 * L, 2 * L + L * n
+        P = np.zeros((M, K, W))
+        F = np.zeros((M, L * q, o_z + n))
+        for out, X in ((P, Xz), (F, Xw)):
             out[:, :, :L] = -np.einsum("mzin,mn->mzi", X[:, :, seen], K_h)
-            out[:, :, L:s] = X[:, :, seen, 0]
-            out[:, :, s:e] = X[:, :, :L].reshape(M, -1, L * n)
-            out[:, :, e + L : e + L + n] = X[:, :, L]
-        P[:, :, e : e + L] = Mu
-        P[:, :, e + L + n] = Mu[:, L - 1]
-        return P, F, f.reshape(nb, L * n)
-
+            out[:, :, L:o_s] = X[:, :, seen, 0]
+            out[:, :, o_s:o_z] = np.einsum("mzin,mnj->mzij", X[:, :, :L], root).reshape(
+                M, -1, L * n
+            )
+            out[:, :, o_z : o_z + n] = X[:, :, L]
+        P[:, :, o_z + n] = Mu[:, L - 1]
+        P[:, :, o_z + K :] = np.sqrt(self.r_h) * Mu
+        return P, F
 
 def _solve(G, h):
     """theta with G theta = h for each of a stack of systems; nan where G is singular."""
