@@ -314,21 +314,19 @@ class GatedLoopCost:
             PT[i] = PT[i - 1] @ np.swapaxes(Acl, -1, -2)
         # the inputs u_k .. u_{k+L-1} as rows of z: u_{k-1} and the commands c
         K = n + 1 + L
+        i, j = np.arange(L + 1)[:, None], np.arange(L)[None, :]  # x_{k+i}, u_{k+j} or c_{k+j}
         Mu = np.zeros((K, L))
-        Mu[n] = a ** np.arange(1, L + 1)
-        for i in range(L):
-            for j in range(i + 1):
-                Mu[n + 1 + j, i] = (1.0 - a) * a ** (i - j)
-        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block
-        bhA = np.einsum("k,imkl->iml", self.bh, PT)  # Γ_h' (A^i)' (L + 1, M, n)
-        GwA = np.einsum("kq,imkl->imql", self.Gw, PT)  # Γ_w' (A^i)' (L + 1, M, q, n)
-        Xz = np.zeros((M, K, L + 1, n))
-        Xw = np.zeros((M, L * q, L + 1, n))
-        for i in range(L + 1):
-            Xz[:, :n, i] = PT[i]
-            for j in range(i):
-                Xz[:, :, i] += Mu[None, :, j, None] * bhA[i - 1 - j][:, None, :]
-                Xw[:, j * q : (j + 1) * q, i] = GwA[i - 1 - j]
+        Mu[n] = a ** (j[0] + 1.0)
+        Mu[n + 1 :] = np.where(j.T <= j, (1.0 - a) * a ** np.abs(j - j.T), 0.0)
+        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block: the input
+        # of tick k + j < k + i reaches x_{k+i} through (A^{i-1-j})'
+        late = np.clip(i - 1 - j, 0, None)
+        on = (j < i)[:, :, None, None]
+        bhA = np.where(on, np.einsum("k,imkl->iml", self.bh, PT)[late], 0.0)  # (L+1, L, M, n)
+        GwA = np.where(on[..., None], np.einsum("kq,imkl->imql", self.Gw, PT)[late], 0.0)
+        Xz = np.einsum("zj,ijmn->mzin", Mu, bhA)
+        Xz[:, :n] += PT.transpose(1, 2, 0, 3)
+        Xw = GwA.transpose(2, 1, 3, 0, 4).reshape(M, L * q, L + 1, n)
         Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
         lam, V = np.linalg.eigh(0.5 * (Qm + np.swapaxes(Qm, -1, -2)))
         root = V * np.sqrt(np.maximum(lam, 0.0))[:, None, :]  # x' Qm x = |x root|^2
