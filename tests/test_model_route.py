@@ -83,16 +83,22 @@ def _reference(cost: GatedLoopCost, K_h, K_a, band, d, a, noise):
     return J
 
 
-@pytest.mark.parametrize("delay", [0, 1, 5])
-def test_the_block_simulation_is_the_tick_by_tick_loop(delay):
+def _block_cost(N: int = 300):
     cfg = load_preset("paper")
     from hitl_app.sim.plant import continuous_matrices, discretize_zoh
 
     m = discretize_zoh(continuous_matrices(cfg.game), DT)
     rng = np.random.default_rng(5)
-    w = rng.normal(0.0, [0.1, 0.05], size=(300, 2))
+    w = rng.normal(0.0, [0.1, 0.05], size=(N, 2))
     g = cfg.game.matrices()
-    cost = GatedLoopCost(m.Ad, m.Bd_h, m.Bd_a, m.Ed, w, g["Q_g"], [1.0, 1.0], DT)
+    return GatedLoopCost(m.Ad, m.Bd_h, m.Bd_a, m.Ed, w, g["Q_g"], [1.0, 1.0], DT), rng
+
+
+# (0, 1: blocks of one tick, 300 of them, so the state crosses chunks of 32 blocks; 7: the
+# pass is no whole number of blocks, 300 = 42 * 7 + 6)
+@pytest.mark.parametrize("delay", [0, 1, 5, 7])
+def test_the_block_simulation_is_the_tick_by_tick_loop(delay):
+    cost, rng = _block_cost()
     K_h = np.array([[0.8, -0.4, -1.1], [3.0, -0.6, -1.8]])
     K_a = np.array([[4.4, 0.7, 1.6], [4.2, 0.8, 2.1]])
     noise = rng.normal(0.0, 0.03, size=(2, 300))
@@ -100,6 +106,30 @@ def test_the_block_simulation_is_the_tick_by_tick_loop(delay):
     for i in range(2):
         ref = _reference(cost, K_h[i], K_a[i], [0.05, 0.02][i], delay, 0.67, noise[i])
         assert J[i] == pytest.approx(ref, rel=1e-10)
+
+
+def test_loops_that_share_their_gains_are_each_their_own_loop():
+    """The guard's batch: runs of loops with the same K_h and K_a (one map for the run)
+    that differ in band and remnant, beside a loop of their own, no remnant for some:
+    each J is its own loop's, tick by tick, and a loop's J does not depend on the batch
+    it is in."""
+    cost, rng = _block_cost()
+    K_h = np.array([[3.0, -0.6, -1.8]] * 4 + [[2.6, -0.5, -1.5]] * 4)
+    K_a = np.array([[4.4, 0.7, 1.6]] * 2 + [[4.0, 0.9, 1.9]] * 2 + [[4.4, 0.7, 1.6]] * 4)
+    bands = np.array([0.05, 0.04, 0.05, 0.06, 0.05, 0.05, 0.045, 0.055])
+    noise = rng.normal(0.0, 0.03, size=(8, 300))
+    noise[1] = 0.0
+    J = cost(K_h, K_a, bands, 3, 0.5, noise)
+    for i in range(8):
+        ref = _reference(cost, K_h[i], K_a[i], bands[i], 3, 0.5, noise[i])
+        assert J[i] == pytest.approx(ref, rel=1e-10)
+    alone = cost(K_h[5:6], K_a[5:6], bands[5], 3, 0.5, noise[5:6])
+    assert alone[0] == pytest.approx(J[5], rel=1e-12)
+    # a loop that diverges gets inf, the others their J
+    K_bad = K_a.copy()
+    K_bad[0] = [-40.0, -20.0, -20.0]
+    J_bad = cost(K_h, K_bad, bands, 3, 0.5, noise)
+    assert J_bad[0] == np.inf and np.allclose(J_bad[1:], J[1:], rtol=1e-12)
 
 
 @pytest.mark.slow
