@@ -259,8 +259,8 @@ class GatedLoopCost:
         if nz is not None:  # (the states seen before the start are 0)
             chunk[0, :, o_u - L : o_u] = nz[0] * (0.0 >= band)
         rows = [
-            (chunk[i].reshape(M // r, r, W)[:, :, o_z:o_u], chunk[i + 1], chunk[i + 1][:, L : 2 * L],
-             chunk[i + 1][:, :L], chunk[i + 1][:, o_u - L : o_u])
+            (chunk[i].reshape(M // r, r, W)[:, :, o_z:o_u], chunk[i + 1],
+             chunk[i + 1][:, L : 2 * L], chunk[i + 1][:, :L], chunk[i + 1][:, o_u - L : o_u])
             for i in range(C)
         ]  # fmt: skip
         sq = np.zeros((M, W))  # the sums of squares of each output (J: some of them)
@@ -344,6 +344,7 @@ class GatedLoopCost:
         P[:, :, o_z + n] = Mu[:, L - 1]
         P[:, :, o_z + K :] = np.sqrt(self.r_h) * Mu
         return P, F
+
 
 def _solve(G, h):
     """theta with G theta = h for each of a stack of systems; nan where G is singular."""
