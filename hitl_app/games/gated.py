@@ -33,6 +33,8 @@ from scipy.signal import lfilter
 
 __all__ = ["GatedLaw", "GatedLoopCost", "fit_gated_law"]
 
+_CHUNK = 32  # blocks a chunk of the simulation (its buffer stays small: no page faults)
+
 
 @dataclass(frozen=True)
 class GatedLaw:
@@ -86,38 +88,61 @@ def fit_gated_law(
     use = np.ones(T, bool) if use is None else np.asarray(use, bool)
     qs = np.arange(0.0, 0.81, 0.05) if band_quantiles is None else np.asarray(band_quantiles)
     bands = np.unique(np.concatenate([[0.0], np.quantile(np.abs(x[:, 0]), qs)]))
-    B = len(bands)
-    gate = np.abs(x[:, 0])[:, None] >= bands[None, :]  # (T, B)
-    gx = (gate[:, :, None] * x[:, None, :]).reshape(T, B * n)
+    # bands that gate the same samples (0 and the smallest |x|, say) are one regressor: it
+    # is fitted once, so their fits tie exactly and the first (smallest) band wins (the
+    # gates are nested: two are the same when they let as many samples through)
+    gate = np.abs(x[:, 0])[:, None] >= bands[None, :]  # (T, bands)
+    count = gate.sum(0)
+    keep = np.concatenate([[True], count[1:] != count[:-1]])
+    inv = np.cumsum(keep) - 1  # each band's regressor
+    gate = gate[:, keep]
+    B = gate.shape[1]
+    gx = x.T[:, :, None] * gate[None, :, :]  # (n, T, B)
     # the gated state through each lag, once: the delay is a shift of it (zero start)
-    filtered = [lfilter([1.0 - a], [1.0, -a], gx, axis=0) if a > 0 else gx for a in lags]
+    z = np.stack([lfilter([1.0 - a], [1.0, -a], gx, axis=1) if a > 0 else gx for a in lags])
+    # the samples each delay fits: the target u_k, k = d .. T-1, sees x_{k-d} (row j = k - d)
+    ds = [d for d in delays if T - d - warmup >= 10 * n]
+    if not ds:
+        return None
+    w = np.zeros((len(ds), T))  # 1 where row j of the regressor is fitted at delay d
+    uw = np.zeros((len(ds), T))  # the target there
+    for r, d in enumerate(ds):
+        ok = use[d:].copy()
+        ok[:warmup] = False
+        w[r, : T - d] = ok
+        uw[r, : T - d] = np.where(ok, u[d:], 0.0)
+    ss = (uw * uw).sum(1)
+    # the normal equations of every lag, delay and band at once: sums over each delay's
+    # samples of the products of the regressor's entries (i <= j) and with u
+    iu, ju = np.triu_indices(n)
+    G = np.empty((len(lags), len(ds), B, n, n))
+    prod = np.empty((len(lags), T, B))
+    for i, j in zip(iu, ju, strict=True):
+        np.multiply(z[:, i], z[:, j], out=prod)
+        G[..., i, j] = G[..., j, i] = np.matmul(w, prod)
+    h = np.ascontiguousarray(np.moveaxis(np.matmul(uw, z), 1, -1))  # (lags, delays, B, n)
+    theta = _solve(G + 1e-12 * np.eye(n), h)  # (nan where singular: that fit is left out)
+    rss = ss[None, :, None] - (theta * h).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fits = (1.0 - rss / ss[None, :, None])[..., inv]  # (lags, delays, bands)
+    top = np.argmax(fits, axis=-1)
+    ok = np.isfinite(theta).all((-1, -2))
     best = None
     lin_best = -np.inf
-    eye = 1e-12 * np.eye(n)[None]
-    for d in delays:
-        if T - d - warmup < 10 * n:
+    for r, d in enumerate(ds):
+        if not ss[r] > 0:
             continue
-        ok = use[d:].copy()  # (the target u_k, k = d .. T-1, sees x_{k-d})
-        ok[:warmup] = False
-        y = u[d:][ok]
-        ss = float(y @ y)
-        if not ss > 0:
-            continue
-        for a, z in zip(lags, filtered, strict=True):
-            Z = z[: T - d][ok].reshape(-1, B, n).transpose(1, 0, 2)  # (B, S, n)
-            Zt = Z.transpose(0, 2, 1)
-            G = Zt @ Z
-            h = (Zt @ y[None, :, None])[..., 0]
-            try:
-                theta = np.linalg.solve(G + eye, h[..., None])[..., 0]
-            except np.linalg.LinAlgError:
+        for li, a in enumerate(lags):
+            if not ok[li, r]:
                 continue
-            rss = ss - (theta * h).sum(1)
-            fit = 1.0 - rss / ss
-            lin_best = max(lin_best, float(fit[0]))
-            i = int(np.argmax(fit))
-            if best is None or fit[i] > best[0]:
-                best = (float(fit[i]), d, a, float(bands[i]), theta[i], float(rss[i]), G[i], y.size)
+            lin_best = max(lin_best, float(fits[li, r, 0]))
+            i = int(top[li, r])
+            if best is None or fits[li, r, i] > best[0]:
+                c = inv[i]
+                best = (
+                    float(fits[li, r, i]), d, a, float(bands[i]), theta[li, r, c],
+                    float(rss[li, r, c]), G[li, r, c], int(w[r].sum()),
+                )  # fmt: skip
     if best is None:
         return None
     fit, d, a, b, theta, rss, G, S = best
@@ -161,7 +186,9 @@ class GatedLoopCost:
         self.bh = np.asarray(Gamma_h, float).reshape(self.n)
         self.ba = np.asarray(Gamma_a, float).reshape(self.n)
         w = np.asarray(w, float)
-        self.f = w @ np.asarray(Gamma_w, float).reshape(self.n, -1).T  # (N, n)
+        self.Gw = np.asarray(Gamma_w, float).reshape(self.n, -1)  # (n, q)
+        self.w = w.reshape(w.shape[0], -1)  # (N, q)
+        self.f = self.w @ self.Gw.T  # (N, n)
         self.N = self.f.shape[0]
         self.Q = np.asarray(Q, float)
         self.r_h, self.r_a = float(R[0]), float(R[1])
@@ -178,80 +205,156 @@ class GatedLoopCost:
     ) -> np.ndarray:
         """J for each of M loops: ``K_h`` and ``K_a`` (M, n) or (1, n), ``band`` (M,) or a
         float, the participant's ``delay`` (ticks) and ``lag`` pole common to all, ``noise``
-        (M, N) the command noise n_k (None: none). A loop that diverges gets inf."""
+        (M, N) the command noise n_k (None: none). A loop that diverges gets inf.
+
+        A block of L = max(d, 1) ticks from tick k is one linear map per loop of
+        ``z = [x_k, u_{k-1}, c_k .. c_{k+L-1}]`` (the participant's commands over the block
+        depend on states before it), and of the block's input, to everything the next block
+        and J need (:meth:`_block_maps`), so a block costs one batched vector-matrix
+        product and four small element-wise operations, whatever M: the next block's
+        commands are gated from its outputs and written beside its ``x_{k+L}, u_{k+L-1}``,
+        which makes the next block's z. Loops with the same K_h and K_a (realisations of
+        the remnant, bands) share the maps and the input's part."""
         n, N, dt = self.n, self.N, self.dt
         K_h = np.atleast_2d(np.asarray(K_h, float))
         K_a = np.atleast_2d(np.asarray(K_a, float))
         M = max(K_h.shape[0], K_a.shape[0], 1 if noise is None else noise.shape[0])
         K_h = np.ascontiguousarray(np.broadcast_to(K_h, (M, n)))
         K_a = np.ascontiguousarray(np.broadcast_to(K_a, (M, n)))
-        band = np.broadcast_to(np.asarray(band, float), (M,))
+        band = np.broadcast_to(np.asarray(band, float), (M,))[:, None]
         d = int(delay)
-        L = max(d, 1)  # the block: the participant's inputs over it depend on earlier states
+        L = max(d, 1)
         nb = -(-N // L)
-        a = float(lag)
-        # the automation's closed loop and its powers, per loop
-        Acl = self.Phi[None] - self.ba[None, :, None] * K_a[:, None, :]  # (M, n, n)
-        P = np.empty((L + 1, M, n, n))
-        P[0] = np.eye(n)
-        for i in range(1, L + 1):
-            P[i] = Acl @ P[i - 1]
-        PT = np.swapaxes(P, -1, -2)  # (A^i)' for row vectors
-        # x_{k+1+i} = x_k A^{i+1}' + sum_{j<=i} (Γ_h u_{k+j} + f_{k+j}) A^{i-j}'
-        Px = np.concatenate([PT[i + 1] for i in range(L)], axis=2)  # (M, n, L n)
-        Pf = np.zeros((M, L * n, L * n))
-        for i in range(L):
-            for j in range(i + 1):
-                Pf[:, j * n : (j + 1) * n, i * n : (i + 1) * n] = PT[i - j]
-        Pu = _pu(self.bh, Pf, M, L, n)  # (M, L, L n)
-        f = np.zeros((nb * L, n))
-        f[:N] = self.f
-        Ff = np.matmul(f.reshape(nb, L * n)[None], Pf)  # (M, nb, L n)
-        lmat = np.zeros((L, L))
-        for i in range(L):
-            for j in range(i + 1):
-                lmat[j, i] = (1.0 - a) * a ** (i - j)
-        apow = a ** np.arange(1, L + 1)
-        S = np.zeros((M, nb * L + d + 1, n))  # S[:, t + d] = x_t (x_t = 0 for t < 0)
-        U = np.zeros((M, nb * L))
+        K = n + 1 + L  # z
+        # the layout of a block's outputs (columns): -K_h x and x_0 of the states the next
+        # block sees, the block's states (through the root of J's weight), the next block's
+        # z (x, u, the commands: gated from the first two), the block's inputs (weighted)
+        o_s, o_z = 2 * L, 2 * L + L * n
+        o_u = o_z + K
+        W = o_u + L
+        Wf = o_z + n  # (the input's part is 0 from there on, but for u_{k-1})
+        # loops with the same K_h and K_a share the maps and the input's part; runs of r
+        # consecutive such loops (r the same for all) are one product a block
+        keys = np.concatenate([K_h, K_a], 1)
+        groups: dict[bytes, int] = {}
+        inv = np.array([groups.setdefault(row.tobytes(), len(groups)) for row in keys])
+        lead = np.unique(inv, return_index=True)[1]
+        Pg, Fg = self._block_maps(K_h[lead], K_a[lead], d, L, float(lag), W)
+        starts = np.flatnonzero(np.concatenate([[True], inv[1:] != inv[:-1], [True]]))
+        r = int(np.gcd.reduce(np.diff(starts)))
+        P = Pg[inv[::r]]  # (M / r, K, W)
+        wb = np.zeros((nb * L, self.w.shape[1]))
+        wb[:N] = self.w
+        wb = wb.reshape(nb, -1)  # each block's input
         nz = None
-        if noise is not None:
-            nz = np.zeros((M, nb * L))
+        if noise is not None:  # (nb + 1, M, L): each block's command noise
+            nz = np.zeros((M, (nb + 1) * L))
             nz[:, :N] = np.broadcast_to(noise, (M, N))
-        x = np.zeros((M, n))
-        v = np.zeros(M)
-        Kb = -K_h[:, None, :]
-        # [x_k, u_k .. u_{k+L-1}] -> x_{k+1} .. x_{k+L}: one map per loop
-        Pxu = np.concatenate([Px, Pu], axis=1)  # (M, n + L, L n)
-        xu = np.zeros((M, n + L, 1))
+            nz = np.ascontiguousarray(nz.reshape(M, nb + 1, L).transpose(1, 0, 2))
+        # a chunk of blocks at a time in a small buffer, reused (its row i + 1 the outputs of
+        # the chunk's block i, whose z is in row i): the input's part of each block's
+        # outputs, then the blocks, then the sums of squares J is; each row's views made once
+        C = min(nb, _CHUNK)
+        chunk = np.zeros((C + 1, M, W))
+        if nz is not None:  # (the states seen before the start are 0)
+            chunk[0, :, o_u - L : o_u] = nz[0] * (0.0 >= band)
+        rows = [
+            (chunk[i].reshape(M // r, r, W)[:, :, o_z:o_u], chunk[i + 1],
+             chunk[i + 1][:, L : 2 * L], chunk[i + 1][:, :L], chunk[i + 1][:, o_u - L : o_u])
+            for i in range(C)
+        ]  # fmt: skip
+        sq = np.zeros((M, W))  # the sums of squares of each output (J: some of them)
+        buf = np.empty((M // r, r, W))
+        out = buf.reshape(M, W)
+        seen = np.empty((M, L))
+        gate = np.empty((M, L), bool)
         with np.errstate(over="ignore", invalid="ignore"):
-            for blk in range(nb):
-                k = blk * L
-                seen = S[:, k : k + L]  # x_{k-d} .. x_{k-d+L-1}
-                c = (seen * Kb).sum(2)
+            for b0 in range(0, nb, C):
+                m = min(nb, b0 + C) - b0
+                Y = chunk[1 : m + 1]
+                if len(lead) < M:
+                    Y[:, :, :Wf] = np.matmul(wb[b0 : b0 + m][None], Fg).transpose(1, 0, 2)[:, inv]
+                else:
+                    np.matmul(wb[b0 : b0 + m][None], Fg, out=Y[:, :, :Wf].transpose(1, 0, 2))
+                Y[:, :, o_z + n] = 0.0
+                Y[:, :, o_u:] = 0.0
                 if nz is not None:
-                    c += nz[:, k : k + L]
-                c *= np.abs(seen[:, :, 0]) >= band[:, None]
-                vb = c @ lmat
-                vb += v[:, None] * apow
-                U[:, k : k + L] = vb
-                xu[:, :n, 0] = x
-                xu[:, n:, 0] = vb
-                xb = (xu * Pxu).sum(1) + Ff[:, blk]
-                xb = xb.reshape(M, L, n)
-                S[:, k + d + 1 : k + d + 1 + L] = xb
-                x, v = xb[:, -1], vb[:, -1]
-        X = S[:, d : d + N]
-        Ua = X @ K_a[:, :, None]
-        Uh = U[:, :N]
-        J = ((X @ self.Q) * X).sum((1, 2)) + self.r_h * (Uh * Uh).sum(1)
-        J = (J + self.r_a * (Ua * Ua).sum((1, 2))) * dt
+                    Y[:, :, :L] += nz[b0 + 1 : b0 + m + 1]  # (the next block's)
+                for zi, y, g, lin, c in rows[:m]:
+                    np.matmul(zi, P, out=buf)
+                    y += out
+                    np.abs(g, out=seen)
+                    np.greater_equal(seen, band, out=gate)
+                    np.multiply(lin, gate, out=c)
+                if b0 + m == nb:  # (the ticks past N in the last block left out)
+                    rem = N - (nb - 1) * L
+                    Y[-1, :, o_s + rem * n : o_z] = 0.0
+                    Y[-1, :, o_u + rem :] = 0.0
+                sq += np.einsum("bmw,bmw->mw", Y, Y)
+                chunk[0, :, o_z:o_u] = chunk[m, :, o_z:o_u]  # (the next chunk's first z)
+            J = (sq[:, o_s:o_z].sum(1) + sq[:, o_u:].sum(1)) * dt
         return np.where(np.isfinite(J), J, np.inf)
 
+    def _block_maps(self, K_h, K_a, d: int, L: int, a: float, W: int):
+        """The block's map P (M, n + 1 + L, W) of ``z`` and the map F (M, L q, W') of its
+        input w_k .. w_{k+L-1} to the outputs (:meth:`__call__`'s layout; W' the columns up
+        to u_{k+L-1}, where F is 0 on)::
 
-def _pu(bh, Pf, M, L, n):
-    """The input's block map: row j, block i: Γ_h' (A^{i-j})' for j <= i."""
-    Pu = np.zeros((M, L, L * n))
-    for j in range(L):
-        Pu[:, j] = np.einsum("k,mkl->ml", bh, Pf[:, j * n : (j + 1) * n])
-    return Pu
+            u_{k+i} = a^{i+1} u_{k-1} + sum_{j<=i} (1 - a) a^{i-j} c_{k+j}
+            x_{k+i} = x_k A^i' + sum_{j<i} (Γ_h u_{k+j} + Γ_w w_{k+j}) A^{i-1-j}'  (row vectors)
+
+        J's terms x' (Q + r_a K_a' K_a) x and r_h u^2 are the squares of the states through
+        the root of the weight (V sqrt(λ) of its eigenpairs) and of sqrt(r_h) u."""
+        n, M = self.n, K_h.shape[0]
+        q = self.Gw.shape[1]
+        Acl = self.Phi[None] - self.ba[None, :, None] * K_a[:, None, :]  # (M, n, n)
+        PT = np.empty((L + 1, M, n, n))  # (A^i)', i = 0 .. L
+        PT[0] = np.eye(n)
+        for i in range(1, L + 1):
+            PT[i] = PT[i - 1] @ np.swapaxes(Acl, -1, -2)
+        # the inputs u_k .. u_{k+L-1} as rows of z: u_{k-1} and the commands c
+        K = n + 1 + L
+        i, j = np.arange(L + 1)[:, None], np.arange(L)[None, :]  # x_{k+i}, u_{k+j} or c_{k+j}
+        Mu = np.zeros((K, L))
+        Mu[n] = a ** (j[0] + 1.0)
+        Mu[n + 1 :] = np.where(j.T <= j, (1.0 - a) * a ** np.abs(j - j.T), 0.0)
+        # the states x_{k+i}, i = 0 .. L, as rows of z and of the input's block: the input
+        # of tick k + j < k + i reaches x_{k+i} through (A^{i-1-j})'
+        late = np.clip(i - 1 - j, 0, None)
+        on = (j < i)[:, :, None, None]
+        bhA = np.where(on, np.einsum("k,imkl->iml", self.bh, PT)[late], 0.0)  # (L+1, L, M, n)
+        GwA = np.where(on[..., None], np.einsum("kq,imkl->imql", self.Gw, PT)[late], 0.0)
+        Xz = np.einsum("zj,ijmn->mzin", Mu, bhA)
+        Xz[:, :n] += PT.transpose(1, 2, 0, 3)
+        Xw = GwA.transpose(2, 1, 3, 0, 4).reshape(M, L * q, L + 1, n)
+        Qm = self.Q[None] + self.r_a * K_a[:, :, None] * K_a[:, None, :]
+        lam, V = np.linalg.eigh(0.5 * (Qm + np.swapaxes(Qm, -1, -2)))
+        root = V * np.sqrt(np.maximum(lam, 0.0))[:, None, :]  # x' Qm x = |x root|^2
+        seen = L - d + np.arange(L)  # the states the next block's commands see
+        o_s, o_z = 2 * L, 2 * L + L * n
+        P = np.zeros((M, K, W))
+        F = np.zeros((M, L * q, o_z + n))
+        for out, X in ((P, Xz), (F, Xw)):
+            out[:, :, :L] = -np.einsum("mzin,mn->mzi", X[:, :, seen], K_h)
+            out[:, :, L:o_s] = X[:, :, seen, 0]
+            out[:, :, o_s:o_z] = np.einsum("mzin,mnj->mzij", X[:, :, :L], root).reshape(
+                M, -1, L * n
+            )
+            out[:, :, o_z : o_z + n] = X[:, :, L]
+        P[:, :, o_z + n] = Mu[:, L - 1]
+        P[:, :, o_z + K :] = np.sqrt(self.r_h) * Mu
+        return P, F
+
+
+def _solve(G, h):
+    """theta with G theta = h for each of a stack of systems; nan where G is singular."""
+    try:
+        return np.linalg.solve(G, h[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(h.shape, np.nan)
+        for idx in np.ndindex(h.shape[:-1]):
+            try:
+                out[idx] = np.linalg.solve(G[idx], h[idx])
+            except np.linalg.LinAlgError:
+                pass
+        return out
