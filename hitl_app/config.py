@@ -468,6 +468,18 @@ class ControllerConfig(StrictModel):
     max_rivals: Annotated[int, Field(ge=0)] = Field(
         default=2, description="the most rival models the guard checks, the closest first"
     )
+    rival_identification: bool = Field(
+        default=True,
+        description=(
+            "when no cost explains the model in force (not identifiable, inconsistent,"
+            " implausible), the cost route tries the rival models (rival_tolerance) in turn:"
+            " the first that a cost explains takes the estimate's place, its own delay, lag"
+            " and covariance, and the model in force becomes one of its rivals for the guard"
+            " (a heavy coloured remnant or a drift leaves a lag of 0.2 s 2 % ahead of the true"
+            " 0.1 s, with twice the gain, which no cost explains); false: the model in force"
+            " alone"
+        ),
+    )
     follow_response: bool = Field(
         default=True,
         description=(

@@ -49,7 +49,13 @@ from hitl_app.games.nash import (
     solve_nash,
 )
 from hitl_app.games.periodic import PeriodicLoopCost
-from hitl_app.games.rls import DelayedGainEstimator, RecursiveLeastSquares, rivals, rls_update
+from hitl_app.games.rls import (
+    DelayedGainEstimator,
+    RecursiveLeastSquares,
+    rival_members,
+    rivals,
+    rls_update,
+)
 
 __all__ = [
     "AutomationDesign",
@@ -58,6 +64,7 @@ __all__ = [
     "CostEstimate",
     "CostIdentifier",
     "DelayedGainEstimator",
+    "rival_members",
     "rivals",
     "DelayedLoop",
     "LawDesign",

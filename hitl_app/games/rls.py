@@ -572,9 +572,13 @@ class DelayedGainEstimator:
     def covariance(self) -> np.ndarray:
         """``σ^2 P`` (n x n): the covariance of each row of :attr:`K` (infinite entries
         before any sample was used)."""
+        return self.covariance_of(self.member)
+
+    def covariance_of(self, member: int) -> np.ndarray:
+        """:meth:`covariance` of any member of the bank (its own ``σ^2`` and ``P``)."""
         if self._w <= 0:
             return np.full((self.n, self.n), np.inf)
-        return self.residual_variance * self._P[self.member]
+        return float(self._short[member, 0]) / self._w * self._P[member]
 
 
 def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
@@ -586,6 +590,15 @@ def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
     samples, and two lags a few per cent apart in ``S`` can differ by a factor of two in
     the gain (a lag of 0.1 s or 0.2 s for a participant with an end stop and a coloured
     remnant): both are the participant, as far as the samples tell."""
+    return [
+        (bank._K[member].copy(), delay, lag, ratio)
+        for member, delay, lag, ratio in rival_members(bank, tolerance)
+    ]
+
+
+def rival_members(bank: DelayedGainEstimator, tolerance: float) -> list:
+    """:func:`rivals` as ``(member index, delay, lag pole, S / S_least)``: the member's
+    covariance is :meth:`DelayedGainEstimator.covariance_of` it."""
     L, D1, C = bank._shape
     started = bank.updates > 0
     if not started.any():
@@ -606,5 +619,5 @@ def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
             continue
         lag, delay = divmod(int(g), D1)
         member = int(g) * C + int(np.argmin(inn[g] / bank._remnant_margins))
-        out.append((bank._K[member].copy(), delay, float(bank.lags[lag]), ratio))
+        out.append((member, delay, float(bank.lags[lag]), ratio))
     return out

@@ -11,7 +11,13 @@ uses the gain it applies, which it knows exactly). Every adaptation period
 
 1. checks that a linear law explains the participant (sustained fit >= ``min_fit``),
 2. identifies the participant's cost ``Q̂_h`` from (K̂_h, K_a) (:func:`identify_cost`): found,
-   identifiable, consistent (a Nash gain of an admissible cost) and plausible,
+   identifiable, consistent (a Nash gain of an admissible cost) and plausible. When no cost
+   explains the model in force, the estimator's rival models (other delays and lags that
+   explain u_h almost as well, ``rival_tolerance``) are tried in turn (``rival_identification``):
+   the first that a cost explains takes the estimate's place, with its own delay, lag and
+   covariance, and the model in force becomes one of the guard's rivals (a heavy coloured
+   remnant, or a drift, leaves a lag of 0.2 s a few per cent ahead of the true 0.1 s in the
+   prediction error, with twice the gain, which no cost explains),
 3. re-designs its own cost ``Q_a`` for the global objective (:func:`design_automation`,
    warm-started from the design in force), at most ``max_log_step`` away in ln q_a,
 4. applies the new gain only if the sampled loop with the participant's estimated delay and
@@ -72,7 +78,7 @@ from hitl_app.games import (
     EquilibriumCost,
     LawDesign,
     RecursiveLeastSquares,
-    rivals,
+    rival_members,
     zoh,
 )
 from hitl_app.sim.law_route import LawRoute
@@ -116,6 +122,10 @@ class AdaptationJob:
     # the estimator's rival models of the participant, (K_h_hat, delay ticks, lag pole) each:
     # other delays and lags that explain u_h almost as well (rival_tolerance)
     rivals: tuple = ()
+    # each rival's covariance (n x n, as ``covariance``), in the same order (() : none kept)
+    rival_covariances: tuple = ()
+    # set when a rival model took the estimate's place (the code the model in force got)
+    swapped_for: str = ""
 
 
 ADAPTATION_CODES = {
@@ -226,6 +236,7 @@ class AdaptationProblem:
             self.A, self.B, self.Q_g, self.R_g, X0=self.X0, tol=1e-7
         )
         self.margin = c.stability_margin
+        self.rival_identification = c.rival_identification
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
         self.max_weight = c.max_weight
@@ -334,6 +345,60 @@ class AdaptationProblem:
             return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
+    def _identified(self, K_h, K_a):
+        """The cost identified from (K_h, K_a), and None or the (code, reason) that no
+        admissible cost explains K_h (the cost route's identification checks)."""
+        estimate = self.identify([K_h, K_a])
+        if not estimate.found:
+            return estimate, ("identification_failed", f"identification failed: {estimate.status}")
+        if estimate.identifiability < self.min_identifiability:
+            return estimate, (
+                "not_identifiable",
+                f"identifiability {estimate.identifiability:.2g} below"
+                f" {self.min_identifiability:.2g}",
+            )
+        if not estimate.residual <= self.max_residual:
+            return estimate, (
+                "inconsistent_gain",
+                f"the estimated gain is no Nash gain of an admissible cost (residual"
+                f" {estimate.residual:.2g} above {self.max_residual:g})",
+            )
+        if float(estimate.q.max()) > self.max_weight:
+            return estimate, (
+                "implausible_cost",
+                f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
+            )
+        return estimate, None
+
+    def _rival_job(self, job: AdaptationJob, failed) -> tuple | None:
+        """When no cost explains the model in force (``failed``): the job for the first
+        rival model (``rival_identification``) that a cost does explain, and its estimate,
+        or None. The rival takes the estimate's place (gain, delay, lag, covariance), and
+        the model in force becomes a rival: the guard's checks must hold for it too."""
+        if not self.rival_identification or len(job.rival_covariances) != len(job.rivals):
+            return None
+        for i, ((K_r, delay, lag), cov) in enumerate(
+            zip(job.rivals, job.rival_covariances, strict=True)
+        ):
+            if not np.isfinite(cov).all():
+                continue
+            estimate, why = self._identified(K_r, job.K_a)
+            if why is not None:
+                continue
+            others = job.rivals[:i] + job.rivals[i + 1 :]
+            covs = job.rival_covariances[:i] + job.rival_covariances[i + 1 :]
+            return replace(
+                job,
+                K_h_hat=K_r,
+                delay_ticks=delay,
+                lag=lag,
+                covariance=cov,
+                rivals=((job.K_h_hat, job.delay_ticks, job.lag), *others),
+                rival_covariances=(job.covariance, *covs),
+                swapped_for=failed[0],
+            ), estimate
+        return None
+
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
         return rejected(
@@ -355,39 +420,19 @@ class AdaptationProblem:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
         if not known:
-            estimate = self.identify([job.K_h_hat, job.K_a])
-            if not estimate.found:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "identification_failed",
-                    f"identification failed: {estimate.status}",
-                    estimate,
-                )
-            if estimate.identifiability < self.min_identifiability:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "not_identifiable",
-                    f"identifiability {estimate.identifiability:.2g} below"
-                    f" {self.min_identifiability:.2g}",
-                    estimate,
-                )
-            if not estimate.residual <= self.max_residual:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "inconsistent_gain",
-                    f"the estimated gain is no Nash gain of an admissible cost (residual"
-                    f" {estimate.residual:.2g} above {self.max_residual:g})",
-                    estimate,
-                )
-            if float(estimate.q.max()) > self.max_weight:
-                return self._no_cost(
-                    job, rejected, "implausible_cost",
-                    f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
-                    estimate,
-                )  # fmt: skip
+            estimate, failed = self._identified(job.K_h_hat, job.K_a)
+            if failed is not None:
+                # the samples cannot tell the rival models from the one in force: a rival
+                # that a cost explains is the participant as far as they tell (an LQ player)
+                swapped = self._rival_job(job, failed)
+                if swapped is None:
+                    return self._no_cost(job, rejected, *failed, estimate)
+                job, estimate = swapped
+                note = _swap_note(job, self.dt)
+
+                def rejected(code, reason, *args, _rejected=rejected, **kw):
+                    return _rejected(code, reason + note, *args, **kw)
+
             q_h = estimate.q
         try:
             start = job.start if job.start is not None else job.warm
@@ -496,9 +541,12 @@ class AdaptationProblem:
             estimate,
             design,
             True,
-            ("accepted, step bounded by the trust region" if bounded else "accepted") + why,
+            ("accepted, step bounded by the trust region" if bounded else "accepted")
+            + why
+            + (_swap_note(job, self.dt) if job.swapped_for else ""),
             eig,
             code="trust_region" if bounded else "accepted",
+            route_why=f"{job.swapped_for}: a rival model" if job.swapped_for else "",
             J_g_before=J_before,
             J_g_spread=spread,
             J_g_gain=gain,
@@ -551,17 +599,18 @@ def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
     """The rival models of the participant for the guard (``rival_tolerance``): the
     estimator's other delays and lags within the tolerance whose gain lies outside the
     confidence set (inside it the vertices already speak for them), the closest first, at
-    most ``max_rivals``, as (K, delay ticks, lag pole)."""
+    most ``max_rivals``, as (K, delay ticks, lag pole), and their covariances."""
     c = config.controller
     if c.rival_tolerance is None or c.max_rivals <= 0:
-        return ()
+        return (), ()
     cov = rls.covariance()
     if not np.isfinite(cov).all():
-        return ()
+        return (), ()
     sigma = max(c.confidence_sigma, 1e-9)
     K = rls.K
-    out = []
-    for K_r, delay, lag, _ in rivals(rls, c.rival_tolerance):
+    out, covs = [], []
+    for member, delay, lag, _ in rival_members(rls, c.rival_tolerance):
+        K_r = rls._K[member].copy()
         dK = (K_r - K).reshape(-1)
         try:
             far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
@@ -569,9 +618,19 @@ def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
             far = True
         if far:
             out.append((K_r, delay, lag))
+            covs.append(rls.covariance_of(member))
             if len(out) >= c.max_rivals:
                 break
-    return tuple(out)
+    return tuple(out), tuple(covs)
+
+
+def _swap_note(job: AdaptationJob, dt: float) -> str:
+    """The log's note that a rival model of the participant took the estimate's place."""
+    T = -dt / math.log(job.lag) if job.lag > 0 else 0.0
+    return (
+        f"; for the rival model (delay {job.delay_ticks * dt:.2f} s, lag {T:.2f} s): the"
+        f" model in force was {job.swapped_for}"
+    )
 
 
 def _nash(design):
@@ -684,6 +743,7 @@ class SharedController:
     def job(self, k: int, t: float) -> AdaptationJob:
         """The snapshot an adaptation started at tick k works on."""
         K_a = self.rls_a.K if self.rls_a is not None else self.K_a
+        rivals, rival_cov = _rivals(self.rls, self._config) if self.mode == "adaptive" else ((), ())
         return AdaptationJob(
             k,
             t,
@@ -701,7 +761,8 @@ class SharedController:
             last_q_h=self._last_q_h,
             samples=self._window.array(),
             gated_since=self._gated_since,
-            rivals=_rivals(self.rls, self._config) if self.mode == "adaptive" else (),
+            rivals=rivals,
+            rival_covariances=rival_cov,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
