@@ -10,8 +10,15 @@ import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.games import DelayedGainEstimator, rival_members, rivals, solve_nash
+from hitl_app.games import (
+    DelayedGainEstimator,
+    member_covariance,
+    rival_members,
+    rivals,
+    solve_nash,
+)
 from hitl_app.sim.controller import AdaptationJob, SharedController
+from hitl_app.sim.rival_identification import rival_job
 from hitl_app.sim.robustness import CELLS, cell_config
 from hitl_app.sim.run import run_headless, summarize
 
@@ -69,7 +76,7 @@ def test_the_model_in_force_is_one_of_the_rivals_the_design_must_not_harm():
     cfg = load_preset("paper")
     ctrl = SharedController(cfg)
     job, K_true = _job(cfg, ctrl)
-    swapped, estimate = ctrl.problem._rival_job(job, ("inconsistent_gain", ""))
+    swapped, estimate = rival_job(ctrl.problem, job, ("inconsistent_gain", ""))
     assert swapped.rivals[0][1:] == (job.delay_ticks, job.lag)
     np.testing.assert_array_equal(swapped.rivals[0][0], job.K_h_hat)
     np.testing.assert_array_equal(swapped.rival_covariances[0], job.covariance)
@@ -102,8 +109,8 @@ def test_rival_members_give_each_rival_its_own_covariance():
         (d, lag, r) for _, d, lag, r in rivals(bank, 1e12)
     ]
     m, d, _, _ = members[0]
-    np.testing.assert_array_equal(bank.covariance_of(bank.member), bank.covariance())
-    cov = bank.covariance_of(m)
+    np.testing.assert_array_equal(member_covariance(bank, bank.member), bank.covariance())
+    cov = member_covariance(bank, m)
     # a wrong delay's innovations are larger: its covariance is wider than the true one's
     assert d != 3 and np.trace(cov) > 10 * np.trace(bank.covariance())
 

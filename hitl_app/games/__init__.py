@@ -52,6 +52,7 @@ from hitl_app.games.periodic import PeriodicLoopCost
 from hitl_app.games.rls import (
     DelayedGainEstimator,
     RecursiveLeastSquares,
+    member_covariance,
     rival_members,
     rivals,
     rls_update,
@@ -64,6 +65,7 @@ __all__ = [
     "CostEstimate",
     "CostIdentifier",
     "DelayedGainEstimator",
+    "member_covariance",
     "rival_members",
     "rivals",
     "DelayedLoop",

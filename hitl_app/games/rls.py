@@ -572,13 +572,15 @@ class DelayedGainEstimator:
     def covariance(self) -> np.ndarray:
         """``σ^2 P`` (n x n): the covariance of each row of :attr:`K` (infinite entries
         before any sample was used)."""
-        return self.covariance_of(self.member)
+        return member_covariance(self, self.member)
 
-    def covariance_of(self, member: int) -> np.ndarray:
-        """:meth:`covariance` of any member of the bank (its own ``σ^2`` and ``P``)."""
-        if self._w <= 0:
-            return np.full((self.n, self.n), np.inf)
-        return float(self._short[member, 0]) / self._w * self._P[member]
+
+def member_covariance(bank: DelayedGainEstimator, member: int) -> np.ndarray:
+    """:meth:`DelayedGainEstimator.covariance` of any member of the bank, with its own
+    ``σ^2`` (weighted mean squared innovation) and ``P``."""
+    if bank._w <= 0:
+        return np.full((bank.n, bank.n), np.inf)
+    return float(bank._short[member, 0]) / bank._w * bank._P[member]
 
 
 def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
@@ -598,7 +600,7 @@ def rivals(bank: DelayedGainEstimator, tolerance: float) -> list:
 
 def rival_members(bank: DelayedGainEstimator, tolerance: float) -> list:
     """:func:`rivals` as ``(member index, delay, lag pole, S / S_least)``: the member's
-    covariance is :meth:`DelayedGainEstimator.covariance_of` it."""
+    covariance is :func:`member_covariance`."""
     L, D1, C = bank._shape
     started = bank.updates > 0
     if not started.any():

@@ -78,6 +78,7 @@ from hitl_app.games import (
     EquilibriumCost,
     LawDesign,
     RecursiveLeastSquares,
+    member_covariance,
     rival_members,
     zoh,
 )
@@ -85,6 +86,7 @@ from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
+from hitl_app.sim.rival_identification import identified, rival_job, swap_note
 
 
 @dataclass(frozen=True)
@@ -345,60 +347,6 @@ class AdaptationProblem:
             return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
         return rejected(code, reason, estimate)
 
-    def _identified(self, K_h, K_a):
-        """The cost identified from (K_h, K_a), and None or the (code, reason) that no
-        admissible cost explains K_h (the cost route's identification checks)."""
-        estimate = self.identify([K_h, K_a])
-        if not estimate.found:
-            return estimate, ("identification_failed", f"identification failed: {estimate.status}")
-        if estimate.identifiability < self.min_identifiability:
-            return estimate, (
-                "not_identifiable",
-                f"identifiability {estimate.identifiability:.2g} below"
-                f" {self.min_identifiability:.2g}",
-            )
-        if not estimate.residual <= self.max_residual:
-            return estimate, (
-                "inconsistent_gain",
-                f"the estimated gain is no Nash gain of an admissible cost (residual"
-                f" {estimate.residual:.2g} above {self.max_residual:g})",
-            )
-        if float(estimate.q.max()) > self.max_weight:
-            return estimate, (
-                "implausible_cost",
-                f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
-            )
-        return estimate, None
-
-    def _rival_job(self, job: AdaptationJob, failed) -> tuple | None:
-        """When no cost explains the model in force (``failed``): the job for the first
-        rival model (``rival_identification``) that a cost does explain, and its estimate,
-        or None. The rival takes the estimate's place (gain, delay, lag, covariance), and
-        the model in force becomes a rival: the guard's checks must hold for it too."""
-        if not self.rival_identification or len(job.rival_covariances) != len(job.rivals):
-            return None
-        for i, ((K_r, delay, lag), cov) in enumerate(
-            zip(job.rivals, job.rival_covariances, strict=True)
-        ):
-            if not np.isfinite(cov).all():
-                continue
-            estimate, why = self._identified(K_r, job.K_a)
-            if why is not None:
-                continue
-            others = job.rivals[:i] + job.rivals[i + 1 :]
-            covs = job.rival_covariances[:i] + job.rival_covariances[i + 1 :]
-            return replace(
-                job,
-                K_h_hat=K_r,
-                delay_ticks=delay,
-                lag=lag,
-                covariance=cov,
-                rivals=((job.K_h_hat, job.delay_ticks, job.lag), *others),
-                rival_covariances=(job.covariance, *covs),
-                swapped_for=failed[0],
-            ), estimate
-        return None
-
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
         return rejected(
@@ -420,15 +368,15 @@ class AdaptationProblem:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
         if not known:
-            estimate, failed = self._identified(job.K_h_hat, job.K_a)
+            estimate, failed = identified(self, job.K_h_hat, job.K_a)
             if failed is not None:
                 # the samples cannot tell the rival models from the one in force: a rival
                 # that a cost explains is the participant as far as they tell (an LQ player)
-                swapped = self._rival_job(job, failed)
+                swapped = rival_job(self, job, failed)
                 if swapped is None:
                     return self._no_cost(job, rejected, *failed, estimate)
                 job, estimate = swapped
-                note = _swap_note(job, self.dt)
+                note = swap_note(job, self.dt)
 
                 def rejected(code, reason, *args, _rejected=rejected, **kw):
                     return _rejected(code, reason + note, *args, **kw)
@@ -543,7 +491,7 @@ class AdaptationProblem:
             True,
             ("accepted, step bounded by the trust region" if bounded else "accepted")
             + why
-            + (_swap_note(job, self.dt) if job.swapped_for else ""),
+            + (swap_note(job, self.dt) if job.swapped_for else ""),
             eig,
             code="trust_region" if bounded else "accepted",
             route_why=f"{job.swapped_for}: a rival model" if job.swapped_for else "",
@@ -618,19 +566,10 @@ def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
             far = True
         if far:
             out.append((K_r, delay, lag))
-            covs.append(rls.covariance_of(member))
+            covs.append(member_covariance(rls, member))
             if len(out) >= c.max_rivals:
                 break
     return tuple(out), tuple(covs)
-
-
-def _swap_note(job: AdaptationJob, dt: float) -> str:
-    """The log's note that a rival model of the participant took the estimate's place."""
-    T = -dt / math.log(job.lag) if job.lag > 0 else 0.0
-    return (
-        f"; for the rival model (delay {job.delay_ticks * dt:.2f} s, lag {T:.2f} s): the"
-        f" model in force was {job.swapped_for}"
-    )
 
 
 def _nash(design):
