@@ -116,11 +116,20 @@ def test_rival_members_give_each_rival_its_own_covariance():
 
 
 @pytest.mark.slow
-def test_the_heavy_remnant_adapts_through_the_rival_model():
+def test_the_heavy_remnant_adapts_through_the_rival_model_and_replays_exactly(tmp_path):
+    from hitl_app.session.logged_run import log_run
+    from hitl_app.session.replay import replay_session
+
     # a tuning seed: the lag of 0.2 s is selected, no cost explains it, the true 0.1 s does
     cfg = cell_config(next(c for c in CELLS if c.name == "heavy remnant"), 101)
-    on = summarize(run_headless(cfg, "adaptive"))
+    run, path = log_run(cfg, "adaptive", tmp_path, study="t")
+    on = summarize(run)
     off = summarize(
         run_headless(apply_overrides(cfg, ["controller.rival_identification=false"]), "adaptive")
     )
     assert on["J_g_after"] < 0.97 * off["J_g_after"]
+    swaps = [a for a in run.adaptations if a.accepted and a.route_why.endswith("a rival model")]
+    assert swaps
+    replay = replay_session(path)
+    assert replay.max_abs_diff == 0.0
+    assert sum(a.accepted for a in replay.adaptations) == sum(a.accepted for a in run.adaptations)
