@@ -133,3 +133,38 @@ def test_the_heavy_remnant_adapts_through_the_rival_model_and_replays_exactly(tm
     replay = replay_session(path)
     assert replay.max_abs_diff == 0.0
     assert sum(a.accepted for a in replay.adaptations) == sum(a.accepted for a in run.adaptations)
+
+
+def test_the_estimate_follows_a_drift_about_its_memory_late():
+    # a gain drifting linearly over 60 s (a ramp_s schedule entry): the exponentially
+    # weighted estimate is the gain about its mean age lambda / (1 - lambda) samples ago
+    # (0.985: 66 samples, 2.6 s), not a step behind; its error over the ramp stays small
+    rng = np.random.default_rng(5)
+    n, k0, k1 = 3000, 750, 2250
+    K_at = np.zeros((n, 3))
+    ramp = np.clip((np.arange(n) - k0) / (k1 - k0), 0.0, 1.0)[:, None]
+    K_at[:] = np.array([3.1, -0.66, -1.83]) + ramp * (
+        np.array([0.72, -0.38, -1.14]) - [3.1, -0.66, -1.83]
+    )
+    X = np.zeros((n, 3))
+    for k in range(1, n):
+        X[k] = 0.95 * X[k - 1] + 0.3 * rng.standard_normal(3)
+    U = np.array([-float(K_at[k] @ X[max(k - 5, 0)]) for k in range(n)])
+    U += 0.05 * rng.standard_normal(n)
+    bank = DelayedGainEstimator(3, 1, max_delay=8, forgetting=0.985)
+    est = np.zeros((n, 3))
+    for k in range(n):
+        bank.update(X[k], U[k])
+        est[k] = bank.K_at(5)[0]
+    on = slice(k0 + 250, k1)  # the ramp, after the first 10 s of it
+
+    def err(shift):
+        d = est[on] - K_at[on.start - shift : on.stop - shift]
+        return float(np.median(np.linalg.norm(d, axis=1) / np.linalg.norm(K_at[on], axis=1)))
+
+    lags = {s: err(s) for s in range(0, 151, 10)}
+    best = min(lags, key=lags.get)
+    assert bank.delay == 5
+    assert 50 <= best <= 100  # 2-4 s behind the gain (measured: 70-80 samples): the memory
+    # the error is the lag: 6 % at the time, under 2 % against the gain 3 s before
+    assert err(0) < 0.08 and lags[best] < 0.4 * err(0)
