@@ -454,7 +454,7 @@ class ControllerConfig(StrictModel):
         ),
     )
     rival_tolerance: NonNegFloat | None = Field(
-        default=0.1,
+        default=0.15,
         description=(
             "the guard's rival models of the participant: the estimator's other delays and"
             " lags whose prediction error over the selection's window is within this share of"
@@ -462,7 +462,8 @@ class ControllerConfig(StrictModel):
             " confidence set; a cost-route design is taken only if J_g on the track does not"
             " rise for any rival either (the rival's equilibrium answer, with its delay and"
             " lag); null: the selected model alone. (A heavy coloured remnant left the true"
-            " lag 7 % behind a wrong one; a clean linear player's lie 100 times off and more)"
+            " lag 7 % and 12.5 % behind a wrong one; a clean linear player's lie 100 times off"
+            " and more)"
         ),
     )
     max_rivals: Annotated[int, Field(ge=0)] = Field(
