@@ -83,14 +83,14 @@ def test_the_model_in_force_is_one_of_the_rivals_the_design_must_not_harm():
     np.testing.assert_array_equal(swapped.K_h_hat, K_true)
     assert swapped.swapped_for == "inconsistent_gain" and estimate.identifiability > 1e-4
     # a model in force far off (as a heavy remnant left it): the design for the rival's cost
-    # would raise J_g by 13 % if the participant were that model held: not taken
+    # would raise J_g by 13 % if the participant were that model held: vetoed, and the
+    # verdict on the model in force stands (the law and model routes go on from it)
     far = replace(job, K_h_hat=K_true * FAR_OFF)
+    vetoed = ctrl.problem.run(rival_job(ctrl.problem, far, ("not_identifiable", ""))[0])
+    assert not vetoed.accepted and vetoed.code == "no_improvement" and vetoed.J_g_gain > 0.5
+    assert "J_g would rise by 13." in vetoed.reason
     r = ctrl.problem.run(far)
-    assert not r.accepted and r.code == "no_improvement" and r.J_g_gain > 0.5
-    assert (
-        "J_g would rise by 13." in r.reason
-        and "the model in force was not_identifiable" in r.reason
-    )
+    assert not r.accepted and r.code == "not_identifiable" and r.route_why == ""
 
 
 def test_rival_members_give_each_rival_its_own_covariance():

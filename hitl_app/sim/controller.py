@@ -371,16 +371,15 @@ class AdaptationProblem:
             estimate, failed = identified(self, job.K_h_hat, job.K_a)
             if failed is not None:
                 # the samples cannot tell the rival models from the one in force: a rival
-                # that a cost explains is the participant as far as they tell (an LQ player)
+                # that a cost explains is the participant as far as they tell (an LQ player).
+                # Its design is taken if the guard passes it; else the verdict on the model in
+                # force stands, and the law and model routes go on as before
                 swapped = rival_job(self, job, failed)
-                if swapped is None:
-                    return self._no_cost(job, rejected, *failed, estimate)
-                job, estimate = swapped
-                note = swap_note(job, self.dt)
-
-                def rejected(code, reason, *args, _rejected=rejected, **kw):
-                    return _rejected(code, reason + note, *args, **kw)
-
+                if swapped is not None:
+                    result = self._run(swapped[0], rejected)
+                    if result.accepted:
+                        return result
+                return self._no_cost(job, rejected, *failed, estimate)
             q_h = estimate.q
         try:
             start = job.start if job.start is not None else job.warm

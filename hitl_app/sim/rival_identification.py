@@ -8,7 +8,9 @@ LQ player can. When no cost explains the model in force, the cost route tries th
 turn (``rival_identification``, the closest first): the first that a cost explains (found,
 identifiable, consistent, plausible) takes the estimate's place with its own delay, lag and
 covariance, and the model in force becomes one of the guard's rivals (held, as no cost
-explains it: the design must not raise J_g for it either). The functions take the
+explains it: the design must not raise J_g for it either). The rival's design is taken
+only when the guard passes it; otherwise the verdict on the model in force stands, and the
+law and model routes go on as without the rivals. The functions take the
 :class:`~hitl_app.sim.controller.AdaptationProblem` for its identifier and thresholds.
 """
 
