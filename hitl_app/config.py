@@ -454,7 +454,7 @@ class ControllerConfig(StrictModel):
         ),
     )
     rival_tolerance: NonNegFloat | None = Field(
-        default=0.1,
+        default=0.15,
         description=(
             "the guard's rival models of the participant: the estimator's other delays and"
             " lags whose prediction error over the selection's window is within this share of"
@@ -462,11 +462,24 @@ class ControllerConfig(StrictModel):
             " confidence set; a cost-route design is taken only if J_g on the track does not"
             " rise for any rival either (the rival's equilibrium answer, with its delay and"
             " lag); null: the selected model alone. (A heavy coloured remnant left the true"
-            " lag 7 % behind a wrong one; a clean linear player's lie 100 times off and more)"
+            " lag 7 % and 12.5 % behind a wrong one; a clean linear player's lie 100 times off"
+            " and more)"
         ),
     )
     max_rivals: Annotated[int, Field(ge=0)] = Field(
         default=2, description="the most rival models the guard checks, the closest first"
+    )
+    rival_identification: bool = Field(
+        default=True,
+        description=(
+            "when no cost explains the model in force (not identifiable, inconsistent,"
+            " implausible), the cost route tries the rival models (rival_tolerance) in turn:"
+            " the first that a cost explains takes the estimate's place, its own delay, lag"
+            " and covariance, and the model in force becomes one of its rivals for the guard"
+            " (a heavy coloured remnant or a drift leaves a lag of 0.2 s 2 % ahead of the true"
+            " 0.1 s, with twice the gain, which no cost explains); false: the model in force"
+            " alone"
+        ),
     )
     follow_response: bool = Field(
         default=True,

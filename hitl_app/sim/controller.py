@@ -11,7 +11,13 @@ uses the gain it applies, which it knows exactly). Every adaptation period
 
 1. checks that a linear law explains the participant (sustained fit >= ``min_fit``),
 2. identifies the participant's cost ``Q̂_h`` from (K̂_h, K_a) (:func:`identify_cost`): found,
-   identifiable, consistent (a Nash gain of an admissible cost) and plausible,
+   identifiable, consistent (a Nash gain of an admissible cost) and plausible. When no cost
+   explains the model in force, the estimator's rival models (other delays and lags that
+   explain u_h almost as well, ``rival_tolerance``) are tried in turn (``rival_identification``):
+   the first that a cost explains takes the estimate's place, with its own delay, lag and
+   covariance, and the model in force becomes one of the guard's rivals (a heavy coloured
+   remnant, or a drift, leaves a lag of 0.2 s a few per cent ahead of the true 0.1 s in the
+   prediction error, with twice the gain, which no cost explains),
 3. re-designs its own cost ``Q_a`` for the global objective (:func:`design_automation`,
    warm-started from the design in force), at most ``max_log_step`` away in ln q_a,
 4. applies the new gain only if the sampled loop with the participant's estimated delay and
@@ -84,7 +90,8 @@ from hitl_app.games import (
     EquilibriumCost,
     LawDesign,
     RecursiveLeastSquares,
-    rivals,
+    member_covariance,
+    rival_members,
     zoh,
 )
 from hitl_app.sim.key_route import KeyRoute
@@ -92,6 +99,7 @@ from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
+from hitl_app.sim.rival_identification import identified, rival_job, swap_note
 
 
 @dataclass(frozen=True)
@@ -129,6 +137,10 @@ class AdaptationJob:
     # the estimator's rival models of the participant, (K_h_hat, delay ticks, lag pole) each:
     # other delays and lags that explain u_h almost as well (rival_tolerance)
     rivals: tuple = ()
+    # each rival's covariance (n x n, as ``covariance``), in the same order (() : none kept)
+    rival_covariances: tuple = ()
+    # set when a rival model took the estimate's place (the code the model in force got)
+    swapped_for: str = ""
 
 
 ADAPTATION_CODES = {
@@ -239,6 +251,7 @@ class AdaptationProblem:
             self.A, self.B, self.Q_g, self.R_g, X0=self.X0, tol=1e-7
         )
         self.margin = c.stability_margin
+        self.rival_identification = c.rival_identification
         self.min_identifiability = c.min_identifiability
         self.max_gain_step = c.max_gain_step
         self.max_weight = c.max_weight
@@ -367,39 +380,18 @@ class AdaptationProblem:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
         if not known:
-            estimate = self.identify([job.K_h_hat, job.K_a])
-            if not estimate.found:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "identification_failed",
-                    f"identification failed: {estimate.status}",
-                    estimate,
-                )
-            if estimate.identifiability < self.min_identifiability:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "not_identifiable",
-                    f"identifiability {estimate.identifiability:.2g} below"
-                    f" {self.min_identifiability:.2g}",
-                    estimate,
-                )
-            if not estimate.residual <= self.max_residual:
-                return self._no_cost(
-                    job,
-                    rejected,
-                    "inconsistent_gain",
-                    f"the estimated gain is no Nash gain of an admissible cost (residual"
-                    f" {estimate.residual:.2g} above {self.max_residual:g})",
-                    estimate,
-                )
-            if float(estimate.q.max()) > self.max_weight:
-                return self._no_cost(
-                    job, rejected, "implausible_cost",
-                    f"identified weight {float(estimate.q.max()):.3g} above {self.max_weight:g}",
-                    estimate,
-                )  # fmt: skip
+            estimate, failed = identified(self, job.K_h_hat, job.K_a)
+            if failed is not None:
+                # the samples cannot tell the rival models from the one in force: a rival
+                # that a cost explains is the participant as far as they tell (an LQ player).
+                # Its design is taken if the guard passes it; else the verdict on the model in
+                # force stands, and the law and model routes go on as before
+                swapped = rival_job(self, job, failed)
+                if swapped is not None:
+                    result = self._run(swapped[0], rejected)
+                    if result.accepted:
+                        return result
+                return self._no_cost(job, rejected, *failed, estimate)
             q_h = estimate.q
         try:
             start = job.start if job.start is not None else job.warm
@@ -508,9 +500,12 @@ class AdaptationProblem:
             estimate,
             design,
             True,
-            ("accepted, step bounded by the trust region" if bounded else "accepted") + why,
+            ("accepted, step bounded by the trust region" if bounded else "accepted")
+            + why
+            + (swap_note(job, self.dt) if job.swapped_for else ""),
             eig,
             code="trust_region" if bounded else "accepted",
+            route_why=f"{job.swapped_for}: a rival model" if job.swapped_for else "",
             J_g_before=J_before,
             J_g_spread=spread,
             J_g_gain=gain,
@@ -563,17 +558,18 @@ def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
     """The rival models of the participant for the guard (``rival_tolerance``): the
     estimator's other delays and lags within the tolerance whose gain lies outside the
     confidence set (inside it the vertices already speak for them), the closest first, at
-    most ``max_rivals``, as (K, delay ticks, lag pole)."""
+    most ``max_rivals``, as (K, delay ticks, lag pole), and their covariances."""
     c = config.controller
     if c.rival_tolerance is None or c.max_rivals <= 0:
-        return ()
+        return (), ()
     cov = rls.covariance()
     if not np.isfinite(cov).all():
-        return ()
+        return (), ()
     sigma = max(c.confidence_sigma, 1e-9)
     K = rls.K
-    out = []
-    for K_r, delay, lag, _ in rivals(rls, c.rival_tolerance):
+    out, covs = [], []
+    for member, delay, lag, _ in rival_members(rls, c.rival_tolerance):
+        K_r = rls._K[member].copy()
         dK = (K_r - K).reshape(-1)
         try:
             far = float(dK @ np.linalg.solve(cov, dK)) > sigma**2
@@ -581,9 +577,10 @@ def _rivals(rls: DelayedGainEstimator, config: SessionConfig) -> tuple:
             far = True
         if far:
             out.append((K_r, delay, lag))
+            covs.append(member_covariance(rls, member))
             if len(out) >= c.max_rivals:
                 break
-    return tuple(out)
+    return tuple(out), tuple(covs)
 
 
 def _nash(design):
@@ -712,6 +709,7 @@ class SharedController:
     def job(self, k: int, t: float) -> AdaptationJob:
         """The snapshot an adaptation started at tick k works on."""
         K_a = self.rls_a.K if self.rls_a is not None else self.K_a
+        rivals, rival_cov = _rivals(self.rls, self._config) if self.mode == "adaptive" else ((), ())
         return AdaptationJob(
             k,
             t,
@@ -729,7 +727,8 @@ class SharedController:
             last_q_h=self._last_q_h,
             samples=self._window.array(),
             gated_since=self._gated_since,
-            rivals=_rivals(self.rls, self._config) if self.mode == "adaptive" else (),
+            rivals=rivals,
+            rival_covariances=rival_cov,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
