@@ -593,6 +593,31 @@ def _pole(T: float, dt: float) -> float:
     return math.exp(-dt / T) if T > 0 else 0.0
 
 
+def _estimators(config: SessionConfig, n: int, initial: AutomationDesign) -> tuple:
+    """The participant's gain estimator (every delay, lag and remnant colour of the
+    controller's grid, started at the offline design's K_h) and, with ``estimate_K_a``,
+    the automation's own (started at its K_a)."""
+    c, dt = config.controller, config.dt
+    kw = dict(
+        forgetting=c.forgetting,
+        initial_covariance=c.rls_initial_covariance,
+        max_trace=c.rls_max_trace,
+        min_excitation=c.rls_min_excitation,
+    )
+    rls = DelayedGainEstimator(
+        n,
+        1,
+        max_delay=int(round(c.max_delay_s / dt)),
+        lags=[_pole(T, dt) for T in c.lag_candidates_s],
+        remnant_poles=[_pole(T, dt) for T in c.remnant_corr_candidates_s],
+        selection_forgetting=c.delay_selection_forgetting,
+        K0=initial.K_h,
+        **kw,
+    )
+    rls_a = RecursiveLeastSquares(n, 1, K0=initial.K_a.copy(), **kw) if c.estimate_K_a else None
+    return rls, rls_a
+
+
 def _routes(problem, config) -> tuple:
     """The routes that design against the participant's law when no cost explains it: the
     estimated linear law, a law with a dead band, a relay law for the keys."""
@@ -637,24 +662,8 @@ class SharedController:
         self.design = self.initial
         self.K_a = self.initial.K_a.copy()
         n = self.problem.A.shape[0]
-        kw = dict(
-            forgetting=c.forgetting,
-            initial_covariance=c.rls_initial_covariance,
-            max_trace=c.rls_max_trace,
-            min_excitation=c.rls_min_excitation,
-        )
         self.max_delay_ticks = int(round(c.max_delay_s / self.dt))
-        self.rls = DelayedGainEstimator(
-            n,
-            1,
-            max_delay=self.max_delay_ticks,
-            lags=[_pole(T, self.dt) for T in c.lag_candidates_s],
-            remnant_poles=[_pole(T, self.dt) for T in c.remnant_corr_candidates_s],
-            selection_forgetting=c.delay_selection_forgetting,
-            K0=self.initial.K_h,
-            **kw,
-        )
-        self.rls_a = RecursiveLeastSquares(n, 1, K0=self.K_a, **kw) if c.estimate_K_a else None
+        self.rls, self.rls_a = _estimators(config, n, self.initial)
         self.follow_max = c.follow_response_max if c.follow_response else 0.0
         # a change of the participant restarts the estimate (games/change.py)
         self.change = (
