@@ -28,13 +28,10 @@ simulating one pass of the track with that participant in the loop
 A participant the gated law does not explain keeps the ``poor_fit`` verdict, and everything
 else (LQ players, trackers) never reaches this route. Nor do the arrow keys (``input.device``
 or the simulated participant's ``human.device`` "keyboard"): their on/off ramp is no gated
-law, and no fixed design is safe for them. For the ``keyboard`` participant of the
-robustness grid the best fixed design *in expectation* (found by the oracle's search on
-eight realisations of the remnant with the participant's true law) lowers J_g after the
-change by 5 % in median over eight seeds and raises it by 5 % at one; a step of a tenth of
-the way to another good design changes J_g by +-3 % (sd over twelve seeds) with no gain:
-the keys' timing makes the run's J_g a matter of the remnant's realisation, and the oracle's
-20 % is hindsight of it.
+law. They have a route of their own, a relay law through the keyboard's ramp
+(:mod:`hitl_app.sim.key_route`), whose designs are off by default (``keys_design``): no
+fixed design is safe for the keys at every seed, not even the best one in expectation for
+the participant's true law (docs/adaptation.md gives the figures).
 """
 
 from __future__ import annotations
