@@ -45,15 +45,12 @@ import numpy as np
 
 from hitl_app.games import LawDesign
 from hitl_app.games.relay import Ramp, RelayLaw, RelayLoopCost, fit_relay_law
-from hitl_app.sim.plant import continuous_matrices, discretize_zoh
-from hitl_app.sim.track import build_track, tick_disturbances
+from hitl_app.sim.gain_step import newton_step, track_pass
 
 __all__ = ["KeyRoute"]
 
-MAX_DEPARTURE = 0.5  # the largest change of a K_a entry from the offline design's (relative)
 MIN_Z = 3.0  # the improvement must exceed this many standard deviations over realisations
 MIN_REL_GAIN = 0.002  # and be at least this share of J_g at the estimate
-LENGTHS = np.array([1.0 / 3.0, 2.0 / 3.0, 1.0])  # the lengths tried along the step
 _NOISE_STREAM = 0x4B455953  # "KEYS": the route's own realisations of the remnant
 
 
@@ -100,16 +97,10 @@ class KeyRoute:
     def cost(self) -> RelayLoopCost:
         """J_g over one pass of the track with a key-presser (built at first use)."""
         if self._cost is None:
-            cfg = self._config
-            laps = max(1, int(cfg.scenario.laps))
-            N = max(2, int(round(cfg.scenario.duration_s / cfg.dt / laps)))
-            w = tick_disturbances(build_track(cfg.scenario, cfg.seed), N, cfg.dt)
-            d = discretize_zoh(continuous_matrices(cfg.game), cfg.dt)
-            g = cfg.game.matrices()
-            r = [float(R[0, 0]) for R in g["R_g"]]
-            self._cost = RelayLoopCost(d.Ad, d.Bd_h, d.Bd_a, d.Ed, w, g["Q_g"], r, self.ramp)
+            t = track_pass(self._config)
+            self._cost = RelayLoopCost(t.Ad, t.Bd_h, t.Bd_a, t.Ed, t.w, t.Q_g, t.r, self.ramp)
             rng = np.random.default_rng(np.random.SeedSequence([_NOISE_STREAM]))
-            self._white = rng.standard_normal((self.R, N))
+            self._white = rng.standard_normal((self.R, t.N))
         return self._cost
 
     def estimate(self, job) -> RelayLaw | None:
@@ -148,7 +139,6 @@ class KeyRoute:
         noise = self._noise(law.noise, a)
         K0 = np.asarray(job.K_a, float).reshape(1, -1)
         n = K0.shape[1]
-        scale = np.maximum(np.abs(K0[0]), 0.2)
         off = np.asarray(job.offline.K_a if job.offline is not None else K0, float).reshape(-1)
 
         def mean_J(K_a, beta=law.beta, nz=noise):
@@ -171,44 +161,31 @@ class KeyRoute:
                     job.offline, float("nan"),
                     J_g_before=float(Jo[1].mean()), J_g_gain=float(-G0.mean()),
                 )  # fmt: skip
-        # central differences of J_g's mean at the gain in force, common realisations
-        h = 0.1 * scale
-        J = mean_J(np.vstack([K0, K0 + np.diag(h), K0 - np.diag(h)]))
-        if not np.isfinite(J).all():
+        # a Newton step of J_g's mean at the gain in force, common realisations
+        step = newton_step(lambda K: mean_J(K).mean(1), K0, off, rel_h=0.1, max_step=self.max_step)
+        if step is None:
             return verdict(
                 False, "design_failed", "the simulated loop diverged at the gain in force"
             )
-        Jm = J.mean(1)
-        J0 = float(Jm[0])
-        g = (Jm[1 : n + 1] - Jm[n + 1 :]) / (2 * h)
-        curv = (Jm[1 : n + 1] + Jm[n + 1 :] - 2 * J0) / h**2
-        limit = self.max_step * scale
-        step = np.where(curv > 0, -g / np.where(curv > 0, curv, 1.0), -np.sign(g) * limit)
-        step = np.clip(step, -limit, limit)
-        span = MAX_DEPARTURE * np.maximum(np.abs(off), 0.2)
-        steps = np.clip(K0 + LENGTHS[:, None] * step[None, :], off - span, off + span)
-        Js = mean_J(steps).mean(1)
-        j = int(np.argmin(Js))
-        if not Js[j] < J0:
+        if not step.improves:
             return verdict(
                 False, "no_improvement",
                 f"model route: no step along the Newton direction of J_g's mean over {R}"
-                f" realisations lowers it ({J0:.4g})",
+                f" realisations lowers it ({step.J0:.4g})",
             )  # fmt: skip
-        K1 = steps[j : j + 1]
-        bounded = bool(np.any(np.abs(K1[0] - K0[0]) >= limit - 1e-12))
+        K1, bounded = step.K_a, step.bounded
         design = LawDesign(
             Q_a=np.array(job.warm.Q_a, float),
             R_aa=np.eye(1),
             K_a=K1,
             K_h=np.zeros_like(K1),
-            J_g=float(Js[j]),
+            J_g=float(step.J_steps[step.best]),
             iterations=1,
-            evaluations=(2 * n + 1 + len(steps)) * R,
+            evaluations=step.evaluations * R,
             converged=False,
-            gradient=g.copy(),
+            gradient=step.gradient.copy(),
             status=f"model route: a Newton step on J_g's mean of the simulated pass ({said})",
-            hess_inv=np.diag(1.0 / np.maximum(np.abs(curv), 1e-12)),
+            hess_inv=np.diag(1.0 / np.maximum(np.abs(step.curvature), 1e-12)),
             route="model",
         )
         # stability: the automation alone (the keys' input is bounded), by the margin or, where

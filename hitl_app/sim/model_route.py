@@ -42,17 +42,14 @@ import numpy as np
 
 from hitl_app.games import LawDesign
 from hitl_app.games.gated import GatedLaw, GatedLoopCost, fit_gated_law
-from hitl_app.sim.plant import continuous_matrices, discretize_zoh
-from hitl_app.sim.track import build_track, tick_disturbances
+from hitl_app.sim.gain_step import newton_step, track_pass
 
 __all__ = ["ModelRoute", "SampleWindow"]
 
-MAX_DEPARTURE = 0.5  # the largest change of a K_a entry from the offline design's (relative)
 MIN_FIT_GAIN = 0.05  # the band must explain this much more of u than the linear law
 MIN_Z = 1.0  # the improvement must exceed this many standard deviations over realisations
 MIN_REL_GAIN = 0.002  # and be at least this share of J_g at the estimate
 BAND_SPREAD = 0.1  # the band's uncertainty the guard tries (relative)
-LENGTHS = np.array([1.0 / 3.0, 2.0 / 3.0, 1.0])  # the lengths tried along the step
 _NOISE_STREAM = 0x4D4F444C  # "MODL": the route's own realisations of the remnant
 
 
@@ -106,16 +103,10 @@ class ModelRoute:
     def cost(self) -> GatedLoopCost:
         """J_g over one pass of the track with a gated participant (built at first use)."""
         if self._cost is None:
-            cfg = self._config
-            laps = max(1, int(cfg.scenario.laps))
-            N = max(2, int(round(cfg.scenario.duration_s / cfg.dt / laps)))
-            w = tick_disturbances(build_track(cfg.scenario, cfg.seed), N, cfg.dt)
-            d = discretize_zoh(continuous_matrices(cfg.game), cfg.dt)
-            g = cfg.game.matrices()
-            r = [float(R[0, 0]) for R in g["R_g"]]
-            self._cost = GatedLoopCost(d.Ad, d.Bd_h, d.Bd_a, d.Ed, w, g["Q_g"], r, cfg.dt)
+            t = track_pass(self._config)
+            self._cost = GatedLoopCost(t.Ad, t.Bd_h, t.Bd_a, t.Ed, t.w, t.Q_g, t.r, self._config.dt)
             rng = np.random.default_rng(np.random.SeedSequence([_NOISE_STREAM]))
-            self._noise = rng.standard_normal((self.R, N))
+            self._noise = rng.standard_normal((self.R, t.N))
         return self._cost
 
     def estimate(self, job) -> GatedLaw | None:
@@ -151,36 +142,21 @@ class ModelRoute:
 
         cost = self.cost()
         K0 = np.asarray(job.K_a, float).reshape(1, -1)
-        n = K0.shape[1]
-        scale = np.maximum(np.abs(K0[0]), 0.2)
         off = np.asarray(job.offline.K_a if job.offline is not None else K0, float).reshape(-1)
-        # central differences of J_g at the gain in force, one simulation batch
-        h = 0.05 * scale
-        trial = np.vstack([K0, K0 + np.diag(h), K0 - np.diag(h)])
-        J = cost(law.K, trial, b, d, a)
-        J0 = float(J[0])
-        if not np.isfinite(J).all():
+        step = newton_step(
+            lambda K: cost(law.K, K, b, d, a), K0, off, rel_h=0.05, max_step=self.max_step
+        )
+        if step is None:
             return verdict(
                 False, "design_failed", "the simulated loop diverged at the gain in force"
             )
-        g = (J[1 : n + 1] - J[n + 1 :]) / (2 * h)
-        curv = (J[1 : n + 1] + J[n + 1 :] - 2 * J0) / h**2
-        limit = self.max_step * scale
-        p_ = np.where(curv > 0, -g / np.where(curv > 0, curv, 1.0), -np.sign(g) * limit)
-        p_ = np.clip(p_, -limit, limit)
-        span = MAX_DEPARTURE * np.maximum(np.abs(off), 0.2)
-        # along the step, the best of three lengths (a batch)
-        steps = np.clip(K0 + LENGTHS[:, None] * p_[None, :], off - span, off + span)
-        Js = cost(law.K, steps, b, d, a)
-        j = int(np.argmin(Js))
-        if not Js[j] < J0:
+        if not step.improves:
             return verdict(
                 False, "no_improvement",
                 f"model route: no step along J_g's Newton direction lowers J_g on the"
-                f" simulated pass ({J0:.4g})",
+                f" simulated pass ({step.J0:.4g})",
             )  # fmt: skip
-        K1 = steps[j : j + 1]
-        bounded = bool(np.any(np.abs(K1[0] - K0[0]) >= limit - 1e-12))
+        K1, bounded = step.K_a, step.bounded
         design = LawDesign(
             Q_a=np.array(job.warm.Q_a, float),
             R_aa=np.eye(1),
@@ -188,11 +164,11 @@ class ModelRoute:
             K_h=law.K.copy(),
             J_g=float("nan"),
             iterations=1,
-            evaluations=len(trial) + len(steps),
+            evaluations=step.evaluations,
             converged=False,
-            gradient=g.copy(),
+            gradient=step.gradient.copy(),
             status=f"model route: a Newton step on J_g of the simulated pass ({said})",
-            hess_inv=np.diag(1.0 / np.maximum(np.abs(curv), 1e-12)),
+            hess_inv=np.diag(1.0 / np.maximum(np.abs(step.curvature), 1e-12)),
             route="model",
         )
         # stability: the participant's linear law (outside the band), the automation alone
