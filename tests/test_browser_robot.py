@@ -401,7 +401,7 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         lg = page.locator("#legend").bounding_box()
         x1, y1 = int(lg["x"] + lg["width"]) + 2, int(lg["y"] + lg["height"]) + 2
         own = np.zeros((VIEWPORT["height"], VIEWPORT["width"]), dtype=bool)
-        own[: y1, : x1] = True  # the legend's own swatches and words
+        own[:y1, :x1] = True  # the legend's own swatches and words
         for rgb in (ROAD_RGB, CAR_RGB):
             spot = _colour_xy(png, rgb, 12, mask=own, box=(0, int(lg["y"]), x1 + 40, y1 + 60))
             assert spot is None, f"{rgb} at {spot}: under or against the legend {lg}"

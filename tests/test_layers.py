@@ -171,7 +171,8 @@ def _only_fields(node: ast.ClassDef) -> bool:
     a config model's list of settings with their descriptions."""
     return all(
         isinstance(b, ast.AnnAssign | ast.Assign)
-        or isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+        or isinstance(b, ast.Expr)
+        and isinstance(b.value, ast.Constant)
         for b in node.body
     )
 

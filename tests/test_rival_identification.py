@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hitl_app.config import apply_overrides, load_preset
+from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.games import (
     DelayedGainEstimator,
     member_covariance,
@@ -90,7 +90,11 @@ def test_the_model_in_force_is_one_of_the_rivals_the_design_must_not_harm():
     assert not vetoed.accepted and vetoed.code == "no_improvement" and vetoed.J_g_gain > 0.5
     assert "J_g would rise by 13." in vetoed.reason
     r = ctrl.problem.run(far)
-    assert not r.accepted and r.code == "not_identifiable" and r.route_why == ""
+    assert not r.accepted and r.code == "not_identifiable"
+    # the log says a rival that a cost explains was found (the fallback does not count it)
+    assert (
+        r.route_why == "not_identifiable: a rival model that a cost explains, its design not taken"
+    )
 
 
 def test_rival_members_give_each_rival_its_own_covariance():
@@ -168,3 +172,74 @@ def test_the_estimate_follows_a_drift_about_its_memory_late():
     assert 50 <= best <= 100  # 2-4 s behind the gain (measured: 70-80 samples): the memory
     # the error is the lag: 6 % at the time, under 2 % against the gain 3 s before
     assert err(0) < 0.08 and lags[best] < 0.4 * err(0)
+
+
+def test_on_the_keys_no_route_changes_the_gain_while_the_keys_designs_are_off():
+    """The cost route through a rival model would take the design above; for a participant
+    on the arrow keys it is logged and not taken (``keys_design`` false, the default)."""
+    cfg = with_participant_model(load_preset("paper"), "keyboard")
+    ctrl = SharedController(cfg)
+    job, _ = _job(cfg, ctrl)
+    held = ctrl.problem.run(job)
+    assert not held.accepted and held.code == "no_improvement"
+    assert held.reason.endswith("not taken: the keys' designs are off (controller.keys_design)")
+    assert held.route_why == "inconsistent_gain: a rival model" and held.J_g_gain > 0.1
+    allowed = SharedController(apply_overrides(cfg, ["controller.keys_design=true"]))
+    assert allowed.problem.run(job).accepted
+    # the gain in force stays the offline design's
+    applied = ctrl.apply(held, job.tick + 1)
+    assert not applied.accepted
+    np.testing.assert_array_equal(ctrl.K_a, ctrl.initial.K_a)
+
+
+def test_neither_the_priors_cost_nor_a_rivals_closes_the_law_route():
+    """The law route is for participants no cost has explained. A cost identified from an
+    estimate of under one memory of samples (the offline design's K_h, the prior) or for a
+    rival model says nothing of that: only the model in force's, once it has learnt."""
+    cfg = load_preset("paper")
+    ctrl = SharedController(cfg)
+    job, K_true = _job(cfg, ctrl)
+    rival = ctrl.problem.run(job)
+    assert rival.accepted and rival.route_why.endswith("a rival model")
+    ctrl.apply(rival, job.tick + 1)
+    assert ctrl.job(job.tick + 1, job.t).last_q_h is None
+    direct = replace(job, K_h_hat=K_true, lag=float(np.exp(-DT / 0.1)), rivals=())
+    # the model in force explained, but the estimate has seen no sample yet: the prior's
+    assert ctrl.rls.updates[ctrl.rls.member] == 0
+    ctrl.apply(ctrl.problem.run(direct), job.tick + 1)
+    assert ctrl.job(job.tick + 1, job.t).last_q_h is None
+    rng = np.random.default_rng(0)
+    memory = 1.0 / (1.0 - cfg.controller.forgetting)  # 67 samples
+    for _ in range(2 * int(memory)):
+        x = rng.standard_normal(3)
+        ctrl.observe(x, -float(K_true[0] @ x), 0.0)
+    r = ctrl.apply(ctrl.problem.run(direct), job.tick + 1)
+    assert r.estimate is not None and r.code in ("accepted", "trust_region", "no_improvement")
+    q = ctrl.job(job.tick + 1, job.t).last_q_h
+    assert q is not None and q[0] == pytest.approx(0.5, rel=0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("cell", "seed", "at_most"),
+    [
+        # the prior's cost at 1 s had closed the law route: 1.000 x fixed (0.88-0.91 elsewhere)
+        ("tracker k=4", 9507, 0.92),
+        # a rival's cost at 57 s had replaced the law design and closed the route: 0.991
+        ("tracker k=2", 9509, 0.82),
+    ],
+)
+def test_the_trackers_law_route_stays_open(cell, seed, at_most):
+    cfg = cell_config(next(c for c in CELLS if c.name == cell), seed)
+    J = {m: summarize(run_headless(cfg, m))["J_g_after"] for m in ("fixed", "adaptive")}
+    assert J["adaptive"] <= at_most * J["fixed"]
+
+
+@pytest.mark.slow
+def test_the_keyboard_participant_keeps_the_fixed_gain():
+    # seed 9500: a rival model's design at 30 s, undone at 40 s, left J_g after the change
+    # 1.063 x fixed
+    cfg = cell_config(next(c for c in CELLS if c.name == "keyboard"), 9500)
+    fixed, adaptive = run_headless(cfg, "fixed"), run_headless(cfg, "adaptive")
+    assert not [a for a in adaptive.adaptations if a.accepted]
+    assert summarize(adaptive)["J_g_after"] == summarize(fixed)["J_g_after"]

@@ -315,8 +315,14 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 " relay law through the keyboard's ramp, hitl_app.sim.key_route)"
             ),
             "route_why": string(
-                "for the law route: the cost route's verdict that sent it there (its code and"
-                " reason: not_identifiable, inconsistent_gain, ...); empty for the cost route"
+                "for the law and model routes: the cost route's verdict that sent it there (its"
+                " code and reason: not_identifiable, inconsistent_gain, ...). For the cost"
+                " route: empty; or '<code>: a rival model' when a rival model of the"
+                " participant (another delay and lag) that a cost explains took the place of"
+                " the model in force, which got <code> (hitl_app.sim.rival_identification); or"
+                " '<code>: a rival model that a cost explains, its design not taken' on the"
+                " model in force's rejection when such a rival was found but its design was not"
+                " taken (the fallback to the offline design does not count these verdicts)"
             ),
             "max_eig_real": number(
                 "1/s",

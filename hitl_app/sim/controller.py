@@ -99,7 +99,15 @@ from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
 from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
-from hitl_app.sim.rival_identification import identified, rival_job, swap_note
+from hitl_app.sim.rival_identification import (
+    RIVAL,
+    RIVAL_HELD,
+    by_rival,
+    identified,
+    rival_explains,
+    rival_job,
+    swap_note,
+)
 
 
 @dataclass(frozen=True)
@@ -340,13 +348,14 @@ class AdaptationProblem:
             )
 
         try:
-            return self._run(job, rejected)
+            return self.keys.hold(job, self._run(job, rejected))
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
-    def _no_cost(self, job, rejected, code, reason, estimate=None) -> Adaptation:
+    def _no_cost(self, job, rejected, code, reason, estimate=None, held="") -> Adaptation:
         """No cost explains the participant (``code``): the law route's adaptation, when it
-        applies, the model route's for a poor fit, else the rejection."""
+        applies, the model route's for a poor fit, else the rejection (whose ``route_why``
+        is ``held`` when a rival model that a cost explains was found)."""
 
         def outcome(accepted, code_, reason_, design, eig, **kw):
             return Adaptation(
@@ -356,8 +365,10 @@ class AdaptationProblem:
 
         route, why = _route(self, job, code), f"{code}: {reason}"
         if route is not None:
-            return route.run(job, outcome, lambda: rejected(code, reason, estimate), why)
-        return rejected(code, reason, estimate)
+            return route.run(
+                job, outcome, lambda: rejected(code, reason, estimate, route_why=held), why
+            )
+        return rejected(code, reason, estimate, route_why=held)
 
     def _unstable(self, rejected, job, eig, where, estimate, design, J_before=None, spread=None):
         extra = {} if J_before is None else {"J_g_before": J_before, "J_g_spread": spread}
@@ -387,11 +398,13 @@ class AdaptationProblem:
                 # Its design is taken if the guard passes it; else the verdict on the model in
                 # force stands, and the law and model routes go on as before
                 swapped = rival_job(self, job, failed)
+                held = ""
                 if swapped is not None:
                     result = self._run(swapped[0], rejected)
                     if result.accepted:
                         return result
-                return self._no_cost(job, rejected, *failed, estimate)
+                    held = f"{failed[0]}: {RIVAL_HELD}"
+                return self._no_cost(job, rejected, *failed, estimate, held=held)
             q_h = estimate.q
         try:
             start = job.start if job.start is not None else job.warm
@@ -505,7 +518,7 @@ class AdaptationProblem:
             + (swap_note(job, self.dt) if job.swapped_for else ""),
             eig,
             code="trust_region" if bounded else "accepted",
-            route_why=f"{job.swapped_for}: a rival model" if job.swapped_for else "",
+            route_why=f"{job.swapped_for}: {RIVAL}" if job.swapped_for else "",
             J_g_before=J_before,
             J_g_spread=spread,
             J_g_gain=gain,
@@ -663,6 +676,8 @@ class SharedController:
         self.K_a = self.initial.K_a.copy()
         n = self.problem.A.shape[0]
         self.max_delay_ticks = int(round(c.max_delay_s / self.dt))
+        # the estimator's memory, samples (one adaptation period without forgetting)
+        self._memory = 1.0 / (1.0 - c.forgetting) if c.forgetting < 1.0 else self.period_ticks
         self.rls, self.rls_a = _estimators(config, n, self.initial)
         self.follow_max = c.follow_response_max if c.follow_response else 0.0
         # a change of the participant restarts the estimate (games/change.py)
@@ -762,7 +777,7 @@ class SharedController:
         if result.route == "model" and self.problem.keys.enabled:
             self._keys_explained = result.t
         relay = result.t - self._keys_explained <= self.problem.keys.period * self.dt
-        if code in UNEXPLAINED and not relay:
+        if code in UNEXPLAINED and not relay and not rival_explains(result):
             since = self._unexplained_since
             self._unexplained_since = since = result.t if since is None else since
             if result.t - since >= self.fallback_after_s and self.design is not self.initial:
@@ -788,7 +803,14 @@ class SharedController:
         self._start = result.design if sound and cost else None
         if law or code not in UNEXPLAINED:  # (the law route's start outlives its silences)
             self._law_start = result.design if sound and law else None
-        if not law and sound and result.estimate is not None:
+        # (a cost identified from an estimate of less than one memory of samples is the
+        # prior's: the offline design's K_h, which a cost explains by construction; it says
+        # nothing of the participant and must not close the law route for the session)
+        # nor does a cost identified for a rival model: the law route stays open (a tracker
+        # whose rival a cost explained for one period kept a cost design and lost its law
+        # route, J_g 0.991 x fixed against 0.76 at the other seeds)
+        learnt = self.rls.updates[self.rls.member] >= self._memory
+        if not law and sound and result.estimate is not None and learnt and not by_rival(result):
             self._last_q_h = np.asarray(result.estimate.q, float).copy()
         if accepted:
             self.design = design

@@ -41,6 +41,8 @@ in ``/design``) say so in every session.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from hitl_app.games import LawDesign
@@ -81,6 +83,26 @@ class KeyRoute:
         self._config = config
         self._cost: RelayLoopCost | None = None
         self._white: np.ndarray | None = None
+
+    def hold(self, job, result):
+        """With the keys' designs off (``keys_design``), no route changes the gain of a
+        participant on the keys: a design another route would take (the cost route on a
+        spell that a linear law fits, through a rival model) becomes ``no_improvement``, and
+        the gain stays. A return to the offline design stands. (At seed 9500 of the grid's
+        keyboard participant the cost route took a rival model's design at 30 s, the keys'
+        route returned to the offline design at 40 s, and J_g after the change ended at
+        1.063 x fixed: a change of the gain before the change moves J_g after it.)"""
+        if not self.keys or self.may_design or job.q_h_known is not None:
+            return result
+        if not result.accepted or result.code == "fallback":
+            return result
+        return replace(
+            result,
+            accepted=False,
+            code="no_improvement",
+            reason=f"{result.reason}; not taken: the keys' designs are off"
+            " (controller.keys_design)",
+        )
 
     def applies(self, job) -> bool:
         """Whether the route takes a poor_fit job: the keys, a full window of samples, and a

@@ -21,7 +21,20 @@ from dataclasses import replace
 
 import numpy as np
 
-__all__ = ["identified", "rival_job", "swap_note"]
+__all__ = [
+    "RIVAL",
+    "RIVAL_HELD",
+    "by_rival",
+    "identified",
+    "rival_explains",
+    "rival_job",
+    "swap_note",
+]
+
+RIVAL = "a rival model"  # the end of an adaptation's route_why when a rival took the place
+# and when a rival that a cost explains was found, but its design not taken (the verdict on
+# the model in force stands): the participant is explained, as an LQ player, all the same
+RIVAL_HELD = "a rival model that a cost explains, its design not taken"
 
 
 def identified(problem, K_h, K_a):
@@ -80,6 +93,20 @@ def rival_job(problem, job, failed) -> tuple | None:
         )
         return swapped, estimate
     return None
+
+
+def by_rival(result) -> bool:
+    """Whether an adaptation's cost was identified for a rival model, not the model in
+    force (it says the participant may be an LQ player; not that a cost explains them)."""
+    return result.route_why.endswith(RIVAL)
+
+
+def rival_explains(result) -> bool:
+    """Whether a rival model that a cost explains was found for an adaptation, its design
+    taken or not: the fallback to the offline design, for a participant no cost explains,
+    does not count it (at tuning seed 101 of the heavy remnant the fallback undid the rival's
+    design ten seconds after it was taken, while the rival was still explained)."""
+    return by_rival(result) or result.route_why.endswith(RIVAL_HELD)
 
 
 def swap_note(job, dt: float) -> str:

@@ -90,9 +90,7 @@ def run_headless(
     plant = VehicleManipulator.from_config(config)
     g = config.game.matrices()
     A, B_h, B_a = g["A"], g["B"][0], g["B"][1]
-    human = SimulatedHuman(
-        config.human, A, B_h, B_a, dt=dt, seed=config.seed, keys=config.input
-    )
+    human = SimulatedHuman(config.human, A, B_h, B_a, dt=dt, seed=config.seed, keys=config.input)
     controller = SharedController(config, true_cost=human.cost_at)
     ticks = int(round(config.scenario.duration_s / dt))
     n = A.shape[0]
