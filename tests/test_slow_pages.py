@@ -409,6 +409,15 @@ def test_watchers_connecting_make_one_note_and_a_displaced_page_is_told(app):
     assert any("only watches now" in n for n in notes)
 
 
+async def _drain(ws) -> None:
+    """Read and drop a socket's frames until it closes."""
+    try:
+        async for _ in ws:
+            pass
+    except websockets.ConnectionClosed:
+        pass
+
+
 def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
     """A session runs (a raw viser client with the participant's link, Start from the side
     socket); SIGHUP then ends it as SIGTERM does: the log's end says why, the summary line
@@ -448,6 +457,9 @@ def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
                     f"ws://127.0.0.1:{page_port}/{token}/ws",
                     origin=f"http://127.0.0.1:{page_port}",
                 ) as side:
+                    # both sockets read as a page reads them: a client that leaves the
+                    # server's frames unread holds up its close handshake (10 s a socket)
+                    drains = [asyncio.create_task(_drain(ws)) for ws in (view, side)]
                     await asyncio.sleep(1.0)
                     await side.send(json.dumps({"type": "ready"}))
                     end = time.monotonic() + 30
@@ -456,6 +468,8 @@ def test_sighup_ends_serve_through_its_shutdown_path(tmp_path):
                     await asyncio.sleep(2.0)  # some ticks on disk
                     proc.send_signal(signal.SIGHUP)
                     out = await asyncio.to_thread(proc.communicate, timeout=30)
+                    for d in drains:
+                        d.cancel()
                     return out
 
         out, err = asyncio.run(participant())
