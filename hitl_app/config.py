@@ -520,14 +520,16 @@ class ControllerConfig(StrictModel):
         ),
     )
     law_after_cost: bool = Field(
-        default=False,
+        default=True,
         description=(
             "open the law route also for a participant a cost has explained earlier in the"
             " session (false: such a participant is taken for an LQ player, who answers a law"
-            " design instead of holding its law: with a drifting cost J_g after the change"
-            " ended 2.7 % above fixed at one of ten seeds); true gives a crossover operator,"
-            " whom a cost explains now and then, 84 % of the oracle's improvement instead of"
-            " 39 % (median of five seeds)"
+            " design instead of holding its law). True: a crossover operator, whom a cost"
+            " explains now and then, keeps 91 % of the oracle's J_g improvement instead of"
+            " 60 % (fresh seeds 9700-9709, docs/results/robustness.md), and no cell of the"
+            " grid ends above 1.02 x fixed; false closed the route for good once a cost had"
+            " explained the participant (before the rival models, true let a drifting LQ"
+            " player end 2.7 % above fixed at one seed of ten)"
         ),
     )
     law_min_fit: Annotated[float, Field(le=1.0)] = Field(

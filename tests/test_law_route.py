@@ -163,13 +163,14 @@ def test_the_cost_route_starts_from_a_law_design_in_force():
 
 
 def test_the_law_route_is_closed_for_a_participant_a_cost_has_explained():
-    """A participant whose cost was identified earlier in the session (``last_q_h``) is an
-    LQ player: the law route does not take it, however long no cost explains it now."""
+    """With ``law_after_cost`` false, a participant whose cost was identified earlier in the
+    session (``last_q_h``) is taken for an LQ player: the law route does not take it,
+    however long no cost explains it now. True (the default) opens it for them."""
     from dataclasses import replace
 
     from hitl_app.sim.controller import AdaptationJob, SharedController
 
-    cfg = load_preset("paper")
+    cfg = apply_overrides(load_preset("paper"), ["controller.law_after_cost=false"])
     ctl = SharedController(cfg)
     initial = ctl.initial
     job = AdaptationJob(

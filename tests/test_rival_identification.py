@@ -125,7 +125,12 @@ def test_the_heavy_remnant_adapts_through_the_rival_model_and_replays_exactly(tm
     from hitl_app.session.replay import replay_session
 
     # a tuning seed: the lag of 0.2 s is selected, no cost explains it, the true 0.1 s does
-    cfg = cell_config(next(c for c in CELLS if c.name == "heavy remnant"), 101)
+    # (the law route only for participants no cost has explained: with law_after_cost, the
+    # default, the law route takes this seed's spells first and the rival makes no difference)
+    cfg = apply_overrides(
+        cell_config(next(c for c in CELLS if c.name == "heavy remnant"), 101),
+        ["controller.law_after_cost=false"],
+    )
     run, path = log_run(cfg, "adaptive", tmp_path, study="t")
     on = summarize(run)
     off = summarize(
