@@ -187,6 +187,7 @@ class Robot:
         self.held: str | None = None
         self.cdp = None
         self.looks = self.reads = 0  # readouts looked at, and those that said where the tip is
+        self.represses = 0  # the slider's knob pressed again (it had not moved: see steer)
         if device == "slider":
             # the page shows the slider once it is told the device: after another device's
             # run on the same page, that can come a moment after the session runs
@@ -243,13 +244,29 @@ class Robot:
 
     def steer(self, app, seconds: float) -> None:
         t_end = time.monotonic() + seconds
+        pushed = 0.0
         while time.monotonic() < t_end and app.active:
             t0 = time.monotonic()
             e = self.position()
             if e is not None:
-                self.act(self.sign * -self.KP * e)
+                push = self.sign * -self.KP * e
+                pushed = max(pushed, abs(push))
+                self.act(push)
+            if self.device == "slider" and self.looks == 50 and pushed > 0.05:
+                self._press_again_if_the_knob_stayed()
             time.sleep(max(0.0, 0.04 - (time.monotonic() - t0)))
         self.release()
+
+    def _press_again_if_the_knob_stayed(self) -> None:
+        """As a person would: the knob has not moved in the first two seconds of pushing, so
+        let go and press it again (counted: one slider run of six in this session's three
+        whole-suite runs had its press lost at the session's start; cause not found)."""
+        if self.page.locator("#steer").get_attribute("aria-valuenow") not in ("0.000", "-0.000"):
+            return
+        self.represses += 1
+        self._mouse("mouseReleased", self.x0, 0)
+        self._mouse("mouseMoved", self.x0, 0)
+        self._mouse("mousePressed", self.x0, 1)
 
     def release(self) -> None:
         if self.device == "slider" and self.cdp is not None:
@@ -479,7 +496,11 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
         if app.active:
             app.call(app.abort)
             wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
-    print(f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read)")
+    print(
+        f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read,"
+        f" {robot.represses} presses again)"
+    )
+    assert robot.represses <= 1  # a person presses again once; a dead knob fails below
     assert r["reason"] == "completed" and r["device"] == [device]
     assert r["condition"] == condition
     assert r["ticks"] >= int(RUN_S * 25) - 1
