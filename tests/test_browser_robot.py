@@ -488,10 +488,7 @@ SLIDER_ADAPTIVE_LOST = pytest.mark.xfail(
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
-@pytest.mark.parametrize(
-    "device",
-    ["keyboard", "slider", "gamepad"],
-)
+@pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device, condition, request):
     if device == "slider" and condition == "adaptive":
         request.applymarker(SLIDER_ADAPTIVE_LOST)
