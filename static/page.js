@@ -302,14 +302,23 @@
     setSlider(fs * (ev.clientX - (r.left + r.width / 2)) / half, true);
   }
 
-  steer.addEventListener("pointerdown", (ev) => {
-    if (device !== "slider") return;
+  function grab(ev) {
     dragging = true;
     steer.setPointerCapture(ev.pointerId);
     sliderAt(ev);
+  }
+  steer.addEventListener("pointerdown", (ev) => {
+    if (device !== "slider") return;
+    grab(ev);
     ev.preventDefault();
   });
-  steer.addEventListener("pointermove", (ev) => { if (dragging) sliderAt(ev); });
+  // a button held down over the slider is a drag, wherever it was pressed: a press that
+  // landed on a screen going away (the last session's end card, at a session's start) left
+  // the slider dead under a participant who held and moved it, for the whole session
+  steer.addEventListener("pointermove", (ev) => {
+    if (dragging) sliderAt(ev);
+    else if (device === "slider" && (ev.buttons & 1)) grab(ev);
+  });
   function release() {
     if (!dragging) return;
     dragging = false;

@@ -157,6 +157,12 @@ def start(
         wait_for(lambda: app.conductor.state.phase == "countdown", what="the countdown")
         page.locator("#s-big").wait_for(state="visible", timeout=10_000)
         shots["countdown"] = page.screenshot(path=str(SCREENS / "countdown.png"))
+        # the card leaves the controls free: a knob taken during the countdown is held
+        below = page.evaluate(
+            "(() => { const e = document.elementFromPoint(innerWidth / 2, innerHeight - 44);"
+            " return e ? e.id || e.className : null; })()"
+        )
+        assert below not in ("screen", "card", None), below
     wait_for(
         lambda: app.session is not None and app.session.snapshot.state == "running",
         what="the session to run",
@@ -187,7 +193,7 @@ class Robot:
         self.held: str | None = None
         self.cdp = None
         self.looks = self.reads = 0  # readouts looked at, and those that said where the tip is
-        self.represses = 0  # the slider's knob pressed again (it had not moved: see steer)
+        self.pressed_on: str | None = None  # the slider's press: the element it landed on
         if device == "slider":
             # the page shows the slider once it is told the device: after another device's
             # run on the same page, that can come a moment after the session runs
@@ -206,6 +212,10 @@ class Robot:
             self.half = box["width"] / 2 - 24  # the thumb's centre reaches the ends
             self.cdp = page.context.new_cdp_session(page)
             self._mouse("mouseMoved", self.x0, 0)
+            self.pressed_on = page.evaluate(
+                f"(() => {{ const e = document.elementFromPoint({self.x0}, {self.y});"
+                " return e ? e.id || e.className : null; })()"
+            )
             self._mouse("mousePressed", self.x0, 1)
 
     def _mouse(self, kind: str, x: float, buttons: int) -> None:
@@ -244,29 +254,13 @@ class Robot:
 
     def steer(self, app, seconds: float) -> None:
         t_end = time.monotonic() + seconds
-        pushed = 0.0
         while time.monotonic() < t_end and app.active:
             t0 = time.monotonic()
             e = self.position()
             if e is not None:
-                push = self.sign * -self.KP * e
-                pushed = max(pushed, abs(push))
-                self.act(push)
-            if self.device == "slider" and self.looks == 50 and pushed > 0.05:
-                self._press_again_if_the_knob_stayed()
+                self.act(self.sign * -self.KP * e)
             time.sleep(max(0.0, 0.04 - (time.monotonic() - t0)))
         self.release()
-
-    def _press_again_if_the_knob_stayed(self) -> None:
-        """As a person would: the knob has not moved in the first two seconds of pushing, so
-        let go and press it again (counted: one slider run of six in this session's three
-        whole-suite runs had its press lost at the session's start; cause not found)."""
-        if self.page.locator("#steer").get_attribute("aria-valuenow") not in ("0.000", "-0.000"):
-            return
-        self.represses += 1
-        self._mouse("mouseReleased", self.x0, 0)
-        self._mouse("mouseMoved", self.x0, 0)
-        self._mouse("mousePressed", self.x0, 1)
 
     def release(self) -> None:
         if self.device == "slider" and self.cdp is not None:
@@ -475,26 +469,28 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
         assert (SCREENS / f"{name}.png").stat().st_size > 5_000, name
 
 
-# A KNOWN DEFECT, not diagnosed (2026-12-22): in whole-file runs the adaptive slider run gets
-# no input at all (steered 0.0, the tip left to the automation: RMS 0.167 m) in the last three
-# of five runs, though the page's knob moves (the robot did not need to press again); run alone
-# with the fixed slider run before it (-k slider) it passes. The trial's status says "no input",
-# so the data are not silently wrong, but a participant's slider would be dead. Not strict: the
-# run still goes, and passes show as XPASS.
-SLIDER_ADAPTIVE_LOST = pytest.mark.xfail(
-    reason="known defect: the adaptive slider run gets no input in whole-file runs",
-    strict=False,
-)
+# A card over the whole page, as the last session's end card still is for a moment at the
+# next one's start (the page's device comes before its screen): a participant who takes the
+# knob then presses the card. Once it goes, the button held over the slider is the drag. Until
+# the page took that, the slider was dead for the whole session under the held press: in
+# whole-file runs the robot's press landed on the end card in 3 of 5 adaptive slider runs
+# (steered 0.0, the tip left to the automation: RMS 0.167 m), in both slider runs of one.
+COVER = {"title": "Please wait", "text": "", "button": None}
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
-def test_robot_participant_tracks_through_the_page(app, track_page, device, condition, request):
-    if device == "slider" and condition == "adaptive":
-        request.applymarker(SLIDER_ADAPTIVE_LOST)
+def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
     start(app, track_page, device, RUN_S, condition=condition)
     try:
+        if device == "slider":  # the press lands on a card over the page (COVER)
+            track_page.locator("#screen").wait_for(state="hidden", timeout=10_000)
+            app.call(lambda: app.router.page_send(dict(app.participant.page_state(), screen=COVER)))
+            track_page.locator("#s-title", has_text="Please wait").wait_for(timeout=10_000)
         robot = Robot(track_page, device)
+        if device == "slider":
+            assert robot.pressed_on == "screen"
+            app.call(lambda: app.router.page_send(app.participant.page_state()))
         if device == "slider" and condition == CONDITION:  # the knob, pressed (not tip blue)
             SCREENS.mkdir(parents=True, exist_ok=True)
             track_page.screenshot(path=str(SCREENS / "slider.png"))
@@ -512,9 +508,8 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
             wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
     print(
         f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read,"
-        f" {robot.represses} presses again)"
+        f" the slider pressed on {robot.pressed_on})"
     )
-    assert robot.represses <= 1  # a person presses again once; a dead knob fails below
     assert r["reason"] == "completed" and r["device"] == [device]
     assert r["condition"] == condition
     assert r["ticks"] >= int(RUN_S * 25) - 1

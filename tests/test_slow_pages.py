@@ -172,6 +172,42 @@ def test_a_full_send_queue_drops_the_oldest_readout_first():
     assert [m["n"] for m in got[2:]] == list(range(6, MAX_QUEUED + 5))  # the newest readouts
 
 
+def test_a_full_send_queue_keeps_the_session_s_device_and_screen_over_readouts():
+    """A device message with no newer one waiting is never what a full queue drops: once
+    dropped nothing sends it again, and the page would keep the last session's controls."""
+
+    async def main():
+        sent: list[str] = []
+        stall = asyncio.Event()
+
+        async def send(text):
+            await stall.wait()
+            sent.append(text)
+
+        q = SendQueue(send)
+        await asyncio.sleep(0)
+        q.put({"type": "other", "n": -1})  # taken by the sender, waiting on the socket
+        await asyncio.sleep(0)
+        q.put({"type": "device", "device": "none"})  # the last session's end
+        q.put({"type": "page", "screen": "end"})
+        q.put({"type": "device", "device": "slider"})  # the next session's start
+        q.put({"type": "page", "screen": None})
+        for k in range(MAX_QUEUED + 5):
+            q.put({"type": "dev", "n": k})
+        assert len(q) == MAX_QUEUED
+        stall.set()
+        for _ in range(100):
+            await asyncio.sleep(0)
+        q.close()
+        return [json.loads(t) for t in sent]
+
+    got = asyncio.run(main())
+    states = [(m["type"], m.get("device", m.get("screen"))) for m in got if m["type"] != "dev"]
+    # the superseded device and screen went first, then the oldest readouts
+    assert states == [("other", None), ("device", "slider"), ("page", None)], states
+    assert [m["n"] for m in got if m["type"] == "dev"] == list(range(7, MAX_QUEUED + 5))
+
+
 # --------------------------------------------------------------------------- viser
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):

@@ -4,8 +4,12 @@ Awaiting each socket's ``send`` in turn lets a page that does not read (a frozen
 watcher on a slow link) delay every page after it until its ping times out (about 10 s
 measured). Here each socket gets a :class:`SendQueue` of at most :data:`MAX_QUEUED`
 messages and a task of its own that sends them; putting a message never waits. When a
-queue is full the oldest *replaceable* message goes (a readout or a scene update: the next
-one carries the whole value again), else the oldest of all; the drops are counted.
+queue is full, what goes is, in this order: the oldest *replaceable* message that a newer one
+of its kind already replaces (a readout, the page's screen, the session's device: each
+carries its whole value), the oldest readout (the next tick's carries the whole value again),
+the oldest message of all. The drops are counted. A device or a screen without a newer copy
+waiting is never dropped while anything else can go: once dropped, nothing sends it again
+(the page kept the last session's device, and its controls, for the whole session).
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ __all__ = ["MAX_QUEUED", "REPLACEABLE", "SendQueue"]
 MAX_QUEUED = 16
 #: Message types whose next message replaces the last (each carries a whole state).
 REPLACEABLE = frozenset({"dev", "page", "device"})
+#: Of those, the ones that come again by themselves, each tick: the readout.
+STREAMED = frozenset({"dev"})
 
 
 class SendQueue:
@@ -57,12 +63,17 @@ class SendQueue:
         self._ready.set()
 
     def _drop_one(self) -> None:
-        for i, (kind, _) in enumerate(self._items):
-            if kind in REPLACEABLE:
-                del self._items[i]
-                break
-        else:
-            self._items.popleft()
+        later: set[str] = set()  # the kinds seen after each item, walking from the newest
+        superseded = streamed = None
+        for i in range(len(self._items) - 1, -1, -1):
+            kind = self._items[i][0]
+            if kind in REPLACEABLE and kind in later:
+                superseded = i
+            if kind in STREAMED:
+                streamed = i
+            later.add(kind)
+        i = superseded if superseded is not None else streamed if streamed is not None else 0
+        del self._items[i]
         self.dropped += 1
 
     async def _run(self) -> None:
