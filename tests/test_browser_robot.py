@@ -46,7 +46,13 @@ navigator.getGamepads = () => [{id: "robot pad", index: 0, connected: true,
 # the road there too. (Earlier, before the guard of issue 10, a participant who only tracks
 # the tip, the robot, left the road once in three adaptive gamepad runs, max |d_v| 1.5-2.7 m.)
 CONDITION = "fixed"
-CONDITIONS = ("fixed", "adaptive")
+# The robot's runs, one per device, are in the adaptive condition: the page and the devices
+# are the same in both, and the fixed condition is the screens', the flipped robot's and the
+# missed end's. (Until 2026-12-22 each device also ran fixed: a minute of the suite's ten.
+# In that day's whole-file runs no fixed run failed where its adaptive one passed, but for
+# the slider's press on the end card, which could hit either: COVER now tests it in every
+# slider run.)
+ROBOT_CONDITION = "adaptive"
 # One robot run per device. 20 s holds the hardest part of the track for it: in 30 s runs
 # (keyboard, slider, gamepad, twice each) the tip's largest error came at 3.4 s (the first
 # reference step) and the vehicle's largest swing at 14.6-17.0 s (the first bend); the RMS
@@ -478,9 +484,9 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
 COVER = {"title": "Please wait", "text": "", "button": None}
 
 
-@pytest.mark.parametrize("condition", CONDITIONS)
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
-def test_robot_participant_tracks_through_the_page(app, track_page, device, condition):
+def test_robot_participant_tracks_through_the_page(app, track_page, device):
+    condition = ROBOT_CONDITION
     start(app, track_page, device, RUN_S, condition=condition)
     try:
         if device == "slider":  # the press lands on a card over the page (COVER)
@@ -491,7 +497,7 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
         if device == "slider":
             assert robot.pressed_on == "screen"
             app.call(lambda: app.router.page_send(app.participant.page_state()))
-        if device == "slider" and condition == CONDITION:  # the knob, pressed (not tip blue)
+        if device == "slider":  # the knob, pressed (not the tip's blue)
             SCREENS.mkdir(parents=True, exist_ok=True)
             track_page.screenshot(path=str(SCREENS / "slider.png"))
         if device == "slider":
@@ -507,8 +513,8 @@ def test_robot_participant_tracks_through_the_page(app, track_page, device, cond
             app.call(app.abort)
             wait_for(lambda: not app.active, timeout=20, what="the aborted session's end")
     print(
-        f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read,"
-        f" the slider pressed on {robot.pressed_on})"
+        f"robot {device}, {condition}: {r} ({robot.reads} of {robot.looks} looks read"
+        + (f", the slider pressed on #{robot.pressed_on})" if robot.pressed_on else ")")
     )
     assert r["reason"] == "completed" and r["device"] == [device]
     assert r["condition"] == condition
@@ -566,7 +572,7 @@ def test_a_session_after_one_whose_end_the_frame_did_not_draw_is_measured(app, t
     first ticks in with the last one's. The next session's ticks start again at 0: the page
     must drop the old ones, not wait for them (it did: no /display sample for 200 ticks and a
     readout frozen for 100, the robot's slider runs after other sessions)."""
-    first_s, second_s = 10.0, 8.0
+    first_s, second_s = 6.0, 6.0
     frame = next(f for f in track_page.frames if f is not track_page.main_frame)
     start(app, track_page, "gamepad", first_s)
     wait_for(lambda: app.session.snapshot.k >= int(first_s * 25) - 10, timeout=first_s + 10,

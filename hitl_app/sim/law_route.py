@@ -24,14 +24,16 @@ confidence set:
   the vertex with the old gain and with the new): J_g improves at every vertex;
 - the trust region (``max_log_step`` in ln q_a) and ``max_gain_step``;
 
-The law route is closed for a participant whom a cost has explained earlier in the session
-(the cost route identified a cost and designed for it): that participant is an LQ player,
-and an LQ player whose cost drifts, or who is hard to identify (a heavy remnant and a 0.3 s
-delay), is unexplained for tens of seconds at a time and answers a law design instead of
-holding its law. Law designs for a drift of Q_h from 50 to 0.5 over 60 s ended 2.7 % above
-fixed at one of ten seeds; checking each law design against the cost identified last made
-the heavy remnant's worst seed 9.9 % above fixed (that cost was the one before the change).
-``controller.law_after_cost`` opens the route for them anyway.
+The route stays open for a participant whom a cost has explained earlier in the session
+(``controller.law_after_cost``, true by default): a crossover operator, whom a cost explains
+now and then, keeps 91 % of the oracle's J_g improvement with it open and 60 % with it
+closed (fresh seeds 9700-9709, docs/results/robustness.md). With it false, the route closes
+once a cost has been identified and designed for: that participant is taken for an LQ
+player, who answers a law design instead of holding its law. Before the rival models
+(``rival_identification``) the open route's law designs for a drift of Q_h from 50 to 0.5
+over 60 s ended 2.7 % above fixed at one of ten seeds; with them no cell of the grid ends
+above 1.02 x fixed. A cost identified from under one memory of samples (the prior's) or from
+a rival model does not close the route either way.
 """
 
 from __future__ import annotations
