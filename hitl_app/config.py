@@ -291,6 +291,19 @@ class ControllerConfig(StrictModel):
             " cost, so that a simulated participant's own cost is not handed to the automation"
         ),
     )
+    oracle_search: bool | None = Field(
+        default=None,
+        description=(
+            "the oracle mode's design (simulation only). null: the best fixed design for the"
+            " participant's known law after each change, searched on the track, for a"
+            " tracker, a dead band, the keys or a ramped change; for an LQ player's steps, the"
+            " re-design at once with the true cost. false: that re-design at once for every"
+            " LQ player, also along a ramp (every tick it moves): the lag-free ideal of"
+            " identification, which no causal adaptation can beat, where the searched fixed"
+            " design knows the whole ramp in advance (docs/results/robustness.md, the drift"
+            " against a lag-free oracle). true: the search, also for steps"
+        ),
+    )
     estimate_K_a: bool = Field(
         default=False,
         description=(
@@ -775,6 +788,18 @@ class SessionConfig(StrictModel):
     input: InputConfig = InputConfig()
     live: LiveConfig = LiveConfig()
     scenario: ScenarioConfig
+
+    @model_validator(mode="after")
+    def _oracle_has_a_cost(self) -> SessionConfig:
+        h = self.human
+        if self.controller.oracle_search is False and (
+            h.law != "lq" or h.dead_band_m > 0 or h.device == "keyboard"
+        ):
+            raise ValueError(
+                "controller.oracle_search=false re-designs for the participant's true cost, and"
+                " this participant has none (a tracker, a dead band or the keys): use null"
+            )
+        return self
 
     @model_validator(mode="after")
     def _dimensions(self) -> SessionConfig:

@@ -14,10 +14,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import need_browser
 
-from hitl_app.bench.gui import RENDERERS, STAGES, renderer_args
+from hitl_app.bench.gui import RENDERERS, STAGES, renderer_args, stage_budget_ms
 from hitl_app.cli import build_parser
 from hitl_app.errors import HitlError
 
@@ -58,3 +59,19 @@ def test_the_gui_bench_runs_in_its_quick_form():
         assert p50 == sorted(p50), p50
     own = [r for r in rows if "the page's own p95 (log)" in r["name"]]
     assert len(own) == 2 and all(math.isfinite(r["p50_ms"]) for r in own)
+
+
+def test_the_update_sent_is_the_tick_s_that_took_the_input_in_not_the_drawn_one():
+    """An input taken in at tick 10 and drawn with tick 30 (the page drew nothing between):
+    its update left with tick 10, 5 ms after the input, not with tick 30's, 805 ms after."""
+    wall = 1000.0  # time.time() - perf_counter, s
+    t_in = (wall + 2.000) * 1e3  # the input's change, page wall ms
+    samples = np.array([[7, 30, t_in, t_in + 1, t_in + 810, t_in + 830]])
+    arrivals = {7: 2.002}  # perf_counter, s
+    waits = {7: 1.0}  # arrival to the tick's read, ms
+    sent_at = {10: 2.005, 30: 2.805}
+    got = stage_budget_ms(samples, arrivals, waits, sent_at, wall, took={7: 10})
+    assert got["-> update sent"][0] == pytest.approx(5.0, abs=1e-6)
+    assert got["-> update received"][0] == pytest.approx(810.0)  # where the time went
+    old = stage_budget_ms(samples, arrivals, waits, sent_at, wall)  # keyed by the drawn tick
+    assert old["-> update sent"][0] == pytest.approx(805.0, abs=1e-6)

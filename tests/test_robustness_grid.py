@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from hitl_app.cli import _seed_list
-from hitl_app.errors import HitlError
+from hitl_app.config import apply_overrides, load_preset
+from hitl_app.errors import ConfigError, HitlError
 from hitl_app.sim.robustness import (
     CELLS,
     NEW_CELLS,
@@ -23,6 +24,7 @@ from hitl_app.sim.robustness import (
     run_cell,
     summarize_cells,
 )
+from hitl_app.sim.run import incurred_global_cost, run_headless
 
 SHORT = ("scenario.duration_s=30", 'human.schedule=[{"t_s": 15.0, "Q_h": [0.5, 0.2, 0.2]}]')
 
@@ -93,3 +95,43 @@ def test_the_bench_takes_its_seeds():
     assert _seed_list("0-3,1000") == [0, 1, 2, 3, 1000]
     with pytest.raises(HitlError, match="--seeds"):
         _seed_list("a-b")
+
+
+# a drift of the participant's cost, short: Q_h,1 from 50 to 0.5 over 5 s from 15 s on
+RAMP = (
+    "scenario.duration_s=22",
+    'human.schedule=[{"t_s": 15.0, "Q_h": [0.5, 0.2, 0.2], "ramp_s": 5.0}]',
+)
+
+
+@pytest.mark.slow  # three runs and a search: 5 s
+def test_the_lag_free_oracle_re_designs_along_a_ramp_and_the_searched_one_knows_it_ahead():
+    """``controller.oracle_search=false``: the oracle re-designs at once for the true cost at
+    every tick the ramp moves it, the lag-free ideal of identification; the default searched
+    oracle is one fixed design for the whole ramp, chosen knowing where it ends."""
+    base = cell_config(Cell("drift short", "typical", RAMP), 1000)
+    lag_free = run_headless(apply_overrides(base, ["controller.oracle_search=false"]), "oracle")
+    searched = run_headless(base, "oracle")
+    fixed = run_headless(base, "fixed")
+    J = {
+        name: incurred_global_cost(run, since=15.0)
+        for name, run in (("lag-free", lag_free), ("searched", searched), ("fixed", fixed))
+    }
+    ramp_ticks = int(round(5.0 / base.dt))
+    designs = [a for a in lag_free.adaptations if a.accepted]
+    assert len(designs) >= ramp_ticks - 1, len(designs)  # one a tick of the ramp
+    assert all(15.0 <= a.t <= 20.0 + base.dt for a in designs)
+    assert len([a for a in searched.adaptations if a.accepted]) == 1  # one fixed design
+    print({k: round(v, 4) for k, v in J.items()})
+    # the search starts at the fixed design; the lag-free one is no bound on J_g incurred
+    # (here, over the 7 s after a 5 s ramp, it ends above fixed: 6.99 against 6.94); over
+    # the grid's drift it gains 2.5 % in median (docs/results/robustness.md)
+    assert J["searched"] <= J["fixed"]
+
+
+def test_a_lag_free_oracle_for_a_participant_with_no_cost_is_one_line():
+    cfg = load_preset("paper")
+    for why in (["human.law=tracker"], ["human.dead_band_m=0.05"]):
+        with pytest.raises(ConfigError, match="has none") as err:
+            apply_overrides(cfg, [*why, "controller.oracle_search=false"])
+        assert "\n" not in str(err.value)

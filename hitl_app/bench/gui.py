@@ -260,8 +260,22 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
                     np.array(taken_ms),
                 )
             )
-            waits = {int(r["seq"]): r.get("arrival_to_tick") for r in data.messages["/display"]}
-            stages = stage_budget_ms(samples, arrivals, waits, sent_at, WALL_MINUS_PERF)
+            shown_log = data.messages["/display"]
+            waits = {int(r["seq"]): r.get("arrival_to_tick") for r in shown_log}
+            took = {int(r["seq"]): int(r["tick"]) for r in shown_log}
+            stages = stage_budget_ms(samples, arrivals, waits, sent_at, WALL_MINUS_PERF, took)
+            # the ticks between the one that took an input in and the one the page drew it
+            # with: 0-2 while the page takes every update in; more, the updates it skipped
+            skipped = np.array([r["tick_drawn"] - r["tick"] for r in shown_log], float)
+            if len(skipped):
+                out.append(
+                    summarize(
+                        f"gui {label}: {device} ticks from the one that took an input in to the"
+                        f" one drawn (max {skipped.max():.0f})",
+                        skipped,
+                    )
+                )  # fmt: skip
+                out[-1].unit = "ticks"
             shown = data.metadata.get("display.renderer", "?")
             for name, v in stages.items():
                 if not len(v):
@@ -337,6 +351,7 @@ def stage_budget_ms(
     waits: dict[int, float | None],
     sent_at: dict[int, float],
     wall_minus_perf: float,
+    took: dict[int, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """Each input's way to the screen in stages (:data:`STAGES`), ms from its change.
 
@@ -354,12 +369,19 @@ def stage_budget_ms(
         tick -> the end of its scene update's flush (``time.perf_counter``, s).
     wall_minus_perf : float
         ``time.time() - time.perf_counter()``, s.
+    took : dict, optional
+        seq -> the tick that took it in (the ``/display`` log's ``tick``): "update sent" is
+        that tick's. None: the tick the page drew it with, a later one when the page drew
+        none of the ticks in between. A page that stalled for a second then showed as a
+        display thread a second late, though every tick's update had left on time (each
+        tick's move stamped on the server, 2026-12-22: docs/results/display.md).
 
     An input without all its stamps (its message or its tick not seen) is left out.
     """
     rows = []
     for seq, k, t_in, _sent, t_rx, t_dr in np.asarray(samples, dtype=float).reshape(-1, 6):
-        a, w, sent = arrivals.get(int(seq)), waits.get(int(seq)), sent_at.get(int(k))
+        tick = int(k) if took is None else took.get(int(seq), -1)
+        a, w, sent = arrivals.get(int(seq)), waits.get(int(seq)), sent_at.get(tick)
         if a is None or w is None or sent is None or not np.isfinite(w):
             continue
         a_ms = (a + wall_minus_perf) * 1e3

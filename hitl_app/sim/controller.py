@@ -63,7 +63,9 @@ and the log says why.
 Modes: ``adaptive``; ``fixed`` (the offline design for the configured initial human, the
 paper's non-adaptive case: estimation runs for the record, the gain never changes);
 ``oracle`` (simulation only: re-designs at once with the true human cost whenever it changes,
-the upper bound of what adaptation can reach).
+the upper bound of what adaptation can reach; for a participant with no cost or a ramped
+change, the best fixed design for the known law, searched: ``hitl_app.sim.oracle``, and
+``controller.oracle_search``).
 
 The adaptation itself is the pure :meth:`AdaptationProblem.run` on an
 :class:`AdaptationJob` snapshot, so the real-time session can run it in a worker and apply
@@ -696,10 +698,11 @@ class SharedController:
         # a participant the LQ game does not describe (a tracker, a dead band, the keys, a
         # drift): the oracle is the best fixed design for its known law after each change,
         # searched on the track before the run (hitl_app.sim.oracle), never guarded
+        # (controller.oracle_search false: the re-design at once for the true cost, also
+        # along a ramp: the lag-free ideal of identification)
+        self._search = needs_search(config) if c.oracle_search is None else c.oracle_search
         self.oracle_plan: list[OracleDesign] = (
-            oracle_plan(config, self.initial)
-            if self.mode == "oracle" and needs_search(config)
-            else []
+            oracle_plan(config, self.initial) if self.mode == "oracle" and self._search else []
         )
         self._oracle_next = 0  # the plan's next design
         self._unexplained_since: float | None = None  # see apply()
@@ -907,7 +910,7 @@ class SharedController:
         adaptation = None
         if adapt and self.due(k):
             adaptation = self.apply(self.problem.run(self.job(k, t)), k + 1)
-        elif self.mode == "oracle" and needs_search(self._config):
+        elif self.mode == "oracle" and self._search:
             adaptation = self._planned_oracle(k, t)
         elif self.mode == "oracle":
             q_true = np.asarray(self.true_cost(t), float)
