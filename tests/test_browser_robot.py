@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import need_browser, wait_for
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from hitl_app.config import apply_overrides, load_preset
 from hitl_app.log.reader import read_session
@@ -484,19 +485,32 @@ def test_every_screen_and_the_view_holds_only_the_scene(app, browser):
 COVER = {"title": "Please wait", "text": "", "button": None}
 
 
+def press_on_a_cover(app, page) -> Robot:
+    """The slider robot's press, on COVER over the running session; then the card goes. A
+    page message of the session's start can still come after the card and take it away
+    before the press (one run in a whole suite): then the card is sent again, up to 5 times."""
+    for _ in range(5):
+        app.call(lambda: app.router.page_send(dict(app.participant.page_state(), screen=COVER)))
+        try:
+            page.locator("#screen").wait_for(state="visible", timeout=2_000)
+        except PlaywrightTimeout:
+            continue
+        robot = Robot(page, "slider")
+        if robot.pressed_on == "screen":
+            app.call(lambda: app.router.page_send(app.participant.page_state()))
+            return robot
+        robot.release()
+    raise AssertionError("the slider's press never landed on the card over the page")
+
+
 @pytest.mark.parametrize("device", ["keyboard", "slider", "gamepad"])
 def test_robot_participant_tracks_through_the_page(app, track_page, device):
     condition = ROBOT_CONDITION
     start(app, track_page, device, RUN_S, condition=condition)
     try:
-        if device == "slider":  # the press lands on a card over the page (COVER)
-            track_page.locator("#screen").wait_for(state="hidden", timeout=10_000)
-            app.call(lambda: app.router.page_send(dict(app.participant.page_state(), screen=COVER)))
-            track_page.locator("#s-title", has_text="Please wait").wait_for(timeout=10_000)
-        robot = Robot(track_page, device)
-        if device == "slider":
-            assert robot.pressed_on == "screen"
-            app.call(lambda: app.router.page_send(app.participant.page_state()))
+        robot = (
+            press_on_a_cover(app, track_page) if device == "slider" else Robot(track_page, device)
+        )
         if device == "slider":  # the knob, pressed (not the tip's blue)
             SCREENS.mkdir(parents=True, exist_ok=True)
             track_page.screenshot(path=str(SCREENS / "slider.png"))
