@@ -450,7 +450,7 @@ def bench_input_to_screen(*, quick: bool = False, args: list[str] | None = None)
         raise HitlError("bench gui needs playwright (pip install playwright)") from None
     from hitl_app.serve.app import ServeApp, ServeOptions
 
-    presses = 5 if quick else 25
+    presses = 3 if quick else 25
     variants = SCENE_VARIANTS[1:2] if quick else SCENE_VARIANTS  # quick: the meshes only
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
     rng = np.random.default_rng(0)
