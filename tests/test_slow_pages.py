@@ -144,7 +144,10 @@ def test_a_page_that_never_reads_does_not_delay_the_real_page():
     assert drops > 50  # the frozen page's queue stayed bounded: its readouts went
 
 
-def test_a_full_send_queue_drops_the_oldest_readout_first():
+def _through_a_stalled_queue(queued: list[dict]) -> tuple[list[dict], int, int]:
+    """Put one message that the socket holds, then ``queued`` while it holds; then let it
+    go: (what was sent, in order; the queue's length while held; the drops)."""
+
     async def main():
         sent: list[str] = []
         stall = asyncio.Event()
@@ -154,54 +157,42 @@ def test_a_full_send_queue_drops_the_oldest_readout_first():
             sent.append(text)
 
         q = SendQueue(send)
-        await asyncio.sleep(0)  # the sender takes the first message and waits on it
+        await asyncio.sleep(0)  # the sender waits for the first message
         q.put({"type": "other", "n": -1})
-        await asyncio.sleep(0)
-        q.put({"type": "answer-ack", "n": 0})  # not replaceable: kept
-        for k in range(MAX_QUEUED + 5):
-            q.put({"type": "dev", "n": k})
-        assert len(q) == MAX_QUEUED and q.dropped == 6
+        await asyncio.sleep(0)  # ... takes it, and waits on the socket
+        for m in queued:
+            q.put(m)
+        held, dropped = len(q), q.dropped
         stall.set()
         for _ in range(100):
             await asyncio.sleep(0)
         q.close()
-        return [json.loads(t) for t in sent]
+        return [json.loads(t) for t in sent], held, dropped
 
-    got = asyncio.run(main())
-    assert [m["type"] for m in got[:2]] == ["other", "answer-ack"]
+    return asyncio.run(main())
+
+
+def test_a_full_send_queue_drops_the_oldest_readout_first():
+    readouts = [{"type": "dev", "n": k} for k in range(MAX_QUEUED + 5)]
+    got, held, dropped = _through_a_stalled_queue([{"type": "answer-ack", "n": 0}, *readouts])
+    assert held == MAX_QUEUED and dropped == 6
+    assert [m["type"] for m in got[:2]] == ["other", "answer-ack"]  # not replaceable: kept
     assert [m["n"] for m in got[2:]] == list(range(6, MAX_QUEUED + 5))  # the newest readouts
 
 
 def test_a_full_send_queue_keeps_the_session_s_device_and_screen_over_readouts():
     """A device message with no newer one waiting is never what a full queue drops: once
     dropped nothing sends it again, and the page would keep the last session's controls."""
-
-    async def main():
-        sent: list[str] = []
-        stall = asyncio.Event()
-
-        async def send(text):
-            await stall.wait()
-            sent.append(text)
-
-        q = SendQueue(send)
-        await asyncio.sleep(0)
-        q.put({"type": "other", "n": -1})  # taken by the sender, waiting on the socket
-        await asyncio.sleep(0)
-        q.put({"type": "device", "device": "none"})  # the last session's end
-        q.put({"type": "page", "screen": "end"})
-        q.put({"type": "device", "device": "slider"})  # the next session's start
-        q.put({"type": "page", "screen": None})
-        for k in range(MAX_QUEUED + 5):
-            q.put({"type": "dev", "n": k})
-        assert len(q) == MAX_QUEUED
-        stall.set()
-        for _ in range(100):
-            await asyncio.sleep(0)
-        q.close()
-        return [json.loads(t) for t in sent]
-
-    got = asyncio.run(main())
+    got, held, _ = _through_a_stalled_queue(
+        [
+            {"type": "device", "device": "none"},  # the last session's end
+            {"type": "page", "screen": "end"},
+            {"type": "device", "device": "slider"},  # the next session's start
+            {"type": "page", "screen": None},
+            *({"type": "dev", "n": k} for k in range(MAX_QUEUED + 5)),
+        ]
+    )
+    assert held == MAX_QUEUED
     states = [(m["type"], m.get("device", m.get("screen"))) for m in got if m["type"] != "dev"]
     # the superseded device and screen went first, then the oldest readouts
     assert states == [("other", None), ("device", "slider"), ("page", None)], states
