@@ -586,7 +586,7 @@ def test_a_session_after_one_whose_end_the_frame_did_not_draw_is_measured(app, t
     first ticks in with the last one's. The next session's ticks start again at 0: the page
     must drop the old ones, not wait for them (it did: no /display sample for 200 ticks and a
     readout frozen for 100, the robot's slider runs after other sessions)."""
-    first_s, second_s = 6.0, 6.0
+    first_s, second_s = 4.0, 6.0
     frame = next(f for f in track_page.frames if f is not track_page.main_frame)
     start(app, track_page, "gamepad", first_s)
     wait_for(lambda: app.session.snapshot.k >= int(first_s * 25) - 10, timeout=first_s + 10,

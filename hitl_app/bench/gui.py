@@ -4,7 +4,7 @@ A :class:`~hitl_app.serve.app.ServeApp` runs in the bench's process (free ports 
 with a headless Chromium on the participant's wrapper page, whose fake gamepad (an init
 script in place of ``navigator.getGamepads``) streams a changing axis over the websocket, and
 a second page on the console with the live plots open; the session logs as usual. Over 60 s
-(4 s with ``quick``) each run (:data:`RUNS`) reports
+(2 s with ``quick``) each run (:data:`RUNS`) reports
 
 - the loop's jitter (wake-up minus deadline) p50 / p99 of every tick, read from the session's
   log, and the overruns from the session's result;
@@ -492,7 +492,7 @@ def _bench_gui_once(
     from hitl_app.serve.app import ServeApp, ServeOptions
     from hitl_app.study.runner import SessionSettings
 
-    duration = 4.0 if quick else 60.0
+    duration = 2.0 if quick else 60.0
     cfg = apply_overrides(load_preset("paper"), ["live.countdown_s=0"])
     with TemporaryDirectory(prefix="hitl-bench-gui-") as tmp:
         app = ServeApp(
