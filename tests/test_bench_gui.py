@@ -1,5 +1,5 @@
 """``hitl-app bench --only gui --quick`` runs to its end (the CLI as a subprocess, a real
-headless Chromium): the loop's runs, the input-to-screen latency and its stage budget.
+headless Chromium): its loop run, the input-to-screen latency and its stage budget.
 
 Its figures are not checked against targets here (the machine that runs the tests may be
 busy: timing targets are the bench's business); what is checked is that every part ran and
@@ -44,8 +44,11 @@ def test_the_gui_bench_runs_in_its_quick_form():
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = json.loads(proc.stdout)["gui"]
     names = [r["name"] for r in rows]
-    for what in ("gui jitter, in-process", "gui jitter, own process", "at nice 19"):
-        assert any(what in n for n in names), what
+    # the quick form's one loop run: the session in its own process, as serve runs it
+    assert [n for n in names if n.startswith("gui jitter")] == [
+        n for n in names if n.startswith("gui jitter, own process, browsers on the same CPUs")
+    ]
+    assert any(n.startswith("gui jitter, own process") for n in names)
     for device in ("gamepad", "keyboard"):
         assert any(f"{device} -> drawn tip" in n for n in names)
         for stage in STAGES:  # every stage of the budget, for both devices

@@ -54,11 +54,12 @@ CONDITION = "fixed"
 # the slider's press on the end card, which could hit either: COVER now tests it in every
 # slider run.)
 ROBOT_CONDITION = "adaptive"
-# One robot run per device. 20 s holds the hardest part of the track for it: in 30 s runs
+# One robot run per device. 17 s holds the hardest part of the track for it: in 30 s runs
 # (keyboard, slider, gamepad, twice each) the tip's largest error came at 3.4 s (the first
 # reference step) and the vehicle's largest swing at 14.6-17.0 s (the first bend); the RMS
-# of the first 20 s was 0.052-0.072 m against 0.050-0.068 m over 30 s.
-RUN_S = 20.0
+# of the first 20 s was 0.052-0.072 m against 0.050-0.068 m over 30 s. (20 s until
+# 2026-12-22: the whole suite was at ten minutes.)
+RUN_S = 17.0
 FLIPPED_S = 10.0  # flipped, the tip's RMS is 0.70 m at 10 s (0.43 m at 8 s): far past the bar
 RMS_BAR_M = 0.3  # the bar; a good robot reaches 0.05-0.10 m (see test_robot_...)
 ROAD_HALF_M = 1.75  # the paper preset's road: 3.5 m wide

@@ -4,7 +4,7 @@ A :class:`~hitl_app.serve.app.ServeApp` runs in the bench's process (free ports 
 with a headless Chromium on the participant's wrapper page, whose fake gamepad (an init
 script in place of ``navigator.getGamepads``) streams a changing axis over the websocket, and
 a second page on the console with the live plots open; the session logs as usual. Over 60 s
-(2 s with ``quick``) each run (:data:`RUNS`) reports
+(2 s with ``quick``, which runs only the second) each run (:data:`RUNS`) reports
 
 - the loop's jitter (wake-up minus deadline) p50 / p99 of every tick, read from the session's
   log, and the overruns from the session's result;
@@ -116,7 +116,9 @@ def bench_gui(*, quick: bool = False, renderer: str | None = None) -> list[Timin
     :data:`RENDERERS` (default :data:`DEFAULT_RENDERER`)."""
     args = renderer_args(renderer)
     out: list[Timing] = []
-    for own_process, niceness, label in RUNS:
+    # quick: the run that serve's setup is, alone (a look that every part runs, not figures
+    # to compare: those want the baseline beside them)
+    for own_process, niceness, label in RUNS[1:2] if quick else RUNS:
         out += _bench_gui_once(quick=quick, niceness=niceness, in_process=not own_process,
                                label=label, args=args)  # fmt: skip
     out += bench_input_to_screen(quick=quick, args=args)
