@@ -299,9 +299,9 @@ class ControllerConfig(StrictModel):
             " tracker, a dead band, the keys or a ramped change; for an LQ player's steps, the"
             " re-design at once with the true cost. false: that re-design at once for every"
             " LQ player, also along a ramp (every tick it moves): the lag-free ideal of"
-            " identification, which no causal adaptation can beat, where the searched fixed"
-            " design knows the whole ramp in advance (docs/results/robustness.md, the drift"
-            " against a lag-free oracle). true: the search, also for steps"
+            " identification, where the searched fixed design knows the whole ramp in"
+            " advance (docs/results/robustness.md, the drift against a lag-free oracle; no"
+            " bound on J_g incurred). true: the search, also for steps"
         ),
     )
     estimate_K_a: bool = Field(
@@ -539,8 +539,8 @@ class ControllerConfig(StrictModel):
             " session (false: such a participant is taken for an LQ player, who answers a law"
             " design instead of holding its law). True: a crossover operator, whom a cost"
             " explains now and then, keeps 91 % of the oracle's J_g improvement instead of"
-            " 60 % (fresh seeds 9700-9709, docs/results/robustness.md), and no cell of the"
-            " grid ends above 1.02 x fixed; false closed the route for good once a cost had"
+            " 60 % (fresh seeds 9700-9709, docs/results/robustness.md), where no cell of the"
+            " grid ended above 1.02 x fixed; false closed the route for good once a cost had"
             " explained the participant (before the rival models, true let a drifting LQ"
             " player end 2.7 % above fixed at one seed of ten)"
         ),

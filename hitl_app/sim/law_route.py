@@ -31,9 +31,10 @@ closed (fresh seeds 9700-9709, docs/results/robustness.md). With it false, the r
 once a cost has been identified and designed for: that participant is taken for an LQ
 player, who answers a law design instead of holding its law. Before the rival models
 (``rival_identification``) the open route's law designs for a drift of Q_h from 50 to 0.5
-over 60 s ended 2.7 % above fixed at one of ten seeds; with them no cell of the grid ends
-above 1.02 x fixed. A cost identified from under one memory of samples (the prior's) or from
-a rival model does not close the route either way.
+over 60 s ended 2.7 % above fixed at one of ten seeds; with them no cell of the grid ended
+above 1.02 x fixed on seeds 9700-9709 (on 9800-9809 three seeds of two cells did:
+docs/results/robustness.md). A cost identified from under one memory of samples (the
+prior's) or from a rival model does not close the route either way.
 """
 
 from __future__ import annotations
