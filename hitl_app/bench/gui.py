@@ -270,14 +270,13 @@ def _input_to_screen_variant(app, ctx, presses, rng, *, label, meshes, query) ->
             # with: 0-2 while the page takes every update in; more, the updates it skipped
             skipped = np.array([r["tick_drawn"] - r["tick"] for r in shown_log], float)
             if len(skipped):
-                out.append(
-                    summarize(
-                        f"gui {label}: {device} ticks from the one that took an input in to the"
-                        f" one drawn (max {skipped.max():.0f})",
-                        skipped,
-                    )
-                )  # fmt: skip
-                out[-1].unit = "ticks"
+                t = summarize(
+                    f"gui {label}: {device} ticks from the one that took an input in to the one"
+                    f" drawn (max {skipped.max():.0f})",
+                    skipped,
+                )
+                t.unit = "ticks"
+                out.append(t)
             shown = data.metadata.get("display.renderer", "?")
             for name, v in stages.items():
                 if not len(v):
