@@ -405,6 +405,23 @@ class ControllerConfig(StrictModel):
     change_refractory_s: NonNegFloat = Field(
         default=2.0, description="no second restart within this time of one, s"
     )
+    change_hold_s: NonNegFloat = Field(
+        default=2.0,
+        description=(
+            "after a restart of the estimate (a change of the participant), no design for"
+            " this long, s (code unsettled): the first seconds' estimate mixes the participant"
+            " before and after the change, and a cost identified from it can be far off; 0:"
+            " designs at once"
+        ),
+    )
+    change_restores_offline: bool = Field(
+        default=True,
+        description=(
+            "at the first adaptation after a restart of the estimate (within change_hold_s),"
+            " a cost design in force, made for the participant before the change, gives way"
+            " to the offline design (code fallback); law and model designs stay"
+        ),
+    )
     min_fit: Annotated[float, Field(le=1.0)] = Field(
         default=0.9,
         description=(

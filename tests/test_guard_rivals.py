@@ -100,3 +100,68 @@ def test_the_oracle_redesigns_for_a_heavy_remnant_where_the_estimate_is_off():
     cell = next(c for c in CELLS if c.name == "heavy remnant")
     run = run_headless(cell_config(cell, 1002), "oracle")
     assert [(a.t, a.accepted) for a in run.adaptations] == [(60.0, True)]
+
+
+def test_no_design_while_the_estimate_settles_after_a_restart():
+    """For change_hold_s after the estimate restarts (a change of the participant) no route
+    designs (code unsettled), and that verdict leaves the routes' timers and starts as they
+    were. At fresh seeds 9806 and 9808 of the grid's Q_g x 0.3 designs taken 1.4 s after the
+    restart, for a cost identified from the mixed estimate (Q_h,1 5.3 where the participant's
+    is 0.5), ended J_g after the change at 1.025 and 1.022 x fixed."""
+    cfg = load_preset("paper")
+    assert cfg.controller.change_hold_s == 2.0
+    ctrl = SharedController(cfg)
+    K_new = _nash_K_h(cfg, [0.5, 0.2, 0.2], ctrl)
+    job = AdaptationJob(
+        1500, 60.0, K_new, ctrl.K_a.copy(), ctrl.design, covariance=1e-4 * np.eye(3),
+        offline=ctrl.initial, since_restart_s=1.4,
+    )  # fmt: skip
+    held = ctrl.problem.run(job)
+    assert not held.accepted and held.code == "unsettled" and held.design is None
+    assert "restarted 1.4 s ago" in held.reason
+    ctrl._no_cost_since, ctrl._unexplained_since = 50.0, 55.0
+    ctrl._start = start = ctrl.initial
+    ctrl.apply(held, 1501)
+    assert (ctrl._no_cost_since, ctrl._unexplained_since, ctrl._start) == (50.0, 55.0, start)
+    assert ctrl.reasons == {"unsettled": 1} and ctrl.design is ctrl.initial
+    # settled: the same estimate gets its design
+    assert ctrl.problem.run(replace(job, since_restart_s=2.0)).accepted
+
+
+@pytest.mark.slow
+def test_a_session_waits_after_each_restart_of_the_estimate():
+    """The participant changes at 60 s: the adaptations within change_hold_s (2 s) of a
+    restart of the estimate wait (the first may restore the offline design: next test),
+    and only they."""
+    cfg = load_preset("paper")
+    run = run_headless(apply_overrides(cfg, ["scenario.duration_s=70"]), "adaptive")
+    assert any(r > 59.0 for r in run.restarts), run.restarts
+    for a in run.adaptations:
+        held = any(0.0 <= a.t - r < 2.0 - 1e-6 for r in run.restarts)
+        waited = a.code == "unsettled" or a.code == "fallback" and "restarted" in a.reason
+        assert waited == held, (a.t, a.code, run.restarts)
+    assert sum(a.code == "unsettled" for a in run.adaptations) >= 2
+
+
+def test_a_change_of_the_participant_restores_the_offline_design_over_a_cost_design():
+    """The first adaptation after a restart finds a cost design for the participant before
+    the change in force: the offline design is restored (code fallback). At fresh seed 9800
+    of the grid's typical a design of 57 s stayed in force after the change at 60 s and J_g
+    after it ended at 1.021 x fixed (0.999 with the offline design restored)."""
+    cfg = load_preset("paper")
+    ctrl = SharedController(cfg)
+    earlier = ctrl.problem.design(np.array([20.0, 0.2, 0.2]), None, online=False)
+    job = AdaptationJob(
+        1500, 60.0, _nash_K_h(cfg, [0.5, 0.2, 0.2], ctrl), earlier.K_a.copy(), earlier,
+        covariance=1e-4 * np.eye(3), offline=ctrl.initial, since_restart_s=0.5,
+    )  # fmt: skip
+    r = ctrl.problem.run(job)
+    assert r.accepted and r.code == "fallback" and r.design is ctrl.initial
+    assert "restarted 0.5 s ago" in r.reason and "offline design" in r.reason
+    ctrl.design = earlier
+    ctrl.apply(r, 1501)
+    assert ctrl.design is ctrl.initial
+    np.testing.assert_array_equal(ctrl.K_a, ctrl.initial.K_a)
+    # switched off, the cost design stays and waits
+    off = SharedController(apply_overrides(cfg, ["controller.change_restores_offline=false"]))
+    assert off.problem.run(job).code == "unsettled"

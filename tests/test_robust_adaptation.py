@@ -14,7 +14,7 @@ from hitl_app.config import apply_overrides, load_preset, with_participant_model
 from hitl_app.log.paths import SessionIds
 from hitl_app.sim.controller import ADAPTATION_CODES, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config, run_cell
-from hitl_app.sim.run import run_headless, summarize
+from hitl_app.sim.run import incurred_global_cost, run_headless, summarize
 
 pytestmark = pytest.mark.slow  # real-time sessions, subprocesses, whole studies
 
@@ -187,3 +187,19 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     assert keys and all("relay law for the keys" in m["reason"] for m in keys)
     assert sum(m.get("end_stop", False) for m in data.messages["/control"]) > 10
     assert replay_session(result.path).max_abs_diff == 0.0
+
+
+@pytest.mark.parametrize(
+    ("name", "seed", "before"), [("typical", 9800, 1.021), ("Q_g x 0.3", 9806, 1.025)]
+)
+def test_the_seeds_that_broke_no_harm_after_a_change_keep_it(name, seed, before):
+    """Fresh seeds where J_g after the change ended above 1.02 x fixed before the hold after
+    a restart of the estimate (change_hold_s) and the offline design's return over a cost
+    design for the participant before (change_restores_offline): measured 1.000 and 0.997."""
+    cfg = cell_config(next(c for c in CELLS if c.name == name), seed)
+    J = {m: incurred_global_cost(run_headless(cfg, m), since=60.0) for m in ("fixed", "adaptive")}
+    assert J["adaptive"] <= 1.005 * J["fixed"], (J, before)
+    off = apply_overrides(
+        cfg, ["controller.change_hold_s=0", "controller.change_restores_offline=false"]
+    )
+    assert incurred_global_cost(run_headless(off, "adaptive"), since=60.0) > 1.02 * J["fixed"]

@@ -47,6 +47,10 @@ estimate by the participant's predicted change of gain (``follow_response``: an 
 re-equilibrates at once; the estimate would otherwise relearn it from the samples). When the
 participant has not been explained for ``fallback_after_s`` (every adaptation rejected for
 its fit or its identification, the law route not taken), the offline design is restored.
+When the change detector restarts the estimate (a change of the participant), no route
+designs for ``change_hold_s`` (code ``unsettled``: the estimate still mixes the participant
+before and after), and a cost design in force, made for the participant before, gives way
+to the offline design (``change_restores_offline``, code ``fallback``).
 
 When no linear law fits (``poor_fit``), the **model route** estimates the model that does
 explain the participant and steps the automation's gain against it on a simulated pass of
@@ -149,6 +153,8 @@ class AdaptationJob:
     rivals: tuple = ()
     # each rival's covariance (n x n, as ``covariance``), in the same order (() : none kept)
     rival_covariances: tuple = ()
+    # seconds since the estimate last restarted (a change of the participant; inf: never)
+    since_restart_s: float = math.inf
     # set when a rival model took the estimate's place (the code the model in force got)
     swapped_for: str = ""
 
@@ -156,8 +162,10 @@ class AdaptationJob:
 ADAPTATION_CODES = {
     "accepted": "the new design is in force",
     "trust_region": "in force, taken max_log_step along the way to the design",
-    "fallback": "the participant has not been explained for fallback_after_s: the offline"
-    " design is restored",
+    "fallback": "the offline design is restored (the reason says why): the participant has not"
+    " been explained for fallback_after_s; or the estimate restarted (a change of the"
+    " participant) with a cost design for the participant before in force"
+    " (change_restores_offline); or, on the keys, the gain in force is no longer better",
     "poor_fit": "the participant is not explained: the fit is below min_fit",
     "identification_failed": "the inverse LQ game found no admissible cost",
     "not_identifiable": "identifiability below min_identifiability",
@@ -172,6 +180,8 @@ ADAPTATION_CODES = {
     " within tracking_tolerance of J_g, the tracking error's), or J_g would rise for a rival"
     " model of the participant (rival_tolerance)",
     "gain_step": "the gain moved by more than max_gain_step",
+    "unsettled": "the estimate restarted (a change of the participant) less than change_hold_s"
+    " ago: no design until it has settled",
 }
 # the codes that mean the participant is not explained (by a linear law, or by a cost)
 UNEXPLAINED = frozenset(
@@ -270,6 +280,8 @@ class AdaptationProblem:
         self.sigma = c.confidence_sigma
         self.require_improvement = c.require_improvement
         self.max_log_step = c.max_log_step
+        self.change_hold_s = c.change_hold_s
+        self.change_restores_offline = c.change_restores_offline
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
@@ -354,6 +366,37 @@ class AdaptationProblem:
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
+    def _unsettled(self, job: AdaptationJob, rejected) -> Adaptation:
+        """The estimate restarted less than ``change_hold_s`` ago: the participant changed,
+        and the first seconds' estimate mixes them before and after (at fresh seeds 9806 and
+        9808 of the grid's ``Q_g x 0.3`` the cost identified 1.4 s after the restart had
+        Q_h,1 = 5.3 where the participant's was 0.5, and its design ended J_g after the
+        change at 1.025 and 1.022 x fixed). No route designs until then. A cost design in
+        force was for the participant before the change: with ``change_restores_offline``
+        the offline design, what "no harm" compares with, is restored at once (at fresh seed
+        9800 of ``typical`` a design of 57 s stayed in force for the changed participant,
+        and J_g after the change ended at 1.021 x fixed). A law or model design stays: it
+        answers a law, not a cost, and the law route re-designs from it."""
+        off, warm = job.offline, job.warm
+        ago = (
+            f"the estimate restarted {job.since_restart_s:.1f} s ago (a change of the"
+            " participant)"
+        )
+        if (
+            self.change_restores_offline
+            and off is not None
+            and warm is not None
+            and not isinstance(warm, LawDesign)
+            and not np.array_equal(warm.K_a, off.K_a)
+        ):
+            return Adaptation(
+                job.tick, job.t, job.K_h_hat, None, off, True,
+                f"{ago}: the design in force was for the participant before; the offline"
+                " design", float("nan"), code="fallback",
+            )  # fmt: skip
+        hold = self.change_hold_s
+        return rejected("unsettled", f"{ago}: no design within change_hold_s {hold:g} s")
+
     def _no_cost(self, job, rejected, code, reason, estimate=None, held="") -> Adaptation:
         """No cost explains the participant (``code``): the law route's adaptation, when it
         applies, the model route's for a poor fit, else the rejection (whose ``route_why``
@@ -392,6 +435,8 @@ class AdaptationProblem:
         if closed or not known and not job.fit >= self.min_fit:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
+        if not known and job.since_restart_s < self.change_hold_s:
+            return self._unsettled(job, rejected)
         if not known:
             estimate, failed = identified(self, job.K_h_hat, job.K_a)
             if failed is not None:
@@ -693,6 +738,7 @@ class SharedController:
             )
         )
         self.restarted = False  # the last sample restarted the estimate
+        self._since_restart = math.inf  # samples since the estimate last restarted
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         # a participant the LQ game does not describe (a tracker, a dead band, the keys, a
@@ -756,6 +802,7 @@ class SharedController:
             gated_since=self._gated_since,
             rivals=rivals,
             rival_covariances=rival_cov,
+            since_restart_s=self._since_restart * self.dt,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -767,6 +814,10 @@ class SharedController:
         accepted, reason, eig = result.accepted, result.reason, result.max_eig_real
         code = result.code
         design = result.design
+        if code == "unsettled":  # (no verdict on the participant: the timers and starts stay)
+            self.rejected += 1
+            self.reasons[code] = self.reasons.get(code, 0) + 1
+            return replace(result, tick_applied=k_applied)
         # no cost explained the participant, but a linear law did (the fit): the law route's
         # design, or none; a poor fit restarts the count (a dead band or keys fit a linear
         # law only in short spells, and a design for such a spell's law did harm)
@@ -881,8 +932,10 @@ class SharedController:
         self.restarted = bool(
             updated and self.change is not None and self.change.update(self.rls.unexplained)
         )
+        self._since_restart += 1
         if self.restarted:
             self.rls.restart()
+            self._since_restart = 0
         if self.rls_a is not None:
             self.rls_a.update(x, u_a)
         return updated
