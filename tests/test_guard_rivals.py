@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hitl_app.config import apply_overrides, load_preset
-from hitl_app.games import DelayedGainEstimator, rivals, solve_nash
+from hitl_app.games import DelayedGainEstimator, design_against_law, rivals, solve_nash
 from hitl_app.sim.controller import AdaptationJob, SharedController
 from hitl_app.sim.robustness import CELLS, cell_config
 from hitl_app.sim.run import run_headless
@@ -165,3 +165,23 @@ def test_a_change_of_the_participant_restores_the_offline_design_over_a_cost_des
     # switched off, the cost design stays and waits
     off = SharedController(apply_overrides(cfg, ["controller.change_restores_offline=false"]))
     assert off.problem.run(job).code == "unsettled"
+    # the cost designs came after a law design: that one is restored, not the offline one
+    # (the heavy remnant's fresh seed 9900: its law designs before the change served the
+    # participant after it too; 0.949 x fixed kept them, 1.032 undid them)
+    K_h = ctrl.initial.K_h
+
+    def J(K_a):
+        return ctrl.problem.prediction.track_cost(K_h, K_a, 0, 0.0)
+
+    g = cfg.game.matrices()
+    law = design_against_law(
+        g["A"], g["B"][0], g["B"][1], K_h, J, z0=np.log(ctrl.initial.q_a) + 0.3, max_iter=1
+    )
+    back = ctrl.problem.run(replace(job, before_cost=law))
+    assert back.accepted and back.code == "fallback" and back.design is law
+    assert "the law design" in back.reason
+    # the controller keeps that design: a law design taken in, then a cost design
+    ctrl.apply(replace(back, design=law, code="accepted", route="law"), 1502)
+    assert ctrl.job(1525, 61.0).before_cost is law
+    ctrl.apply(replace(r, design=earlier, code="accepted"), 1526)
+    assert ctrl.design is earlier and ctrl.job(1550, 62.0).before_cost is law

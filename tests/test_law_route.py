@@ -182,3 +182,28 @@ def test_the_law_route_is_closed_for_a_participant_a_cost_has_explained():
     assert not ctl.problem.law.applies(explained)
     opened = SharedController(apply_overrides(cfg, ["controller.law_after_cost=true"]))
     assert opened.problem.law.applies(explained)
+
+
+def test_a_law_that_steers_the_tip_away_from_its_target_gets_no_design():
+    """The law route holds the estimated law; one whose gain on the tip's deviation is not
+    positive is the remnant's (the heavy remnant's estimate at fresh seed 9902: K_h,1 -0.4
+    to -1.0 where the participant's was 0.5-0.7, J_g after the change 1.070 x fixed with
+    designs against it): implausible_law, and no design. The same law with the sign of
+    the tip gain put right gets the route's design."""
+    from hitl_app.sim.controller import ADAPTATION_CODES, AdaptationJob, SharedController
+
+    ctl = SharedController(load_preset("paper"))
+    initial = ctl.initial
+    K_h = np.array([[-0.42, -0.56, -1.29]])
+    job = AdaptationJob(
+        2350, 94.0, K_h, initial.K_a.copy(), initial, offline=initial,
+        covariance=1e-6 * np.eye(3), unexplained_s=30.0,
+    )  # fmt: skip
+    assert ctl.problem.law.applies(job)
+    outcome = dict(outcome=lambda *a, **kw: (a, kw), rejected=None, why="not_identifiable")
+    (accepted, code, reason, design, _), kw = ctl.problem.law.run(job, **outcome)
+    assert not accepted and code == "implausible_law" and design is None
+    assert "-0.42" in reason and kw["route"] == "law" and code in ADAPTATION_CODES
+    right = AdaptationJob(**{**job.__dict__, "K_h_hat": np.abs(K_h) * [[1, -1, -1]]})
+    (_, code, _, design, _), _ = ctl.problem.law.run(right, **outcome)
+    assert code != "implausible_law" and design is not None

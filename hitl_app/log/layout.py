@@ -302,7 +302,7 @@ CHANNELS: dict[str, dict[str, Any]] = {
                 "accepted, trust_region, fallback, poor_fit, identification_failed,"
                 " not_identifiable, inconsistent_gain, implausible_cost, design_failed,"
                 " design_not_converged,"
-                " unstable, no_improvement, gain_step, unsettled"
+                " unstable, no_improvement, gain_step, unsettled, implausible_law"
                 " (hitl_app.sim.controller.ADAPTATION_CODES)"
             ),
             "reason": string("why the design was accepted or rejected"),

@@ -155,6 +155,9 @@ class AdaptationJob:
     rival_covariances: tuple = ()
     # seconds since the estimate last restarted (a change of the participant; inf: never)
     since_restart_s: float = math.inf
+    # the design in force before the cost designs since the last law or model design (or
+    # the offline design): what a restart of the estimate restores (change_restores_offline)
+    before_cost: AutomationDesign | LawDesign | None = None
     # set when a rival model took the estimate's place (the code the model in force got)
     swapped_for: str = ""
 
@@ -180,6 +183,9 @@ ADAPTATION_CODES = {
     " within tracking_tolerance of J_g, the tracking error's), or J_g would rise for a rival"
     " model of the participant (rival_tolerance)",
     "gain_step": "the gain moved by more than max_gain_step",
+    "implausible_law": "law route: the estimated law's gain on the tip's deviation is not"
+    " positive (it would steer the tip away from its target): the remnant's, not the"
+    " participant's",
     "unsettled": "the estimate restarted (a change of the participant) less than change_hold_s"
     " ago: no design until it has settled",
 }
@@ -373,26 +379,31 @@ class AdaptationProblem:
         Q_h,1 = 5.3 where the participant's was 0.5, and its design ended J_g after the
         change at 1.025 and 1.022 x fixed). No route designs until then. A cost design in
         force was for the participant before the change: with ``change_restores_offline``
-        the offline design, what "no harm" compares with, is restored at once (at fresh seed
-        9800 of ``typical`` a design of 57 s stayed in force for the changed participant,
-        and J_g after the change ended at 1.021 x fixed). A law or model design stays: it
-        answers a law, not a cost, and the law route re-designs from it."""
-        off, warm = job.offline, job.warm
+        the design in force before the cost designs is restored at once, the last law or
+        model design or else the offline one (at fresh seed 9800 of ``typical`` a cost
+        design of 57 s stayed in force for the changed participant, and J_g after the change
+        ended at 1.021 x fixed). A law or model design stays: it answers a law, not a cost,
+        and the law route re-designs from it. (Restoring the offline design over the law
+        designs as well took the heavy remnant's fresh seed 9900 from 0.949 to 1.032 x
+        fixed: its law designs before the change served the participant after it too.)"""
+        warm = job.warm
+        base = job.before_cost if job.before_cost is not None else job.offline
         ago = (
             f"the estimate restarted {job.since_restart_s:.1f} s ago (a change of the"
             " participant)"
         )
         if (
             self.change_restores_offline
-            and off is not None
+            and base is not None
             and warm is not None
             and not isinstance(warm, LawDesign)
-            and not np.array_equal(warm.K_a, off.K_a)
+            and not np.array_equal(warm.K_a, base.K_a)
         ):
+            what = "the law design" if isinstance(base, LawDesign) else "the offline design"
             return Adaptation(
-                job.tick, job.t, job.K_h_hat, None, off, True,
-                f"{ago}: the design in force was for the participant before; the offline"
-                " design", float("nan"), code="fallback",
+                job.tick, job.t, job.K_h_hat, None, base, True,
+                f"{ago}: the cost designs in force were for the participant before;"
+                f" {what} in force before them", float("nan"), code="fallback",
             )  # fmt: skip
         hold = self.change_hold_s
         return rejected("unsettled", f"{ago}: no design within change_hold_s {hold:g} s")
@@ -755,6 +766,8 @@ class SharedController:
         self._no_cost_since: float | None = None  # since when no cost explains (apply())
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self._law_start: LawDesign | None = None  # the next law design's start
+        # the design before the cost designs since the last law or model design (job())
+        self._before_cost: AutomationDesign | LawDesign = self.initial
         self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
         # the model route's window of samples, and since when a gated law explains
         self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
@@ -803,6 +816,7 @@ class SharedController:
             rivals=rivals,
             rival_covariances=rival_cov,
             since_restart_s=self._since_restart * self.dt,
+            before_cost=self._before_cost,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -869,6 +883,8 @@ class SharedController:
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
+            if code == "fallback" or isinstance(design, LawDesign):
+                self._before_cost = design
             self.accepted += 1
             if code != "fallback" and result.K_h_response is not None:
                 self._follow(result.K_h_response)

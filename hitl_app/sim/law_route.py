@@ -15,7 +15,11 @@ describing function, the least-squares linear law of the input (Gelb and Vander 
 confidence set, ``σ^2 P`` with the unexplained input as ``σ^2``, is the wider for it.
 
 The guard is the cost route's, with the participant held fixed at each point of the
-confidence set:
+confidence set, after one check of its own: the estimated law's gain on the tip's deviation
+must be positive (a person steers the tip towards its target; code ``implausible_law``). At
+fresh seed 9902 of the grid's heavy remnant the estimate had that gain at -0.4 to -1.0
+where the participant's was 0.5-0.7, and the designs against it ended J_g after the change
+at 1.070 x fixed (0.992 with the check):
 
 - the sampled loop with the estimated delay and lag decays by ``stability_margin`` with the
   new gain at the estimate and at every vertex ``K̂_h ± σ sqrt(λ_i) v_i``;
@@ -94,6 +98,18 @@ class LawRoute:
 
         def J(K_h_, K_a):
             return pred.track_cost(K_h_, K_a, d, lag)
+
+        # a person who watches the tip steers it towards its target: u_h = -k d_m + ..., k > 0
+        # (an LQ player's Nash gain, a tracker's, a crossover operator's). A law whose tip gain
+        # is not positive is the remnant's, not the participant's (the heavy remnant's
+        # estimate: K_h,1 -0.4 to -1.0 where the participant's is 0.5-0.7)
+        if not float(K_h[0, 0]) > 0.0:
+            return law(
+                "implausible_law",
+                f"law route: the estimated law's gain on the tip's deviation"
+                f" {float(K_h[0, 0]):.3g} is not positive: it would steer the tip away from"
+                " its target",
+            )
 
         z_warm = np.log(np.maximum(job.warm.q_a, 1e-12))
         lo = hi = None
