@@ -100,10 +100,11 @@ from hitl_app.games import (
     rival_members,
     zoh,
 )
+from hitl_app.sim.after_change import ChangeMemory, settling_verdict
 from hitl_app.sim.key_route import KeyRoute
 from hitl_app.sim.law_route import LawRoute
 from hitl_app.sim.model_route import ModelRoute, SampleWindow
-from hitl_app.sim.oracle import OracleDesign, needs_search, oracle_plan
+from hitl_app.sim.oracle import OracleDesign, due_design, needs_search, oracle_plan
 from hitl_app.sim.prediction import ChangePrediction
 from hitl_app.sim.rival_identification import (
     RIVAL,
@@ -372,42 +373,6 @@ class AdaptationProblem:
         except (NashError, np.linalg.LinAlgError, ValueError, FloatingPointError) as err:
             return rejected("design_failed", f"adaptation failed: {err}")
 
-    def _unsettled(self, job: AdaptationJob, rejected) -> Adaptation:
-        """The estimate restarted less than ``change_hold_s`` ago: the participant changed,
-        and the first seconds' estimate mixes them before and after (at fresh seeds 9806 and
-        9808 of the grid's ``Q_g x 0.3`` the cost identified 1.4 s after the restart had
-        Q_h,1 = 5.3 where the participant's was 0.5, and its design ended J_g after the
-        change at 1.025 and 1.022 x fixed). No route designs until then. A cost design in
-        force was for the participant before the change: with ``change_restores_offline``
-        the design in force before the cost designs is restored at once, the last law or
-        model design or else the offline one (at fresh seed 9800 of ``typical`` a cost
-        design of 57 s stayed in force for the changed participant, and J_g after the change
-        ended at 1.021 x fixed). A law or model design stays: it answers a law, not a cost,
-        and the law route re-designs from it. (Restoring the offline design over the law
-        designs as well took the heavy remnant's fresh seed 9900 from 0.949 to 1.032 x
-        fixed: its law designs before the change served the participant after it too.)"""
-        warm = job.warm
-        base = job.before_cost if job.before_cost is not None else job.offline
-        ago = (
-            f"the estimate restarted {job.since_restart_s:.1f} s ago (a change of the"
-            " participant)"
-        )
-        if (
-            self.change_restores_offline
-            and base is not None
-            and warm is not None
-            and not isinstance(warm, LawDesign)
-            and not np.array_equal(warm.K_a, base.K_a)
-        ):
-            what = "the law design" if isinstance(base, LawDesign) else "the offline design"
-            return Adaptation(
-                job.tick, job.t, job.K_h_hat, None, base, True,
-                f"{ago}: the cost designs in force were for the participant before;"
-                f" {what} in force before them", float("nan"), code="fallback",
-            )  # fmt: skip
-        hold = self.change_hold_s
-        return rejected("unsettled", f"{ago}: no design within change_hold_s {hold:g} s")
-
     def _no_cost(self, job, rejected, code, reason, estimate=None, held="") -> Adaptation:
         """No cost explains the participant (``code``): the law route's adaptation, when it
         applies, the model route's for a poor fit, else the rejection (whose ``route_why``
@@ -446,8 +411,10 @@ class AdaptationProblem:
         if closed or not known and not job.fit >= self.min_fit:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
-        if not known and job.since_restart_s < self.change_hold_s:
-            return self._unsettled(job, rejected)
+        if not known:  # (the participant changed a moment ago: after_change.py)
+            hold = self.change_hold_s, self.change_restores_offline
+            if (waiting := settling_verdict(job, *hold, _taken(job), rejected)) is not None:
+                return waiting
         if not known:
             estimate, failed = identified(self, job.K_h_hat, job.K_a)
             if failed is not None:
@@ -583,6 +550,17 @@ class AdaptationProblem:
             **tracking.get("log", {}),
             K_h_response=None if nash_before is None else design.K_h - nash_before.K[0],
         )
+
+
+def _taken(job: AdaptationJob):
+    """``accepted(design, reason, code)``: the Adaptation that puts ``design`` in force."""
+
+    def accepted(design, reason: str, code: str) -> Adaptation:
+        return Adaptation(
+            job.tick, job.t, job.K_h_hat, None, design, True, reason, float("nan"), code=code
+        )
+
+    return accepted
 
 
 def _cost_start(equilibrium_cost, q_h, law: LawDesign, K_h, offline) -> AutomationDesign | None:
@@ -749,7 +727,7 @@ class SharedController:
             )
         )
         self.restarted = False  # the last sample restarted the estimate
-        self._since_restart = math.inf  # samples since the estimate last restarted
+        self.after_change = ChangeMemory(self.initial, self.dt)  # (after_change.py)
         # the oracle re-designs when the true cost differs from the one designed for
         self._oracle_q: np.ndarray | None = np.asarray(prior, float)
         # a participant the LQ game does not describe (a tracker, a dead band, the keys, a
@@ -766,8 +744,6 @@ class SharedController:
         self._no_cost_since: float | None = None  # since when no cost explains (apply())
         self._start: AutomationDesign | None = None  # the next design's start (job())
         self._law_start: LawDesign | None = None  # the next law design's start
-        # the design before the cost designs since the last law or model design (job())
-        self._before_cost: AutomationDesign | LawDesign = self.initial
         self._last_q_h: np.ndarray | None = None  # the last cost designed for (job())
         # the model route's window of samples, and since when a gated law explains
         self._window = SampleWindow(self.problem.model.window if self.mode == "adaptive" else 0, n)
@@ -815,8 +791,8 @@ class SharedController:
             gated_since=self._gated_since,
             rivals=rivals,
             rival_covariances=rival_cov,
-            since_restart_s=self._since_restart * self.dt,
-            before_cost=self._before_cost,
+            since_restart_s=self.after_change.since_restart_s,
+            before_cost=self.after_change.before_cost,
         )
 
     def apply(self, result: Adaptation, k_applied: int) -> Adaptation:
@@ -883,8 +859,7 @@ class SharedController:
         if accepted:
             self.design = design
             self.K_a = design.K_a.copy()
-            if code == "fallback" or isinstance(design, LawDesign):
-                self._before_cost = design
+            self.after_change.taken(design, code)
             self.accepted += 1
             if code != "fallback" and result.K_h_response is not None:
                 self._follow(result.K_h_response)
@@ -916,27 +891,17 @@ class SharedController:
     def _planned_oracle(self, k: int, t: float) -> Adaptation | None:
         """The searched oracle's design that is in force from tick k + 1 on (its change's
         tick, as the search simulated it)."""
-        plan, i = self.oracle_plan, self._oracle_next
-        if i >= len(plan) or k + 1 < plan[i].tick:
+        entry, self._oracle_next = due_design(self.oracle_plan, self._oracle_next, k + 1)
+        if entry is None:
             return None
-        while i + 1 < len(plan) and k + 1 >= plan[i + 1].tick:
-            i += 1
-        self._oracle_next = i + 1
-        entry = plan[i]
         self.design, self.K_a = entry.design, entry.design.K_a.copy()
         self.accepted += 1
         return Adaptation(
-            k,
-            t,
-            self.rls.K.copy(),
-            None,
-            entry.design,
-            True,
+            k, t, self.rls.K.copy(), None, entry.design, True,
             f"{entry.design.status}: J_g {entry.J_g:.4g} over its stretch in the search,"
             f" against {entry.J_g_offline:.4g} with the design in force",
-            float("nan"),
-            tick_applied=k + 1,
-        )
+            float("nan"), tick_applied=k + 1,
+        )  # fmt: skip
 
     def observe(self, x: np.ndarray, u_h: float, u_a: float, *, end_stop: bool = False) -> bool:
         """Fold one tick's sample into the estimates (the part of :meth:`step` that replay
@@ -948,10 +913,9 @@ class SharedController:
         self.restarted = bool(
             updated and self.change is not None and self.change.update(self.rls.unexplained)
         )
-        self._since_restart += 1
+        self.after_change.sample(self.restarted)
         if self.restarted:
             self.rls.restart()
-            self._since_restart = 0
         if self.rls_a is not None:
             self.rls_a.update(x, u_a)
         return updated

@@ -49,7 +49,7 @@ from hitl_app.sim.human import SimulatedHuman
 from hitl_app.sim.plant import VehicleManipulator
 from hitl_app.sim.track import Track, build_track
 
-__all__ = ["OracleDesign", "needs_search", "oracle_plan"]
+__all__ = ["OracleDesign", "due_design", "needs_search", "oracle_plan"]
 
 _REMNANT_STREAM = 0x4F52434C  # "ORCL": the search's own realisation of the remnant
 _PENALTY = 1e12  # J_g of a loop that diverged or had no equilibrium
@@ -140,6 +140,16 @@ class _Stretch:
                 return _PENALTY, human, x
         J = metrics.incurred_global_cost(xs, uh, ua, Q_g=self.Q_g, R_g=self.R_g, dt=self.dt)
         return J, human, x
+
+
+def due_design(plan: list[OracleDesign], i: int, tick: int) -> tuple[OracleDesign | None, int]:
+    """(the plan's design in force from ``tick`` on, or None when none starts there; the
+    index of the next design) for a plan whose designs before ``i`` are in force already."""
+    if i >= len(plan) or tick < plan[i].tick:
+        return None, i
+    while i + 1 < len(plan) and tick >= plan[i + 1].tick:
+        i += 1
+    return plan[i], i + 1
 
 
 def oracle_plan(
