@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
 
 from hitl_app.errors import HitlError
+from hitl_app.study.scheduler import add_scheduler_timeout
 
 EXIT_USAGE = 2
 
@@ -303,6 +305,7 @@ def _replay_folder(args) -> int:
         args.set or [],
         out=args.out,
         scheduler=args.scheduler,
+        scheduler_timeout_s=args.scheduler_timeout,
         workers=args.workers,
         echo=None if args.json else (lambda s: print(s, file=sys.stderr)),
     )
@@ -378,6 +381,7 @@ def cmd_sweep(args) -> int:
         args.out or Path("sweeps") / spec.name,
         base_dir=base_dir,
         scheduler=args.scheduler,
+        scheduler_timeout_s=args.scheduler_timeout,
         workers=args.workers,
         figures=not args.no_figures,
         source=str(args.sweep),
@@ -396,6 +400,7 @@ def _add_engine_args(p: argparse.ArgumentParser, *, out_help: str) -> None:
     p.add_argument(
         "--scheduler", metavar="ADDRESS", help="a Dask scheduler (tcp://host:8786); default: here"
     )
+    add_scheduler_timeout(p)
     p.add_argument("--workers", type=int, help="local worker processes (default: the cores)")
 
 
@@ -719,7 +724,6 @@ def build_parser() -> argparse.ArgumentParser:
 def check_args(args) -> None:
     """The flags every command shares, checked before anything starts (one line each, exit
     2): durations, ports, hosts, seeds and the sessions folder."""
-    import math
     import os
 
     from hitl_app.config import MAX_DURATION_S
@@ -745,6 +749,9 @@ def check_args(args) -> None:
         from hitl_app.study.scheduler import check_address as check_scheduler
 
         check_scheduler(scheduler)
+    wait = getattr(args, "scheduler_timeout", None)
+    if wait is not None and not (math.isfinite(wait) and wait > 0):
+        raise HitlError(f"--scheduler-timeout {wait:g} is not a duration: use seconds above 0")
     w = getattr(args, "max_watchers", None)
     if w is not None and not 0 <= w <= MAX_WATCHERS_LIMIT:
         raise HitlError(

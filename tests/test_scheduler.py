@@ -98,12 +98,28 @@ def test_study_simulate_with_a_silent_scheduler_is_one_line_and_exit_2(tmp_path)
     with listener() as port:
         r, took = _run(
             "study", "simulate", "quick-study", "--participants", "1",
-            "--scheduler", f"tcp://127.0.0.1:{port}", "--sessions", str(tmp_path),
+            "--scheduler", f"tcp://127.0.0.1:{port}", "--scheduler-timeout", "2",
+            "--sessions", str(tmp_path),
         )  # fmt: skip
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1, r.stderr
-    assert "no answer within" in lines[0]
-    assert took < CONNECT_TIMEOUT_S + 25  # the deadline held (imports and start included)
+    assert "no answer within 2 s" in lines[0]
+    assert took < 2 + 25  # the deadline held (imports and start included)
+
+
+@pytest.mark.parametrize("wait", ["0", "nan"])
+def test_a_scheduler_timeout_that_is_no_duration_is_one_line(wait, tmp_path):
+    r, _ = _run(
+        "sweep", "jg-choice", "--scheduler", "tcp://127.0.0.1:8786",
+        "--scheduler-timeout", wait, "--out", str(tmp_path / "o"),
+    )  # fmt: skip
+    assert r.returncode == 2 and "--scheduler-timeout" in r.stderr and "not a duration" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+
+
+def test_the_default_deadline_is_the_documented_one():
+    r, _ = _run("study", "simulate", "--help")
+    assert f"default {CONNECT_TIMEOUT_S:g} s" in " ".join(r.stdout.split())
 
 
 def test_an_empty_scheduler_is_refused_not_run_here(tmp_path):

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from hitl_app.errors import ConfigError
+from hitl_app.study.scheduler import add_scheduler_timeout
 
 EXIT_USAGE = 2
 
@@ -148,6 +149,7 @@ def cmd_study_simulate(args) -> int:
         nice=args.nice,
         spare_loop_cpu=args.spare_loop_cpu,
         scheduler=args.scheduler,
+        scheduler_timeout_s=args.scheduler_timeout,
     )
     print(result.folder)
     print(
@@ -234,6 +236,7 @@ def register_study_commands(sub) -> None:
         metavar="ADDRESS",
         help="run on a Dask cluster (tcp://host:8786; the folder must be shared); default: here",
     )
+    add_scheduler_timeout(q)
     q.add_argument("--no-summary", action="store_true", help="only write the logs")
     q.add_argument(
         "--nice", type=int, default=10, help="niceness of the worker processes (default 10)"

@@ -17,11 +17,22 @@ import threading
 
 from hitl_app.errors import ConfigError
 
-__all__ = ["CONNECT_TIMEOUT_S", "check_address", "connect"]
+__all__ = ["CONNECT_TIMEOUT_S", "add_scheduler_timeout", "check_address", "connect"]
 
 #: The whole client start (handshake, identity, worker list) must end within this.
 CONNECT_TIMEOUT_S = 10.0
 _ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9](?:[A-Za-z0-9.-]{0,252})):(\d{1,5})$")
+
+
+def add_scheduler_timeout(parser) -> None:
+    """The command line's ``--scheduler-timeout SECONDS`` (beside ``--scheduler``)."""
+    parser.add_argument(
+        "--scheduler-timeout",
+        type=float,
+        metavar="SECONDS",
+        default=CONNECT_TIMEOUT_S,
+        help=f"how long the start at --scheduler may take (default {CONNECT_TIMEOUT_S:g} s)",
+    )
 
 
 def check_address(address: str) -> tuple[str, int]:

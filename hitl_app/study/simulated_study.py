@@ -34,6 +34,7 @@ from hitl_app.study.protocol import (
     scan_study,
     study_folder,
 )
+from hitl_app.study.scheduler import CONNECT_TIMEOUT_S
 
 
 @dataclass
@@ -98,6 +99,7 @@ def simulate_study(
     nice: int = 10,
     spare_loop_cpu: bool = False,
     scheduler: str | None = None,
+    scheduler_timeout_s: float = CONNECT_TIMEOUT_S,
 ) -> SimulationResult:
     """Run ``participants`` simulated participants through ``study`` in parallel.
 
@@ -138,7 +140,8 @@ def simulate_study(
 
         from hitl_app.study.scheduler import connect
 
-        client = connect(scheduler)  # checked, with a deadline around the whole start
+        # checked, with a deadline around the whole start
+        client = connect(scheduler, timeout_s=scheduler_timeout_s)
         with client:
             result.jobs = len(client.nthreads())
             futures = [

@@ -88,15 +88,23 @@ class ProgressLine:
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None = None, workers: int | None = None, *, processes=True):
-    """A distributed ``Client``: to ``scheduler``, or to a new ``LocalCluster`` of ``workers``
-    single-threaded workers (processes unless ``processes=False``)."""
+def dask_client(
+    scheduler: str | None = None,
+    workers: int | None = None,
+    *,
+    processes=True,
+    timeout_s: float | None = None,
+):
+    """A distributed ``Client``: to ``scheduler`` (started within ``timeout_s``, default
+    ``CONNECT_TIMEOUT_S``), or to a new ``LocalCluster`` of ``workers`` single-threaded
+    workers (processes unless ``processes=False``)."""
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
         from hitl_app.study.scheduler import connect
 
-        client = connect(scheduler)  # checked, with a deadline around the whole start
+        # checked, with a deadline around the whole start
+        client = connect(scheduler, **({} if timeout_s is None else {"timeout_s": timeout_s}))
         try:
             yield client
         finally:
@@ -125,6 +133,7 @@ def run_sweep(
     *,
     base_dir: Path | str = ".",
     scheduler: str | None = None,
+    scheduler_timeout_s: float | None = None,
     workers: int | None = None,
     processes: bool = True,
     progress: bool = True,
@@ -144,6 +153,8 @@ def run_sweep(
         Where the sweep's relative paths (``base.config``, ``logs``) start.
     scheduler
         A Dask scheduler's address; default: a ``LocalCluster`` here.
+    scheduler_timeout_s
+        How long the client's start at ``scheduler`` may take (default ``CONNECT_TIMEOUT_S``).
     workers
         The ``LocalCluster``'s worker count (default: the cores); ignored with ``scheduler``.
     processes
@@ -161,7 +172,9 @@ def run_sweep(
         t0 = time.perf_counter()
         from distributed import as_completed
 
-        with dask_client(scheduler, workers, processes=processes) as client:
+        with dask_client(
+            scheduler, workers, processes=processes, timeout_s=scheduler_timeout_s
+        ) as client:
             result.workers = len(client.nthreads())
             result.startup_s = time.perf_counter() - t0
             t1 = time.perf_counter()
