@@ -189,16 +189,28 @@ def test_a_live_keyboard_session_gives_the_headless_verdict(tmp_path):
     assert replay_session(result.path).max_abs_diff == 0.0
 
 
-@pytest.mark.parametrize(
-    ("name", "seed", "before"),
-    [("typical", 9800, 1.021), ("Q_g x 0.3", 9806, 1.025), ("heavy remnant", 9902, 1.070)],
-)
-def test_the_seeds_that_broke_no_harm_keep_it(name, seed, before):
+BROKE = [("typical", 9800, 1.021), ("Q_g x 0.3", 9806, 1.025), ("heavy remnant", 9902, 1.070)]
+
+
+def _J_g_after(name: str, seed: int, mode: str) -> float:
+    cfg = cell_config(next(c for c in CELLS if c.name == name), seed)
+    return incurred_global_cost(run_headless(cfg, mode), since=60.0)
+
+
+@pytest.fixture(scope="module")
+def broke():
+    """J_g after the change, fixed and adaptive, at each seed of BROKE (2 processes)."""
+    work = [(name, seed, mode) for name, seed, _ in BROKE for mode in ("fixed", "adaptive")]
+    with ProcessPoolExecutor(2) as ex:
+        return dict(zip(work, ex.map(_J_g_after, *zip(*work, strict=True)), strict=True))
+
+
+@pytest.mark.parametrize(("name", "seed", "before"), BROKE)
+def test_the_seeds_that_broke_no_harm_keep_it(broke, name, seed, before):
     """Fresh seeds where J_g after the change ended above 1.02 x fixed (``before``): a cost
     design of 57 s for the participant before the change left in force (undone at the
     restart now: 0.967), a design 1.4 s after the restart for a cost identified from the
     mixed estimate (change_hold_s: 1.000), designs against a law that steered the tip away
     from its target (implausible_law: 0.992)."""
-    cfg = cell_config(next(c for c in CELLS if c.name == name), seed)
-    J = {m: incurred_global_cost(run_headless(cfg, m), since=60.0) for m in ("fixed", "adaptive")}
-    assert J["adaptive"] <= 1.005 * J["fixed"], (J, before)
+    fixed, adaptive = broke[(name, seed, "fixed")], broke[(name, seed, "adaptive")]
+    assert adaptive <= 1.005 * fixed, (adaptive / fixed, before)
