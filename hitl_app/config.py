@@ -414,12 +414,13 @@ class ControllerConfig(StrictModel):
             " designs at once"
         ),
     )
-    change_restores_offline: bool = Field(
+    change_undoes_cost_designs: bool = Field(
         default=True,
         description=(
             "at the first adaptation after a restart of the estimate (within change_hold_s),"
-            " a cost design in force, made for the participant before the change, gives way"
-            " to the offline design (code fallback); law and model designs stay"
+            " the cost designs in force, made for the participant before the change, are"
+            " undone: the last law or model design before them, else the offline design,"
+            " comes back (code fallback); a law or model design in force stays"
         ),
     )
     min_fit: Annotated[float, Field(le=1.0)] = Field(

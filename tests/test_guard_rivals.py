@@ -163,7 +163,7 @@ def test_a_change_of_the_participant_restores_the_offline_design_over_a_cost_des
     assert ctrl.design is ctrl.initial
     np.testing.assert_array_equal(ctrl.K_a, ctrl.initial.K_a)
     # switched off, the cost design stays and waits
-    off = SharedController(apply_overrides(cfg, ["controller.change_restores_offline=false"]))
+    off = SharedController(apply_overrides(cfg, ["controller.change_undoes_cost_designs=false"]))
     assert off.problem.run(job).code == "unsettled"
     # the cost designs came after a law design: that one is restored, not the offline one
     # (the heavy remnant's fresh seed 9900: its law designs before the change served the

@@ -2,7 +2,7 @@
 
 The change detector (:mod:`hitl_app.games.change`) restarts the estimate when the input it
 leaves unexplained jumps: the participant changed. Two things follow, in every route but the
-model route's (``controller.change_hold_s``, ``controller.change_restores_offline``):
+model route's (``controller.change_hold_s``, ``controller.change_undoes_cost_designs``):
 
 - **No design for** ``change_hold_s`` **(2 s)**: the first seconds' estimate mixes the
   participant before and after the change, and a cost identified from it can be far off. At

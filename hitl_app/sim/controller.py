@@ -49,8 +49,9 @@ participant has not been explained for ``fallback_after_s`` (every adaptation re
 its fit or its identification, the law route not taken), the offline design is restored.
 When the change detector restarts the estimate (a change of the participant), no route
 designs for ``change_hold_s`` (code ``unsettled``: the estimate still mixes the participant
-before and after), and a cost design in force, made for the participant before, gives way
-to the offline design (``change_restores_offline``, code ``fallback``).
+before and after), and the cost designs in force, made for the participant before, are
+undone: the last law or model design before them, or the offline design, comes back
+(``change_undoes_cost_designs``, code ``fallback``; :mod:`hitl_app.sim.after_change`).
 
 When no linear law fits (``poor_fit``), the **model route** estimates the model that does
 explain the participant and steps the automation's gain against it on a simulated pass of
@@ -157,7 +158,7 @@ class AdaptationJob:
     # seconds since the estimate last restarted (a change of the participant; inf: never)
     since_restart_s: float = math.inf
     # the design in force before the cost designs since the last law or model design (or
-    # the offline design): what a restart of the estimate restores (change_restores_offline)
+    # the offline design): what a restart of the estimate restores (change_undoes_cost_designs)
     before_cost: AutomationDesign | LawDesign | None = None
     # set when a rival model took the estimate's place (the code the model in force got)
     swapped_for: str = ""
@@ -166,10 +167,11 @@ class AdaptationJob:
 ADAPTATION_CODES = {
     "accepted": "the new design is in force",
     "trust_region": "in force, taken max_log_step along the way to the design",
-    "fallback": "the offline design is restored (the reason says why): the participant has not"
-    " been explained for fallback_after_s; or the estimate restarted (a change of the"
-    " participant) with a cost design for the participant before in force"
-    " (change_restores_offline); or, on the keys, the gain in force is no longer better",
+    "fallback": "an earlier design is restored (the reason says which and why): the offline"
+    " design when the participant has not been explained for fallback_after_s, or on the"
+    " keys when the gain in force is no longer better; when the estimate restarted (a change"
+    " of the participant) with cost designs for the participant before in force, the law"
+    " design before them or the offline one (change_undoes_cost_designs)",
     "poor_fit": "the participant is not explained: the fit is below min_fit",
     "identification_failed": "the inverse LQ game found no admissible cost",
     "not_identifiable": "identifiability below min_identifiability",
@@ -288,7 +290,7 @@ class AdaptationProblem:
         self.require_improvement = c.require_improvement
         self.max_log_step = c.max_log_step
         self.change_hold_s = c.change_hold_s
-        self.change_restores_offline = c.change_restores_offline
+        self.change_undoes_cost_designs = c.change_undoes_cost_designs
         self.gtol = c.design_tolerance
         self.max_iter = c.design_max_iterations
         self.improvement_measure = c.improvement_measure
@@ -412,7 +414,7 @@ class AdaptationProblem:
             why = closed or f"fit {job.fit:.2f} below {self.min_fit:g}"
             return self._no_cost(job, rejected, "poor_fit", why)
         if not known:  # (the participant changed a moment ago: after_change.py)
-            hold = self.change_hold_s, self.change_restores_offline
+            hold = self.change_hold_s, self.change_undoes_cost_designs
             if (waiting := settling_verdict(job, *hold, _taken(job), rejected)) is not None:
                 return waiting
         if not known:
