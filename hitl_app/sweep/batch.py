@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 from hitl_app.errors import ConfigError
+from hitl_app.study.scheduler import CONNECT_TIMEOUT_S
 from hitl_app.sweep.runner import SweepResult, run_sweep
 from hitl_app.sweep.spec import validate_sweep
 
@@ -30,7 +31,7 @@ def replay_folder(
     *,
     out: Path | str | None = None,
     scheduler: str | None = None,
-    scheduler_timeout_s: float | None = None,
+    scheduler_timeout_s: float = CONNECT_TIMEOUT_S,
     workers: int | None = None,
     processes: bool = True,
     progress: bool = True,

@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hitl_app.study.scheduler import CONNECT_TIMEOUT_S
 from hitl_app.sweep.spec import SweepPlan, SweepSpec, describe, plan_sweep
 from hitl_app.sweep.store import ResultStore, build_table, write_table, write_timing
 from hitl_app.sweep.tasks import run_task
@@ -93,18 +94,18 @@ def dask_client(
     workers: int | None = None,
     *,
     processes=True,
-    timeout_s: float | None = None,
+    timeout_s: float = CONNECT_TIMEOUT_S,
 ):
-    """A distributed ``Client``: to ``scheduler`` (started within ``timeout_s``, default
-    ``CONNECT_TIMEOUT_S``), or to a new ``LocalCluster`` of ``workers`` single-threaded
-    workers (processes unless ``processes=False``)."""
+    """A distributed ``Client``: to ``scheduler`` (started within ``timeout_s``), or to a
+    new ``LocalCluster`` of ``workers`` single-threaded workers (processes unless
+    ``processes=False``)."""
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
         from hitl_app.study.scheduler import connect
 
         # checked, with a deadline around the whole start
-        client = connect(scheduler, **({} if timeout_s is None else {"timeout_s": timeout_s}))
+        client = connect(scheduler, timeout_s=timeout_s)
         try:
             yield client
         finally:
@@ -133,7 +134,7 @@ def run_sweep(
     *,
     base_dir: Path | str = ".",
     scheduler: str | None = None,
-    scheduler_timeout_s: float | None = None,
+    scheduler_timeout_s: float = CONNECT_TIMEOUT_S,
     workers: int | None = None,
     processes: bool = True,
     progress: bool = True,
@@ -154,7 +155,7 @@ def run_sweep(
     scheduler
         A Dask scheduler's address; default: a ``LocalCluster`` here.
     scheduler_timeout_s
-        How long the client's start at ``scheduler`` may take (default ``CONNECT_TIMEOUT_S``).
+        How long the client's start at ``scheduler`` may take, s.
     workers
         The ``LocalCluster``'s worker count (default: the cores); ignored with ``scheduler``.
     processes
